@@ -1,0 +1,14 @@
+"""Radiosity core: pure Python/NumPy, never imports bpy (relative imports only).
+
+Public API (see README.md, "Core API"):
+    Scene, InputError, Settings, Solution, Stats, Cancelled, solve, estimate, incoming_at,
+    lights.PointLight / SpotLight / SunLight / Sky.
+"""
+
+from .scene import Scene, InputError
+from .lights import PointLight, SpotLight, SunLight, Sky, Light
+from .solve import Settings, Solution, Stats, Cancelled, solve, estimate
+from .gather import incoming_at
+
+__all__ = ["Scene", "InputError", "Settings", "Solution", "Stats", "Cancelled", "solve", "estimate",
+           "incoming_at", "PointLight", "SpotLight", "SunLight", "Sky", "Light"]
