@@ -7,7 +7,9 @@ Public API (see README.md, "Core API"):
 
 from .scene import Scene, InputError
 from .lights import PointLight, SpotLight, SunLight, Sky, Light
-from .solve import Settings, Solution, Stats, Cancelled, solve, estimate
+from .solve import Settings, Stats, Cancelled, solve, estimate
+from .solution import Solution
+from . import samples
 from .gather import incoming_at
 
 __all__ = ["Scene", "InputError", "Settings", "Solution", "Stats", "Cancelled", "solve", "estimate",

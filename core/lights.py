@@ -136,3 +136,78 @@ class Sky:
 
     def __post_init__(self):
         self.radiance = _colour("Sky.radiance", self.radiance)
+
+
+def _cosine_dirs(normals, rng):
+    """(N, 3) cosine-weighted random directions about unit ``normals`` (N, 3)."""
+    from .formfactors import random_frames
+    frame = random_frames(normals, rng)
+    a, b = rng.random(len(normals)), rng.random(len(normals))
+    local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b),
+                      np.sqrt(np.maximum(1 - a, 0))], 1)
+    return np.einsum("nk,nkd->nd", local, frame)
+
+
+def _disk_jitter(axis, radius, n, rng):
+    """(n, 3) offsets uniformly on a disk of ``radius`` perpendicular to unit ``axis`` (n, 3)."""
+    from .formfactors import random_frames
+    frame = random_frames(axis, rng)
+    r = radius * np.sqrt(rng.random(len(axis)))
+    phi = 2 * np.pi * rng.random(len(axis))
+    return r[:, None] * (np.cos(phi)[:, None] * frame[:, 0] + np.sin(phi)[:, None] * frame[:, 1])
+
+
+def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_samples=64):
+    """H (N, 3) at points ``x`` (N, 3) with unit normals ``nx`` from the scene's lights and sky.
+
+    Shadow rays per receiver: one for a hard light, ``samples`` over the light's disk for a soft
+    one (radius or angle > 0), ``sky_samples`` cosine-weighted rays for the sky.
+    """
+    N = len(x)
+    H = np.zeros((N, 3))
+    if N == 0:
+        return H
+    org = x + offset * nx
+    far = 4.0 * max(scene.diagonal, 1e-30)
+    for light in scene.lights:
+        # Unshadowed value first: the light's strength times the receiver's cosine (and the cone).
+        if isinstance(light, SunLight):
+            to_light = np.broadcast_to(-light.direction, (N, 3))
+            cos = nx @ -light.direction
+            value = np.maximum(cos, 0)[:, None] * light.irradiance
+            soft = light.angle > 0
+        else:
+            vec = light.position - x
+            r2 = np.maximum(np.einsum("ij,ij->i", vec, vec), 1e-300)
+            to_light = vec / np.sqrt(r2)[:, None]
+            cos = np.einsum("ij,ij->i", to_light, nx)
+            value = (np.maximum(cos, 0) / r2)[:, None] * light.intensity
+            if isinstance(light, SpotLight):
+                value = value * light.cone_factor(-to_light)[:, None]
+            soft = light.radius > 0
+        lit = np.flatnonzero(value.max(axis=1) > 0)
+        if lit.size == 0 or not light.casts_shadows:
+            H += value
+            continue
+        # Shadows: the fraction of rays to points on the light's disk (or the sun's cone) that pass.
+        n_rays = samples if soft else 1
+        rep = np.repeat(lit, n_rays)
+        if isinstance(light, SunLight):
+            dirs = to_light[rep]
+            if soft:
+                dirs = dirs + _disk_jitter(dirs, np.tan(0.5 * light.angle), len(rep), rng)
+            dist = np.full(len(rep), far)
+        else:
+            target = light.position + (_disk_jitter(to_light[rep], light.radius, len(rep), rng) if soft else 0.0)
+            dirs = target - org[rep]
+            dist = np.linalg.norm(dirs, axis=1) - offset
+        occ = caster.occluded(org[rep], dirs, dist).reshape(len(lit), n_rays)
+        vis = np.ones(N)
+        vis[lit] = 1.0 - occ.mean(axis=1)
+        H += value * vis[:, None]
+    if scene.sky is not None and scene.sky.radiance.max() > 0:
+        rep = np.repeat(np.arange(N), sky_samples)
+        dirs = _cosine_dirs(np.repeat(nx, sky_samples, axis=0), rng)
+        occ = caster.occluded(org[rep], dirs, np.full(len(rep), far)).reshape(N, sky_samples)
+        H += (1.0 - occ.mean(axis=1))[:, None] * scene.sky.radiance
+    return H

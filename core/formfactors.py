@@ -1,0 +1,168 @@
+"""Form factors from receiver points to source patches, and the hemicube done with rays.
+
+``point_to_patch`` is the receiver-sampled method in the spirit of Wallace, Elmquist & Haines
+(1989): for each (receiver point, source patch) pair, the unoccluded form factor is exact
+(Lambert's point-to-polygon formula, with the source clipped to the receiver's horizon) where
+the pair is close relative to the patch's size, and the point-to-disk-free far-field formula
+A cos cos / (pi r^2) elsewhere; it is multiplied by the fraction of stratified sample rays from
+the receiver to the patch that arrive unoccluded, cast only where something can occlude.
+``hemicube_rows`` is Cohen & Greenberg (1985) with rays: one ray per hemicube cell weighted by
+its delta form factor, the cube randomly rotated per receiver against aliasing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Pairs closer than NEAR x sqrt(patch area) use the exact polygon formula.
+NEAR = 4.0
+
+
+def _dot(a, b):
+    return np.einsum("...i,...i->...", a, b)
+
+
+def lambert_clipped(rel, normal):
+    """Unoccluded point-to-triangle form factors with the triangle clipped to the horizon.
+
+    rel : (N, 3, 3) triangle corners relative to the receiver point, metres.
+    normal : (N, 3) unit receiver normals.
+    Returns (N,) form factors in [0, 1]: F = (1/2pi) |sum_i gamma_i n.(R_i x R_i+1)/|R_i x R_i+1||
+    over the polygon that remains above the receiver's tangent plane.
+    """
+    N = rel.shape[0]
+    h = _dot(rel, normal[:, None, :])                          # (N, 3) heights above the plane
+    inside = h > 0
+    # Clip each edge i -> i+1: keep R_i if above, add the crossing point if the edge crosses.
+    nxt = np.roll(np.arange(3), -1)
+    hn = h[:, nxt]
+    cross_edge = inside != inside[:, nxt]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(cross_edge, h / (h - hn), 0.0)
+    xpt = rel + t[..., None] * (rel[:, nxt] - rel)
+    slots = np.empty((N, 6, 3))
+    slots[:, 0::2] = rel
+    slots[:, 1::2] = xpt
+    valid = np.empty((N, 6), bool)
+    valid[:, 0::2] = inside
+    valid[:, 1::2] = cross_edge
+    # Fill skipped slots with the previous kept vertex (a zero-length edge adds nothing).
+    idx = np.where(valid, np.arange(6), -1)
+    last = idx.max(axis=1)
+    ff = np.maximum.accumulate(idx, axis=1)
+    ff = np.where(ff < 0, last[:, None], ff)
+    poly = np.take_along_axis(slots, np.maximum(ff, 0)[..., None], axis=1)   # (N, 6, 3)
+    # Lambert's formula over consecutive vertices; gamma by atan2 for stability near 0 and pi.
+    a, b = poly, np.roll(poly, -1, axis=1)
+    c = np.cross(a, b)
+    cn = np.linalg.norm(c, axis=2)
+    gamma = np.arctan2(cn, _dot(a, b))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        term = np.where(cn > 1e-300, gamma * _dot(c, normal[:, None, :]) / cn, 0.0)
+    F = np.abs(term.sum(axis=1)) / (2.0 * np.pi)
+    return np.where(last >= 0, np.minimum(F, 1.0), 0.0)
+
+
+def stratified_uv(S: int, N: int, rng) -> np.ndarray:
+    """(N, S, 2) barycentrics (u, v) of S stratified samples per triangle, jittered per row.
+
+    The unit square is cut into a sqrt(S)-ish grid, jittered, and mapped to the triangle with the
+    area-preserving u = 1 - sqrt(a), v = b sqrt(a).
+    """
+    gx = int(np.ceil(np.sqrt(S)))
+    gy = int(np.ceil(S / gx))
+    cells = np.stack(np.meshgrid(np.arange(gx), np.arange(gy), indexing="ij"), -1).reshape(-1, 2)[:S]
+    ab = (cells[None] + rng.random((N, S, 2))) / np.array([gx, gy])
+    sa = np.sqrt(ab[..., 0])
+    return np.stack([1.0 - sa, ab[..., 1] * sa], axis=-1)
+
+
+def point_to_patch(x, nx, src_vertices, src_normal, src_area, samples, check, caster, offset, rng):
+    """Form factors F (N,) from receiver points to source patches, one pair per row.
+
+    x : (N, 3) receiver points, metres; nx : (N, 3) their unit normals (facing the lit side).
+    src_vertices : (N, 3, 3) source patch corners; src_normal : (N, 3) unit normal of the emitting
+    side; src_area : (N,) m^2. samples : visibility rays per pair. check : (N,) bool, pairs that
+    need visibility rays (False: nothing can occlude them). caster : RayCaster of the occluders;
+    offset : ray origin offset, metres. Returns (F (N,), rays cast).
+    """
+    N = x.shape[0]
+    F = np.zeros(N)
+    if N == 0:
+        return F, 0
+    # Keep pairs where the receiver lies in front of the emitting side and sees part of it.
+    centroid = src_vertices.mean(axis=1)
+    d = x - centroid
+    r2 = _dot(d, d)
+    rel = src_vertices - x[:, None, :]
+    h = _dot(rel, nx[:, None, :])
+    front = _dot(d, src_normal) > offset * 1e-3
+    live = front & (h.max(axis=1) > 0)
+    # Far pairs wholly above the horizon: A cos cos / (pi r^2); near or clipped ones: Lambert.
+    near = live & ((r2 < NEAR * NEAR * src_area) | (h.min(axis=1) <= 0))
+    far = live & ~near
+    if far.any():
+        dd = d[far]
+        rr = r2[far]
+        cos_s = _dot(dd, src_normal[far]) / np.sqrt(rr)
+        cos_r = -_dot(dd, nx[far]) / np.sqrt(rr)
+        F[far] = src_area[far] * np.maximum(cos_s, 0) * np.maximum(cos_r, 0) / (np.pi * rr)
+    if near.any():
+        F[near] = lambert_clipped(rel[near], nx[near])
+    # Visibility: the fraction of stratified sample rays above the horizon that arrive unoccluded.
+    vis_pairs = np.flatnonzero(live & check & (F > 0))
+    rays = 0
+    if vis_pairs.size and samples > 0 and not caster.empty:
+        for chunk in np.array_split(vis_pairs, max(1, vis_pairs.size * samples // 2_000_000 + 1)):
+            uv = stratified_uv(samples, chunk.size, rng)
+            pts = (src_vertices[chunk, 0, None, :]
+                   + uv[..., 0:1] * (src_vertices[chunk, 1] - src_vertices[chunk, 0])[:, None, :]
+                   + uv[..., 1:2] * (src_vertices[chunk, 2] - src_vertices[chunk, 0])[:, None, :])
+            org = x[chunk] + offset * nx[chunk]
+            vec = pts - org[:, None, :]
+            dist = np.linalg.norm(vec, axis=2)
+            above = _dot(pts - x[chunk, None, :], nx[chunk, None, :]) > 0
+            occ = caster.occluded(np.repeat(org, samples, axis=0), vec.reshape(-1, 3),
+                                  (dist - offset).reshape(-1)).reshape(chunk.size, samples)
+            rays += occ.size
+            n_above = above.sum(axis=1)
+            free = (above & ~occ).sum(axis=1)
+            F[chunk] *= np.where(n_above > 0, free / np.maximum(n_above, 1), 1.0 - occ.mean(axis=1))
+    return F, rays
+
+
+def hemicube_directions(res: int):
+    """Cell directions (C, 3) in the local frame (z = normal) and delta form factors (C,).
+
+    One full top face of res x res cells and four half side faces of res x res/2, as in Cohen &
+    Greenberg (1985): top dF = 1 / (pi (x^2 + y^2 + 1)^2) dA; side dF = z / (pi (y^2 + z^2 + 1)^2) dA.
+    The weights are normalised so that they sum to exactly 1 (energy conservation).
+    """
+    c = (np.arange(res) + 0.5) / res * 2.0 - 1.0
+    dA = (2.0 / res) ** 2
+    X, Y = np.meshgrid(c, c, indexing="ij")
+    top = np.stack([X.ravel(), Y.ravel(), np.ones(X.size)], 1)
+    w_top = dA / (np.pi * (X.ravel() ** 2 + Y.ravel() ** 2 + 1) ** 2)
+    zc = c[c > 0]
+    A, Z = np.meshgrid(c, zc, indexing="ij")
+    a, z = A.ravel(), Z.ravel()
+    w_side = dA * z / (np.pi * (a ** 2 + z ** 2 + 1) ** 2)
+    sides = [np.stack([np.ones_like(a), a, z], 1), np.stack([-np.ones_like(a), a, z], 1),
+             np.stack([a, np.ones_like(a), z], 1), np.stack([a, -np.ones_like(a), z], 1)]
+    dirs = np.concatenate([top] + sides)
+    w = np.concatenate([w_top] + [w_side] * 4)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    return dirs, w / w.sum()
+
+
+def random_frames(normals, rng):
+    """(N, 3, 3) orthonormal frames with z = normal, randomly rotated about it (anti-aliasing)."""
+    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t = np.cross(n, helper)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    b = np.cross(n, t)
+    phi = rng.random(len(n)) * 2 * np.pi
+    cs, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    t, b = cs * t + sn * b, -sn * t + cs * b
+    return np.stack([t, b, n], axis=1)

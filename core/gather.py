@@ -1,0 +1,103 @@
+"""Light at arbitrary surface points (texels): direct per point with shadow rays, indirect smooth.
+
+``incoming_at`` is what lightmaps are made of. Direct light is evaluated exactly at every point:
+Lambert's formula to each emitting patch times stratified visibility rays (more rays where a
+patch matters more), plus the singular lights and the sky. Indirect light is either interpolated
+from the element solution (the reconstruction at element corners) or, with ``final_gather``,
+gathered per point from every patch's reflected radiance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import formfactors as ffm
+from .lights import direct_from_lights
+from .scene import InputError
+
+PARTS = ("all", "direct", "indirect")
+
+
+def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True):
+    """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter."""
+    pa = sol._patches
+    N = len(x)
+    out = np.zeros((N, 3))
+    if N == 0 or len(cols) == 0:
+        return out
+    per = max(1, 400_000 // len(cols))
+    for lo in range(0, N, per):
+        rows = np.arange(lo, min(N, lo + per))
+        r_idx = np.repeat(rows, len(cols))
+        p_idx = np.tile(cols, len(rows))
+        args = (pa.vertices[p_idx], pa.normal[p_idx], pa.area[p_idx])
+        F0, _ = ffm.point_to_patch(x[r_idx], nx[r_idx], *args, 0, np.zeros(len(r_idx), bool),
+                                   sol._caster, sol._offset, rng)
+        contrib = F0 * values[p_idx].sum(axis=1)
+        share = contrib / np.maximum(np.bincount(r_idx - lo, contrib, minlength=len(rows))[r_idx - lo], 1e-300)
+        # Ray budget per pair by its share of the point's light: all, a quarter, or two rays.
+        budget = np.where(share > 0.1, samples, np.where(share > 0.01, max(2, samples // 4), 2)) if adaptive \
+            else np.full(len(r_idx), samples)
+        F = np.zeros(len(r_idx))
+        for S in np.unique(budget[F0 > 0]):
+            sel = np.flatnonzero((budget == S) & (F0 > 0))
+            Fs, _ = ffm.point_to_patch(x[r_idx[sel]], nx[r_idx[sel]], pa.vertices[p_idx[sel]], pa.normal[p_idx[sel]],
+                                       pa.area[p_idx[sel]], int(S), np.ones(len(sel), bool), sol._caster,
+                                       sol._offset, rng)
+            F[sel] = Fs
+        for c in range(3):
+            out[rows, c] += np.bincount(r_idx - lo, F * values[p_idx, c], minlength=len(rows))
+    return out
+
+
+def _locate(sol, x, nx):
+    """Triangle, barycentrics and side under each point: a short ray back along -normal."""
+    probe = 8.0 * sol._offset
+    hit, t, u, v, back = sol._caster_all.intersect(x + probe * nx, -nx, barycentrics=True)
+    ok = (hit >= 0) & (t < 4.0 * probe + 1e-3 * sol.scene.diagonal)
+    side = np.where(back, -1, 1)
+    return np.where(ok, hit, -1), u, v, side
+
+
+def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = False, direct_samples=None,
+                triangles=None, uv=None, seed=None):
+    """H (N, 3) = irradiance / pi at surface points: the LIGHT bake value.
+
+    points : (N, 3) m, on surfaces of the solved scene; normals : (N, 3) unit, the lit side.
+    part : 'all' | 'direct' | 'indirect'. final_gather : gather indirect per point from the
+    patches instead of interpolating the elements. direct_samples : visibility rays per
+    (point, emitting patch) (default: max(settings.emitter_rays, 64)). triangles (N,) and uv
+    (N, 2) : where the caller knows the triangle under each point (else found by a short ray).
+    """
+    if part not in PARTS:
+        raise InputError(f"part: expected one of {PARTS}, got {part!r}")
+    x = np.ascontiguousarray(points, np.float64)
+    nx = np.ascontiguousarray(normals, np.float64)
+    if x.ndim != 2 or x.shape[1] != 3 or nx.shape != x.shape:
+        raise InputError(f"points and normals: expected two (N, 3) arrays, got {x.shape} and {nx.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(nx))):
+        raise InputError("points and normals: expected finite values")
+    nx = nx / np.maximum(np.linalg.norm(nx, axis=1, keepdims=True), 1e-300)
+    rng = np.random.default_rng(sol.settings.seed + 1 if seed is None else seed)
+    S = int(direct_samples or max(sol.settings.emitter_rays, 64))
+    H = np.zeros((len(x), 3))
+    emitters = np.flatnonzero(sol.patch_emission.max(axis=1) > 0)
+    if part in ("all", "direct"):
+        H += _pairs_from_patches(sol, x, nx, emitters, S, sol.patch_emission, rng)
+        H += direct_from_lights(sol.scene, sol._caster, x, nx, sol._offset, rng,
+                                sol.settings.light_samples, sol.settings.sky_samples)
+    if part in ("all", "indirect"):
+        if final_gather:
+            reflected = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
+            cols = np.flatnonzero(reflected.max(axis=1) > 0)
+            H += _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng)
+        else:
+            if triangles is None:
+                tri, u, v, side = _locate(sol, x, nx)
+            else:
+                tri = np.asarray(triangles, np.int64)
+                u, v = np.asarray(uv, np.float64)[:, 0], np.asarray(uv, np.float64)[:, 1]
+                side = np.where(np.einsum("ij,ij->i", nx, sol.scene.normals[tri]) >= 0, 1, -1)
+            ok = tri >= 0
+            H[ok] += sol.sample(tri[ok], u[ok], v[ok], side[ok], "indirect")
+    return H

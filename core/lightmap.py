@@ -1,0 +1,1141 @@
+"""Lightmaps: xatlas unwrap at a texel density, UV rasterisation, leak-free texel evaluation,
+dilation, seam stitching and EXR output. Pure NumPy; never imports bpy.
+
+Pipeline (every arrow takes arrays and returns arrays)::
+
+    Scene ──unwrap──▶ Unwrap (per-triangle UVs (T,3,2), atlas sizes)
+          ──rasterize──▶ TexelSamples (per atlas: subsample position/normal/triangle per texel)
+          ──fix_leaks──▶ samples inside or behind geometry dropped, the rest kept per texel only
+                         where they see the texel's anchor sample (no light through walls)
+          ──core.incoming_at──▶ H per sample ──average per texel──▶ image (H, W, 3)
+          ──fill/dilate──▶ every texel a bilinear lookup inside a chart can touch has a value
+          ──stitch_seams──▶ both sides of a UV cut over a smooth surface agree
+          ──write_exr──▶ half-float EXR (temporary name, then os.replace)
+
+Conventions
+-----------
+* Image arrays are (H, W, C) float32 with **row 0 at v = 0** (Blender's ``image.pixels`` order:
+  bottom row first). ``write_exr`` flips to the file's top-first order and ``read_exr`` flips back.
+* Texel (col i, row j) covers [i, i+1] x [j, j+1] in texel coordinates ``x = u W``, ``y = v H``;
+  its centre is (i + 0.5, j + 0.5). A bilinear lookup at (x, y) reads the four texels whose centres
+  are within one texel of (x, y) on both axes.
+* Values are in Blender emission units: ``LIGHT`` stores H = irradiance / pi (what Cycles' Diffuse
+  bake with Direct + Indirect stores), ``COMBINED`` stores emission + reflectance x H.
+* Letters: T triangles, S samples, W/H image width/height, C channels (3, linear RGB).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .scene import InputError, Scene
+
+BAKE_TYPES = ("LIGHT", "COMBINED")
+
+# Bytes the bake holds per texel, for the estimate: the float image and its masks (~24 B), the
+# subsamples (position, normal, barycentrics, ids: ~100 B each, supersample^2 of them) and the
+# per-sample evaluation temporaries (~150 B each, in chunks but counted in full to be safe).
+_BYTES_PER_TEXEL = 24
+_BYTES_PER_SAMPLE = 250
+# xatlas packs charts with gaps; measured area overhead on mixed scenes is 1.2-1.6x.
+_PACKING_OVERHEAD = 1.5
+
+
+@dataclass
+class LightmapSettings:
+    """Everything the lightmap bake needs besides the solution (one typed object, no dicts).
+
+    texels_per_meter : texels per metre along a surface, (0, 10000]; typical 16 (preview) to 64.
+    max_resolution : largest image side in pixels, 16..16384; typical 2048. A per-object atlas that
+        would be larger gets a lower density (with a warning); a shared atlas spills into more images.
+    padding : empty texels between charts and around the image border, 1..32; typical 2. The
+        dilation fills them, so mip-mapping and bilinear filtering never see an empty texel.
+    shared_atlas : pack all objects into as few images as possible (True) or one image per object.
+    object_texels_per_meter : {object id: texels per metre} per-object overrides of the density.
+    supersample : subsamples per texel side (supersample^2 per texel), 1..8; typical 2.
+    bake_type : 'LIGHT' (H, incoming light only) or 'COMBINED' (emission + reflectance x H).
+    final_gather : gather indirect light per sample from the element solution (slower, sharper)
+        instead of interpolating it from the elements.
+    direct_samples : shadow rays per sample and area emitter (None: core.incoming_at's default).
+    leak_fix : drop samples inside or behind geometry and keep, per texel, only samples that see the
+        texel's anchor sample.
+    leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
+    backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
+        hit back faces of non-emissive triangles, (0, 1]; typical 0.5.
+    fill_rings : how many texels deep the values of visible texels are carried into texels whose
+        samples all lay inside geometry (so bilinear lookups at the visible side see no dark halo);
+        deeper such texels stay black. 0..4; typical 2.
+    seam_fix : make both sides of a UV cut agree where the surface is smooth across the cut.
+    seam_angle : largest angle between the two faces' normals for a cut to count as a seam over a
+        smooth surface, degrees, typical 30.
+    memory_budget : bytes the bake may use; the estimate refuses above it (typical 2 GiB).
+    objects : object ids to bake (None: every object with a valid light-receiving triangle).
+    """
+
+    texels_per_meter: float = 16.0
+    max_resolution: int = 2048
+    padding: int = 2
+    shared_atlas: bool = False
+    object_texels_per_meter: dict = field(default_factory=dict)
+    supersample: int = 2
+    bake_type: str = "LIGHT"
+    final_gather: bool = False
+    direct_samples: int | None = None
+    leak_fix: bool = True
+    leak_rays: int = 16
+    backface_fraction: float = 0.5
+    fill_rings: int = 2
+    seam_fix: bool = True
+    seam_angle: float = 30.0
+    memory_budget: int = 2 * 1024 ** 3
+    objects: tuple | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        if not (0 < float(self.texels_per_meter) <= 1e4):
+            raise InputError(f"texels_per_meter: expected a value in (0, 10000], got {self.texels_per_meter!r}")
+        if not (16 <= int(self.max_resolution) <= 16384):
+            raise InputError(f"max_resolution: expected 16..16384 pixels, got {self.max_resolution!r}")
+        if not (1 <= int(self.padding) <= 32):
+            raise InputError(f"padding: expected 1..32 texels, got {self.padding!r}")
+        if not (1 <= int(self.supersample) <= 8):
+            raise InputError(f"supersample: expected 1..8, got {self.supersample!r}")
+        if self.bake_type not in BAKE_TYPES:
+            raise InputError(f"bake_type: expected one of {BAKE_TYPES}, got {self.bake_type!r}")
+        if not (0 < float(self.backface_fraction) <= 1):
+            raise InputError(f"backface_fraction: expected (0, 1], got {self.backface_fraction!r}")
+        for oid, tpm in dict(self.object_texels_per_meter).items():
+            if not (0 < float(tpm) <= 1e4):
+                raise InputError(f"object_texels_per_meter[{oid}]: expected (0, 10000], got {tpm!r}")
+        self.texels_per_meter = float(self.texels_per_meter)
+        self.max_resolution = int(self.max_resolution)
+        self.padding = int(self.padding)
+        self.supersample = int(self.supersample)
+        self.leak_rays = int(np.clip(self.leak_rays, 4, 256))
+        self.fill_rings = int(np.clip(self.fill_rings, 0, 4))
+        self.object_texels_per_meter = {int(k): float(v) for k, v in dict(self.object_texels_per_meter).items()}
+
+    def density(self, object_id: int) -> float:
+        """Texels per metre for ``object_id`` (its override, else the global density)."""
+        return self.object_texels_per_meter.get(int(object_id), self.texels_per_meter)
+
+
+# ---------------------------------------------------------------------------------------------
+# Which triangles get texels, and how many
+# ---------------------------------------------------------------------------------------------
+
+def baked_objects(scene: Scene, settings: LightmapSettings) -> list[int]:
+    """Object ids to bake: ``settings.objects`` or every object with a valid receiving triangle."""
+    receiving = scene.valid & scene.receives_light
+    present = np.unique(scene.object_id[receiving]).tolist()
+    if settings.objects is None:
+        return [int(o) for o in present]
+    wanted = [int(o) for o in settings.objects]
+    return [o for o in wanted if o in present]
+
+
+def estimate_lightmaps(scene: Scene, settings: LightmapSettings, names=None) -> dict:
+    """Texels and bytes a bake would use, from surface areas, before anything is allocated.
+
+    Returns dict(texels=int, bytes=int, per_object={object id: texels}, names={id: name}).
+    Texels per object = area x density^2 x packing overhead, capped by ``max_resolution``^2 for a
+    per-object atlas.
+    """
+    objects = baked_objects(scene, settings)
+    mask = scene.valid & scene.receives_light
+    area = np.bincount(scene.object_id[mask], weights=scene.areas[mask],
+                       minlength=int(scene.object_id.max()) + 1)
+    per_object = {}
+    for oid in objects:
+        texels = area[oid] * settings.density(oid) ** 2 * _PACKING_OVERHEAD
+        if not settings.shared_atlas:
+            texels = min(texels, float(settings.max_resolution) ** 2)
+        per_object[oid] = int(np.ceil(texels))
+    texels = int(sum(per_object.values()))
+    per_texel = _BYTES_PER_TEXEL + _BYTES_PER_SAMPLE * settings.supersample ** 2
+    return dict(texels=texels, bytes=int(texels * per_texel), per_object=per_object,
+                names={oid: _name(names, oid) for oid in objects})
+
+
+def check_budget(scene: Scene, settings: LightmapSettings, names=None) -> dict:
+    """``estimate_lightmaps``, raising ``InputError`` when it exceeds ``settings.memory_budget``.
+
+    The message says by how much, which objects dominate and what density would fit.
+    """
+    est = estimate_lightmaps(scene, settings, names)
+    budget = int(settings.memory_budget)
+    if est["bytes"] <= budget:
+        return est
+    top = sorted(est["per_object"].items(), key=lambda kv: -kv[1])[:3]
+    share = ", ".join(f"{est['names'][oid]} {100.0 * n / max(est['texels'], 1):.0f}%" for oid, n in top)
+    fit = settings.texels_per_meter * np.sqrt(budget / est["bytes"])
+    raise InputError(
+        f"lightmaps need about {_mib(est['bytes'])} for {est['texels']:,} texels, "
+        f"{est['bytes'] / budget:.1f}x the budget of {_mib(budget)} (over by {_mib(est['bytes'] - budget)}). "
+        f"Largest: {share}. Lower the texel density to about {fit:.1f} texels/m, give those objects "
+        f"a lower per-object density, or raise the memory budget.")
+
+
+def _mib(nbytes):
+    return f"{nbytes / 2 ** 20:,.0f} MiB" if nbytes < 2 ** 30 else f"{nbytes / 2 ** 30:,.2f} GiB"
+
+
+def _name(names, oid):
+    if names is None:
+        return f"object {oid}"
+    try:
+        return str(names[oid])
+    except (IndexError, KeyError, TypeError):
+        return f"object {oid}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Unwrap
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class AtlasLayout:
+    """One image: ``width`` x ``height`` pixels holding the charts of ``objects`` (object ids)."""
+
+    width: int
+    height: int
+    objects: list
+
+
+@dataclass
+class Unwrap:
+    """Where every triangle lies in which image.
+
+    atlases : list of AtlasLayout.
+    triangle_atlas : (T,) int, the image of each triangle; -1 for triangles not baked.
+    triangle_uv : (T, 3, 2) float64, UV of each corner in [0, 1] (v up, as Blender); 0 if not baked.
+    triangle_chart : (T,) int, a chart id unique over all images; -1 if not baked.
+    object_atlas : {object id: atlas index}; with a shared atlas several objects map to one image
+        and an object may span several images (then the first is given).
+    texels_per_meter : {object id: density actually used} (lower than asked if max_resolution capped it).
+    warnings : list of str.
+    """
+
+    atlases: list
+    triangle_atlas: np.ndarray
+    triangle_uv: np.ndarray
+    triangle_chart: np.ndarray
+    object_atlas: dict
+    texels_per_meter: dict
+    warnings: list = field(default_factory=list)
+
+
+def unwrap(scene: Scene, settings: LightmapSettings, names=None) -> Unwrap:
+    """Unwrap the baked objects with xatlas at ``settings`` density, padding and maximum size.
+
+    One xatlas atlas per object, or one shared atlas for all (densities relative to the global one
+    are kept by scaling each object's positions before packing). A border of ``padding`` texels is
+    added around every image so the dilation has room at the image edge too.
+    """
+    import xatlas
+
+    T = scene.T
+    tri_atlas = np.full(T, -1, np.int64)
+    tri_uv = np.zeros((T, 3, 2), np.float64)
+    tri_chart = np.full(T, -1, np.int64)
+    atlases, object_atlas, used_tpm, warnings = [], {}, {}, []
+    mask = scene.valid & scene.receives_light
+    objects = baked_objects(scene, settings)
+    pad = settings.padding
+    max_inner = settings.max_resolution - 2 * pad
+
+    # Per object: its valid receiving triangles as an indexed mesh with local vertex indices.
+    meshes = {}
+    for oid in objects:
+        rows = np.flatnonzero(mask & (scene.object_id == oid))
+        verts, local = np.unique(scene.triangles[rows], return_inverse=True)
+        meshes[oid] = (rows, scene.positions[verts], local.reshape(-1, 3))
+
+    def run_xatlas(group, scales, tpu, resolution):
+        atlas = xatlas.Atlas()
+        for oid in group:
+            rows, pos, faces = meshes[oid]
+            atlas.add_mesh(np.ascontiguousarray(pos * scales[oid], np.float32),
+                           np.ascontiguousarray(faces, np.uint32))
+        pack = xatlas.PackOptions()
+        pack.texels_per_unit = float(tpu)
+        pack.padding = pad
+        pack.bilinear = True
+        pack.resolution = int(resolution)
+        atlas.generate(xatlas.ChartOptions(), pack)
+        return atlas
+
+    def collect(atlas, group, atlas_base, chart_base):
+        # Copy each mesh's UVs out, in texel units of its own image, adding the border.
+        n_images = max(int(atlas.atlas_count), 1)
+        w, h = int(atlas.width), int(atlas.height)
+        for m, oid in enumerate(group):
+            rows = meshes[oid][0]
+            _, idx, uv = atlas.get_mesh(m)
+            vertex_atlas, vertex_chart = atlas.get_mesh_vertex_assignment(m)
+            corners = uv.astype(np.float64)[idx] * [w, h] + pad
+            tri_uv[rows] = corners / [w + 2 * pad, h + 2 * pad]
+            tri_atlas[rows] = atlas_base + vertex_atlas.astype(np.int64)[idx[:, 0]]
+            tri_chart[rows] = chart_base + vertex_chart.astype(np.int64)[idx[:, 0]] \
+                + 100000 * vertex_atlas.astype(np.int64)[idx[:, 0]]
+        for k in range(n_images):
+            atlases.append(AtlasLayout(w + 2 * pad, h + 2 * pad, []))
+        for oid in group:
+            rows = meshes[oid][0]
+            object_atlas[oid] = int(tri_atlas[rows].min())
+            for a in np.unique(tri_atlas[rows]):
+                atlases[int(a)].objects.append(oid)
+
+    chart_base = 0
+    if settings.shared_atlas:
+        # Shared: one pack; if it outgrows max_resolution, let xatlas spill into fixed-size images.
+        tpu = settings.texels_per_meter
+        scales = {oid: settings.density(oid) / tpu for oid in objects}
+        if objects:
+            atlas = run_xatlas(objects, scales, tpu, 0)
+            if max(atlas.width, atlas.height) > max_inner:
+                atlas = run_xatlas(objects, scales, tpu, max_inner)
+                warnings.append(f"shared atlas larger than {settings.max_resolution} px: split into "
+                                f"{atlas.atlas_count} images")
+            collect(atlas, objects, 0, 0)
+        used_tpm = {oid: settings.density(oid) for oid in objects}
+    else:
+        # Per object: lower the density until the object's charts fit in one image.
+        for oid in objects:
+            tpm = settings.density(oid)
+            for _attempt in range(8):
+                atlas = run_xatlas([oid], {oid: 1.0}, tpm, 0)
+                size = max(atlas.width, atlas.height)
+                if size <= max_inner:
+                    break
+                tpm *= 0.97 * max_inner / size
+            else:
+                atlas = run_xatlas([oid], {oid: 1.0}, tpm, max_inner)
+            if tpm < settings.density(oid):
+                warnings.append(f"{_name(names, oid)}: {settings.density(oid):g} texels/m would exceed "
+                                f"{settings.max_resolution} px; baked at {tpm:.3g} texels/m")
+            used_tpm[oid] = tpm
+            collect(atlas, [oid], len(atlases), chart_base)
+            chart_base = int(tri_chart.max()) + 1
+    return Unwrap(atlases, tri_atlas, tri_uv, tri_chart, object_atlas, used_tpm, warnings)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rasterisation in UV space
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class TexelSamples:
+    """Subsamples of the texels of one image, and per-texel masks.
+
+    texel : (S,) int, flat texel index row * W + col. triangle : (S,) int, scene triangle.
+    bary : (S, 3) float, barycentrics in that triangle. position : (S, 3) m. normal : (S, 3) unit,
+    the triangle's face normal (the side the texel stores). clamped : (S,) bool, True for a sample
+    at the nearest point of a triangle to the centre of a texel that no triangle covers but a
+    bilinear lookup inside a chart touches.
+    texel_chart : (H, W) int, the chart each texel belongs to (-1: none touches it).
+    centre_inside : (H, W) bool, texel centre inside (not on the edge of) a triangle: the texels a
+        Cycles bake of the same layout writes itself rather than by its margin.
+    touched : (H, W) bool, texels some bilinear lookup inside a triangle reads.
+    texel_size : (H, W) float, metres per texel of the chart there (0 where untouched).
+    """
+
+    width: int
+    height: int
+    texel: np.ndarray
+    triangle: np.ndarray
+    bary: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    clamped: np.ndarray
+    texel_chart: np.ndarray
+    centre_inside: np.ndarray
+    touched: np.ndarray
+    texel_size: np.ndarray
+
+
+def _pairs_in_boxes(lo, hi, chunk=2_000_000):
+    """Yield (tri_rows, ix, iy) for every integer cell of each box [lo, hi) (inclusive lo, exclusive hi).
+
+    lo, hi : (n, 2) int. Chunks keep each yield under about ``chunk`` cells.
+    """
+    size = np.maximum(hi - lo, 0)
+    count = size[:, 0] * size[:, 1]
+    start = 0
+    n = len(count)
+    while start < n:
+        csum = np.cumsum(count[start:])
+        stop = start + max(1, int(np.searchsorted(csum, chunk, side="right")))
+        rows = np.arange(start, stop)
+        cnt = count[rows]
+        rep = np.repeat(rows, cnt)
+        if rep.size:
+            first = np.repeat(np.cumsum(cnt) - cnt, cnt)
+            k = np.arange(rep.size) - first
+            w = size[rep, 0]
+            yield rep, lo[rep, 0] + k % w, lo[rep, 1] + k // w
+        start = stop
+
+
+def _barycentric(p, a, b, c):
+    """Barycentrics (n, 3) of 2-D points p (n, 2) in triangles (a, b, c) (n, 2) each."""
+    v0, v1, v2 = b - a, c - a, p - a
+    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+    den = np.where(np.abs(den) < 1e-300, 1e-300, den)
+    l1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
+    l2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
+    return np.stack([1.0 - l1 - l2, l1, l2], axis=1)
+
+
+def _closest_on_triangle(p, a, b, c):
+    """Closest points (n, 2) and their barycentrics (n, 3) on 2-D triangles to points p (n, 2)."""
+    best = np.full(len(p), np.inf)
+    out_b = np.zeros((len(p), 3))
+    # Inside: the point itself.
+    bary = _barycentric(p, a, b, c)
+    inside = (bary >= 0).all(axis=1)
+    best[inside] = 0.0
+    out_b[inside] = bary[inside]
+    # Otherwise the nearest point on one of the three edges.
+    corners = (a, b, c)
+    for e in range(3):
+        i, j = e, (e + 1) % 3
+        pa, pb = corners[i], corners[j]
+        d = pb - pa
+        t = np.clip(((p - pa) * d).sum(1) / np.maximum((d * d).sum(1), 1e-300), 0.0, 1.0)
+        q = pa + t[:, None] * d
+        dist = ((p - q) ** 2).sum(1)
+        better = (dist < best) & ~inside
+        best = np.where(better, dist, best)
+        eb = np.zeros((len(p), 3))
+        eb[:, i] = 1.0 - t
+        eb[:, j] = t
+        out_b[better] = eb[better]
+    return out_b, np.sqrt(best)
+
+
+def _box_overlaps_triangle(cx, cy, half, a, b, c):
+    """(n,) bool: axis-aligned squares (centre cx, cy, half-size ``half``) overlap 2-D triangles."""
+    # Separating axes: the two box axes and the three edge normals.
+    xs = np.stack([a[:, 0], b[:, 0], c[:, 0]], 1)
+    ys = np.stack([a[:, 1], b[:, 1], c[:, 1]], 1)
+    ok = (xs.min(1) <= cx + half) & (xs.max(1) >= cx - half) & (ys.min(1) <= cy + half) & (ys.max(1) >= cy - half)
+    pts = (a, b, c)
+    for e in range(3):
+        p0, p1, p2 = pts[e], pts[(e + 1) % 3], pts[(e + 2) % 3]
+        nx, ny = -(p1[:, 1] - p0[:, 1]), p1[:, 0] - p0[:, 0]
+        tri_side = nx * (p2[:, 0] - p0[:, 0]) + ny * (p2[:, 1] - p0[:, 1])
+        sign = np.where(tri_side >= 0, 1.0, -1.0)
+        # Support of the box in the direction pointing away from the triangle.
+        centre = nx * (cx - p0[:, 0]) + ny * (cy - p0[:, 1])
+        reach = half * (np.abs(nx) + np.abs(ny))
+        ok &= sign * centre >= -reach - 1e-12
+    return ok
+
+
+def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int = 2) -> TexelSamples:
+    """Subsample every texel of image ``atlas_index`` that its triangles cover or bilinear lookups touch.
+
+    Covered texels get supersample^2 regular subsamples (those inside a triangle kept); texels that
+    no subsample lands in but a bilinear lookup inside a triangle touches get one sample at the
+    point of the chart nearest to their centre.
+    """
+    W, H = layout.atlases[atlas_index].width, layout.atlases[atlas_index].height
+    rows = np.flatnonzero(layout.triangle_atlas == atlas_index)
+    uv = layout.triangle_uv[rows] * [W, H]                  # (n, 3, 2) texel coordinates
+    a, b, c = uv[:, 0], uv[:, 1], uv[:, 2]
+    corners3 = scene.corners[rows]
+    S = int(supersample)
+    offsets = (np.arange(S) + 0.5) / S
+    ox, oy = [o.reshape(-1) for o in np.meshgrid(offsets, offsets)]
+
+    # Metres per texel of each triangle (area ratio), for the leak rays' offsets.
+    uv_area = 0.5 * np.abs((b - a)[:, 0] * (c - a)[:, 1] - (c - a)[:, 0] * (b - a)[:, 1])
+    tri_texel_size = np.sqrt(scene.areas[rows] / np.maximum(uv_area, 1e-30))
+
+    # Covered texels: subsamples strictly inside a triangle (edges shared, so ties both count).
+    lo = np.floor(uv.min(axis=1)).astype(np.int64)
+    hi = np.ceil(uv.max(axis=1)).astype(np.int64)
+    lo = np.clip(lo, 0, [W, H])
+    hi = np.clip(hi, 0, [W, H])
+    s_tri, s_texel, s_bary = [], [], []
+    centre_inside = np.zeros(H * W, bool)
+    for rep, ix, iy in _pairs_in_boxes(lo, hi, chunk=max(1, 2_000_000 // (S * S))):
+        for k in range(S * S):
+            p = np.stack([ix + ox[k], iy + oy[k]], 1)
+            bary = _barycentric(p, a[rep], b[rep], c[rep])
+            inside = (bary >= -1e-9).all(axis=1)
+            s_tri.append(rep[inside])
+            s_texel.append((iy * W + ix)[inside])
+            s_bary.append(bary[inside])
+        centre = np.stack([ix + 0.5, iy + 0.5], 1)
+        bc = _barycentric(centre, a[rep], b[rep], c[rep])
+        inside_c = (bc > 1e-6).all(axis=1)
+        centre_inside[(iy * W + ix)[inside_c]] = True
+    s_tri = np.concatenate(s_tri) if s_tri else np.zeros(0, np.int64)
+    s_texel = np.concatenate(s_texel) if s_texel else np.zeros(0, np.int64)
+    s_bary = np.concatenate(s_bary) if s_bary else np.zeros((0, 3))
+    covered = np.zeros(H * W, bool)
+    covered[s_texel] = True
+
+    # Touched texels: the 2x2-texel square around the centre overlaps a triangle.
+    lo_t = np.clip(np.floor(uv.min(axis=1) - 1.0).astype(np.int64), 0, [W, H])
+    hi_t = np.clip(np.ceil(uv.max(axis=1) + 1.0).astype(np.int64), 0, [W, H])
+    touched = np.zeros(H * W, bool)
+    best_dist = np.full(H * W, np.inf)
+    best_tri = np.full(H * W, -1, np.int64)
+    best_bary = np.zeros((H * W, 3))
+    for rep, ix, iy in _pairs_in_boxes(lo_t, hi_t):
+        cx, cy = ix + 0.5, iy + 0.5
+        hit = _box_overlaps_triangle(cx, cy, 1.0, a[rep], b[rep], c[rep])
+        rep, ix, iy, cx, cy = rep[hit], ix[hit], iy[hit], cx[hit], cy[hit]
+        flat = iy * W + ix
+        touched[flat] = True
+        # Nearest triangle of all touching ones to the centre of each texel.
+        bary, dist = _closest_on_triangle(np.stack([cx, cy], 1), a[rep], b[rep], c[rep])
+        order = np.lexsort((dist, flat))
+        flat_o, first = np.unique(flat[order], return_index=True)
+        pick = order[first]
+        better = dist[pick] < best_dist[flat_o]
+        tgt = flat_o[better]
+        best_dist[tgt] = dist[pick][better]
+        best_tri[tgt] = rep[pick][better]
+        best_bary[tgt] = bary[pick][better]
+
+    # Texels touched but not covered: one sample at the chart's nearest point to the centre.
+    extra = np.flatnonzero(touched & ~covered & (best_tri >= 0))
+    all_tri = np.concatenate([s_tri, best_tri[extra]])
+    all_texel = np.concatenate([s_texel, extra])
+    all_bary = np.concatenate([s_bary, best_bary[extra]])
+    clamped = np.concatenate([np.zeros(len(s_tri), bool), np.ones(len(extra), bool)])
+    all_bary = np.clip(all_bary, 0.0, 1.0)
+    all_bary /= all_bary.sum(axis=1, keepdims=True)
+    position = np.einsum("sk,skd->sd", all_bary, corners3[all_tri])
+    normal = scene.normals[rows[all_tri]]
+
+    # Per-texel chart and size: from the nearest touching triangle.
+    chart = np.full(H * W, -1, np.int64)
+    size = np.zeros(H * W)
+    has = best_tri >= 0
+    chart[has] = layout.triangle_chart[rows[best_tri[has]]]
+    size[has] = tri_texel_size[best_tri[has]]
+    return TexelSamples(W, H, all_texel, rows[all_tri], all_bary, position, normal, clamped,
+                        chart.reshape(H, W), centre_inside.reshape(H, W), touched.reshape(H, W),
+                        size.reshape(H, W))
+
+
+# ---------------------------------------------------------------------------------------------
+# Rays (private: the lightmap's own probes; light transport goes through core.incoming_at)
+# ---------------------------------------------------------------------------------------------
+
+class _Rays:
+    """Embree scene of the shadow-casting triangles, shifted to its centre for float32 precision."""
+
+    def __init__(self, scene: Scene):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.rows = np.flatnonzero(scene.valid & scene.casts_shadows)
+        lo, hi = scene.bounds
+        self.centre = 0.5 * (lo + hi)
+        self.eps = max(scene.diagonal, 1e-9) * 1e-5
+        self.normals = scene.normals
+        self._scene = None
+        if len(self.rows):
+            self._scene = rtcore_scene.EmbreeScene()
+            soup = np.ascontiguousarray(scene.corners[self.rows] - self.centre, np.float32)
+            TriangleMesh(self._scene, soup)
+
+    def first_hit(self, origins, dirs):
+        """(tri (R,) int scene row or -1, t (R,) float) of the first hits."""
+        R = len(origins)
+        if self._scene is None or R == 0:
+            return np.full(R, -1, np.int64), np.full(R, np.inf)
+        out = self._scene.run(np.ascontiguousarray(origins - self.centre, np.float32),
+                              np.ascontiguousarray(dirs, np.float32), output=1)
+        prim = out["primID"].astype(np.int64)
+        tri = np.where(prim >= 0, self.rows[np.maximum(prim, 0)], -1)
+        return tri, np.where(prim >= 0, out["tfar"].astype(np.float64), np.inf)
+
+    def occluded(self, origins, dirs, dists):
+        """(R,) bool: something blocks the ray before ``dists``."""
+        R = len(origins)
+        if self._scene is None or R == 0:
+            return np.zeros(R, bool)
+        res = self._scene.run(np.ascontiguousarray(origins - self.centre, np.float32),
+                              np.ascontiguousarray(dirs, np.float32), query="OCCLUDED",
+                              dists=np.ascontiguousarray(dists, np.float32))
+        return res == 0
+
+
+def _frame(n):
+    """Orthonormal tangents (t, b) for unit normals n (S, 3) (Duff et al. 2017)."""
+    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    bb = n[:, 0] * n[:, 1] * a
+    t = np.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * bb, -sign * n[:, 0]], 1)
+    b = np.stack([bb, sign + n[:, 1] ** 2 * a, -n[:, 1]], 1)
+    return t, b
+
+
+def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, rays: _Rays | None = None):
+    """(S,) bool keep-mask: False for samples inside or behind geometry, or cut off from their texel.
+
+    Two tests, both with rays:
+    1. Inside: ``leak_rays`` stratified cosine rays over the sample's front hemisphere; if at least
+       ``backface_fraction`` of them hit back faces of non-emissive triangles, the sample lies inside
+       geometry (under a box standing on it, inside a wall crossing it) and is dropped.
+    2. Coherence: each texel's anchor is its kept sample nearest the texel centre; another sample of
+       the texel is kept only if the segment between the two, lifted half a texel off the surface,
+       is free (a thin wall standing on a floor cuts its texels in two; only the anchor's side counts).
+    """
+    S = len(samples.texel)
+    keep = np.ones(S, bool)
+    if S == 0 or not settings.leak_fix:
+        return keep
+    rays = rays or _Rays(scene)
+    rng = np.random.default_rng(settings.seed)
+    K = settings.leak_rays
+
+    # Inside test: stratified cosine directions, randomly rotated per sample.
+    g = int(np.ceil(np.sqrt(K)))
+    jj, ii = np.divmod(np.arange(K), g)
+    n = samples.normal
+    t, b = _frame(n)
+    emissive = scene.emission.max(axis=1) > 0
+    back = np.zeros(S, np.int64)
+    origin = samples.position + rays.eps * n
+    for k in range(K):
+        u1 = (ii[k] + rng.random(S)) / g
+        u2 = (jj[k] + rng.random(S)) / int(np.ceil(K / g))
+        r, phi = np.sqrt(u1), 2 * np.pi * u2
+        d = (r * np.cos(phi))[:, None] * t + (r * np.sin(phi))[:, None] * b \
+            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * n
+        tri, _ = rays.first_hit(origin, d)
+        hit = tri >= 0
+        facing = np.einsum("sd,sd->s", d[hit], rays.normals[tri[hit]])
+        is_back = np.zeros(S, bool)
+        is_back[hit] = (facing > 0) & ~emissive[tri[hit]]
+        back += is_back
+    keep = back < settings.backface_fraction * K
+
+    # Coherence: anchor per texel = kept sample nearest the texel centre.
+    W = samples.width
+    centre = np.stack([samples.texel % W + 0.5, samples.texel // W + 0.5], 1)
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return keep
+    # Distance of each sample to its texel centre measured in 3-D through the sample spacing is not
+    # available; use the order of subsamples: clamped samples are alone in their texel, and the
+    # regular grid puts the nearest subsample to the centre first after sorting by barycentric
+    # distance to the sample mean of the texel.
+    tex = samples.texel[idx]
+    pos = samples.position[idx]
+    sums = np.zeros((samples.width * samples.height, 3))
+    cnt = np.zeros(samples.width * samples.height)
+    np.add.at(sums, tex, pos)
+    np.add.at(cnt, tex, 1.0)
+    mean = sums[tex] / cnt[tex, None]
+    dist = np.linalg.norm(pos - mean, axis=1)
+    order = np.lexsort((dist, tex))
+    tex_o = tex[order]
+    first = np.r_[True, tex_o[1:] != tex_o[:-1]]
+    anchor_of_texel = np.full(samples.width * samples.height, -1, np.int64)
+    anchor_of_texel[tex_o[first]] = idx[order[first]]
+    others = idx[anchor_of_texel[tex] != idx]
+    if others.size:
+        anc = anchor_of_texel[samples.texel[others]]
+        size = samples.texel_size.reshape(-1)[samples.texel[others]]
+        lift = np.maximum(0.5 * size, 4 * rays.eps)
+        p0 = samples.position[anc] + lift[:, None] * samples.normal[anc]
+        p1 = samples.position[others] + lift[:, None] * samples.normal[others]
+        seg = p1 - p0
+        length = np.linalg.norm(seg, axis=1)
+        ok = length > 1e-12
+        dirs = np.where(ok[:, None], seg / np.maximum(length, 1e-300)[:, None], n[others])
+        blocked = rays.occluded(p0, dirs, np.where(ok, length, 0.0))
+        keep[others[blocked & ok]] = False
+    del centre
+    return keep
+
+
+# ---------------------------------------------------------------------------------------------
+# Filling and dilation
+# ---------------------------------------------------------------------------------------------
+
+_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+def _shift(a, dy, dx, fill):
+    """a shifted by (dy, dx) (out[y, x] = a[y - dy, x - dx]), ``fill`` where it moves in from outside."""
+    out = np.full_like(a, fill)
+    H, W = a.shape[:2]
+    ys_d = slice(max(dy, 0), H + min(dy, 0))
+    ys_s = slice(max(-dy, 0), H + min(-dy, 0))
+    xs_d = slice(max(dx, 0), W + min(dx, 0))
+    xs_s = slice(max(-dx, 0), W + min(-dx, 0))
+    out[ys_d, xs_d] = a[ys_s, xs_s]
+    return out
+
+
+def dilate(image, filled, rings, region=None, chart=None):
+    """Grow ``filled`` texels of ``image`` by ``rings`` 8-neighbour rings; returns (image, filled).
+
+    image : (H, W, C) float. filled : (H, W) bool. region : (H, W) bool, only these texels may be
+    filled (None: all). chart : (H, W) int, if given a texel takes only neighbours of its own chart.
+    Each new texel is the mean of its filled neighbours.
+    """
+    image = image.copy()
+    filled = filled.copy()
+    for _ring in range(int(rings)):
+        acc = np.zeros_like(image)
+        cnt = np.zeros(filled.shape)
+        for dy, dx in _NEIGHBOURS:
+            f = _shift(filled, dy, dx, False)
+            if chart is not None:
+                f &= _shift(chart, dy, dx, -2) == chart
+            acc += np.where(f[..., None], _shift(image, dy, dx, 0.0), 0.0)
+            cnt += f
+        new = ~filled & (cnt > 0)
+        if region is not None:
+            new &= region
+        if not new.any():
+            break
+        image[new] = acc[new] / cnt[new, None]
+        filled = filled | new
+    return image, filled
+
+
+def bilinear_support(layout: Unwrap, atlas_index: int, points_per_texel: int = 4, rng=None):
+    """(H, W) bool: texels read by bilinear lookups at random points inside the image's triangles.
+
+    A test helper and a check: ``points_per_texel`` random points per texel of triangle area.
+    """
+    rng = rng or np.random.default_rng(0)
+    W, H = layout.atlases[atlas_index].width, layout.atlases[atlas_index].height
+    rows = np.flatnonzero(layout.triangle_atlas == atlas_index)
+    uv = layout.triangle_uv[rows] * [W, H]
+    area = 0.5 * np.abs(np.cross(uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]))
+    n = np.maximum(4, np.ceil(area * points_per_texel)).astype(np.int64)
+    tri = np.repeat(np.arange(len(rows)), n)
+    r1, r2 = rng.random(tri.size), rng.random(tri.size)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    p = np.einsum("sk,skd->sd", bary, uv[tri])
+    x0 = np.floor(p[:, 0] - 0.5).astype(np.int64)
+    y0 = np.floor(p[:, 1] - 0.5).astype(np.int64)
+    support = np.zeros((H, W), bool)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            support[np.clip(y0 + dy, 0, H - 1), np.clip(x0 + dx, 0, W - 1)] = True
+    return support
+
+
+def bilinear_lookup(image, uv):
+    """Bilinear samples (N, C) of ``image`` (H, W, C) at ``uv`` (N, 2) in [0, 1], edges clamped
+    (Blender's Image Texture with extension 'EXTEND', interpolation 'Linear')."""
+    H, W = image.shape[:2]
+    x = uv[:, 0] * W - 0.5
+    y = uv[:, 1] * H - 0.5
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    xa, xb = np.clip(x0, 0, W - 1), np.clip(x0 + 1, 0, W - 1)
+    ya, yb = np.clip(y0, 0, H - 1), np.clip(y0 + 1, 0, H - 1)
+    return ((1 - fx) * (1 - fy) * image[ya, xa] + fx * (1 - fy) * image[ya, xb]
+            + (1 - fx) * fy * image[yb, xa] + fx * fy * image[yb, xb])
+
+
+# ---------------------------------------------------------------------------------------------
+# Seams
+# ---------------------------------------------------------------------------------------------
+
+def seam_edges(scene: Scene, layout: Unwrap, atlas_index: int, max_angle_deg: float = 30.0):
+    """Pairs of UV edges that are one 3-D edge over a smooth surface, cut apart in UV.
+
+    Returns (uv_a (M, 2, 2), uv_b (M, 2, 2)) texel-coordinate end points of matching edges, where
+    uv_a[m, k] and uv_b[m, k] are the same 3-D point. Edges match by vertex index (or by rounded
+    position, so split vertices count too); only pairs whose face normals differ by less than
+    ``max_angle_deg`` and whose UVs differ are seams.
+    """
+    W, H = layout.atlases[atlas_index].width, layout.atlases[atlas_index].height
+    rows = np.flatnonzero(layout.triangle_atlas == atlas_index)
+    if rows.size == 0:
+        return np.zeros((0, 2, 2)), np.zeros((0, 2, 2))
+    # Weld vertices by position so split vertices still match.
+    corners = scene.corners[rows].reshape(-1, 3)
+    q = np.round(corners / max(scene.diagonal, 1e-12) * 2 ** 20).astype(np.int64)
+    _, vid = np.unique(q, axis=0, return_inverse=True)
+    vid = vid.reshape(-1, 3)
+    uv = layout.triangle_uv[rows] * [W, H]
+    e_tri = np.repeat(np.arange(len(rows)), 3)
+    e_k = np.tile(np.arange(3), len(rows))
+    va, vb = vid[e_tri, e_k], vid[e_tri, (e_k + 1) % 3]
+    lo, hi = np.minimum(va, vb), np.maximum(va, vb)
+    flip = va > vb
+    key = lo * (vid.max() + 1) + hi
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    i, j = order[same], order[same + 1]
+    # One seam candidate per pair of half-edges on the same 3-D edge.
+    def ends(e):
+        p0 = uv[e_tri[e], e_k[e]]
+        p1 = uv[e_tri[e], (e_k[e] + 1) % 3]
+        f = flip[e][:, None]
+        return np.stack([np.where(f, p1, p0), np.where(f, p0, p1)], 1)
+    ua, ub = ends(i), ends(j)
+    na, nb = scene.normals[rows[e_tri[i]]], scene.normals[rows[e_tri[j]]]
+    smooth = np.einsum("md,md->m", na, nb) >= np.cos(np.radians(max_angle_deg))
+    cut = np.abs(ua - ub).max(axis=(1, 2)) > 1e-4
+    sel = smooth & cut & (scene.object_id[rows[e_tri[i]]] == scene.object_id[rows[e_tri[j]]])
+    return ua[sel], ub[sel]
+
+
+def _bilinear_stencil(p, W, H):
+    """Texel flat indices (N, 4) and weights (N, 4) of bilinear lookups at texel coordinates p (N, 2)."""
+    x, y = p[:, 0] - 0.5, p[:, 1] - 0.5
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    xs = [np.clip(x0, 0, W - 1), np.clip(x0 + 1, 0, W - 1)]
+    ys = [np.clip(y0, 0, H - 1), np.clip(y0 + 1, 0, H - 1)]
+    idx = np.stack([ys[0] * W + xs[0], ys[0] * W + xs[1], ys[1] * W + xs[0], ys[1] * W + xs[1]], 1)
+    w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    return idx, w
+
+
+def stitch_seams(image, confidence, uv_a, uv_b, strength=4.0, iterations=200):
+    """Least-squares texel values that make both sides of each seam agree under bilinear lookup.
+
+    Minimises sum_t c_t (x_t - x0_t)^2 + strength sum_s (bilinear_a(x) - bilinear_b(x))^2 over the
+    texels the seams' lookups read, by conjugate gradients (the other texels stay fixed). Seam
+    sample points are spaced at most half a texel apart.
+    image : (H, W, C); confidence : (H, W) weights c_t (1 for evaluated texels, small for filled).
+    Returns the new image and the RMS mismatch along the seams before and after.
+    """
+    H, W, C = image.shape
+    if len(uv_a) == 0:
+        return image, 0.0, 0.0
+    # Sample each seam edge at points at most half a texel apart on either side.
+    la = np.linalg.norm(uv_a[:, 1] - uv_a[:, 0], axis=1)
+    lb = np.linalg.norm(uv_b[:, 1] - uv_b[:, 0], axis=1)
+    n = np.maximum(2, np.ceil(2 * np.maximum(la, lb)).astype(np.int64) + 1)
+    e = np.repeat(np.arange(len(uv_a)), n)
+    t = (np.arange(e.size) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n - 1, n)
+    pa = uv_a[e, 0] + t[:, None] * (uv_a[e, 1] - uv_a[e, 0])
+    pb = uv_b[e, 0] + t[:, None] * (uv_b[e, 1] - uv_b[e, 0])
+    ia, wa = _bilinear_stencil(pa, W, H)
+    ib, wb = _bilinear_stencil(pb, W, H)
+    cols = np.concatenate([ia, ib], 1)                       # (N, 8)
+    vals = np.concatenate([wa, -wb], 1)
+    var, local = np.unique(cols, return_inverse=True)        # the free texels
+    local = local.reshape(cols.shape)
+    flat = image.reshape(-1, C).astype(np.float64)
+    x0 = flat[var]
+    c = np.maximum(confidence.reshape(-1)[var].astype(np.float64), 1e-3)
+
+    def residual(x):
+        return np.einsum("nk,nkc->nc", vals, x[local])       # (N, C) mismatch per seam point
+
+    def apply(x):
+        # (diag(c) + strength D^T D) x
+        r = residual(x)
+        out = c[:, None] * x
+        np.add.at(out, local.reshape(-1), (strength * vals[..., None] * r[:, None, :]).reshape(-1, C))
+        return out
+
+    before = float(np.sqrt(np.mean(residual(x0) ** 2)))
+    rhs = c[:, None] * x0
+    x = x0.copy()
+    r = rhs - apply(x)
+    p = r.copy()
+    rs = (r * r).sum(0)
+    for _ in range(int(iterations)):
+        Ap = apply(p)
+        alpha = rs / np.maximum((p * Ap).sum(0), 1e-300)
+        x += alpha * p
+        r -= alpha * Ap
+        rs_new = (r * r).sum(0)
+        if np.all(rs_new <= 1e-14 * np.maximum((rhs * rhs).sum(0), 1e-300)):
+            break
+        p = r + (rs_new / np.maximum(rs, 1e-300)) * p
+        rs = rs_new
+    after = float(np.sqrt(np.mean(residual(x) ** 2)))
+    flat = flat.copy()
+    flat[var] = np.maximum(x, 0.0)
+    return flat.reshape(H, W, C).astype(image.dtype), before, after
+
+
+# ---------------------------------------------------------------------------------------------
+# The bake
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Lightmap:
+    """One baked image.
+
+    image : (H, W, 3) float32, row 0 at v = 0. objects : object ids in it.
+    kind : (H, W) uint8, how each texel got its value: 0 empty, 1 evaluated (covered), 2 evaluated
+        at the chart's nearest point (touched, not covered), 3 carried from visible neighbours into a
+        texel whose samples all lay inside geometry, 4 inside geometry and left black, 5 dilated
+        padding. centre_inside : (H, W) bool (see TexelSamples). chart : (H, W) int.
+    """
+
+    image: np.ndarray
+    objects: list
+    kind: np.ndarray
+    centre_inside: np.ndarray
+    chart: np.ndarray
+
+
+@dataclass
+class LightmapResult:
+    """Everything ``bake_lightmaps`` made: the layout, one Lightmap per image, stats and warnings."""
+
+    unwrap: Unwrap
+    lightmaps: list
+    stats: dict
+    warnings: list
+
+
+KIND_EMPTY, KIND_COVERED, KIND_TOUCHED, KIND_CARRIED, KIND_INSIDE, KIND_PADDING = range(6)
+
+
+def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = None, names=None,
+                   layout: Unwrap | None = None, progress=None, cancel=None, incoming=None) -> LightmapResult:
+    """Bake one lightmap per atlas from a radiosity ``solution`` of ``scene``.
+
+    solution : core.Solution of ``scene``. names : object names by id (for messages).
+    layout : an Unwrap to reuse (None: ``unwrap`` now). progress(fraction, message) and cancel()
+    as in core.solve (raises core.Cancelled). incoming : the evaluator, default core.incoming_at,
+    called as incoming(solution, points, normals, part='all', final_gather=..., direct_samples=...).
+    Raises InputError if the estimate exceeds ``settings.memory_budget``.
+    """
+    settings = settings or LightmapSettings()
+    timings = {}
+    warnings = []
+
+    def step(fraction, message):
+        if cancel is not None and cancel():
+            from .solve import Cancelled
+            raise Cancelled(f"lightmap bake cancelled during: {message}")
+        if progress is not None:
+            progress(float(fraction), message)
+
+    if incoming is None:
+        from .gather import incoming_at as incoming
+
+    # Refuse before allocating anything if the texels would not fit the budget.
+    est = check_budget(scene, settings, names)
+    step(0.0, f"unwrapping ({est['texels']:,} texels estimated)")
+    t0 = time.perf_counter()
+    layout = layout or unwrap(scene, settings, names)
+    warnings += layout.warnings
+    timings["unwrap"] = time.perf_counter() - t0
+    rays = _Rays(scene) if settings.leak_fix else None
+    timings.update(raster=0.0, leaks=0.0, evaluate=0.0, fill=0.0, seams=0.0)
+    stats = dict(samples=0, dropped_inside=0, texels=0, seam_rms_before=[], seam_rms_after=[])
+    lightmaps = []
+    n_img = len(layout.atlases)
+    for a, atlas in enumerate(layout.atlases):
+        base = a / max(n_img, 1)
+        W, H = atlas.width, atlas.height
+
+        # Rasterise the image's triangles into texel subsamples.
+        step(base, f"lightmap {a + 1}/{n_img}: rasterising {W}x{H}")
+        t0 = time.perf_counter()
+        smp = rasterize(scene, layout, a, settings.supersample)
+        timings["raster"] += time.perf_counter() - t0
+
+        # Drop samples inside geometry and samples cut off from their texel's anchor.
+        step(base + 0.1 / n_img, f"lightmap {a + 1}/{n_img}: leak tests")
+        t0 = time.perf_counter()
+        keep = fix_leaks(scene, smp, settings, rays)
+        timings["leaks"] += time.perf_counter() - t0
+        stats["dropped_inside"] += int(np.count_nonzero(~keep))
+        stats["samples"] += int(keep.size)
+
+        # Evaluate the kept samples: H per sample, in chunks so progress and cancel stay live.
+        t0 = time.perf_counter()
+        idx = np.flatnonzero(keep)
+        values = np.zeros((idx.size, 3))
+        chunk = 65536
+        for s in range(0, idx.size, chunk):
+            step(base + (0.2 + 0.7 * s / max(idx.size, 1)) / n_img,
+                 f"lightmap {a + 1}/{n_img}: light at {idx.size:,} samples")
+            sl = idx[s:s + chunk]
+            values[s:s + chunk] = incoming(solution, smp.position[sl], smp.normal[sl], part="all",
+                                           final_gather=settings.final_gather,
+                                           direct_samples=settings.direct_samples)
+        if settings.bake_type == "COMBINED":
+            tri = smp.triangle[idx]
+            values = scene.emission[tri] + scene.reflectance[tri] * values
+        timings["evaluate"] += time.perf_counter() - t0
+
+        # Average per texel.
+        t0 = time.perf_counter()
+        acc = np.zeros((H * W, 3))
+        cnt = np.zeros(H * W)
+        np.add.at(acc, smp.texel[idx], values)
+        np.add.at(cnt, smp.texel[idx], 1.0)
+        evaluated = cnt > 0
+        img = np.zeros((H * W, 3))
+        img[evaluated] = acc[evaluated] / cnt[evaluated, None]
+        img = img.reshape(H, W, 3)
+        evaluated = evaluated.reshape(H, W)
+        kind = np.zeros((H, W), np.uint8)
+        clamped_texels = np.zeros(H * W, bool)
+        clamped_texels[smp.texel[smp.clamped]] = True
+        kind[evaluated] = KIND_COVERED
+        kind[evaluated & clamped_texels.reshape(H, W)] = KIND_TOUCHED
+
+        # Texels whose samples all lay inside geometry: carry visible values a few rings in, same chart.
+        inside = smp.touched & ~evaluated
+        img, filled = dilate(img, evaluated, settings.fill_rings, region=inside, chart=smp.texel_chart)
+        kind[filled & ~evaluated] = KIND_CARRIED
+        kind[inside & ~filled] = KIND_INSIDE
+        filled |= inside
+
+        # Dilate every chart into the padding so no lookup or mip level sees an empty texel.
+        img, padded = dilate(img, filled, settings.padding + 1)
+        kind[padded & ~filled] = KIND_PADDING
+        timings["fill"] += time.perf_counter() - t0
+
+        # Make both sides of each cut over a smooth surface agree.
+        if settings.seam_fix:
+            t0 = time.perf_counter()
+            ua, ub = seam_edges(scene, layout, a, settings.seam_angle)
+            if len(ua):
+                conf = np.where(kind == KIND_COVERED, 1.0, 0.05)
+                img, before, after = stitch_seams(img, conf, ua, ub)
+                stats["seam_rms_before"].append(before)
+                stats["seam_rms_after"].append(after)
+            timings["seams"] += time.perf_counter() - t0
+
+        stats["texels"] += int(np.count_nonzero(kind))
+        lightmaps.append(Lightmap(img.astype(np.float32), list(atlas.objects), kind,
+                                  smp.centre_inside, smp.texel_chart))
+    step(1.0, "lightmaps done")
+    stats["seconds"] = timings
+    stats["estimate"] = est
+    return LightmapResult(layout, lightmaps, stats, warnings)
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+# ---------------------------------------------------------------------------------------------
+
+def _oiio():
+    import OpenImageIO as oiio
+    return oiio
+
+
+def write_exr(path, image, compression="zip"):
+    """Write ``image`` (H, W, C) float (row 0 at v = 0) as a half-float EXR, atomically.
+
+    The file is written under a temporary name in the same folder and renamed over ``path`` only
+    when complete, so a failed write leaves any previous file intact. Raises OSError on failure.
+    """
+    oiio = _oiio()
+    image = np.ascontiguousarray(np.asarray(image, np.float32)[::-1])
+    if image.ndim == 2:
+        image = image[..., None]
+    H, W, C = image.shape
+    if not np.all(np.isfinite(image)):
+        raise ValueError(f"write_exr: image has {int(np.count_nonzero(~np.isfinite(image)))} non-finite values")
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp.exr")
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise OSError(f"cannot create EXR writer for {tmp}: {oiio.geterror()}")
+        spec = oiio.ImageSpec(W, H, C, "half")
+        spec.attribute("compression", compression)
+        if not out.open(tmp, spec):
+            raise OSError(f"cannot open {tmp} for writing: {out.geterror()}")
+        ok = out.write_image(image)
+        out.close()
+        if not ok:
+            raise OSError(f"writing {tmp} failed: {out.geterror()}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+def read_exr(path):
+    """Read an image file as (H, W, C) float32 with row 0 at v = 0 (Blender's order)."""
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise OSError(f"cannot read {path}: {oiio.geterror()}")
+    try:
+        data = inp.read_image("float")
+    finally:
+        inp.close()
+    return np.ascontiguousarray(np.asarray(data, np.float32)[::-1])
+
+
+def tonemap(image, exposure=None):
+    """8-bit sRGB preview (H, W, 3) uint8 of a linear image: scaled so the 99th percentile of the
+    non-zero luminance maps to 0.8, Reinhard x / (1 + x) on the scaled value, then sRGB-encoded."""
+    img = np.asarray(image, np.float64)[..., :3]
+    if exposure is None:
+        lum = img.mean(axis=2)
+        nz = lum[lum > 0]
+        p = float(np.percentile(nz, 99)) if nz.size else 1.0
+        exposure = 0.8 * 4.0 / max(p, 1e-12)
+    x = img * exposure
+    x = x / (1.0 + x)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0), 1 / 2.4) - 0.055)
+    return (np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def write_png(path, image, exposure=None, scale=1):
+    """Write a tone-mapped preview PNG of ``image`` (row 0 at v = 0; the PNG shows v up), atomically.
+
+    scale : integer nearest-neighbour magnification so small lightmaps are visible.
+    """
+    oiio = _oiio()
+    rgb = tonemap(image, exposure) if np.asarray(image).dtype != np.uint8 else np.asarray(image)
+    if scale > 1:
+        rgb = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
+    rgb = np.ascontiguousarray(rgb[::-1])
+    H, W = rgb.shape[:2]
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp.png")
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise OSError(f"cannot create PNG writer for {tmp}: {oiio.geterror()}")
+        if not out.open(tmp, oiio.ImageSpec(W, H, rgb.shape[2], "uint8")):
+            raise OSError(f"cannot open {tmp}: {out.geterror()}")
+        out.write_image(rgb)
+        out.close()
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+def write_lightmaps(result: LightmapResult, folder, basename="lightmap", png=False):
+    """Write each image of ``result`` as ``<folder>/<basename>_<i>.exr`` (and a preview PNG if asked).
+
+    Returns the list of EXR paths, one per atlas, in order.
+    """
+    paths = []
+    for i, lm in enumerate(result.lightmaps):
+        path = os.path.join(folder, f"{basename}_{i}.exr")
+        write_exr(path, lm.image)
+        if png:
+            write_png(os.path.splitext(path)[0] + ".png", lm.image)
+        paths.append(path)
+    return paths

@@ -1,0 +1,639 @@
+"""``solve(scene) -> Solution``: mesh, form factors, solver, adaptive refinement, reconstruction.
+
+The system is solved at the patch level and received at the element level (two-level radiosity,
+Cohen et al. 1986): element j's incoming light is H_j = H_lights_j + sum_p F_jp B_p, with F_jp
+the form factor from element j's centre to patch p (``formfactors.point_to_patch``) and B_p the
+patch's outgoing radiance, B_p = E_p + (area-weighted mean over p's elements of rho_j H_j).
+All four methods work on the same F: shooting (Southwell; Cohen, Chen, Wallace & Greenberg 1988)
+computes its columns on demand, Jacobi / Gauss-Seidel (gathering) and the direct solve use them
+all. Radiance is in Blender's emission units throughout; H = irradiance / pi.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+from . import formfactors as ffm
+from . import mesh as meshm
+from .lights import direct_from_lights
+from .raycast import RayCaster
+from .reconstruct import corner_values, weld_corners
+from .scene import InputError, Scene
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+METHODS = ("shooting", "gauss_seidel", "jacobi", "direct")
+
+
+class Cancelled(Exception):
+    """The caller's cancel callback asked the solve to stop; nothing was returned."""
+
+
+@dataclass
+class Settings:
+    """Everything a solve can be asked to do. Lengths in metres; None means "derive from the scene".
+
+    method : 'shooting' (default) | 'gauss_seidel' | 'jacobi' | 'direct'.
+    element_size : target element edge, m (None: scene diagonal / 25).
+    patch_size : target shooting-patch edge, m (None: 4 x element_size).
+    tolerance : stop when unshot (or residual) power <= tolerance x emitted power (1e-3 typical).
+    max_iterations : bound on shots (shooting) or sweeps (gathering).
+    rays_per_ff : visibility rays per (element, patch) pair (4 typical).
+    emitter_rays : visibility rays per pair for emitting patches (64 typical; penumbrae).
+    form_factors : 'raycast' (receiver to stratified source samples) | 'hemicube' (rays per cell).
+    hemicube_resolution : cells along the hemicube's top face (32 typical).
+    seed : random seed; the same seed gives the same result.
+    adaptive : split elements where radiance changes faster than ``contrast_threshold``.
+    contrast_threshold : relative change between an element and its corners' averages (0.15).
+    max_levels : bound on adaptive split levels (2 typical).
+    ambient : add the ambient term of the unshot power to partial results (Cohen et al. 1988).
+    overshoot : relaxation factor of a shot in [1, 1.9] (1 = plain Southwell).
+    light_samples : shadow rays per receiver for soft point/spot/sun lights; sky_samples : rays for
+    the sky. threads : ray-casting threads. memory_budget : bytes the solve may allocate.
+    """
+
+    method: str = "shooting"
+    element_size: float | None = None
+    patch_size: float | None = None
+    tolerance: float = 1e-3
+    max_iterations: int = 100_000
+    rays_per_ff: int = 4
+    emitter_rays: int = 64
+    form_factors: str = "raycast"
+    hemicube_resolution: int = 32
+    seed: int = 0
+    adaptive: bool = True
+    contrast_threshold: float = 0.15
+    max_levels: int = 2
+    ambient: bool = True
+    overshoot: float = 1.0
+    light_samples: int = 16
+    sky_samples: int = 64
+    threads: int = 2
+    memory_budget: int = 4 << 30
+
+    QUALITY = {
+        "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=2, emitter_rays=16, adaptive=False, max_levels=0),
+        "MEDIUM": dict(element_fraction=1 / 25, rays_per_ff=4, emitter_rays=32, adaptive=True, max_levels=1),
+        "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, adaptive=True, max_levels=2),
+        "PRODUCTION": dict(element_fraction=1 / 60, rays_per_ff=8, emitter_rays=128, adaptive=True, max_levels=3),
+    }
+
+    @classmethod
+    def from_quality(cls, quality: str, diagonal: float | None = None, **overrides) -> "Settings":
+        """Settings of a named preset ('PREVIEW' | 'MEDIUM' | 'HIGH' | 'PRODUCTION').
+
+        ``diagonal`` (m) fixes the element size from the preset's fraction of it; without it the
+        element size is derived from the scene at solve time (``element_fraction``).
+        """
+        key = str(quality).upper()
+        if key not in cls.QUALITY:
+            raise InputError(f"quality: expected one of {sorted(cls.QUALITY)}, got {quality!r}")
+        preset = dict(cls.QUALITY[key])
+        fraction = preset.pop("element_fraction")
+        s = cls(**preset)
+        s.element_fraction = fraction
+        if diagonal is not None:
+            s.element_size = fraction * float(diagonal)
+        return replace(s, **overrides) if overrides else s
+
+    def validated(self, scene: Scene) -> "Settings":
+        """A copy with sizes resolved against ``scene``; raises InputError on bad values."""
+        if self.method not in METHODS:
+            raise InputError(f"method: expected one of {METHODS}, got {self.method!r}")
+        if self.form_factors not in ("raycast", "hemicube"):
+            raise InputError(f"form_factors: expected 'raycast' or 'hemicube', got {self.form_factors!r}")
+        fraction = getattr(self, "element_fraction", 1 / 25)
+        es = self.element_size if self.element_size is not None else fraction * scene.diagonal
+        if not np.isfinite(es) or es <= 0:
+            raise InputError(f"element_size: expected a positive length in metres, got {es!r}")
+        ps = self.patch_size if self.patch_size is not None else 4.0 * es
+        if not np.isfinite(ps) or ps < es:
+            raise InputError(f"patch_size: expected a length >= element_size ({es:g} m), got {ps!r}")
+        if not (0 < self.tolerance < 1):
+            raise InputError(f"tolerance: expected a fraction in (0, 1), got {self.tolerance!r}")
+        if not (1.0 <= self.overshoot < 2.0):
+            raise InputError(f"overshoot: expected a factor in [1, 2), got {self.overshoot!r}")
+        for name in ("rays_per_ff", "emitter_rays", "max_iterations", "hemicube_resolution"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name}: expected an integer >= 1, got {getattr(self, name)!r}")
+        out = replace(self, element_size=float(es), patch_size=float(ps))
+        out.element_fraction = fraction
+        return out
+
+
+@dataclass
+class Stats:
+    """What a solve did: counts, convergence, seconds per stage, rays, energy bookkeeping."""
+
+    iterations: int = 0
+    converged: bool = False
+    residual: float = 0.0
+    unshot_history: list = field(default_factory=list)
+    time_history: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    rays_cast: int = 0
+    energy_balance: float = 0.0
+    emitted_power: float = 0.0
+    n_elements: int = 0
+    n_patches: int = 0
+    n_sides: int = 0
+    n_back_sides_skipped: int = 0
+    n_degenerate: int = 0
+    refinement_levels: int = 0
+    visibility_pairs_skipped: float = 0.0
+    warnings: list = field(default_factory=list)
+
+    def summary(self) -> str:
+        """One paragraph a user can read."""
+        s = (f"{self.n_elements} elements, {self.n_patches} patches, {self.iterations} iterations, "
+             f"{'converged' if self.converged else 'NOT converged'} (residual {self.residual:.2e}), "
+             f"{self.rays_cast / 1e6:.2f} M rays, "
+             + ", ".join(f"{k} {v:.2f} s" for k, v in self.seconds.items()))
+        return s + ("".join(f"\nwarning: {w}" for w in self.warnings))
+
+
+def estimate(scene: Scene, settings: Settings | None = None) -> dict:
+    """Element, patch and memory estimate of a solve, before anything large is allocated.
+
+    Returns dict(elements=int, patches=int, bytes=int) assuming both sides of two-sided triangles
+    and no adaptive splits beyond the first level (an upper bound for typical scenes).
+    """
+    s = (settings or Settings()).validated(scene)
+    tris = np.flatnonzero(scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0)))
+    sides = 1.0 + scene.two_sided[tris]
+    n = meshm.subdivision_levels(scene, tris, s.element_size)
+    m = meshm.subdivision_levels(scene, tris, s.patch_size)
+    k = np.maximum(1, np.ceil(n / m))
+    E = float(np.sum(sides * (m * k) ** 2))
+    P = float(np.sum(sides * m ** 2))
+    if s.adaptive and s.max_levels > 0:
+        E *= 1.5
+    # F (E x P float32) dominates; per-element and per-patch arrays are small beside it.
+    nbytes = E * P * 4 + E * 400 + P * 200 + (3 * P * P * 8 if s.method in ("gauss_seidel", "direct") else 0)
+    return dict(elements=int(E), patches=int(P), bytes=int(nbytes))
+
+
+class _Progress:
+    """One progress callback and one cancel flag for every stage."""
+
+    def __init__(self, progress, cancel):
+        self._progress, self._cancel = progress, cancel
+        self.stages = {}
+        self._t = time.perf_counter()
+
+    def check(self):
+        if self._cancel is not None and self._cancel():
+            raise Cancelled("the solve was cancelled")
+
+    def report(self, fraction, message):
+        self.check()
+        if self._progress is not None:
+            self._progress(float(np.clip(fraction, 0, 1)), message)
+
+    def stage(self, name):
+        now = time.perf_counter()
+        self.stages[name] = self.stages.get(name, 0.0) + now - self._t
+        self._t = now
+
+
+def _emits(scene):
+    return scene.emission.max(axis=1) > 0
+
+
+def _active_sides(scene, caster_all, rng, n_probe=16):
+    """Triangle sides that can receive or emit light: (tri (S,), sign (S,)), back sides pruned.
+
+    Front sides of receivers and emitters are always kept. A back side (two-sided triangles) is
+    kept when it emits, faces a singular light, sees the sky, or sees (by probe rays) a side that
+    is itself reachable from light: light-reachability on the graph of mutually visible sides.
+    """
+    cand = np.flatnonzero(scene.valid & (scene.receives_light | _emits(scene)))
+    T = scene.T
+    # Probe rays from both sides of every candidate: cosine-weighted, from random points.
+    side_ids = np.concatenate([2 * cand, 2 * cand[scene.two_sided[cand]] + 1])
+    tri = side_ids // 2
+    sign = np.where(side_ids % 2 == 0, 1.0, -1.0)
+    reps = np.repeat(np.arange(len(side_ids)), n_probe)
+    uv = ffm.stratified_uv(n_probe, len(side_ids), rng).reshape(-1, 2)
+    pts = meshm.bary_to_points(scene.corners[tri[reps]], uv[:, None, :])[:, 0]
+    nrm = scene.normals[tri[reps]] * sign[reps, None]
+    frame = ffm.random_frames(nrm, rng)
+    a, b = rng.random(len(reps)), rng.random(len(reps))
+    local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b), np.sqrt(1 - a)], 1)
+    dirs = np.einsum("rk,rkd->rd", local, frame)
+    off = 1e-5 * scene.diagonal
+    hit, _, _, _, back = caster_all.intersect(pts + off * nrm, dirs, barycentrics=True)
+    seen = np.where(hit >= 0, 2 * np.maximum(hit, 0) + back.astype(np.int64), -1)
+    # Seeds: emitting sides, sides facing a singular light, sides whose probes escape to a sky.
+    seed = np.zeros(2 * T, bool)
+    em = _emits(scene)
+    seed[2 * np.flatnonzero(em)] = True
+    seed[2 * np.flatnonzero(em & scene.two_sided) + 1] = True
+    for light in scene.lights:
+        pos = getattr(light, "position", None)
+        for s_ in (0, 1):
+            sgn = 1.0 if s_ == 0 else -1.0
+            if pos is not None:
+                h = np.einsum("tkd,td->tk", pos[None, None, :] - scene.corners, scene.normals * sgn)
+                facing = h.max(axis=1) > 0
+            else:
+                facing = (scene.normals * sgn) @ (-light.direction) > 0
+            seed[2 * np.flatnonzero(facing) + s_] = True
+    if scene.sky is not None and scene.sky.radiance.max() > 0:
+        escaped = np.unique(side_ids[reps[hit < 0]])
+        seed[escaped] = True
+    # Propagate reachability along "sees" edges in both directions, a bounded number of rounds.
+    src, dst = side_ids[reps][hit >= 0], seen[hit >= 0]
+    reach = seed.copy()
+    for _ in range(64):
+        new = reach.copy()
+        new[dst[reach[src]]] = True
+        new[src[reach[dst]]] = True
+        if np.array_equal(new, reach):
+            break
+        reach = new
+    front = cand
+    back = cand[scene.two_sided[cand] & reach[2 * cand + 1]]
+    skipped = int(np.count_nonzero(scene.two_sided[cand])) - len(back)
+    tris = np.concatenate([front, back])
+    signs = np.concatenate([np.ones(len(front), np.int8), -np.ones(len(back), np.int8)])
+    return tris, signs, skipped, caster_all.rays_cast
+
+
+def _occlusion_possible(scene, max_triangles=200):
+    """(2T, 2T) bool over side ids (2 t + back), or None meaning "always cast visibility rays".
+
+    A pair of sides (a, b) needs visibility rays only if some shadow-casting triangle has a point
+    strictly in front of both a's and b's planes (on their lit sides) inside the pair's bounds.
+    Checked exactly per edge for scenes up to ``max_triangles`` valid triangles.
+    """
+    tri = np.flatnonzero(scene.valid)
+    if len(tri) > max_triangles:
+        return None
+    C = scene.corners[tri]                                   # (n, 3, 3)
+    nrm = scene.normals[tri]
+    n = len(tri)
+    eps = 1e-6 * scene.diagonal
+    occ = np.flatnonzero(scene.casts_shadows[tri])
+    lo, hi = C.min(axis=1), C.max(axis=1)
+    out = np.ones((2 * scene.T, 2 * scene.T), bool)
+    # Signed heights of every occluder corner over every side's plane: (2n, m, 3).
+    planes_n = np.concatenate([nrm, -nrm])
+    planes_p = np.concatenate([C[:, 0], C[:, 0]])
+    hgt = np.einsum("sd,mkd->smk", planes_n, C[occ]) - np.einsum("sd,sd->s", planes_n, planes_p)[:, None, None]
+    sid = np.concatenate([2 * tri, 2 * tri + 1])
+    src_tri = np.concatenate([np.arange(n), np.arange(n)])
+    for a in range(2 * n):
+        ha = hgt[a]                                          # (m, 3)
+        hb = hgt                                             # (2n, m, 3)
+        # Edge intervals where height > eps, for a and for every b, on each occluder edge.
+        P_a, Q_a = ha, np.roll(ha, -1, axis=1)
+        P_b, Q_b = hb, np.roll(hb, -1, axis=2)
+
+        def interval(P, Q):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (eps - P) / (Q - P)
+            lo_ = np.where(P > eps, 0.0, np.where(Q > eps, t, 2.0))
+            hi_ = np.where(Q > eps, 1.0, np.where(P > eps, t, -1.0))
+            return lo_, hi_
+
+        la, ua = interval(P_a, Q_a)
+        lb, ub = interval(P_b, Q_b)
+        overlap = (np.maximum(la[None], lb) < np.minimum(ua[None], ub)).any(axis=2)   # (2n, m)
+        # Bounds of the pair: the occluder must overlap them, and be neither triangle itself.
+        box_lo = np.minimum(lo[src_tri[a]], lo[src_tri])
+        box_hi = np.maximum(hi[src_tri[a]], hi[src_tri])
+        inbox = np.all((lo[occ][None] < box_hi[:, None] - eps) & (hi[occ][None] > box_lo[:, None] + eps), axis=2)
+        self_ = (occ[None, :] == src_tri[a]) | (occ[None, :] == src_tri[:, None])
+        out[sid[a], sid] = (overlap & inbox & ~self_).any(axis=1)
+    return out
+
+
+class _FormFactors:
+    """F (E_total, P) float32, columns computed on demand, rows added when elements split."""
+
+    def __init__(self, scene, mesh, settings, caster, caster_all, rng, occl, progress):
+        self.scene, self.mesh, self.s = scene, mesh, settings
+        self.caster, self.caster_all, self.rng, self.occl, self.progress = caster, caster_all, rng, occl, progress
+        self.F = np.zeros((len(mesh.elements), len(mesh.patches)), np.float32)
+        self.done = np.zeros(len(mesh.patches), bool)
+        self.offset = 2e-5 * scene.diagonal
+        self.rays = 0
+        self.pairs_total = 0
+        self.pairs_skipped = 0
+        em = _emits(scene)[mesh.patches.tri]
+        self.samples = np.where(em, settings.emitter_rays, settings.rays_per_ff)
+
+    def _side_id(self, cells):
+        return 2 * cells.tri + (cells.side < 0)
+
+    def _block(self, rows, cols):
+        """Fill F[rows][:, cols] by the receiver-sampled kernel, pairs in bounded chunks."""
+        el, pa = self.mesh.elements, self.mesh.patches
+        for S in np.unique(self.samples[cols]):
+            cs = cols[self.samples[cols] == S]
+            per = max(1, 1_500_000 // max(len(rows), 1))
+            for lo in range(0, len(cs), per):
+                c = cs[lo:lo + per]
+                self.progress.check()
+                r_idx = np.repeat(rows, len(c))
+                p_idx = np.tile(c, len(rows))
+                if self.occl is None:
+                    check = np.ones(len(r_idx), bool)
+                else:
+                    check = self.occl[self._side_id(el)[r_idx], self._side_id(pa)[p_idx]]
+                self.pairs_total += len(r_idx)
+                self.pairs_skipped += int(np.count_nonzero(~check))
+                F, rays = ffm.point_to_patch(el.centroid[r_idx], el.normal[r_idx], pa.vertices[p_idx],
+                                             pa.normal[p_idx], pa.area[p_idx], int(S), check,
+                                             self.caster, self.offset, self.rng)
+                self.rays += rays
+                self.F[rows[:, None], c[None, :]] = F.reshape(len(rows), len(c)).astype(np.float32)
+
+    def columns(self, cols):
+        """Make sure columns ``cols`` are computed for every leaf element."""
+        cols = np.asarray(cols)[~self.done[cols]]
+        if cols.size:
+            self._block(self.mesh.leaves, cols)
+            self.done[cols] = True
+
+    def all_columns(self, report=None):
+        todo = np.flatnonzero(~self.done)
+        step = max(1, len(todo) // 20)
+        for i in range(0, len(todo), step):
+            self.columns(todo[i:i + step])
+            if report:
+                report(min(1.0, (i + step) / max(len(todo), 1)))
+
+    def add_rows(self, new):
+        """Grow F for new elements ``new`` and fill them for the columns already computed."""
+        grow = len(self.mesh.elements) - self.F.shape[0]
+        if grow > 0:
+            self.F = np.concatenate([self.F, np.zeros((grow, self.F.shape[1]), np.float32)])
+        cols = np.flatnonzero(self.done)
+        if cols.size:
+            self._block(np.asarray(new), cols)
+
+    def hemicube(self, report=None):
+        """Fill all of F by hemicube rays from every leaf element (Cohen & Greenberg 1985)."""
+        mesh, el = self.mesh, self.mesh.elements
+        dirs, w = ffm.hemicube_directions(self.s.hemicube_resolution)
+        leaves = mesh.leaves
+        per = max(1, 2_000_000 // len(dirs))
+        P = len(mesh.patches)
+        for lo in range(0, len(leaves), per):
+            self.progress.check()
+            rows = leaves[lo:lo + per]
+            frames = ffm.random_frames(el.normal[rows], self.rng)
+            world = np.einsum("ck,rkd->rcd", dirs, frames).reshape(-1, 3)
+            org = np.repeat(el.centroid[rows] + self.offset * el.normal[rows], len(dirs), axis=0)
+            hit, _, u, v, back = self.caster_all.intersect(org, world, barycentrics=True)
+            self.rays += len(hit)
+            wr = np.tile(w, len(rows))
+            rr = np.repeat(np.arange(len(rows)), len(dirs))
+            ok = hit >= 0
+            key = np.full(len(hit), -1)
+            sides = np.where(back, -1, 1)
+            lookup = mesh.side_index
+            side_idx = np.array([lookup.get((int(t), int(s)), -1) for t, s in zip(hit[ok], sides[ok])], np.int64) \
+                if ok.any() else np.zeros(0, np.int64)
+            good = side_idx >= 0
+            sel = np.flatnonzero(ok)[good]
+            if sel.size:
+                _, patch, _ = meshm.locate(mesh, side_idx[good], u[sel], v[sel])
+                key[sel] = patch
+            m = key >= 0
+            block = np.zeros((len(rows), P))
+            np.add.at(block, (rr[m], key[m]), wr[m])
+            self.F[rows] = block.astype(np.float32)
+            if report:
+                report(min(1.0, (lo + per) / len(leaves)))
+        self.done[:] = True
+
+
+def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=None) -> "Solution":
+    """Solve the radiosity of ``scene``; see the module docstring and ``Settings``.
+
+    progress : callable(fraction in [0, 1], message) or None. cancel : callable() -> bool or None;
+    when it returns True the solve raises ``Cancelled`` at the next check. Raises ``InputError``
+    when the scene has no light or the estimate exceeds ``settings.memory_budget``.
+    """
+    if not isinstance(scene, Scene):
+        raise InputError(f"scene: expected core.Scene, got {type(scene).__name__}")
+    s = (settings or Settings()).validated(scene)
+    pg = _Progress(progress, cancel)
+    stats = Stats(n_degenerate=scene.n_degenerate)
+    if scene.n_degenerate:
+        stats.warnings.append(f"{scene.n_degenerate} degenerate (zero-area) triangles were skipped")
+    if not scene.has_light:
+        raise InputError("no light in the scene: no emissive triangle, light or sky with non-zero strength")
+    est = estimate(scene, s)
+    if est["bytes"] > s.memory_budget:
+        raise InputError(
+            f"the solve would need about {est['bytes'] / 2**30:.1f} GiB ({est['elements']} elements x "
+            f"{est['patches']} patches) but the budget is {s.memory_budget / 2**30:.1f} GiB: raise the "
+            f"element size (now {s.element_size:.3g} m) or the patch size (now {s.patch_size:.3g} m)")
+    rng = np.random.default_rng(s.seed)
+    pg.report(0.0, "building ray-tracing scenes")
+
+    # Ray scenes: occluders (shadow casters) and everything that can be seen (for probes, hemicube).
+    seen_mask = scene.valid & (scene.casts_shadows | scene.receives_light | _emits(scene))
+    seen_tris = np.flatnonzero(seen_mask)
+    lo, hi = scene.bounds
+    centre, scale = 0.5 * (lo + hi), max(scene.diagonal, 1e-30)
+    occ_tris = np.flatnonzero(scene.valid & scene.casts_shadows)
+    caster = RayCaster(scene.corners[occ_tris], occ_tris, centre, scale, s.threads)
+    caster_all = RayCaster(scene.corners[seen_tris], seen_tris, centre, scale, s.threads)
+
+    # Mesh: active sides (back sides only where light can reach them), patches and elements.
+    tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, rng)
+    mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size)
+    stats.n_back_sides_skipped = skipped
+    pg.stage("meshing")
+    pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")
+
+    occl = _occlusion_possible(scene)
+    ffs = _FormFactors(scene, mesh, s, caster, caster_all, rng, occl, pg)
+    patches = mesh.patches
+    el = mesh.elements
+    P = len(patches)
+    em_tri = scene.emission[patches.tri]
+    E_p = np.where(((patches.side > 0) | scene.two_sided[patches.tri])[:, None], em_tri, 0.0)
+    emitted = float(np.pi * np.sum(E_p.sum(axis=1) * patches.area))
+
+    def lights_at(idx):
+        return direct_from_lights(scene, caster, el.centroid[idx], el.normal[idx], ffs.offset, rng,
+                                  s.light_samples, s.sky_samples)
+
+    # First bounce of the singular lights and the sky at every element centre.
+    H_lights = np.zeros((len(el), 3))
+    leaves = mesh.leaves
+    H_lights[leaves] = lights_at(leaves)
+    pg.stage("direct lights")
+
+    def aggregate(values, idx):
+        """Area-weighted patch means (P, 3) of per-element ``values`` (len(idx), 3) over ``idx``."""
+        out = np.zeros((P, 3))
+        w = mesh.elements.area[idx] / patches.area[mesh.element_patch[idx]]
+        for c in range(3):
+            out[:, c] = np.bincount(mesh.element_patch[idx], w * values[:, c], minlength=P)
+        return out
+
+    refl_e = lambda idx: scene.reflectance[mesh.elements.tri[idx]]  # noqa: E731
+    light_power = float(np.pi * np.sum(aggregate(refl_e(leaves) * H_lights[leaves], leaves).sum(axis=1)
+                                       * patches.area)) if scene.lights or scene.sky else 0.0
+    total_power = emitted + light_power
+    stats.emitted_power = total_power
+    shot = np.zeros((P, 3))                 # radiance shot so far from each patch
+    H = H_lights.copy()                     # incoming at elements
+    t0 = time.perf_counter()
+    levels_done = 0
+    while True:
+        leaves = mesh.leaves
+        pg.report(0.1, f"solving ({s.method})")
+        if s.form_factors == "hemicube" and not ffs.done.all():
+            ffs.hemicube(lambda f: pg.report(0.1 + 0.5 * f, "hemicube form factors"))
+            pg.stage("form factors")
+        B = E_p + aggregate(refl_e(leaves) * H[leaves], leaves)
+        _run_method(s, mesh, ffs, B, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0)
+        # Adaptive refinement: split leaves whose corners disagree with them, within the level bound.
+        if not s.adaptive or levels_done >= s.max_levels:
+            break
+        leaves = mesh.leaves
+        value = _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves)
+        weld = weld_corners(scene, mesh.elements, leaves)
+        corners = corner_values(weld, value)
+        lum_e = value @ LUMA
+        lum_c = corners @ LUMA
+        floor = 1e-3 * max(float(np.average(lum_e, weights=mesh.elements.area[leaves])), 1e-30)
+        contrast = np.abs(lum_c - lum_e[:, None]).max(axis=1) / np.maximum(lum_e, floor)
+        split = leaves[(contrast > s.contrast_threshold) & (mesh.element_level[leaves] < s.max_levels)]
+        if split.size == 0:
+            break
+        if len(mesh.elements) + 4 * split.size > 4 * est["elements"] + 1000:
+            stats.warnings.append("adaptive refinement stopped at its element bound")
+            break
+        new = meshm.split_elements(scene, mesh, split)
+        el = mesh.elements
+        H = np.concatenate([H, np.zeros((len(new), 3))])
+        H_lights = np.concatenate([H_lights, np.zeros((len(new), 3))])
+        H_lights[new] = lights_at(new)
+        ffs.add_rows(new)
+        # New elements gather what has been shot so far; computed columns only (the rest follow).
+        H[new] = H_lights[new] + ffs.F[new].astype(np.float64) @ shot
+        levels_done += 1
+        stats.refinement_levels = levels_done
+        pg.stage("refinement")
+    pg.stage("solve")
+    leaves = mesh.leaves
+    H_final = _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves)
+    stats.n_elements = int(len(leaves))
+    stats.n_patches = int(P)
+    stats.n_sides = int(len(tris))
+    stats.rays_cast = int(caster.rays_cast + caster_all.rays_cast)
+    stats.visibility_pairs_skipped = ffs.pairs_skipped / max(ffs.pairs_total, 1)
+    stats.seconds = dict(pg.stages)
+    if not stats.converged:
+        stats.warnings.append(f"not converged: residual {stats.residual:.3g} of emitted power after "
+                              f"{stats.iterations} iterations (bound {s.max_iterations})")
+    pg.report(1.0, "done")
+    from .solution import Solution
+    return Solution(scene, s, mesh, ffs, H_final, H_lights, E_p, shot, stats)
+
+
+def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
+    """H at leaves (E_leaf, 3) as displayed: with the ambient term of what is still unshot."""
+    out = H[leaves].copy()
+    if s.ambient:
+        B = E_p + aggregate(refl_e(leaves) * H[leaves], leaves)
+        unshot = np.maximum(B - shot, 0.0)
+        A = mesh.patches.area
+        rho = np.average(refl_e(leaves), axis=0, weights=mesh.elements.area[leaves])
+        ambient = (unshot * A[:, None]).sum(axis=0) / A.sum() / np.maximum(1.0 - rho, 1e-3)
+        out += ambient
+    return out
+
+
+def _run_method(s, mesh, ffs, B, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0):
+    """Run the chosen solver from the current state; updates ``shot`` and ``H`` in place."""
+    P = len(mesh.patches)
+    A = mesh.patches.area
+    tol_power = s.tolerance * max(total_power, 1e-300)
+    rho_leaves = refl_e(leaves)
+    patch_of = mesh.element_patch[leaves]
+    w_leaf = mesh.elements.area[leaves] / A[patch_of]
+
+    def power(x):
+        return np.pi * np.abs(x).sum(axis=1) * A
+
+    if s.method == "shooting":
+        unshot = B - shot
+        budget = s.max_iterations - stats.iterations
+        for it in range(budget):
+            pw = power(unshot)
+            total = float(pw.sum())
+            if it % 16 == 0:
+                stats.unshot_history.append(total / max(total_power, 1e-300))
+                stats.time_history.append(time.perf_counter() - t0)
+                pg.report(0.1 + 0.85 * min(1.0, np.log(max(total, tol_power) / max(total_power, 1e-300))
+                                           / np.log(s.tolerance)), f"shooting: unshot {total / max(total_power, 1e-300):.2e}")
+            if total <= tol_power:
+                stats.converged = True
+                break
+            p = int(np.argmax(pw))
+            ffs.columns(np.array([p]))
+            amount = s.overshoot * unshot[p]
+            col = ffs.F[leaves, p].astype(np.float64)
+            dH = col[:, None] * amount[None, :]
+            H[leaves] += dH
+            shot[p] += amount
+            unshot[p] -= amount
+            gained = np.zeros((P, 3))
+            for c in range(3):
+                gained[:, c] = np.bincount(patch_of, w_leaf * rho_leaves[:, c] * dH[:, c], minlength=P)
+            unshot += gained
+            stats.iterations += 1
+        stats.residual = float(power(unshot).sum()) / max(total_power, 1e-300)
+        return
+
+    # Gathering and direct solves need every column: K = Agg rho F at the patch level.
+    ffs.all_columns(lambda f: pg.report(0.1 + 0.5 * f, "form factors"))
+    pg.stage("form factors")
+    F = ffs.F[leaves].astype(np.float64)
+    K = np.zeros((3, P, P))
+    for c in range(3):
+        np.add.at(K[c], patch_of, (w_leaf * rho_leaves[:, c])[:, None] * F)
+    Bp = E_p + aggregate(rho_leaves * H_lights[leaves], leaves)   # emission + first bounce of lights
+    X = shot.copy() if shot.any() else Bp.copy()
+
+    def residual(X):
+        R = Bp.T - np.einsum("cpq,qc->cp", K, X) - X.T
+        return float(power(R.T).sum()) / max(total_power, 1e-300), R
+
+    if s.method == "direct":
+        for c in range(3):
+            X[:, c] = np.linalg.solve(np.eye(P) - K[c], Bp[:, c])
+        stats.iterations += 1
+    else:
+        for it in range(s.max_iterations - stats.iterations):
+            res, R = residual(X)
+            stats.unshot_history.append(res)
+            stats.time_history.append(time.perf_counter() - t0)
+            pg.report(0.6 + 0.35 * min(1.0, np.log(max(res, s.tolerance)) / np.log(s.tolerance)),
+                      f"{s.method}: residual {res:.2e}")
+            if res <= s.tolerance:
+                break
+            if s.method == "jacobi":
+                X = Bp + np.einsum("cpq,qc->pc", K, X)
+            else:
+                for q in range(P):
+                    X[q] = Bp[q] + np.einsum("cq,qc->c", K[:, q, :], X)
+            stats.iterations += 1
+    res, _ = residual(X)
+    stats.residual = res
+    stats.converged = res <= s.tolerance
+    shot[:] = X
+    H[leaves] = H_lights[leaves] + F @ X
