@@ -2,9 +2,9 @@
 
 ``point_to_patch`` is the receiver-sampled method in the spirit of Wallace, Elmquist & Haines
 (1989): for each (receiver point, source patch) pair, the unoccluded form factor is exact
-(Lambert's point-to-polygon formula, with the source clipped to the receiver's horizon) where
-the pair is close relative to the patch's size, and the point-to-disk-free far-field formula
-A cos cos / (pi r^2) elsewhere; it is multiplied by the fraction of stratified sample rays from
+(Lambert's point-to-polygon formula, with the source clipped to the receiver's horizon) for
+every pair, near or far, so no disk or point approximation ever breaks down when an emitter is
+1 cm from a ceiling; it is multiplied by the fraction of stratified sample rays from
 the receiver to the patch that arrive unoccluded, cast only where something can occlude.
 ``hemicube_rows`` is Cohen & Greenberg (1985) with rays: one ray per hemicube cell weighted by
 its delta form factor, the cube randomly rotated per receiver against aliasing.
@@ -14,12 +14,26 @@ from __future__ import annotations
 
 import numpy as np
 
-# Pairs closer than NEAR x sqrt(patch area) use the exact polygon formula.
-NEAR = 4.0
 
 
 def _dot(a, b):
     return np.einsum("...i,...i->...", a, b)
+
+
+def lambert_triangle(rel, normal):
+    """Unoccluded point-to-triangle form factors (N,) for triangles wholly above the horizon.
+
+    rel : (N, 3, 3) corners relative to the receiver point; normal : (N, 3) unit receiver normals.
+    F = (1/2pi) |sum_i gamma_i n.(R_i x R_i+1) / |R_i x R_i+1||, gamma_i the angle R_i, R_i+1.
+    """
+    a = rel
+    b = rel[:, [1, 2, 0]]
+    c = np.cross(a, b)
+    cn = np.sqrt(_dot(c, c))
+    gamma = np.arctan2(cn, _dot(a, b))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        term = np.where(cn > 1e-300, gamma * _dot(c, normal[:, None, :]) / cn, 0.0)
+    return np.minimum(np.abs(term.sum(axis=1)) / (2.0 * np.pi), 1.0)
 
 
 def lambert_clipped(rel, normal):
@@ -93,22 +107,17 @@ def point_to_patch(x, nx, src_vertices, src_normal, src_area, samples, check, ca
     # Keep pairs where the receiver lies in front of the emitting side and sees part of it.
     centroid = src_vertices.mean(axis=1)
     d = x - centroid
-    r2 = _dot(d, d)
     rel = src_vertices - x[:, None, :]
     h = _dot(rel, nx[:, None, :])
     front = _dot(d, src_normal) > offset * 1e-3
     live = front & (h.max(axis=1) > 0)
-    # Far pairs wholly above the horizon: A cos cos / (pi r^2); near or clipped ones: Lambert.
-    near = live & ((r2 < NEAR * NEAR * src_area) | (h.min(axis=1) <= 0))
-    far = live & ~near
-    if far.any():
-        dd = d[far]
-        rr = r2[far]
-        cos_s = _dot(dd, src_normal[far]) / np.sqrt(rr)
-        cos_r = -_dot(dd, nx[far]) / np.sqrt(rr)
-        F[far] = src_area[far] * np.maximum(cos_s, 0) * np.maximum(cos_r, 0) / (np.pi * rr)
-    if near.any():
-        F[near] = lambert_clipped(rel[near], nx[near])
+    # Exact unoccluded form factors: Lambert's formula, clipped where the patch crosses the horizon.
+    whole = live & (h.min(axis=1) > 0)
+    clipped = live & ~whole
+    if whole.any():
+        F[whole] = lambert_triangle(rel[whole], nx[whole])
+    if clipped.any():
+        F[clipped] = lambert_clipped(rel[clipped], nx[clipped])
     # Visibility: the fraction of stratified sample rays above the horizon that arrive unoccluded.
     vis_pairs = np.flatnonzero(live & check & (F > 0))
     rays = 0

@@ -514,6 +514,12 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
     clamped = np.concatenate([np.zeros(len(s_tri), bool), np.ones(len(extra), bool)])
     all_bary = np.clip(all_bary, 0.0, 1.0)
     all_bary /= all_bary.sum(axis=1, keepdims=True)
+    # Inset every sample a hair towards its triangle's centroid: a sample exactly on an edge where
+    # another surface meets this one (a wall on a floor) is otherwise on both at once.
+    inset = 2e-4 * max(scene.diagonal, 1e-12)
+    to_centre = 1.0 / 3.0 - all_bary
+    reach = np.linalg.norm(np.einsum("sk,skd->sd", to_centre, corners3[all_tri]), axis=1)
+    all_bary = all_bary + to_centre * np.minimum(0.25, inset / np.maximum(reach, 1e-300))[:, None]
     position = np.einsum("sk,skd->sd", all_bary, corners3[all_tri])
     normal = scene.normals[rows[all_tri]]
 

@@ -324,6 +324,9 @@ class _FormFactors:
         self.rays = 0
         self.pairs_total = 0
         self.pairs_skipped = 0
+        self.gain = None
+        self.closure = np.zeros(len(mesh.patches))
+        self._gain_leaves = -1
         em = _emits(scene)[mesh.patches.tri]
         self.samples = np.where(em, settings.emitter_rays, settings.rays_per_ff)
 
@@ -354,11 +357,39 @@ class _FormFactors:
                 self.F[rows[:, None], c[None, :]] = F.reshape(len(rows), len(c)).astype(np.float32)
 
     def columns(self, cols):
-        """Make sure columns ``cols`` are computed for every leaf element."""
+        """Make sure columns ``cols`` are computed for every leaf element (and their gains)."""
         cols = np.asarray(cols)[~self.done[cols]]
         if cols.size:
             self._block(self.mesh.leaves, cols)
             self.done[cols] = True
+            self._gain_columns(cols)
+
+    def refresh_gain(self, leaves):
+        """Recompute the patch-level gains of every computed column for the current leaves."""
+        P = len(self.mesh.patches)
+        if self.gain is None or self.gain.shape[1] != P or self._gain_leaves != len(leaves):
+            self.gain = np.zeros((3, P, P), np.float32)
+            self.closure = np.zeros(P)
+        self._gain_leaves = len(leaves)
+        self._gain_columns(np.flatnonzero(self.done))
+
+    def _gain_columns(self, cols):
+        """gain[c, q, p] = sum over q's elements e of (A_e / A_q) rho_e,c F_ep; closure[p] =
+        sum_e A_e F_ep / A_p, the fraction of p's power that lands on elements."""
+        if cols.size == 0:
+            return
+        mesh, leaves = self.mesh, self.mesh.leaves
+        P = len(mesh.patches)
+        patch_of = mesh.element_patch[leaves]
+        Fl = self.F[leaves][:, cols].astype(np.float64)
+        area = mesh.elements.area[leaves]
+        rho = self.scene.reflectance[mesh.elements.tri[leaves]]
+        w = area / mesh.patches.area[patch_of]
+        for c in range(3):
+            g = np.zeros((P, len(cols)))
+            np.add.at(g, patch_of, (w * rho[:, c])[:, None] * Fl)
+            self.gain[c][:, cols] = g
+        self.closure[cols] = (area @ Fl) / mesh.patches.area[cols]
 
     def all_columns(self, report=None):
         todo = np.flatnonzero(~self.done)
@@ -497,8 +528,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         if s.form_factors == "hemicube" and not ffs.done.all():
             ffs.hemicube(lambda f: pg.report(0.1 + 0.5 * f, "hemicube form factors"))
             pg.stage("form factors")
-        B = E_p + aggregate(refl_e(leaves) * H[leaves], leaves)
-        _run_method(s, mesh, ffs, B, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0)
+        _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0)
         # Adaptive refinement: split leaves whose corners disagree with them, within the level bound.
         if not s.adaptive or levels_done >= s.max_levels:
             break
@@ -545,73 +575,82 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
 
 
 def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
-    """H at leaves (E_leaf, 3) as displayed: with the ambient term of what is still unshot."""
+    """H at leaves (E_leaf, 3) as displayed: with the ambient term of what is still unshot.
+
+    Cohen et al.'s (1988) ambient term, scaled by the fraction of shot power that landed on
+    elements (``closure``), so an open scene does not get the closed-room estimate.
+    """
     out = H[leaves].copy()
-    if s.ambient:
+    if s.ambient and s.method == "shooting":
         B = E_p + aggregate(refl_e(leaves) * H[leaves], leaves)
         unshot = np.maximum(B - shot, 0.0)
         A = mesh.patches.area
         rho = np.average(refl_e(leaves), axis=0, weights=mesh.elements.area[leaves])
-        ambient = (unshot * A[:, None]).sum(axis=0) / A.sum() / np.maximum(1.0 - rho, 1e-3)
+        done = ffs.done
+        closure = float(np.average(ffs.closure[done], weights=A[done])) if done.any() else 1.0
+        ambient = closure * (unshot * A[:, None]).sum(axis=0) / A.sum() / np.maximum(1.0 - closure * rho, 1e-3)
         out += ambient
     return out
 
 
-def _run_method(s, mesh, ffs, B, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0):
-    """Run the chosen solver from the current state; updates ``shot`` and ``H`` in place."""
+def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0):
+    """Run the chosen solver from the current state; updates ``shot`` and ``H`` in place.
+
+    State: ``shot`` (P, 3) radiance shot so far from each patch (for the gathering methods, the
+    patch solution itself); H at leaves = H_lights + F shot. B = E_p + Agg(rho H) is each patch's
+    current radiance and B - shot its unshot radiance.
+    """
     P = len(mesh.patches)
     A = mesh.patches.area
-    tol_power = s.tolerance * max(total_power, 1e-300)
-    rho_leaves = refl_e(leaves)
-    patch_of = mesh.element_patch[leaves]
-    w_leaf = mesh.elements.area[leaves] / A[patch_of]
+    norm = max(total_power, 1e-300)
+    tol_power = s.tolerance * norm
+    ffs.refresh_gain(leaves)
 
     def power(x):
         return np.pi * np.abs(x).sum(axis=1) * A
 
+    def update_H():
+        H[leaves] = H_lights[leaves] + ffs.F[leaves].astype(np.float64) @ shot
+
     if s.method == "shooting":
-        unshot = B - shot
-        budget = s.max_iterations - stats.iterations
-        for it in range(budget):
+        # Southwell: shoot the patch with the most unshot power; columns come in batches on demand.
+        update_H()
+        unshot = E_p + aggregate(refl_e(leaves) * H[leaves], leaves) - shot
+        for it in range(s.max_iterations - stats.iterations):
             pw = power(unshot)
             total = float(pw.sum())
             if it % 16 == 0:
-                stats.unshot_history.append(total / max(total_power, 1e-300))
+                stats.unshot_history.append(total / norm)
                 stats.time_history.append(time.perf_counter() - t0)
-                pg.report(0.1 + 0.85 * min(1.0, np.log(max(total, tol_power) / max(total_power, 1e-300))
-                                           / np.log(s.tolerance)), f"shooting: unshot {total / max(total_power, 1e-300):.2e}")
+                pg.report(0.1 + 0.85 * min(1.0, np.log(max(total, tol_power) / norm) / np.log(s.tolerance)),
+                          f"shooting: unshot {total / norm:.2e}")
             if total <= tol_power:
                 stats.converged = True
                 break
             p = int(np.argmax(pw))
-            ffs.columns(np.array([p]))
+            if not ffs.done[p]:
+                # Compute p's column with the 15 next most powerful undone ones (amortised numpy).
+                todo = np.flatnonzero(~ffs.done & (np.arange(P) != p))
+                ffs.columns(np.r_[p, todo[np.argsort(-pw[todo], kind="stable")[:15]]])
             amount = s.overshoot * unshot[p]
-            col = ffs.F[leaves, p].astype(np.float64)
-            dH = col[:, None] * amount[None, :]
-            H[leaves] += dH
             shot[p] += amount
             unshot[p] -= amount
-            gained = np.zeros((P, 3))
-            for c in range(3):
-                gained[:, c] = np.bincount(patch_of, w_leaf * rho_leaves[:, c] * dH[:, c], minlength=P)
-            unshot += gained
+            unshot += ffs.gain[:, :, p].T * amount[None, :]
             stats.iterations += 1
-        stats.residual = float(power(unshot).sum()) / max(total_power, 1e-300)
+        stats.residual = float(power(unshot).sum()) / norm
+        update_H()
         return
 
     # Gathering and direct solves need every column: K = Agg rho F at the patch level.
     ffs.all_columns(lambda f: pg.report(0.1 + 0.5 * f, "form factors"))
     pg.stage("form factors")
-    F = ffs.F[leaves].astype(np.float64)
-    K = np.zeros((3, P, P))
-    for c in range(3):
-        np.add.at(K[c], patch_of, (w_leaf * rho_leaves[:, c])[:, None] * F)
-    Bp = E_p + aggregate(rho_leaves * H_lights[leaves], leaves)   # emission + first bounce of lights
+    K = ffs.gain.astype(np.float64)                               # (3, P, P)
+    Bp = E_p + aggregate(refl_e(leaves) * H_lights[leaves], leaves)  # emission + first bounce of lights
     X = shot.copy() if shot.any() else Bp.copy()
 
     def residual(X):
-        R = Bp.T - np.einsum("cpq,qc->cp", K, X) - X.T
-        return float(power(R.T).sum()) / max(total_power, 1e-300), R
+        R = Bp.T + np.einsum("cpq,qc->cp", K, X) - X.T
+        return float(power(R.T).sum()) / norm
 
     if s.method == "direct":
         for c in range(3):
@@ -619,7 +658,7 @@ def _run_method(s, mesh, ffs, B, E_p, shot, H, H_lights, leaves, aggregate, refl
         stats.iterations += 1
     else:
         for it in range(s.max_iterations - stats.iterations):
-            res, R = residual(X)
+            res = residual(X)
             stats.unshot_history.append(res)
             stats.time_history.append(time.perf_counter() - t0)
             pg.report(0.6 + 0.35 * min(1.0, np.log(max(res, s.tolerance)) / np.log(s.tolerance)),
@@ -629,11 +668,11 @@ def _run_method(s, mesh, ffs, B, E_p, shot, H, H_lights, leaves, aggregate, refl
             if s.method == "jacobi":
                 X = Bp + np.einsum("cpq,qc->pc", K, X)
             else:
+                Kt = np.ascontiguousarray(K.transpose(1, 0, 2))    # (P, 3, P): row q of each channel
                 for q in range(P):
-                    X[q] = Bp[q] + np.einsum("cq,qc->c", K[:, q, :], X)
+                    X[q] = Bp[q] + np.einsum("cq,qc->c", Kt[q], X)
             stats.iterations += 1
-    res, _ = residual(X)
-    stats.residual = res
-    stats.converged = res <= s.tolerance
+    stats.residual = residual(X)
+    stats.converged = stats.residual <= s.tolerance
     shot[:] = X
-    H[leaves] = H_lights[leaves] + F @ X
+    update_H()
