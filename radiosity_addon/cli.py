@@ -1,0 +1,175 @@
+"""Batch command line: bake several .blend files in one call.
+
+In a real Blender with the extension enabled (``bpy.utils.register_cli_command``)::
+
+    blender -c radiosity bake a.blend b.blend [--output OUT] [--target VERTEX_COLORS]
+                              [--quality PREVIEW] [--bake-type LIGHT] [--vertex-mode ELEMENT_MESH]
+
+From the repository with the bpy module (registers the add-on itself)::
+
+    .venv/bin/python -m radiosity_addon.cli bake sample_blends/cornell_box.blend --output /tmp/out.blend
+    .venv/bin/python tools/radiosity_cli.py bake ...            # the same, from any directory
+
+Each file is opened, baked with its own scene settings (options given here override them) and
+saved to ``--output`` (a file for one input, a folder for several; without it the input is
+overwritten, Blender keeping a .blend1 backup). A file that fails to open or bake is reported and
+skipped. Progress and a summary go to stderr. Exit status: 0 when every file baked, 1 when any
+failed, 2 for a bad command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import traceback
+
+import bpy
+
+from .properties import BAKE_TYPE_ITEMS, QUALITY_ITEMS, TARGET_ITEMS, VERTEX_MODE_ITEMS
+
+_handle = None
+
+
+def _names(items):
+    return [item[0] for item in items]
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="blender -c radiosity", description="Radiosity lightmapper: batch bakes of .blend files.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    bake = sub.add_parser("bake", help="bake .blend files and save them",
+                          description="Bake each file with its scene's settings (overridden by the options "
+                                      "given) and save it.")
+    bake.add_argument("files", nargs="+", metavar="FILE.blend")
+    bake.add_argument("-o", "--output", help="output .blend for one input, or a folder for several "
+                                             "(default: overwrite each input)")
+    bake.add_argument("--target", choices=_names(TARGET_ITEMS))
+    bake.add_argument("--quality", choices=_names(QUALITY_ITEMS))
+    bake.add_argument("--bake-type", choices=_names(BAKE_TYPE_ITEMS))
+    bake.add_argument("--vertex-mode", choices=_names(VERTEX_MODE_ITEMS))
+    bake.add_argument("--element-size", type=float, help="largest element edge in metres (0: automatic)")
+    bake.add_argument("--output-dir", help="folder for lightmap images (Image Textures)")
+    bake.add_argument("--scene", help="name of the scene to bake (default: the file's active scene)")
+    return parser
+
+
+def _log(text):
+    print(text, file=sys.stderr, flush=True)
+
+
+def _output_paths(files, output):
+    """The path each input is saved to; raises ValueError for an --output that cannot work."""
+    if output is None:
+        return [os.path.abspath(f) for f in files]
+    output = os.path.abspath(output)
+    is_dir = os.path.isdir(output) or output.endswith(os.sep) or len(files) > 1
+    if is_dir:
+        if os.path.exists(output) and not os.path.isdir(output):
+            raise ValueError(f"--output {output!r} is a file; with {len(files)} inputs it must be a folder")
+        os.makedirs(output, exist_ok=True)
+        return [os.path.join(output, os.path.basename(f)) for f in files]
+    if output.lower().endswith(".blend") is False:
+        raise ValueError(f"--output {output!r}: expected a .blend file or a folder")
+    return [output]
+
+
+def _apply_options(scene, args):
+    props = scene.radiosity
+    for name in ("target", "quality", "bake_type", "vertex_mode", "element_size", "output_dir"):
+        value = getattr(args, name)
+        if value is not None:
+            setattr(props, name, value)
+
+
+def bake_file(path, out_path, args):
+    """Open, bake and save one file. Returns (ok, message)."""
+    from . import operators, get_core
+    core = get_core()
+    if not os.path.isfile(path):
+        return False, "no such file"
+    try:
+        bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
+    except Exception as exc:  # Blender raises RuntimeError for unreadable files
+        return False, f"could not open: {str(exc).strip().splitlines()[-1] if str(exc).strip() else exc}"
+    context = bpy.context
+    if args.scene:
+        scene = bpy.data.scenes.get(args.scene)
+        if scene is None:
+            return False, f"no scene named {args.scene!r} (has {[s.name for s in bpy.data.scenes]})"
+        if context.window is None:
+            return False, "--scene needs a window context"
+        context.window.scene = scene
+    _apply_options(context.scene, args)
+    name = os.path.basename(path)
+    t0 = time.perf_counter()
+    try:
+        notes, solution = operators.bake(context, progress=operators.StderrProgress(prefix=f"radiosity [{name}]"))
+    except operators.BakeError as exc:
+        return False, str(exc)
+    except core.Cancelled:
+        return False, "cancelled"
+    except Exception as exc:
+        traceback.print_exc(file=sys.stderr)
+        return False, f"bake failed: {type(exc).__name__}: {exc}"
+    for line in notes:
+        _log(f"radiosity [{name}]: {line}")
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=out_path, check_existing=False)
+    except Exception as exc:
+        return False, f"baked but could not save {out_path}: {exc}"
+    stats = solution.stats
+    return True, (f"{time.perf_counter() - t0:.1f} s, {getattr(stats, 'n_elements', '?')} elements, "
+                  f"saved {out_path}")
+
+
+def cli_command(argv):
+    """Entry of ``blender -c radiosity ...``: ``argv`` is the list after the command id."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(list(argv))
+    except SystemExit as exc:  # argparse already printed why
+        return 2 if exc.code else 0
+    try:
+        outputs = _output_paths(args.files, args.output)
+    except ValueError as exc:
+        _log(f"radiosity: {exc}")
+        return 2
+    results = []
+    for path, out in zip(args.files, outputs):
+        _log(f"radiosity: baking {path}")
+        ok, message = bake_file(os.path.abspath(path), out, args)
+        results.append((path, ok, message))
+        _log(f"radiosity: {'done' if ok else 'FAILED'} {path}: {message}")
+    failed = [r for r in results if not r[1]]
+    _log(f"radiosity: {len(results) - len(failed)} of {len(results)} file(s) baked"
+         + (", failed: " + ", ".join(os.path.basename(p) for p, _, _ in failed) if failed else ""))
+    return 1 if failed else 0
+
+
+def register():
+    global _handle
+    if hasattr(bpy.utils, "register_cli_command"):
+        _handle = bpy.utils.register_cli_command("radiosity", cli_command)
+
+
+def unregister():
+    global _handle
+    if _handle is not None:
+        bpy.utils.unregister_cli_command(_handle)
+        _handle = None
+
+
+def main(argv=None):
+    """Run from the repository with the bpy module: registers the add-on, then runs the command."""
+    import radiosity_addon
+    if not hasattr(bpy.types, "RADIOSITY_OT_bake"):
+        radiosity_addon.register()
+    from radiosity_addon import cli as registered
+    return registered.cli_command(sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,440 @@
+"""Blender scene to ``core.Scene``, once, with ``foreach_get`` (no Python loops over vertices).
+
+What goes in: every visible mesh-like object instance of the view layer's evaluated depsgraph
+(modifiers applied; curves, surfaces, text and metaballs through their evaluated mesh; collection
+and geometry-node instances with their own world transforms), whose ``object.radiosity.include``
+is on. Hidden objects (eye or camera icon off), excluded collections and earlier bake results
+are left out. Mirrored instances (negative determinant) get their winding flipped so that the
+normals point where Blender shows them.
+
+Materials give one reflectance and emission per triangle: Principled BSDF Base Color (an image
+texture's mean colour when it is textured, reported in ``ExportInfo.notes``), Emission Color x
+Emission Strength, Emission shader nodes, Diffuse BSDF, Mix/Add shaders; no material gives
+Blender's default grey 0.8. Lights and the world come from ``light_convert`` (another module of
+the add-on); without it lights are left out with a warning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import bpy
+
+from . import get_core, optional_module
+
+GEOMETRY_TYPES = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}
+DEFAULT_REFLECTANCE = (0.8, 0.8, 0.8)  # Blender's default surface (no material)
+RESULT_KEY = "radiosity_result"  # custom property on datablocks a bake created (see apply.py)
+
+
+@dataclass
+class ExportedObject:
+    """One exported object instance and where its triangles went.
+
+    name : the bpy object's name (for an instance: the instanced object's name).
+    tri_start, tri_end : its triangles are scene rows [tri_start, tri_end).
+    loop_indices : (n, 3) int, the mesh loop (face corner) of each triangle corner, in the
+        evaluated mesh; equal to the original mesh's loops when ``writable``.
+    polygon_index : (n,) int, the mesh polygon of each triangle.
+    writable : True when results can be written onto the original object's own mesh (a real,
+        local mesh object whose modifiers keep its topology); False for instances, linked data,
+        curves/text and topology-changing modifiers.
+    is_instance : an instance from a collection, particles or geometry nodes.
+    instancer : the name of the object that made the instance (None if not an instance).
+    matrix_world : (4, 4) float, the transform applied to its vertices.
+    n_loops : loops of the evaluated mesh. why_not_writable : the reason, in words, when not
+        ``writable``. is_light : triangles a lamp became (from light_convert).
+    """
+
+    name: str
+    tri_start: int
+    tri_end: int
+    loop_indices: np.ndarray
+    polygon_index: np.ndarray
+    writable: bool
+    is_instance: bool = False
+    instancer: str | None = None
+    matrix_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    n_loops: int = 0
+    why_not_writable: str = ""
+    is_light: bool = False
+
+
+@dataclass
+class ExportInfo:
+    """What ``export_scene`` did, for write-back and the report.
+
+    objects : list of ExportedObject, in scene row order (object_id = index in this list; lights
+        that became triangles are included with ``writable`` False).
+    n_nonfinite : triangles skipped because a vertex had NaN or inf coordinates.
+    n_triangles : rows of the scene.
+    notes : report lines for the user (textured colours, unsupported nodes, skipped lights).
+    n_lights : singular lights (point, spot, sun) passed to the core; has_sky : the world counts.
+    """
+
+    objects: list = field(default_factory=list)
+    n_nonfinite: int = 0
+    n_triangles: int = 0
+    notes: list = field(default_factory=list)
+    n_lights: int = 0
+    has_sky: bool = False
+
+    def note(self, text):
+        if text not in self.notes:
+            self.notes.append(text)
+
+
+class ExportError(Exception):
+    """Nothing usable to export; the message says what the user can change."""
+
+
+# --- Materials -------------------------------------------------------------------------------
+
+def _srgb_to_linear(c):
+    c = np.asarray(c, np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _image_mean(image):
+    """Mean linear RGB of an image's pixels (None if it has no pixels)."""
+    w, h = image.size[:2]
+    channels = image.channels
+    if w == 0 or h == 0 or channels < 3:
+        return None
+    buf = np.empty(w * h * channels, np.float32)
+    image.pixels.foreach_get(buf)
+    rgb = buf.reshape(-1, channels)[:, :3].astype(np.float64).mean(axis=0)
+    # Byte images hold display-encoded values in image.pixels; float images are linear already.
+    if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB - Texture"):
+        rgb = _srgb_to_linear(rgb)
+    return rgb
+
+
+def _upstream(socket):
+    """The node feeding ``socket`` (through reroutes), or None."""
+    while socket.is_linked:
+        link = socket.links[0]
+        node = link.from_node
+        if node.type != 'REROUTE':
+            return node, link.from_socket
+        socket = node.inputs[0]
+    return None, None
+
+
+class _MaterialReader:
+    """Reflectance (3,) and emission (3,) of each material, read once and cached."""
+
+    def __init__(self, info):
+        self.info = info
+        self.cache = {}
+        self.image_means = {}
+
+    def __call__(self, mat):
+        if mat is None:
+            return np.array(DEFAULT_REFLECTANCE), np.zeros(3)
+        key = mat.name_full
+        if key not in self.cache:
+            self.cache[key] = self._read(mat)
+        return self.cache[key]
+
+    def _read(self, mat):
+        uses_nodes = mat.node_tree is not None and (bpy.app.version >= (5, 0, 0) or mat.use_nodes)
+        if not uses_nodes:
+            return np.clip(np.array(mat.diffuse_color[:3], float), 0, 1), np.zeros(3)
+        outputs = [n for n in mat.node_tree.nodes if n.type == 'OUTPUT_MATERIAL']
+        active = [n for n in outputs if n.is_active_output and n.target in ('ALL', 'CYCLES')]
+        out = (active or [n for n in outputs if n.is_active_output] or outputs or [None])[0]
+        if out is None:
+            self.info.note(f"Material '{mat.name}' has no Material Output: using the default grey")
+            return np.array(DEFAULT_REFLECTANCE), np.zeros(3)
+        node, _ = _upstream(out.inputs['Surface'])
+        if node is None:
+            return np.zeros(3), np.zeros(3)  # nothing connected renders black in Cycles
+        refl, emit = self._shader(mat, node, depth=0)
+        return np.clip(refl, 0.0, 1.0), np.maximum(emit, 0.0)
+
+    def _colour(self, mat, socket, what):
+        """Linear RGB of a colour input: its value, an image's mean colour, or an RGB node."""
+        if not socket.is_linked:
+            return np.array(socket.default_value[:3], float)
+        node, out_socket = _upstream(socket)
+        if node is not None and node.type == 'TEX_IMAGE' and node.image is not None:
+            img = node.image
+            if img.name_full not in self.image_means:
+                self.image_means[img.name_full] = _image_mean(img)
+            mean = self.image_means[img.name_full]
+            if mean is not None:
+                self.info.note(f"Material '{mat.name}': {what} is the image '{img.name}'; using its mean "
+                               f"colour ({mean[0]:.3f}, {mean[1]:.3f}, {mean[2]:.3f})")
+                return mean
+            self.info.note(f"Material '{mat.name}': the image '{img.name}' of {what} has no pixels; using "
+                           f"the socket's own colour")
+            return np.array(socket.default_value[:3], float)
+        if node is not None and node.type == 'RGB':
+            return np.array(out_socket.default_value[:3], float)
+        kind = node.bl_label if node is not None else "?"
+        self.info.note(f"Material '{mat.name}': {what} comes from a '{kind}' node, which the bake cannot "
+                       f"evaluate; using the socket's own colour")
+        return np.array(socket.default_value[:3], float)
+
+    def _value(self, mat, socket, what):
+        if socket.is_linked:
+            self.info.note(f"Material '{mat.name}': {what} is connected to a node; using its own value")
+        return float(socket.default_value)
+
+    def _shader(self, mat, node, depth):
+        """(reflectance, emission) of a shader node, recursing through Mix and Add shaders."""
+        if depth > 16:
+            return np.zeros(3), np.zeros(3)
+        t = node.type
+        zero = np.zeros(3)
+        if t == 'BSDF_PRINCIPLED':
+            base = self._colour(mat, node.inputs['Base Color'], "Base Color")
+            # Metal and transmission take their share away from the diffuse lobe.
+            diffuse = (1.0 - self._value(mat, node.inputs['Metallic'], "Metallic"))
+            diffuse *= 1.0 - self._value(mat, node.inputs['Transmission Weight'], "Transmission Weight") \
+                if 'Transmission Weight' in node.inputs else 1.0
+            emit = self._colour(mat, node.inputs['Emission Color'], "Emission Color") \
+                * self._value(mat, node.inputs['Emission Strength'], "Emission Strength")
+            return base * np.clip(diffuse, 0, 1), emit
+        if t == 'EMISSION':
+            return zero, self._colour(mat, node.inputs['Color'], "Emission Color") \
+                * self._value(mat, node.inputs['Strength'], "Emission Strength")
+        if t == 'BSDF_DIFFUSE':
+            return self._colour(mat, node.inputs['Color'], "Diffuse Color"), zero
+        if t in ('MIX_SHADER', 'ADD_SHADER'):
+            shaders = [s for s in node.inputs if s.type == 'SHADER']
+            parts = []
+            for s in shaders[:2]:
+                up, _ = _upstream(s)
+                parts.append(self._shader(mat, up, depth + 1) if up is not None else (zero, zero))
+            while len(parts) < 2:
+                parts.append((zero, zero))
+            if t == 'ADD_SHADER':
+                return parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
+            fac = node.inputs[0]
+            f = 0.5 if fac.is_linked else float(fac.default_value)
+            if fac.is_linked:
+                self.info.note(f"Material '{mat.name}': a Mix Shader's factor is connected; using 0.5")
+            f = min(max(f, 0.0), 1.0)
+            return ((1 - f) * parts[0][0] + f * parts[1][0], (1 - f) * parts[0][1] + f * parts[1][1])
+        if t in ('BSDF_TRANSPARENT', 'HOLDOUT', 'BSDF_GLOSSY', 'BSDF_ANISOTROPIC', 'BSDF_GLASS',
+                 'BSDF_REFRACTION', 'BSDF_TRANSLUCENT'):
+            self.info.note(f"Material '{mat.name}': '{node.bl_label}' has no diffuse part; it reflects "
+                           f"nothing in the bake")
+            return zero, zero
+        colour = node.inputs.get('Color') or node.inputs.get('Base Color')
+        self.info.note(f"Material '{mat.name}': the '{node.bl_label}' shader is not supported; "
+                       f"{'using its Color input' if colour else 'using the default grey'}")
+        if colour is not None and colour.type == 'RGBA':
+            return self._colour(mat, colour, "Color"), zero
+        return np.array(DEFAULT_REFLECTANCE), zero
+
+
+# --- Geometry --------------------------------------------------------------------------------
+
+def _mesh_arrays(mesh):
+    """Vertices (V, 3) and loop-triangle arrays of an evaluated mesh, via foreach_get."""
+    mesh.calc_loop_triangles()
+    V = len(mesh.vertices)
+    T = len(mesh.loop_triangles)
+    co = np.empty(V * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    tv = np.empty(T * 3, np.int32)
+    tl = np.empty(T * 3, np.int32)
+    tp = np.empty(T, np.int32)
+    tm = np.empty(T, np.int32)
+    tris = mesh.loop_triangles
+    tris.foreach_get("vertices", tv)
+    tris.foreach_get("loops", tl)
+    tris.foreach_get("polygon_index", tp)
+    tris.foreach_get("material_index", tm)
+    return dict(co=co.reshape(V, 3).astype(np.float64), tv=tv.reshape(T, 3), tl=tl.reshape(T, 3), tp=tp,
+                tm=tm, n_vertices=V, n_loops=len(mesh.loops), n_polygons=len(mesh.polygons))
+
+
+def _is_result(ob):
+    return RESULT_KEY in ob.keys() or (ob.data is not None and RESULT_KEY in ob.data.keys())
+
+
+def _visible(ob, view_layer):
+    """The user sees the object in the viewport and in renders."""
+    try:
+        shown = ob.visible_get(view_layer=view_layer)
+    except (RuntimeError, TypeError):
+        shown = not ob.hide_get()
+    return shown and not ob.hide_render
+
+
+def _writable_reason(orig, arrays):
+    """Why the original object's own mesh cannot take per-corner results ('' if it can)."""
+    if orig.type != 'MESH':
+        return f"'{orig.name}' is a {orig.type.lower()}, not a mesh"
+    data = orig.data
+    if data.library is not None or orig.library is not None:
+        return f"'{orig.name}' is linked from a library"
+    if (len(data.vertices), len(data.loops), len(data.polygons)) != \
+            (arrays["n_vertices"], arrays["n_loops"], arrays["n_polygons"]):
+        return f"the modifiers of '{orig.name}' change its topology"
+    return ""
+
+
+def _convert_lights(light_convert, ob, depsgraph, info, lights, extra):
+    """Append what ``light_convert.convert_light`` gives for ``ob`` to ``lights`` / ``extra``."""
+    core = get_core()
+    for item in light_convert.convert_light(ob, depsgraph) or ():
+        if isinstance(item, core.Light):
+            lights.append(item)
+        elif isinstance(item, dict) and "positions" in item and "triangles" in item:
+            extra.append((ob.name, item))
+        else:
+            info.note(f"Light '{ob.name}': converter returned {type(item).__name__}, which the export does "
+                      f"not understand; left out")
+
+
+def export_scene(context, depsgraph=None):
+    """Export the visible, included objects of ``context``'s view layer to a ``core.Scene``.
+
+    Returns (scene, info): ``core.Scene`` in world space (metres), ``ExportInfo``. Raises
+    ``ExportError`` when no triangle is left to bake (message in the user's words).
+    """
+    core = get_core()
+    depsgraph = depsgraph or context.evaluated_depsgraph_get()
+    view_layer = depsgraph.view_layer
+    info = ExportInfo()
+    materials = _MaterialReader(info)
+    light_convert = optional_module("light_convert")
+    if light_convert is None:
+        info.note("The light converter (light_convert) is not installed: lamps and the world are left out")
+
+    pos, tris, refl, emit, oid, two_sided, shadows, receives = [], [], [], [], [], [], [], []
+    lights, extra = [], []
+    offset = 0
+    cache = {}
+
+    def add(arrays, M, name, ob_settings, slot_materials, writable, why, is_instance, instancer):
+        nonlocal offset
+        co, tv, tl, tp, tm = arrays["co"], arrays["tv"], arrays["tl"], arrays["tp"], arrays["tm"]
+        if len(tv) == 0:
+            return
+        # Apply the world transform; a mirrored transform flips the winding to keep normals right.
+        P = co @ M[:3, :3].T + M[:3, 3]
+        if np.linalg.det(M[:3, :3]) < 0:
+            tv, tl = tv[:, ::-1], tl[:, ::-1]
+        # Skip triangles touching a vertex with NaN or inf coordinates, and count them.
+        bad_v = ~np.isfinite(P).all(axis=1)
+        if bad_v.any():
+            keep = ~bad_v[tv].any(axis=1)
+            info.n_nonfinite += int(np.count_nonzero(~keep))
+            tv, tl, tp, tm = tv[keep], tl[keep], tp[keep], tm[keep]
+            P = np.where(bad_v[:, None], 0.0, P)
+            if len(tv) == 0:
+                return
+        # Materials per slot, then per triangle through material_index.
+        slots = [materials(m) for m in slot_materials] or [materials(None)]
+        slot_refl = np.array([s[0] for s in slots])
+        slot_emit = np.array([s[1] for s in slots])
+        mi = np.clip(tm, 0, len(slots) - 1)
+        k = len(info.objects)
+        n = len(tv)
+        start = sum(len(t) for t in tris)
+        pos.append(P)
+        tris.append(tv.astype(np.int64) + offset)
+        refl.append(slot_refl[mi])
+        emit.append(slot_emit[mi])
+        oid.append(np.full(n, k, np.int64))
+        two_sided.append(np.full(n, ob_settings["two_sided"]))
+        shadows.append(np.full(n, ob_settings["casts_shadows"]))
+        receives.append(np.full(n, ob_settings["receives_light"]))
+        offset += len(P)
+        info.objects.append(ExportedObject(
+            name=name, tri_start=start, tri_end=start + n, loop_indices=tl.astype(np.int64),
+            polygon_index=tp.astype(np.int64), writable=writable, is_instance=is_instance,
+            instancer=instancer, matrix_world=M, n_loops=arrays["n_loops"], why_not_writable=why))
+
+    def settings_of(ob):
+        rs = getattr(ob, "radiosity", None)
+        if rs is None:
+            return dict(include=True, two_sided=True, casts_shadows=True, receives_light=True)
+        return dict(include=rs.include, two_sided=rs.two_sided, casts_shadows=rs.casts_shadows,
+                    receives_light=rs.receives_light)
+
+    for inst in depsgraph.object_instances:
+        ob = inst.object
+        orig = ob.original
+        owner = inst.parent.original if inst.is_instance and inst.parent is not None else orig
+        # Leave out what the user hid or excluded, and what an earlier bake created.
+        if not _visible(owner, view_layer) or _is_result(orig) or _is_result(owner):
+            continue
+        if not settings_of(owner)["include"] or (owner is not orig and not settings_of(orig)["include"]):
+            continue
+        if ob.type == 'LIGHT':
+            if light_convert is None:
+                continue
+            if inst.is_instance:
+                info.note(f"Light '{orig.name}' is an instance (from '{owner.name}'); instanced lights are "
+                          f"left out")
+                continue
+            _convert_lights(light_convert, ob, depsgraph, info, lights, extra)
+            continue
+        if ob.type not in GEOMETRY_TYPES:
+            continue
+        M = np.array(inst.matrix_world, dtype=np.float64)
+        # Evaluate each distinct (object, data) once; instances reuse the arrays.
+        key = (ob.name, ob.data.name if ob.data is not None else None)
+        if key not in cache:
+            mesh = ob.to_mesh()
+            try:
+                cache[key] = _mesh_arrays(mesh) if mesh is not None else None
+            finally:
+                ob.to_mesh_clear()
+            if cache[key] is not None:
+                cache[key]["materials"] = [s.material for s in ob.material_slots]
+        arrays = cache[key]
+        if arrays is None:
+            continue
+        if inst.is_instance:
+            writable, why = False, f"'{orig.name}' is an instance (from '{owner.name}')"
+        else:
+            why = _writable_reason(orig, arrays)
+            writable = not why
+        add(arrays, M, orig.name, settings_of(orig), arrays["materials"], writable, why,
+            bool(inst.is_instance), owner.name if inst.is_instance else None)
+
+    # Lights that the converter turned into emissive triangles (area lights) join as geometry.
+    for name, item in extra:
+        P = np.asarray(item["positions"], np.float64)
+        tv = np.asarray(item["triangles"], np.int64).reshape(-1, 3)
+        T = len(tv)
+        e = np.broadcast_to(np.asarray(item.get("emission", 0.0), np.float64), (T, 3))
+        r = np.broadcast_to(np.asarray(item.get("reflectance", 0.0), np.float64), (T, 3))
+        arrays = dict(co=P, tv=tv, tl=np.zeros((T, 3), np.int64), tp=np.zeros(T, np.int64),
+                      tm=np.zeros(T, np.int64), n_loops=0)
+        k_before = len(refl)
+        add(arrays, np.eye(4), name,
+            dict(two_sided=bool(np.all(item.get("two_sided", False))),
+                 casts_shadows=bool(item.get("casts_shadows", False)), receives_light=False),
+            [None], False, f"'{name}' is a lamp", False, None)
+        if len(refl) > k_before:
+            refl[-1], emit[-1] = np.array(r), np.array(e)
+            info.objects[-1].is_light = True
+    info.n_lights = len(lights)
+
+    sky = None
+    if light_convert is not None:
+        sky = light_convert.world_sky(context.scene)
+    info.has_sky = sky is not None
+
+    if not tris:
+        raise ExportError("Nothing to bake: no visible mesh, curve or text object has 'Include in Bake' on")
+    scene = core.Scene(
+        np.concatenate(pos), np.concatenate(tris), np.concatenate(refl), np.concatenate(emit),
+        object_id=np.concatenate(oid), two_sided=np.concatenate(two_sided),
+        casts_shadows=np.concatenate(shadows), receives_light=np.concatenate(receives),
+        lights=lights, sky=sky)
+    info.n_triangles = scene.T
+    if info.n_nonfinite:
+        info.note(f"{info.n_nonfinite} triangles with NaN or infinite vertex coordinates were skipped")
+    return scene, info

@@ -1,0 +1,334 @@
+"""The bake and clear operators, and the three steps they share with the command line.
+
+A bake is ``prepare`` (main thread: validate, export to arrays, estimate) -> ``run_solve`` (pure
+core, no bpy: may run on a worker thread) -> ``finish`` (main thread: write results). Nothing in
+the file changes before ``finish``, so a cancelled or failed solve leaves the file as it was.
+
+- In the UI, ``radiosity.bake`` is modal: the solve runs on a worker thread; a timer on the main
+  thread shows its progress (status bar and the window manager's progress cursor) and Esc sets
+  the cancel flag the core checks.
+- Under ``blender -b`` and in the bpy module (``bpy.app.background``) timers do not fire, so it
+  runs synchronously and prints progress to stderr.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import bpy
+
+from . import apply, export, get_core, optional_module
+from .properties import solver_settings
+
+#: Warn (not refuse) above this many elements: the bake will be slow.
+LARGE_ELEMENT_COUNT = 200_000
+
+
+class BakeError(Exception):
+    """Something the user can fix; the message says what and how."""
+
+
+@dataclass
+class BakeJob:
+    """Everything a solve needs, captured on the main thread (no bpy inside)."""
+
+    scene: object            # core.Scene
+    info: export.ExportInfo
+    settings: object         # core.Settings
+    options: SimpleNamespace  # target, bake_type, vertex_mode at the time of the bake
+    estimate: dict
+    notes: list = field(default_factory=list)
+
+
+def _lightmap_module():
+    return optional_module("lightmap_apply")
+
+
+def prepare(context):
+    """Validate and export; returns a ``BakeJob`` or raises ``BakeError`` in the user's words."""
+    core = get_core()
+    props = context.scene.radiosity
+    options = SimpleNamespace(target=props.target, bake_type=props.bake_type, vertex_mode=props.vertex_mode)
+
+    # Checks that need no export: where files would go, and whether the target is available.
+    if props.target == 'IMAGE_TEXTURES':
+        if _lightmap_module() is None:
+            raise BakeError("Image Textures needs the lightmap module (lightmap_apply), which is not "
+                            "installed; choose Target: Color Attributes")
+        if props.output_dir.startswith("//") and not bpy.data.filepath:
+            raise BakeError(f"Save the .blend file first: the output folder '{props.output_dir}' is relative "
+                            f"to it (or choose an absolute output folder)")
+        if not props.output_dir.strip():
+            raise BakeError("Choose an output folder for the lightmap images")
+
+    # Export the scene to arrays (the only bpy read of the bake).
+    try:
+        scene, info = export.export_scene(context)
+    except export.ExportError as exc:
+        raise BakeError(str(exc)) from None
+    except core.InputError as exc:
+        raise BakeError(f"The scene cannot be baked: {exc}") from None
+    if not (scene.receives_light & scene.valid).any():
+        raise BakeError("Nothing to bake: no included object has 'Receives Light' on")
+    if not scene.has_light:
+        raise BakeError("No light in the scene: add a lamp, give a material Emission Strength above 0, or "
+                        "give the world a colour")
+
+    # Size of the solve before anything large is allocated.
+    settings = solver_settings(props, core)
+    try:
+        est = core.estimate(scene, settings)
+        resolved = settings.validated(scene)
+    except core.InputError as exc:
+        raise BakeError(f"Bake settings: {exc}") from None
+    gib = est["bytes"] / 2 ** 30
+    if est["bytes"] > settings.memory_budget:
+        raise BakeError(
+            f"Too many elements: about {est['elements']:,} elements x {est['patches']:,} patches would need "
+            f"{gib:.1f} GB (limit {settings.memory_budget / 2 ** 30:.1f} GB). Raise Element Size (now "
+            f"{resolved.element_size:.3g} m) or choose a lower Quality")
+    notes = list(info.notes)
+    if est["elements"] > LARGE_ELEMENT_COUNT:
+        notes.append(f"Large bake: about {est['elements']:,} elements and {gib:.1f} GB; it may take a long "
+                     f"time (raise Element Size to speed it up)")
+    return BakeJob(scene, info, settings, options, est, notes)
+
+
+def run_solve(job, progress=None, cancel=None):
+    """The core solve of ``job``; touches no bpy, so it may run on a worker thread."""
+    return get_core().solve(job.scene, job.settings, progress=progress, cancel=cancel)
+
+
+def finish(context, job, solution):
+    """Write ``solution`` into the file (main thread). Returns report lines."""
+    if job.options.target == 'VERTEX_COLORS':
+        try:
+            notes = apply.write_vertex_colors(context, job.info, solution, job.options)
+        except Exception:
+            apply.clear_vertex_results(context.scene)  # no half-written results
+            raise
+    else:
+        lightmaps = _lightmap_module()
+        if lightmaps is None:
+            raise BakeError("The lightmap module (lightmap_apply) is not installed")
+        notes = list(lightmaps.apply_lightmaps(context, job.info, solution, context.scene.radiosity) or [])
+    return notes + list(getattr(solution.stats, "warnings", []) or [])
+
+
+class StderrProgress:
+    """Progress for synchronous bakes: a line on stderr when 5 % more is done, a new stage starts
+    (the text before its first ':') or 10 s passed; plus the window manager's progress (works in
+    background mode)."""
+
+    def __init__(self, wm=None, prefix="radiosity"):
+        self.wm, self.prefix = wm, prefix
+        self.last = (-1.0, None, 0.0)
+
+    def __call__(self, fraction, message=""):
+        fraction = min(max(float(fraction), 0.0), 1.0)
+        stage = str(message).split(":")[0]
+        now = time.perf_counter()
+        last_fraction, last_stage, last_time = self.last
+        if fraction - last_fraction >= 0.05 or stage != last_stage or now - last_time > 10.0 or \
+                (fraction >= 1.0 > last_fraction):
+            print(f"{self.prefix}: {100 * fraction:5.1f}%  {message}", file=sys.stderr, flush=True)
+            self.last = (fraction, stage, now)
+        if self.wm is not None:
+            self.wm.progress_update(100 * fraction)
+
+
+def bake(context, progress=None, cancel=None):
+    """A whole bake on the calling (main) thread: prepare, solve, finish.
+
+    progress(fraction, message) and cancel() -> bool go to the core. Returns (notes, solution).
+    Raises ``BakeError`` (fixable), ``core.Cancelled`` (nothing written), or the core's errors.
+    """
+    core = get_core()
+    job = prepare(context)
+    try:
+        solution = run_solve(job, progress, cancel)
+    except core.InputError as exc:
+        raise BakeError(str(exc)) from None
+    return job.notes + finish(context, job, solution), solution
+
+
+_running = threading.Event()  # one bake at a time
+
+
+class RADIOSITY_OT_bake(bpy.types.Operator):
+    """Bake radiosity (diffuse global illumination) into lightmaps or color attributes"""
+
+    bl_idname = "radiosity.bake"
+    bl_label = "Bake Radiosity"
+    bl_options = {'REGISTER'}
+
+    @classmethod
+    def poll(cls, context):
+        if _running.is_set():
+            cls.poll_message_set("A radiosity bake is already running")
+            return False
+        return context.scene is not None
+
+    # Synchronous path (background mode, scripts).
+    def execute(self, context):
+        core = get_core()
+        wm = context.window_manager
+        _running.set()
+        wm.progress_begin(0, 100)
+        t0 = time.perf_counter()
+        try:
+            notes, solution = bake(context, progress=StderrProgress(wm))
+        except BakeError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        except core.Cancelled:
+            self.report({'WARNING'}, "Bake cancelled: nothing was changed")
+            return {'CANCELLED'}
+        finally:
+            wm.progress_end()
+            _running.clear()
+        self._report_done(notes, solution, time.perf_counter() - t0)
+        return {'FINISHED'}
+
+    def _report_done(self, notes, solution, seconds):
+        for line in notes:
+            self.report({'INFO'}, line)
+        summary = solution.stats.summary().split("\n")[0] if hasattr(solution.stats, "summary") else ""
+        self.report({'INFO'}, f"Radiosity bake finished in {seconds:.1f} s: {summary}")
+
+    # Modal path (the UI): a worker thread solves, the timer shows progress, Esc cancels.
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            self._job = prepare(context)
+        except BakeError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        for line in self._job.notes:
+            self.report({'INFO'}, line)
+        self._lock = threading.Lock()
+        self._progress = (0.0, "Starting")
+        self._cancel = threading.Event()
+        self._result = None   # ('ok', solution) | ('cancelled', None) | ('error', exception, traceback)
+        self._t0 = time.perf_counter()
+        self._thread = threading.Thread(target=self._work, name="radiosity-solve", daemon=True)
+        _running.set()
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.modal_handler_add(self)
+        self._thread.start()
+        return {'RUNNING_MODAL'}
+
+    def _work(self):
+        """Worker thread: the core only, never bpy."""
+        core = get_core()
+
+        def progress(fraction, message=""):
+            with self._lock:
+                self._progress = (float(fraction), str(message))
+
+        try:
+            sol = run_solve(self._job, progress, self._cancel.is_set)
+            self._result = ('ok', sol)
+        except core.Cancelled:
+            self._result = ('cancelled', None)
+        except Exception as exc:  # reported on the main thread
+            self._result = ('error', exc, traceback.format_exc())
+
+    def modal(self, context, event):
+        if event.type == 'ESC' and event.value == 'PRESS':
+            self._cancel.set()
+            self._status(context, "Radiosity: cancelling...")
+            return {'RUNNING_MODAL'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        if self._thread.is_alive():
+            with self._lock:
+                fraction, message = self._progress
+            context.window_manager.progress_update(100 * fraction)
+            if not self._cancel.is_set():
+                self._status(context, f"Radiosity: {100 * fraction:.0f}%  {message}  (Esc to cancel)")
+            return {'RUNNING_MODAL'}
+        return self._done(context)
+
+    def _status(self, context, text):
+        if context.workspace is not None:
+            context.workspace.status_text_set(text)
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        self._status(context, None)
+        _running.clear()
+
+    def _done(self, context):
+        self._cleanup(context)
+        kind = self._result[0] if self._result else 'error'
+        if kind == 'cancelled':
+            self.report({'WARNING'}, "Bake cancelled: nothing was changed")
+            return {'CANCELLED'}
+        if kind == 'error':
+            exc = self._result[1] if self._result else RuntimeError("the solve thread stopped")
+            if isinstance(exc, get_core().InputError):
+                self.report({'ERROR'}, str(exc))
+            else:
+                print(self._result[2] if self._result else "", file=sys.stderr)
+                self.report({'ERROR'}, f"Bake failed: {exc} (details in the system console)")
+            return {'CANCELLED'}
+        try:
+            notes = finish(context, self._job, self._result[1])
+        except BakeError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        self._report_done(notes, self._result[1], time.perf_counter() - self._t0)
+        return {'FINISHED'}
+
+    def cancel(self, context):
+        # Blender ends the operator (file load, window closed): stop the worker, write nothing.
+        self._cancel.set()
+        self._thread.join(timeout=30)
+        self._cleanup(context)
+
+
+class RADIOSITY_OT_clear(bpy.types.Operator):
+    """Remove everything radiosity bakes added to this scene (attributes, result objects, lightmaps)"""
+
+    bl_idname = "radiosity.clear"
+    bl_label = "Clear Radiosity Bake"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None and not _running.is_set()
+
+    def execute(self, context):
+        meshes, objects = apply.clear_vertex_results(context.scene)
+        parts = [f"{meshes} color attribute{'s' if meshes != 1 else ''}",
+                 f"{objects} result object{'s' if objects != 1 else ''}"]
+        lightmaps = _lightmap_module()
+        if lightmaps is not None:
+            lightmaps.clear_lightmaps(list(context.scene.objects))
+            parts.append("lightmaps")
+        self.report({'INFO'}, "Removed " + ", ".join(parts))
+        return {'FINISHED'}
+
+
+classes = (RADIOSITY_OT_bake, RADIOSITY_OT_clear)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,116 @@
+"""UI: a "Radiosity Bake" panel in Properties > Render (beside Cycles' Bake panel) with sub-panels
+for each target, and per-object settings in Properties > Object."""
+
+from __future__ import annotations
+
+import bpy
+
+GEOMETRY_TYPES = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}
+
+
+class RADIOSITY_PT_bake(bpy.types.Panel):
+    bl_label = "Radiosity Bake"
+    bl_space_type = 'PROPERTIES'
+    bl_region_type = 'WINDOW'
+    bl_context = "render"
+    bl_options = {'DEFAULT_CLOSED'}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.radiosity
+        row = layout.row(align=True)
+        row.scale_y = 1.4
+        row.operator("radiosity.bake", icon='RENDER_STILL')
+        row.operator("radiosity.clear", text="", icon='TRASH')
+        col = layout.column()
+        col.prop(props, "target")
+        col.prop(props, "bake_type")
+        col.separator()
+        col.prop(props, "quality")
+        col.prop(props, "element_size")
+        col.prop(props, "tolerance")
+
+
+class RADIOSITY_PT_bake_images(bpy.types.Panel):
+    bl_label = "Lightmaps"
+    bl_parent_id = "RADIOSITY_PT_bake"
+    bl_space_type = 'PROPERTIES'
+    bl_region_type = 'WINDOW'
+    bl_context = "render"
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene.radiosity.target == 'IMAGE_TEXTURES'
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.radiosity
+        col = layout.column()
+        col.prop(props, "output_dir")
+        col.prop(props, "texels_per_meter")
+        col.prop(props, "max_resolution")
+        col.prop(props, "shared_atlas")
+
+
+class RADIOSITY_PT_bake_vertex(bpy.types.Panel):
+    bl_label = "Color Attributes"
+    bl_parent_id = "RADIOSITY_PT_bake"
+    bl_space_type = 'PROPERTIES'
+    bl_region_type = 'WINDOW'
+    bl_context = "render"
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene.radiosity.target == 'VERTEX_COLORS'
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        layout.prop(context.scene.radiosity, "vertex_mode")
+
+
+class RADIOSITY_PT_object(bpy.types.Panel):
+    bl_label = "Radiosity"
+    bl_space_type = 'PROPERTIES'
+    bl_region_type = 'WINDOW'
+    bl_context = "object"
+    bl_options = {'DEFAULT_CLOSED'}
+
+    @classmethod
+    def poll(cls, context):
+        ob = context.object
+        return ob is not None and (ob.type in GEOMETRY_TYPES or ob.instance_type == 'COLLECTION')
+
+    def draw_header(self, context):
+        self.layout.prop(context.object.radiosity, "include", text="")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        rs = context.object.radiosity
+        col = layout.column()
+        col.active = rs.include
+        col.prop(rs, "casts_shadows")
+        col.prop(rs, "receives_light")
+        col.prop(rs, "two_sided")
+        col.prop(rs, "texels_per_meter")
+        col.prop(rs, "lightmap")
+
+
+classes = (RADIOSITY_PT_bake, RADIOSITY_PT_bake_images, RADIOSITY_PT_bake_vertex, RADIOSITY_PT_object)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
