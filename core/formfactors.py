@@ -1,6 +1,6 @@
 """Form factors from receiver points to source patches, and the hemicube done with rays.
 
-``point_to_patch`` is the receiver-sampled method in the spirit of Wallace, Elmquist & Haines
+``form_factor_block`` is the receiver-sampled method in the spirit of Wallace, Elmquist & Haines
 (1989): for each (receiver point, source patch) pair, the unoccluded form factor is exact
 (Lambert's point-to-polygon formula, with the source clipped to the receiver's horizon) for
 every pair, near or far, so no disk or point approximation ever breaks down when an emitter is
@@ -91,52 +91,72 @@ def stratified_uv(S: int, N: int, rng) -> np.ndarray:
     return np.stack([1.0 - sa, ab[..., 1] * sa], axis=-1)
 
 
-def point_to_patch(x, nx, src_vertices, src_normal, src_area, samples, check, caster, offset, rng):
-    """Form factors F (N,) from receiver points to source patches, one pair per row.
+def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=2):
+    """Form factors F (R, C) from R receiver points to C source patches, with visibility.
 
-    x : (N, 3) receiver points, metres; nx : (N, 3) their unit normals (facing the lit side).
-    src_vertices : (N, 3, 3) source patch corners; src_normal : (N, 3) unit normal of the emitting
-    side; src_area : (N,) m^2. samples : visibility rays per pair. check : (N,) bool, pairs that
-    need visibility rays (False: nothing can occlude them). caster : RayCaster of the occluders;
-    offset : ray origin offset, metres. Returns (F (N,), rays cast).
+    x : (R, 3) receiver points, metres; nx : (R, 3) their unit normals (facing the lit side).
+    src_vertices : (C, 3, 3) source patch corners; src_normal : (C, 3) unit normal of the
+    emitting side. samples : visibility rays per pair (0: unoccluded form factors). check :
+    (R, C) bool or None (all), the pairs that need visibility rays; False where nothing can
+    occlude. caster : RayCaster of the occluders; offset : ray origin offset, metres.
+    Returns (F (R, C) float64, rays cast). Rows are split across ``threads`` (numpy and Embree
+    both release the GIL).
     """
-    N = x.shape[0]
-    F = np.zeros(N)
-    if N == 0:
+    R = len(x)
+    if threads > 1 and R >= 256:
+        from concurrent.futures import ThreadPoolExecutor
+        parts = np.array_split(np.arange(R), threads)
+        rngs = rng.spawn(threads)
+        with ThreadPoolExecutor(threads) as pool:
+            res = list(pool.map(lambda a: form_factor_block(
+                x[a[0]], nx[a[0]], src_vertices, src_normal, samples,
+                None if check is None else check[a[0]], caster, offset, a[1], threads=1), zip(parts, rngs)))
+        return np.concatenate([r[0] for r in res]), sum(r[1] for r in res)
+    C = len(src_vertices)
+    F = np.zeros((R, C))
+    if R == 0 or C == 0:
         return F, 0
     # Keep pairs where the receiver lies in front of the emitting side and sees part of it.
     centroid = src_vertices.mean(axis=1)
-    d = x - centroid
-    rel = src_vertices - x[:, None, :]
-    h = _dot(rel, nx[:, None, :])
-    front = _dot(d, src_normal) > offset * 1e-3
-    live = front & (h.max(axis=1) > 0)
+    front = (x @ src_normal.T - _dot(centroid, src_normal)[None, :]) > offset * 1e-3
+    h = np.einsum("rd,ckd->rck", nx, src_vertices) - _dot(x, nx)[:, None, None]
+    live = front & (h.max(axis=2) > 0)
+    ri, ci = np.nonzero(live)
+    if ri.size == 0:
+        return F, 0
+    rel = src_vertices[ci] - x[ri, None, :]
+    n_r = nx[ri]
     # Exact unoccluded form factors: Lambert's formula, clipped where the patch crosses the horizon.
-    whole = live & (h.min(axis=1) > 0)
-    clipped = live & ~whole
-    if whole.any():
-        F[whole] = lambert_triangle(rel[whole], nx[whole])
-    if clipped.any():
-        F[clipped] = lambert_clipped(rel[clipped], nx[clipped])
-    # Visibility: the fraction of stratified sample rays above the horizon that arrive unoccluded.
-    vis_pairs = np.flatnonzero(live & check & (F > 0))
+    hmin = h[ri, ci].min(axis=1)
+    f = np.empty(ri.size)
+    whole = hmin > 0
+    f[whole] = lambert_triangle(rel[whole], n_r[whole])
+    if not whole.all():
+        f[~whole] = lambert_clipped(rel[~whole], n_r[~whole])
     rays = 0
-    if vis_pairs.size and samples > 0 and not caster.empty:
-        for chunk in np.array_split(vis_pairs, max(1, vis_pairs.size * samples // 2_000_000 + 1)):
+    # Visibility: the fraction of stratified sample rays above the horizon that arrive unoccluded.
+    need = f > 0
+    if check is not None:
+        need &= check[ri, ci]
+    vis = np.flatnonzero(need)
+    if vis.size and samples > 0 and not caster.empty:
+        for chunk in np.array_split(vis, vis.size * samples // 1_000_000 + 1):
+            rc = rel[chunk]
             uv = stratified_uv(samples, chunk.size, rng)
-            pts = (src_vertices[chunk, 0, None, :]
-                   + uv[..., 0:1] * (src_vertices[chunk, 1] - src_vertices[chunk, 0])[:, None, :]
-                   + uv[..., 1:2] * (src_vertices[chunk, 2] - src_vertices[chunk, 0])[:, None, :])
-            org = x[chunk] + offset * nx[chunk]
-            vec = pts - org[:, None, :]
-            dist = np.linalg.norm(vec, axis=2)
-            above = _dot(pts - x[chunk, None, :], nx[chunk, None, :]) > 0
-            occ = caster.occluded(np.repeat(org, samples, axis=0), vec.reshape(-1, 3),
-                                  (dist - offset).reshape(-1)).reshape(chunk.size, samples)
+            pts = rc[:, None, 0] + uv[..., 0:1] * (rc[:, None, 1] - rc[:, None, 0]) \
+                + uv[..., 1:2] * (rc[:, None, 2] - rc[:, None, 0])          # relative to x
+            nrm = n_r[chunk]
+            above = _dot(pts, nrm[:, None, :]) > 0
+            vec = pts - offset * nrm[:, None, :]
+            dist = np.sqrt(_dot(vec, vec))
+            org = np.repeat(x[ri[chunk]] + offset * nrm, samples, axis=0)
+            occ = caster.occluded(org, vec.reshape(-1, 3), (dist - offset).reshape(-1),
+                                  threads=1).reshape(chunk.size, samples)
             rays += occ.size
             n_above = above.sum(axis=1)
             free = (above & ~occ).sum(axis=1)
-            F[chunk] *= np.where(n_above > 0, free / np.maximum(n_above, 1), 1.0 - occ.mean(axis=1))
+            f[chunk] *= np.where(n_above > 0, free / np.maximum(n_above, 1), 1.0 - occ.mean(axis=1))
+    F[ri, ci] = f
     return F, rays
 
 

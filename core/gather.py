@@ -19,34 +19,38 @@ PARTS = ("all", "direct", "indirect")
 
 
 def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True):
-    """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter."""
+    """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter.
+
+    A pair's ray budget follows its share of the point's unoccluded light: ``samples`` above
+    10 %, a quarter of them above 1 %, two rays below.
+    """
     pa = sol._patches
     N = len(x)
     out = np.zeros((N, 3))
     if N == 0 or len(cols) == 0:
         return out
-    per = max(1, 400_000 // len(cols))
+    verts, nrm, val = pa.vertices[cols], pa.normal[cols], values[cols]
+    per = max(1, 1_000_000 // len(cols))
+    th = sol.settings.threads
     for lo in range(0, N, per):
-        rows = np.arange(lo, min(N, lo + per))
-        r_idx = np.repeat(rows, len(cols))
-        p_idx = np.tile(cols, len(rows))
-        args = (pa.vertices[p_idx], pa.normal[p_idx], pa.area[p_idx])
-        F0, _ = ffm.point_to_patch(x[r_idx], nx[r_idx], *args, 0, np.zeros(len(r_idx), bool),
-                                   sol._caster, sol._offset, rng)
-        contrib = F0 * values[p_idx].sum(axis=1)
-        share = contrib / np.maximum(np.bincount(r_idx - lo, contrib, minlength=len(rows))[r_idx - lo], 1e-300)
-        # Ray budget per pair by its share of the point's light: all, a quarter, or two rays.
-        budget = np.where(share > 0.1, samples, np.where(share > 0.01, max(2, samples // 4), 2)) if adaptive \
-            else np.full(len(r_idx), samples)
-        F = np.zeros(len(r_idx))
-        for S in np.unique(budget[F0 > 0]):
-            sel = np.flatnonzero((budget == S) & (F0 > 0))
-            Fs, _ = ffm.point_to_patch(x[r_idx[sel]], nx[r_idx[sel]], pa.vertices[p_idx[sel]], pa.normal[p_idx[sel]],
-                                       pa.area[p_idx[sel]], int(S), np.ones(len(sel), bool), sol._caster,
-                                       sol._offset, rng)
-            F[sel] = Fs
-        for c in range(3):
-            out[rows, c] += np.bincount(r_idx - lo, F * values[p_idx, c], minlength=len(rows))
+        rows = slice(lo, min(N, lo + per))
+        F0, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, 0, None, sol._caster, sol._offset, rng, th)
+        if not adaptive:
+            F, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, samples, None, sol._caster, sol._offset, rng, th)
+            out[rows] = F @ val
+            continue
+        contrib = F0 * val.sum(axis=1)[None, :]
+        share = contrib / np.maximum(contrib.sum(axis=1, keepdims=True), 1e-300)
+        budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4)),
+                   (share <= 0.01, 2)]
+        F = np.zeros_like(F0)
+        for mask, S in budgets:
+            mask &= F0 > 0
+            if mask.any():
+                Fs, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, S, mask, sol._caster,
+                                              sol._offset, rng, th)
+                F[mask] = Fs[mask]
+        out[rows] = F @ val
     return out
 
 

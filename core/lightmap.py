@@ -55,6 +55,8 @@ class LightmapSettings:
     padding : empty texels between charts and around the image border, 1..32; typical 2. The
         dilation fills them, so mip-mapping and bilinear filtering never see an empty texel.
     shared_atlas : pack all objects into as few images as possible (True) or one image per object.
+    atlas_groups : sequence of sequences of object ids packed together into shared images (objects
+        that share a material must share an image); objects in no group get an image each.
     object_texels_per_meter : {object id: texels per metre} per-object overrides of the density.
     supersample : subsamples per texel side (supersample^2 per texel), 1..8; typical 2.
     bake_type : 'LIGHT' (H, incoming light only) or 'COMBINED' (emission + reflectance x H).
@@ -80,6 +82,7 @@ class LightmapSettings:
     max_resolution: int = 2048
     padding: int = 2
     shared_atlas: bool = False
+    atlas_groups: tuple | None = None
     object_texels_per_meter: dict = field(default_factory=dict)
     supersample: int = 2
     bake_type: str = "LIGHT"
@@ -152,7 +155,7 @@ def estimate_lightmaps(scene: Scene, settings: LightmapSettings, names=None) -> 
     per_object = {}
     for oid in objects:
         texels = area[oid] * settings.density(oid) ** 2 * _PACKING_OVERHEAD
-        if not settings.shared_atlas:
+        if not settings.shared_atlas and not any(oid in g for g in settings.atlas_groups or ()):
             texels = min(texels, float(settings.max_resolution) ** 2)
         per_object[oid] = int(np.ceil(texels))
     texels = int(sum(per_object.values()))
@@ -280,8 +283,12 @@ def unwrap(scene: Scene, settings: LightmapSettings, names=None) -> Unwrap:
             corners = uv.astype(np.float64)[idx] * [w, h] + pad
             tri_uv[rows] = corners / [w + 2 * pad, h + 2 * pad]
             tri_atlas[rows] = atlas_base + vertex_atlas.astype(np.int64)[idx[:, 0]]
-            tri_chart[rows] = chart_base + vertex_chart.astype(np.int64)[idx[:, 0]] \
-                + 100000 * vertex_atlas.astype(np.int64)[idx[:, 0]]
+            # Chart ids unique over images and meshes: (image, mesh, chart) numbered from chart_base.
+            key = (vertex_atlas.astype(np.int64)[idx[:, 0]] * (len(group) + 1) + m) * (1 << 32) \
+                + vertex_chart.astype(np.int64)[idx[:, 0]]
+            _, local = np.unique(key, return_inverse=True)
+            tri_chart[rows] = chart_base + local
+            chart_base = int(tri_chart[rows].max()) + 1
         for k in range(n_images):
             atlases.append(AtlasLayout(w + 2 * pad, h + 2 * pad, []))
         for oid in group:
@@ -290,22 +297,33 @@ def unwrap(scene: Scene, settings: LightmapSettings, names=None) -> Unwrap:
             for a in np.unique(tri_atlas[rows]):
                 atlases[int(a)].objects.append(oid)
 
-    chart_base = 0
+    # Which objects share an image: all (shared_atlas), the given groups, else one image each.
     if settings.shared_atlas:
-        # Shared: one pack; if it outgrows max_resolution, let xatlas spill into fixed-size images.
-        tpu = settings.texels_per_meter
-        scales = {oid: settings.density(oid) / tpu for oid in objects}
-        if objects:
-            atlas = run_xatlas(objects, scales, tpu, 0)
-            if max(atlas.width, atlas.height) > max_inner:
-                atlas = run_xatlas(objects, scales, tpu, max_inner)
-                warnings.append(f"shared atlas larger than {settings.max_resolution} px: split into "
-                                f"{atlas.atlas_count} images")
-            collect(atlas, objects, 0, 0)
-        used_tpm = {oid: settings.density(oid) for oid in objects}
+        groups = [objects] if objects else []
     else:
-        # Per object: lower the density until the object's charts fit in one image.
-        for oid in objects:
+        groups, seen = [], set()
+        for group in settings.atlas_groups or ():
+            g = [int(o) for o in group if int(o) in meshes and int(o) not in seen]
+            seen.update(g)
+            if g:
+                groups.append(g)
+        groups += [[oid] for oid in objects if oid not in seen]
+
+    chart_base = 0
+    for group in groups:
+        if len(group) > 1:
+            # Shared: one pack; if it outgrows max_resolution, let xatlas spill into more images.
+            tpu = max(settings.density(oid) for oid in group)
+            scales = {oid: settings.density(oid) / tpu for oid in group}
+            atlas = run_xatlas(group, scales, tpu, 0)
+            if max(atlas.width, atlas.height) > max_inner:
+                atlas = run_xatlas(group, scales, tpu, max_inner)
+                warnings.append(f"shared atlas of {len(group)} objects larger than {settings.max_resolution} "
+                                f"px: split into {atlas.atlas_count} images")
+            used_tpm.update({oid: settings.density(oid) for oid in group})
+        else:
+            # One object: lower the density until its charts fit in one image.
+            oid = group[0]
             tpm = settings.density(oid)
             for _attempt in range(8):
                 atlas = run_xatlas([oid], {oid: 1.0}, tpm, 0)
@@ -319,8 +337,68 @@ def unwrap(scene: Scene, settings: LightmapSettings, names=None) -> Unwrap:
                 warnings.append(f"{_name(names, oid)}: {settings.density(oid):g} texels/m would exceed "
                                 f"{settings.max_resolution} px; baked at {tpm:.3g} texels/m")
             used_tpm[oid] = tpm
-            collect(atlas, [oid], len(atlases), chart_base)
-            chart_base = int(tri_chart.max()) + 1
+        collect(atlas, group, len(atlases), chart_base)
+        chart_base = int(tri_chart.max()) + 1
+    return Unwrap(atlases, tri_atlas, tri_uv, tri_chart, object_atlas, used_tpm, warnings)
+
+
+def unwrap_from_uvs(scene: Scene, settings: LightmapSettings, uvs: dict, names=None) -> Unwrap:
+    """A layout from UVs the user made: one square image per object, sized for its density.
+
+    uvs : {object id: (n, 3, 2) float UVs of that object's triangles in scene row order}, in
+    [0, 1]. The image side is the density times sqrt(surface area / UV area), capped to
+    ``max_resolution``. Each connected piece of UV space is one chart.
+    """
+    T = scene.T
+    tri_atlas = np.full(T, -1, np.int64)
+    tri_uv = np.zeros((T, 3, 2), np.float64)
+    tri_chart = np.full(T, -1, np.int64)
+    atlases, object_atlas, used_tpm, warnings = [], {}, {}, []
+    chart_base = 0
+    for oid, uv in uvs.items():
+        oid = int(oid)
+        rows = np.flatnonzero(scene.object_id == oid)
+        uv = np.asarray(uv, np.float64).reshape(len(rows), 3, 2)
+        ok = scene.valid[rows] & scene.receives_light[rows]
+        rows, uv = rows[ok], uv[ok]
+        if rows.size == 0:
+            continue
+        uv_area = float(np.sum(0.5 * np.abs(np.cross(uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]))))
+        if uv_area <= 0 or uv.min() < -1e-6 or uv.max() > 1 + 1e-6:
+            warnings.append(f"{_name(names, oid)}: its UV map leaves [0, 1] or has no area; not baked")
+            continue
+        tpm = settings.density(oid)
+        side = int(np.ceil(tpm * np.sqrt(scene.areas[rows].sum() / uv_area)))
+        if side > settings.max_resolution:
+            warnings.append(f"{_name(names, oid)}: {tpm:g} texels/m would need {side} px; capped to "
+                            f"{settings.max_resolution} px")
+            tpm *= settings.max_resolution / side
+            side = settings.max_resolution
+        side = max(side, 16)
+        # Charts: triangles joined through shared UV corners (union-find on rounded UVs).
+        q = np.round(uv.reshape(-1, 2) * side * 64).astype(np.int64)
+        _, corner_id = np.unique(q, axis=0, return_inverse=True)
+        parent = np.arange(corner_id.max() + 1)
+        cid = corner_id.reshape(-1, 3)
+        for _ in range(64):
+            lo = np.minimum(np.minimum(parent[cid[:, 0]], parent[cid[:, 1]]), parent[cid[:, 2]])
+            changed = False
+            for k in range(3):
+                cur = parent[cid[:, k]]
+                if np.any(lo < cur):
+                    np.minimum.at(parent, cid[:, k], lo)
+                    changed = True
+            parent = parent[parent]
+            if not changed:
+                break
+        _, chart = np.unique(parent[cid[:, 0]], return_inverse=True)
+        tri_uv[rows] = uv
+        tri_atlas[rows] = len(atlases)
+        tri_chart[rows] = chart_base + chart
+        chart_base += int(chart.max()) + 1
+        object_atlas[oid] = len(atlases)
+        used_tpm[oid] = tpm
+        atlases.append(AtlasLayout(side, side, [oid]))
     return Unwrap(atlases, tri_atlas, tri_uv, tri_chart, object_atlas, used_tpm, warnings)
 
 

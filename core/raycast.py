@@ -69,15 +69,15 @@ class RayCaster:
         d = (d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)).astype(np.float32)
         return np.ascontiguousarray(o), np.ascontiguousarray(d)
 
-    def _map(self, fn, R):
+    def _map(self, fn, R, threads=None):
         """Run ``fn(lo, hi)`` over chunks of R rays on the thread pool; results in order."""
         bounds = [(lo, min(R, lo + _CHUNK)) for lo in range(0, R, _CHUNK)]
-        if self.threads == 1 or len(bounds) == 1:
+        if (threads or self.threads) == 1 or len(bounds) == 1:
             return [fn(lo, hi) for lo, hi in bounds]
         with ThreadPoolExecutor(self.threads) as pool:
             return list(pool.map(lambda b: fn(*b), bounds))
 
-    def occluded(self, origins, dirs, dist):
+    def occluded(self, origins, dirs, dist, threads=None):
         """(R,) bool: does anything lie along each ray before ``dist`` (R,) metres?
 
         origins, dirs : (R, 3) float; dirs need not be normalised. Origins must already be offset
@@ -93,7 +93,7 @@ class RayCaster:
         def run(lo, hi):
             return self._scene.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED") == 0
 
-        return np.concatenate(self._map(run, R))
+        return np.concatenate(self._map(run, R, threads))
 
     def intersect(self, origins, dirs, barycentrics=False):
         """Nearest hit of each ray.

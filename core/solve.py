@@ -2,7 +2,7 @@
 
 The system is solved at the patch level and received at the element level (two-level radiosity,
 Cohen et al. 1986): element j's incoming light is H_j = H_lights_j + sum_p F_jp B_p, with F_jp
-the form factor from element j's centre to patch p (``formfactors.point_to_patch``) and B_p the
+the form factor from element j's centre to patch p (``formfactors.form_factor_block``) and B_p the
 patch's outgoing radiance, B_p = E_p + (area-weighted mean over p's elements of rho_j H_j).
 All four methods work on the same F: shooting (Southwell; Cohen, Chen, Wallace & Greenberg 1988)
 computes its columns on demand, Jacobi / Gauss-Seidel (gathering) and the direct solve use them
@@ -334,27 +334,23 @@ class _FormFactors:
         return 2 * cells.tri + (cells.side < 0)
 
     def _block(self, rows, cols):
-        """Fill F[rows][:, cols] by the receiver-sampled kernel, pairs in bounded chunks."""
+        """Fill F[rows][:, cols] by the receiver-sampled kernel, in blocks of bounded size."""
         el, pa = self.mesh.elements, self.mesh.patches
         for S in np.unique(self.samples[cols]):
             cs = cols[self.samples[cols] == S]
-            per = max(1, 1_500_000 // max(len(rows), 1))
+            per = max(1, 2_000_000 // max(len(rows), 1))
             for lo in range(0, len(cs), per):
                 c = cs[lo:lo + per]
                 self.progress.check()
-                r_idx = np.repeat(rows, len(c))
-                p_idx = np.tile(c, len(rows))
-                if self.occl is None:
-                    check = np.ones(len(r_idx), bool)
-                else:
-                    check = self.occl[self._side_id(el)[r_idx], self._side_id(pa)[p_idx]]
-                self.pairs_total += len(r_idx)
-                self.pairs_skipped += int(np.count_nonzero(~check))
-                F, rays = ffm.point_to_patch(el.centroid[r_idx], el.normal[r_idx], pa.vertices[p_idx],
-                                             pa.normal[p_idx], pa.area[p_idx], int(S), check,
-                                             self.caster, self.offset, self.rng)
+                check = None if self.occl is None else \
+                    self.occl[self._side_id(el)[rows]][:, self._side_id(pa)[c]]
+                self.pairs_total += len(rows) * len(c)
+                if check is not None:
+                    self.pairs_skipped += int(check.size - np.count_nonzero(check))
+                F, rays = ffm.form_factor_block(el.centroid[rows], el.normal[rows], pa.vertices[c], pa.normal[c],
+                                                int(S), check, self.caster, self.offset, self.rng, self.s.threads)
                 self.rays += rays
-                self.F[rows[:, None], c[None, :]] = F.reshape(len(rows), len(c)).astype(np.float32)
+                self.F[rows[:, None], c[None, :]] = F.astype(np.float32)
 
     def columns(self, cols):
         """Make sure columns ``cols`` are computed for every leaf element (and their gains)."""
