@@ -1,0 +1,505 @@
+"""Lightmaps back into Blender (the Image Textures target), and their removal.
+
+A bake of lightmaps is four steps, split so the slow one needs no bpy:
+
+1. ``lightmap_settings(context, info, props)`` (main thread): the ``core.lightmap.LightmapSettings``
+   from ``scene.radiosity`` and each object's overrides, the atlas groups (objects that share a
+   material share an image, since one Image Texture node serves all its users) and, when the
+   user asked to reuse an existing ``Lightmap`` UV map, its UVs.
+2. ``bake_texels(solution, settings, info, progress, cancel)`` (pure core, may run on a worker
+   thread): unwrap, rasterise, leak tests, light per texel, dilation, seams.
+3. ``write_files(result, folder, info)``: one half-float EXR per image with OpenImageIO, each
+   written under a temporary name and renamed (a failed write leaves the previous file intact).
+4. ``apply_lightmaps(...)`` (main thread) runs whatever of 1-3 was not done yet, then replaces what
+   the last bake wrote: the UV map ``Lightmap`` (through ``ExportInfo.loop_indices``; the user's
+   UV maps are never touched), one float image per atlas loaded back from its EXR (Blender's own
+   EXR save would store sRGB-encoded values: FACTS.md), ``object.radiosity.lightmap``, and the
+   material hook.
+
+The material hook adds nodes only: UV Map -> Image Texture (Linear, Extend) [-> x Base Color for
+``LIGHT``] -> Emission -> a Material Output whose target is EEVEE. Blender prefers an output with
+the exact target over an 'All' output, so EEVEE and the Material Preview show the baked light while
+Cycles still renders the user's material, whose nodes and links stay as they were. Everything a
+bake added carries the custom property ``radiosity_lightmap`` and ``clear_lightmaps`` removes
+exactly that.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+
+import numpy as np
+
+import bpy
+
+from . import get_core
+
+TAG = "radiosity_lightmap"          # custom property on every node, image and UV map a bake added
+UV_NAME = "Lightmap"
+UV_TAG = "radiosity_lightmap_uv"    # mesh custom property: the name of the UV map a bake created
+PREV_ACTIVE_NODE = "radiosity_prev_active_node"
+NODE_PREFIX = "Radiosity Lightmap"
+
+
+class LightmapError(Exception):
+    """Something the user can fix; the message says what and how."""
+
+
+def _error(message):
+    """The operator's BakeError when available (it reports and cancels), else LightmapError."""
+    try:
+        from .operators import BakeError
+        return BakeError(message)
+    except ImportError:  # pragma: no cover - operators is always there in the add-on
+        return LightmapError(message)
+
+
+def _lightmap_core():
+    core = get_core()
+    return core, __import__(core.__name__ + ".lightmap", fromlist=["lightmap"])
+
+
+def ensure_oiio():
+    """Make ``import OpenImageIO`` work: Blender's bundled module (inside Blender it is on sys.path;
+    in the bpy module it sits in bpy/<version>/python/lib/python3.x/site-packages), else PyPI's."""
+    try:
+        import OpenImageIO  # noqa: F401
+        return
+    except ImportError:
+        pass
+    version = "%d.%d" % bpy.app.version[:2]
+    base = os.path.dirname(bpy.__file__)
+    py = "python%d.%d" % sys.version_info[:2]
+    for cand in (os.path.join(base, version, "python", "lib", py, "site-packages"),
+                 os.path.join(base, version, "python", "lib", "site-packages")):
+        if os.path.isdir(os.path.join(cand, "OpenImageIO")) and cand not in sys.path:
+            sys.path.append(cand)
+    try:
+        import OpenImageIO  # noqa: F401
+    except ImportError:
+        raise _error("OpenImageIO is not available: Blender ships it; outside Blender install the "
+                     "'openimageio' package") from None
+
+
+# --- Settings (main thread) ---------------------------------------------------------------------
+
+def _baked_objects(info, scene):
+    """[(object id, bpy object)] of the exported objects whose own mesh can take a lightmap."""
+    out = []
+    for oid, exp in enumerate(info.objects):
+        if getattr(exp, "is_light", False) or not exp.writable:
+            continue
+        ob = bpy.data.objects.get(exp.name)
+        if ob is None or ob.type != 'MESH':
+            continue
+        rows = slice(exp.tri_start, exp.tri_end)
+        if not (scene.receives_light[rows] & scene.valid[rows]).any():
+            continue
+        out.append((oid, ob))
+    return out
+
+
+def _material_groups(pairs):
+    """Groups of object ids whose objects share a material (union-find over materials)."""
+    parent = {oid: oid for oid, _ in pairs}
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    owner = {}
+    for oid, ob in pairs:
+        for slot in ob.material_slots:
+            mat = slot.material
+            if mat is None:
+                continue
+            if mat.name_full in owner:
+                parent[find(oid)] = find(owner[mat.name_full])
+            else:
+                owner[mat.name_full] = oid
+    groups = {}
+    for oid, _ in pairs:
+        groups.setdefault(find(oid), []).append(oid)
+    return tuple(tuple(g) for g in groups.values() if len(g) > 1)
+
+
+def lightmap_settings(context, info, props, scene=None):
+    """``core.lightmap.LightmapSettings`` for this bake, read from ``props`` (scene.radiosity) and the
+    objects' own settings. Reads bpy: call it on the main thread."""
+    core, lm = _lightmap_core()
+    pairs = _baked_objects(info, scene) if scene is not None else []
+    overrides = {}
+    for oid, ob in pairs:
+        tpm = float(getattr(getattr(ob, "radiosity", None), "texels_per_meter", 0.0) or 0.0)
+        if tpm > 0:
+            overrides[oid] = tpm
+    shared = bool(getattr(props, "shared_atlas", False))
+    settings = lm.LightmapSettings(
+        texels_per_meter=float(getattr(props, "texels_per_meter", 16.0) or 16.0),
+        max_resolution=int(getattr(props, "max_resolution", 2048) or 2048),
+        padding=int(getattr(props, "lightmap_padding", 2) or 2),
+        shared_atlas=shared,
+        atlas_groups=None if shared else _material_groups(pairs),
+        object_texels_per_meter=overrides,
+        supersample=int(getattr(props, "lightmap_supersample", 2) or 2),
+        bake_type=str(getattr(props, "bake_type", "LIGHT")),
+        final_gather=bool(getattr(props, "final_gather", False)),
+        memory_budget=int(getattr(props, "lightmap_memory_budget", 0) or 2 * 1024 ** 3),
+        objects=tuple(oid for oid, _ in pairs),
+    )
+    return settings
+
+
+def existing_uvs(info, scene, pairs):
+    """{object id: (n, 3, 2) UVs} from each object's own ``Lightmap`` UV map (for reuse)."""
+    out = {}
+    for oid, ob in pairs:
+        layer = ob.data.uv_layers.get(UV_NAME)
+        if layer is None:
+            continue
+        exp = info.objects[oid]
+        uv = np.empty(len(ob.data.loops) * 2, np.float32)
+        layer.uv.foreach_get("vector", uv)
+        out[oid] = uv.reshape(-1, 2)[exp.loop_indices].astype(np.float64)
+    return out
+
+
+def check_lightmap_budget(context, scene, info, props):
+    """Refuse (raise BakeError) before the solve when the lightmaps would not fit the memory budget.
+
+    Returns a report line with the estimate. ``scene`` is the exported core.Scene.
+    """
+    core, lm = _lightmap_core()
+    settings = lightmap_settings(context, info, props, scene)
+    names = [o.name for o in info.objects]
+    try:
+        est = lm.check_budget(scene, settings, names)
+    except core.InputError as exc:
+        raise _error(f"Lightmaps too large: {exc}") from None
+    return f"Lightmaps: about {est['texels']:,} texels, {est['bytes'] / 2 ** 20:.0f} MiB"
+
+
+# --- Texels (pure) ------------------------------------------------------------------------------
+
+def bake_texels(solution, settings, info, uvs=None, progress=None, cancel=None):
+    """``core.lightmap.bake_lightmaps`` of ``solution``; touches no bpy (worker-thread safe).
+
+    uvs : {object id: (n, 3, 2)} to bake on the user's own UVs instead of an xatlas unwrap.
+    """
+    _core, lm = _lightmap_core()
+    scene = solution.scene
+    names = [o.name for o in info.objects]
+    layout = None
+    if uvs:
+        layout = lm.unwrap_from_uvs(scene, settings, uvs, names)
+        rest = [o for o in settings.objects or () if o not in uvs]
+        if rest:
+            import dataclasses
+            other = lm.unwrap(scene, dataclasses.replace(settings, objects=tuple(rest)), names)
+            layout = _merge_layouts(layout, other)
+    return lm.bake_lightmaps(solution, scene, settings, names, layout=layout, progress=progress, cancel=cancel)
+
+
+def _merge_layouts(a, b):
+    """One Unwrap of two that cover different objects."""
+    _core, lm = _lightmap_core()
+    n = len(a.atlases)
+    atlas = np.where(b.triangle_atlas >= 0, b.triangle_atlas + n, a.triangle_atlas)
+    uv = np.where((b.triangle_atlas >= 0)[:, None, None], b.triangle_uv, a.triangle_uv)
+    base = int(a.triangle_chart.max()) + 1
+    chart = np.where(b.triangle_chart >= 0, b.triangle_chart + base, a.triangle_chart)
+    oa = dict(a.object_atlas)
+    oa.update({k: v + n for k, v in b.object_atlas.items()})
+    tpm = dict(a.texels_per_meter)
+    tpm.update(b.texels_per_meter)
+    return lm.Unwrap(a.atlases + b.atlases, atlas, uv, chart, oa, tpm, a.warnings + b.warnings)
+
+
+def _safe(name):
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "lightmap"
+
+
+def image_names(result, info):
+    """One datablock/file name per image: ``Lightmap <object>`` alone, ``Lightmap Atlas <i>`` shared."""
+    names = []
+    for i, lmap in enumerate(result.lightmaps):
+        if len(lmap.objects) == 1:
+            names.append(f"{UV_NAME} {info.objects[lmap.objects[0]].name}")
+        else:
+            names.append(f"{UV_NAME} Atlas {i}")
+    return names
+
+
+def write_files(result, folder, info, preview=False):
+    """Write every image of ``result`` as a half-float EXR into ``folder``; returns the paths."""
+    ensure_oiio()
+    _core, lm = _lightmap_core()
+    paths = []
+    for name, lmap in zip(image_names(result, info), result.lightmaps):
+        path = os.path.join(folder, _safe(name) + ".exr")
+        try:
+            lm.write_exr(path, lmap.image)
+            if preview:
+                lm.write_png(os.path.splitext(path)[0] + ".png", lmap.image)
+        except (OSError, ValueError) as exc:
+            raise _error(f"Could not write the lightmap {path}: {exc}") from None
+        paths.append(path)
+    return paths
+
+
+# --- Write-back (main thread) -------------------------------------------------------------------
+
+def _uv_layer(mesh, reuse):
+    """The UV map to write: ours (created or from the last bake), or the user's if ``reuse``."""
+    layers = mesh.uv_layers
+    ours = mesh.get(UV_TAG)
+    if ours and layers.get(ours) is not None:
+        return layers[ours], False
+    existing = layers.get(UV_NAME)
+    if existing is not None:
+        if reuse:
+            return existing, True
+        name = f"{UV_NAME} Radiosity"
+        layer = layers.get(name) or layers.new(name=name, do_init=False)
+    else:
+        layer = layers.new(name=UV_NAME, do_init=False)
+    mesh[UV_TAG] = layer.name
+    return layer, False
+
+
+def write_uvs(ob, exp, layout, oid, reuse=False):
+    """Write the layout's UVs of object ``oid`` into its mesh's lightmap UV map; returns
+    (layer name, number of face corners whose triangles disagreed about their UV)."""
+    mesh = ob.data
+    rows = np.arange(exp.tri_start, exp.tri_end)
+    layer, is_user = _uv_layer(mesh, reuse)
+    if is_user:
+        return layer.name, 0
+    n_loops = len(mesh.loops)
+    uv = np.zeros((n_loops, 2), np.float64)
+    loops = np.asarray(exp.loop_indices).reshape(-1)
+    tri_uv = layout.triangle_uv[rows].reshape(-1, 2)
+    baked = np.repeat(layout.triangle_atlas[rows] >= 0, 3)
+    # A polygon's corners are shared by its triangles: the first baked triangle's UV wins, and
+    # corners another triangle wanted elsewhere are counted.
+    order = np.argsort(~baked, kind="stable")
+    lo, first = np.unique(loops[order], return_index=True)
+    pick = order[first]
+    uv[lo] = tri_uv[pick]
+    conflicts = int(np.count_nonzero(baked & (np.abs(uv[loops] - tri_uv).max(axis=1) > 1e-6)))
+    layer.uv.foreach_set("vector", uv.astype(np.float32).reshape(-1))
+    return layer.name, conflicts
+
+
+def _load_image(name, path):
+    """A float image datablock showing exactly the EXR at ``path`` (linear)."""
+    img = bpy.data.images.get(name)
+    if img is not None and TAG in img.keys():
+        img.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
+        img.reload()
+    else:
+        img = bpy.data.images.load(path, check_existing=False)
+        img.name = name
+        img[TAG] = 1
+        if bpy.data.filepath:
+            try:
+                img.filepath = bpy.path.relpath(path)
+            except ValueError:  # another drive on Windows
+                pass
+    return img
+
+
+def _tag(node, label):
+    node[TAG] = 1
+    node.name = f"{NODE_PREFIX} {label}"
+    node.label = f"Lightmap {label}"
+    return node
+
+
+def _socket(sockets, identifier):
+    """A node socket by its identifier (the Mix node has several sockets of one name)."""
+    return next(s for s in sockets if s.identifier == identifier)
+
+
+def _principled(tree):
+    for node in tree.nodes:
+        if node.bl_idname == "ShaderNodeBsdfPrincipled" and TAG not in node.keys():
+            return node
+    return None
+
+
+def hook_material(mat, image, uv_name, bake_type):
+    """Add the lightmap display nodes to ``mat`` (added nodes only, all tagged)."""
+    if mat is None or mat.node_tree is None:
+        return False
+    tree = mat.node_tree
+    remove_material_hook(mat)
+    nodes, links = tree.nodes, tree.links
+    x0 = min((n.location.x for n in nodes), default=0.0) - 900.0
+    y0 = min((n.location.y for n in nodes), default=0.0) - 400.0
+    uvn = _tag(nodes.new("ShaderNodeUVMap"), "UV")
+    uvn.uv_map = uv_name
+    uvn.location = (x0, y0)
+    tex = _tag(nodes.new("ShaderNodeTexImage"), "Image")
+    tex.image = image
+    tex.interpolation = 'Linear'
+    tex.extension = 'EXTEND'
+    tex.location = (x0 + 200, y0)
+    links.new(uvn.outputs["UV"], tex.inputs["Vector"])
+    colour = tex.outputs["Color"]
+    if bake_type == 'LIGHT':
+        # Light only: the viewport shows base colour x H, with the material's own Base Color.
+        mix = _tag(nodes.new("ShaderNodeMix"), "x Base Color")
+        mix.data_type = 'RGBA'
+        mix.blend_type = 'MULTIPLY'
+        mix.location = (x0 + 500, y0)
+        _socket(mix.inputs, "Factor_Float").default_value = 1.0
+        links.new(colour, _socket(mix.inputs, "A_Color"))
+        bsdf = _principled(tree)
+        base = bsdf.inputs["Base Color"] if bsdf is not None else None
+        if base is not None and base.is_linked:
+            links.new(base.links[0].from_socket, _socket(mix.inputs, "B_Color"))
+        elif base is not None:
+            _socket(mix.inputs, "B_Color").default_value = base.default_value
+        else:
+            _socket(mix.inputs, "B_Color").default_value = (0.8, 0.8, 0.8, 1.0)
+        colour = _socket(mix.outputs, "Result_Color")
+    emit = _tag(nodes.new("ShaderNodeEmission"), "Emission")
+    emit.location = (x0 + 700, y0)
+    links.new(colour, emit.inputs["Color"])
+    out = _tag(nodes.new("ShaderNodeOutputMaterial"), "Output")
+    out.target = 'EEVEE'
+    out.location = (x0 + 900, y0)
+    links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    # The Image Texture becomes the active node so Solid mode's Texture colour shows it too.
+    prev = nodes.active
+    mat[PREV_ACTIVE_NODE] = prev.name if prev is not None else ""
+    nodes.active = tex
+    return True
+
+
+def remove_material_hook(mat):
+    """Remove the nodes a bake added to ``mat`` and restore its active node. True if any."""
+    if mat is None or mat.node_tree is None:
+        return False
+    nodes = mat.node_tree.nodes
+    ours = [n for n in nodes if TAG in n.keys()]
+    for n in ours:
+        nodes.remove(n)
+    prev = mat.get(PREV_ACTIVE_NODE)
+    if prev is not None:
+        if prev and nodes.get(prev) is not None:
+            nodes.active = nodes[prev]
+        del mat[PREV_ACTIVE_NODE]
+    return bool(ours)
+
+
+def clear_lightmaps(objects):
+    """Remove everything lightmap bakes added to ``objects``: UV maps, material nodes, the
+    ``object.radiosity.lightmap`` pointer, and lightmap images nothing uses any more."""
+    done_mats, done_meshes = set(), set()
+    for ob in objects:
+        settings = getattr(ob, "radiosity", None)
+        if settings is not None and getattr(settings, "lightmap", None) is not None:
+            settings.lightmap = None
+        if ob.type != 'MESH' or ob.data is None:
+            continue
+        mesh = ob.data
+        if mesh.name_full not in done_meshes:
+            done_meshes.add(mesh.name_full)
+            name = mesh.get(UV_TAG)
+            if name:
+                layer = mesh.uv_layers.get(name)
+                if layer is not None:
+                    mesh.uv_layers.remove(layer)
+                del mesh[UV_TAG]
+        for slot in ob.material_slots:
+            mat = slot.material
+            if mat is not None and mat.name_full not in done_mats:
+                done_mats.add(mat.name_full)
+                remove_material_hook(mat)
+    for img in [i for i in bpy.data.images if TAG in i.keys()]:
+        if img.users == 0:
+            bpy.data.images.remove(img)
+
+
+def apply_lightmaps(context, export_info, solution, props, result=None, settings=None, paths=None,
+                    progress=None, cancel=None):
+    """Bake (if ``result`` is None) and write lightmaps into the file; returns report lines.
+
+    export_info : radiosity_addon.export.ExportInfo of the bake. solution : core.Solution.
+    props : scene.radiosity. result / settings / paths : from ``bake_texels`` / ``lightmap_settings``
+    / ``write_files`` when the caller ran them already (e.g. bake_texels on the worker thread).
+    Raises BakeError on what the user can fix (budget, unwritable folder); nothing in the file
+    changes before every EXR is written.
+    """
+    core, lm = _lightmap_core()
+    scene = solution.scene
+    notes = []
+    pairs = _baked_objects(export_info, scene)
+    if not pairs:
+        raise _error("Nothing to bake into lightmaps: no included mesh object of its own (instances, "
+                     "curves and linked data cannot get a UV map) receives light")
+    if settings is None:
+        settings = lightmap_settings(context, export_info, props, scene)
+    reuse = bool(getattr(props, "reuse_lightmap_uv", False))
+
+    # The texels (pure core) unless the caller baked them already.
+    if result is None:
+        uvs = existing_uvs(export_info, scene, pairs) if reuse else None
+        try:
+            result = bake_texels(solution, settings, export_info, uvs, progress, cancel)
+        except core.InputError as exc:
+            raise _error(f"Lightmaps: {exc}") from None
+    notes += list(result.warnings)
+
+    # Files first: nothing in the .blend changes unless every EXR was written.
+    if paths is None:
+        folder = bpy.path.abspath(getattr(props, "output_dir", "//lightmaps/") or "//lightmaps/")
+        if folder.startswith("//") or not os.path.isabs(folder):
+            raise _error(f"Save the .blend file first: the output folder '{props.output_dir}' is relative to it")
+        paths = write_files(result, folder, export_info, preview=bool(getattr(props, "lightmap_preview", False)))
+
+    # Replace what the last bake wrote on these objects, then write the new results.
+    clear_lightmaps([ob for _, ob in pairs])
+    names = image_names(result, export_info)
+    images = [_load_image(n, p) for n, p in zip(names, paths)]
+    layout = result.unwrap
+    bake_type = settings.bake_type
+    hooked, written_meshes = set(), {}
+    for oid, ob in pairs:
+        if oid not in layout.object_atlas:
+            notes.append(f"{ob.name}: not in the lightmap layout; skipped")
+            continue
+        exp = export_info.objects[oid]
+        mesh_name = ob.data.name_full
+        if mesh_name in written_meshes:
+            notes.append(f"{ob.name}: shares its mesh with {written_meshes[mesh_name]}, whose lightmap UVs it shows")
+        else:
+            uv_name, conflicts = write_uvs(ob, exp, layout, oid, reuse)
+            written_meshes[mesh_name] = ob.name
+            if conflicts:
+                notes.append(f"{ob.name}: {conflicts} face corners lie on a lightmap chart border inside a polygon; "
+                             f"triangulate the mesh for exact lightmap UVs there")
+        image = images[layout.object_atlas[oid]]
+        if hasattr(ob, "radiosity"):
+            ob.radiosity.lightmap = image
+        uv_name = ob.data.get(UV_TAG) or UV_NAME
+        if not ob.material_slots or all(s.material is None for s in ob.material_slots):
+            notes.append(f"{ob.name}: no material, so the lightmap is not shown in the viewport")
+        for slot in ob.material_slots:
+            mat = slot.material
+            if mat is None or mat.name_full in hooked:
+                continue
+            hooked.add(mat.name_full)
+            if not hook_material(mat, image, uv_name, bake_type):
+                notes.append(f"{mat.name}: not a node material; lightmap not shown")
+    seconds = result.stats.get("seconds", {})
+    total = sum(seconds.values()) if seconds else 0.0
+    notes.append(f"Lightmaps: {len(images)} image(s), {result.stats.get('texels', 0):,} texels, "
+                 f"{total:.1f} s, written to {os.path.dirname(paths[0]) if paths else '?'}")
+    return notes
