@@ -68,9 +68,9 @@ class LightmapSettings:
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
         hit back faces of non-emissive triangles, (0, 1]; typical 0.5.
-    fill_rings : how many texels deep the values of visible texels are carried into texels whose
-        samples all lay inside geometry (so bilinear lookups at the visible side see no dark halo);
-        deeper such texels stay black. 0..4; typical 2.
+    fill_rings : how many texels deep the values of visible texels may be carried into texels whose
+        samples all lay inside geometry, where bilinear lookups at visible points read them (so there
+        is no dark halo); all other such texels stay black. 0..4; typical 2.
     seam_fix : make both sides of a UV cut agree where the surface is smooth across the cut.
     seam_angle : largest angle between the two faces' normals for a cut to count as a seam over a
         smooth surface, degrees, typical 30.
@@ -420,6 +420,7 @@ class TexelSamples:
         Cycles bake of the same layout writes itself rather than by its margin.
     touched : (H, W) bool, texels some bilinear lookup inside a triangle reads.
     texel_size : (H, W) float, metres per texel of the chart there (0 where untouched).
+    xy : (S, 2) float, each sample's position in texel coordinates.
     """
 
     width: int
@@ -434,6 +435,7 @@ class TexelSamples:
     centre_inside: np.ndarray
     touched: np.ndarray
     texel_size: np.ndarray
+    xy: np.ndarray
 
 
 def _pairs_in_boxes(lo, hi, chunk=2_000_000):
@@ -600,6 +602,7 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
     all_bary = all_bary + to_centre * np.minimum(0.25, inset / np.maximum(reach, 1e-300))[:, None]
     position = np.einsum("sk,skd->sd", all_bary, corners3[all_tri])
     normal = scene.normals[rows[all_tri]]
+    xy = np.einsum("sk,skd->sd", all_bary, uv[all_tri])
 
     # Per-texel chart and size: from the nearest touching triangle.
     chart = np.full(H * W, -1, np.int64)
@@ -609,7 +612,7 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
     size[has] = tri_texel_size[best_tri[has]]
     return TexelSamples(W, H, all_texel, rows[all_tri], all_bary, position, normal, clamped,
                         chart.reshape(H, W), centre_inside.reshape(H, W), touched.reshape(H, W),
-                        size.reshape(H, W))
+                        size.reshape(H, W), xy)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -792,6 +795,19 @@ def dilate(image, filled, rings, region=None, chart=None):
         image[new] = acc[new] / cnt[new, None]
         filled = filled | new
     return image, filled
+
+
+def _lookup_support(xy, W, H, margin=0.0):
+    """(H, W) bool: texels a bilinear lookup within ``margin`` texels of any point xy (N, 2) reads."""
+    out = np.zeros(H * W, bool)
+    for dy in (-2, -1, 0, 1):
+        for dx in (-2, -1, 0, 1):
+            i = np.floor(xy[:, 0]).astype(np.int64) + dx
+            j = np.floor(xy[:, 1]).astype(np.int64) + dy
+            ok = ((np.abs(xy[:, 0] - (i + 0.5)) < 1 + margin) & (np.abs(xy[:, 1] - (j + 0.5)) < 1 + margin)
+                  & (i >= 0) & (i < W) & (j >= 0) & (j < H))
+            out[j[ok] * W + i[ok]] = True
+    return out.reshape(H, W)
 
 
 def bilinear_support(layout: Unwrap, atlas_index: int, points_per_texel: int = 4, rng=None):
@@ -1077,9 +1093,11 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         kind[evaluated] = KIND_COVERED
         kind[evaluated & clamped_texels.reshape(H, W)] = KIND_TOUCHED
 
-        # Texels whose samples all lay inside geometry: carry visible values a few rings in, same chart.
+        # Texels whose samples all lay inside geometry: where a bilinear lookup at a visible point
+        # reads them, carry the visible neighbours' values in (same chart); the others stay black.
         inside = smp.touched & ~evaluated
-        img, filled = dilate(img, evaluated, settings.fill_rings, region=inside, chart=smp.texel_chart)
+        needed = _lookup_support(smp.xy[idx], W, H, margin=0.5 / settings.supersample)
+        img, filled = dilate(img, evaluated, settings.fill_rings, region=inside & needed, chart=smp.texel_chart)
         kind[filled & ~evaluated] = KIND_CARRIED
         kind[inside & ~filled] = KIND_INSIDE
         filled |= inside

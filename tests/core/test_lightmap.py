@@ -1,0 +1,417 @@
+"""core.lightmap: unwrap, raster, leaks, dilation, seams, EXR, budget, and light per texel.
+
+Analytic references: a point under a polygon emitter of radiance L gets H = L x F with Lambert's
+point-to-polygon form factor F = (1/2pi) sum_i gamma_i n.(R_i x R_i+1)/|R_i x R_i+1| (FACTS.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import core
+from core import lightmap as lm
+from core import samples
+
+DATA = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data")
+OUT = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(__file__))), "test_output")
+
+
+def lambert_F(points, normals, polygon):
+    """Point-to-polygon form factor (N,) of points (N, 3) with normals (N, 3) to a polygon (K, 3)."""
+    F = np.zeros(len(points))
+    K = len(polygon)
+    for i in range(K):
+        a = polygon[i] - points
+        b = polygon[(i + 1) % K] - points
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        gamma = np.arccos(np.clip((a * b).sum(1), -1, 1))
+        c = np.cross(a, b)
+        c /= np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-300)
+        F += gamma * (c * normals).sum(1)
+    return np.abs(F) / (2 * np.pi)
+
+
+def two_objects(floor, other):
+    return samples.scene_from_objects({"Floor": floor, "Other": other})
+
+
+def texel_footprint_average(fn, layout, scene, a, n=8):
+    """(H, W) average of fn(points (N,3)) over each texel's part inside the atlas' triangles."""
+    W, H = layout.atlases[a].width, layout.atlases[a].height
+    smp = lm.rasterize(scene, layout, a, supersample=n)
+    inside = ~smp.clamped
+    vals = fn(smp.position[inside])
+    acc = np.bincount(smp.texel[inside], vals, minlength=W * H)
+    cnt = np.bincount(smp.texel[inside], minlength=W * H)
+    with np.errstate(invalid="ignore"):
+        return (acc / cnt).reshape(H, W), (cnt > 0).reshape(H, W)
+
+
+# --------------------------------------------------------------------------------------------
+# Light per texel against exact answers
+# --------------------------------------------------------------------------------------------
+
+def test_plane_under_small_area_emitter_matches_lambert():
+    # A black 2 x 2 m floor under a 0.2 m square emitter (L = 1, facing down) 0.5 m above: no
+    # indirect light, so every texel is the footprint average of H = L x F (Lambert).
+    floor = samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0, 0, 0))
+    lamp_corners = np.array([(-0.1, -0.1, 0.5), (-0.1, 0.1, 0.5), (0.1, 0.1, 0.5), (0.1, -0.1, 0.5)])
+    lamp = samples.quad(lamp_corners, (0, 0, 0), (1.0, 1.0, 1.0))
+    scene, names = two_objects(floor, lamp)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    st = lm.LightmapSettings(texels_per_meter=16, objects=(0,))
+    res = lm.bake_lightmaps(sol, scene, st, names)
+    (floor_map,) = res.lightmaps
+    img = floor_map.image[..., 0]
+    exact, covered = texel_footprint_average(
+        lambda p: lambert_F(p, np.tile([0, 0, 1.0], (len(p), 1)), lamp_corners), res.unwrap, scene, 0)
+    check = floor_map.kind == lm.KIND_COVERED
+    assert check.sum() >= 32 * 32
+    rel = np.abs(img[check] - exact[check]) / exact[check]
+    assert rel.max() < 0.02, f"worst texel {rel.max():.2%} off Lambert"
+    # The three channels agree for a white emitter.
+    assert np.allclose(floor_map.image[..., 1][check], img[check], rtol=1e-6)
+
+
+def test_combined_is_emission_plus_reflectance_times_light():
+    # COMBINED = emission + rho x H per texel, LIGHT = H (same samples, same seed).
+    floor = samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.25, 0.1))
+    lamp = samples.quad([(-0.2, -0.2, 0.8), (-0.2, 0.2, 0.8), (0.2, 0.2, 0.8), (0.2, -0.2, 0.8)],
+                        (0.3, 0.3, 0.3), (2.0, 1.0, 0.5))
+    scene, names = two_objects(floor, lamp)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    light = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=8), names)
+    comb = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=8, bake_type="COMBINED"), names)
+    for oid, (a, b) in enumerate(zip(light.lightmaps, comb.lightmaps)):
+        m = a.kind == lm.KIND_COVERED
+        expect = scene.emission[scene.object_id == oid][0] + scene.reflectance[scene.object_id == oid][0] * a.image[m]
+        assert np.allclose(b.image[m], expect, rtol=2e-3, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# Leaks
+# --------------------------------------------------------------------------------------------
+
+def box_on_floor_bake(tpm=16.0, angle=0.0):
+    # A black 4 x 4 m floor, a black 1 m box (no bottom) standing on it, a sun straight down with
+    # H = 1: the floor is exactly 1 outside the box's footprint and 0 under it.
+    floor = samples.quad([(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], (0, 0, 0))
+    box = samples.box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), angle, (0, 0, 0))
+    scene, names = samples.scene_from_objects(
+        {"Floor": floor, "Box": box}, lights=[core.SunLight(direction=(0, 0, -1), irradiance=(1, 1, 1))])
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=tpm, objects=(0,)), names)
+    return scene, res
+
+
+def _inside_box_distance(points, angle):
+    """Signed distance (N,) in metres of floor points (N, 2) to the edge of a 1 m square turned by
+    ``angle`` degrees: > 0 inside."""
+    a = np.radians(angle)
+    c, s = np.cos(a), np.sin(a)
+    local = np.stack([c * points[:, 0] + s * points[:, 1], -s * points[:, 0] + c * points[:, 1]], 1)
+    return 0.5 - np.abs(local).max(axis=1)
+
+
+@pytest.mark.parametrize("angle", [0.0, 17.0])
+def test_box_on_floor_no_light_under_it_no_dark_halo(angle):
+    scene, res = box_on_floor_bake(angle=angle)
+    (floor_map,) = res.lightmaps
+    layout = res.unwrap
+    W, H = layout.atlases[0].width, layout.atlases[0].height
+    texel_m = 1.0 / 16.0
+    rng = np.random.default_rng(1)
+
+    # Random points on the floor, mapped to UV through the floor's two triangles.
+    rows = np.flatnonzero(layout.triangle_atlas == 0)
+    n = 20000
+    tri = rng.integers(0, len(rows), n)
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    pts = np.einsum("nk,nkd->nd", bary, scene.corners[rows[tri]])
+    uv = np.einsum("nk,nkd->nd", bary, layout.triangle_uv[rows[tri]])
+    value = lm.bilinear_lookup(floor_map.image, uv)[:, 0]
+    d = _inside_box_distance(pts[:, :2], angle)
+
+    # No dark halo: every visible point reads the full sun through bilinear filtering.
+    visible = d < -1e-3
+    assert value[visible].min() > 0.98, f"darkest visible point {value[visible].min():.3f}"
+    # No light under the box: lookups read black deeper than 3 texels inside (a lookup reads
+    # texels up to one texel away on each axis, and those carry light only where a lookup at a
+    # visible point needs them: centres at most 1.25 texels from a visible point on each axis).
+    deep = d > 3.0 * texel_m
+    assert deep.sum() > 100
+    assert value[deep].max() < 1e-3, f"light under the box: {value[deep].max():.3f}"
+    # And texel by texel: texels whose centre lies 1.5 texels inside are black.
+    cx = (np.arange(W) + 0.5) / W
+    cy = (np.arange(H) + 0.5) / H
+    U, V = np.meshgrid(cx, cy)
+    # The floor's chart is one square: map texel centres back to the floor linearly.
+    uvs = layout.triangle_uv[rows].reshape(-1, 2)
+    xyz = scene.corners[rows].reshape(-1, 3)
+    A = np.c_[uvs, np.ones(len(uvs))]
+    coef, *_ = np.linalg.lstsq(A, xyz[:, :2], rcond=None)
+    centre_xy = np.c_[U.ravel(), V.ravel(), np.ones(U.size)] @ coef
+    dc = _inside_box_distance(centre_xy, angle).reshape(H, W)
+    under = (dc > 1.5 * texel_m * np.sqrt(2)) & floor_map.centre_inside
+    assert under.sum() > 10
+    assert floor_map.image[under].max() < 1e-3
+
+
+# --------------------------------------------------------------------------------------------
+# Dilation and seams (with a smooth made-up light field: no solve needed)
+# --------------------------------------------------------------------------------------------
+
+def smooth_field(_sol, points, normals, **_kw):
+    """A smooth, positive 'light' field over space: what bilinear lookups should reproduce."""
+    v = 1.5 + 0.5 * np.sin(2.0 * points[:, 0]) + 0.3 * points[:, 1] + 0.2 * points[:, 2]
+    return np.repeat(v[:, None], 3, axis=1)
+
+
+def cylinder(segments=24, radius=0.5, height=1.0, rings=4):
+    """An open tube (no caps) of quads split in triangles, outward normals, shared vertices."""
+    ang = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    zs = np.linspace(0, height, rings + 1)
+    pos = np.array([(radius * np.cos(a), radius * np.sin(a), z) for z in zs for a in ang])
+    tris = []
+    for r in range(rings):
+        for i in range(segments):
+            a, b = r * segments + i, r * segments + (i + 1) % segments
+            c, d = a + segments, b + segments
+            tris += [[a, b, d], [a, d, c]]
+    return {"positions": pos, "triangles": np.array(tris), "reflectance": np.full(3, 0.5),
+            "emission": np.zeros(3)}
+
+
+def shapes_scene():
+    objects = {"Tube": cylinder(), "Box": samples.box((1.5, 0, 0), (0.7, 0.5, 0.4), 30.0, (0.5, 0.5, 0.5), bottom=True),
+               "Floor": samples.quad([(-1, -1, -0.5), (3, -1, -0.5), (3, 1, -0.5), (-1, 1, -0.5)], (0.5, 0.5, 0.5))}
+    return samples.scene_from_objects(objects)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_dilation_covers_every_texel_bilinear_lookups_touch(shared):
+    scene, names = shapes_scene()
+    st = lm.LightmapSettings(texels_per_meter=20, shared_atlas=shared)
+    res = lm.bake_lightmaps(None, scene, st, names, incoming=smooth_field)
+    assert len(res.lightmaps) == (1 if shared else 3)
+    for a, lmap in enumerate(res.lightmaps):
+        support = lm.bilinear_support(res.unwrap, a, points_per_texel=16)
+        empty = support & (lmap.kind == lm.KIND_EMPTY)
+        assert not empty.any(), f"image {a}: {empty.sum()} texels read by bilinear lookups are empty"
+        # Dilated padding too: one ring beyond the support is filled.
+        grown = support.copy()
+        grown[1:] |= support[:-1]; grown[:-1] |= support[1:]
+        grown[:, 1:] |= grown[:, :-1].copy(); grown[:, :-1] |= grown[:, 1:].copy()
+        assert not (grown & (lmap.kind == lm.KIND_EMPTY)).any()
+        assert np.all(np.isfinite(lmap.image)) and lmap.image.min() >= 0
+
+
+def _seam_mismatch(res, scene, a):
+    ua, ub = lm.seam_edges(scene, res.unwrap, a)
+    W, H = res.unwrap.atlases[a].width, res.unwrap.atlases[a].height
+    t = np.linspace(0.05, 0.95, 7)
+    pa = (ua[:, None, 0] + t[None, :, None] * (ua[:, None, 1] - ua[:, None, 0])).reshape(-1, 2)
+    pb = (ub[:, None, 0] + t[None, :, None] * (ub[:, None, 1] - ub[:, None, 0])).reshape(-1, 2)
+    img = res.lightmaps[a].image
+    va = lm.bilinear_lookup(img, pa / [W, H])[:, 0]
+    vb = lm.bilinear_lookup(img, pb / [W, H])[:, 0]
+    return len(ua), np.abs(va - vb).max() / img[..., 0][res.lightmaps[a].kind == lm.KIND_COVERED].mean()
+
+
+def test_both_sides_of_a_seam_agree():
+    # The tube is cut open along one line of edges: after stitching, bilinear lookups on both sides
+    # of the cut read the same value; without stitching they do not.
+    scene, names = samples.scene_from_objects({"Tube": cylinder(segments=24, rings=3)})
+    off = lm.bake_lightmaps(None, scene, lm.LightmapSettings(texels_per_meter=12, seam_fix=False, leak_fix=False),
+                            names, incoming=smooth_field)
+    on = lm.bake_lightmaps(None, scene, lm.LightmapSettings(texels_per_meter=12, leak_fix=False),
+                           names, incoming=smooth_field)
+    n_seams, before = _seam_mismatch(off, scene, 0)
+    _, after = _seam_mismatch(on, scene, 0)
+    assert n_seams >= 3
+    assert after < 0.005, f"seam mismatch {after:.2%} of the mean after stitching"
+    assert after < 0.25 * before
+    # Stitching moves texels only a little: the field away from the seams is unchanged.
+    covered = on.lightmaps[0].kind == lm.KIND_COVERED
+    change = np.abs(on.lightmaps[0].image - off.lightmaps[0].image)[covered].mean() / off.lightmaps[0].image[covered].mean()
+    assert change < 0.01
+
+
+def test_texels_reproduce_a_smooth_field_under_bilinear_lookup():
+    # Lookups anywhere on the surfaces, including chart borders, read the field within 3%.
+    scene, names = shapes_scene()
+    res = lm.bake_lightmaps(None, scene, lm.LightmapSettings(texels_per_meter=20, shared_atlas=True),
+                            names, incoming=smooth_field)
+    rng = np.random.default_rng(3)
+    rows = np.flatnonzero(res.unwrap.triangle_atlas == 0)
+    tri = rng.choice(rows, 20000, p=scene.areas[rows] / scene.areas[rows].sum())
+    r1, r2 = rng.random(len(tri)), rng.random(len(tri))
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    p = np.einsum("nk,nkd->nd", bary, scene.corners[tri])
+    uv = np.einsum("nk,nkd->nd", bary, res.unwrap.triangle_uv[tri])
+    got = lm.bilinear_lookup(res.lightmaps[0].image, uv)[:, 0]
+    want = smooth_field(None, p, None)[:, 0]
+    rel = np.abs(got - want) / want
+    assert np.percentile(rel, 99.9) < 0.03 and np.median(rel) < 0.005
+
+
+# --------------------------------------------------------------------------------------------
+# Unwrap
+# --------------------------------------------------------------------------------------------
+
+def test_unwrap_density_padding_overrides_and_maximum():
+    plane = samples.quad([(0, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0)], (0.5, 0.5, 0.5))
+    plane2 = samples.quad([(0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)], (0.5, 0.5, 0.5))
+    scene, names = samples.scene_from_objects({"A": plane, "B": plane2})
+    st = lm.LightmapSettings(texels_per_meter=16, padding=3, object_texels_per_meter={1: 32})
+    lay = lm.unwrap(scene, st, names)
+    assert len(lay.atlases) == 2
+    for oid, tpm in [(0, 16), (1, 32)]:
+        a = lay.object_atlas[oid]
+        W, H = lay.atlases[a].width, lay.atlases[a].height
+        rows = np.flatnonzero(scene.object_id == oid)
+        uv = lay.triangle_uv[rows] * [W, H]
+        uv_area = 0.5 * np.abs(np.cross(uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0])).sum()
+        assert np.sqrt(uv_area / scene.areas[rows].sum()) == pytest.approx(tpm, rel=0.05)
+        # The border: no UV within `padding` texels of the image edge.
+        assert uv.min() >= 3 - 1e-6 and (uv[..., 0].max() <= W - 3 + 1e-6) and (uv[..., 1].max() <= H - 3 + 1e-6)
+    # Max resolution: a 2 m plane at 1000 texels/m does not fit in 256 px; density is lowered.
+    lay = lm.unwrap(scene, lm.LightmapSettings(texels_per_meter=1000, max_resolution=256, objects=(0,)), names)
+    assert max(lay.atlases[0].width, lay.atlases[0].height) <= 256
+    assert lay.texels_per_meter[0] < 1000 and "exceed" in lay.warnings[0]
+
+
+def test_shared_atlas_packs_objects_without_overlap():
+    scene, names = shapes_scene()
+    lay = lm.unwrap(scene, lm.LightmapSettings(texels_per_meter=20, shared_atlas=True), names)
+    assert len(lay.atlases) == 1 and sorted(lay.atlases[0].objects) == [0, 1, 2]
+    assert lay.triangle_uv.min() >= 0 and lay.triangle_uv.max() <= 1
+    smp = lm.rasterize(scene, lay, 0, supersample=4)
+    inside = ~smp.clamped
+    charts = lay.triangle_chart[smp.triangle[inside]]
+    per_texel = {}
+    for t, c in zip(smp.texel[inside], charts):
+        per_texel.setdefault(int(t), set()).add(int(c))
+    assert max(len(v) for v in per_texel.values()) == 1, "two charts share a texel"
+    # Bilinear footprints of different charts do not overlap either (xatlas' bilinear option).
+    assert not np.any((smp.texel_chart >= 0) & ~smp.touched)
+
+
+def test_unwrap_from_user_uvs():
+    plane = samples.quad([(0, 0, 0), (2, 0, 0), (2, 2, 0), (0, 2, 0)], (0.5, 0.5, 0.5))
+    scene, names = samples.scene_from_objects({"A": plane})
+    uv = scene.positions[scene.triangles][..., :2] / 2.0 * 0.9 + 0.05
+    lay = lm.unwrap_from_uvs(scene, lm.LightmapSettings(texels_per_meter=16), {0: uv}, names)
+    assert lay.atlases[0].width == int(np.ceil(16 * 2 / 0.9))
+    assert np.allclose(lay.triangle_uv, uv)
+    res = lm.bake_lightmaps(None, scene, lm.LightmapSettings(texels_per_meter=16), names, layout=lay,
+                            incoming=smooth_field)
+    assert np.count_nonzero(res.lightmaps[0].kind == lm.KIND_COVERED) >= 28 * 28
+
+
+# --------------------------------------------------------------------------------------------
+# Budget, files
+# --------------------------------------------------------------------------------------------
+
+def test_budget_refuses_with_how_much_and_which_objects():
+    scene, names = samples.cornell_box_scene()
+    st = lm.LightmapSettings(texels_per_meter=256, memory_budget=64 * 2 ** 20)
+    est = lm.estimate_lightmaps(scene, st, names)
+    assert est["bytes"] > st.memory_budget
+    with pytest.raises(core.InputError) as err:
+        lm.check_budget(scene, st, names)
+    msg = str(err.value)
+    assert "over by" in msg and "x the budget" in msg
+    assert any(w in msg for w in ("Floor", "Ceiling", "BackWall"))
+    assert "texels/m" in msg
+    # Under budget it returns the estimate; the estimate is within 2x of the real texel count.
+    st = lm.LightmapSettings(texels_per_meter=16)
+    est = lm.check_budget(scene, st, names)
+    lay = lm.unwrap(scene, st, names)
+    real = sum(a.width * a.height for a in lay.atlases)
+    assert 0.5 < est["texels"] / real < 2.0
+
+
+def test_exr_round_trip_within_half_precision(tmp_path):
+    rng = np.random.default_rng(0)
+    img = (10.0 ** rng.uniform(-3, 4, size=(37, 53, 3))).astype(np.float32)
+    img[0, 0] = 0.0
+    path = tmp_path / "lm.exr"
+    lm.write_exr(str(path), img)
+    back = lm.read_exr(str(path))
+    assert back.shape == img.shape
+    rel = np.abs(back - img) / np.maximum(img, 1e-30)
+    assert rel[img > 6.1e-5].max() <= 2.0 ** -11 * 1.01   # half: 11 significant bits
+    assert back[0, 0, 0] == 0.0
+    # Row 0 is v = 0 on both sides (the file itself is top-first).
+    assert np.allclose(back[0], img[0], rtol=1e-3)
+    assert [p.name for p in tmp_path.iterdir()] == ["lm.exr"]   # no temporary left
+
+
+def test_failed_exr_write_leaves_previous_file(tmp_path):
+    path = tmp_path / "lm.exr"
+    lm.write_exr(str(path), np.ones((4, 4, 3), np.float32))
+    before = path.read_bytes()
+    bad = np.ones((4, 4, 3), np.float32)
+    bad[1, 1, 1] = np.nan
+    with pytest.raises(ValueError):
+        lm.write_exr(str(path), bad)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["lm.exr"]
+
+
+def test_png_preview(tmp_path):
+    img = np.linspace(0, 5, 16 * 8 * 3, dtype=np.float32).reshape(16, 8, 3)
+    path = lm.write_png(str(tmp_path / "p.png"), img, scale=2)
+    back = lm.read_exr(path)   # any OIIO-readable file
+    assert back.shape == (32, 16, 3)
+    assert back[-1].mean() > back[0].mean()   # row 0 (v = 0) is dark, at the bottom of the file
+
+
+# --------------------------------------------------------------------------------------------
+# The Cornell box against Cycles (cached reference: tools/make_cycles_lightmap_ref.py)
+# --------------------------------------------------------------------------------------------
+
+REF = os.path.join(DATA, "cycles_cornell_lightmap.npz")
+
+
+def cornell_errors(res, names, ref, meta):
+    """Per object: (relative mean difference (3,), texel error = RMSE / reference mean, noise)."""
+    out = {}
+    for lmap in res.lightmaps:
+        name = names[lmap.objects[0]]
+        cyc = ref[name]
+        mask = ref[name + "__mask"] & lmap.centre_inside
+        ours = lmap.image[mask]
+        theirs = cyc[mask]
+        mean_ref = theirs.mean(axis=0)
+        rel_mean = (ours.mean(axis=0) - mean_ref) / mean_ref
+        rmse = np.sqrt(np.mean((ours - theirs) ** 2))
+        out[name] = (rel_mean, rmse / mean_ref.mean(), meta["objects"][name]["texel_noise"])
+    return out
+
+
+@pytest.mark.skipif(not os.path.exists(REF), reason="run tools/make_cycles_lightmap_ref.py first")
+def test_cornell_box_lightmap_matches_cycles():
+    ref = np.load(REF)
+    meta = json.load(open(REF.replace(".npz", ".json")))
+    assert meta["texels_per_meter"] == 16.0
+    scene, names = samples.cornell_box_scene()
+    sol = core.solve(scene)
+    res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=16), names)
+    errors = cornell_errors(res, names, ref, meta)
+    lines = [f"{n:10s} mean {100 * np.abs(e[0]).max():5.1f}%  texel {100 * e[1]:5.1f}% "
+             f"(Cycles noise {100 * e[2]:4.1f}%)" for n, e in errors.items()]
+    print("\n".join(lines))
+    walls = ["Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "ShortBox", "TallBox"]
+    for n in walls:
+        assert np.abs(errors[n][0]).max() < 0.05, f"{n}: mean off Cycles by {errors[n][0]}\n" + "\n".join(lines)
+    assert np.median([errors[n][1] for n in errors]) < 0.05, "\n".join(lines)
