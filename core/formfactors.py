@@ -77,21 +77,42 @@ def lambert_clipped(rel, normal):
     return np.where(last >= 0, np.minimum(F, 1.0), 0.0)
 
 
-def stratified_uv(S: int, N: int, rng) -> np.ndarray:
+def hash_uniform(keys: np.ndarray) -> np.ndarray:
+    """Uniform floats in [0, 1) from integer keys (any shape): splitmix64, order-independent.
+
+    Form factors draw their jitter from (seed, receiver, source, sample) keys instead of a
+    stream, so a column is the same whichever order, batch or thread computes it.
+    """
+    z = np.asarray(keys).astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    with np.errstate(over="ignore"):
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+
+
+def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
     """(N, S, 2) barycentrics (u, v) of S stratified samples per triangle, jittered per row.
 
     The unit square is cut into a sqrt(S)-ish grid, jittered, and mapped to the triangle with the
-    area-preserving u = 1 - sqrt(a), v = b sqrt(a).
+    area-preserving u = 1 - sqrt(a), v = b sqrt(a). ``keys`` (N,) uint64, if given, make the
+    jitter a pure function of each row's key (see ``hash_uniform``) instead of ``rng``.
     """
     gx = int(np.ceil(np.sqrt(S)))
     gy = int(np.ceil(S / gx))
     cells = np.stack(np.meshgrid(np.arange(gx), np.arange(gy), indexing="ij"), -1).reshape(-1, 2)[:S]
-    ab = (cells[None] + rng.random((N, S, 2))) / np.array([gx, gy])
+    if keys is None:
+        jitter = rng.random((N, S, 2))
+    else:
+        sub = np.arange(2 * S, dtype=np.uint64).reshape(1, S, 2)
+        jitter = hash_uniform(np.asarray(keys, np.uint64).reshape(-1, 1, 1) * np.uint64(4096) + sub)
+    ab = (cells[None] + jitter) / np.array([gx, gy])
     sa = np.sqrt(ab[..., 0])
     return np.stack([1.0 - sa, ab[..., 1] * sa], axis=-1)
 
 
-def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=2):
+def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=2,
+                      row_ids=None, col_ids=None, seed=0):
     """Form factors F (R, C) from R receiver points to C source patches, with visibility.
 
     x : (R, 3) receiver points, metres; nx : (R, 3) their unit normals (facing the lit side).
@@ -99,6 +120,8 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     emitting side. samples : visibility rays per pair (0: unoccluded form factors). check :
     (R, C) bool or None (all), the pairs that need visibility rays; False where nothing can
     occlude. caster : RayCaster of the occluders; offset : ray origin offset, metres.
+    row_ids (R,), col_ids (C,) : stable ids of receivers and sources; with them the sample
+    jitter is a function of (seed, receiver, source), not of ``rng`` (order-independent).
     Returns (F (R, C) float64, rays cast). Rows are split across ``threads`` (numpy and Embree
     both release the GIL).
     """
@@ -110,7 +133,9 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
         with ThreadPoolExecutor(threads) as pool:
             res = list(pool.map(lambda a: form_factor_block(
                 x[a[0]], nx[a[0]], src_vertices, src_normal, samples,
-                None if check is None else check[a[0]], caster, offset, a[1], threads=1), zip(parts, rngs)))
+                None if check is None else check[a[0]], caster, offset, a[1], threads=1,
+                row_ids=None if row_ids is None else row_ids[a[0]], col_ids=col_ids, seed=seed),
+                zip(parts, rngs)))
         return np.concatenate([r[0] for r in res]), sum(r[1] for r in res)
     C = len(src_vertices)
     F = np.zeros((R, C))
@@ -142,7 +167,11 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     if vis.size and samples > 0 and not caster.empty:
         for chunk in np.array_split(vis, vis.size * samples // 1_000_000 + 1):
             rc = rel[chunk]
-            uv = stratified_uv(samples, chunk.size, rng)
+            keys = None
+            if row_ids is not None and col_ids is not None:
+                keys = ((np.uint64(seed) * np.uint64(1_000_003) + np.asarray(row_ids, np.uint64)[ri[chunk]])
+                        * np.uint64(10_000_019) + np.asarray(col_ids, np.uint64)[ci[chunk]])
+            uv = stratified_uv(samples, chunk.size, rng, keys)
             pts = rc[:, None, 0] + uv[..., 0:1] * (rc[:, None, 1] - rc[:, None, 0]) \
                 + uv[..., 1:2] * (rc[:, None, 2] - rc[:, None, 0])          # relative to x
             nrm = n_r[chunk]

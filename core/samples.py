@@ -56,8 +56,8 @@ def cornell_box():
         "BackWall": quad([(-1, 1, 0), (1, 1, 0), (1, 1, h), (-1, 1, h)], WHITE),
         "LeftWall": quad([(-1, -1, 0), (-1, 1, 0), (-1, 1, h), (-1, -1, h)], RED),
         "RightWall": quad([(1, -1, 0), (1, -1, h), (1, 1, h), (1, 1, 0)], GREEN),
-        "ShortBox": box((0.33, -0.37, 0.0), (0.6, 0.6, 0.6), -17.0, WHITE),
-        "TallBox": box((-0.33, 0.30, 0.0), (0.6, 0.6, 1.2), 17.0, WHITE),
+        "ShortBox": box((0.33, -0.37, 0.0), (0.6, 0.6, 0.6), -17.0, WHITE, bottom=True),
+        "TallBox": box((-0.33, 0.30, 0.0), (0.6, 0.6, 1.2), 17.0, WHITE, bottom=True),
         "Light": quad([(-0.24, -0.22, h - 0.01), (-0.24, 0.16, h - 0.01), (0.23, 0.16, h - 0.01),
                        (0.23, -0.22, h - 0.01)], LIGHT_REFLECTANCE, LIGHT_RADIANCE),
     }

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import formfactors as ffm
 from . import mesh as meshm
-from .lights import direct_from_lights
+from .lights import SunLight, direct_from_lights
 from .raycast import RayCaster
 from .reconstruct import corner_values, weld_corners
 from .scene import InputError, Scene
@@ -203,17 +203,56 @@ def _emits(scene):
     return scene.emission.max(axis=1) > 0
 
 
-def _active_sides(scene, caster_all, rng, n_probe=16):
+def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
+    """(N,) bool: does any of a few shadow rays from points ``x`` (already offset) reach light?
+
+    Rays go to random points of emitting triangles (chosen by area x emission), to every point
+    or spot light's position, along every sun, and (with a sky) in a random direction.
+    """
+    N = len(x)
+    lit = np.zeros(N, bool)
+    if N == 0:
+        return lit
+    em = np.flatnonzero(_emits(scene))
+    if em.size:
+        w = scene.areas[em] * scene.emission[em].sum(axis=1)
+        pick = em[rng.choice(em.size, size=(N, n_samples), p=w / w.sum())].reshape(-1)
+        uv = ffm.stratified_uv(1, len(pick), rng)
+        y = meshm.bary_to_points(scene.corners[pick], uv)[:, 0]
+        xr = np.repeat(x, n_samples, axis=0)
+        d = y - xr
+        facing_src = -np.einsum("ij,ij->i", d, scene.normals[pick])
+        faces = (facing_src > 0) | scene.two_sided[pick]
+        faces &= np.einsum("ij,ij->i", d, np.repeat(nx, n_samples, axis=0)) > 0
+        dist = np.linalg.norm(d, axis=1)
+        free = ~caster.occluded(xr, d, dist - 2 * offset)
+        lit |= (faces & free).reshape(N, n_samples).any(axis=1)
+    far = 4.0 * scene.diagonal
+    for light in scene.lights:
+        if isinstance(light, SunLight):
+            d = np.broadcast_to(-light.direction, (N, 3))
+            dist = np.full(N, far)
+        else:
+            d = light.position - x
+            dist = np.linalg.norm(d, axis=1) - offset
+        faces = np.einsum("ij,ij->i", d, nx) > 0
+        lit |= faces & ~caster.occluded(x, d, dist)
+    if scene.sky is not None and scene.sky.radiance.max() > 0:
+        from .lights import _cosine_dirs
+        lit |= ~caster.occluded(x, _cosine_dirs(nx, rng), np.full(N, far))
+    return lit
+
+
+def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     """Triangle sides that can receive or emit light: (tri (S,), sign (S,)), back sides pruned.
 
-    Front sides of receivers and emitters are always kept. A back side (two-sided triangles) is
-    kept when it emits, faces a singular light, sees the sky, or sees (by probe rays) a side that
-    is itself reachable from light: light-reachability on the graph of mutually visible sides.
+    Front sides of receivers and emitters are always kept. Each back side of a two-sided
+    triangle casts ``n_probe`` cosine-distributed probe rays from stratified points on it.
     """
     cand = np.flatnonzero(scene.valid & (scene.receives_light | _emits(scene)))
     T = scene.T
-    # Probe rays from both sides of every candidate: cosine-weighted, from random points.
-    side_ids = np.concatenate([2 * cand, 2 * cand[scene.two_sided[cand]] + 1])
+    # Probe rays from the back of every two-sided candidate: cosine-weighted, stratified points.
+    side_ids = 2 * cand[scene.two_sided[cand]] + 1
     tri = side_ids // 2
     sign = np.where(side_ids % 2 == 0, 1.0, -1.0)
     reps = np.repeat(np.arange(len(side_ids)), n_probe)
@@ -225,36 +264,28 @@ def _active_sides(scene, caster_all, rng, n_probe=16):
     local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b), np.sqrt(1 - a)], 1)
     dirs = np.einsum("rk,rkd->rd", local, frame)
     off = 1e-5 * scene.diagonal
-    hit, _, _, _, back = caster_all.intersect(pts + off * nrm, dirs, barycentrics=True)
-    seen = np.where(hit >= 0, 2 * np.maximum(hit, 0) + back.astype(np.int64), -1)
-    # Seeds: emitting sides, sides facing a singular light, sides whose probes escape to a sky.
-    seed = np.zeros(2 * T, bool)
+    hit, _, u_hit, v_hit, back = caster_all.intersect(pts + off * nrm, dirs, barycentrics=True)
+    # A back side is kept if it emits, if light reaches its probe points directly, or if its
+    # probe rays hit an emitting side or a directly lit point (one bounce); deeper darkness
+    # (light only after two or more bounces) is left without back elements.
     em = _emits(scene)
-    seed[2 * np.flatnonzero(em)] = True
-    seed[2 * np.flatnonzero(em & scene.two_sided) + 1] = True
-    for light in scene.lights:
-        pos = getattr(light, "position", None)
-        for s_ in (0, 1):
-            sgn = 1.0 if s_ == 0 else -1.0
-            if pos is not None:
-                h = np.einsum("tkd,td->tk", pos[None, None, :] - scene.corners, scene.normals * sgn)
-                facing = h.max(axis=1) > 0
-            else:
-                facing = (scene.normals * sgn) @ (-light.direction) > 0
-            seed[2 * np.flatnonzero(facing) + s_] = True
+    reach = np.zeros(2 * T, bool)
+    reach[2 * np.flatnonzero(em & scene.two_sided) + 1] = True
+    caster = caster_occ
+    lit_origin = _directly_lit(scene, caster, pts + off * nrm, nrm, rng, off)
+    reach[np.unique(side_ids[reps[lit_origin]])] = True
+    ok = hit >= 0
+    hit_emitter = ok & em[np.maximum(hit, 0)] & (~back | scene.two_sided[np.maximum(hit, 0)])
+    reach[np.unique(side_ids[reps[hit_emitter]])] = True
     if scene.sky is not None and scene.sky.radiance.max() > 0:
-        escaped = np.unique(side_ids[reps[hit < 0]])
-        seed[escaped] = True
-    # Propagate reachability along "sees" edges in both directions, a bounded number of rounds.
-    src, dst = side_ids[reps][hit >= 0], seen[hit >= 0]
-    reach = seed.copy()
-    for _ in range(64):
-        new = reach.copy()
-        new[dst[reach[src]]] = True
-        new[src[reach[dst]]] = True
-        if np.array_equal(new, reach):
-            break
-        reach = new
+        reach[np.unique(side_ids[reps[~ok]])] = True
+    sel = np.flatnonzero(ok & ~hit_emitter)
+    if sel.size:
+        ht = hit[sel]
+        q = meshm.bary_to_points(scene.corners[ht], np.stack([u_hit[sel], v_hit[sel]], 1)[:, None, :])[:, 0]
+        qn = scene.normals[ht] * np.where(back[sel], -1.0, 1.0)[:, None]
+        lit_hit = _directly_lit(scene, caster, q + off * qn, qn, rng, off)
+        reach[np.unique(side_ids[reps[sel[lit_hit]]])] = True
     front = cand
     back = cand[scene.two_sided[cand] & reach[2 * cand + 1]]
     skipped = int(np.count_nonzero(scene.two_sided[cand])) - len(back)
@@ -348,7 +379,8 @@ class _FormFactors:
                 if check is not None:
                     self.pairs_skipped += int(check.size - np.count_nonzero(check))
                 F, rays = ffm.form_factor_block(el.centroid[rows], el.normal[rows], pa.vertices[c], pa.normal[c],
-                                                int(S), check, self.caster, self.offset, self.rng, self.s.threads)
+                                                int(S), check, self.caster, self.offset, self.rng, self.s.threads,
+                                                row_ids=rows, col_ids=c, seed=self.s.seed)
                 self.rays += rays
                 self.F[rows[:, None], c[None, :]] = F.astype(np.float32)
 
@@ -476,7 +508,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     caster_all = RayCaster(scene.corners[seen_tris], seen_tris, centre, scale, s.threads)
 
     # Mesh: active sides (back sides only where light can reach them), patches and elements.
-    tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, rng)
+    tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, rng)
     mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
