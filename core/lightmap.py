@@ -1028,6 +1028,12 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
 
     if incoming is None:
         from .gather import incoming_at as incoming
+    try:
+        import inspect
+        params = inspect.signature(incoming).parameters
+        takes_triangles = "triangles" in params and "uv" in params
+    except (TypeError, ValueError):
+        takes_triangles = False
 
     # Refuse before allocating anything if the texels would not fit the budget.
     est = check_budget(scene, settings, names)
@@ -1068,9 +1074,11 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
             step(base + (0.2 + 0.7 * s / max(idx.size, 1)) / n_img,
                  f"lightmap {a + 1}/{n_img}: light at {idx.size:,} samples")
             sl = idx[s:s + chunk]
-            values[s:s + chunk] = incoming(solution, smp.position[sl], smp.normal[sl], part="all",
-                                           final_gather=settings.final_gather,
-                                           direct_samples=settings.direct_samples)
+            kwargs = dict(part="all", final_gather=settings.final_gather, direct_samples=settings.direct_samples)
+            if takes_triangles:
+                # Tell the evaluator which triangle each sample lies on (no probe ray needed).
+                kwargs.update(triangles=smp.triangle[sl], uv=smp.bary[sl, 1:])
+            values[s:s + chunk] = incoming(solution, smp.position[sl], smp.normal[sl], **kwargs)
         if settings.bake_type == "COMBINED":
             tri = smp.triangle[idx]
             values = scene.emission[tri] + scene.reflectance[tri] * values
