@@ -12,6 +12,8 @@ its delta form factor, the cube randomly rotated per receiver against aliasing.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 
@@ -91,6 +93,23 @@ def hash_uniform(keys: np.ndarray) -> np.ndarray:
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
+@lru_cache(maxsize=32)
+def stratified_pattern(S: int) -> np.ndarray:
+    """(S, 2) points of a jittered-free stratified pattern in the unit square (cell centres)."""
+    gx = int(np.ceil(np.sqrt(S)))
+    gy = int(np.ceil(S / gx))
+    cells = np.stack(np.meshgrid(np.arange(gx), np.arange(gy), indexing="ij"), -1).reshape(-1, 2)[:S]
+    p = (cells + 0.5) / np.array([gx, gy])
+    p.setflags(write=False)
+    return p
+
+
+def square_to_triangle(ab: np.ndarray) -> np.ndarray:
+    """Area-preserving map of unit-square points (..., 2) to barycentrics (u, v) (..., 2)."""
+    sa = np.sqrt(ab[..., 0])
+    return np.stack([1.0 - sa, ab[..., 1] * sa], axis=-1)
+
+
 def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
     """(N, S, 2) barycentrics (u, v) of S stratified samples per triangle, jittered per row.
 
@@ -165,26 +184,36 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
         need &= check[ri, ci]
     vis = np.flatnonzero(need)
     if vis.size and samples > 0 and not caster.empty:
+        pattern = stratified_pattern(samples)                                  # (S, 2)
         for chunk in np.array_split(vis, vis.size * samples // 1_000_000 + 1):
             rc = rel[chunk]
-            keys = None
+            # One Cranley-Patterson rotation per pair, keyed by (seed, receiver, source).
             if row_ids is not None and col_ids is not None:
                 keys = ((np.uint64(seed) * np.uint64(1_000_003) + np.asarray(row_ids, np.uint64)[ri[chunk]])
                         * np.uint64(10_000_019) + np.asarray(col_ids, np.uint64)[ci[chunk]])
-            uv = stratified_uv(samples, chunk.size, rng, keys)
-            pts = rc[:, None, 0] + uv[..., 0:1] * (rc[:, None, 1] - rc[:, None, 0]) \
-                + uv[..., 1:2] * (rc[:, None, 2] - rc[:, None, 0])          # relative to x
+                shift = np.stack([hash_uniform(keys * np.uint64(2)), hash_uniform(keys * np.uint64(2) + np.uint64(1))], 1)
+            else:
+                shift = rng.random((chunk.size, 2))
+            uv = square_to_triangle((pattern[None] + shift[:, None, :]) % 1.0)   # (n, S, 2)
             nrm = n_r[chunk]
-            above = _dot(pts, nrm[:, None, :]) > 0
-            vec = pts - offset * nrm[:, None, :]
-            dist = np.sqrt(_dot(vec, vec))
-            org = np.repeat(x[ri[chunk]] + offset * nrm, samples, axis=0)
-            occ = caster.occluded(org, vec.reshape(-1, 3), (dist - offset).reshape(-1),
-                                  threads=1).reshape(chunk.size, samples)
+            org_rel = offset * nrm
+            vec = rc[:, None, 0] + uv[..., 0:1] * (rc[:, None, 1] - rc[:, None, 0]) \
+                + uv[..., 1:2] * (rc[:, None, 2] - rc[:, None, 0]) - org_rel[:, None, :]
+            org = np.repeat(x[ri[chunk]] + org_rel, samples, axis=0)
+            # Segments from the offset origin to just short of the sample (no normalisation).
+            d2 = _dot(vec, vec)
+            stop = 1.0 - offset / np.sqrt(np.maximum(d2, offset * offset * 4))
+            occ = caster.occluded_segments(org, vec.reshape(-1, 3), stop.reshape(-1)).reshape(chunk.size, samples)
             rays += occ.size
-            n_above = above.sum(axis=1)
-            free = (above & ~occ).sum(axis=1)
-            f[chunk] *= np.where(n_above > 0, free / np.maximum(n_above, 1), 1.0 - occ.mean(axis=1))
+            clipped = hmin[chunk] <= 0
+            if clipped.any():
+                # Samples below the receiver's horizon do not count (they would hit its own plane).
+                above = _dot(vec + org_rel[:, None, :], nrm[:, None, :]) > 0
+                n_above = np.where(clipped, above.sum(axis=1), samples)
+                free = np.where(clipped, (above & ~occ).sum(axis=1), samples - occ.sum(axis=1))
+                f[chunk] *= free / np.maximum(n_above, 1)
+            else:
+                f[chunk] *= 1.0 - occ.mean(axis=1)
     F[ri, ci] = f
     return F, rays
 

@@ -95,6 +95,26 @@ class RayCaster:
 
         return np.concatenate(self._map(run, R, threads))
 
+    def occluded_segments(self, origins, vectors, stop, threads=1):
+        """(R,) bool: is anything on the segments origin + t vector, t in [0, stop]?
+
+        origins, vectors : (R, 3) float metres (vectors unnormalised: origin to target);
+        stop : (R,) fraction < 1 where each segment ends. Cheaper than ``occluded`` (no
+        normalisation). Defaults to one thread: callers that want two split the work themselves.
+        """
+        R = len(origins)
+        self.rays_cast += R
+        if R == 0 or self.empty:
+            return np.zeros(R, bool)
+        o = np.ascontiguousarray(((np.asarray(origins) - self.centre) / self.scale).astype(np.float32))
+        d = np.ascontiguousarray((np.asarray(vectors) / self.scale).astype(np.float32))
+        far = np.ascontiguousarray(np.asarray(stop, np.float32))
+
+        def run(lo, hi):
+            return self._scene.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED") == 0
+
+        return np.concatenate(self._map(run, R, threads))
+
     def intersect(self, origins, dirs, barycentrics=False):
         """Nearest hit of each ray.
 

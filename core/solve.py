@@ -143,6 +143,8 @@ class Stats:
     n_back_sides_skipped: int = 0
     n_degenerate: int = 0
     refinement_levels: int = 0
+    form_factor_rays: int = 0
+    closure: float = 0.0
     visibility_pairs_skipped: float = 0.0
     warnings: list = field(default_factory=list)
 
@@ -183,6 +185,8 @@ class _Progress:
         self._progress, self._cancel = progress, cancel
         self.stages = {}
         self._t = time.perf_counter()
+        self.ff_clock = None
+        self._ff = 0.0
 
     def check(self):
         if self._cancel is not None and self._cancel():
@@ -194,9 +198,15 @@ class _Progress:
             self._progress(float(np.clip(fraction, 0, 1)), message)
 
     def stage(self, name):
+        """Book the time since the last call to ``name``, except form-factor time spent inside it
+        (``self.ff_clock()`` seconds, measured where columns are computed), booked apart."""
         now = time.perf_counter()
-        self.stages[name] = self.stages.get(name, 0.0) + now - self._t
-        self._t = now
+        ff = self.ff_clock() if self.ff_clock else 0.0
+        inner = ff - self._ff
+        self.stages[name] = self.stages.get(name, 0.0) + now - self._t - inner
+        if inner > 0:
+            self.stages["form factors"] = self.stages.get("form factors", 0.0) + inner
+        self._t, self._ff = now, ff
 
 
 def _emits(scene):
@@ -356,6 +366,7 @@ class _FormFactors:
         self.pairs_total = 0
         self.pairs_skipped = 0
         self.gain = None
+        self.seconds = 0.0
         self.closure = np.zeros(len(mesh.patches))
         self._gain_leaves = -1
         em = _emits(scene)[mesh.patches.tri]
@@ -366,6 +377,11 @@ class _FormFactors:
 
     def _block(self, rows, cols):
         """Fill F[rows][:, cols] by the receiver-sampled kernel, in blocks of bounded size."""
+        t0 = time.perf_counter()
+        self._fill(rows, cols)
+        self.seconds += time.perf_counter() - t0
+
+    def _fill(self, rows, cols):
         el, pa = self.mesh.elements, self.mesh.patches
         for S in np.unique(self.samples[cols]):
             cs = cols[self.samples[cols] == S]
@@ -438,6 +454,11 @@ class _FormFactors:
 
     def hemicube(self, report=None):
         """Fill all of F by hemicube rays from every leaf element (Cohen & Greenberg 1985)."""
+        t0 = time.perf_counter()
+        self._hemicube(report)
+        self.seconds += time.perf_counter() - t0
+
+    def _hemicube(self, report):
         mesh, el = self.mesh, self.mesh.elements
         dirs, w = ffm.hemicube_directions(self.s.hemicube_resolution)
         leaves = mesh.leaves
@@ -516,6 +537,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
 
     occl = _occlusion_possible(scene)
     ffs = _FormFactors(scene, mesh, s, caster, caster_all, rng, occl, pg)
+    pg.ff_clock = lambda: ffs.seconds
     patches = mesh.patches
     el = mesh.elements
     P = len(patches)
@@ -555,8 +577,9 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         pg.report(0.1, f"solving ({s.method})")
         if s.form_factors == "hemicube" and not ffs.done.all():
             ffs.hemicube(lambda f: pg.report(0.1 + 0.5 * f, "hemicube form factors"))
-            pg.stage("form factors")
+        pg.stage("refinement" if levels_done else "meshing")
         _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0)
+        pg.stage("solve")
         # Adaptive refinement: split leaves whose corners disagree with them, within the level bound.
         if not s.adaptive or levels_done >= s.max_levels:
             break
@@ -594,6 +617,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     stats.rays_cast = int(caster.rays_cast + caster_all.rays_cast)
     stats.visibility_pairs_skipped = ffs.pairs_skipped / max(ffs.pairs_total, 1)
     stats.seconds = dict(pg.stages)
+    stats.form_factor_rays = int(ffs.rays)
     if not stats.converged:
         stats.warnings.append(f"not converged: residual {stats.residual:.3g} of emitted power after "
                               f"{stats.iterations} iterations (bound {s.max_iterations})")
@@ -671,7 +695,6 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
 
     # Gathering and direct solves need every column: K = Agg rho F at the patch level.
     ffs.all_columns(lambda f: pg.report(0.1 + 0.5 * f, "form factors"))
-    pg.stage("form factors")
     K = ffs.gain.astype(np.float64)                               # (3, P, P)
     Bp = E_p + aggregate(refl_e(leaves) * H_lights[leaves], leaves)  # emission + first bounce of lights
     X = shot.copy() if shot.any() else Bp.copy()

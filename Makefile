@@ -1,0 +1,54 @@
+# Everything a fresh machine needs: `make bake` and `make test` create the venvs when missing.
+PY ?= python3
+VENV := .venv
+VENV45 := .venv45
+PYV := $(VENV)/bin/python
+PYV45 := $(VENV45)/bin/python
+SAMPLE ?= sample_blends/cornell_box.blend
+OUT ?= build/bake
+
+.PHONY: bake test test-core test-blender test-blender45 bench build samples core-demo clean
+
+$(VENV)/.installed: requirements.txt
+	$(PY) -m venv $(VENV)
+	$(VENV)/bin/pip install -q -r requirements.txt
+	touch $@
+
+$(VENV45)/.installed: requirements-bpy45.txt
+	$(PY) -m venv $(VENV45)
+	$(VENV45)/bin/pip install -q -r requirements-bpy45.txt
+	touch $@
+
+# The main job: bake the Cornell box sample headless (vertex colours and lightmap), print figures.
+bake: $(VENV)/.installed
+	mkdir -p $(OUT)
+	$(PYV) tools/radiosity_cli.py bake $(SAMPLE) --output $(OUT)/cornell_box_baked.blend --target IMAGE_TEXTURES
+	$(PYV) -m core.demo
+
+# The core alone on the built-in Cornell box (no Blender involved).
+core-demo: $(VENV)/.installed
+	$(PYV) -m core.demo
+
+test: test-core test-blender test-blender45 build
+
+test-core: $(VENV)/.installed
+	$(PYV) -m pytest -q tests/core
+
+test-blender: $(VENV)/.installed
+	$(PYV) -m pytest -q tests/blender
+
+test-blender45: $(VENV45)/.installed
+	$(PYV45) -m pytest -q tests/blender
+
+# The extension zip: fetch the platform wheels, then Blender's own validate + build.
+build: $(VENV)/.installed
+	$(PYV) tools/build_extension.py
+
+samples: $(VENV)/.installed
+	$(PYV) sample_blends/make_samples.py
+
+bench: $(VENV)/.installed
+	$(PYV) bench/bench_core.py
+
+clean:
+	rm -rf build wheels test_output
