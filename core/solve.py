@@ -617,6 +617,19 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     stats.rays_cast = int(caster.rays_cast + caster_all.rays_cast)
     stats.visibility_pairs_skipped = ffs.pairs_skipped / max(ffs.pairs_total, 1)
     stats.seconds = dict(pg.stages)
+    # Energy bookkeeping: what came in (emission, first hits of lights) must equal what was
+    # absorbed, what escaped the scene and what is still unshot. ``closure`` is the power-weighted
+    # fraction of shot power that landed on elements: 1 in a closed room up to form-factor error.
+    Hl = H[leaves]
+    rho_l = refl_e(leaves)
+    A_l = mesh.elements.area[leaves]
+    absorbed = np.pi * float(np.sum(A_l[:, None] * (1 - rho_l) * Hl))
+    shot_pw = np.pi * patches.area * shot.sum(axis=1)
+    escaped = float(np.sum(shot_pw * (1 - np.where(ffs.done, ffs.closure, 1.0))))
+    B_now = E_p + aggregate(rho_l * Hl, leaves)
+    unshot_pw = np.pi * float(np.sum(patches.area[:, None] * np.maximum(B_now - shot, 0)))
+    stats.energy_balance = (absorbed + escaped + unshot_pw) / max(total_power, 1e-300) - 1.0
+    stats.closure = float(np.sum(shot_pw * np.where(ffs.done, ffs.closure, 0.0)) / max(shot_pw.sum(), 1e-300))
     stats.form_factor_rays = int(ffs.rays)
     if not stats.converged:
         stats.warnings.append(f"not converged: residual {stats.residual:.3g} of emitted power after "
