@@ -6,7 +6,6 @@ point-to-polygon form factor F = (1/2pi) sum_i gamma_i n.(R_i x R_i+1)/|R_i x R_
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
@@ -383,35 +382,33 @@ def test_png_preview(tmp_path):
 REF = os.path.join(DATA, "cycles_cornell_lightmap.npz")
 
 
-def cornell_errors(res, names, ref, meta):
-    """Per object: (relative mean difference (3,), texel error = RMSE / reference mean, noise)."""
-    out = {}
-    for lmap in res.lightmaps:
-        name = names[lmap.objects[0]]
-        cyc = ref[name]
-        mask = ref[name + "__mask"] & lmap.centre_inside
-        ours = lmap.image[mask]
-        theirs = cyc[mask]
-        mean_ref = theirs.mean(axis=0)
-        rel_mean = (ours.mean(axis=0) - mean_ref) / mean_ref
-        rmse = np.sqrt(np.mean((ours - theirs) ** 2))
-        out[name] = (rel_mean, rmse / mean_ref.mean(), meta["objects"][name]["texel_noise"])
-    return out
-
-
 @pytest.mark.skipif(not os.path.exists(REF), reason="run tools/make_cycles_lightmap_ref.py first")
 def test_cornell_box_lightmap_matches_cycles():
-    ref = np.load(REF)
-    meta = json.load(open(REF.replace(".npz", ".json")))
-    assert meta["texels_per_meter"] == 16.0
+    # The Cornell box (core.samples) at 16 texels/m, LIGHT, default solve and lightmap settings,
+    # against Cycles' Diffuse bake (Direct + Indirect) on the same layout: every wall's mean
+    # within 5%, and the median over objects of RMSE / reference mean within 5%.
+    from tools.lightmap_cornell_error import cornell_errors, load_reference
+
+    ref, meta = load_reference(REF)
     scene, names = samples.cornell_box_scene()
+    st = lm.LightmapSettings(texels_per_meter=meta["texels_per_meter"])
+    layout = lm.unwrap(scene, st, names)
+    for i, name in enumerate(names):
+        a = layout.atlases[layout.object_atlas[i]]
+        assert [a.width, a.height] == meta["objects"][name]["size"], (
+            f"{name}: the reference was baked on another layout (the sample scene or the unwrap "
+            f"changed): re-run tools/make_cycles_lightmap_ref.py")
     sol = core.solve(scene)
-    res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=16), names)
-    errors = cornell_errors(res, names, ref, meta)
-    lines = [f"{n:10s} mean {100 * np.abs(e[0]).max():5.1f}%  texel {100 * e[1]:5.1f}% "
-             f"(Cycles noise {100 * e[2]:4.1f}%)" for n, e in errors.items()]
+    res = lm.bake_lightmaps(sol, scene, st, names, layout=layout)
+    errors = cornell_errors(res, names, ref)
+    lines = [f"{n:10s} mean {100 * np.abs(e['mean_rel']).max():5.1f}%  texel {100 * e['texel_error']:5.1f}% "
+             f"(Cycles noise {100 * e['noise']:4.1f}%)" for n, e in errors.items()]
     print("\n".join(lines))
-    walls = ["Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "ShortBox", "TallBox"]
-    for n in walls:
-        assert np.abs(errors[n][0]).max() < 0.05, f"{n}: mean off Cycles by {errors[n][0]}\n" + "\n".join(lines)
-    assert np.median([errors[n][1] for n in errors]) < 0.05, "\n".join(lines)
+    # Previews to look at: the lightmaps side by side and a viewport-style render.
+    from tools.lightmap_preview import atlas_sheet, render_view
+    lm.write_png(os.path.join(OUT, "cornell_lightmaps.png"), atlas_sheet(res))
+    lm.write_png(os.path.join(OUT, "cornell_view.png"),
+                 render_view(scene, res, eye=(0, -3.9, 1.0), target=(0, 0, 1.0), fov_deg=39.0), exposure=1.6)
+    for n in ["Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "ShortBox", "TallBox"]:
+        assert np.abs(errors[n]["mean_rel"]).max() < 0.05, f"{n}: mean off Cycles\n" + "\n".join(lines)
+    assert np.median([e["texel_error"] for e in errors.values()]) < 0.05, "\n".join(lines)
