@@ -281,10 +281,11 @@ def _writable_reason(orig, arrays):
     return ""
 
 
-def _convert_lights(light_convert, ob, depsgraph, info, lights, extra):
+def _convert_lights(light_convert, ob, depsgraph, matrix, info, lights, extra):
     """Append what ``light_convert.convert_light`` gives for ``ob`` to ``lights`` / ``extra``."""
     core = get_core()
-    for item in light_convert.convert_light(ob, depsgraph) or ():
+    warnings = []
+    for item in light_convert.convert_light(ob, depsgraph, matrix=matrix, warnings=warnings) or ():
         if isinstance(item, core.Light):
             lights.append(item)
         elif isinstance(item, dict) and "positions" in item and "triangles" in item:
@@ -292,6 +293,8 @@ def _convert_lights(light_convert, ob, depsgraph, info, lights, extra):
         else:
             info.note(f"Light '{ob.name}': converter returned {type(item).__name__}, which the export does "
                       f"not understand; left out")
+    for w in warnings:
+        info.note(w)
 
 
 def export_scene(context, depsgraph=None):
@@ -370,14 +373,14 @@ def export_scene(context, depsgraph=None):
             continue
         if not settings_of(owner)["include"] or (owner is not orig and not settings_of(orig)["include"]):
             continue
+        # A curve, surface or text object also lists its evaluated mesh as an instance of itself;
+        # the object's own to_mesh() below already gives that geometry.
+        if inst.is_instance and owner == orig and owner.type in GEOMETRY_TYPES - {'MESH'}:
+            continue
         if ob.type == 'LIGHT':
-            if light_convert is None:
-                continue
-            if inst.is_instance:
-                info.note(f"Light '{orig.name}' is an instance (from '{owner.name}'); instanced lights are "
-                          f"left out")
-                continue
-            _convert_lights(light_convert, ob, depsgraph, info, lights, extra)
+            if light_convert is not None:
+                _convert_lights(light_convert, ob, depsgraph, np.array(inst.matrix_world, dtype=np.float64),
+                                info, lights, extra)
             continue
         if ob.type not in GEOMETRY_TYPES:
             continue
@@ -415,7 +418,8 @@ def export_scene(context, depsgraph=None):
         k_before = len(refl)
         add(arrays, np.eye(4), name,
             dict(two_sided=bool(np.all(item.get("two_sided", False))),
-                 casts_shadows=bool(item.get("casts_shadows", False)), receives_light=False),
+                 casts_shadows=bool(np.all(item.get("casts_shadows", False))),
+                 receives_light=bool(np.all(item.get("receives_light", False)))),
             [None], False, f"'{name}' is a lamp", False, None)
         if len(refl) > k_before:
             refl[-1], emit[-1] = np.array(r), np.array(e)
@@ -424,7 +428,10 @@ def export_scene(context, depsgraph=None):
 
     sky = None
     if light_convert is not None:
-        sky = light_convert.world_sky(context.scene)
+        warnings = []
+        sky = light_convert.world_sky(context.scene, warnings=warnings)
+        for w in warnings:
+            info.note(w)
     info.has_sky = sky is not None
 
     if not tris:

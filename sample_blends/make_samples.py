@@ -189,10 +189,26 @@ def box_object(name, centre, size, mat, angle_deg=0.0, cell=0.25, bottom=False, 
     return mesh_object(name, p, f, mat, uv, collection)
 
 
-def cylinder(name, radius, depth, mat, segments=16, **kw):
+def cylinder(name, radius, depth, mat, segments=16, cell=0.5, **kw):
+    """A capped cylinder along local z, cut into rings about ``cell`` metres apart so that its
+    side faces are not long slivers (which would make many thin elements)."""
+    rings = max(1, int(math.ceil(depth / cell)))
+
     def build(bm):
-        bmesh.ops.create_cone(bm, cap_ends=True, cap_tris=False, segments=segments,
-                              radius1=radius, radius2=radius, depth=depth, calc_uvs=True)
+        a = 2.0 * math.pi * np.arange(segments) / segments
+        verts = [[bm.verts.new((radius * math.cos(t), radius * math.sin(t), z)) for t in a]
+                 for z in np.linspace(-0.5 * depth, 0.5 * depth, rings + 1)]
+        for r in range(rings):
+            for i in range(segments):
+                j = (i + 1) % segments
+                bm.faces.new((verts[r][i], verts[r][j], verts[r + 1][j], verts[r + 1][i]))
+        bm.faces.new(list(reversed(verts[0])))
+        bm.faces.new(verts[-1])
+        uv = bm.loops.layers.uv.new("UVMap")
+        for face in bm.faces:
+            for loop in face.loops:
+                co = loop.vert.co
+                loop[uv].uv = (0.5 + 0.5 * math.atan2(co.y, co.x) / math.pi, 0.5 + co.z / max(depth, 1e-9))
     return bmesh_object(name, build, mat, **kw)
 
 
@@ -269,7 +285,7 @@ def computer_room():
     new_file()
     mats = {'floor': material("Carpet", (0.3, 0.3, 0.35)), 'ceiling': material("Ceiling", (0.8, 0.8, 0.8)),
             'walls': material("Walls", (0.7, 0.68, 0.6))}
-    room("", (-4, -3, 0), (4, 3, 2.7), mats, cell=0.5)
+    room("", (-4, -3, 0), (4, 3, 2.7), mats, cell=1.0)
     panel = material("Light panel", (0.8, 0.8, 0.8), (6.0, 6.0, 5.6))
     for i, x in enumerate((-2.5, 0.0, 2.5)):
         for j, y in enumerate((-1.5, 1.5)):
@@ -290,7 +306,7 @@ def computer_room():
     for i, x in enumerate((-2.8, -1.0, 0.8, 2.6)):
         for j, y in enumerate((-1.6, 0.0, 1.6)):
             tag = f"{i}{j}"
-            box_object(f"Desk.{tag}", (x, y, 0.0), (1.2, 0.7, 0.72), desk, cell=0.4)
+            box_object(f"Desk.{tag}", (x, y, 0.0), (1.2, 0.7, 0.72), desk, cell=0.6)
             box_object(f"Keyboard.{tag}", (x, y - 0.15, 0.72), (0.45, 0.15, 0.03), keys, cell=0.5)
             box_object(f"Chair.{tag}", (x, y - 0.6, 0.0), (0.45, 0.45, 0.45), chair, cell=0.5)
             inst = bpy.data.objects.new(f"Monitor.{tag}", None)
@@ -314,13 +330,13 @@ def museum():
     bronze = material("Bronze", (0.45, 0.3, 0.12))
     for r in range(3):
         x0 = -6.0 + 4.0 * r
-        room(f"Room{r}.", (x0, -2, 0), (x0 + 4.0, 2, 3.5), mats, cell=0.5, holes=holes[r])
+        room(f"Room{r}.", (x0, -2, 0), (x0 + 4.0, 2, 3.5), mats, cell=0.8, holes=holes[r])
         cx = x0 + 2.0
         p, f, uv = grid_quads([[(cx - 0.8, -0.8, 3.49), (cx - 0.8, 0.8, 3.49),
                                 (cx + 0.8, 0.8, 3.49), (cx + 0.8, -0.8, 3.49)]], 10.0)
         mesh_object(f"Skylight.{r}", p, f, sky, uv)
         for k, (dx, dy) in enumerate(((-1.0, -1.0), (1.0, 1.0))):
-            box_object(f"Pedestal.{r}{k}", (cx + dx, dy, 0.0), (0.5, 0.5, 1.0), marble, cell=0.25)
+            box_object(f"Pedestal.{r}{k}", (cx + dx, dy, 0.0), (0.5, 0.5, 1.0), marble, cell=0.5)
             if (r + k) % 2:
                 sphere(f"Exhibit.{r}{k}", 0.22, bronze, location=(cx + dx, dy, 1.22))
             else:
@@ -333,7 +349,7 @@ def engine_room():
     new_file()
     mats = {'floor': material("Steel floor", (0.35, 0.35, 0.33)), 'ceiling': material("Ceiling", (0.6, 0.6, 0.6)),
             'walls': material("Painted wall", (0.55, 0.6, 0.55))}
-    room("", (-3, -3, 0), (3, 3, 3.2), mats, cell=0.6)
+    room("", (-3, -3, 0), (3, 3, 3.2), mats, cell=1.0)
     pipe = material("Pipe", (0.7, 0.45, 0.2))
     tank = material("Tank", (0.6, 0.62, 0.65))
     lamp = material("Strip light", (0.8, 0.8, 0.8), (8.0, 7.6, 6.8))
@@ -342,7 +358,7 @@ def engine_room():
                                 (x + 0.1, 2.0, 3.19), (x + 0.1, -2.0, 3.19)]], 10.0)
         mesh_object(f"StripLight.{k}", p, f, lamp, uv)
     for k, (x, y) in enumerate(((-1.8, 1.6), (0.2, 1.8), (1.9, -1.5))):
-        cylinder(f"Tank.{k}", 0.55, 2.0, tank, segments=24, location=(x, y, 1.0))
+        cylinder(f"Tank.{k}", 0.55, 2.0, tank, segments=16, cell=1.0, location=(x, y, 1.0))
     rng = np.random.default_rng(1989)
     for k in range(10):
         axis = k % 3
@@ -350,14 +366,14 @@ def engine_room():
         pos = [rng.uniform(-2.4, 2.4), rng.uniform(-2.4, 2.4), rng.uniform(0.4, 2.8)]
         pos[axis] = 0.0 if axis < 2 else 1.58
         rot = [(0, math.pi / 2, 0), (math.pi / 2, 0, 0), (0, 0, 0)][axis]
-        cylinder(f"Pipe.{k}", rng.uniform(0.05, 0.15), length, pipe, segments=12,
+        cylinder(f"Pipe.{k}", rng.uniform(0.05, 0.15), length, pipe, segments=8, cell=1.0,
                  location=tuple(pos), rotation=rot)
     # A pipe bend as a bevelled curve and a sign as text: both export through their evaluated mesh.
     curve = bpy.data.curves.new("PipeBend", 'CURVE')
     curve.dimensions = '3D'
     curve.bevel_depth = 0.08
     curve.bevel_resolution = 2
-    curve.resolution_u = 6
+    curve.resolution_u = 4
     spline = curve.splines.new('BEZIER')
     spline.bezier_points.add(2)
     for bp, co in zip(spline.bezier_points, ((-2.9, -2.0, 2.5), (-1.0, -2.0, 2.5), (-1.0, -0.5, 0.8))):
@@ -370,6 +386,7 @@ def engine_room():
     text.body = "ENGINE"
     text.size = 0.4
     text.extrude = 0.02
+    text.resolution_u = 1
     text.materials.append(material("Sign", (0.8, 0.1, 0.05)))
     ob = bpy.data.objects.new("Sign", text)
     ob.location, ob.rotation_euler = (-1.0, 2.95, 2.2), (math.pi / 2, 0, math.pi)
