@@ -125,7 +125,8 @@ def _bake_materials(ob):
 def bake_diffuse(objects=None, *, uv_map, resolution, samples, blend_path=None, scene=None,
                  with_color=False, clamp_direct=0.0, clamp_indirect=0.0, adaptive=False,
                  adaptive_threshold=0.01, max_bounces=None, diffuse_bounces=None, threads=None,
-                 seed=0, filter_width=None, progress=None):
+                 seed=0, filter_width=None, together=True, passes=("DIRECT", "INDIRECT"),
+                 progress=None):
     """Bake Cycles DIFFUSE (Direct + Indirect [+ Color]) per object into float arrays.
 
     objects : iterable of object names or bpy objects; None = every visible mesh object.
@@ -135,7 +136,10 @@ def bake_diffuse(objects=None, *, uv_map, resolution, samples, blend_path=None, 
     blend_path : optional .blend to open first (replaces the current file).
     scene : optional bpy scene (default: the context scene).
     with_color : also multiply by the diffuse colour (Cycles' COLOR pass filter).
-    The other settings go to ``configure_cycles``. progress(i, n, name) is called per object.
+    passes : the light passes, ("DIRECT", "INDIRECT") by default; one of them alone to split.
+    together : bake all objects in one call when no material is shared between them (one scene
+    sync, as a user baking a selection would); else, or if False, one call per object.
+    The other settings go to ``configure_cycles``. progress(i, n, names) is called per call.
 
     Returns ``BakeResult``. Materials get a temporary Image Texture node, removed afterwards; the
     objects' active UV map is restored.
@@ -164,52 +168,72 @@ def bake_diffuse(objects=None, *, uv_map, resolution, samples, blend_path=None, 
         scene, samples=samples, clamp_direct=clamp_direct, clamp_indirect=clamp_indirect,
         adaptive=adaptive, adaptive_threshold=adaptive_threshold, max_bounces=max_bounces,
         diffuse_bounces=diffuse_bounces, threads=threads, seed=seed, filter_width=filter_width)
-    result.settings.update(with_color=bool(with_color), uv_map=uv_map)
+    result.settings.update(with_color=bool(with_color), uv_map=uv_map, passes=sorted(passes))
     bake = scene.render.bake
     bake.margin = 0
     bake.use_clear = False
     bake.target = "IMAGE_TEXTURES"
-    pass_filter = {"DIRECT", "INDIRECT"} | ({"COLOR"} if with_color else set())
+    pass_filter = set(passes) | ({"COLOR"} if with_color else set())
 
-    # Bake each object alone, so that materials shared between objects write to its own image.
+    # One bake call for all objects when no material is shared between them (one scene sync, as
+    # a user would bake); otherwise one call per object, so each writes to its own image.
     view_layer = bpy.context.view_layer
-    for k, ob in enumerate(obs):
-        if progress is not None:
-            progress(k, len(obs), ob.name)
-        W, H = _resolution_of(resolution, ob.name)
-        img = bpy.data.images.new(f"__bake_{ob.name}", W, H, alpha=True, float_buffer=True)
-        img.pixels.foreach_set(np.full(W * H * 4, _SENTINEL, np.float32))
+    for ob in obs:
         _ensure_material(ob)
-        added = []
+    owners = {}
+    for ob in obs:
         for mat in _bake_materials(ob):
-            node = mat.node_tree.nodes.new("ShaderNodeTexImage")
-            node.image = img
-            mat.node_tree.nodes.active = node
-            added.append((mat, node))
-        uv_layers = ob.data.uv_layers
-        old_active = uv_layers.active_index
-        uv_layers.active = uv_layers[uv_map]
+            owners.setdefault(mat.name, set()).add(ob.name)
+    shared = any(len(v) > 1 for v in owners.values())
+    groups = [[ob] for ob in obs] if (shared or not together) else [obs]
+    result.settings.update(bake_calls=len(groups))
 
-        for other in view_layer.objects:
-            other.select_set(False)
-        ob.select_set(True)
-        view_layer.objects.active = ob
+    for k, group in enumerate(groups):
+        if progress is not None:
+            progress(k, len(groups), ", ".join(ob.name for ob in group))
+        images, added, old_active = {}, [], {}
         try:
+            # A fresh float image per object, pre-filled with a sentinel to find uncovered texels.
+            for ob in group:
+                W, H = _resolution_of(resolution, ob.name)
+                img = bpy.data.images.new(f"__bake_{ob.name}", W, H, alpha=True, float_buffer=True)
+                img.pixels.foreach_set(np.full(W * H * 4, _SENTINEL, np.float32))
+                images[ob.name] = img
+                for mat in _bake_materials(ob):
+                    node = mat.node_tree.nodes.new("ShaderNodeTexImage")
+                    node.image = img
+                    mat.node_tree.nodes.active = node
+                    added.append((mat, node))
+                uv_layers = ob.data.uv_layers
+                old_active[ob.name] = uv_layers.active_index
+                uv_layers.active = uv_layers[uv_map]
+
+            for other in view_layer.objects:
+                other.select_set(False)
+            for ob in group:
+                ob.select_set(True)
+            view_layer.objects.active = group[0]
             t0 = time.perf_counter()
             bpy.ops.object.bake(type="DIFFUSE", pass_filter=pass_filter, margin=0,
                                 use_clear=False, target="IMAGE_TEXTURES", uv_layer=uv_map)
             result.seconds += time.perf_counter() - t0
 
             # Read the texels back (row 0 = bottom), mask the ones the bake never wrote.
-            px = np.empty(W * H * 4, np.float32)
-            img.pixels.foreach_get(px)
-            px = px.reshape(H, W, 4)[:, :, :3]
-            mask = ~np.all(px == _SENTINEL, axis=2)
-            result.images[ob.name] = np.where(mask[:, :, None], px, 0.0).astype(np.float32)
-            result.masks[ob.name] = mask
+            for ob in group:
+                img = images[ob.name]
+                W, H = img.size
+                px = np.empty(W * H * 4, np.float32)
+                img.pixels.foreach_get(px)
+                px = px.reshape(H, W, 4)[:, :, :3]
+                mask = ~np.all(px == _SENTINEL, axis=2)
+                result.images[ob.name] = np.where(mask[:, :, None], px, 0.0).astype(np.float32)
+                result.masks[ob.name] = mask
         finally:
             for mat, node in added:
                 mat.node_tree.nodes.remove(node)
-            uv_layers.active_index = old_active
-            bpy.data.images.remove(img)
+            for ob in group:
+                if ob.name in old_active:
+                    ob.data.uv_layers.active_index = old_active[ob.name]
+            for img in images.values():
+                bpy.data.images.remove(img)
     return result

@@ -1,0 +1,414 @@
+"""Speed against error: our lightmap bake and Cycles' bake on the same lightmap layout (bpy module).
+
+For each sample scene: open its .blend, export it to a core.Scene (radiosity_addon.export),
+unwrap it once with core.lightmap (one atlas per object), write that layout into every object as
+the UV map "BenchLightmap", then
+  * bake a Cycles reference (DIFFUSE, Direct + Indirect, clamping and adaptive sampling off,
+    64 bounces, ``ref_spp`` samples, seed 0) and check its own error with a second, independent
+    bake at ref_spp / 4 (seed 2): with independent noise, err(N/4 vs N)^2 = e_{N/4}^2 + e_N^2 =
+    5 e_N^2, so the reference's own error is e_N = err / sqrt(5);
+  * sweep Cycles' sample count (seed 1; same settings) and our quality presets (core.solve +
+    core.lightmap.bake_lightmaps on the same layout, LIGHT values), recording seconds and the
+    error of bench.metrics (per object relative RMSE, median and area-weighted mean).
+Seconds: Cycles' = the bake calls only (bench.cycles_bake); ours = solve + lightmap bake (the
+unwrap is shared, its time reported apart). Both on the same 2-core machine, 2 threads.
+
+References are cached in bench/cache/ (keyed by scene, density, samples, seed, Blender version).
+Results go to bench/cache/results_<scene>.json; ``--report`` (or the end of a full run) writes
+docs/benchmarks.md and docs/speed_vs_error.png from every results file present.
+
+Usage:
+    .venv/bin/python bench/bench_vs_cycles.py                       # every scene, full sweep
+    .venv/bin/python bench/bench_vs_cycles.py cornell_box --quick   # fewer points
+    .venv/bin/python bench/bench_vs_cycles.py cornell_box --reference-only
+    .venv/bin/python bench/bench_vs_cycles.py --report
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench.metrics import object_errors, relative_rmse  # noqa: E402
+
+CACHE = ROOT / "bench" / "cache"
+DOCS = ROOT / "docs"
+UV_NAME = "BenchLightmap"
+BOUNCES = 64
+
+# Per scene: the .blend, the lightmap density (texels per metre), the reference's samples, the
+# Cycles sample counts to sweep and our presets (name, core.Settings.from_quality args).
+SCENES = {
+    "cornell_box": dict(blend="sample_blends/cornell_box.blend", texels_per_meter=8.0,
+                        ref_spp=65536, cycles_spp=[16, 64, 256, 1024, 4096],
+                        ours=["PREVIEW", "MEDIUM", "HIGH", "PRODUCTION"]),
+    "sun_room": dict(blend="sample_blends/sun_room.blend", texels_per_meter=4.0,
+                     ref_spp=16384, cycles_spp=[16, 64, 256, 1024],
+                     ours=["PREVIEW", "MEDIUM", "HIGH"]),
+    "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
+                          ref_spp=16384, cycles_spp=[16, 64, 256, 1024],
+                          ours=["PREVIEW", "MEDIUM", "HIGH"]),
+}
+
+
+def log(msg):
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+# ---------------------------------------------------------------- the shared layout
+
+class Prepared:
+    """A scene opened, exported and unwrapped, with the layout written as UV map BenchLightmap.
+
+    scene : core.Scene. info : export.ExportInfo. layout : core.lightmap.Unwrap.
+    lm_settings : core.lightmap.LightmapSettings. objects : {object id: name} of the objects
+    both bakers bake (writable meshes, not lamps). resolution : {name: (W, H)}. areas : {name: m^2}.
+    unwrap_seconds : float.
+    """
+
+
+def prepare(name):
+    """Open scene ``name``'s .blend, export, unwrap and write the layout as a UV map."""
+    import bpy
+    from core import lightmap as lm
+    from radiosity_addon import export
+
+    cfg = SCENES[name]
+    bpy.ops.wm.open_mainfile(filepath=str(ROOT / cfg["blend"]))
+    p = Prepared()
+    p.name = name
+    p.scene, p.info = export.export_scene(bpy.context)
+    names = [o.name for o in p.info.objects]
+    p.lm_settings = lm.LightmapSettings(texels_per_meter=cfg["texels_per_meter"], shared_atlas=False,
+                                        bake_type="LIGHT")
+    t0 = time.perf_counter()
+    p.layout = lm.unwrap(p.scene, p.lm_settings, names=names)
+    p.unwrap_seconds = time.perf_counter() - t0
+
+    # Write each triangle corner's UV into its mesh loop; keep objects whose loops agree.
+    p.objects, p.resolution, p.areas, p.skipped = {}, {}, {}, {}
+    for oid, o in enumerate(p.info.objects):
+        if not o.writable or o.is_light or oid not in p.layout.object_atlas:
+            p.skipped[o.name] = o.why_not_writable or "lamp or not unwrapped"
+            continue
+        ob = bpy.data.objects[o.name]
+        mesh = ob.data
+        uv = np.full((len(mesh.loops), 2), np.nan)
+        rows = np.arange(o.tri_start, o.tri_end)
+        loops = np.asarray(o.loop_indices).reshape(-1)
+        corner_uv = p.layout.triangle_uv[rows].reshape(-1, 2)
+        uv[loops] = corner_uv
+        if np.abs(uv[loops] - corner_uv).max() > 1e-6:
+            p.skipped[o.name] = "xatlas split a polygon across charts (loop UVs disagree)"
+            continue
+        uv = np.nan_to_num(uv)
+        layer = mesh.uv_layers.get(UV_NAME) or mesh.uv_layers.new(name=UV_NAME)
+        layer.uv.foreach_set("vector", uv.astype(np.float32).reshape(-1))
+        atlas = p.layout.atlases[p.layout.object_atlas[oid]]
+        p.objects[oid] = o.name
+        p.resolution[o.name] = (atlas.width, atlas.height)
+        mask = (p.scene.object_id == oid) & p.scene.valid
+        p.areas[o.name] = float(p.scene.areas[mask].sum())
+    log(f"{name}: {p.scene.T} triangles, {len(p.objects)} objects baked "
+        f"({sum(w * h for w, h in p.resolution.values())} texels), skipped {p.skipped or 'none'}, "
+        f"unwrap {p.unwrap_seconds:.2f} s")
+    return p
+
+
+# ---------------------------------------------------------------- Cycles
+
+def cycles_bake(p, spp, seed):
+    """Cycles' bake of the prepared scene: (images, masks, seconds), cached on disk."""
+    import bpy
+    from bench.cycles_bake import bake_diffuse
+
+    cfg = SCENES[p.name]
+    key = (f"{p.name}_tpm{cfg['texels_per_meter']:g}_spp{spp}_seed{seed}_"
+           f"b{BOUNCES}_{bpy.app.version_string.replace(' ', '')}")
+    path = CACHE / f"cycles_{key}.npz"
+    if path.exists():
+        d = np.load(path, allow_pickle=False)
+        names = [str(n) for n in d["names"]]
+        return ({n: d[f"img_{i}"] for i, n in enumerate(names)},
+                {n: d[f"mask_{i}"] for i, n in enumerate(names)}, float(d["seconds"]))
+    names = list(p.objects.values())
+    res = bake_diffuse(names, uv_map=UV_NAME, resolution=p.resolution, samples=spp, seed=seed,
+                       max_bounces=BOUNCES, diffuse_bounces=BOUNCES, threads=2)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    arrays = {f"img_{i}": res.images[n] for i, n in enumerate(names)}
+    arrays.update({f"mask_{i}": res.masks[n] for i, n in enumerate(names)})
+    np.savez_compressed(path, names=np.array(names), seconds=res.seconds, **arrays)
+    return res.images, res.masks, res.seconds
+
+
+# ---------------------------------------------------------------- ours
+
+def ours_bake(p, quality):
+    """Our solve + lightmap bake: ({name: image}, {name: covered mask}, seconds, stats dict)."""
+    import core
+    from core import lightmap as lm
+
+    settings = core.Settings.from_quality(quality, diagonal=p.scene.diagonal, threads=2)
+    t0 = time.perf_counter()
+    sol = core.solve(p.scene, settings)
+    t1 = time.perf_counter()
+    result = lm.bake_lightmaps(sol, p.scene, p.lm_settings, layout=p.layout)
+    t2 = time.perf_counter()
+    images, masks = {}, {}
+    for oid, name in p.objects.items():
+        m = result.lightmaps[p.layout.object_atlas[oid]]
+        images[name] = m.image
+        masks[name] = np.isin(m.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED))
+    stats = dict(solve_seconds=t1 - t0, lightmap_seconds=t2 - t1,
+                 elements=int(sol.stats.n_elements), patches=int(sol.stats.n_patches),
+                 iterations=int(sol.stats.iterations), rays=int(sol.stats.rays_cast))
+    return images, masks, t2 - t0, stats
+
+
+def errors(p, images, masks, ref_images, ref_masks):
+    """bench.metrics over the prepared objects, on texels both bakes cover."""
+    both = {n: ref_masks[n] & masks[n] for n in ref_images}
+    return object_errors(images, ref_images, both, areas=p.areas)
+
+
+# ---------------------------------------------------------------- the run
+
+def run_scene(name, quick=False, reference_only=False):
+    cfg = SCENES[name]
+    p = prepare(name)
+    out = dict(scene=name, blend=cfg["blend"], texels_per_meter=cfg["texels_per_meter"],
+               objects=list(p.objects.values()), skipped=p.skipped, areas=p.areas,
+               texels=int(sum(w * h for w, h in p.resolution.values())),
+               triangles=int(p.scene.T), unwrap_seconds=p.unwrap_seconds, machine=machine())
+
+    # The reference and its own error, from an independent bake at a quarter of its samples.
+    N = cfg["ref_spp"]
+    log(f"{name}: Cycles reference {N} spp")
+    ref_img, ref_mask, ref_s = cycles_bake(p, N, seed=0)
+    log(f"{name}: reference check {N // 4} spp")
+    chk_img, chk_mask, chk_s = cycles_bake(p, N // 4, seed=2)
+    chk = errors(p, chk_img, chk_mask, ref_img, ref_mask)
+    out["reference"] = dict(spp=N, seconds=ref_s, check_spp=N // 4, check_seconds=chk_s,
+                            check_error_median=chk.median, check_error_area=chk.area_weighted,
+                            own_error_median=chk.median / math.sqrt(5),
+                            own_error_area=chk.area_weighted / math.sqrt(5))
+    log(f"{name}: reference {ref_s:.1f} s; its own error ~{100 * chk.median / math.sqrt(5):.2f}% (median)")
+    if reference_only:
+        return out
+
+    # Cycles' sample-count sweep (seed 1: independent of the reference's noise).
+    out["cycles"] = []
+    for spp in (cfg["cycles_spp"][:3] if quick else cfg["cycles_spp"]):
+        img, mask, secs = cycles_bake(p, spp, seed=1)
+        e = errors(p, img, mask, ref_img, ref_mask)
+        out["cycles"].append(dict(spp=spp, seconds=secs, error_median=e.median,
+                                  error_area=e.area_weighted, per_object=e.per_object,
+                                  mean_ratio=e.mean_ratio, load=os.getloadavg()[0]))
+        log(f"{name}: Cycles {spp:6d} spp {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
+            f"area {100 * e.area_weighted:6.2f}%")
+
+    # Our presets on the same layout.
+    out["ours"] = []
+    for quality in (cfg["ours"][:2] if quick else cfg["ours"]):
+        img, mask, secs, stats = ours_bake(p, quality)
+        e = errors(p, img, mask, ref_img, ref_mask)
+        out["ours"].append(dict(quality=quality, seconds=secs, error_median=e.median,
+                                error_area=e.area_weighted, per_object=e.per_object,
+                                mean_ratio=e.mean_ratio, load=os.getloadavg()[0], **stats))
+        log(f"{name}: ours {quality:10s} {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
+            f"area {100 * e.area_weighted:6.2f}%  ({stats['elements']} elements)")
+    CACHE.mkdir(parents=True, exist_ok=True)
+    (CACHE / f"results_{name}.json").write_text(json.dumps(out, indent=1) + "\n")
+    return out
+
+
+def machine():
+    import bpy
+    return dict(cpu=_cpu_name(), cores=os.cpu_count(), python=platform.python_version(),
+                blender=bpy.app.version_string, system=platform.platform())
+
+
+def _cpu_name():
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+# ---------------------------------------------------------------- the report
+
+def _interp_log(xs, ys, x):
+    """log-log interpolation of y at x along a curve (xs increasing); None outside its range."""
+    xs, ys = np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float))
+    lx = math.log(x)
+    if lx < xs.min() or lx > xs.max():
+        return None
+    order = np.argsort(xs)
+    return float(math.exp(np.interp(lx, xs[order], ys[order])))
+
+
+def headline(res, target=0.05):
+    """Speed-up at equal error (``target``) and error ratio at equal time, from the sweeps."""
+    cyc = sorted(res.get("cycles", []), key=lambda r: r["seconds"])
+    ours = sorted(res.get("ours", []), key=lambda r: r["seconds"])
+    if len(cyc) < 2 or not ours:
+        return {}
+    out = {}
+    # Cycles' seconds to reach the target: its error falls like 1/sqrt(spp), so extrapolate along
+    # the fitted power law when the target is past the last point.
+    cs = np.log([r["seconds"] for r in cyc])
+    ce = np.log([r["error_median"] for r in cyc])
+    slope, icpt = np.polyfit(cs, ce, 1)
+    out["cycles_fit_slope"] = float(slope)
+    t_cycles = math.exp((math.log(target) - icpt) / slope)
+    ok = [r for r in ours if r["error_median"] <= target]
+    if ok:
+        t_ours = min(r["seconds"] for r in ok)
+        out["target"] = target
+        out["ours_seconds_at_target"] = t_ours
+        out["cycles_seconds_at_target"] = t_cycles
+        out["speedup_at_target"] = t_cycles / t_ours
+    # At equal time: Cycles' error (from the fit) at each of our points' seconds.
+    out["error_ratio_at_equal_time"] = [
+        dict(quality=r["quality"], seconds=r["seconds"], ours=r["error_median"],
+             cycles=math.exp(icpt + slope * math.log(r["seconds"])),
+             ratio=math.exp(icpt + slope * math.log(r["seconds"])) / r["error_median"])
+        for r in ours]
+    return out
+
+
+def write_report(results):
+    """docs/benchmarks.md and docs/speed_vs_error.png from the results dicts."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    DOCS.mkdir(exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=120)
+    colours = dict(cornell_box="C0", sun_room="C1", computer_room="C2")
+    for res in results:
+        c = colours.get(res["scene"], None)
+        if res.get("cycles"):
+            cyc = sorted(res["cycles"], key=lambda r: r["seconds"])
+            ax.loglog([r["seconds"] for r in cyc], [100 * r["error_median"] for r in cyc], "s--",
+                      color=c, label=f"Cycles, {res['scene']}")
+        if res.get("ours"):
+            ours = sorted(res["ours"], key=lambda r: r["seconds"])
+            ax.loglog([r["seconds"] for r in ours], [100 * r["error_median"] for r in ours], "o-",
+                      color=c, label=f"ours, {res['scene']}")
+            for r in ours:
+                ax.annotate(r["quality"].lower(), (r["seconds"], 100 * r["error_median"]),
+                            fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ref = res.get("reference", {})
+        if ref:
+            ax.axhline(100 * ref["own_error_median"], color=c, lw=0.6, ls=":")
+    ax.axhline(5.0, color="grey", lw=0.8)
+    ax.set_xlabel("seconds (2 cores)")
+    ax.set_ylabel("error: median over objects of RMSE / mean (%)")
+    ax.set_title("Lightmap error against time, ours and Cycles' bake, same layout")
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(DOCS / "speed_vs_error.png")
+    plt.close(fig)
+
+    lines = ["# Benchmarks: our lightmap bake against Cycles' bake", "",
+             "Generated by `bench/bench_vs_cycles.py` (run it with the bpy venv; see its docstring). "
+             "Do not edit by hand.", ""]
+    if results:
+        m = results[0]["machine"]
+        lines += [f"Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, Blender {m['blender']} "
+                  f"(bpy module), {m['system']}.", ""]
+    lines += [
+        "Method. Each scene is exported (radiosity_addon.export) and unwrapped once by core.lightmap "
+        "(one atlas per object); that layout is written into the objects as a UV map, so both bakers "
+        "fill the same texels. Cycles: DIFFUSE bake, Direct + Indirect (light only, no Color), CPU, "
+        f"2 threads, clamping off, adaptive sampling off, {BOUNCES} bounces, seconds = the bake "
+        "calls only. Ours: `core.solve` with `Settings.from_quality(...)` + "
+        "`core.lightmap.bake_lightmaps` (LIGHT), seconds = solve + lightmap bake (the shared unwrap "
+        "is listed apart). Error (bench/metrics.py): per object, RMSE over the texels both bakes "
+        "cover divided by the reference's mean there; median and area-weighted mean over objects.",
+        "",
+        "Reference check: the reference is baked at N samples (seed 0) and again at N/4 (seed 2). "
+        "Their noise is independent, so err(N/4 vs N)^2 = 5 e_N^2 and the reference's own error is "
+        "e_N = err / sqrt(5); it is listed per scene and drawn as a dotted line. Errors near it are "
+        "limited by the reference, not by the method.", ""]
+    lines += ["![speed vs error](speed_vs_error.png)", ""]
+    for res in results:
+        ref = res["reference"]
+        lines += [f"## {res['scene']}", "",
+                  f"`{res['blend']}`: {res['triangles']} triangles, {len(res['objects'])} objects, "
+                  f"{res['texels']} texels at {res['texels_per_meter']:g} texels/m; unwrap "
+                  f"{res['unwrap_seconds']:.2f} s. Left out: {res['skipped'] or 'none'}.", "",
+                  f"Reference: {ref['spp']} spp, {ref['seconds']:.0f} s. Check bake {ref['check_spp']} spp: "
+                  f"{100 * ref['check_error_median']:.2f}% from the reference, so the reference's own "
+                  f"error is about {100 * ref['own_error_median']:.2f}% (median; area-weighted "
+                  f"{100 * ref['own_error_area']:.2f}%).", "",
+                  "| baker | setting | seconds | error median | error area-weighted |",
+                  "|---|---|---:|---:|---:|"]
+        for r in res.get("cycles", []):
+            lines.append(f"| Cycles | {r['spp']} spp | {r['seconds']:.2f} | {100 * r['error_median']:.2f}% "
+                         f"| {100 * r['error_area']:.2f}% |")
+        for r in res.get("ours", []):
+            lines.append(f"| ours | {r['quality']} ({r['elements']} elements) | {r['seconds']:.2f} "
+                         f"| {100 * r['error_median']:.2f}% | {100 * r['error_area']:.2f}% |")
+        h = headline(res)
+        lines.append("")
+        if h.get("speedup_at_target"):
+            lines.append(f"At {100 * h['target']:.0f}% error: ours {h['ours_seconds_at_target']:.2f} s, "
+                         f"Cycles about {h['cycles_seconds_at_target']:.1f} s (power-law fit of its sweep, "
+                         f"slope {h['cycles_fit_slope']:.2f}), so **{h['speedup_at_target']:.0f}x faster**.")
+        elif h:
+            lines.append("None of our presets reached 5% error on this scene.")
+        for q in h.get("error_ratio_at_equal_time", []):
+            lines.append(f"- At {q['seconds']:.2f} s ({q['quality']}): ours {100 * q['ours']:.2f}%, "
+                         f"Cycles about {100 * q['cycles']:.1f}%: {q['ratio']:.1f}x less error.")
+        worst = sorted((res.get("ours") or [{}])[-1].get("per_object", {}).items(), key=lambda kv: -kv[1])[:3]
+        if worst:
+            lines.append("- Worst objects for our best preset: "
+                         + ", ".join(f"{n} {100 * e:.1f}%" for n, e in worst) + ".")
+        lines.append("")
+    (DOCS / "benchmarks.md").write_text("\n".join(lines) + "\n")
+    log(f"wrote {DOCS / 'benchmarks.md'} and {DOCS / 'speed_vs_error.png'}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("scenes", nargs="*", help=f"scenes to run (default: all of {list(SCENES)})")
+    ap.add_argument("--quick", action="store_true", help="fewer sweep points")
+    ap.add_argument("--reference-only", action="store_true", help="only bake (cache) the references")
+    ap.add_argument("--report", action="store_true", help="only write the report from cached results")
+    args = ap.parse_args(argv)
+    names = args.scenes or [n for n in SCENES if (ROOT / SCENES[n]["blend"]).exists()]
+    unknown = [n for n in names if n not in SCENES]
+    if unknown:
+        print(f"unknown scene(s) {unknown}; known: {list(SCENES)}", file=sys.stderr)
+        return 2
+    if not args.report:
+        for name in names:
+            run_scene(name, quick=args.quick, reference_only=args.reference_only)
+    if args.reference_only:
+        return 0
+    results = [json.loads((CACHE / f"results_{n}.json").read_text())
+               for n in SCENES if (CACHE / f"results_{n}.json").exists()]
+    write_report(results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
