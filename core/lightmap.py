@@ -232,12 +232,18 @@ class Unwrap:
     warnings: list = field(default_factory=list)
 
 
-def unwrap(scene: Scene, settings: LightmapSettings, names=None) -> Unwrap:
+def unwrap(scene: Scene, settings: LightmapSettings, names=None, polygons=None) -> Unwrap:
     """Unwrap the baked objects with xatlas at ``settings`` density, padding and maximum size.
 
     One xatlas atlas per object, or one shared atlas for all (densities relative to the global one
     are kept by scaling each object's positions before packing). A border of ``padding`` texels is
     added around every image so the dilation has room at the image edge too.
+
+    polygons : (T,) int, optional; the source polygon of each triangle (ids need only differ
+        within an object). Blender stores UVs per polygon corner, shared by the polygon's
+        triangles, so a chart border must not cut a polygon: triangles xatlas put in another
+        chart than the rest of their polygon are unfolded into the polygon's main chart and the
+        charts are packed again.
     """
     import xatlas
 
@@ -337,9 +343,113 @@ def unwrap(scene: Scene, settings: LightmapSettings, names=None) -> Unwrap:
                 warnings.append(f"{_name(names, oid)}: {settings.density(oid):g} texels/m would exceed "
                                 f"{settings.max_resolution} px; baked at {tpm:.3g} texels/m")
             used_tpm[oid] = tpm
-        collect(atlas, group, len(atlases), chart_base)
+        first_image = len(atlases)
+        collect(atlas, group, first_image, chart_base)
         chart_base = int(tri_chart.max()) + 1
+        if polygons is not None and len(atlases) == first_image + 1:
+            rows = np.concatenate([meshes[oid][0] for oid in group])
+            _keep_polygons_whole(scene, rows, np.asarray(polygons), tri_uv, tri_chart, atlases[first_image],
+                                 pad, warnings, names, group)
     return Unwrap(atlases, tri_atlas, tri_uv, tri_chart, object_atlas, used_tpm, warnings)
+
+
+def _keep_polygons_whole(scene, rows, polygons, tri_uv, tri_chart, layout, pad, warnings, names, group):
+    """Move triangles that xatlas cut off their polygon into the polygon's main chart, repack.
+
+    Works in place on ``tri_uv`` / ``tri_chart`` rows and the image size in ``layout``. Each moved
+    triangle is unfolded across an edge it shares with a triangle already in the main chart, keeping
+    its 3-D shape at the chart's scale, so the polygon's corners get one UV each.
+    """
+    import xatlas
+
+    W, H = layout.width, layout.height
+    key = scene.object_id[rows].astype(np.int64) * (1 << 32) + polygons[rows].astype(np.int64)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    ends = np.r_[starts[1:], len(ks)]
+    uv = tri_uv[rows] * [W, H]                                      # texel units, with border
+    chart = tri_chart[rows].copy()
+    corners = scene.corners[rows]
+    vid = scene.triangles[rows]
+    moved = 0
+    for a, b in zip(starts, ends):
+        members = order[a:b]
+        if b - a < 2 or np.unique(chart[members]).size == 1:
+            continue
+        # The main chart: the one holding most of the polygon's area.
+        area = scene.areas[rows[members]]
+        cs, inv = np.unique(chart[members], return_inverse=True)
+        main = cs[np.argmax(np.bincount(inv, area))]
+        todo = [int(m) for m in members if chart[m] != main]
+        for _sweep in range(len(todo) + 1):
+            if not todo:
+                break
+            placed = [int(m) for m in members if chart[m] == main]
+            still = []
+            for t in todo:
+                # An edge shared with a placed triangle of the polygon.
+                hit = None
+                for q in placed:
+                    common = [v for v in vid[t] if v in vid[q]]
+                    if len(common) == 2:
+                        hit = (q, common)
+                        break
+                if hit is None:
+                    still.append(t)
+                    continue
+                q, (va, vb) = hit
+                ia, ib = list(vid[t]).index(va), list(vid[t]).index(vb)
+                ic = 3 - ia - ib
+                qa, qb = list(vid[q]).index(va), list(vid[q]).index(vb)
+                qc = 3 - qa - qb
+                ua, ub = uv[q, qa], uv[q, qb]
+                pa, pb, pc = corners[t, ia], corners[t, ib], corners[t, ic]
+                e3 = pb - pa
+                L3 = np.linalg.norm(e3)
+                e2 = ub - ua
+                L2 = np.linalg.norm(e2)
+                if L3 <= 0 or L2 <= 0:
+                    still.append(t)
+                    continue
+                x = np.dot(pc - pa, e3) / L3
+                y = np.linalg.norm((pc - pa) - x * e3 / L3)
+                perp = np.array([-e2[1], e2[0]]) / L2
+                # Put the new corner on the side of the edge away from the neighbour's third corner.
+                if np.dot(uv[q, qc] - ua, perp) > 0:
+                    perp = -perp
+                scale = L2 / L3
+                new = np.empty((3, 2))
+                new[ia], new[ib] = ua, ub
+                new[ic] = ua + (x * scale) * e2 / L2 + (y * scale) * perp
+                uv[t] = new
+                chart[t] = main
+                moved += 1
+            todo = still
+    if moved == 0:
+        return
+    # Repack the charts (UV islands, welded by chart and position) at their current scale.
+    flat = uv.reshape(-1, 2) - pad
+    q = np.round(flat * 4096).astype(np.int64)
+    weld = np.c_[np.repeat(chart, 3), q]
+    uniq, inverse = np.unique(weld, axis=0, return_inverse=True)
+    verts = np.zeros((len(uniq), 2), np.float32)
+    verts[inverse] = flat
+    atlas = xatlas.Atlas()
+    atlas.add_uv_mesh(verts, np.ascontiguousarray(inverse.reshape(-1, 3), np.uint32))
+    pack = xatlas.PackOptions()
+    pack.texels_per_unit = 1.0
+    pack.padding = pad
+    pack.bilinear = True
+    atlas.generate(xatlas.ChartOptions(), pack)
+    _, idx, out = atlas.get_mesh(0)
+    w, h = int(atlas.width), int(atlas.height)
+    tri_uv[rows] = (out.astype(np.float64)[idx] * [w, h] + pad) / [w + 2 * pad, h + 2 * pad]
+    tri_chart[rows] = chart
+    layout.width, layout.height = w + 2 * pad, h + 2 * pad
+    who = ", ".join(_name(names, o) for o in group[:3]) + (" ..." if len(group) > 3 else "")
+    warnings.append(f"{who}: {moved} triangles moved into their polygon's chart (Blender keeps one UV "
+                    f"per polygon corner)")
 
 
 def unwrap_from_uvs(scene: Scene, settings: LightmapSettings, uvs: dict, names=None) -> Unwrap:

@@ -193,15 +193,25 @@ def bake_texels(solution, settings, info, uvs=None, progress=None, cancel=None):
     _core, lm = _lightmap_core()
     scene = solution.scene
     names = [o.name for o in info.objects]
-    layout = None
+    polygons = polygon_ids(info, scene.T)
     if uvs:
         layout = lm.unwrap_from_uvs(scene, settings, uvs, names)
         rest = [o for o in settings.objects or () if o not in uvs]
         if rest:
             import dataclasses
-            other = lm.unwrap(scene, dataclasses.replace(settings, objects=tuple(rest)), names)
+            other = lm.unwrap(scene, dataclasses.replace(settings, objects=tuple(rest)), names, polygons)
             layout = _merge_layouts(layout, other)
+    else:
+        layout = lm.unwrap(scene, settings, names, polygons)
     return lm.bake_lightmaps(solution, scene, settings, names, layout=layout, progress=progress, cancel=cancel)
+
+
+def polygon_ids(info, T):
+    """(T,) int: the mesh polygon of every scene triangle (-1 for rows no object owns)."""
+    out = np.full(T, -1, np.int64)
+    for exp in info.objects:
+        out[exp.tri_start:exp.tri_end] = np.asarray(exp.polygon_index, np.int64)
+    return out
 
 
 def _merge_layouts(a, b):
