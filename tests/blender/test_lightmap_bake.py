@@ -187,3 +187,39 @@ def test_unsaved_file_with_relative_folder_is_refused(scene):
     with pytest.raises(operators.BakeError):
         operators.bake(bpy.context)
     assert _state() == before
+
+
+def _split_polygons(info, layout, oid):
+    """Polygons of object ``oid`` whose corners the layout gives more than one UV."""
+    exp = info.objects[oid]
+    rows = np.arange(exp.tri_start, exp.tri_end)
+    loops = np.asarray(exp.loop_indices).reshape(-1)
+    tuv = layout.triangle_uv[rows].reshape(-1, 2)
+    order = np.argsort(loops, kind="stable")
+    lo, first = np.unique(loops[order], return_index=True)
+    one = np.zeros((exp.n_loops, 2))
+    one[lo] = tuv[order[first]]
+    bad = np.abs(one[loops] - tuv).max(axis=1) > 1e-6
+    return np.unique(np.asarray(exp.polygon_index)[np.repeat(np.arange(len(rows)), 3)[bad]])
+
+
+def test_chart_borders_never_cut_a_polygon():
+    # Suzanne's quads are not planar: xatlas alone puts some of their triangles in other charts
+    # than the rest of the quad, which Blender's per-corner UVs cannot represent.
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    _register()
+    bpy.ops.mesh.primitive_monkey_add(location=(0, 0, 1))
+    from radiosity_addon import export, lightmap_apply
+    scene, info = export.export_scene(bpy.context)
+    names = [o.name for o in info.objects]
+    st = lm.LightmapSettings(texels_per_meter=32)
+    plain = lm.unwrap(scene, st, names)
+    assert len(_split_polygons(info, plain, 0)) > 0
+    fixed = lm.unwrap(scene, st, names, polygons=lightmap_apply.polygon_ids(info, scene.T))
+    assert len(_split_polygons(info, fixed, 0)) == 0
+    # Still no two charts in one texel, and no UV outside the image.
+    smp = lm.rasterize(scene, fixed, 0, supersample=4)
+    inside = ~smp.clamped
+    pairs = np.unique(np.c_[smp.texel[inside], fixed.triangle_chart[smp.triangle[inside]]], axis=0)
+    assert np.unique(pairs[:, 0]).size == len(pairs)
+    assert fixed.triangle_uv.min() >= 0 and fixed.triangle_uv.max() <= 1
