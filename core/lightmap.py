@@ -67,7 +67,8 @@ class LightmapSettings:
         texel's anchor sample.
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
-        hit back faces of non-emissive triangles, (0, 1]; typical 0.5.
+        hit back faces of non-emissive triangles, (0, 1]; typical 0.75 (a single-sided wall covers about
+        half of a nearby floor point's hemisphere; the inside of a box, all of it).
     fill_rings : how many texels deep the values of visible texels may be carried into texels whose
         samples all lay inside geometry, where bilinear lookups at visible points read them (so there
         is no dark halo); all other such texels stay black. 0..4; typical 2.
@@ -90,7 +91,7 @@ class LightmapSettings:
     direct_samples: int | None = None
     leak_fix: bool = True
     leak_rays: int = 16
-    backface_fraction: float = 0.5
+    backface_fraction: float = 0.75
     fill_rings: int = 2
     seam_fix: bool = True
     seam_angle: float = 30.0
@@ -820,24 +821,14 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         back += is_back
     keep = back < settings.backface_fraction * K
 
-    # Coherence: anchor per texel = kept sample nearest the texel centre.
+    # Coherence: each texel's anchor is its kept sample nearest the texel centre.
     W = samples.width
-    centre = np.stack([samples.texel % W + 0.5, samples.texel // W + 0.5], 1)
     idx = np.flatnonzero(keep)
     if idx.size == 0:
         return keep
-    # Distance of each sample to its texel centre measured in 3-D through the sample spacing is not
-    # available; use the order of subsamples: clamped samples are alone in their texel, and the
-    # regular grid puts the nearest subsample to the centre first after sorting by barycentric
-    # distance to the sample mean of the texel.
     tex = samples.texel[idx]
-    pos = samples.position[idx]
-    sums = np.zeros((samples.width * samples.height, 3))
-    cnt = np.zeros(samples.width * samples.height)
-    np.add.at(sums, tex, pos)
-    np.add.at(cnt, tex, 1.0)
-    mean = sums[tex] / cnt[tex, None]
-    dist = np.linalg.norm(pos - mean, axis=1)
+    centre = np.stack([tex % W + 0.5, tex // W + 0.5], 1)
+    dist = np.linalg.norm(samples.xy[idx] - centre, axis=1)
     order = np.lexsort((dist, tex))
     tex_o = tex[order]
     first = np.r_[True, tex_o[1:] != tex_o[:-1]]
@@ -856,7 +847,6 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         dirs = np.where(ok[:, None], seg / np.maximum(length, 1e-300)[:, None], n[others])
         blocked = rays.occluded(p0, dirs, np.where(ok, length, 0.0))
         keep[others[blocked & ok]] = False
-    del centre
     return keep
 
 

@@ -412,3 +412,47 @@ def test_cornell_box_lightmap_matches_cycles():
     for n in ["Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "ShortBox", "TallBox"]:
         assert np.abs(errors[n]["mean_rel"]).max() < 0.05, f"{n}: mean off Cycles\n" + "\n".join(lines)
     assert np.median([e["texel_error"] for e in errors.values()]) < 0.05, "\n".join(lines)
+
+
+def test_thin_wall_on_a_floor_keeps_its_sides_apart():
+    # A zero-thickness black wall at x = 0.06 stands on a black floor; a point light on its +x side.
+    # The texel the wall crosses mixes nothing from the lit side into the dark side: lookups more
+    # than 1.5 texels on the dark side read black, texels wholly on the lit side read the light.
+    floor = samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0, 0, 0))
+    wall = samples.quad([(0.06, -3, 0), (0.06, 3, 0), (0.06, 3, 3), (0.06, -3, 3)], (0, 0, 0))
+    light = core.PointLight(position=(0.5, 0.0, 0.4), intensity=(1.0, 1.0, 1.0))
+    scene, names = samples.scene_from_objects({"Floor": floor, "Wall": wall}, lights=[light])
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=16, objects=(0,)), names)
+    lay, img = res.unwrap, res.lightmaps[0].image
+    rows = np.flatnonzero(lay.triangle_atlas == 0)
+    rng = np.random.default_rng(2)
+    tri = rng.integers(0, len(rows), 20000)
+    r1, r2 = rng.random(len(tri)), rng.random(len(tri))
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    p = np.einsum("nk,nkd->nd", bary, scene.corners[rows[tri]])
+    uv = np.einsum("nk,nkd->nd", bary, lay.triangle_uv[rows[tri]])
+    value = lm.bilinear_lookup(img, uv)[:, 0]
+    texel = 1.0 / 16
+    dark = p[:, 0] < 0.06 - 1.5 * texel
+    assert value[dark].max() < 1e-4, f"light through the wall: {value[dark].max():.4f}"
+    lit = p[:, 0] > 0.06 + 1.5 * texel
+    d = light.position - p[lit]
+    r = np.linalg.norm(d, axis=1)
+    expect = d[:, 2] / r / r ** 2   # H = I cos / r^2
+    assert np.percentile(np.abs(value[lit] - expect) / expect, 99) < 0.05
+    # The texels the wall cuts hold one side's light, not a mix of both (a mix is a leak).
+    smp = lm.rasterize(scene, lay, 0, supersample=2)
+    inside = ~smp.clamped
+    side = smp.position[:, 0] > 0.06
+    W = lay.atlases[0].width
+    cut = np.intersect1d(smp.texel[inside & side], smp.texel[inside & ~side])
+    assert len(cut) >= 20
+    for t in cut:
+        on_lit = inside & side & (smp.texel == t)
+        d = light.position - smp.position[on_lit]
+        r = np.linalg.norm(d, axis=1)
+        lit_value = np.mean(d[:, 2] / r ** 3)
+        v = img[t // W, t % W, 0]
+        assert v < 0.05 * lit_value or abs(v - lit_value) < 0.1 * lit_value, (v, lit_value)
