@@ -113,10 +113,13 @@ def subdivision_levels(scene, tris, size):
 class TwoLevelMesh:
     """Patches (shooters) and elements (receivers) of every active triangle side.
 
-    sides_tri (S,), sides_sign (S,): the active triangle sides; patch_m (S,), elem_k (S,): grid
+    sides_tri (S,), sides_sign (S,): the active triangle sides; side_lookup (2T,): the active
+    side of side id 2 t + (back), or -1; patch_m (S,), elem_k (S,): grid
     resolutions; patch_start (S,): first patch of each side; patches: Cells (P); elements: Cells
     (E, leaves and inner nodes); element_patch (E,), element_level (E,), element_children (E,)
-    (first of 4 children, -1 for a leaf); base_start (P,): first level-0 element of each patch.
+    (first of 4 children, -1 for a leaf); base_start (P,): first level-0 element of each patch;
+    element_live (E,): False for buried elements (inside closed volumes: under a box standing on a
+    floor), which take no part in patch averages. After ``bury``, patches.area is the live area.
     """
 
     sides_tri: np.ndarray
@@ -124,13 +127,18 @@ class TwoLevelMesh:
     patch_m: np.ndarray
     elem_k: np.ndarray
     patch_start: np.ndarray
-    side_index: dict
+    side_lookup: np.ndarray
     patches: Cells
     elements: Cells
     element_patch: np.ndarray
     element_level: np.ndarray
     element_children: np.ndarray
     base_start: np.ndarray
+    element_live: np.ndarray = None
+
+    def weight(self, idx) -> np.ndarray:
+        """(len(idx),) m^2: element areas for patch averages; 0 for buried elements."""
+        return self.elements.area[idx] * self.element_live[idx]
 
     @property
     def leaves(self) -> np.ndarray:
@@ -174,12 +182,14 @@ def build_two_level(scene, sides_tri, sides_sign, element_size, patch_size):
     e_uv = np.concatenate(e_uv)[order]
     elements = Cells.build(scene, p_tri[e_patch], p_side[e_patch], e_uv)
     base_start = np.concatenate([[0], np.cumsum(pk * pk)[:-1]])
-    side_index = {(int(t), int(s)): i for i, (t, s) in enumerate(zip(sides_tri, sides_sign))}
+    side_lookup = np.full(2 * scene.T, -1, np.int64)
+    side_lookup[2 * sides_tri + (sides_sign < 0)] = np.arange(len(sides_tri))
     E = len(elements)
     return TwoLevelMesh(sides_tri=sides_tri, sides_sign=sides_sign, patch_m=m, elem_k=k,
-                        patch_start=patch_start, side_index=side_index, patches=patches,
+                        patch_start=patch_start, side_lookup=side_lookup, patches=patches,
                         elements=elements, element_patch=e_patch, element_level=np.zeros(E, np.int64),
-                        element_children=np.full(E, -1, np.int64), base_start=base_start)
+                        element_children=np.full(E, -1, np.int64), base_start=base_start,
+                        element_live=np.ones(E, bool))
 
 
 _CHILDREN = np.array([[[1, 0, 0], [.5, .5, 0], [.5, 0, .5]],
@@ -203,6 +213,7 @@ def split_elements(scene, mesh: TwoLevelMesh, which: np.ndarray) -> np.ndarray:
     mesh.element_patch = np.concatenate([mesh.element_patch, np.repeat(mesh.element_patch[which], 4)])
     mesh.element_level = np.concatenate([mesh.element_level, np.repeat(mesh.element_level[which] + 1, 4)])
     mesh.element_children = np.concatenate([mesh.element_children, np.full(4 * len(which), -1, np.int64)])
+    mesh.element_live = np.concatenate([mesh.element_live, np.repeat(mesh.element_live[which], 4)])
     mesh.element_children[which] = start + 4 * np.arange(len(which))
     return np.arange(start, start + 4 * len(which))
 
@@ -238,3 +249,27 @@ def locate(mesh: TwoLevelMesh, side_idx, u, v):
         element = element.copy()
         element[inner] = child[inner] + corner
     return element, patch, w
+
+
+def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8):
+    """Mark elements buried inside closed volumes and shrink patch areas to their live part.
+
+    An element is buried when every probe ray from its centre meets the back of a side that has
+    no elements (the inside of a closed box, the floor under it). Without this, a floor patch
+    half under a box would average its dark buried half into the light it shoots, and lose power.
+    """
+    from .formfactors import random_frames
+    el = mesh.elements
+    idx = mesh.leaves
+    reps = np.repeat(idx, n_probe)
+    frame = random_frames(el.normal[reps], rng)
+    a, b = rng.random(len(reps)), rng.random(len(reps))
+    local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b), np.sqrt(1 - a)], 1)
+    dirs = np.einsum("rk,rkd->rd", local, frame)
+    hit, _, _, _, back = caster_all.intersect(el.centroid[reps] + offset * el.normal[reps], dirs, barycentrics=True)
+    dead_ray = (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
+    buried = dead_ray.reshape(len(idx), n_probe).all(axis=1)
+    mesh.element_live[idx[buried]] = False
+    live_area = np.bincount(mesh.element_patch[idx], mesh.weight(idx), minlength=len(mesh.patches))
+    mesh.patches.area = np.maximum(live_area, 1e-300)
+    return int(buried.sum())

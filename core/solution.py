@@ -96,8 +96,7 @@ class Solution:
         """
         triangles = np.asarray(triangles, np.int64)
         side = np.asarray(side)
-        keys = self._mesh.side_index
-        sidx = np.array([keys.get((int(t), int(s)), -1) for t, s in zip(triangles, side)], np.int64)
+        sidx = self._mesh.side_lookup[2 * triangles + (side < 0)]
         out = np.zeros((len(triangles), 3))
         ok = np.flatnonzero(sidx >= 0)
         if ok.size:

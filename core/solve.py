@@ -50,6 +50,11 @@ class Settings:
     max_levels : bound on adaptive split levels (2 typical).
     ambient : add the ambient term of the unshot power to partial results (Cohen et al. 1988).
     overshoot : relaxation factor of a shot in [1, 1.9] (1 = plain Southwell).
+    conserve_energy : scale the form-factor columns of enclosed patches (every probe ray lands
+    on an element) so that all their power lands: furnace-exact closed rooms.
+    fallback : when shooting reaches max_iterations unconverged, finish with a direct solve
+    (P <= 4000) or Gauss-Seidel, with a warning in the stats.
+    element_fraction : element size as a fraction of the scene diagonal when element_size is None.
     light_samples : shadow rays per receiver for soft point/spot/sun lights; sky_samples : rays for
     the sky. threads : ray-casting threads. memory_budget : bytes the solve may allocate.
     """
@@ -73,8 +78,11 @@ class Settings:
     sky_samples: int = 64
     threads: int = 2
     memory_budget: int = 4 << 30
+    element_fraction: float = 1 / 25
+    fallback: bool = True
+    conserve_energy: bool = True
 
-    QUALITY = {
+    QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=2, emitter_rays=16, adaptive=False, max_levels=0),
         "MEDIUM": dict(element_fraction=1 / 25, rays_per_ff=4, emitter_rays=32, adaptive=True, max_levels=1),
         "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, adaptive=True, max_levels=2),
@@ -91,12 +99,9 @@ class Settings:
         key = str(quality).upper()
         if key not in cls.QUALITY:
             raise InputError(f"quality: expected one of {sorted(cls.QUALITY)}, got {quality!r}")
-        preset = dict(cls.QUALITY[key])
-        fraction = preset.pop("element_fraction")
-        s = cls(**preset)
-        s.element_fraction = fraction
+        s = cls(**cls.QUALITY[key])
         if diagonal is not None:
-            s.element_size = fraction * float(diagonal)
+            s.element_size = s.element_fraction * float(diagonal)
         return replace(s, **overrides) if overrides else s
 
     def validated(self, scene: Scene) -> "Settings":
@@ -105,8 +110,7 @@ class Settings:
             raise InputError(f"method: expected one of {METHODS}, got {self.method!r}")
         if self.form_factors not in ("raycast", "hemicube"):
             raise InputError(f"form_factors: expected 'raycast' or 'hemicube', got {self.form_factors!r}")
-        fraction = getattr(self, "element_fraction", 1 / 25)
-        es = self.element_size if self.element_size is not None else fraction * scene.diagonal
+        es = self.element_size if self.element_size is not None else self.element_fraction * scene.diagonal
         if not np.isfinite(es) or es <= 0:
             raise InputError(f"element_size: expected a positive length in metres, got {es!r}")
         ps = self.patch_size if self.patch_size is not None else 4.0 * es
@@ -119,9 +123,7 @@ class Settings:
         for name in ("rays_per_ff", "emitter_rays", "max_iterations", "hemicube_resolution"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: expected an integer >= 1, got {getattr(self, name)!r}")
-        out = replace(self, element_size=float(es), patch_size=float(ps))
-        out.element_fraction = fraction
-        return out
+        return replace(self, element_size=float(es), patch_size=float(ps))
 
 
 @dataclass
@@ -144,6 +146,7 @@ class Stats:
     n_degenerate: int = 0
     refinement_levels: int = 0
     form_factor_rays: int = 0
+    n_buried: int = 0
     closure: float = 0.0
     visibility_pairs_skipped: float = 0.0
     warnings: list = field(default_factory=list)
@@ -366,6 +369,7 @@ class _FormFactors:
         self.pairs_total = 0
         self.pairs_skipped = 0
         self.gain = None
+        self.closed = np.zeros(len(mesh.patches), bool)
         self.seconds = 0.0
         self.closure = np.zeros(len(mesh.patches))
         self._gain_leaves = -1
@@ -406,7 +410,55 @@ class _FormFactors:
         if cols.size:
             self._block(self.mesh.leaves, cols)
             self.done[cols] = True
+            self._probe_closed(cols)
+            self._normalise(cols)
             self._gain_columns(cols)
+
+    def _probe_closed(self, cols, n_probe=128):
+        """Mark enclosed patches (no probe ray escapes or meets a surface without elements)."""
+        if not self.s.conserve_energy:
+            return
+        pa, mesh = self.mesh.patches, self.mesh
+        # Probe points on the live part of each patch: random points in randomly chosen live leaves.
+        leaves = mesh.leaves
+        leaves = leaves[mesh.element_live[leaves]]
+        order = np.argsort(mesh.element_patch[leaves], kind="stable")
+        leaves = leaves[order]
+        owner = mesh.element_patch[leaves]
+        start = np.searchsorted(owner, cols)
+        count = np.searchsorted(owner, cols, side="right") - start
+        has = count > 0
+        cols, start, count = cols[has], start[has], count[has]
+        if cols.size == 0:
+            return
+        reps = np.repeat(cols, n_probe)
+        pick = leaves[np.repeat(start, n_probe) + (self.rng.random(len(reps)) * np.repeat(count, n_probe)).astype(np.int64)]
+        uv = ffm.stratified_uv(1, len(reps), self.rng)
+        pts = meshm.bary_to_points(mesh.elements.vertices[pick], uv)[:, 0]
+        from .lights import _cosine_dirs
+        dirs = _cosine_dirs(pa.normal[reps], self.rng)
+        hit, _, _, _, back = self.caster_all.intersect(pts + self.offset * pa.normal[reps], dirs, barycentrics=True)
+        # Rays that meet the inside of a closed volume started from a buried spot: they do not
+        # count. Any ray that escapes, or meets a side without elements from outside, opens it.
+        side = mesh.side_lookup[2 * np.maximum(hit, 0) + back]
+        lost = (hit < 0) | ((side < 0) & ~back)
+        self.closed[cols] = ~lost.reshape(len(cols), n_probe).any(axis=1)
+
+    def _normalise(self, cols):
+        """Scale the columns of enclosed patches so all their power lands (sum_e A_e F_ep = A_p).
+
+        The exact per-pair formula leaves quadrature error where receivers are large against
+        their distance (a light 1 cm under a ceiling); in a closed room that error would be
+        amplified by 1 / (1 - rho). Open patches keep their computed columns.
+        """
+        cols = cols[self.closed[cols]]
+        if cols.size == 0:
+            return
+        leaves = self.mesh.leaves
+        Fl = self.F[leaves][:, cols].astype(np.float64)
+        closure = (self.mesh.weight(leaves) @ Fl) / self.mesh.patches.area[cols]
+        scale = np.where(closure > 0.5, 1.0 / np.maximum(closure, 1e-300), 1.0)
+        self.F[leaves[:, None], cols[None, :]] = (Fl * scale).astype(np.float32)
 
     def refresh_gain(self, leaves):
         """Recompute the patch-level gains of every computed column for the current leaves."""
@@ -426,7 +478,7 @@ class _FormFactors:
         P = len(mesh.patches)
         patch_of = mesh.element_patch[leaves]
         Fl = self.F[leaves][:, cols].astype(np.float64)
-        area = mesh.elements.area[leaves]
+        area = mesh.weight(leaves)
         rho = self.scene.reflectance[mesh.elements.tri[leaves]]
         w = area / mesh.patches.area[patch_of]
         for c in range(3):
@@ -451,6 +503,7 @@ class _FormFactors:
         cols = np.flatnonzero(self.done)
         if cols.size:
             self._block(np.asarray(new), cols)
+            self._normalise(cols)
 
     def hemicube(self, report=None):
         """Fill all of F by hemicube rays from every leaf element (Cohen & Greenberg 1985)."""
@@ -476,10 +529,7 @@ class _FormFactors:
             rr = np.repeat(np.arange(len(rows)), len(dirs))
             ok = hit >= 0
             key = np.full(len(hit), -1)
-            sides = np.where(back, -1, 1)
-            lookup = mesh.side_index
-            side_idx = np.array([lookup.get((int(t), int(s)), -1) for t, s in zip(hit[ok], sides[ok])], np.int64) \
-                if ok.any() else np.zeros(0, np.int64)
+            side_idx = mesh.side_lookup[2 * hit[ok] + back[ok]]
             good = side_idx >= 0
             sel = np.flatnonzero(ok)[good]
             if sel.size:
@@ -531,6 +581,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # Mesh: active sides (back sides only where light can reach them), patches and elements.
     tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, rng)
     mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size)
+    stats.n_buried = meshm.bury(mesh, caster_all, rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
     pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")
@@ -558,7 +609,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     def aggregate(values, idx):
         """Area-weighted patch means (P, 3) of per-element ``values`` (len(idx), 3) over ``idx``."""
         out = np.zeros((P, 3))
-        w = mesh.elements.area[idx] / patches.area[mesh.element_patch[idx]]
+        w = mesh.weight(idx) / patches.area[mesh.element_patch[idx]]
         for c in range(3):
             out[:, c] = np.bincount(mesh.element_patch[idx], w * values[:, c], minlength=P)
         return out
@@ -622,7 +673,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # fraction of shot power that landed on elements: 1 in a closed room up to form-factor error.
     Hl = H[leaves]
     rho_l = refl_e(leaves)
-    A_l = mesh.elements.area[leaves]
+    A_l = mesh.weight(leaves)
     absorbed = np.pi * float(np.sum(A_l[:, None] * (1 - rho_l) * Hl))
     shot_pw = np.pi * patches.area * shot.sum(axis=1)
     escaped = float(np.sum(shot_pw * (1 - np.where(ffs.done, ffs.closure, 1.0))))
@@ -648,9 +699,9 @@ def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
     out = H[leaves].copy()
     if s.ambient and s.method == "shooting":
         B = E_p + aggregate(refl_e(leaves) * H[leaves], leaves)
-        unshot = np.maximum(B - shot, 0.0)
+        unshot = B - shot          # signed: overshooting leaves negative unshot radiance
         A = mesh.patches.area
-        rho = np.average(refl_e(leaves), axis=0, weights=mesh.elements.area[leaves])
+        rho = np.average(refl_e(leaves), axis=0, weights=mesh.weight(leaves) + 1e-300)
         done = ffs.done
         closure = float(np.average(ffs.closure[done], weights=A[done])) if done.any() else 1.0
         ambient = closure * (unshot * A[:, None]).sum(axis=0) / A.sum() / np.maximum(1.0 - closure * rho, 1e-3)
@@ -704,7 +755,14 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
             stats.iterations += 1
         stats.residual = float(power(unshot).sum()) / norm
         update_H()
-        return
+        if stats.converged or not s.fallback:
+            return
+        # Shooting stalls in closed rooms of very high albedo: finish with a direct solve (small
+        # systems) or Gauss-Seidel from the current state, and say so.
+        method = "direct" if P <= 4000 else "gauss_seidel"
+        stats.warnings.append(f"shooting reached its bound of {s.max_iterations} shots at residual "
+                              f"{stats.residual:.2e}; finished with {method}")
+        s = replace(s, method=method, max_iterations=s.max_iterations + max(1000, s.max_iterations))
 
     # Gathering and direct solves need every column: K = Agg rho F at the patch level.
     ffs.all_columns(lambda f: pg.report(0.1 + 0.5 * f, "form factors"))
