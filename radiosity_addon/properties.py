@@ -70,6 +70,7 @@ class RadiositySceneSettings(bpy.types.PropertyGroup):
                     "resolution")
     output_dir: StringProperty(
         name="Output Folder", default="//lightmaps/", subtype='DIR_PATH',
+        options={'PATH_SUPPORTS_BLEND_RELATIVE'},
         description="Folder for the lightmap EXR files (Image Textures only); \"//\" means relative to the "
                     ".blend file, which must then be saved first. Typical: //lightmaps/")
     texels_per_meter: FloatProperty(

@@ -1,0 +1,177 @@
+"""What a bake may change: nothing on cancel or refusal, only its own outputs on re-bake, and
+nothing left after Clear. Plus the checks a user sees before a bake starts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from conftest import attribute_values, snapshot  # noqa: E402
+
+# These tests are about what changes in the file, not accuracy: coarse and loose to stay fast.
+FAST = dict(element_size=0.5, tolerance=0.05)
+
+
+def cancel_after(n):
+    """A cancel callback that asks to stop once the solve has reported progress ``n`` times."""
+    calls = {"progress": 0}
+
+    def progress(fraction, message=""):
+        calls["progress"] += 1
+
+    def cancel():
+        return calls["progress"] >= n
+
+    return progress, cancel, calls
+
+
+def all_values():
+    return {ob.name: attribute_values(ob.data).copy() for ob in bpy.data.objects
+            if ob.type == 'MESH' and ob.data.color_attributes.get("Radiosity") is not None}
+
+
+def add_user_colours():
+    """User data the bake must never touch: an active 'Paint' attribute and a 'Radiosity' one."""
+    floor = bpy.data.objects["Floor"].data
+    paint = floor.color_attributes.new("Paint", 'BYTE_COLOR', 'POINT')
+    paint.data.foreach_set("color", np.full(len(paint.data) * 4, 0.25, np.float32))
+    floor.color_attributes.active_color_name = "Paint"
+    floor.color_attributes.default_color_name = "Paint"
+    ceiling = bpy.data.objects["Ceiling"].data
+    mine = ceiling.color_attributes.new("Radiosity", 'BYTE_COLOR', 'CORNER')
+    mine.data.foreach_set("color", np.full(len(mine.data) * 4, 0.5, np.float32))
+
+
+@pytest.mark.parametrize("mode", ["MESH_VERTICES", "ELEMENT_MESH"])
+def test_cancel_leaves_file_unchanged(sample, mode):
+    from radiosity_addon import operators
+    import core
+    sample("white_room", vertex_mode=mode, **FAST)
+    before = snapshot()
+    progress, cancel, calls = cancel_after(3)
+    with pytest.raises(core.Cancelled):
+        operators.bake(bpy.context, progress=progress, cancel=cancel)
+    assert calls["progress"] >= 3
+    assert snapshot() == before
+
+
+def test_cancelled_rebake_keeps_previous_results(sample):
+    from radiosity_addon import operators
+    import core
+    sample("white_room", **FAST)
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    before, values = snapshot(), all_values()
+    progress, cancel, _ = cancel_after(2)
+    with pytest.raises(core.Cancelled):
+        operators.bake(bpy.context, progress=progress, cancel=cancel)
+    assert snapshot() == before
+    after = all_values()
+    assert after.keys() == values.keys()
+    assert all(np.array_equal(after[k], values[k]) for k in values)
+
+
+def test_failed_solve_leaves_file_unchanged(sample, monkeypatch):
+    from radiosity_addon import operators
+    sample("cornell_box")
+    add_user_colours()
+    before = snapshot()
+
+    def broken(job, progress=None, cancel=None):
+        raise RuntimeError("solver exploded")
+    monkeypatch.setattr(operators, "run_solve", broken)
+    with pytest.raises(RuntimeError, match="exploded"):
+        operators.bake(bpy.context)
+    assert snapshot() == before
+
+
+@pytest.mark.parametrize("mode", ["MESH_VERTICES", "ELEMENT_MESH"])
+def test_rebake_is_idempotent(sample, mode):
+    sample("cornell_box", vertex_mode=mode, **FAST)
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    first, first_values = snapshot(), all_values()
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    assert snapshot() == first  # no duplicate attributes, objects, meshes, collections
+    second = all_values()
+    assert second.keys() == first_values.keys()
+    for k in first_values:
+        assert np.allclose(second[k], first_values[k], rtol=1e-5, atol=1e-7), k
+
+
+def test_switching_modes_replaces_previous_outputs(sample):
+    scene = sample("cornell_box", vertex_mode='MESH_VERTICES', **FAST)
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    scene.radiosity.vertex_mode = 'ELEMENT_MESH'
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    originals = [ob for ob in scene.objects if ob.type == 'MESH' and "radiosity_result" not in ob.keys()]
+    assert all(ob.data.color_attributes.get("Radiosity") is None for ob in originals)
+    scene.radiosity.vertex_mode = 'MESH_VERTICES'
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    assert "Radiosity Results" not in bpy.data.collections
+    assert not [ob for ob in bpy.data.objects if "radiosity_result" in ob.keys()]
+
+
+@pytest.mark.parametrize("mode", ["MESH_VERTICES", "ELEMENT_MESH"])
+def test_clear_removes_everything_and_keeps_user_data(sample, mode):
+    sample("cornell_box", vertex_mode=mode, **FAST)
+    add_user_colours()
+    before = snapshot()
+    ceiling_before = attribute_values(bpy.data.objects["Ceiling"].data).copy()
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    assert snapshot() != before
+    # The user's own 'Radiosity' attribute on the ceiling was not overwritten.
+    assert np.array_equal(attribute_values(bpy.data.objects["Ceiling"].data), ceiling_before)
+    assert bpy.ops.radiosity.clear() == {'FINISHED'}
+    assert snapshot() == before
+    assert np.array_equal(attribute_values(bpy.data.objects["Ceiling"].data), ceiling_before)
+
+
+# --- Validation before baking ------------------------------------------------------------------
+
+def refused(match):
+    from radiosity_addon import operators
+    with pytest.raises(operators.BakeError, match=match):
+        operators.prepare(bpy.context)
+    before = snapshot()
+    # The operator reports the same error and cancels (bpy.ops turns an ERROR report into RuntimeError).
+    with pytest.raises(RuntimeError, match=match):
+        bpy.ops.radiosity.bake()
+    assert snapshot() == before
+
+
+def test_refuses_nothing_to_bake(addon):
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.context.scene.radiosity.target = 'VERTEX_COLORS'
+    refused("Nothing to bake")
+
+
+def test_refuses_when_nothing_included(sample):
+    sample("cornell_box")
+    for ob in bpy.data.objects:
+        ob.radiosity.include = False
+    refused("Nothing to bake")
+
+
+def test_refuses_without_light(sample):
+    sample("cornell_box")
+    light = bpy.data.materials["Light"]
+    next(n for n in light.node_tree.nodes if n.type == 'BSDF_PRINCIPLED').inputs['Emission Strength'].default_value = 0
+    refused("No light in the scene")
+
+
+def test_refuses_huge_element_count_with_estimate(sample):
+    sample("cornell_box", element_size=0.002)
+    refused(r"Too many elements: about [\d,]+ elements .* GB")
+
+
+def test_refuses_relative_output_folder_in_unsaved_file(addon):
+    from radiosity_addon import optional_module
+    bpy.ops.wm.read_homefile(use_empty=True)
+    props = bpy.context.scene.radiosity
+    props.target = 'IMAGE_TEXTURES'
+    props.output_dir = "//lightmaps/"
+    if optional_module("lightmap_apply") is None:
+        refused("lightmap module")
+    else:
+        refused("Save the .blend file first")
