@@ -4,7 +4,9 @@ Each case (tools/make_cycles_light_refs.py, cached in tests/data/cycles_light_*.
 over a white 4 x 4 m plane, baked by Cycles DIFFUSE Direct + Indirect into 32 x 32 texels. Here
 the same light is rebuilt in bpy, converted, and its analytic H (unshadowed: nothing else is in
 the scene) is compared texel by texel: the mean within 2% and the relative RMSE within 5%
-(the issue's parity tolerances); in practice most cases agree to 0.1%.
+(the issue's parity tolerances); in practice most cases agree to 0.1%. A second test runs the
+same cases through the whole pipeline (radiosity_addon.export -> core.solve -> core.incoming_at)
+with the same tolerances.
 
 Two properties of Cycles' bake, both measured on these references, shape the comparison:
   * each bake sample lands uniformly within +-1/4 texel of the texel centre (a box half a texel
@@ -141,7 +143,8 @@ def test_converted_light_matches_cycles_bake(name):
                      "core.PointLight has no soft_falloff field to express it")
     baked = np.load(DATA / f"cycles_light_{name}.npz")["texels"].reshape(-1, 3).astype(np.float64)
     keep = off_diagonal_mask()
-    pred = predicted_texels(items, sky)[keep]
+    sub = 2 if refs.CASES[name]["type"] in ("AREA", "WORLD") else 12    # fine only for hard edges
+    pred = predicted_texels(items, sky, sub=sub)[keep]
     baked = baked[keep]
 
     # Mean over the plane within 2%, per channel.
@@ -223,3 +226,37 @@ def test_black_world_and_no_world_give_no_sky():
     assert lc.world_sky(bpy.context.scene) is None
     bpy.context.scene.world = None
     assert lc.world_sky(bpy.context.scene) is None
+
+
+# ---------------------------------------------------------------- through the whole pipeline
+
+@pytest.mark.parametrize("name", LIT_CASES)
+def test_exported_and_solved_light_matches_cycles_bake(name):
+    # The same cases through export_scene -> core.solve -> core.incoming_at (the LIGHT value the
+    # lightmap bake averages), sampled like Cycles' bake: +-1/4 texel around each centre.
+    from radiosity_addon import export
+    import core
+
+    if name not in INDEX:
+        pytest.skip(f"no cached Cycles reference for {name}")
+    if name == "point_radius_soft" and "soft_falloff" not in getattr(core.PointLight, "__dataclass_fields__", {}):
+        pytest.xfail("core.PointLight has no soft_falloff (Cycles: H = I cos / (d^2 + R^2))")
+    refs.build_case(name)
+    scene, _info = export.export_scene(bpy.context)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW", seed=1))
+    # Fine sub-sampling only where it matters (the hard spot edge); area and sky light is smooth.
+    sub = 2 if refs.CASES[name]["type"] in ("AREA", "WORLD") else 8
+    centres = refs.texel_centres().reshape(-1, 3)
+    offsets = ((np.arange(sub) + 0.5) / sub - 0.5) * 0.5 * refs.PLANE_SIZE / refs.RESOLUTION
+    du, dv = np.meshgrid(offsets, offsets)
+    points = (centres[:, None, :] + np.stack([du.ravel(), dv.ravel(), 0 * du.ravel()], 1)[None]).reshape(-1, 3)
+    H = core.incoming_at(sol, points, np.tile([0.0, 0.0, 1.0], (len(points), 1)), direct_samples=16)
+    ours = H.reshape(len(centres), sub * sub, 3).mean(axis=1)
+
+    keep = off_diagonal_mask()
+    baked = np.load(DATA / f"cycles_light_{name}.npz")["texels"].reshape(-1, 3).astype(np.float64)[keep]
+    ours = ours[keep]
+    mean_ratio = ours.mean(axis=0) / baked.mean(axis=0)
+    assert np.all(np.abs(mean_ratio - 1.0) < MEAN_TOL), f"{name}: ours / Cycles mean = {mean_ratio}"
+    rel_rmse = np.sqrt(np.mean((ours - baked) ** 2, axis=0)) / baked.mean(axis=0)
+    assert np.all(rel_rmse < RMSE_TOL), f"{name}: relative RMSE {rel_rmse}"
