@@ -17,6 +17,8 @@ light with an Emission node of Color (0.5, 1, 0.25) and Strength 2 baked exactly
 0.25) times the plain light; "point_nodes"). Temperature x exposure measured to 0.01% (case
 "point_temperature_exposure": 3000 K, exposure 1.3). A light whose object is invisible to
 diffuse rays (``visible_diffuse`` off) contributes nothing to a diffuse bake (measured: zero).
+The light's Diffuse factor is EEVEE's: Cycles ignores it (measured: 0.5 changed nothing), and
+so does this module.
 
 Point (W): Cycles' point light radiates S / (4 pi) W/sr in every direction, so
     E = S cos / (4 pi d^2),  H = E / pi = S cos / (4 pi^2 d^2),  PointLight.intensity = S / (4 pi^2).
@@ -49,6 +51,21 @@ World: a uniform Background of Color x Strength is a sky of that radiance, and a
     open to the whole hemisphere bakes H = radiance (measured 1.0000003). In Blender 5.0 a World
     always uses its node tree (``use_nodes`` cannot be turned off and World.color is ignored);
     World.color is used only for a world without a node tree (or use_nodes off, Blender 4.x).
+
+Agreement per cached case (tests/blender/test_light_conversion.py; Cycles mean / ours, and the
+per-texel RMSE relative to the mean, off the receiver's triangle diagonal, prediction averaged
+over Cycles' +-1/4 texel bake jitter; Blender 5.0.1):
+
+    point                        1.00002   0.06%     area_square        1.00000   0.05%
+    point_radius_sphere          1.00001   0.04%     area_rectangle     0.99999   0.06%
+    point_radius_soft            0.95749   7.49% (*) area_disk          0.99998   0.06%
+    point_temperature_exposure   1.00000   0.03%     area_ellipse       0.99998   0.08%
+    point_nodes                  1.00000   0.06%     area_unnormalized  0.99999   0.05%
+    spot (blend 0.4)             0.99988   0.28%     area_scaled        0.99999   0.05%
+    spot_hard (blend 0)          0.99921   1.06%     world              1.00001   0.00%
+    sun                          1.00000   0.00%     sun_angle          1.00001   0.01%
+
+    (*) until core.PointLight gains soft_falloff (H = I cos / (d^2 + R^2)); with it, exact.
 
 Both functions take Blender data and return core objects, nothing else; they never modify the
 scene. Approximations are appended to the optional ``warnings`` list as one sentence each.
