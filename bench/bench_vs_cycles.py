@@ -13,7 +13,7 @@ the UV map "BenchLightmap", then
 Seconds: Cycles' = the bake calls only (bench.cycles_bake); ours = solve + lightmap bake (the
 unwrap is shared, its time reported apart). Both on the same 2-core machine, 2 threads.
 
-References are cached in bench/cache/ (keyed by scene, density, samples, seed, Blender version).
+References (not the sweep points, which are timed afresh) are cached in bench/cache/ (keyed by scene, density, samples, seed, Blender version).
 Results go to bench/cache/results_<scene>.json; ``--report`` (or the end of a full run) writes
 docs/benchmarks.md and docs/speed_vs_error.png from every results file present.
 
@@ -129,8 +129,8 @@ def prepare(name):
 
 # ---------------------------------------------------------------- Cycles
 
-def cycles_bake(p, spp, seed):
-    """Cycles' bake of the prepared scene: (images, masks, seconds), cached on disk."""
+def cycles_bake(p, spp, seed, cache=True):
+    """Cycles' bake of the prepared scene: (images, masks, seconds), cached on disk if ``cache``."""
     import bpy
     from bench.cycles_bake import bake_diffuse
 
@@ -138,7 +138,7 @@ def cycles_bake(p, spp, seed):
     key = (f"{p.name}_tpm{cfg['texels_per_meter']:g}_spp{spp}_seed{seed}_"
            f"b{BOUNCES}_{bpy.app.version_string.replace(' ', '')}")
     path = CACHE / f"cycles_{key}.npz"
-    if path.exists():
+    if cache and path.exists():
         d = np.load(path, allow_pickle=False)
         names = [str(n) for n in d["names"]]
         return ({n: d[f"img_{i}"] for i, n in enumerate(names)},
@@ -146,6 +146,8 @@ def cycles_bake(p, spp, seed):
     names = list(p.objects.values())
     res = bake_diffuse(names, uv_map=UV_NAME, resolution=p.resolution, samples=spp, seed=seed,
                        max_bounces=BOUNCES, diffuse_bounces=BOUNCES, threads=2)
+    if not cache:
+        return res.images, res.masks, res.seconds
     CACHE.mkdir(parents=True, exist_ok=True)
     arrays = {f"img_{i}": res.images[n] for i, n in enumerate(names)}
     arrays.update({f"mask_{i}": res.masks[n] for i, n in enumerate(names)})
@@ -211,7 +213,7 @@ def run_scene(name, quick=False, reference_only=False):
     # Cycles' sample-count sweep (seed 1: independent of the reference's noise).
     out["cycles"] = []
     for spp in (cfg["cycles_spp"][:3] if quick else cfg["cycles_spp"]):
-        img, mask, secs = cycles_bake(p, spp, seed=1)
+        img, mask, secs = cycles_bake(p, spp, seed=1, cache=False)    # timed afresh every run
         e = errors(p, img, mask, ref_img, ref_mask)
         out["cycles"].append(dict(spp=spp, seconds=secs, error_median=e.median,
                                   error_area=e.area_weighted, per_object=e.per_object,
