@@ -58,7 +58,7 @@ SCENES = {
                      ref_spp=16384, cycles_spp=[16, 64, 256, 1024],
                      ours=["PREVIEW", "MEDIUM", "HIGH"]),
     "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
-                          ref_spp=16384, cycles_spp=[16, 64, 256, 1024],
+                          ref_spp=8192, cycles_spp=[16, 64, 256],
                           ours=["PREVIEW", "MEDIUM", "HIGH"]),
 }
 
@@ -265,32 +265,44 @@ def _interp_log(xs, ys, x):
 
 
 def headline(res, target=0.05):
-    """Speed-up at equal error (``target``) and error ratio at equal time, from the sweeps."""
+    """Speed-up at equal error and error ratio at equal time, against a fit of Cycles' sweep.
+
+    Cycles' error falls like a power of its seconds (1/sqrt(spp) for Monte Carlo); the fit uses
+    its sweep points whose error is at least 3x the reference's own (closer ones measure the
+    reference). For each of our points: Cycles' seconds to reach our error / our seconds, and
+    Cycles' error at our seconds / our error. ``target``: the same at a fixed error (5%), using
+    our fastest point at or below it.
+    """
     cyc = sorted(res.get("cycles", []), key=lambda r: r["seconds"])
     ours = sorted(res.get("ours", []), key=lambda r: r["seconds"])
-    if len(cyc) < 2 or not ours:
+    floor = 3.0 * res.get("reference", {}).get("own_error_median", 0.0)
+    fit_pts = [r for r in cyc if r["error_median"] >= floor and r["seconds"] > 0]
+    if len(fit_pts) < 2 or not ours:
         return {}
-    out = {}
-    # Cycles' seconds to reach the target: its error falls like 1/sqrt(spp), so extrapolate along
-    # the fitted power law when the target is past the last point.
-    cs = np.log([r["seconds"] for r in cyc])
-    ce = np.log([r["error_median"] for r in cyc])
+    cs = np.log([r["seconds"] for r in fit_pts])
+    ce = np.log([r["error_median"] for r in fit_pts])
     slope, icpt = np.polyfit(cs, ce, 1)
-    out["cycles_fit_slope"] = float(slope)
-    t_cycles = math.exp((math.log(target) - icpt) / slope)
+
+    def cycles_seconds(err):
+        return math.exp((math.log(err) - icpt) / slope)
+
+    def cycles_error(sec):
+        return math.exp(icpt + slope * math.log(sec))
+
+    out = dict(cycles_fit_slope=float(slope), cycles_fit_points=len(fit_pts))
     ok = [r for r in ours if r["error_median"] <= target]
     if ok:
-        t_ours = min(r["seconds"] for r in ok)
-        out["target"] = target
-        out["ours_seconds_at_target"] = t_ours
-        out["cycles_seconds_at_target"] = t_cycles
-        out["speedup_at_target"] = t_cycles / t_ours
-    # At equal time: Cycles' error (from the fit) at each of our points' seconds.
-    out["error_ratio_at_equal_time"] = [
+        best = min(ok, key=lambda r: r["seconds"])
+        out.update(target=target, ours_quality_at_target=best["quality"],
+                   ours_seconds_at_target=best["seconds"], cycles_seconds_at_target=cycles_seconds(target),
+                   speedup_at_target=cycles_seconds(target) / best["seconds"])
+    out["points"] = [
         dict(quality=r["quality"], seconds=r["seconds"], ours=r["error_median"],
-             cycles=math.exp(icpt + slope * math.log(r["seconds"])),
-             ratio=math.exp(icpt + slope * math.log(r["seconds"])) / r["error_median"])
-        for r in ours]
+             cycles_seconds_same_error=cycles_seconds(r["error_median"]),
+             speedup=cycles_seconds(r["error_median"]) / r["seconds"],
+             cycles_error_same_time=cycles_error(r["seconds"]),
+             error_ratio=cycles_error(r["seconds"]) / r["error_median"])
+        for r in ours if r["error_median"] > 0]
     return out
 
 
@@ -372,18 +384,25 @@ def write_report(results):
         h = headline(res)
         lines.append("")
         if h.get("speedup_at_target"):
-            lines.append(f"At {100 * h['target']:.0f}% error: ours {h['ours_seconds_at_target']:.2f} s, "
-                         f"Cycles about {h['cycles_seconds_at_target']:.1f} s (power-law fit of its sweep, "
-                         f"slope {h['cycles_fit_slope']:.2f}), so **{h['speedup_at_target']:.0f}x faster**.")
+            lines.append(f"At {100 * h['target']:.0f}% error: ours ({h['ours_quality_at_target']}) "
+                         f"{h['ours_seconds_at_target']:.2f} s, Cycles about {h['cycles_seconds_at_target']:.1f} s "
+                         f"(power-law fit of {h['cycles_fit_points']} sweep points, slope "
+                         f"{h['cycles_fit_slope']:.2f}): **{h['speedup_at_target']:.0f}x faster**.")
         elif h:
-            lines.append("None of our presets reached 5% error on this scene.")
-        for q in h.get("error_ratio_at_equal_time", []):
-            lines.append(f"- At {q['seconds']:.2f} s ({q['quality']}): ours {100 * q['ours']:.2f}%, "
-                         f"Cycles about {100 * q['cycles']:.1f}%: {q['ratio']:.1f}x less error.")
+            lines.append(f"None of our presets reached {100 * 0.05:.0f}% error on this scene.")
+        for q in h.get("points", []):
+            lines.append(f"- {q['quality']}: {100 * q['ours']:.2f}% in {q['seconds']:.2f} s. Cycles needs about "
+                         f"{q['cycles_seconds_same_error']:.1f} s for that error ({q['speedup']:.1f}x), and has "
+                         f"about {100 * q['cycles_error_same_time']:.1f}% in the same time "
+                         f"({q['error_ratio']:.1f}x the error).")
         worst = sorted((res.get("ours") or [{}])[-1].get("per_object", {}).items(), key=lambda kv: -kv[1])[:3]
         if worst:
             lines.append("- Worst objects for our best preset: "
                          + ", ".join(f"{n} {100 * e:.1f}%" for n, e in worst) + ".")
+        ratios = (res.get("ours") or [{}])[-1].get("mean_ratio", {})
+        if ratios:
+            lines.append("- Mean of ours / reference per object (best preset; 1 = no bias): "
+                         + ", ".join(f"{n} {r:.3f}" for n, r in ratios.items()) + ".")
         lines.append("")
     (DOCS / "benchmarks.md").write_text("\n".join(lines) + "\n")
     log(f"wrote {DOCS / 'benchmarks.md'} and {DOCS / 'speed_vs_error.png'}")
