@@ -332,6 +332,10 @@ def write_report(results):
         if ref:
             ax.axhline(100 * ref["own_error_median"], color=c, lw=0.6, ls=":")
     ax.axhline(5.0, color="grey", lw=0.8)
+    from matplotlib.ticker import FuncFormatter
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "1235" else ""))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
     ax.set_xlabel("seconds (2 cores)")
     ax.set_ylabel("error: median over objects of RMSE / mean (%)")
     ax.set_title("Lightmap error against time, ours and Cycles' bake, same layout")
