@@ -64,14 +64,16 @@ def _output_paths(files, output):
     """The path each input is saved to; raises ValueError for an --output that cannot work."""
     if output is None:
         return [os.path.abspath(f) for f in files]
-    output = os.path.abspath(output)
+    if len(files) > 1 and output.lower().endswith(".blend") and not os.path.isdir(output):
+        raise ValueError(f"--output {output!r}: with {len(files)} inputs it must be a folder")
     is_dir = os.path.isdir(output) or output.endswith(os.sep) or len(files) > 1
+    output = os.path.abspath(output)
     if is_dir:
         if os.path.exists(output) and not os.path.isdir(output):
             raise ValueError(f"--output {output!r} is a file; with {len(files)} inputs it must be a folder")
         os.makedirs(output, exist_ok=True)
         return [os.path.join(output, os.path.basename(f)) for f in files]
-    if output.lower().endswith(".blend") is False:
+    if not output.lower().endswith(".blend"):
         raise ValueError(f"--output {output!r}: expected a .blend file or a folder")
     return [output]
 

@@ -1,0 +1,93 @@
+"""The batch command line: ``blender -c radiosity bake ...`` is ``cli.cli_command(argv)``; the bpy
+module has no ``-c``, so it is called directly, and the repo entry points run in subprocesses."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from conftest import ROOT, SAMPLES_DIR, attribute_values, open_blend  # noqa: E402
+
+FAST = ["--target", "VERTEX_COLORS", "--quality", "PREVIEW", "--element-size", "0.5"]
+
+
+@pytest.fixture
+def cornell_copy(tmp_path):
+    path = tmp_path / "in" / "cornell.blend"
+    path.parent.mkdir()
+    shutil.copy(SAMPLES_DIR / "cornell_box.blend", path)
+    return path
+
+
+def broken_file(tmp_path):
+    path = tmp_path / "in" / "broken.blend"
+    path.parent.mkdir(exist_ok=True)
+    path.write_bytes(b"BLENDER-v999 this is not a blend file" * 10)
+    return path
+
+
+def test_cli_command_is_registered(addon):
+    from radiosity_addon import cli
+    assert cli._handle is not None
+
+
+def test_cli_bakes_a_file(addon, cornell_copy, tmp_path, capfd):
+    from radiosity_addon import cli
+    out = tmp_path / "out" / "baked.blend"
+    out.parent.mkdir()
+    code = cli.cli_command(["bake", str(cornell_copy), "--output", str(out), "--bake-type", "LIGHT", *FAST])
+    assert code == 0
+    err = capfd.readouterr().err
+    assert "1 of 1 file(s) baked" in err and "%" in err  # summary and progress on stderr
+    open_blend(out)
+    values = attribute_values(bpy.data.objects["Floor"].data)
+    assert values is not None and values[:, :3].max() > 0
+    # The input was not modified.
+    open_blend(cornell_copy)
+    assert bpy.data.objects["Floor"].data.color_attributes.get("Radiosity") is None
+
+
+def test_cli_skips_broken_file_and_fails(addon, cornell_copy, tmp_path, capfd):
+    from radiosity_addon import cli
+    broken = broken_file(tmp_path)
+    missing = tmp_path / "in" / "missing.blend"
+    outdir = tmp_path / "out"
+    code = cli.cli_command(["bake", str(broken), str(missing), str(cornell_copy), "--output", str(outdir),
+                            "--vertex-mode", "ELEMENT_MESH", *FAST])
+    assert code == 1
+    err = capfd.readouterr().err
+    assert "FAILED" in err and "broken.blend" in err and "1 of 3 file(s) baked" in err
+    assert (outdir / "cornell.blend").exists() and not (outdir / "broken.blend").exists()
+    open_blend(outdir / "cornell.blend")
+    assert "Radiosity Results" in bpy.data.collections
+
+
+def test_cli_bad_arguments(addon, tmp_path):
+    from radiosity_addon import cli
+    assert cli.cli_command(["bake"]) == 2
+    assert cli.cli_command(["bake", "a.blend", "--quality", "ULTRA"]) == 2
+    assert cli.cli_command(["bake", "a.blend", "b.blend", "--output", str(tmp_path / "x.blend")]) == 2
+    assert not (tmp_path / "x.blend").exists()
+
+
+def run(args, cwd):
+    env = dict(os.environ)
+    env.pop("PYTHONPATH", None)
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_repo_entry_points_exit_codes(tmp_path):
+    broken = broken_file(tmp_path)
+    # The script works from any directory; the module form from the repository root.
+    proc = run([str(ROOT / "tools" / "radiosity_cli.py"), "bake", str(broken)], cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr
+    assert "FAILED" in proc.stderr and "0 of 1 file(s) baked" in proc.stderr
+    proc = run(["-m", "radiosity_addon.cli", "bake"], cwd=ROOT)
+    assert proc.returncode == 2, proc.stderr
