@@ -32,6 +32,7 @@ def main(argv):
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=4096)
     ap.add_argument("--output", default=OUT)
+    ap.add_argument("--bounces", type=int, default=64, help="0 gives direct light only (for diagnosis)")
     args = ap.parse_args(argv)
 
     bpy.ops.wm.open_mainfile(filepath=SAMPLE)
@@ -43,7 +44,7 @@ def main(argv):
     cy.use_adaptive_sampling = False
     cy.sample_clamp_direct = 0.0
     cy.sample_clamp_indirect = 0.0
-    cy.max_bounces = cy.diffuse_bounces = 64
+    cy.max_bounces = cy.diffuse_bounces = args.bounces
     cy.glossy_bounces = cy.transmission_bounces = cy.transparent_max_bounces = 0
     cy.use_denoising = False
     cy.seed = 0
@@ -73,8 +74,8 @@ def main(argv):
         "what": "mean over face corners of a Cycles DIFFUSE bake (DIRECT+INDIRECT, no COLOR) to a "
                 "FLOAT_COLOR CORNER attribute, per object of sample_blends/cornell_box.blend",
         "blender": bpy.app.version_string, "samples": args.samples, "seconds": round(seconds, 1),
-        "settings": {"adaptive": False, "clamp_direct": 0.0, "clamp_indirect": 0.0, "max_bounces": 64,
-                     "diffuse_bounces": 64},
+        "settings": {"adaptive": False, "clamp_direct": 0.0, "clamp_indirect": 0.0,
+                     "max_bounces": args.bounces, "diffuse_bounces": args.bounces},
         "means": means,
     }
     os.makedirs(os.path.dirname(args.output), exist_ok=True)
