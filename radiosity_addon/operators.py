@@ -157,6 +157,59 @@ def bake(context, progress=None, cancel=None):
     return job.notes + finish(context, job, solution), solution
 
 
+class BackgroundSolve:
+    """The solve of a ``BakeJob`` on a worker thread that touches no bpy.
+
+    The main thread calls ``start()``, then ``progress()`` from a timer, ``cancel()`` on Esc, and
+    reads ``result`` once ``alive`` is False: ('ok', solution) | ('cancelled', None) |
+    ('error', exception, traceback text).
+    """
+
+    def __init__(self, job):
+        self.job = job
+        self._lock = threading.Lock()
+        self._progress = (0.0, "Starting")
+        self._cancel = threading.Event()
+        self.result = None
+        self._thread = threading.Thread(target=self._work, name="radiosity-solve", daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    @property
+    def alive(self):
+        return self._thread.is_alive()
+
+    @property
+    def cancelled(self):
+        return self._cancel.is_set()
+
+    def progress(self):
+        """(fraction in [0, 1], message) as last reported by the core."""
+        with self._lock:
+            return self._progress
+
+    def cancel(self):
+        self._cancel.set()
+
+    def join(self, timeout=None):
+        self._thread.join(timeout)
+
+    def _report(self, fraction, message=""):
+        with self._lock:
+            self._progress = (float(fraction), str(message))
+
+    def _work(self):
+        core = get_core()
+        try:
+            self.result = ('ok', run_solve(self.job, self._report, self._cancel.is_set))
+        except core.Cancelled:
+            self.result = ('cancelled', None)
+        except Exception as exc:  # reported on the main thread
+            self.result = ('error', exc, traceback.format_exc())
+
+
 _running = threading.Event()  # one bake at a time
 
 
@@ -165,7 +218,7 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
 
     bl_idname = "radiosity.bake"
     bl_label = "Bake Radiosity"
-    bl_options = {'REGISTER'}
+    bl_options = {'REGISTER', 'UNDO'}
 
     @classmethod
     def poll(cls, context):
@@ -212,48 +265,26 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
             return {'CANCELLED'}
         for line in self._job.notes:
             self.report({'INFO'}, line)
-        self._lock = threading.Lock()
-        self._progress = (0.0, "Starting")
-        self._cancel = threading.Event()
-        self._result = None   # ('ok', solution) | ('cancelled', None) | ('error', exception, traceback)
         self._t0 = time.perf_counter()
-        self._thread = threading.Thread(target=self._work, name="radiosity-solve", daemon=True)
         _running.set()
         wm = context.window_manager
         wm.progress_begin(0, 100)
         self._timer = wm.event_timer_add(0.2, window=context.window)
         wm.modal_handler_add(self)
-        self._thread.start()
+        self._solve = BackgroundSolve(self._job).start()
         return {'RUNNING_MODAL'}
-
-    def _work(self):
-        """Worker thread: the core only, never bpy."""
-        core = get_core()
-
-        def progress(fraction, message=""):
-            with self._lock:
-                self._progress = (float(fraction), str(message))
-
-        try:
-            sol = run_solve(self._job, progress, self._cancel.is_set)
-            self._result = ('ok', sol)
-        except core.Cancelled:
-            self._result = ('cancelled', None)
-        except Exception as exc:  # reported on the main thread
-            self._result = ('error', exc, traceback.format_exc())
 
     def modal(self, context, event):
         if event.type == 'ESC' and event.value == 'PRESS':
-            self._cancel.set()
+            self._solve.cancel()
             self._status(context, "Radiosity: cancelling...")
             return {'RUNNING_MODAL'}
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
-        if self._thread.is_alive():
-            with self._lock:
-                fraction, message = self._progress
+        if self._solve.alive:
+            fraction, message = self._solve.progress()
             context.window_manager.progress_update(100 * fraction)
-            if not self._cancel.is_set():
+            if not self._solve.cancelled:
                 self._status(context, f"Radiosity: {100 * fraction:.0f}%  {message}  (Esc to cancel)")
             return {'RUNNING_MODAL'}
         return self._done(context)
@@ -271,30 +302,30 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
 
     def _done(self, context):
         self._cleanup(context)
-        kind = self._result[0] if self._result else 'error'
-        if kind == 'cancelled':
+        result = self._solve.result or ('error', RuntimeError("the solve thread stopped"), "")
+        if result[0] == 'cancelled':
             self.report({'WARNING'}, "Bake cancelled: nothing was changed")
             return {'CANCELLED'}
-        if kind == 'error':
-            exc = self._result[1] if self._result else RuntimeError("the solve thread stopped")
+        if result[0] == 'error':
+            exc = result[1]
             if isinstance(exc, get_core().InputError):
                 self.report({'ERROR'}, str(exc))
             else:
-                print(self._result[2] if self._result else "", file=sys.stderr)
+                print(result[2], file=sys.stderr)
                 self.report({'ERROR'}, f"Bake failed: {exc} (details in the system console)")
             return {'CANCELLED'}
         try:
-            notes = finish(context, self._job, self._result[1])
+            notes = finish(context, self._job, result[1])
         except BakeError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
-        self._report_done(notes, self._result[1], time.perf_counter() - self._t0)
+        self._report_done(notes, result[1], time.perf_counter() - self._t0)
         return {'FINISHED'}
 
     def cancel(self, context):
         # Blender ends the operator (file load, window closed): stop the worker, write nothing.
-        self._cancel.set()
-        self._thread.join(timeout=30)
+        self._solve.cancel()
+        self._solve.join(timeout=30)
         self._cleanup(context)
 
 

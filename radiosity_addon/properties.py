@@ -59,15 +59,19 @@ class RadiositySceneSettings(bpy.types.PropertyGroup):
                     "(unitless); 0 uses the quality preset's value. Range 0 to 0.5; typical 0.001")
     target: EnumProperty(
         name="Target", items=TARGET_ITEMS, default='IMAGE_TEXTURES',
-        description="Where the result goes, in Cycles' bake vocabulary: lightmap images or color attributes")
+        description="Where the result goes, in Cycles' bake vocabulary: lightmap images or color attributes "
+                    "(one of the two). Typical: Image Textures for game or real-time use, Color Attributes "
+                    "for quick previews and finely meshed scenes")
     bake_type: EnumProperty(
         name="Bake Type", items=BAKE_TYPE_ITEMS, default='COMBINED',
-        description="Which quantity to store: incoming light (Light) or outgoing radiance (Combined), both "
-                    "in Blender's emission units (Emission Color x Strength)")
+        description="Which quantity to store (one of the two): incoming light (Light) or outgoing radiance "
+                    "(Combined), both in Blender's emission units (Emission Color x Strength), 0 and up. "
+                    "Typical: Combined to show the result directly, Light to multiply by textures later")
     vertex_mode: EnumProperty(
         name="Write To", items=VERTEX_MODE_ITEMS, default='MESH_VERTICES',
-        description="For Color Attributes: write onto the objects' own meshes, or add new meshes at element "
-                    "resolution")
+        description="For Color Attributes (one of the two): write onto the objects' own meshes, or add new "
+                    "meshes at element resolution. Typical: Mesh Vertices for finely meshed objects, Element "
+                    "Mesh for coarse ones, instances, curves and text")
     output_dir: StringProperty(
         name="Output Folder", default="//lightmaps/", subtype='DIR_PATH',
         options={'PATH_SUPPORTS_BLEND_RELATIVE'},
@@ -111,7 +115,8 @@ class RadiosityObjectSettings(bpy.types.PropertyGroup):
                     "to 4096; typical 0 (or 2-4x the scene's value for a hero object)")
     lightmap: PointerProperty(
         name="Lightmap", type=bpy.types.Image,
-        description="The lightmap image the last Image Textures bake wrote for this object (set by the bake)")
+        description="The lightmap image (linear, float) the last Image Textures bake wrote for this object; "
+                    "empty until then. Typical: left to the bake, which sets and replaces it")
 
 
 def solver_settings(props, core):

@@ -72,6 +72,37 @@ def test_cancelled_rebake_keeps_previous_results(sample):
     assert all(np.array_equal(after[k], values[k]) for k in values)
 
 
+def test_worker_thread_reports_progress_and_cancels(sample):
+    """The modal operator's worker: progress reaches the main thread, cancel stops it cleanly,
+    and nothing changes until the main thread writes a finished solution."""
+    import time
+    from radiosity_addon import operators
+    sample("white_room")
+    before = snapshot()
+    job = operators.prepare(bpy.context)
+    worker = operators.BackgroundSolve(job).start()
+    t0 = time.perf_counter()
+    while worker.alive and worker.progress()[0] <= 0.0 and time.perf_counter() - t0 < 60:
+        time.sleep(0.01)
+    assert worker.progress()[0] > 0.0
+    worker.cancel()
+    worker.join(60)
+    assert not worker.alive and worker.result[0] == 'cancelled'
+    assert snapshot() == before
+
+    job = operators.prepare(bpy.context)
+    job.settings.tolerance = 0.05
+    worker = operators.BackgroundSolve(job).start()
+    ticks = 0
+    while worker.alive:  # the main thread stays free while the worker solves
+        ticks += 1
+        time.sleep(0.02)
+    assert worker.result[0] == 'ok', worker.result
+    assert snapshot() == before
+    operators.finish(bpy.context, job, worker.result[1])
+    assert attribute_values(bpy.data.objects["Floor"].data) is not None
+
+
 def test_failed_solve_leaves_file_unchanged(sample, monkeypatch):
     from radiosity_addon import operators
     sample("cornell_box")
