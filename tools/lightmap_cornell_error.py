@@ -1,6 +1,6 @@
 """Cornell box lightmap at 16 texels/m against the cached Cycles reference: error and seconds.
 
-Error metric (the parity issue's): per object, RMSE over its texels against the reference divided
+Error metric (the parity issue's, bench/metrics.py): per object, RMSE over its texels against the reference divided
 by the reference's mean over them; the median and the area-weighted mean over objects. Texels
 compared: those whose centre lies inside one of the object's triangles (not on an edge) and that
 Cycles wrote itself (its margin is 0). The reference is two Cycles bakes with different seeds
@@ -38,6 +38,7 @@ def cornell_errors(result, names, ref, visible_only=False):
     visible_only : also leave out texels whose samples all lay inside geometry (under a box).
     """
     from core import lightmap as lm
+    from bench.metrics import relative_rmse
 
     out = {}
     for lmap in result.lightmaps:
@@ -48,7 +49,7 @@ def cornell_errors(result, names, ref, visible_only=False):
             mask &= np.isin(lmap.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED))
         ours, theirs = lmap.image[mask].astype(np.float64), cyc[mask].astype(np.float64)
         mean_ref = theirs.mean(axis=0)
-        err = float(np.sqrt(np.mean((ours - theirs) ** 2)) / mean_ref.mean())
+        err = relative_rmse(ours, theirs)   # the project's one metric (bench/metrics.py)
         noise = float(np.sqrt(np.mean(ref[name + "__half"][mask].astype(np.float64) ** 2)) / mean_ref.mean())
         out[name] = dict(mean_rel=(ours.mean(axis=0) - mean_ref) / mean_ref, texel_error=err, noise=noise,
                          texels=int(mask.sum()))
