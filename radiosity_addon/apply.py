@@ -11,7 +11,8 @@ Two ways to write (``scene.radiosity.vertex_mode``):
 Bookkeeping: a bake marks what it created, and only that is ever removed or replaced:
 - a mesh whose ``Radiosity`` attribute a bake created carries ``mesh["radiosity_attribute"]``
   (the attribute's name) and the active/render colour names it replaced, to restore on clear;
-- result objects, their meshes and the results collection carry ``["radiosity_result"]``.
+- result objects and their meshes carry ``["radiosity_result"]``, the results collection carries
+  it with the scene's name (each scene has its own; clearing one scene leaves the others').
 A ``Radiosity`` attribute the user made (no marker) is never overwritten: that object is skipped
 with a note.
 """
@@ -67,18 +68,24 @@ def remove_vertex_attribute(mesh):
     return True
 
 
-def remove_result_objects():
-    """Remove every object, mesh and collection an Element Mesh bake created. Returns the count."""
+def _is_results_collection(coll, scene):
+    """A results collection of ``scene`` (the marker holds the scene's name)."""
+    return coll.get(RESULT_KEY) == scene.name_full
+
+
+def remove_result_objects(scene):
+    """Remove the objects, meshes and collection an Element Mesh bake of ``scene`` created.
+
+    Returns the number of objects removed. Results of other scenes are left alone.
+    """
     count = 0
-    for ob in [ob for ob in bpy.data.objects if RESULT_KEY in ob.keys()]:
+    for ob in [ob for ob in scene.objects if RESULT_KEY in ob.keys()]:
         mesh = ob.data
         bpy.data.objects.remove(ob, do_unlink=True)
         count += 1
         if mesh is not None and mesh.users == 0 and RESULT_KEY in mesh.keys():
             bpy.data.meshes.remove(mesh)
-    for mesh in [m for m in bpy.data.meshes if RESULT_KEY in m.keys() and m.users == 0]:
-        bpy.data.meshes.remove(mesh)
-    for coll in [c for c in bpy.data.collections if RESULT_KEY in c.keys()]:
+    for coll in [c for c in bpy.data.collections if _is_results_collection(c, scene)]:
         if len(coll.all_objects) == 0 and len(coll.children) == 0:
             bpy.data.collections.remove(coll)
     return count
@@ -87,7 +94,7 @@ def remove_result_objects():
 def clear_vertex_results(scene):
     """Remove all Color Attributes outputs (both modes) of earlier bakes. Returns (meshes, objects)."""
     meshes = sum(1 for mesh in _scene_meshes(scene) if remove_vertex_attribute(mesh))
-    objects = remove_result_objects()
+    objects = remove_result_objects(scene)
     return meshes, objects
 
 
@@ -159,10 +166,10 @@ def write_mesh_vertices(context, info, solution, bake_type):
 
 
 def _results_collection(scene):
-    coll = next((c for c in bpy.data.collections if RESULT_KEY in c.keys()), None)
+    coll = next((c for c in bpy.data.collections if _is_results_collection(c, scene)), None)
     if coll is None:
         coll = bpy.data.collections.new(COLLECTION)
-        coll[RESULT_KEY] = 1
+        coll[RESULT_KEY] = scene.name_full
     if coll.name not in scene.collection.children:
         scene.collection.children.link(coll)
     return coll

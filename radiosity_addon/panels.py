@@ -84,7 +84,7 @@ class RADIOSITY_PT_object(bpy.types.Panel):
     @classmethod
     def poll(cls, context):
         ob = context.object
-        return ob is not None and (ob.type in GEOMETRY_TYPES or ob.instance_type == 'COLLECTION')
+        return ob is not None and (ob.type in GEOMETRY_TYPES | {'LIGHT'} or ob.instance_type == 'COLLECTION')
 
     def draw_header(self, context):
         self.layout.prop(context.object.radiosity, "include", text="")
@@ -94,6 +94,9 @@ class RADIOSITY_PT_object(bpy.types.Panel):
         layout.use_property_split = True
         layout.use_property_decorate = False
         rs = context.object.radiosity
+        if context.object.type == 'LIGHT':
+            layout.label(text="Include in Bake (header) is the only setting of a lamp")
+            return
         col = layout.column()
         col.active = rs.include
         col.prop(rs, "casts_shadows")

@@ -92,7 +92,9 @@ def snapshot():
             materials=[m.name_full if m else None for m in mesh.materials],
             n_loops=len(mesh.loops))
     state["mesh_data"] = meshes
-    state["object_data"] = {ob.name_full: dict(keys=sorted(ob.keys()),
+    # Blender 4.5 stores registered properties (ob.radiosity) among the custom properties, created
+    # on first read; 5.0 keeps them apart. Reading our own settings is not a change of user data.
+    state["object_data"] = {ob.name_full: dict(keys=sorted(k for k in ob.keys() if k != "radiosity"),
                                                data=ob.data.name_full if ob.data else None,
                                                collections=sorted(c.name_full for c in ob.users_collection))
                             for ob in bpy.data.objects}

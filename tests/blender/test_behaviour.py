@@ -206,3 +206,20 @@ def test_refuses_relative_output_folder_in_unsaved_file(addon):
         refused("lightmap module")
     else:
         refused("Save the .blend file first")
+
+
+def test_results_of_other_scenes_are_left_alone(sample):
+    a = sample("cornell_box", vertex_mode='ELEMENT_MESH', **FAST)
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    results_a = sorted(ob.name for ob in a.objects if "radiosity_result" in ob.keys())
+    b = bpy.data.scenes.new("Other")
+    for name in ("Floor", "Ceiling", "Light"):
+        b.collection.objects.link(bpy.data.objects[name])
+    for key, value in dict(target='VERTEX_COLORS', quality='PREVIEW', vertex_mode='ELEMENT_MESH', **FAST).items():
+        setattr(b.radiosity, key, value)
+    bpy.context.window.scene = b
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    assert len([ob for ob in b.objects if "radiosity_result" in ob.keys()]) == 3
+    assert bpy.ops.radiosity.clear() == {'FINISHED'}
+    assert not [ob for ob in b.objects if "radiosity_result" in ob.keys()]
+    assert sorted(ob.name for ob in a.objects if "radiosity_result" in ob.keys()) == results_a
