@@ -52,13 +52,13 @@ BOUNCES = 64
 # Cycles sample counts to sweep and our presets (name, core.Settings.from_quality args).
 SCENES = {
     "cornell_box": dict(blend="sample_blends/cornell_box.blend", texels_per_meter=8.0,
-                        ref_spp=65536, cycles_spp=[16, 64, 256, 1024, 4096],
+                        ref_spp=32768, cycles_spp=[16, 64, 256, 1024, 4096],
                         ours=["PREVIEW", "MEDIUM", "HIGH", "PRODUCTION"]),
     "sun_room": dict(blend="sample_blends/sun_room.blend", texels_per_meter=4.0,
-                     ref_spp=16384, cycles_spp=[16, 64, 256, 1024],
+                     ref_spp=8192, cycles_spp=[16, 64, 256, 1024],
                      ours=["PREVIEW", "MEDIUM", "HIGH"]),
     "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
-                          ref_spp=8192, cycles_spp=[16, 64, 256],
+                          ref_spp=4096, cycles_spp=[16, 64, 256],
                           ours=["PREVIEW", "MEDIUM", "HIGH"]),
 }
 
