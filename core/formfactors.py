@@ -242,6 +242,15 @@ def hemicube_directions(res: int):
     return dirs, w / w.sum()
 
 
+def fixed_frames(normals):
+    """(N, 3, 3) orthonormal frames with z = unit ``normals`` (N, 3), tangent from a fixed axis."""
+    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t = np.cross(n, helper)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    return np.stack([t, np.cross(n, t), n], axis=1)
+
+
 def random_frames(normals, rng):
     """(N, 3, 3) orthonormal frames with z = normal, randomly rotated about it (anti-aliasing)."""
     n = normals / np.linalg.norm(normals, axis=1, keepdims=True)

@@ -89,3 +89,36 @@ def scene_from_objects(objects, **scene_kwargs):
 def cornell_box_scene(**scene_kwargs):
     """The Cornell box as one ``Scene`` and its object names."""
     return scene_from_objects(cornell_box(), **scene_kwargs)
+
+
+def room(size, reflectance=WHITE, open_front=False):
+    """The six inward-facing walls of a box room [0, sx] x [0, sy] x [0, sz] as separate objects."""
+    sx, sy, sz = size
+    walls = {
+        "Floor": quad([(0, 0, 0), (sx, 0, 0), (sx, sy, 0), (0, sy, 0)], reflectance),
+        "Ceiling": quad([(0, 0, sz), (0, sy, sz), (sx, sy, sz), (sx, 0, sz)], reflectance),
+        "BackWall": quad([(0, sy, 0), (sx, sy, 0), (sx, sy, sz), (0, sy, sz)], reflectance),
+        "LeftWall": quad([(0, 0, 0), (0, sy, 0), (0, sy, sz), (0, 0, sz)], reflectance),
+        "RightWall": quad([(sx, 0, 0), (sx, 0, sz), (sx, sy, sz), (sx, sy, 0)], reflectance),
+    }
+    if not open_front:
+        walls["FrontWall"] = quad([(0, 0, 0), (0, 0, sz), (sx, 0, sz), (sx, 0, 0)], reflectance)
+    return walls
+
+
+def computer_room():
+    """A "computer room" after Nishita & Nakamae (1985): desks with monitors and towers in rows
+    under six ceiling light panels (radiance 6, 1 cm under the ceiling), in a 6 x 5 x 3 m room."""
+    objects = room((6.0, 5.0, 3.0), (0.7, 0.7, 0.65))
+    desk_colour, screen, tower = (0.55, 0.4, 0.25), (0.05, 0.05, 0.06), (0.8, 0.8, 0.78)
+    for i, x in enumerate((1.2, 3.0, 4.8)):
+        for j, y in enumerate((1.2, 2.5, 3.8)):
+            objects[f"Desk{i}{j}"] = box((x, y, 0.0), (1.2, 0.6, 0.75), 0.0, desk_colour, bottom=True)
+            objects[f"Monitor{i}{j}"] = box((x, y + 0.1, 0.75), (0.45, 0.2, 0.35), 0.0, screen, bottom=True)
+            objects[f"Tower{i}{j}"] = box((x + 0.45, y - 0.05, 0.0), (0.2, 0.45, 0.45), 0.0, tower, bottom=True)
+    for i, x in enumerate((1.5, 3.0, 4.5)):
+        for j, y in enumerate((1.6, 3.4)):
+            objects[f"Panel{i}{j}"] = quad([(x - 0.3, y - 0.3, 2.99), (x - 0.3, y + 0.3, 2.99),
+                                            (x + 0.3, y + 0.3, 2.99), (x + 0.3, y - 0.3, 2.99)],
+                                           (0.8, 0.8, 0.8), (6.0, 6.0, 5.6))
+    return objects

@@ -431,12 +431,20 @@ class _FormFactors:
         cols, start, count = cols[has], start[has], count[has]
         if cols.size == 0:
             return
+        # Random numbers keyed by (seed, patch, probe), so a patch's verdict does not depend on
+        # which batch computed it.
         reps = np.repeat(cols, n_probe)
-        pick = leaves[np.repeat(start, n_probe) + (self.rng.random(len(reps)) * np.repeat(count, n_probe)).astype(np.int64)]
-        uv = ffm.stratified_uv(1, len(reps), self.rng)
+        key = ((np.uint64(self.s.seed) * np.uint64(7_368_787) + reps.astype(np.uint64)) * np.uint64(1024)
+               + np.tile(np.arange(n_probe, dtype=np.uint64), len(cols))) * np.uint64(8)
+        r = [ffm.hash_uniform(key + np.uint64(k)) for k in range(5)]
+        pick = leaves[np.repeat(start, n_probe) + np.minimum((r[0] * np.repeat(count, n_probe)).astype(np.int64),
+                                                           np.repeat(count, n_probe) - 1)]
+        uv = ffm.square_to_triangle(np.stack([r[1], r[2]], 1))[:, None, :]
         pts = meshm.bary_to_points(mesh.elements.vertices[pick], uv)[:, 0]
-        from .lights import _cosine_dirs
-        dirs = _cosine_dirs(pa.normal[reps], self.rng)
+        frame = ffm.fixed_frames(pa.normal[reps])
+        local = np.stack([np.sqrt(r[3]) * np.cos(2 * np.pi * r[4]), np.sqrt(r[3]) * np.sin(2 * np.pi * r[4]),
+                          np.sqrt(1 - r[3])], 1)
+        dirs = np.einsum("rk,rkd->rd", local, frame)
         hit, _, _, _, back = self.caster_all.intersect(pts + self.offset * pa.normal[reps], dirs, barycentrics=True)
         # Rays that meet the inside of a closed volume started from a buried spot: they do not
         # count. Any ray that escapes, or meets a side without elements from outside, opens it.
@@ -544,17 +552,21 @@ class _FormFactors:
         self.done[:] = True
 
 
-def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=None) -> "Solution":
+def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=None, observer=None) -> "Solution":
     """Solve the radiosity of ``scene``; see the module docstring and ``Settings``.
 
     progress : callable(fraction in [0, 1], message) or None. cancel : callable() -> bool or None;
-    when it returns True the solve raises ``Cancelled`` at the next check. Raises ``InputError``
-    when the scene has no light or the estimate exceeds ``settings.memory_budget``.
+    when it returns True the solve raises ``Cancelled`` at the next check. observer :
+    callable(seconds since the solve began, element_triangle (E,), element_area (E,), H (E, 3)
+    as it would be displayed now) or None, called as the solution improves (for benchmarks of
+    progressive refinement). Raises ``InputError`` when the scene has no light or the estimate
+    exceeds ``settings.memory_budget``.
     """
     if not isinstance(scene, Scene):
         raise InputError(f"scene: expected core.Scene, got {type(scene).__name__}")
     s = (settings or Settings()).validated(scene)
     pg = _Progress(progress, cancel)
+    t_start = time.perf_counter()
     stats = Stats(n_degenerate=scene.n_degenerate)
     if scene.n_degenerate:
         stats.warnings.append(f"{scene.n_degenerate} degenerate (zero-area) triangles were skipped")
@@ -629,7 +641,14 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         if s.form_factors == "hemicube" and not ffs.done.all():
             ffs.hemicube(lambda f: pg.report(0.1 + 0.5 * f, "hemicube form factors"))
         pg.stage("refinement" if levels_done else "meshing")
-        _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0)
+        watch = None
+        if observer is not None:
+            def watch(shot_now, H_now):
+                lv = mesh.leaves
+                Hd = _display_H(s, mesh, ffs, H_now, shot_now, E_p, aggregate, refl_e, lv)
+                observer(time.perf_counter() - t_start, mesh.elements.tri[lv], mesh.elements.area[lv], Hd)
+        _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0,
+                    watch)
         pg.stage("solve")
         # Adaptive refinement: split leaves whose corners disagree with them, within the level bound.
         if not s.adaptive or levels_done >= s.max_levels:
@@ -709,7 +728,8 @@ def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
     return out
 
 
-def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0):
+def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0,
+                watch=None):
     """Run the chosen solver from the current state; updates ``shot`` and ``H`` in place.
 
     State: ``shot`` (P, 3) radiance shot so far from each patch (for the gathering methods, the
@@ -743,6 +763,9 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
             if total <= tol_power:
                 stats.converged = True
                 break
+            if watch is not None and it % max(1, P // 20) == 0:
+                update_H()
+                watch(shot, H)
             p = int(np.argmax(pw))
             if not ffs.done[p]:
                 # Compute p's column with the 15 next most powerful undone ones (amortised numpy).
@@ -785,6 +808,10 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
             stats.time_history.append(time.perf_counter() - t0)
             pg.report(0.6 + 0.35 * min(1.0, np.log(max(res, s.tolerance)) / np.log(s.tolerance)),
                       f"{s.method}: residual {res:.2e}")
+            if watch is not None:
+                shot[:] = X
+                update_H()
+                watch(shot, H)
             if res <= s.tolerance:
                 break
             if s.method == "jacobi":
