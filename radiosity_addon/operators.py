@@ -1,8 +1,9 @@
 """The bake and clear operators, and the three steps they share with the command line.
 
-A bake is ``prepare`` (main thread: validate, export to arrays, estimate) -> ``run_solve`` (pure
-core, no bpy: may run on a worker thread) -> ``finish`` (main thread: write results). Nothing in
-the file changes before ``finish``, so a cancelled or failed solve leaves the file as it was.
+A bake is ``prepare`` (main thread: validate, export to arrays, estimate) -> ``compute`` (pure
+core, no bpy: the solve, then lightmap texels for Image Textures; may run on a worker thread)
+-> ``finish`` (main thread: write results and files). Nothing in the file (or the output folder)
+changes before ``finish``, so a cancelled or failed bake leaves everything as it was.
 
 - In the UI, ``radiosity.bake`` is modal: the solve runs on a worker thread; a timer on the main
   thread shows its progress (status bar and the window manager's progress cursor) and Esc sets
@@ -43,6 +44,16 @@ class BakeJob:
     options: SimpleNamespace  # target, bake_type, vertex_mode at the time of the bake
     estimate: dict
     notes: list = field(default_factory=list)
+    lightmap_settings: object = None  # Image Textures: lightmap_apply.lightmap_settings(...)
+    lightmap_uvs: dict | None = None  # Image Textures with Reuse Lightmap UVs: the user's UVs
+
+
+@dataclass
+class BakeOutput:
+    """What the worker computed: the solution, and the lightmap texels for Image Textures."""
+
+    solution: object               # core.Solution
+    lightmaps: object = None       # lightmap_apply.bake_texels(...) result, or None
 
 
 def _lightmap_module():
@@ -96,7 +107,16 @@ def prepare(context):
     if est["elements"] > LARGE_ELEMENT_COUNT:
         notes.append(f"Large bake: about {est['elements']:,} elements and {gib:.1f} GB; it may take a long "
                      f"time (raise Element Size to speed it up)")
-    return BakeJob(scene, info, settings, options, est, notes)
+    job = BakeJob(scene, info, settings, options, est, notes)
+
+    # Image Textures: everything the texel stage needs from bpy, read now (main thread).
+    if props.target == 'IMAGE_TEXTURES':
+        lightmaps = _lightmap_module()
+        job.notes.append(lightmaps.check_lightmap_budget(context, scene, info, props))
+        job.lightmap_settings = lightmaps.lightmap_settings(context, info, props, scene)
+        if getattr(props, "reuse_lightmap_uv", False):
+            job.lightmap_uvs = lightmaps.existing_uvs(info, scene, lightmaps._baked_objects(info, scene))
+    return job
 
 
 def run_solve(job, progress=None, cancel=None):
@@ -104,8 +124,36 @@ def run_solve(job, progress=None, cancel=None):
     return get_core().solve(job.scene, job.settings, progress=progress, cancel=cancel)
 
 
-def finish(context, job, solution):
-    """Write ``solution`` into the file (main thread). Returns report lines."""
+def _scaled(progress, lo, hi, prefix=""):
+    if progress is None:
+        return None
+    return lambda fraction, message="": progress(lo + (hi - lo) * float(fraction), prefix + str(message))
+
+
+def compute(job, progress=None, cancel=None):
+    """Everything slow of a bake, with no bpy (worker-thread safe): the solve, then for Image
+    Textures the lightmap texels. Returns a ``BakeOutput``; raises ``core.Cancelled``."""
+    core = get_core()
+    images = job.options.target == 'IMAGE_TEXTURES'
+    try:
+        solution = run_solve(job, _scaled(progress, 0.0, 0.6 if images else 1.0), cancel)
+    except core.InputError as exc:
+        raise BakeError(str(exc)) from None
+    if not images:
+        return BakeOutput(solution)
+    try:
+        texels = _lightmap_module().bake_texels(solution, job.lightmap_settings, job.info, job.lightmap_uvs,
+                                                _scaled(progress, 0.6, 1.0, "lightmaps: "), cancel)
+    except core.InputError as exc:
+        raise BakeError(f"Lightmaps: {exc}") from None
+    return BakeOutput(solution, texels)
+
+
+def finish(context, job, output):
+    """Write a ``BakeOutput`` (or a bare solution) into the file (main thread). Returns report lines."""
+    if not isinstance(output, BakeOutput):
+        output = BakeOutput(output)
+    solution = output.solution
     if job.options.target == 'VERTEX_COLORS':
         try:
             notes = apply.write_vertex_colors(context, job.info, solution, job.options)
@@ -116,7 +164,8 @@ def finish(context, job, solution):
         lightmaps = _lightmap_module()
         if lightmaps is None:
             raise BakeError("The lightmap module (lightmap_apply) is not installed")
-        notes = list(lightmaps.apply_lightmaps(context, job.info, solution, context.scene.radiosity) or [])
+        notes = list(lightmaps.apply_lightmaps(context, job.info, solution, context.scene.radiosity,
+                                               result=output.lightmaps, settings=job.lightmap_settings) or [])
     return notes + list(getattr(solution.stats, "warnings", []) or [])
 
 
@@ -146,22 +195,19 @@ def bake(context, progress=None, cancel=None):
     """A whole bake on the calling (main) thread: prepare, solve, finish.
 
     progress(fraction, message) and cancel() -> bool go to the core. Returns (notes, solution).
+    (The UI's modal path runs the same three steps, with ``compute`` on a worker thread.)
     Raises ``BakeError`` (fixable), ``core.Cancelled`` (nothing written), or the core's errors.
     """
-    core = get_core()
     job = prepare(context)
-    try:
-        solution = run_solve(job, progress, cancel)
-    except core.InputError as exc:
-        raise BakeError(str(exc)) from None
-    return job.notes + finish(context, job, solution), solution
+    output = compute(job, progress, cancel)
+    return job.notes + finish(context, job, output), output.solution
 
 
 class BackgroundSolve:
     """The solve of a ``BakeJob`` on a worker thread that touches no bpy.
 
     The main thread calls ``start()``, then ``progress()`` from a timer, ``cancel()`` on Esc, and
-    reads ``result`` once ``alive`` is False: ('ok', solution) | ('cancelled', None) |
+    reads ``result`` once ``alive`` is False: ('ok', BakeOutput) | ('cancelled', None) |
     ('error', exception, traceback text).
     """
 
@@ -203,7 +249,7 @@ class BackgroundSolve:
     def _work(self):
         core = get_core()
         try:
-            self.result = ('ok', run_solve(self.job, self._report, self._cancel.is_set))
+            self.result = ('ok', compute(self.job, self._report, self._cancel.is_set))
         except core.Cancelled:
             self.result = ('cancelled', None)
         except Exception as exc:  # reported on the main thread
@@ -308,7 +354,7 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
             return {'CANCELLED'}
         if result[0] == 'error':
             exc = result[1]
-            if isinstance(exc, get_core().InputError):
+            if isinstance(exc, (BakeError, get_core().InputError)):
                 self.report({'ERROR'}, str(exc))
             else:
                 print(result[2], file=sys.stderr)
@@ -319,7 +365,7 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
         except BakeError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
-        self._report_done(notes, result[1], time.perf_counter() - self._t0)
+        self._report_done(notes, result[1].solution, time.perf_counter() - self._t0)
         return {'FINISHED'}
 
     def cancel(self, context):

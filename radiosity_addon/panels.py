@@ -54,6 +54,11 @@ class RADIOSITY_PT_bake_images(bpy.types.Panel):
         col.prop(props, "texels_per_meter")
         col.prop(props, "max_resolution")
         col.prop(props, "shared_atlas")
+        col.prop(props, "lightmap_padding")
+        col.prop(props, "lightmap_supersample")
+        col.prop(props, "final_gather")
+        col.prop(props, "reuse_lightmap_uv")
+        col.prop(props, "lightmap_preview")
 
 
 class RADIOSITY_PT_bake_vertex(bpy.types.Panel):

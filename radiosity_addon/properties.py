@@ -85,6 +85,27 @@ class RadiositySceneSettings(bpy.types.PropertyGroup):
         name="Max Resolution", default=2048, min=64, max=16384,
         description="Largest lightmap width or height, in pixels (Image Textures only); denser objects are "
                     "scaled down to fit. Range 64 to 16384; typical 2048")
+    lightmap_padding: IntProperty(
+        name="Padding", default=2, min=0, max=64,
+        description="Empty texels kept between lightmap charts, in texels (Image Textures only), filled by "
+                    "dilation so that filtering does not bleed. Range 0 to 64; typical 2")
+    lightmap_supersample: IntProperty(
+        name="Supersampling", default=2, min=1, max=8,
+        description="Samples per texel along each axis (Image Textures only): 2 means 4 samples per texel. "
+                    "Range 1 to 8; typical 2")
+    final_gather: BoolProperty(
+        name="Final Gather", default=False,
+        description="Gather indirect light per texel with rays instead of interpolating the element solution "
+                    "(Image Textures only; on/off). Slower, smoother in corners. Typical: off while lighting, "
+                    "on for the final bake")
+    reuse_lightmap_uv: BoolProperty(
+        name="Reuse Lightmap UVs", default=False,
+        description="Bake onto each object's existing \"Lightmap\" UV map instead of unwrapping it again "
+                    "(Image Textures only; on/off). Typical: off; on when a game engine needs the UVs kept")
+    lightmap_preview: BoolProperty(
+        name="PNG Previews", default=False,
+        description="Also write an 8-bit PNG preview beside each EXR lightmap (Image Textures only; on/off). "
+                    "Typical: off")
     shared_atlas: BoolProperty(
         name="Shared Atlas", default=False,
         description="Pack all baked objects into one lightmap image instead of one image per object (Image "

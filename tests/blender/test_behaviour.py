@@ -99,6 +99,7 @@ def test_worker_thread_reports_progress_and_cancels(sample):
         time.sleep(0.02)
     assert worker.result[0] == 'ok', worker.result
     assert snapshot() == before
+    assert isinstance(worker.result[1], operators.BakeOutput)
     operators.finish(bpy.context, job, worker.result[1])
     assert attribute_values(bpy.data.objects["Floor"].data) is not None
 
@@ -223,3 +224,24 @@ def test_results_of_other_scenes_are_left_alone(sample):
     assert bpy.ops.radiosity.clear() == {'FINISHED'}
     assert not [ob for ob in b.objects if "radiosity_result" in ob.keys()]
     assert sorted(ob.name for ob in a.objects if "radiosity_result" in ob.keys()) == results_a
+
+
+def test_image_textures_cancel_in_lightmap_stage_writes_nothing(sample, tmp_path):
+    """Image Textures: the worker also bakes the texels; cancelling there leaves file and folder."""
+    from radiosity_addon import operators, optional_module
+    import core
+    if optional_module("lightmap_apply") is None:
+        pytest.skip("lightmap_apply is not installed")
+    out = tmp_path / "maps"
+    sample("white_room", target='IMAGE_TEXTURES', output_dir=str(out), texels_per_meter=4.0, **FAST)
+    before = snapshot()
+    seen = []
+
+    def progress(fraction, message=""):
+        seen.append(message)
+
+    with pytest.raises(core.Cancelled):
+        operators.bake(bpy.context, progress=progress, cancel=lambda: bool(seen) and seen[-1].startswith("lightmaps:"))
+    assert any(m.startswith("lightmaps:") for m in seen)
+    assert snapshot() == before
+    assert not out.exists() or not list(out.iterdir())
