@@ -4,6 +4,8 @@ In a real Blender with the extension enabled (``bpy.utils.register_cli_command``
 
     blender -c radiosity bake a.blend b.blend [--output OUT] [--target VERTEX_COLORS]
                               [--quality PREVIEW] [--bake-type LIGHT] [--vertex-mode ELEMENT_MESH]
+                              [--element-size 0.25] [--output-dir DIR] [--texels-per-meter 32]
+                              [--scene NAME]
 
 From the repository with the bpy module (registers the add-on itself)::
 
@@ -11,7 +13,8 @@ From the repository with the bpy module (registers the add-on itself)::
     .venv/bin/python tools/radiosity_cli.py bake ...            # the same, from any directory
 
 Each file is opened, baked with its own scene settings (options given here override them) and
-saved to ``--output`` (a file for one input, a folder for several; without it the input is
+saved to ``--output`` (lightmaps in a folder relative to the .blend, like the default
+``//lightmaps/``, go beside the saved file) (a file for one input, a folder for several; without it the input is
 overwritten, Blender keeping a .blend1 backup). A file that fails to open or bake is reported and
 skipped. Progress and a summary go to stderr. Exit status: 0 when every file baked, 1 when any
 failed, 2 for a bad command line.
@@ -52,6 +55,7 @@ def build_parser():
     bake.add_argument("--vertex-mode", choices=_names(VERTEX_MODE_ITEMS))
     bake.add_argument("--element-size", type=float, help="largest element edge in metres (0: automatic)")
     bake.add_argument("--output-dir", help="folder for lightmap images (Image Textures)")
+    bake.add_argument("--texels-per-meter", type=float, help="lightmap density (Image Textures)")
     bake.add_argument("--scene", help="name of the scene to bake (default: the file's active scene)")
     return parser
 
@@ -80,7 +84,8 @@ def _output_paths(files, output):
 
 def _apply_options(scene, args):
     props = scene.radiosity
-    for name in ("target", "quality", "bake_type", "vertex_mode", "element_size", "output_dir"):
+    for name in ("target", "quality", "bake_type", "vertex_mode", "element_size", "output_dir",
+                 "texels_per_meter"):
         value = getattr(args, name)
         if value is not None:
             setattr(props, name, value)
@@ -105,6 +110,12 @@ def bake_file(path, out_path, args):
             return False, "--scene needs a window context"
         context.window.scene = scene
     _apply_options(context.scene, args)
+    props = context.scene.radiosity
+    # A folder relative to the .blend ("//lightmaps/") means beside the file being written, not
+    # beside the input; the saved file keeps the relative path, which then points there.
+    relative_dir = props.output_dir if props.output_dir.startswith("//") else None
+    if relative_dir is not None:
+        props.output_dir = os.path.join(os.path.dirname(out_path), relative_dir[2:])
     name = os.path.basename(path)
     t0 = time.perf_counter()
     try:
@@ -116,6 +127,9 @@ def bake_file(path, out_path, args):
     except Exception as exc:
         traceback.print_exc(file=sys.stderr)
         return False, f"bake failed: {type(exc).__name__}: {exc}"
+    finally:
+        if relative_dir is not None:
+            props.output_dir = relative_dir
     for line in notes:
         _log(f"radiosity [{name}]: {line}")
     try:

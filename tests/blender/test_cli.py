@@ -91,3 +91,22 @@ def test_repo_entry_points_exit_codes(tmp_path):
     assert "FAILED" in proc.stderr and "0 of 1 file(s) baked" in proc.stderr
     proc = run(["-m", "radiosity_addon.cli", "bake"], cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
+
+
+def test_cli_image_textures_go_beside_the_output(addon, tmp_path):
+    from radiosity_addon import cli, optional_module
+    if optional_module("lightmap_apply") is None:
+        pytest.skip("lightmap_apply is not installed")
+    src = tmp_path / "in" / "white.blend"
+    src.parent.mkdir()
+    shutil.copy(SAMPLES_DIR / "white_room.blend", src)
+    out = tmp_path / "out" / "white_baked.blend"
+    code = cli.cli_command(["bake", str(src), "--output", str(out), "--target", "IMAGE_TEXTURES",
+                            "--quality", "PREVIEW", "--element-size", "0.5", "--texels-per-meter", "3"])
+    assert code == 0
+    maps = sorted((tmp_path / "out" / "lightmaps").glob("*.exr"))
+    assert maps and not (tmp_path / "in" / "lightmaps").exists()
+    open_blend(out)
+    assert bpy.context.scene.radiosity.output_dir == "//lightmaps/"
+    images = [im for im in bpy.data.images if im.filepath]
+    assert images and all(os.path.isfile(bpy.path.abspath(im.filepath)) for im in images)
