@@ -18,6 +18,10 @@ import numpy as np
 
 
 
+# Live pairs per numpy slice: temporaries of a few MB stay in cache.
+_SLICE = 16384
+
+
 def _dot(a, b):
     return np.einsum("...i,...i->...", a, b)
 
@@ -27,14 +31,19 @@ def lambert_triangle(rel, normal):
 
     rel : (N, 3, 3) corners relative to the receiver point; normal : (N, 3) unit receiver normals.
     F = (1/2pi) |sum_i gamma_i n.(R_i x R_i+1) / |R_i x R_i+1||, gamma_i the angle R_i, R_i+1.
+    Written per component on (N, 3) arrays: several times faster than np.cross on (N, 3, 3).
     """
-    a = rel
-    b = rel[:, [1, 2, 0]]
-    c = np.cross(a, b)
-    cn = np.sqrt(_dot(c, c))
-    gamma = np.arctan2(cn, _dot(a, b))
+    ax, ay, az = rel[:, :, 0], rel[:, :, 1], rel[:, :, 2]
+    nxt = [1, 2, 0]
+    bx, by, bz = ax[:, nxt], ay[:, nxt], az[:, nxt]
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    cn = np.sqrt(cx * cx + cy * cy + cz * cz)
+    gamma = np.arctan2(cn, ax * bx + ay * by + az * bz)
+    cdn = cx * normal[:, 0:1] + cy * normal[:, 1:2] + cz * normal[:, 2:3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        term = np.where(cn > 1e-300, gamma * _dot(c, normal[:, None, :]) / cn, 0.0)
+        term = np.where(cn > 1e-300, gamma * cdn / cn, 0.0)
     return np.minimum(np.abs(term.sum(axis=1)) / (2.0 * np.pi), 1.0)
 
 
@@ -168,54 +177,72 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     ri, ci = np.nonzero(live)
     if ri.size == 0:
         return F, 0
+    # Work through the live pairs in cache-sized slices: numpy's temporaries stay in L2.
+    f_all = np.empty(ri.size)
+    rays = 0
+    for lo in range(0, ri.size, _SLICE):
+        sl = slice(lo, lo + _SLICE)
+        f_all[sl], r = _pairs_slice(x, nx, src_vertices, h, ri[sl], ci[sl], samples,
+                                     None if check is None else check[ri[sl], ci[sl]], caster, offset, rng,
+                                     row_ids, col_ids, seed)
+        rays += r
+    F[ri, ci] = f_all
+    return F, rays
+
+
+def _pairs_slice(x, nx, src_vertices, h, ri, ci, samples, check, caster, offset, rng, row_ids, col_ids, seed):
+    """Form factors (n,) and rays cast for the live pairs (ri, ci) of ``form_factor_block``."""
     rel = src_vertices[ci] - x[ri, None, :]
     n_r = nx[ri]
     # Exact unoccluded form factors: Lambert's formula, clipped where the patch crosses the horizon.
     hmin = h[ri, ci].min(axis=1)
-    f = np.empty(ri.size)
-    whole = hmin > 0
-    f[whole] = lambert_triangle(rel[whole], n_r[whole])
-    if not whole.all():
-        f[~whole] = lambert_clipped(rel[~whole], n_r[~whole])
+    f = lambert_triangle(rel, n_r)
+    clip = np.flatnonzero(hmin <= 0)
+    if clip.size:
+        f[clip] = lambert_clipped(rel[clip], n_r[clip])
     rays = 0
     # Visibility: the fraction of stratified sample rays above the horizon that arrive unoccluded.
     need = f > 0
     if check is not None:
-        need &= check[ri, ci]
+        need &= check
     vis = np.flatnonzero(need)
     if vis.size and samples > 0 and not caster.empty:
         pattern = stratified_pattern(samples)                                  # (S, 2)
-        for chunk in np.array_split(vis, vis.size * samples // 1_000_000 + 1):
-            rc = rel[chunk]
-            # One Cranley-Patterson rotation per pair, keyed by (seed, receiver, source).
-            if row_ids is not None and col_ids is not None:
-                keys = ((np.uint64(seed) * np.uint64(1_000_003) + np.asarray(row_ids, np.uint64)[ri[chunk]])
-                        * np.uint64(10_000_019) + np.asarray(col_ids, np.uint64)[ci[chunk]])
-                shift = np.stack([hash_uniform(keys * np.uint64(2)), hash_uniform(keys * np.uint64(2) + np.uint64(1))], 1)
-            else:
-                shift = rng.random((chunk.size, 2))
-            uv = square_to_triangle((pattern[None] + shift[:, None, :]) % 1.0)   # (n, S, 2)
-            nrm = n_r[chunk]
-            org_rel = offset * nrm
-            vec = rc[:, None, 0] + uv[..., 0:1] * (rc[:, None, 1] - rc[:, None, 0]) \
-                + uv[..., 1:2] * (rc[:, None, 2] - rc[:, None, 0]) - org_rel[:, None, :]
-            org = np.repeat(x[ri[chunk]] + org_rel, samples, axis=0)
-            # Segments from the offset origin to just short of the sample (no normalisation).
-            d2 = _dot(vec, vec)
-            stop = 1.0 - offset / np.sqrt(np.maximum(d2, offset * offset * 4))
-            occ = caster.occluded_segments(org, vec.reshape(-1, 3), stop.reshape(-1)).reshape(chunk.size, samples)
-            rays += occ.size
-            clipped = hmin[chunk] <= 0
-            if clipped.any():
-                # Samples below the receiver's horizon do not count (they would hit its own plane).
-                above = _dot(vec + org_rel[:, None, :], nrm[:, None, :]) > 0
-                n_above = np.where(clipped, above.sum(axis=1), samples)
-                free = np.where(clipped, (above & ~occ).sum(axis=1), samples - occ.sum(axis=1))
-                f[chunk] *= free / np.maximum(n_above, 1)
-            else:
-                f[chunk] *= 1.0 - occ.mean(axis=1)
-    F[ri, ci] = f
-    return F, rays
+        chunk = vis
+        rc = rel[chunk]
+        # One Cranley-Patterson rotation per pair, keyed by (seed, receiver, source).
+        if row_ids is not None and col_ids is not None:
+            keys = ((np.uint64(seed) * np.uint64(1_000_003) + np.asarray(row_ids, np.uint64)[ri[chunk]])
+                    * np.uint64(10_000_019) + np.asarray(col_ids, np.uint64)[ci[chunk]])
+            shift = np.stack([hash_uniform(keys * np.uint64(2)), hash_uniform(keys * np.uint64(2) + np.uint64(1))], 1)
+        else:
+            shift = rng.random((chunk.size, 2))
+        uv = square_to_triangle((pattern[None] + shift[:, None, :]) % 1.0)   # (n, S, 2)
+        # Segments in Embree's unit space, float32: from the offset origin to just short of
+        # each sample point (no normalisation needed).
+        inv = 1.0 / caster.scale
+        nrm = n_r[chunk].astype(np.float32)
+        org_rel = (offset * inv) * nrm
+        rc32 = (rc * inv).astype(np.float32)
+        uv32 = uv.astype(np.float32)
+        vec = rc32[:, None, 0] + uv32[..., 0:1] * (rc32[:, None, 1] - rc32[:, None, 0]) \
+            + uv32[..., 1:2] * (rc32[:, None, 2] - rc32[:, None, 0]) - org_rel[:, None, :]
+        org = np.repeat(((x[ri[chunk]] - caster.centre) * inv).astype(np.float32) + org_rel, samples, axis=0)
+        d2 = np.einsum("nsd,nsd->ns", vec, vec)
+        off_u = np.float32(offset * inv)
+        stop = 1.0 - off_u / np.sqrt(np.maximum(d2, 4 * off_u * off_u))
+        occ = caster.occluded_unit(org, vec.reshape(-1, 3), stop.reshape(-1)).reshape(chunk.size, samples)
+        rays += occ.size
+        clipped = hmin[chunk] <= 0
+        if clipped.any():
+            # Samples below the receiver's horizon do not count (they would hit its own plane).
+            above = np.einsum("nsd,nd->ns", vec + org_rel[:, None, :], nrm) > 0
+            n_above = np.where(clipped, above.sum(axis=1), samples)
+            free = np.where(clipped, (above & ~occ).sum(axis=1), samples - occ.sum(axis=1))
+            f[chunk] *= free / np.maximum(n_above, 1)
+        else:
+            f[chunk] *= 1.0 - occ.mean(axis=1)
+    return f, rays
 
 
 def hemicube_directions(res: int):

@@ -115,6 +115,16 @@ class RayCaster:
 
         return np.concatenate(self._map(run, R, threads))
 
+    def occluded_unit(self, o, d, stop):
+        """Like ``occluded_segments`` for arrays already in the unit space (float32, one thread):
+        o = (origin - centre) / scale, d = vector / scale, stop a fraction of d."""
+        R = len(o)
+        self.rays_cast += R
+        if R == 0 or self.empty:
+            return np.zeros(R, bool)
+        return self._scene.run(np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
+                               dists=np.ascontiguousarray(stop, np.float32), query="OCCLUDED") == 0
+
     def intersect(self, origins, dirs, barycentrics=False):
         """Nearest hit of each ray.
 
