@@ -371,7 +371,7 @@ def export_scene(context, depsgraph=None):
         # Leave out what the user hid or excluded, and what an earlier bake created.
         if not _visible(owner, view_layer) or _is_result(orig) or _is_result(owner):
             continue
-        if not settings_of(owner)["include"] or (owner is not orig and not settings_of(orig)["include"]):
+        if not settings_of(owner)["include"] or (owner != orig and not settings_of(orig)["include"]):
             continue
         # A curve, surface or text object also lists its evaluated mesh as an instance of itself;
         # the object's own to_mesh() below already gives that geometry.
@@ -388,11 +388,16 @@ def export_scene(context, depsgraph=None):
         # Evaluate each distinct (object, data) once; instances reuse the arrays.
         key = (ob.name, ob.data.name if ob.data is not None else None)
         if key not in cache:
-            mesh = ob.to_mesh()
+            try:
+                mesh = ob.to_mesh()
+            except RuntimeError as exc:
+                info.note(f"'{orig.name}' has no mesh to bake ({exc}); left out")
+                mesh = None
             try:
                 cache[key] = _mesh_arrays(mesh) if mesh is not None else None
             finally:
-                ob.to_mesh_clear()
+                if mesh is not None:
+                    ob.to_mesh_clear()
             if cache[key] is not None:
                 cache[key]["materials"] = [s.material for s in ob.material_slots]
         arrays = cache[key]

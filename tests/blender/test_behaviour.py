@@ -245,3 +245,19 @@ def test_image_textures_cancel_in_lightmap_stage_writes_nothing(sample, tmp_path
     assert any(m.startswith("lightmaps:") for m in seen)
     assert snapshot() == before
     assert not out.exists() or not list(out.iterdir())
+
+
+def test_objects_that_cannot_take_corner_colours_are_reported(sample):
+    """Shared meshes, topology-changing modifiers: skipped with a note, never written wrongly."""
+    from radiosity_addon import operators
+    scene = sample("cornell_box", **FAST)
+    twin = bpy.data.objects.new("ShortBoxTwin", bpy.data.objects["ShortBox"].data)
+    twin.location = (-0.5, -0.6, 0.0)
+    scene.collection.objects.link(twin)
+    bpy.data.objects["TallBox"].modifiers.new("Subsurf", 'SUBSURF').levels = 1
+    notes, _ = operators.bake(bpy.context)
+    text = "\n".join(notes)
+    assert "shares its mesh" in text and "'ShortBox" in text
+    assert "change its topology" in text and "Element Mesh" in text
+    assert bpy.data.objects["TallBox"].data.color_attributes.get("Radiosity") is None
+    assert bpy.data.objects["ShortBox"].data.color_attributes.get("Radiosity") is not None
