@@ -261,3 +261,11 @@ def test_objects_that_cannot_take_corner_colours_are_reported(sample):
     assert "change its topology" in text and "Element Mesh" in text
     assert bpy.data.objects["TallBox"].data.color_attributes.get("Radiosity") is None
     assert bpy.data.objects["ShortBox"].data.color_attributes.get("Radiosity") is not None
+
+
+def test_invoke_in_background_runs_synchronously(sample):
+    """What the Bake button calls (invoke) falls back to the synchronous bake without a UI."""
+    sample("white_room", **FAST)
+    assert bpy.app.background
+    assert bpy.ops.radiosity.bake('INVOKE_DEFAULT') == {'FINISHED'}
+    assert attribute_values(bpy.data.objects["Floor"].data) is not None
