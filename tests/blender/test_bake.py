@@ -84,3 +84,24 @@ def test_bake_sample_both_modes(sample, name, monkeypatch):
     assert not any(ob.data.color_attributes.get("Radiosity") for ob in scene.objects
                    if ob.type == 'MESH' and "radiosity_result" not in ob.keys())
     check_element_mesh(name, before)
+
+
+def test_light_and_combined_from_one_solution(sample, monkeypatch):
+    """LIGHT writes H, COMBINED writes emission + reflectance x H: on the Cornell floor (white,
+    no emission) COMBINED / LIGHT is the floor's reflectance in every channel."""
+    from radiosity_addon import operators
+    from core.samples import WHITE
+    scene = sample("cornell_box", bake_type='LIGHT', element_size=0.5, tolerance=0.05)
+    job = operators.prepare(bpy.context)
+    output = operators.compute(job)
+    operators.finish(bpy.context, job, output)
+    light = attribute_values(bpy.data.objects["Floor"].data)[:, :3].copy()
+    job.options.bake_type = 'COMBINED'
+    operators.finish(bpy.context, job, output)
+    combined = attribute_values(bpy.data.objects["Floor"].data)[:, :3]
+    lit = light.max(axis=1) > 1e-4
+    assert lit.mean() > 0.9
+    assert np.allclose(combined[lit] / light[lit], WHITE, rtol=1e-3)
+    # The emitter: COMBINED includes its own radiance (17, 12, 4) on top of the reflected light.
+    emitter = attribute_values(bpy.data.objects["Light"].data)[:, :3]
+    assert (emitter >= np.array([17.0, 12.0, 4.0]) - 1e-3).all()
