@@ -21,6 +21,7 @@ Usage:
     .venv/bin/python bench/bench_vs_cycles.py                       # every scene, full sweep
     .venv/bin/python bench/bench_vs_cycles.py cornell_box --quick   # fewer points
     .venv/bin/python bench/bench_vs_cycles.py cornell_box --reference-only
+    .venv/bin/python bench/bench_vs_cycles.py cornell_box --resume   # run only missing points
     .venv/bin/python bench/bench_vs_cycles.py --report
 """
 
@@ -53,13 +54,13 @@ BOUNCES = 64
 SCENES = {
     "cornell_box": dict(blend="sample_blends/cornell_box.blend", texels_per_meter=8.0,
                         ref_spp=32768, cycles_spp=[16, 64, 256, 1024, 4096],
-                        ours=["PREVIEW", "MEDIUM", "HIGH", "PRODUCTION"]),
+                        ours=["PREVIEW", "MEDIUM", "HIGH"]),
     "sun_room": dict(blend="sample_blends/sun_room.blend", texels_per_meter=4.0,
                      ref_spp=8192, cycles_spp=[16, 64, 256, 1024],
-                     ours=["PREVIEW", "MEDIUM", "HIGH"]),
+                     ours=["PREVIEW", "MEDIUM"]),
     "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
                           ref_spp=4096, cycles_spp=[16, 64, 256],
-                          ours=["PREVIEW", "MEDIUM", "HIGH"]),
+                          ours=["PREVIEW", "MEDIUM"]),
 }
 
 
@@ -187,8 +188,15 @@ def errors(p, images, masks, ref_images, ref_masks):
 
 # ---------------------------------------------------------------- the run
 
-def run_scene(name, quick=False, reference_only=False):
+def run_scene(name, quick=False, reference_only=False, resume=False):
+    """Run one scene's reference, Cycles sweep and our presets; save results after every point.
+
+    resume : keep the points of an earlier (partial) results file of this scene and run only the
+    missing ones (the machine is shared and some points take minutes).
+    """
     cfg = SCENES[name]
+    path = CACHE / f"results_{name}.json"
+    earlier = json.loads(path.read_text()) if (resume and path.exists()) else {}
     p = prepare(name)
     out = dict(scene=name, blend=cfg["blend"], texels_per_meter=cfg["texels_per_meter"],
                objects=list(p.objects.values()), skipped=p.skipped, areas=p.areas,
@@ -210,9 +218,18 @@ def run_scene(name, quick=False, reference_only=False):
     if reference_only:
         return out
 
+    def save(partial=True):
+        CACHE.mkdir(parents=True, exist_ok=True)
+        out["partial"] = partial
+        path.write_text(json.dumps(out, indent=1) + "\n")
+
     # Cycles' sample-count sweep (seed 1: independent of the reference's noise).
     out["cycles"] = []
+    done = {r["spp"]: r for r in earlier.get("cycles", [])}
     for spp in (cfg["cycles_spp"][:3] if quick else cfg["cycles_spp"]):
+        if spp in done:
+            out["cycles"].append(done[spp])
+            continue
         img, mask, secs = cycles_bake(p, spp, seed=1, cache=False)    # timed afresh every run
         e = errors(p, img, mask, ref_img, ref_mask)
         out["cycles"].append(dict(spp=spp, seconds=secs, error_median=e.median,
@@ -220,10 +237,15 @@ def run_scene(name, quick=False, reference_only=False):
                                   mean_ratio=e.mean_ratio, load=os.getloadavg()[0]))
         log(f"{name}: Cycles {spp:6d} spp {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
             f"area {100 * e.area_weighted:6.2f}%")
+        save()
 
     # Our presets on the same layout.
     out["ours"] = []
+    done = {r["quality"]: r for r in earlier.get("ours", [])}
     for quality in (cfg["ours"][:2] if quick else cfg["ours"]):
+        if quality in done:
+            out["ours"].append(done[quality])
+            continue
         img, mask, secs, stats = ours_bake(p, quality)
         e = errors(p, img, mask, ref_img, ref_mask)
         out["ours"].append(dict(quality=quality, seconds=secs, error_median=e.median,
@@ -231,8 +253,8 @@ def run_scene(name, quick=False, reference_only=False):
                                 mean_ratio=e.mean_ratio, load=os.getloadavg()[0], **stats))
         log(f"{name}: ours {quality:10s} {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
             f"area {100 * e.area_weighted:6.2f}%  ({stats['elements']} elements)")
-    CACHE.mkdir(parents=True, exist_ok=True)
-    (CACHE / f"results_{name}.json").write_text(json.dumps(out, indent=1) + "\n")
+        save()
+    save(partial=False)
     return out
 
 
@@ -418,6 +440,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer sweep points")
     ap.add_argument("--reference-only", action="store_true", help="only bake (cache) the references")
     ap.add_argument("--report", action="store_true", help="only write the report from cached results")
+    ap.add_argument("--resume", action="store_true", help="keep points of earlier results, run the rest")
     args = ap.parse_args(argv)
     names = args.scenes or [n for n in SCENES if (ROOT / SCENES[n]["blend"]).exists()]
     unknown = [n for n in names if n not in SCENES]
@@ -426,7 +449,7 @@ def main(argv=None):
         return 2
     if not args.report:
         for name in names:
-            run_scene(name, quick=args.quick, reference_only=args.reference_only)
+            run_scene(name, quick=args.quick, reference_only=args.reference_only, resume=args.resume)
     if args.reference_only:
         return 0
     results = [json.loads((CACHE / f"results_{n}.json").read_text())
