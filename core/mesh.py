@@ -103,7 +103,8 @@ class Cells:
 
 
 def subdivision_levels(scene, tris, size):
-    """(n,) int >= 1: grid resolution so that cells of triangles ``tris`` have edges <= ``size``."""
+    """(n,) int >= 1: grid resolution so that cells of triangles ``tris`` have edges <= ``size``
+    (a length, or (n,) lengths)."""
     c = scene.corners[tris]
     edges = np.linalg.norm(c - np.roll(c, 1, axis=1), axis=2).max(axis=1)
     return np.maximum(1, np.ceil(edges / size - 1e-9)).astype(np.int64)
@@ -147,8 +148,12 @@ class TwoLevelMesh:
 
 
 def build_two_level(scene, sides_tri, sides_sign, element_size, patch_size):
-    """Cut every active side into patches of edge <= patch_size and elements of edge <= element_size."""
-    m = subdivision_levels(scene, sides_tri, patch_size)
+    """Cut every active side into patches of edge <= patch_size and elements of edge <= element_size.
+
+    patch_size : a length, or (T,) lengths per triangle (finer patches where surfaces are close).
+    """
+    ps = np.asarray(patch_size, np.float64)
+    m = subdivision_levels(scene, sides_tri, ps if ps.ndim == 0 else ps[sides_tri])
     n = subdivision_levels(scene, sides_tri, element_size)
     k = np.maximum(1, np.ceil(n / m - 1e-9)).astype(np.int64)
 

@@ -307,6 +307,35 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     return tris, signs, skipped, caster_all.rays_cast
 
 
+def _proximity_patch_sizes(scene, caster_all, tris, signs, s, rng, n_probe=32):
+    """(T,) patch sizes: ``s.patch_size``, shrunk to the element size on triangles facing another
+    surface closer than a quarter of the patch size (an emitter 1 cm under a ceiling).
+
+    Near such a gap a large shooting patch would average the bright spot into the dim rest, and
+    the light trapped between the two surfaces would be lost. Probe rays from every active side
+    find the gaps; both the prober and the triangle it hits get fine patches.
+    """
+    sizes = np.full(scene.T, s.patch_size)
+    if s.patch_size <= s.element_size * 1.0001 or len(tris) == 0:
+        return sizes
+    reps = np.repeat(np.arange(len(tris)), n_probe)
+    uv = ffm.stratified_uv(n_probe, len(tris), rng).reshape(-1, 2)
+    pts = meshm.bary_to_points(scene.corners[tris[reps]], uv[:, None, :])[:, 0]
+    nrm = scene.normals[tris[reps]] * signs[reps, None]
+    from .lights import _cosine_dirs
+    off = 1e-5 * scene.diagonal
+    hit, t = caster_all.intersect(pts + off * nrm, _cosine_dirs(nrm, rng))
+    close = (hit >= 0) & (t < 0.25 * s.patch_size)
+    # A gap, not a corner: most of a side's probes must find the other surface close by.
+    gap_side = close.reshape(len(tris), n_probe).mean(axis=1) >= 0.5
+    close &= gap_side[reps]
+    near = np.zeros(scene.T, bool)
+    near[tris[gap_side]] = True
+    near[hit[close]] = True
+    sizes[near] = s.element_size
+    return sizes
+
+
 def _occlusion_possible(scene, max_triangles=200):
     """(2T, 2T) bool over side ids (2 t + back), or None meaning "always cast visibility rays".
 
@@ -592,7 +621,8 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
 
     # Mesh: active sides (back sides only where light can reach them), patches and elements.
     tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, rng)
-    mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size)
+    patch_sizes = _proximity_patch_sizes(scene, caster_all, tris, signs, s, rng)
+    mesh = meshm.build_two_level(scene, tris, signs, s.element_size, patch_sizes)
     stats.n_buried = meshm.bury(mesh, caster_all, rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
