@@ -75,8 +75,9 @@ class Solution:
     def chosen_side(self) -> np.ndarray:
         """(T,) int8: the side (+1 / -1) whose light is shown per input triangle, 0 if none.
 
-        The front side unless only the back side is active or the back receives more light (a
-        plane lit from behind, flipped normals).
+        The front side, as Cycles bakes it, unless it has no elements or is practically unlit
+        (< 1e-3 of the back's light) while the back is lit: a plane lit only from behind, a wall
+        with flipped normals.
         """
         T = self.scene.T
         lum = self.element_incoming.sum(axis=1) * self.element_area
@@ -85,7 +86,7 @@ class Solution:
         has = np.zeros((T, 2), bool)
         has[self.element_triangle, (self.element_side < 0).astype(int)] = True
         side = np.where(has[:, 0], 1, 0).astype(np.int8)
-        side[has[:, 1] & (~has[:, 0] | (tot[:, 1] > tot[:, 0]))] = -1
+        side[has[:, 1] & (~has[:, 0] | (tot[:, 0] < 1e-3 * tot[:, 1]))] = -1
         return side
 
     def sample(self, triangles, u, v, side, quantity: str = "incoming") -> np.ndarray:
@@ -106,17 +107,46 @@ class Solution:
             out[ok] = np.einsum("nk,nkc->nc", w, cv)
         return out
 
-    def triangle_corner_values(self, quantity: str = "radiance") -> np.ndarray:
-        """(T, 3, 3) reconstructed values at every input triangle's corners (0 for invalid ones)."""
+    def triangle_corner_values(self, quantity: str = "radiance", exact: bool = True) -> np.ndarray:
+        """(T, 3, 3) values at every input triangle's corners (0 for invalid ones).
+
+        exact : evaluate light at the corner points themselves, as Cycles' vertex bake does:
+        direct light with shadow rays there, indirect interpolated from the elements
+        (``core.incoming_at``). Otherwise the corner values of the element reconstruction, which
+        sit about half an element inside (cheaper, smoother, brighter in corners).
+        """
         T = self.scene.T
         side = self.chosen_side()
         tris = np.repeat(np.arange(T), 3)
         eps = 1e-6
         u = np.tile([eps, 1 - 2 * eps, eps], T)
         v = np.tile([eps, eps, 1 - 2 * eps], T)
-        vals = self.sample(tris, u, v, np.repeat(side, 3), quantity).reshape(T, 3, 3)
-        vals[side == 0] = 0.0
-        return vals
+        sides = np.repeat(side, 3)
+        if not exact or quantity not in ("radiance", "incoming"):
+            vals = self.sample(tris, u, v, sides, quantity).reshape(T, 3, 3)
+            vals[side == 0] = 0.0
+            return vals
+        from .gather import incoming_at
+        vals = np.zeros((3 * T, 3))
+        ok = np.flatnonzero((sides != 0) & self.scene.valid[tris])
+        if ok.size:
+            # Step each corner a few ray offsets into its triangle: exactly on a junction with a
+            # wall, every shadow ray would start on that wall's plane and be blocked at t = 0.
+            corners = self.scene.corners[tris[ok]]
+            k = ok % 3
+            reach = np.linalg.norm(corners.mean(axis=1) - corners[np.arange(ok.size), k], axis=1)
+            lam = np.minimum(0.25, 8.0 * self._offset / np.maximum(reach, 1e-300))
+            u[ok] = np.where(k == 1, 1.0 - 2.0 * lam / 3.0, lam / 3.0)
+            v[ok] = np.where(k == 2, 1.0 - 2.0 * lam / 3.0, lam / 3.0)
+            pts = corners[:, 0] + u[ok, None] * (corners[:, 1] - corners[:, 0]) + v[ok, None] * (corners[:, 2] - corners[:, 0])
+            nrm = self.scene.normals[tris[ok]] * sides[ok, None]
+            H = incoming_at(self, pts, nrm, triangles=tris[ok], uv=np.stack([u[ok], v[ok]], 1))
+            if quantity == "radiance":
+                t = tris[ok]
+                emits = (sides[ok] > 0) | self.scene.two_sided[t]
+                H = np.where(emits[:, None], self.scene.emission[t], 0.0) + self.scene.reflectance[t] * H
+            vals[ok] = H
+        return vals.reshape(T, 3, 3)
 
     def element_mesh(self, quantity: str = "radiance"):
         """Element-resolution mesh of the shown sides.
