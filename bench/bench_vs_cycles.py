@@ -56,7 +56,7 @@ SCENES = {
                         ref_spp=32768, cycles_spp=[16, 64, 256, 1024, 4096],
                         ours=["PREVIEW", "MEDIUM", "HIGH"]),
     "sun_room": dict(blend="sample_blends/sun_room.blend", texels_per_meter=4.0,
-                     ref_spp=8192, cycles_spp=[16, 64, 256, 1024],
+                     ref_spp=32768, cycles_spp=[16, 64, 256, 1024],
                      ours=["PREVIEW", "MEDIUM"]),
     "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
                           ref_spp=4096, cycles_spp=[16, 64, 256],
@@ -312,6 +312,8 @@ def headline(res, target=0.05):
         return math.exp(icpt + slope * math.log(sec))
 
     out = dict(cycles_fit_slope=float(slope), cycles_fit_points=len(fit_pts))
+    s_lo, s_hi = math.exp(cs.min()), math.exp(cs.max())
+    e_lo, e_hi = math.exp(ce.min()), math.exp(ce.max())
     ok = [r for r in ours if r["error_median"] <= target]
     if ok:
         best = min(ok, key=lambda r: r["seconds"])
@@ -323,7 +325,10 @@ def headline(res, target=0.05):
              cycles_seconds_same_error=cycles_seconds(r["error_median"]),
              speedup=cycles_seconds(r["error_median"]) / r["seconds"],
              cycles_error_same_time=cycles_error(r["seconds"]),
-             error_ratio=cycles_error(r["seconds"]) / r["error_median"])
+             error_ratio=cycles_error(r["seconds"]) / r["error_median"],
+             extrapolated_seconds=not (e_lo <= r["error_median"] <= e_hi),
+             extrapolated_error=not (s_lo <= r["seconds"] <= s_hi),
+             below_reference=cycles_error(r["seconds"]) < floor)
         for r in ours if r["error_median"] > 0]
     return out
 
@@ -417,10 +422,13 @@ def write_report(results):
         elif h:
             lines.append(f"None of our presets reached {100 * 0.05:.0f}% error on this scene.")
         for q in h.get("points", []):
+            xs = " (extrapolated)" if q["extrapolated_seconds"] else ""
+            xe = " (extrapolated" + (", below 3x the reference's own error: not measurable here)"
+                                     if q["below_reference"] else ")") if q["extrapolated_error"] else ""
             lines.append(f"- {q['quality']}: {100 * q['ours']:.2f}% in {q['seconds']:.2f} s. Cycles needs about "
-                         f"{q['cycles_seconds_same_error']:.1f} s for that error ({q['speedup']:.1f}x), and has "
-                         f"about {100 * q['cycles_error_same_time']:.1f}% in the same time "
-                         f"({q['error_ratio']:.1f}x the error).")
+                         f"{q['cycles_seconds_same_error']:.1f} s{xs} for that error: ours is {q['speedup']:.2f}x "
+                         f"as fast. In the same time Cycles has about {100 * q['cycles_error_same_time']:.1f}%{xe}: "
+                         f"{q['error_ratio']:.2f}x our error.")
         worst = sorted((res.get("ours") or [{}])[-1].get("per_object", {}).items(), key=lambda kv: -kv[1])[:3]
         if worst:
             lines.append("- Worst objects for our best preset: "
