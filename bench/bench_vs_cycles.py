@@ -248,6 +248,10 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
             continue
         img, mask, secs, stats = ours_bake(p, quality)
         e = errors(p, img, mask, ref_img, ref_mask)
+        # Keep our images beside the reference's for diagnosis (bench/cache, not committed).
+        np.savez_compressed(CACHE / f"ours_{name}_{quality}.npz", names=np.array(list(img)),
+                            **{f"img_{i}": img[n] for i, n in enumerate(img)},
+                            **{f"mask_{i}": mask[n] for i, n in enumerate(img)})
         out["ours"].append(dict(quality=quality, seconds=secs, error_median=e.median,
                                 error_area=e.area_weighted, per_object=e.per_object,
                                 mean_ratio=e.mean_ratio, load=os.getloadavg()[0], **stats))
