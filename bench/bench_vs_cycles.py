@@ -263,9 +263,16 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
 
 
 def machine():
+    import subprocess
     import bpy
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
+                                capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = "unknown"
     return dict(cpu=_cpu_name(), cores=os.cpu_count(), python=platform.python_version(),
-                blender=bpy.app.version_string, system=platform.platform())
+                blender=bpy.app.version_string, system=platform.platform(), commit=commit,
+                load=os.getloadavg()[0])
 
 
 def _cpu_name():
@@ -401,6 +408,9 @@ def write_report(results):
     for res in results:
         ref = res["reference"]
         lines += [f"## {res['scene']}", "",
+                  f"Code: `{res['machine'].get('commit', 'not recorded')}`; load average at start "
+                  f"{res['machine'].get('load', float('nan')):.1f} on the shared 2-core machine (each "
+                  "point's load is in bench/cache/results_*.json).", "",
                   f"`{res['blend']}`: {res['triangles']} triangles, {len(res['objects'])} objects, "
                   f"{res['texels']} texels at {res['texels_per_meter']:g} texels/m; unwrap "
                   f"{res['unwrap_seconds']:.2f} s. Left out: {res['skipped'] or 'none'}.", "",
