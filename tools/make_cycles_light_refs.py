@@ -2,9 +2,10 @@
 
 Every case is one Blender light (or a world) over a white 4 x 4 m plane at z = 0, baked with
 Cycles DIFFUSE, Direct + Indirect (no Color), clamping and adaptive sampling off, into a 32 x 32
-float image on the plane's 0..1 UV square, with the pixel filter shrunk to 0.01 texel so that
-each texel is the value at its centre (Cycles otherwise jitters bake samples over a 1.5-texel
-Blackman-Harris footprint, which blurs a hard spot-cone edge across texels). Nothing else is in the scene and the world is black
+float image on the plane's 0..1 UV square. Measured on these bakes: Cycles jitters each bake
+sample uniformly within +-1/4 texel of the texel centre (whatever the pixel filter's type or
+width), and mirrors samples at the receiver's triangle edges, which biases the texels on the
+plane's diagonal by ~1%; the tests model the first and leave out the second. Nothing else is in the scene and the world is black
 unless the case is about the world, so the bake is exactly the direct light of that one source:
 H = irradiance / pi on a white receiver.
 
@@ -29,7 +30,6 @@ ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "tests" / "data"
 PLANE_SIZE = 4.0          # metres; the plane spans [-2, 2] x [-2, 2] at z = 0
 RESOLUTION = 32           # texels per side
-FILTER_WIDTH = 0.01       # texels: every bake sample at the texel centre, so texels are point values
 
 # One entry per reference: the Blender light data (type + attributes), its object transform
 # (location, rotation_euler in degrees) and the Cycles samples (noise-free cases need few).
@@ -188,8 +188,7 @@ def main(argv):
         # Build the case and bake it alone; Cycles' own noise is checked by the test's tolerance.
         build_case(name)
         samples = max(1, int(round(CASES[name]["samples"] * scale)))
-        res = bake_diffuse(["Plane"], uv_map="UVMap", resolution=RESOLUTION, samples=samples,
-                           filter_width=FILTER_WIDTH)
+        res = bake_diffuse(["Plane"], uv_map="UVMap", resolution=RESOLUTION, samples=samples)
         texels = res.images["Plane"]
         np.savez_compressed(DATA / f"cycles_light_{name}.npz", texels=texels, mask=res.masks["Plane"])
         index[name] = dict(case=CASES[name], samples=samples, seconds=round(res.seconds, 3),
