@@ -59,10 +59,14 @@ class LightmapSettings:
         that share a material must share an image); objects in no group get an image each.
     object_texels_per_meter : {object id: texels per metre} per-object overrides of the density.
     supersample : subsamples per texel side (supersample^2 per texel), 1..8; typical 2.
+    footprint : the central fraction of each texel the subsamples cover, (0, 1]; 0.5 (+-1/4 texel)
+        is what Cycles' bake does and keeps shadow edges sharp, 1 averages over the whole texel.
     bake_type : 'LIGHT' (H, incoming light only) or 'COMBINED' (emission + reflectance x H).
     final_gather : gather indirect light per sample from the element solution (slower, sharper)
         instead of interpolating it from the elements.
-    direct_samples : shadow rays per sample and area emitter (None: core.incoming_at's default).
+    direct_samples : shadow rays per sample and emitting patch (None: core.incoming_at's default);
+        typical 16: with supersample 2 that is 64 per texel, and on the Cornell box it gives the
+        error of 64 per sample in half the time.
     leak_fix : drop samples inside or behind geometry and keep, per texel, only samples that see the
         texel's anchor sample.
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
@@ -86,9 +90,10 @@ class LightmapSettings:
     atlas_groups: tuple | None = None
     object_texels_per_meter: dict = field(default_factory=dict)
     supersample: int = 2
+    footprint: float = 0.5
     bake_type: str = "LIGHT"
     final_gather: bool = False
-    direct_samples: int | None = None
+    direct_samples: int | None = 16
     leak_fix: bool = True
     leak_rays: int = 16
     backface_fraction: float = 0.75
@@ -110,6 +115,8 @@ class LightmapSettings:
             raise InputError(f"supersample: expected 1..8, got {self.supersample!r}")
         if self.bake_type not in BAKE_TYPES:
             raise InputError(f"bake_type: expected one of {BAKE_TYPES}, got {self.bake_type!r}")
+        if not (0 < float(self.footprint) <= 1):
+            raise InputError(f"footprint: expected (0, 1], got {self.footprint!r}")
         if not (0 < float(self.backface_fraction) <= 1):
             raise InputError(f"backface_fraction: expected (0, 1], got {self.backface_fraction!r}")
         for oid, tpm in dict(self.object_texels_per_meter).items():
@@ -527,8 +534,9 @@ class TexelSamples:
     at the nearest point of a triangle to the centre of a texel that no triangle covers but a
     bilinear lookup inside a chart touches.
     texel_chart : (H, W) int, the chart each texel belongs to (-1: none touches it).
-    centre_inside : (H, W) bool, texel centre inside (not on the edge of) a triangle: the texels a
-        Cycles bake of the same layout writes itself rather than by its margin.
+    centre_inside : (H, W) bool, texel centre inside or on the edge of a triangle: the texels a
+        Cycles bake of the same layout writes itself rather than by its margin (it writes one of
+        two chart-border rows whose centres lie exactly on the border).
     touched : (H, W) bool, texels some bilinear lookup inside a triangle reads.
     texel_size : (H, W) float, metres per texel of the chart there (0 where untouched).
     xy : (S, 2) float, each sample's position in texel coordinates.
@@ -628,10 +636,13 @@ def _box_overlaps_triangle(cx, cy, half, a, b, c):
     return ok
 
 
-def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int = 2) -> TexelSamples:
+def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int = 2,
+              footprint: float = 1.0) -> TexelSamples:
     """Subsample every texel of image ``atlas_index`` that its triangles cover or bilinear lookups touch.
 
-    Covered texels get supersample^2 regular subsamples (those inside a triangle kept); texels that
+    Covered texels get supersample^2 regular subsamples over the central ``footprint`` fraction of
+    the texel (1: the whole texel; 0.5: the middle half, +-1/4 texel, as Cycles' bake jitters)
+    and keep those inside a triangle; texels that
     no subsample lands in but a bilinear lookup inside a triangle touches get one sample at the
     point of the chart nearest to their centre.
     """
@@ -641,7 +652,7 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
     a, b, c = uv[:, 0], uv[:, 1], uv[:, 2]
     corners3 = scene.corners[rows]
     S = int(supersample)
-    offsets = (np.arange(S) + 0.5) / S
+    offsets = 0.5 + footprint * ((np.arange(S) + 0.5) / S - 0.5)
     ox, oy = [o.reshape(-1) for o in np.meshgrid(offsets, offsets)]
 
     # Metres per texel of each triangle (area ratio), for the leak rays' offsets.
@@ -665,7 +676,7 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
             s_bary.append(bary[inside])
         centre = np.stack([ix + 0.5, iy + 0.5], 1)
         bc = _barycentric(centre, a[rep], b[rep], c[rep])
-        inside_c = (bc > 1e-6).all(axis=1)
+        inside_c = (bc >= -1e-9).all(axis=1)
         centre_inside[(iy * W + ix)[inside_c]] = True
     s_tri = np.concatenate(s_tri) if s_tri else np.zeros(0, np.int64)
     s_texel = np.concatenate(s_texel) if s_texel else np.zeros(0, np.int64)
@@ -1154,7 +1165,7 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         # Rasterise the image's triangles into texel subsamples.
         step(base, f"lightmap {a + 1}/{n_img}: rasterising {W}x{H}")
         t0 = time.perf_counter()
-        smp = rasterize(scene, layout, a, settings.supersample)
+        smp = rasterize(scene, layout, a, settings.supersample, settings.footprint)
         timings["raster"] += time.perf_counter() - t0
 
         # Drop samples inside geometry and samples cut off from their texel's anchor.
@@ -1204,7 +1215,8 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         # Texels whose samples all lay inside geometry: where a bilinear lookup at a visible point
         # reads them, carry the visible neighbours' values in (same chart); the others stay black.
         inside = smp.touched & ~evaluated
-        needed = _lookup_support(smp.xy[idx], W, H, margin=0.5 / settings.supersample)
+        needed = _lookup_support(smp.xy[idx], W, H, margin=0.5 * (1 - settings.footprint)
+                                 + 0.5 * settings.footprint / settings.supersample)
         img, filled = dilate(img, evaluated, settings.fill_rings, region=inside & needed, chart=smp.texel_chart)
         kind[filled & ~evaluated] = KIND_CARRIED
         kind[inside & ~filled] = KIND_INSIDE

@@ -39,10 +39,11 @@ def two_objects(floor, other):
     return samples.scene_from_objects({"Floor": floor, "Other": other})
 
 
-def texel_footprint_average(fn, layout, scene, a, n=8):
-    """(H, W) average of fn(points (N,3)) over each texel's part inside the atlas' triangles."""
+def texel_footprint_average(fn, layout, scene, a, n=8, footprint=1.0):
+    """(H, W) average of fn(points (N,3)) over each texel's footprint (its central ``footprint``
+    fraction) inside the atlas' triangles, with n x n points."""
     W, H = layout.atlases[a].width, layout.atlases[a].height
-    smp = lm.rasterize(scene, layout, a, supersample=n)
+    smp = lm.rasterize(scene, layout, a, supersample=n, footprint=footprint)
     inside = ~smp.clamped
     vals = fn(smp.position[inside])
     acc = np.bincount(smp.texel[inside], vals, minlength=W * H)
@@ -68,7 +69,8 @@ def test_plane_under_small_area_emitter_matches_lambert():
     (floor_map,) = res.lightmaps
     img = floor_map.image[..., 0]
     exact, covered = texel_footprint_average(
-        lambda p: lambert_F(p, np.tile([0, 0, 1.0], (len(p), 1)), lamp_corners), res.unwrap, scene, 0)
+        lambda p: lambert_F(p, np.tile([0, 0, 1.0], (len(p), 1)), lamp_corners), res.unwrap, scene, 0,
+        footprint=st.footprint)
     check = floor_map.kind == lm.KIND_COVERED
     assert check.sum() >= 32 * 32
     rel = np.abs(img[check] - exact[check]) / exact[check]
