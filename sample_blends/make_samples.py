@@ -65,7 +65,12 @@ def set_world(world, colour, strength):
 
 
 def material(name, base_color, emission=(0.0, 0.0, 0.0)):
-    """A Principled BSDF material; ``emission`` is radiance (split into colour x strength)."""
+    """A pure-diffuse Principled BSDF material; ``emission`` is radiance (colour x strength).
+
+    Specular IOR Level is 0: radiosity models diffuse reflection only, and with Principled's
+    default specular layer Cycles would put part of the light into a glossy lobe, so a Cycles
+    reference of the samples would measure a different material (3-7 % on the Cornell walls).
+    """
     mat = bpy.data.materials.get(name)
     if mat is not None:
         return mat
@@ -75,6 +80,8 @@ def material(name, base_color, emission=(0.0, 0.0, 0.0)):
     mat.diffuse_color = (*base_color, 1.0)
     bsdf = next(n for n in mat.node_tree.nodes if n.type == 'BSDF_PRINCIPLED')
     bsdf.inputs['Base Color'].default_value = (*base_color, 1.0)
+    if 'Specular IOR Level' in bsdf.inputs:
+        bsdf.inputs['Specular IOR Level'].default_value = 0.0
     strength = float(max(emission))
     if strength > 0:
         bsdf.inputs['Emission Color'].default_value = (*(np.asarray(emission) / strength), 1.0)

@@ -3,7 +3,7 @@
 Reference: tests/data/cycles_cornell_vertex_means.json (tools/make_cycles_vertex_ref.py): Cycles
 DIFFUSE, Direct + Indirect (light only, our LIGHT bake type), 8192 samples, clamping and adaptive
 sampling off, 64 bounces, into a CORNER colour attribute; the mean over each object's face
-corners. Our LIGHT bake at PREVIEW quality, at the same corners, must give each wall's mean
+corners. Our LIGHT bake at MEDIUM quality, at the same corners, must give each wall's mean
 within 10% in every channel.
 
 The ceiling is left out of the comparison: its corner mean is dominated by the one grid vertex
@@ -30,7 +30,7 @@ TOLERANCE = 0.10
 
 def test_cornell_wall_means_match_cycles(sample):
     ref = json.loads(REFERENCE.read_text())["means"]
-    sample("cornell_box", bake_type='LIGHT', vertex_mode='MESH_VERTICES')
+    sample("cornell_box", bake_type='LIGHT', vertex_mode='MESH_VERTICES', quality='MEDIUM')
     assert bpy.ops.radiosity.bake() == {'FINISHED'}
     errors = {}
     for name in WALLS:
