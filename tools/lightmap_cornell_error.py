@@ -85,14 +85,15 @@ def main(argv=None):
     t0 = time.perf_counter()
     sol = core.solve(scene, settings)
     t1 = time.perf_counter()
+    extra = {} if args.direct_samples is None else dict(direct_samples=args.direct_samples)
     st = lm.LightmapSettings(texels_per_meter=meta["texels_per_meter"], supersample=args.supersample,
-                             direct_samples=args.direct_samples, final_gather=args.final_gather)
+                             final_gather=args.final_gather, **extra)
     res = lm.bake_lightmaps(sol, scene, st, names)
     t2 = time.perf_counter()
     areas = {n: float(scene.areas[scene.object_id == i].sum()) for i, n in enumerate(names)}
     print(f"Cycles reference: {meta['samples']} spp, {meta['seconds']:.0f} s, Blender {meta['blender']}")
     print(f"ours: solve {t1 - t0:.1f} s + lightmaps {t2 - t1:.1f} s = {t2 - t0:.1f} s "
-          f"(supersample {args.supersample}, direct_samples {args.direct_samples}, final_gather {args.final_gather})")
+          f"(supersample {st.supersample}, direct_samples {st.direct_samples}, final_gather {st.final_gather})")
     for visible in (False, True):
         errors = cornell_errors(res, names, ref, visible_only=visible)
         print("\nall covered texels" if not visible else "\nvisible texels only (under-box texels left out)")
