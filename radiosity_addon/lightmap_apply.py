@@ -480,7 +480,7 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
     images = [_load_image(n, p) for n, p in zip(names, paths)]
     layout = result.unwrap
     bake_type = settings.bake_type
-    hooked, written_meshes = set(), {}
+    hooked, written_meshes = {}, {}
     for oid, ob in pairs:
         if oid not in layout.object_atlas:
             notes.append(f"{ob.name}: not in the lightmap layout; skipped")
@@ -503,9 +503,14 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             notes.append(f"{ob.name}: no material, so the lightmap is not shown in the viewport")
         for slot in ob.material_slots:
             mat = slot.material
-            if mat is None or mat.name_full in hooked:
+            if mat is None:
                 continue
-            hooked.add(mat.name_full)
+            if mat.name_full in hooked:
+                if hooked[mat.name_full][0] != image.name:
+                    notes.append(f"{mat.name}: shared by objects with different lightmaps; it shows the one of "
+                                 f"{hooked[mat.name_full][1]} (bake them into one image: Shared Atlas)")
+                continue
+            hooked[mat.name_full] = (image.name, ob.name)
             if not hook_material(mat, image, uv_name, bake_type):
                 notes.append(f"{mat.name}: not a node material; lightmap not shown")
     seconds = result.stats.get("seconds", {})

@@ -223,3 +223,25 @@ def test_chart_borders_never_cut_a_polygon():
     pairs = np.unique(np.c_[smp.texel[inside], fixed.triangle_chart[smp.triangle[inside]]], axis=0)
     assert np.unique(pairs[:, 0]).size == len(pairs)
     assert fixed.triangle_uv.min() >= 0 and fixed.triangle_uv.max() <= 1
+
+
+def test_reuse_existing_lightmap_uv_when_asked(scene):
+    if not hasattr(scene["props"], "reuse_lightmap_uv"):
+        pytest.skip("scene.radiosity has no reuse_lightmap_uv")
+    floor = scene["floor"]
+    user = floor.data.uv_layers.new(name="Lightmap")
+    vals = np.array([0.05, 0.05, 0.95, 0.05, 0.95, 0.95, 0.05, 0.95], np.float32)
+    user.uv.foreach_set("vector", vals)
+    scene["props"].reuse_lightmap_uv = True
+    _bake()
+    # Baked on the user's own map: no new UV map, the map unchanged, the image sized for 16 texels/m.
+    assert floor.data.uv_layers.keys() == ["UVMap", "Lightmap"]
+    got = np.empty(8, np.float32)
+    floor.data.uv_layers["Lightmap"].uv.foreach_get("vector", got)
+    assert np.array_equal(got, vals)
+    img = floor.radiosity.lightmap
+    assert tuple(img.size) == (int(np.ceil(16 * 2 / 0.9)),) * 2
+    px = _pixels(img)
+    assert px[..., 0].max() > 0.1
+    bpy.ops.radiosity.clear()
+    assert floor.data.uv_layers.keys() == ["UVMap", "Lightmap"]   # the user's map stays
