@@ -45,7 +45,10 @@ class Settings:
     form_factors : 'raycast' (receiver to stratified source samples) | 'hemicube' (rays per cell).
     hemicube_resolution : cells along the hemicube's top face (32 typical).
     seed : random seed; the same seed gives the same result.
-    adaptive : split elements where radiance changes faster than ``contrast_threshold``.
+    adaptive : split elements where radiance changes faster than ``contrast_threshold`` (off by
+    default: on the Cornell box it sharpens contact shadows at the elements but biases the
+    indirect light 2-4 % high against a path-traced reference, while uniform elements of the same
+    count converge to it; see the README).
     contrast_threshold : relative change between an element and its corners' averages (0.15).
     max_levels : bound on adaptive split levels (2 typical).
     ambient : add the ambient term of the unshot power to partial results (Cohen et al. 1988).
@@ -69,7 +72,7 @@ class Settings:
     form_factors: str = "raycast"
     hemicube_resolution: int = 32
     seed: int = 0
-    adaptive: bool = True
+    adaptive: bool = False
     contrast_threshold: float = 0.15
     max_levels: int = 2
     ambient: bool = True
@@ -84,9 +87,9 @@ class Settings:
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=2, emitter_rays=16, adaptive=False, max_levels=0),
-        "MEDIUM": dict(element_fraction=1 / 25, rays_per_ff=4, emitter_rays=32, adaptive=True, max_levels=1),
-        "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, adaptive=True, max_levels=2),
-        "PRODUCTION": dict(element_fraction=1 / 60, rays_per_ff=8, emitter_rays=128, adaptive=True, max_levels=3),
+        "MEDIUM": dict(element_fraction=1 / 28, rays_per_ff=4, emitter_rays=32, adaptive=False),
+        "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, adaptive=False),
+        "PRODUCTION": dict(element_fraction=1 / 55, rays_per_ff=8, emitter_rays=128, adaptive=False),
     }
 
     @classmethod
