@@ -397,7 +397,7 @@ def _cornell_bake():
         assert [a.width, a.height] == meta["objects"][name]["size"], (
             f"{name}: the reference was baked on another layout (the sample scene or the unwrap "
             f"changed): re-run tools/make_cycles_lightmap_ref.py")
-    sol = core.solve(scene)
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
     res = lm.bake_lightmaps(sol, scene, st, names, layout=layout)
     # Texels a viewer can see (under-box texels, black in Cycles, are carried for no dark halo).
     errors = cornell_errors(res, names, ref, visible_only=True)
@@ -422,17 +422,15 @@ def cornell():
 
 @pytest.mark.skipif(not os.path.exists(REF), reason="run tools/make_cycles_lightmap_ref.py first")
 def test_cornell_box_lightmap_close_to_cycles(cornell):
-    # Regression bound on what is measured today (December 2026: median 9.0%, means +3..+7% from
-    # the element solution's indirect light; direct light matches Lambert exactly).
+    # No object's mean may drift far: measured December 2026 at MEDIUM, every mean within 4 % of
+    # Cycles (the ceiling's hot spot over the light is the hard texel case, FACTS.md).
     errors, lines = cornell
     for n in WALLS:
-        assert np.abs(errors[n]["mean_rel"]).max() < 0.10, f"{n}: mean off Cycles\n" + "\n".join(lines)
-    assert np.median([e["texel_error"] for e in errors.values()]) < 0.12, "\n".join(lines)
+        assert np.abs(errors[n]["mean_rel"]).max() < 0.06, f"{n}: mean off Cycles\n" + "\n".join(lines)
+    assert np.median([e["texel_error"] for e in errors.values()]) < 0.06, "\n".join(lines)
 
 
 @pytest.mark.skipif(not os.path.exists(REF), reason="run tools/make_cycles_lightmap_ref.py first")
-@pytest.mark.xfail(strict=False, reason="issue 4 target not reached yet: the solution's indirect light is "
-                   "4-6% above Cycles on every wall and the ceiling's hot spot over the light differs")
 def test_cornell_box_lightmap_matches_cycles(cornell):
     # The issue's target: every wall's mean within 5% of Cycles, median texel error within 5%.
     errors, lines = cornell
