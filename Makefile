@@ -7,7 +7,7 @@ PYV45 := $(VENV45)/bin/python
 SAMPLE ?= sample_blends/cornell_box.blend
 OUT ?= build/bake
 
-.PHONY: bake test test-core test-blender test-blender45 bench build samples core-demo clean
+.PHONY: bake test test-core test-blender test-blender45 bench build samples cycles-refs core-demo clean
 
 $(VENV)/.installed: requirements.txt
 	$(PY) -m venv $(VENV)
@@ -44,11 +44,20 @@ test-blender45: $(VENV45)/.installed
 build: $(VENV)/.installed
 	$(PYV) tools/build_extension.py
 
-samples: $(VENV)/.installed
-	$(PYV) sample_blends/make_samples.py
+# Sample scenes are written with Blender 4.5 so that both 4.5 and 5.0 open them without loss.
+samples: $(VENV45)/.installed
+	$(PYV45) sample_blends/make_samples.py
+
+# Cycles references the tests read (cached in tests/data; minutes to an hour each on 2 cores).
+cycles-refs: $(VENV)/.installed
+	$(PYV) tools/make_cycles_vertex_ref.py
+	$(PYV) tools/make_cycles_light_refs.py
+	$(PYV) tools/make_cycles_lightmap_ref.py
 
 bench: $(VENV)/.installed
-	$(PYV) bench/bench_core.py
+	$(PYV) bench/bench_core.py --out docs/bench_core.md
+	$(PYV) bench/bench_gather_vs_shoot.py
+	$(PYV) bench/bench_vs_cycles.py
 
 clean:
 	rm -rf build wheels test_output
