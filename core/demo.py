@@ -19,9 +19,16 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     scene, names = cornell_box_scene()
     t = time.perf_counter()
-    sol = solve(scene, Settings.from_quality(args.quality, method=args.method),
-                progress=lambda f, m: print(f"\r{100 * f:5.1f}% {m:60s}", end="", file=sys.stderr))
-    print(file=sys.stderr)
+    shown = [-1]
+
+    def progress(fraction, message):
+        # One line per 10 %: readable in a terminal and in a CI log alike.
+        step = int(fraction * 10)
+        if step > shown[0]:
+            shown[0] = step
+            print(f"{100 * fraction:5.1f}% {message}", file=sys.stderr)
+
+    sol = solve(scene, Settings.from_quality(args.quality, method=args.method), progress=progress)
     print(f"Cornell box, {args.quality}, {args.method}: {time.perf_counter() - t:.2f} s")
     print(sol.stats.summary())
     print(f"{'object':10s} {'LIGHT (H = E/pi) RGB':>28s} {'COMBINED (radiance) RGB':>28s}")

@@ -504,13 +504,14 @@ class _FormFactors:
         """Recompute the patch-level gains of every computed column for the current leaves."""
         P = len(self.mesh.patches)
         if self.gain is None or self.gain.shape[1] != P or self._gain_leaves != len(leaves):
-            self.gain = np.zeros((3, P, P), np.float32)
+            self.gain = np.zeros((P, P, 3), np.float32)
             self.closure = np.zeros(P)
         self._gain_leaves = len(leaves)
         self._gain_columns(np.flatnonzero(self.done))
 
     def _gain_columns(self, cols):
-        """gain[c, q, p] = sum over q's elements e of (A_e / A_q) rho_e,c F_ep; closure[p] =
+        """gain[p, q, c] = sum over q's elements e of (A_e / A_q) rho_e,c F_ep (stored by shooter p,
+        so a shot reads one contiguous (P, 3) block); closure[p] =
         sum_e A_e F_ep / A_p, the fraction of p's power that lands on elements."""
         if cols.size == 0:
             return
@@ -524,7 +525,7 @@ class _FormFactors:
         for c in range(3):
             g = np.zeros((P, len(cols)))
             np.add.at(g, patch_of, (w * rho[:, c])[:, None] * Fl)
-            self.gain[c][:, cols] = g
+            self.gain[cols, :, c] = g.T
         self.closure[cols] = (area @ Fl) / mesh.patches.area[cols]
 
     def all_columns(self, report=None):
@@ -807,7 +808,7 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
             amount = s.overshoot * unshot[p]
             shot[p] += amount
             unshot[p] -= amount
-            unshot += ffs.gain[:, :, p].T * amount[None, :]
+            unshot += ffs.gain[p] * amount[None, :]
             stats.iterations += 1
         stats.residual = float(power(unshot).sum()) / norm
         update_H()
@@ -822,7 +823,7 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
 
     # Gathering and direct solves need every column: K = Agg rho F at the patch level.
     ffs.all_columns(lambda f: pg.report(0.1 + 0.5 * f, "form factors"))
-    K = ffs.gain.astype(np.float64)                               # (3, P, P)
+    K = np.ascontiguousarray(ffs.gain.transpose(2, 1, 0), dtype=np.float64)   # (3, P, P): K[c, q, p]
     Bp = E_p + aggregate(refl_e(leaves) * H_lights[leaves], leaves)  # emission + first bounce of lights
     X = shot.copy() if shot.any() else Bp.copy()
 
