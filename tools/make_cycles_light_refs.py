@@ -88,7 +88,54 @@ CASES = {
                              location=(0.0, 0.0, 1.0), rotation=(0, 0, 0), samples=16),
     # World: Background colour x strength, seen by the whole upper hemisphere of the plane.
     "world": dict(type="WORLD", data=dict(color=(0.2, 0.4, 0.8), strength=1.5), samples=512),
+    # Shadows and interreflection (whole-pipeline tests only, no closed form): a 1 m square
+    # blocker 0.4 m above the plane, or the plane as the floor of an open box 1.5 m high.
+    "point_blocker": dict(type="POINT", data=dict(energy=100.0, shadow_soft_size=0.0),
+                          location=(0.3, 0.2, 1.2), rotation=(0, 0, 0), geometry="blocker",
+                          samples=4096),
+    "sun_blocker": dict(type="SUN", data=dict(energy=3.0, angle=math.radians(5.0)),
+                        location=(0, 0, 3), rotation=(35.0, 0.0, 30.0), geometry="blocker",
+                        samples=4096),
+    "area_open_box": dict(type="AREA", data=dict(energy=80.0, shape="SQUARE", size=0.6),
+                          location=(0.0, 0.0, 1.0), rotation=(0, 0, 0), geometry="open_box",
+                          samples=4096),
+    "world_open_box": dict(type="WORLD", data=dict(color=(0.2, 0.4, 0.8), strength=1.5),
+                           geometry="open_box", samples=4096),
 }
+BLOCKER_REFLECTANCE = 0.8
+
+
+def _add_geometry(scene, kind):
+    """Extra diffuse geometry (reflectance BLOCKER_REFLECTANCE) for the shadow cases."""
+    import bpy
+
+    h = 0.5 * PLANE_SIZE
+    if kind == "blocker":
+        quads = [[(-0.5, -0.5, 0.4), (0.5, -0.5, 0.4), (0.5, 0.5, 0.4), (-0.5, 0.5, 0.4)]]
+    elif kind == "open_box":
+        z = 1.5
+        quads = [[(-h, -h, 0), (h, -h, 0), (h, -h, z), (-h, -h, z)],
+                 [(h, -h, 0), (h, h, 0), (h, h, z), (h, -h, z)],
+                 [(h, h, 0), (-h, h, 0), (-h, h, z), (h, h, z)],
+                 [(-h, h, 0), (-h, -h, 0), (-h, -h, z), (-h, h, z)]]
+    else:
+        raise ValueError(f"unknown geometry {kind!r}")
+    verts = [v for q in quads for v in q]
+    faces = [tuple(range(4 * i, 4 * i + 4)) for i in range(len(quads))]
+    mesh = bpy.data.meshes.new(kind)
+    mesh.from_pydata(verts, [], faces)
+    mat = bpy.data.materials.new("Grey")
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (BLOCKER_REFLECTANCE,) * 3 + (1.0,)
+    nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    mesh.materials.append(mat)
+    ob = bpy.data.objects.new(kind.title().replace("_", ""), mesh)
+    scene.collection.objects.link(ob)
 
 
 def build_case(name):
@@ -122,6 +169,9 @@ def build_case(name):
     nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
     mesh.materials.append(mat)
 
+    if "geometry" in case:
+        _add_geometry(scene, case["geometry"])
+
     # The world: black, or the case's background colour x strength.
     world = bpy.data.worlds.new("World")
     scene.world = world
@@ -132,6 +182,7 @@ def build_case(name):
     if case["type"] == "WORLD":
         bg.inputs["Color"].default_value = tuple(case["data"]["color"]) + (1.0,)
         bg.inputs["Strength"].default_value = case["data"]["strength"]
+        bpy.context.view_layer.update()
         return plane, None
     bg.inputs["Strength"].default_value = 0.0
     bg.inputs["Color"].default_value = (0, 0, 0, 1)
@@ -188,7 +239,8 @@ def main(argv):
         # Build the case and bake it alone; Cycles' own noise is checked by the test's tolerance.
         build_case(name)
         samples = max(1, int(round(CASES[name]["samples"] * scale)))
-        res = bake_diffuse(["Plane"], uv_map="UVMap", resolution=RESOLUTION, samples=samples)
+        res = bake_diffuse(["Plane"], uv_map="UVMap", resolution=RESOLUTION, samples=samples,
+                           max_bounces=64, diffuse_bounces=64)
         texels = res.images["Plane"]
         np.savez_compressed(DATA / f"cycles_light_{name}.npz", texels=texels, mask=res.masks["Plane"])
         index[name] = dict(case=CASES[name], samples=samples, seconds=round(res.seconds, 3),

@@ -6,7 +6,9 @@ the same light is rebuilt in bpy, converted, and its analytic H (unshadowed: not
 the scene) is compared texel by texel: the mean within 2% and the relative RMSE within 5%
 (the issue's parity tolerances); in practice most cases agree to 0.1%. A second test runs the
 same cases through the whole pipeline (radiosity_addon.export -> core.solve -> core.incoming_at)
-with the same tolerances.
+with the same tolerances, plus four cases with shadows and interreflection that have no closed
+form (a point and a sun light over a plane with a blocker, an area light and the world in an open
+box); measured today: mean within 0.9%, relative RMSE 1.0-3.8%.
 
 Two properties of Cycles' bake, both measured on these references, shape the comparison:
   * each bake sample lands uniformly within +-1/4 texel of the texel centre (a box half a texel
@@ -130,9 +132,10 @@ def convert_case(name):
 
 
 LIT_CASES = [n for n in refs.CASES if n != "point_no_diffuse"]
+ANALYTIC_CASES = [n for n in LIT_CASES if "geometry" not in refs.CASES[n]]   # the plane alone
 
 
-@pytest.mark.parametrize("name", LIT_CASES)
+@pytest.mark.parametrize("name", ANALYTIC_CASES)
 def test_converted_light_matches_cycles_bake(name):
     if name not in INDEX:
         pytest.skip(f"no cached Cycles reference for {name}; run tools/make_cycles_light_refs.py")
