@@ -489,16 +489,29 @@ class _FormFactors:
 
         The exact per-pair formula leaves quadrature error where receivers are large against
         their distance (a light 1 cm under a ceiling); in a closed room that error would be
-        amplified by 1 / (1 - rho). Open patches keep their computed columns.
+        amplified by 1 / (1 - rho). Only the near-field entries are rescaled; open patches keep
+        their computed columns.
         """
         cols = cols[self.closed[cols]]
         if cols.size == 0:
             return
         leaves = self.mesh.leaves
         Fl = self.F[leaves][:, cols].astype(np.float64)
-        closure = (self.mesh.weight(leaves) @ Fl) / self.mesh.patches.area[cols]
-        scale = np.where(closure > 0.5, 1.0 / np.maximum(closure, 1e-300), 1.0)
-        self.F[leaves[:, None], cols[None, :]] = (Fl * scale).astype(np.float32)
+        w = self.mesh.weight(leaves)
+        area = self.mesh.patches.area[cols]
+        # The missing (or extra) power is a near-field quadrature error: put it on the receivers
+        # that see the patch at close range (F_ep > 0.05), not on the far walls.
+        near = Fl > 0.05
+        near_part = (w @ (Fl * near)) / area
+        far_part = (w @ (Fl * ~near)) / area
+        s_near = np.where(near_part > 0, (1.0 - far_part) / np.maximum(near_part, 1e-300), 1.0)
+        ok = (near_part > 0) & (s_near > 0)
+        Fl = np.where(near & ok[None, :], Fl * s_near[None, :], Fl)
+        # No receiver close by (all far, or too coarse to see it close): scale the whole column.
+        closure = (w @ Fl) / area
+        whole = ~ok & (closure > 0)
+        Fl[:, whole] /= closure[whole]
+        self.F[leaves[:, None], cols[None, :]] = Fl.astype(np.float32)
 
     def refresh_gain(self, leaves):
         """Recompute the patch-level gains of every computed column for the current leaves."""
