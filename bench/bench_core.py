@@ -70,7 +70,8 @@ def main(argv=None):
               "FF Mrays/s | FF/raw | unshot | energy balance | closure |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for target in [int(x) for x in args.sizes.split(",")]:
-        es = element_size_for(scene, target)
+        # The estimate counts both sides of every two-sided triangle; most backs are pruned.
+        es = element_size_for(scene, 2.5 * target)
         for ff in ("raycast", "hemicube"):
             s = core.Settings(element_size=es, adaptive=False, form_factors=ff)
             t0 = time.perf_counter()
@@ -85,7 +86,7 @@ def main(argv=None):
                 f"{ff_rays / max(ff_s, 1e-9) / raw:.2f} | {st.residual:.1e} | {st.energy_balance:.1e} | {st.closure:.4f} |")
             print(lines[-1], flush=True)
     # Accuracy of both methods against a high-ray reference on the same 4k mesh.
-    es = element_size_for(scene, 4000)
+    es = element_size_for(scene, 2.5 * 4000)
     ref = core.solve(scene, core.Settings(element_size=es, adaptive=False, rays_per_ff=64, emitter_rays=256, seed=7))
     lines += ["", "Error against a reference on the same ~4k-element mesh (64 rays per pair, 256 from the "
               "light): area-weighted relative RMS of element incoming light H.", "",
@@ -97,6 +98,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         sol = core.solve(scene, core.Settings(element_size=es, adaptive=False, seed=1, **s))
         dt = time.perf_counter() - t0
+        assert sol.E == ref.E, "the mesh must not depend on the seed or the form-factor method"
         err = rel_rms(sol.element_incoming, ref.element_incoming, ref.element_area)
         lines.append(f"| {label} | {s} | {dt:.2f} | {err:.3f} |")
         print(lines[-1], flush=True)

@@ -637,10 +637,13 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     caster_all = RayCaster(scene.corners[seen_tris], seen_tris, centre, scale, s.threads)
 
     # Mesh: active sides (back sides only where light can reach them), patches and elements.
-    tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, rng)
-    patch_sizes = _proximity_patch_sizes(scene, caster_all, tris, signs, s, rng)
+    # The mesh's probes draw from their own fixed stream: the same scene gets the same mesh
+    # whatever the seed, so solutions with different seeds compare element by element.
+    mesh_rng = np.random.default_rng(0x5EED)
+    tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, mesh_rng)
+    patch_sizes = _proximity_patch_sizes(scene, caster_all, tris, signs, s, mesh_rng)
     mesh = meshm.build_two_level(scene, tris, signs, s.element_size, patch_sizes)
-    stats.n_buried = meshm.bury(mesh, caster_all, rng, 2e-5 * scene.diagonal)
+    stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
     pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")
