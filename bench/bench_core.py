@@ -50,10 +50,16 @@ def raw_embree_rays_per_s(scene, n=4_000_000, repeats=3):
     return n / statistics.median(times)
 
 
-def rel_rms(a, b, area):
-    """Area-weighted RMS of a - b over the mean of b (luminance-like sum over channels)."""
+def rel_rms(a, b, area, objects):
+    """Median over objects of the area-weighted RMS of a - b over the object's mean of b (the
+    parity metric, on elements; channels summed). Per object, so the 1 cm gap's hot spot on the
+    ceiling does not drown every other surface."""
     a, b = a.sum(axis=1), b.sum(axis=1)
-    return float(np.sqrt(np.average((a - b) ** 2, weights=area)) / np.average(b, weights=area))
+    errs = []
+    for o in np.unique(objects):
+        m = objects == o
+        errs.append(np.sqrt(np.average((a[m] - b[m]) ** 2, weights=area[m])) / np.average(b[m], weights=area[m]))
+    return float(np.median(errs))
 
 
 def main(argv=None):
@@ -69,7 +75,7 @@ def main(argv=None):
               "| elements | patches | method | total s | form factors s | solve s | rays (M) | "
               "FF Mrays/s | FF/raw | unshot | energy balance | closure |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for target in [int(x) for x in args.sizes.split(",")]:
+    for target in [int(x) for x in args.sizes.split(",") if x]:
         # The estimate counts both sides of every two-sided triangle; most backs are pruned.
         es = element_size_for(scene, 2.5 * target)
         for ff in ("raycast", "hemicube"):
@@ -89,8 +95,8 @@ def main(argv=None):
     es = element_size_for(scene, 2.5 * 4000)
     ref = core.solve(scene, core.Settings(element_size=es, adaptive=False, rays_per_ff=64, emitter_rays=256, seed=7))
     lines += ["", "Error against a reference on the same ~4k-element mesh (64 rays per pair, 256 from the "
-              "light): area-weighted relative RMS of element incoming light H.", "",
-              "| method | setting | seconds | relative RMS |", "|---|---|---|---|"]
+              "light): per object, area-weighted RMS of element H over the object's mean; median over objects.", "",
+              "| method | setting | seconds | median relative RMS |", "|---|---|---|---|"]
     for label, s in [("raycast", dict(rays_per_ff=4, emitter_rays=64)),
                      ("raycast", dict(rays_per_ff=16, emitter_rays=128)),
                      ("hemicube", dict(form_factors="hemicube", hemicube_resolution=32)),
@@ -99,7 +105,8 @@ def main(argv=None):
         sol = core.solve(scene, core.Settings(element_size=es, adaptive=False, seed=1, **s))
         dt = time.perf_counter() - t0
         assert sol.E == ref.E, "the mesh must not depend on the seed or the form-factor method"
-        err = rel_rms(sol.element_incoming, ref.element_incoming, ref.element_area)
+        err = rel_rms(sol.element_incoming, ref.element_incoming, ref.element_area,
+                      scene.object_id[ref.element_triangle])
         lines.append(f"| {label} | {s} | {dt:.2f} | {err:.3f} |")
         print(lines[-1], flush=True)
     text = "\n".join(lines)
