@@ -40,7 +40,7 @@ class Solution:
         # The direct part: singular lights + sky, plus every emitting patch's own emission.
         emitters = np.flatnonzero(E_p.max(axis=1) > 0)
         ffs.columns(emitters)
-        self.element_direct = H_lights[leaves] + ffs.F[leaves][:, emitters].astype(np.float64) @ E_p[emitters]
+        self.element_direct = H_lights[leaves] + ffs.F[np.ix_(leaves, emitters)].astype(np.float64) @ E_p[emitters]
         self.patch_radiance = shot.copy()
         self.patch_emission = E_p
         self._patches = mesh.patches

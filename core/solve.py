@@ -496,7 +496,7 @@ class _FormFactors:
         if cols.size == 0:
             return
         leaves = self.mesh.leaves
-        Fl = self.F[leaves][:, cols].astype(np.float64)
+        Fl = self.F[np.ix_(leaves, cols)].astype(np.float64)
         w = self.mesh.weight(leaves)
         area = self.mesh.patches.area[cols]
         # The missing (or extra) power is a near-field quadrature error: put it on the receivers
@@ -531,7 +531,7 @@ class _FormFactors:
         mesh, leaves = self.mesh, self.mesh.leaves
         P = len(mesh.patches)
         patch_of = mesh.element_patch[leaves]
-        Fl = self.F[leaves][:, cols].astype(np.float64)
+        Fl = self.F[np.ix_(leaves, cols)].astype(np.float64)
         area = mesh.weight(leaves)
         rho = self.scene.reflectance[mesh.elements.tri[leaves]]
         w = area / mesh.patches.area[patch_of]
@@ -796,7 +796,8 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
         return np.pi * np.abs(x).sum(axis=1) * A
 
     def update_H():
-        H[leaves] = H_lights[leaves] + ffs.F[leaves].astype(np.float64) @ shot
+        Fv = ffs.F if len(leaves) == ffs.F.shape[0] else ffs.F[leaves]    # no copy when unsplit
+        H[leaves] = H_lights[leaves] + (Fv @ shot.astype(np.float32)).astype(np.float64)
 
     if s.method == "shooting":
         # Southwell: shoot the patch with the most unshot power; columns come in batches on demand.
