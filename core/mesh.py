@@ -263,14 +263,11 @@ def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8):
     no elements (the inside of a closed box, the floor under it). Without this, a floor patch
     half under a box would average its dark buried half into the light it shoots, and lose power.
     """
-    from .formfactors import random_frames
+    from .lights import _cosine_dirs
     el = mesh.elements
     idx = mesh.leaves
     reps = np.repeat(idx, n_probe)
-    frame = random_frames(el.normal[reps], rng)
-    a, b = rng.random(len(reps)), rng.random(len(reps))
-    local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b), np.sqrt(1 - a)], 1)
-    dirs = np.einsum("rk,rkd->rd", local, frame)
+    dirs = _cosine_dirs(el.normal[reps], rng)
     hit, _, _, _, back = caster_all.intersect(el.centroid[reps] + offset * el.normal[reps], dirs, barycentrics=True)
     dead_ray = (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
     buried = dead_ray.reshape(len(idx), n_probe).all(axis=1)

@@ -275,10 +275,8 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     uv = ffm.stratified_uv(n_probe, len(side_ids), rng).reshape(-1, 2)
     pts = meshm.bary_to_points(scene.corners[tri[reps]], uv[:, None, :])[:, 0]
     nrm = scene.normals[tri[reps]] * sign[reps, None]
-    frame = ffm.random_frames(nrm, rng)
-    a, b = rng.random(len(reps)), rng.random(len(reps))
-    local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b), np.sqrt(1 - a)], 1)
-    dirs = np.einsum("rk,rkd->rd", local, frame)
+    from .lights import _cosine_dirs
+    dirs = _cosine_dirs(nrm, rng)
     off = 1e-5 * scene.diagonal
     hit, _, u_hit, v_hit, back = caster_all.intersect(pts + off * nrm, dirs, barycentrics=True)
     # A back side is kept if it emits, if light reaches its probe points directly, or if its
