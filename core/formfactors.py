@@ -128,7 +128,7 @@ def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
     """
     gx = int(np.ceil(np.sqrt(S)))
     gy = int(np.ceil(S / gx))
-    cells = np.stack(np.meshgrid(np.arange(gx), np.arange(gy), indexing="ij"), -1).reshape(-1, 2)[:S]
+    cells = stratified_pattern(S) * np.array([gx, gy]) - 0.5        # integer cell corners (S, 2)
     if keys is None:
         jitter = rng.random((N, S, 2))
     else:
@@ -280,11 +280,7 @@ def fixed_frames(normals):
 
 def random_frames(normals, rng):
     """(N, 3, 3) orthonormal frames with z = normal, randomly rotated about it (anti-aliasing)."""
-    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
-    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t = np.cross(n, helper)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    b = np.cross(n, t)
+    t, b, n = np.moveaxis(fixed_frames(normals), 1, 0)
     phi = rng.random(len(n)) * 2 * np.pi
     cs, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
     t, b = cs * t + sn * b, -sn * t + cs * b
