@@ -122,8 +122,11 @@ def bake_file(path, out_path, args):
         notes, solution = operators.bake(context, progress=operators.StderrProgress(prefix=f"radiosity [{name}]"))
     except operators.BakeError as exc:
         return False, str(exc)
-    except core.Cancelled:
-        return False, "cancelled"
+    except core.Cancelled as exc:
+        return False, str(exc) or "cancelled"
+    except operators.BakeFailed as exc:   # names the stage and the cause; the traceback goes to stderr
+        traceback.print_exc(file=sys.stderr)
+        return False, str(exc)
     except Exception as exc:
         traceback.print_exc(file=sys.stderr)
         return False, f"bake failed: {type(exc).__name__}: {exc}"

@@ -8,13 +8,21 @@ A bake of lightmaps is four steps, split so the slow one needs no bpy:
    user asked to reuse an existing ``Lightmap`` UV map, its UVs.
 2. ``bake_texels(solution, settings, info, progress, cancel)`` (pure core, may run on a worker
    thread): unwrap, rasterise, leak tests, light per texel, dilation, seams.
-3. ``write_files(result, folder, info)``: one half-float EXR per image with OpenImageIO, each
-   written under a temporary name and renamed (a failed write leaves the previous file intact).
+3. ``stage_files(result, folder, info)``: one half-float EXR per image with OpenImageIO, all
+   written under temporary names first and moved into place together (``StagedFiles.commit``),
+   keeping the previous files until the write-back succeeded: a failure or a cancel at any point
+   leaves the previous set of files as it was, and no temporary file behind.
 4. ``apply_lightmaps(...)`` (main thread) runs whatever of 1-3 was not done yet, then replaces what
    the last bake wrote: the UV map ``Lightmap`` (through ``ExportInfo.loop_indices``; the user's
    UV maps are never touched), one float image per atlas loaded back from its EXR (Blender's own
    EXR save would store sRGB-encoded values: FACTS.md), ``object.radiosity.lightmap``, and the
-   material hook.
+   material hook. If that fails, what it added is removed and the previous files are restored.
+
+Lightmaps go to mesh objects of their own only. Instances (collection, particle and geometry-node
+instances), linked data, curves and text, and objects whose modifiers change the topology cast
+shadows and reflect light in the bake like everything else, but get no lightmap, since their face
+corners are not theirs to give UVs; the report names each of them and says what to do. Objects
+that share one mesh share its one lightmap UV map (the report says whose).
 
 The material hook adds nodes only: UV Map -> Image Texture (Linear, Extend) [-> x Base Color for
 ``LIGHT``] -> Emission -> a Material Output whose target is EEVEE. Blender prefers an output with
@@ -244,21 +252,121 @@ def image_names(result, info):
     return names
 
 
-def write_files(result, folder, info, preview=False):
-    """Write every image of ``result`` as a half-float EXR into ``folder``; returns the paths."""
+class StagedFiles:
+    """New lightmap files written under temporary names beside their final ones, moved into place
+    together by ``commit`` (previous files are kept aside until ``finish``, put back by
+    ``rollback``). ``paths``: the final paths of the images, in order."""
+
+    def __init__(self, folder):
+        self.folder = folder
+        self.made_folder = not os.path.isdir(folder)
+        self.paths = []
+        self._staged = []     # (temporary, final)
+        self._moved = []      # [final, previous file's temporary name or None, new file in place]
+
+    def _temp(self, final, kind):
+        base, ext = os.path.splitext(os.path.basename(final))
+        return os.path.join(os.path.dirname(final), f".{base}{ext}.radiosity-{os.getpid()}-{kind}{ext}")
+
+    def write(self, final, writer):
+        """writer(path) writes the file; here it writes the temporary one."""
+        temp = self._temp(final, "new")
+        self._staged.append((temp, final))
+        writer(temp)
+
+    def commit(self):
+        """Move every new file into place (the previous ones aside); all or none."""
+        try:
+            for temp, final in self._staged:
+                previous = None
+                if os.path.lexists(final):
+                    previous = self._temp(final, "old")
+                    os.replace(final, previous)
+                self._moved.append([final, previous, False])
+                os.replace(temp, final)
+                self._moved[-1][2] = True
+            self._staged = []
+        except BaseException:
+            self.rollback()
+            raise
+
+    def rollback(self):
+        """Put the previous files back, remove the new and the temporary ones (best effort: the
+        first error is raised after everything else was tried)."""
+        first = None
+        for final, previous, placed in reversed(self._moved):
+            try:
+                if previous is not None:
+                    os.replace(previous, final)
+                elif placed and os.path.lexists(final):
+                    os.remove(final)
+            except OSError as exc:
+                first = first or exc
+        self._moved = []
+        for temp, _ in self._staged:
+            try:
+                if os.path.lexists(temp):
+                    os.remove(temp)
+            except OSError as exc:
+                first = first or exc
+        self._staged = []
+        if self.made_folder:
+            try:
+                os.rmdir(self.folder)       # only if empty: ours, created by this bake
+            except OSError:
+                pass
+        if first is not None:
+            raise first
+
+    def finish(self):
+        """The write-back succeeded: drop the previous files kept aside."""
+        for _final, previous, _placed in self._moved:
+            if previous is not None and os.path.lexists(previous):
+                try:
+                    os.remove(previous)
+                except OSError:
+                    pass
+        self._moved = []
+
+
+def stage_files(result, folder, info, preview=False, progress=None):
+    """Write every image of ``result`` as a half-float EXR (and a PNG preview) under a temporary
+    name in ``folder``; returns the ``StagedFiles`` (commit them to put them in place).
+
+    progress(fraction, message) is called before each image (it may raise core.Cancelled); on any
+    error or cancel the temporary files are removed and nothing in ``folder`` changed."""
     ensure_oiio()
     _core, lm = _lightmap_core()
-    paths = []
-    for name, lmap in zip(image_names(result, info), result.lightmaps):
-        path = os.path.join(folder, _safe(name) + ".exr")
-        try:
-            lm.write_exr(path, lmap.image)
-            if preview:
-                lm.write_png(os.path.splitext(path)[0] + ".png", lmap.image)
-        except (OSError, ValueError) as exc:
-            raise _error(f"Could not write the lightmap {path}: {exc}") from None
-        paths.append(path)
-    return paths
+    staged = StagedFiles(folder)
+    names = image_names(result, info)
+    try:
+        for i, (name, lmap) in enumerate(zip(names, result.lightmaps)):
+            path = os.path.join(folder, _safe(name) + ".exr")
+            if progress is not None:
+                progress(1.0, f"write-back: writing lightmap {i + 1}/{len(names)} ({name})")
+            try:
+                staged.write(path, lambda p, img=lmap.image: lm.write_exr(p, img))
+                if preview:
+                    staged.write(os.path.splitext(path)[0] + ".png", lambda p, img=lmap.image: lm.write_png(p, img))
+            except (OSError, ValueError) as exc:
+                raise _error(f"Could not write the lightmap {path}: {exc}") from None
+            staged.paths.append(path)
+    except BaseException:
+        staged.rollback()
+        raise
+    return staged
+
+
+def write_files(result, folder, info, preview=False):
+    """Write every image of ``result`` as a half-float EXR into ``folder``, all or none; returns
+    the paths."""
+    staged = stage_files(result, folder, info, preview)
+    try:
+        staged.commit()
+    except OSError as exc:
+        raise _error(f"Could not write the lightmaps into {folder}: {exc}") from None
+    staged.finish()
+    return staged.paths
 
 
 # --- Write-back (main thread) -------------------------------------------------------------------
@@ -445,11 +553,13 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
     props : scene.radiosity. result / settings / paths : from ``bake_texels`` / ``lightmap_settings``
     / ``write_files`` when the caller ran them already (e.g. bake_texels on the worker thread).
     Raises BakeError on what the user can fix (budget, unwritable folder); nothing in the file
-    changes before every EXR is written.
+    or the folder changes before every EXR is written, and a failure after that removes what this
+    call added and puts the previous files back. progress(fraction, message) gets the write-back
+    steps before that point only (it may raise core.Cancelled to stop).
     """
     core, lm = _lightmap_core()
     scene = solution.scene
-    notes = []
+    notes = _not_baked_notes(export_info, scene)
     pairs = _baked_objects(export_info, scene)
     if not pairs:
         raise _error("Nothing to bake into lightmaps: no included mesh object of its own (instances, "
@@ -467,14 +577,73 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             raise _error(f"Lightmaps: {exc}") from None
     notes += list(result.warnings)
 
-    # Files first: nothing in the .blend changes unless every EXR was written.
+    # Files first, under temporary names: nothing changes unless every EXR was written.
+    staged = None
     if paths is None:
         folder = bpy.path.abspath(getattr(props, "output_dir", "//lightmaps/") or "//lightmaps/")
         if folder.startswith("//") or not os.path.isabs(folder):
             raise _error(f"Save the .blend file first: the output folder '{props.output_dir}' is relative to it")
-        paths = write_files(result, folder, export_info, preview=bool(getattr(props, "lightmap_preview", False)))
+        staged = stage_files(result, folder, export_info, preview=bool(getattr(props, "lightmap_preview", False)),
+                             progress=progress)
+        paths = staged.paths
+    blend_changed = False
+    try:
+        if progress is not None:
+            progress(1.0, "write-back: updating the .blend file")     # the last moment to cancel
+        if staged is not None:
+            try:
+                staged.commit()
+            except OSError as exc:
+                raise _error(f"Could not write the lightmaps into {staged.folder}: {exc}") from None
+        blend_changed = True
+        notes += _write_back(export_info, result, settings, pairs, paths, reuse)
+    except BaseException:
+        if blend_changed:
+            clear_lightmaps([ob for _, ob in pairs])   # what this call added (and the last bake's)
+        if staged is not None:
+            staged.rollback()                          # the previous files back
+        raise
+    if staged is not None:
+        staged.finish()
+    seconds = result.stats.get("seconds", {})
+    total = sum(seconds.values()) if seconds else 0.0
+    notes.append(f"Lightmaps: {len(paths)} image(s), {result.stats.get('texels', 0):,} texels, "
+                 f"{total:.1f} s, written to {os.path.dirname(paths[0]) if paths else '?'}")
+    return notes
 
-    # Replace what the last bake wrote on these objects, then write the new results.
+
+def _not_baked_notes(info, scene):
+    """One report line per reason an exported object gets no lightmap (instances, curves, linked
+    data, topology-changing modifiers), naming the objects."""
+    reasons = {}
+    for exp in info.objects:
+        if exp.writable or getattr(exp, "is_light", False):
+            continue
+        rows = slice(exp.tri_start, exp.tri_end)
+        if not (scene.receives_light[rows] & scene.valid[rows]).any():
+            continue
+        why = exp.why_not_writable or f"'{exp.name}' has no mesh of its own"
+        reasons[why] = reasons.get(why, 0) + 1
+    notes = []
+    for why, count in reasons.items():
+        times = f" ({count} instances)" if count > 1 else ""
+        if "instance" in why:
+            fix = "to bake it, make it real first (Object > Apply > Make Instances Real)"
+        elif "modifiers" in why:
+            fix = "apply the modifiers to bake it"
+        elif "linked" in why:
+            fix = "make it local to bake it"
+        else:
+            fix = "convert it to a mesh to bake it"
+        notes.append(f"{why}{times}: it casts shadows and reflects light in the bake but gets no lightmap; {fix} "
+                     f"(or bake Color Attributes > Element Mesh)")
+    return notes
+
+
+def _write_back(export_info, result, settings, pairs, paths, reuse):
+    """The .blend part of ``apply_lightmaps``: replace what the last bake wrote on ``pairs``' objects
+    with this result's UVs, images and material hooks. Returns report lines."""
+    notes = []
     clear_lightmaps([ob for _, ob in pairs])
     names = image_names(result, export_info)
     images = [_load_image(n, p) for n, p in zip(names, paths)]
@@ -513,8 +682,4 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             hooked[mat.name_full] = (image.name, ob.name)
             if not hook_material(mat, image, uv_name, bake_type):
                 notes.append(f"{mat.name}: not a node material; lightmap not shown")
-    seconds = result.stats.get("seconds", {})
-    total = sum(seconds.values()) if seconds else 0.0
-    notes.append(f"Lightmaps: {len(images)} image(s), {result.stats.get('texels', 0):,} texels, "
-                 f"{total:.1f} s, written to {os.path.dirname(paths[0]) if paths else '?'}")
     return notes

@@ -10,10 +10,18 @@ changes before ``finish``, so a cancelled or failed bake leaves everything as it
   the cancel flag the core checks.
 - Under ``blender -b`` and in the bpy module (``bpy.app.background``) timers do not fire, so it
   runs synchronously and prints progress to stderr.
+
+Every stage reports progress and checks the cancel flag: the export ("export: ..."), the core's
+stages (meshing, form factors, the solve, lightmap texels) and the write-back ("write-back: ...",
+up to the last moment before the file changes). A cancelled bake raises ``core.Cancelled`` and an
+unexpected error ``BakeFailed``; both messages name the stage, and neither leaves a change behind.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import re
 import sys
 import threading
 import time
@@ -22,6 +30,7 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 import bpy
+import numpy as np
 
 from . import apply, export, get_core, optional_module
 from .properties import solver_settings
@@ -32,6 +41,42 @@ LARGE_ELEMENT_COUNT = 200_000
 
 class BakeError(Exception):
     """Something the user can fix; the message says what and how."""
+
+
+class BakeFailed(RuntimeError):
+    """An unexpected error in a stage of the bake; the message names the stage and the cause (the
+    original exception is ``__cause__``)."""
+
+
+def _steps(progress, cancel, stage):
+    """step(fraction, message): report progress, then raise ``core.Cancelled`` (naming ``stage``)
+    if cancel() asks to stop."""
+    def step(fraction, message):
+        if progress is not None:
+            progress(float(fraction), message)
+        if cancel is not None and cancel():
+            raise get_core().Cancelled(f"Bake cancelled during {stage}: nothing was changed")
+    return step
+
+
+def _core_stage(last_message, exc):
+    """The stage of the core a cancel or an error came from, in words: the frames of its traceback
+    tell form factors (computed on demand inside the solve); else the last progress message does."""
+    tb = exc.__traceback__
+    while tb is not None:
+        if type(tb.tb_frame.f_locals.get("self")).__name__ == "_FormFactors":
+            return "form factors"
+        tb = tb.tb_next
+    m = last_message or ""
+    if m.startswith("lightmaps:"):
+        return "the lightmap texels"
+    if not m or m.startswith("building ray-tracing scenes"):
+        return "meshing"
+    if re.match(r"\d+ elements, \d+ patches", m):
+        return "direct light"
+    if "form factors" in m:
+        return "form factors"
+    return "the solve"
 
 
 @dataclass
@@ -60,9 +105,13 @@ def _lightmap_module():
     return optional_module("lightmap_apply")
 
 
-def prepare(context):
-    """Validate and export; returns a ``BakeJob`` or raises ``BakeError`` in the user's words."""
+def prepare(context, progress=None, cancel=None):
+    """Validate and export; returns a ``BakeJob`` or raises ``BakeError`` in the user's words.
+
+    progress / cancel as for ``bake``: "export: ..." steps, cancel checked between them (the
+    export itself reads bpy in one go)."""
     core = get_core()
+    step = _steps(progress, cancel, "export")
     props = context.scene.radiosity
     options = SimpleNamespace(target=props.target, bake_type=props.bake_type, vertex_mode=props.vertex_mode)
 
@@ -78,6 +127,7 @@ def prepare(context):
             raise BakeError("Choose an output folder for the lightmap images")
 
     # Export the scene to arrays (the only bpy read of the bake).
+    step(0.0, "export: reading the scene")
     try:
         scene, info = export.export_scene(context)
     except export.ExportError as exc:
@@ -91,6 +141,7 @@ def prepare(context):
                         "give the world a colour")
 
     # Size of the solve before anything large is allocated.
+    step(0.0, f"export: {scene.T:,} triangles; estimating the solve")
     settings = solver_settings(props, core)
     try:
         est = core.estimate(scene, settings)
@@ -99,10 +150,7 @@ def prepare(context):
         raise BakeError(f"Bake settings: {exc}") from None
     gib = est["bytes"] / 2 ** 30
     if est["bytes"] > settings.memory_budget:
-        raise BakeError(
-            f"Too many elements: about {est['elements']:,} elements x {est['patches']:,} patches would need "
-            f"{gib:.1f} GB (limit {settings.memory_budget / 2 ** 30:.1f} GB). Raise Element Size (now "
-            f"{resolved.element_size:.3g} m) or choose a lower Quality")
+        raise BakeError(_too_large(core, scene, settings, resolved, est))
     notes = list(info.notes)
     if est["elements"] > LARGE_ELEMENT_COUNT:
         notes.append(f"Large bake: about {est['elements']:,} elements and {gib:.1f} GB; it may take a long "
@@ -111,12 +159,52 @@ def prepare(context):
 
     # Image Textures: everything the texel stage needs from bpy, read now (main thread).
     if props.target == 'IMAGE_TEXTURES':
+        step(0.0, "export: lightmap settings")
         lightmaps = _lightmap_module()
         job.notes.append(lightmaps.check_lightmap_budget(context, scene, info, props))
         job.lightmap_settings = lightmaps.lightmap_settings(context, info, props, scene)
         if getattr(props, "reuse_lightmap_uv", False):
             job.lightmap_uvs = lightmaps.existing_uvs(info, scene, lightmaps._baked_objects(info, scene))
+    step(0.0, "export: done")
     return job
+
+
+def _too_large(core, scene, settings, resolved, est):
+    """The refusal of a solve over the memory budget, saying what to change: the element size that
+    would fit, or, when not even one element and one patch per triangle side fits, the triangles."""
+    budget = settings.memory_budget
+
+    def estimate_at(size):
+        trial = dataclasses.replace(settings, element_size=size,
+                                    patch_size=None if settings.patch_size is None else max(settings.patch_size, size))
+        return core.estimate(scene, trial)["bytes"]
+
+    head = (f"Too many elements: about {est['elements']:,} elements x {est['patches']:,} patches would need "
+            f"{est['bytes'] / 2 ** 30:,.1f} GB (limit {budget / 2 ** 30:.1f} GB).")
+    coarsest = 2.0 * max(scene.diagonal, 1e-9)          # one element and one patch per triangle side
+    floor = estimate_at(coarsest)
+    if floor > budget:
+        rows = scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0))
+        sides = int(np.sum(1 + scene.two_sided[rows]))
+        fits = int(sides * math.sqrt(budget / floor))
+        return (f"{head} The scene has {int(np.count_nonzero(rows)):,} triangles that receive or emit light "
+                f"({sides:,} sides), and every side needs at least one element and one patch, so no Element "
+                f"Size fits: even the coarsest would need {floor / 2 ** 30:,.0f} GB; about {fits:,} sides fit. "
+                f"Reduce the triangle count (a Decimate modifier, simpler stand-ins for detailed objects), turn "
+                f"off 'Receives Light' on detailed objects (they still cast shadows), or turn off 'Two-Sided' "
+                f"where only one side is seen")
+    # Bisect (in log size) for the smallest element size that fits; estimates are cheap here
+    # (scenes this small in triangles).
+    lo, hi = resolved.element_size, coarsest
+    for _ in range(30):
+        if hi / lo < 1.05:
+            break
+        mid = math.sqrt(lo * hi)
+        lo, hi = (lo, mid) if estimate_at(mid) <= budget else (mid, hi)
+    digits = 10 ** (math.floor(math.log10(hi)) - 1)
+    fit = math.ceil(hi / digits) * digits               # two significant digits, rounded up
+    return (f"{head} Raise Element Size to about {fit:.2g} m (now {resolved.element_size:.3g} m) or choose a "
+            f"lower Quality")
 
 
 def run_solve(job, progress=None, cancel=None):
@@ -135,37 +223,81 @@ def compute(job, progress=None, cancel=None):
     Textures the lightmap texels. Returns a ``BakeOutput``; raises ``core.Cancelled``."""
     core = get_core()
     images = job.options.target == 'IMAGE_TEXTURES'
+    last = [None]     # the last progress message: which stage a cancel or an error came from
+
+    def tracked(fraction, message=""):
+        last[0] = str(message)
+        if progress is not None:
+            progress(fraction, message)
+
     try:
-        solution = run_solve(job, _scaled(progress, 0.0, 0.6 if images else 1.0), cancel)
-    except core.InputError as exc:
-        raise BakeError(str(exc)) from None
-    if not images:
-        return BakeOutput(solution)
-    try:
-        texels = _lightmap_module().bake_texels(solution, job.lightmap_settings, job.info, job.lightmap_uvs,
-                                                _scaled(progress, 0.6, 1.0, "lightmaps: "), cancel)
-    except core.InputError as exc:
-        raise BakeError(f"Lightmaps: {exc}") from None
-    return BakeOutput(solution, texels)
+        try:
+            solution = run_solve(job, _scaled(tracked, 0.0, 0.6 if images else 1.0), cancel)
+        except core.InputError as exc:
+            raise BakeError(str(exc)) from None
+        if not images:
+            return BakeOutput(solution)
+        try:
+            texels = _lightmap_module().bake_texels(solution, job.lightmap_settings, job.info, job.lightmap_uvs,
+                                                    _scaled(tracked, 0.6, 1.0, "lightmaps: "), cancel)
+        except core.InputError as exc:
+            raise BakeError(f"Lightmaps: {exc}") from None
+        return BakeOutput(solution, texels)
+    except BakeError:
+        raise
+    except core.Cancelled as exc:
+        raise core.Cancelled(f"Bake cancelled during {_core_stage(last[0], exc)}: nothing was changed") from exc
+    except Exception as exc:
+        raise BakeFailed(f"Bake failed during {_core_stage(last[0], exc)}: {type(exc).__name__}: {exc}; "
+                         f"nothing was changed") from exc
 
 
-def finish(context, job, output):
-    """Write a ``BakeOutput`` (or a bare solution) into the file (main thread). Returns report lines."""
+def _has_results(context, target):
+    """Whether an earlier bake's results for ``target`` are in the file (what a failed write-back loses)."""
+    if target == 'VERTEX_COLORS':
+        return any(apply.ATTR_KEY in ob.data.keys() for ob in context.scene.objects
+                   if ob.type == 'MESH' and ob.data is not None) or \
+            any(export.RESULT_KEY in ob.keys() for ob in context.scene.objects)
+    lightmaps = _lightmap_module()
+    return lightmaps is not None and any(lightmaps.TAG in img.keys() for img in bpy.data.images)
+
+
+def finish(context, job, output, progress=None, cancel=None):
+    """Write a ``BakeOutput`` (or a bare solution) into the file (main thread). Returns report lines.
+
+    progress / cancel: "write-back: ..." steps; cancel is honoured up to the moment the file (or
+    the output folder) would change. An error while writing removes what this write-back added,
+    restores the previous lightmap files and raises ``BakeFailed``.
+    """
+    core = get_core()
+    step = _steps(progress, cancel, "writing the results")
     if not isinstance(output, BakeOutput):
         output = BakeOutput(output)
     solution = output.solution
-    if job.options.target == 'VERTEX_COLORS':
-        try:
-            notes = apply.write_vertex_colors(context, job.info, solution, job.options)
-        except Exception:
-            apply.clear_vertex_results(context.scene)  # no half-written results
-            raise
-    else:
-        lightmaps = _lightmap_module()
-        if lightmaps is None:
-            raise BakeError("The lightmap module (lightmap_apply) is not installed")
-        notes = list(lightmaps.apply_lightmaps(context, job.info, solution, context.scene.radiosity,
-                                               result=output.lightmaps, settings=job.lightmap_settings) or [])
+    lightmaps = _lightmap_module()
+    if job.options.target != 'VERTEX_COLORS' and lightmaps is None:
+        raise BakeError("The lightmap module (lightmap_apply) is not installed")
+    had_results = _has_results(context, job.options.target)
+    try:
+        if job.options.target == 'VERTEX_COLORS':
+            step(1.0, "write-back: colour attributes")      # the last moment to cancel
+            try:
+                notes = apply.write_vertex_colors(context, job.info, solution, job.options)
+            except BaseException:
+                apply.clear_vertex_results(context.scene)  # no half-written results
+                raise
+        else:
+            # ``step`` reports and checks cancel; apply_lightmaps calls it only before the point
+            # where files or the .blend change.
+            notes = list(lightmaps.apply_lightmaps(context, job.info, solution, context.scene.radiosity,
+                                                   result=output.lightmaps, settings=job.lightmap_settings,
+                                                   progress=step) or [])
+    except (BakeError, core.Cancelled):
+        raise
+    except Exception as exc:
+        lost = ("the previous bake's results were removed from the file (its lightmap files are kept)"
+                if had_results else "nothing was changed")
+        raise BakeFailed(f"Bake failed during writing the results: {type(exc).__name__}: {exc}; {lost}") from exc
     return notes + list(getattr(solution.stats, "warnings", []) or [])
 
 
@@ -196,11 +328,18 @@ def bake(context, progress=None, cancel=None):
 
     progress(fraction, message) and cancel() -> bool go to the core. Returns (notes, solution).
     (The UI's modal path runs the same three steps, with ``compute`` on a worker thread.)
-    Raises ``BakeError`` (fixable), ``core.Cancelled`` (nothing written), or the core's errors.
+    Raises ``BakeError`` (fixable), ``core.Cancelled`` (nothing written) or ``BakeFailed`` (an
+    unexpected error; the message names the stage), each saying what happened.
     """
-    job = prepare(context)
+    core = get_core()
+    try:
+        job = prepare(context, progress, cancel)
+    except (BakeError, core.Cancelled):
+        raise
+    except Exception as exc:
+        raise BakeFailed(f"Bake failed during export: {type(exc).__name__}: {exc}; nothing was changed") from exc
     output = compute(job, progress, cancel)
-    return job.notes + finish(context, job, output), output.solution
+    return job.notes + finish(context, job, output, progress, cancel), output.solution
 
 
 class BackgroundSolve:
@@ -250,8 +389,8 @@ class BackgroundSolve:
         core = get_core()
         try:
             self.result = ('ok', compute(self.job, self._report, self._cancel.is_set))
-        except core.Cancelled:
-            self.result = ('cancelled', None)
+        except core.Cancelled as exc:
+            self.result = ('cancelled', str(exc))
         except Exception as exc:  # reported on the main thread
             self.result = ('error', exc, traceback.format_exc())
 
@@ -285,14 +424,23 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
         except BakeError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
-        except core.Cancelled:
-            self.report({'WARNING'}, "Bake cancelled: nothing was changed")
+        except core.Cancelled as exc:
+            self.report({'WARNING'}, str(exc) or "Bake cancelled: nothing was changed")
+            return {'CANCELLED'}
+        except Exception as exc:
+            self._report_failure(exc)
             return {'CANCELLED'}
         finally:
             wm.progress_end()
             _running.clear()
         self._report_done(notes, solution, time.perf_counter() - t0)
         return {'FINISHED'}
+
+    def _report_failure(self, exc):
+        """An unexpected error: its stage and cause in the report, the traceback on the console."""
+        traceback.print_exception(exc, file=sys.stderr)
+        text = str(exc) if isinstance(exc, BakeFailed) else f"Bake failed: {type(exc).__name__}: {exc}"
+        self.report({'ERROR'}, f"{text} (details in the system console)")
 
     def _report_done(self, notes, solution, seconds):
         for line in notes:
@@ -308,6 +456,10 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
             self._job = prepare(context)
         except BakeError as exc:
             self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        except Exception as exc:
+            self._report_failure(BakeFailed(f"Bake failed during export: {type(exc).__name__}: {exc}; nothing "
+                                            f"was changed"))
             return {'CANCELLED'}
         for line in self._job.notes:
             self.report({'INFO'}, line)
@@ -350,7 +502,7 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
         self._cleanup(context)
         result = self._solve.result or ('error', RuntimeError("the solve thread stopped"), "")
         if result[0] == 'cancelled':
-            self.report({'WARNING'}, "Bake cancelled: nothing was changed")
+            self.report({'WARNING'}, result[1] or "Bake cancelled: nothing was changed")
             return {'CANCELLED'}
         if result[0] == 'error':
             exc = result[1]
@@ -358,12 +510,21 @@ class RADIOSITY_OT_bake(bpy.types.Operator):
                 self.report({'ERROR'}, str(exc))
             else:
                 print(result[2], file=sys.stderr)
-                self.report({'ERROR'}, f"Bake failed: {exc} (details in the system console)")
+                self.report({'ERROR'}, f"{exc if isinstance(exc, BakeFailed) else f'Bake failed: {exc}'} "
+                                       f"(details in the system console)")
             return {'CANCELLED'}
+        # Esc pressed after the worker's last check still cancels: finish checks the flag before
+        # anything changes.
         try:
-            notes = finish(context, self._job, result[1])
+            notes = finish(context, self._job, result[1], cancel=self._solve._cancel.is_set)
         except BakeError as exc:
             self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        except get_core().Cancelled as exc:
+            self.report({'WARNING'}, str(exc))
+            return {'CANCELLED'}
+        except Exception as exc:
+            self._report_failure(exc)
             return {'CANCELLED'}
         self._report_done(notes, result[1].solution, time.perf_counter() - self._t0)
         return {'FINISHED'}
