@@ -140,7 +140,7 @@ def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
 
 
 def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=2,
-                      row_ids=None, col_ids=None, seed=0):
+                      row_ids=None, col_ids=None, seed=0, far_ratio=0.0, far_rays=1):
     """Form factors F (R, C) from R receiver points to C source patches, with visibility.
 
     x : (R, 3) receiver points, metres; nx : (R, 3) their unit normals (facing the lit side).
@@ -150,6 +150,11 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     occlude. caster : RayCaster of the occluders; offset : ray origin offset, metres.
     row_ids (R,), col_ids (C,) : stable ids of receivers and sources; with them the sample
     jitter is a function of (seed, receiver, source), not of ``rng`` (order-independent).
+    far_ratio : pairs whose distance exceeds far_ratio x the patch's radius, with the patch wholly
+    above the receiver's horizon, take the far-field kernel: the disk formula at the patch centre
+    (Wallace, Elmquist & Haines 1989; exact on a disk's axis, within about 1 % of Lambert's formula
+    beyond 3 radii, see tests/core/test_formfactors.py) and ``far_rays`` visibility rays
+    (``_far_visibility``); 0 = every pair exact.
     Returns (F (R, C) float64, rays cast). Rows are split across ``threads`` (numpy and Embree
     both release the GIL).
     """
@@ -162,27 +167,57 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
             res = list(pool.map(lambda a: form_factor_block(
                 x[a[0]], nx[a[0]], src_vertices, src_normal, samples,
                 None if check is None else check[a[0]], caster, offset, a[1], threads=1,
-                row_ids=None if row_ids is None else row_ids[a[0]], col_ids=col_ids, seed=seed),
+                row_ids=None if row_ids is None else row_ids[a[0]], col_ids=col_ids, seed=seed,
+                far_ratio=far_ratio, far_rays=far_rays),
                 zip(parts, rngs)))
         return np.concatenate([r[0] for r in res]), sum(r[1] for r in res)
     C = len(src_vertices)
     F = np.zeros((R, C))
     if R == 0 or C == 0:
         return F, 0
-    # Keep pairs where the receiver lies in front of the emitting side and sees part of it.
+    # Keep pairs where the receiver lies in front of the emitting side (height ``ahead``).
     centroid = src_vertices.mean(axis=1)
-    front = (x @ src_normal.T - _dot(centroid, src_normal)[None, :]) > offset * 1e-3
-    h = np.einsum("rd,ckd->rck", nx, src_vertices) - _dot(x, nx)[:, None, None]
-    live = front & (h.max(axis=2) > 0)
-    ri, ci = np.nonzero(live)
+    ahead = x @ src_normal.T - _dot(centroid, src_normal)[None, :]                                 # (R, C)
+    front = ahead > offset * 1e-3
+    rays = 0
+    near = front
+    if far_ratio > 0:
+        # Far pairs: beyond far_ratio patch radii, the patch's bounding sphere above the horizon.
+        # All by matrix products: hc is the patch centre's height over the receiver's plane.
+        rad2 = np.max(np.sum((src_vertices - centroid[:, None, :]) ** 2, axis=2), axis=1)        # (C,)
+        hc = nx @ centroid.T - _dot(x, nx)[:, None]
+        d2 = _dot(x, x)[:, None] - 2.0 * x @ centroid.T + _dot(centroid, centroid)[None, :]
+        far = front & (hc * hc > rad2[None, :]) & (hc > 0) & (d2 > (far_ratio * far_ratio) * rad2[None, :])
+        near = front & ~far
+        if far.any():
+            area = 0.5 * np.linalg.norm(np.cross(src_vertices[:, 1] - src_vertices[:, 0],
+                                                 src_vertices[:, 2] - src_vertices[:, 0]), axis=1)
+            # Unoccluded: the disk formula at the centre, A cos_r cos_p / (pi r^2 + A), with
+            # cos_r = hc / r and cos_p = ahead / r.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                Ff = np.where(far, area[None, :] * hc * ahead / (d2 * (np.pi * d2 + area[None, :])), 0.0)
+            F += Ff
+            fi, fc = np.nonzero(far & (Ff > 0) & (True if check is None else check))
+            if fi.size and far_rays > 0 and not caster.empty:
+                targets = _patch_points(src_vertices, col_ids, seed)
+                for lo in range(0, fi.size, 4 * _SLICE):
+                    sl = slice(lo, lo + 4 * _SLICE)
+                    vis, r = _far_visibility(x, nx, targets, fi[sl], fc[sl], far_rays, caster, offset, rng,
+                                             row_ids, col_ids, seed)
+                    F[fi[sl], fc[sl]] *= vis
+                    rays += r
+    ri, ci = np.nonzero(near)
     if ri.size == 0:
-        return F, 0
+        return F, rays
+    # Near pairs that see part of the patch: heights of its corners over the receiver's plane.
+    hp = np.einsum("nd,nkd->nk", nx[ri], src_vertices[ci]) - _dot(x, nx)[ri, None]                # (n, 3)
+    live = hp.max(axis=1) > 0
+    ri, ci, hp = ri[live], ci[live], hp[live]
     # Work through the live pairs in cache-sized slices: numpy's temporaries stay in L2.
     f_all = np.empty(ri.size)
-    rays = 0
     for lo in range(0, ri.size, _SLICE):
         sl = slice(lo, lo + _SLICE)
-        f_all[sl], r = _pairs_slice(x, nx, src_vertices, h, ri[sl], ci[sl], samples,
+        f_all[sl], r = _pairs_slice(x, nx, src_vertices, hp[sl], ri[sl], ci[sl], samples,
                                      None if check is None else check[ri[sl], ci[sl]], caster, offset, rng,
                                      row_ids, col_ids, seed)
         rays += r
@@ -190,12 +225,13 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     return F, rays
 
 
-def _pairs_slice(x, nx, src_vertices, h, ri, ci, samples, check, caster, offset, rng, row_ids, col_ids, seed):
-    """Form factors (n,) and rays cast for the live pairs (ri, ci) of ``form_factor_block``."""
+def _pairs_slice(x, nx, src_vertices, hp, ri, ci, samples, check, caster, offset, rng, row_ids, col_ids, seed):
+    """Form factors (n,) and rays cast for the live pairs (ri, ci) of ``form_factor_block``;
+    hp (n, 3): the heights of each pair's patch corners over the receiver's plane."""
     rel = src_vertices[ci] - x[ri, None, :]
     n_r = nx[ri]
     # Exact unoccluded form factors: Lambert's formula, clipped where the patch crosses the horizon.
-    hmin = h[ri, ci].min(axis=1)
+    hmin = hp.min(axis=1)
     f = lambert_triangle(rel, n_r)
     clip = np.flatnonzero(hmin <= 0)
     if clip.size:
@@ -243,6 +279,45 @@ def _pairs_slice(x, nx, src_vertices, h, ri, ci, samples, check, caster, offset,
         else:
             f[chunk] *= 1.0 - occ.mean(axis=1)
     return f, rays
+
+
+_FAR_POINTS = 16
+
+
+def _patch_points(src_vertices, col_ids, seed):
+    """(C, 16, 3) stratified points on each source patch (a 4 x 4 pattern, rotated per patch)."""
+    C = len(src_vertices)
+    ids = np.arange(C, dtype=np.uint64) if col_ids is None else np.asarray(col_ids, np.uint64)
+    key = (np.uint64(seed) * np.uint64(2_654_435_761) + ids) * np.uint64(4)
+    shift = np.stack([hash_uniform(key + np.uint64(1)), hash_uniform(key + np.uint64(2))], 1)       # (C, 2)
+    uv = square_to_triangle((stratified_pattern(_FAR_POINTS)[None] + shift[:, None, :]) % 1.0)      # (C, 16, 2)
+    v0 = src_vertices[:, None, 0]
+    return v0 + uv[..., 0:1] * (src_vertices[:, None, 1] - v0) + uv[..., 1:2] * (src_vertices[:, None, 2] - v0)
+
+
+def _far_visibility(x, nx, targets, ri, ci, n_rays, caster, offset, rng, row_ids, col_ids, seed):
+    """Visible fraction (n,) and rays cast for far pairs (ri, ci): ``n_rays`` rays from each
+    receiver to points of the patch's 16-point pattern (``_patch_points``) picked by a hash of
+    (seed, receiver, source)."""
+    m = min(int(n_rays), _FAR_POINTS)
+    if row_ids is not None and col_ids is not None:
+        k = (np.asarray(row_ids, np.uint64)[ri] * np.uint64(0x9E3779B97F4A7C15)
+             + np.asarray(col_ids, np.uint64)[ci] * np.uint64(0xBF58476D1CE4E5B9) + np.uint64(seed))
+        k ^= k >> np.uint64(31)
+        k *= np.uint64(0x94D049BB133111EB)
+        j0 = (k >> np.uint64(60)).astype(np.int64)
+    else:
+        j0 = rng.integers(0, _FAR_POINTS, ri.size)
+    j = (j0[:, None] + (_FAR_POINTS // m) * np.arange(m)[None, :]) % _FAR_POINTS              # (n, m)
+    inv = 1.0 / caster.scale
+    off_u = np.float32(offset * inv)
+    n_r = nx[ri].astype(np.float32)
+    org = ((x[ri] - caster.centre) * inv).astype(np.float32) + off_u * n_r
+    vec = ((targets[ci[:, None], j] - x[ri, None, :]) * inv).astype(np.float32) - off_u * n_r[:, None, :]
+    d2 = np.einsum("nmd,nmd->nm", vec, vec)
+    stop = 1.0 - off_u / np.sqrt(np.maximum(d2, 4 * off_u * off_u))
+    occ = caster.occluded_unit(np.repeat(org, m, axis=0), vec.reshape(-1, 3), stop.reshape(-1)).reshape(-1, m)
+    return 1.0 - occ.mean(axis=1), occ.size
 
 
 def hemicube_directions(res: int):

@@ -1,7 +1,8 @@
 """Elements from triangles: a two-level mesh (patches shoot, elements receive) with adaptive splits.
 
 Every valid triangle side that can receive or emit light is cut by a regular barycentric grid into
-m x m patches, and every patch into k x k elements; an element can later be split into 4 children
+t x t tiles; a tile is one patch of k x k elements, or where surfaces are close, k x k patches of one
+element each; an element can later be split into 4 children
 (midpoint subdivision) where light changes fast, up to a bounded number of levels. Grid cells are
 stored by their corners in the triangle's barycentric coordinates (u, v) (point = (1-u-v) c0 +
 u c1 + v c2), so a ray hit (triangle, u, v) finds its patch and element by arithmetic alone.
@@ -114,20 +115,33 @@ def subdivision_levels(scene, tris, size):
 class TwoLevelMesh:
     """Patches (shooters) and elements (receivers) of every active triangle side.
 
+    Each side is cut into tiles: a regular t-grid (the patch size), or, where another surface lies
+    close in front (an emitter 1 cm under a ceiling), triangles cut along its outline
+    (``cut_triangle``) so no shooter straddles it. A tile carries a q-grid of patches, each a
+    patch_k-grid of elements (regular tiles: one patch of k x k elements, or k x k patches of one
+    element each where a gap was too intricate to cut along).
+
     sides_tri (S,), sides_sign (S,): the active triangle sides; side_lookup (2T,): the active
-    side of side id 2 t + (back), or -1; patch_m (S,), elem_k (S,): grid
-    resolutions; patch_start (S,): first patch of each side; patches: Cells (P); elements: Cells
-    (E, leaves and inner nodes); element_patch (E,), element_level (E,), element_children (E,)
-    (first of 4 children, -1 for a leaf); base_start (P,): first level-0 element of each patch;
-    element_live (E,): False for buried elements (inside closed volumes: under a box standing on a
-    floor), which take no part in patch averages. After ``bury``, patches.area is the live area.
+    side of side id 2 t + (back), or -1; tile_t (S,) (0 for a side cut along a gap's outline),
+    elem_k (S,): grid resolutions; tile_start (S,): first tile of each side; tile_uv (n_tiles, 3,
+    2): tile corners in the side triangle's (u, v); tile_q (n_tiles,): patches along a tile's edge;
+    tile_patch_start (n_tiles,): first patch of each tile; patch_k (P,): elements along a
+    patch's edge; patches: Cells (P); elements: Cells (E, leaves and inner nodes); element_patch
+    (E,), element_level (E,), element_children (E,) (first of 4 children, -1 for a leaf);
+    base_start (P,): first level-0 element of each patch; element_live (E,): False for buried
+    elements (inside closed volumes: under a box standing on a floor), which take no part in patch
+    averages. After ``bury``, patches.area is the live area.
     """
 
     sides_tri: np.ndarray
     sides_sign: np.ndarray
-    patch_m: np.ndarray
+    tile_t: np.ndarray
     elem_k: np.ndarray
-    patch_start: np.ndarray
+    tile_start: np.ndarray
+    tile_q: np.ndarray
+    tile_uv: np.ndarray
+    tile_patch_start: np.ndarray
+    patch_k: np.ndarray
     side_lookup: np.ndarray
     patches: Cells
     elements: Cells
@@ -147,52 +161,150 @@ class TwoLevelMesh:
         return np.flatnonzero(self.element_children < 0)
 
 
-def build_two_level(scene, sides_tri, sides_sign, element_size, patch_size):
-    """Cut every active side into patches of edge <= patch_size and elements of edge <= element_size.
+def _grid_children(parent_uv, levels):
+    """Cells of a levels[i]-grid inside each parent cell i, parent by parent: (owner (N,), uv (N, 3, 2))."""
+    owner, uv = [], []
+    for lv in np.unique(levels):
+        idx = np.flatnonzero(levels == lv)
+        cells = grid_cells(int(lv))
+        owner.append(np.repeat(idx, len(cells)))
+        uv.append(map_cells(parent_uv[idx], cells).reshape(-1, 3, 2))
+    order = np.argsort(np.concatenate(owner), kind="stable")
+    return np.concatenate(owner)[order], np.concatenate(uv)[order]
 
-    patch_size : a length, or (T,) lengths per triangle (finer patches where surfaces are close).
+
+def tile_grid(scene, sides_tri, patch_size):
+    """Regular tiles of every side: (t (S,), tile_side (n,), tile_uv (n, 3, 2)), edges <= patch_size."""
+    t = subdivision_levels(scene, sides_tri, patch_size)
+    unit = np.broadcast_to(_UNIT, (len(sides_tri), 3, 2))
+    tile_side, tile_uv = _grid_children(unit, t)
+    return t, tile_side, tile_uv
+
+
+_UNIT = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+
+
+def _clip(poly, s, keep_positive):
+    """The part of convex polygon ``poly`` (n, 2) where the signed distances ``s`` (n,) have the kept sign."""
+    s = s if keep_positive else -s
+    out = []
+    for i in range(len(poly)):
+        j = (i + 1) % len(poly)
+        if s[i] >= 0:
+            out.append(poly[i])
+        if (s[i] >= 0) != (s[j] >= 0):
+            out.append(poly[i] + (poly[j] - poly[i]) * (s[i] / (s[i] - s[j])))
+    return np.array(out)
+
+
+def _poly_area(poly):
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def cut_triangle(lines, min_area=1e-6):
+    """Triangles (n, 3, 2) in (u, v) tiling the unit triangle cut along ``lines`` (L, 2, 2).
+
+    Each line (two points) splits every convex piece it crosses in two, unless a part would be
+    smaller than ``min_area`` (of the unit triangle's 1/2); the convex pieces are fanned into
+    triangles with the parent's orientation.
     """
-    ps = np.asarray(patch_size, np.float64)
-    m = subdivision_levels(scene, sides_tri, ps if ps.ndim == 0 else ps[sides_tri])
+    polys = [_UNIT.copy()]
+    for p, q in np.asarray(lines, np.float64).reshape(-1, 2, 2):
+        d = q - p
+        length = float(np.hypot(d[0], d[1]))
+        if length < 1e-12:
+            continue
+        nrm = np.array([-d[1], d[0]]) / length
+        c = float(nrm @ p)
+        nxt = []
+        for poly in polys:
+            sd = poly @ nrm - c
+            if sd.max() <= 1e-9 or sd.min() >= -1e-9:
+                nxt.append(poly)
+                continue
+            a, b = _clip(poly, sd, True), _clip(poly, sd, False)
+            if len(a) < 3 or len(b) < 3 or min(_poly_area(a), _poly_area(b)) < min_area:
+                nxt.append(poly)
+            else:
+                nxt += [a, b]
+        polys = nxt
+    tris = [np.stack([poly[0], poly[i], poly[i + 1]]) for poly in polys for i in range(1, len(poly) - 1)]
+    return np.array(tris).reshape(-1, 3, 2)
+
+
+def _local_in_tiles(uv, tile_uv):
+    """Best tile (n,) among ``tile_uv`` (m, 3, 2) for points ``uv`` (n, 2), and local (a, b) in it."""
+    c0 = tile_uv[:, 0]
+    e1, e2 = tile_uv[:, 1] - c0, tile_uv[:, 2] - c0
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    d = uv[:, None, :] - c0[None]                                                   # (n, m, 2)
+    a = (d[..., 0] * e2[None, :, 1] - d[..., 1] * e2[None, :, 0]) / det[None]
+    b = (e1[None, :, 0] * d[..., 1] - e1[None, :, 1] * d[..., 0]) / det[None]
+    best = np.minimum(np.minimum(a, b), 1.0 - a - b).argmax(axis=1)
+    rows = np.arange(len(uv))
+    return best, a[rows, best], b[rows, best]
+
+
+def build_two_level(scene, sides_tri, sides_sign, element_size, patch_size, fine=None, cuts=None):
+    """Cut every active side into tiles of edge <= patch_size and elements of edge <= element_size.
+
+    fine : None or (n,) bool over ``tile_grid``'s tiles: regular tiles whose patches are cut down
+    to single elements (a gap too intricate to cut along). cuts : None or {side index: (L, 2, 2)
+    lines in its (u, v)}: those sides are tiled by ``cut_triangle`` instead of the regular grid,
+    so that no patch straddles the outline of a surface lying close in front (a light 1 cm under a
+    ceiling), each tile with its own patch and element grids.
+    """
+    S = len(sides_tri)
+    cuts = cuts or {}
+    t, g_side, g_uv = tile_grid(scene, sides_tri, patch_size)
     n = subdivision_levels(scene, sides_tri, element_size)
-    k = np.maximum(1, np.ceil(n / m - 1e-9)).astype(np.int64)
+    k = np.maximum(1, np.ceil(n / t - 1e-9)).astype(np.int64)
+    g_fine = np.zeros(len(g_side), bool) if fine is None else np.asarray(fine, bool)
+    is_cut = np.zeros(S, bool)
+    is_cut[list(cuts)] = True
 
-    # Patches: the m-grid of each side, grouped by m so each group is one vectorised map.
-    p_tri, p_side, p_uv, p_sideidx = [], [], [], []
-    for mv in np.unique(m):
-        idx = np.flatnonzero(m == mv)
-        cells = grid_cells(int(mv))
-        p_tri.append(np.repeat(sides_tri[idx], len(cells)))
-        p_side.append(np.repeat(sides_sign[idx], len(cells)))
-        p_uv.append(np.broadcast_to(cells, (len(idx),) + cells.shape).reshape(-1, 3, 2))
-        p_sideidx.append(np.repeat(idx, len(cells)))
-    order = np.argsort(np.concatenate(p_sideidx), kind="stable")
-    p_tri = np.concatenate(p_tri)[order]
-    p_side = np.concatenate(p_side)[order]
-    p_uv = np.concatenate(p_uv)[order]
-    p_sideidx = np.concatenate(p_sideidx)[order]
+    # Tiles: the regular grid of uncut sides, the cut pieces of the others, grouped by side.
+    keep = ~is_cut[g_side]
+    c_side = [np.full(len(cuts[i]), i) for i in sorted(cuts)]
+    c_uv = [cuts[i] for i in sorted(cuts)]
+    tile_side = np.concatenate([g_side[keep]] + c_side).astype(np.int64)
+    tile_uv = np.concatenate([g_uv[keep]] + c_uv).reshape(-1, 3, 2)
+    tile_fine = np.concatenate([g_fine[keep], np.zeros(len(tile_side) - int(keep.sum()), bool)])
+    order = np.argsort(tile_side, kind="stable")
+    tile_side, tile_uv, tile_fine = tile_side[order], tile_uv[order], tile_fine[order]
+    tile_start = np.searchsorted(tile_side, np.arange(S))
+
+    # Patches per tile edge (q) and elements per patch edge (patch_k): regular tiles keep the
+    # side's grids; a cut tile sizes its own from its longest edge.
+    tri = sides_tri[tile_side]
+    corners = bary_to_points(scene.corners[tri], tile_uv)
+    edge = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+    cut_tile = is_cut[tile_side]
+    q_cut = np.maximum(1, np.ceil(edge / patch_size - 1e-9)).astype(np.int64)
+    k_cut = np.maximum(1, np.ceil(edge / element_size / q_cut - 1e-9)).astype(np.int64)
+    tile_q = np.where(cut_tile, q_cut, np.where(tile_fine, k[tile_side], 1))
+    tile_k = np.where(cut_tile, k_cut, np.where(tile_fine, 1, k[tile_side]))
+
+    # Patches: the q-grid of each tile.
+    p_tile, p_uv = _grid_children(tile_uv, tile_q)
+    p_sideidx = tile_side[p_tile]
+    p_tri, p_side = sides_tri[p_sideidx], sides_sign[p_sideidx]
     patches = Cells.build(scene, p_tri, p_side, p_uv)
-    patch_start = np.concatenate([[0], np.cumsum(m * m)[:-1]])
+    tile_patch_start = np.concatenate([[0], np.cumsum(tile_q * tile_q)[:-1]])
+    patch_k = tile_k[p_tile]
 
-    # Elements: the k-grid inside each patch, patch by patch, grouped by k.
-    pk = k[p_sideidx]
-    e_patch, e_uv = [], []
-    for kv in np.unique(pk):
-        idx = np.flatnonzero(pk == kv)
-        cells = grid_cells(int(kv))
-        e_patch.append(np.repeat(idx, len(cells)))
-        e_uv.append(map_cells(p_uv[idx], cells).reshape(-1, 3, 2))
-    order = np.argsort(np.concatenate(e_patch), kind="stable")
-    e_patch = np.concatenate(e_patch)[order]
-    e_uv = np.concatenate(e_uv)[order]
+    # Elements: the patch_k-grid inside each patch.
+    e_patch, e_uv = _grid_children(p_uv, patch_k)
     elements = Cells.build(scene, p_tri[e_patch], p_side[e_patch], e_uv)
-    base_start = np.concatenate([[0], np.cumsum(pk * pk)[:-1]])
+    base_start = np.concatenate([[0], np.cumsum(patch_k * patch_k)[:-1]])
     side_lookup = np.full(2 * scene.T, -1, np.int64)
-    side_lookup[2 * sides_tri + (sides_sign < 0)] = np.arange(len(sides_tri))
+    side_lookup[2 * sides_tri + (sides_sign < 0)] = np.arange(S)
     E = len(elements)
-    return TwoLevelMesh(sides_tri=sides_tri, sides_sign=sides_sign, patch_m=m, elem_k=k,
-                        patch_start=patch_start, side_lookup=side_lookup, patches=patches,
-                        elements=elements, element_patch=e_patch, element_level=np.zeros(E, np.int64),
+    return TwoLevelMesh(sides_tri=sides_tri, sides_sign=sides_sign, tile_t=np.where(is_cut, 0, t), elem_k=k,
+                        tile_start=tile_start, tile_q=tile_q, tile_uv=tile_uv, tile_patch_start=tile_patch_start,
+                        patch_k=patch_k, side_lookup=side_lookup, patches=patches, elements=elements,
+                        element_patch=e_patch, element_level=np.zeros(E, np.int64),
                         element_children=np.full(E, -1, np.int64), base_start=base_start,
                         element_live=np.ones(E, bool))
 
@@ -223,6 +335,14 @@ def split_elements(scene, mesh: TwoLevelMesh, which: np.ndarray) -> np.ndarray:
     return np.arange(start, start + 4 * len(which))
 
 
+def _fold(a, b):
+    """Local coordinates clamped into the unit triangle (points a hair outside their tile)."""
+    a, b = np.clip(a, 0.0, 1.0), np.clip(b, 0.0, 1.0)
+    over = a + b > 1.0
+    s = np.where(over, a + b, 1.0)
+    return a / s, b / s
+
+
 def locate(mesh: TwoLevelMesh, side_idx, u, v):
     """Leaf element (N,) and patch (N,) containing barycentrics (u, v) on active sides ``side_idx``.
 
@@ -230,11 +350,22 @@ def locate(mesh: TwoLevelMesh, side_idx, u, v):
     Returns (element, patch, local) where local (N, 3) are the point's barycentric weights in its
     leaf element's corners.
     """
-    m = mesh.patch_m[side_idx]
-    cell, a, b = grid_lookup(u, v, m)
-    patch = mesh.patch_start[side_idx] + cell
-    k = mesh.elem_k[side_idx]
-    cell, a, b = grid_lookup(a, b, k)
+    side_idx = np.asarray(side_idx, np.int64)
+    t = mesh.tile_t[side_idx]
+    cell, a, b = grid_lookup(u, v, np.maximum(t, 1))
+    tile = mesh.tile_start[side_idx] + cell
+    # Cut sides: the tile containing the point, by its barycentrics in each of the side's tiles.
+    for sd in np.unique(side_idx[t == 0]):
+        rows = np.flatnonzero(side_idx == sd)
+        lo = mesh.tile_start[sd]
+        hi = mesh.tile_start[sd + 1] if sd + 1 < len(mesh.tile_start) else len(mesh.tile_q)
+        best, a[rows], b[rows] = _local_in_tiles(np.stack([np.asarray(u)[rows], np.asarray(v)[rows]], 1),
+                                                 mesh.tile_uv[lo:hi])
+        tile[rows] = lo + best
+        a[rows], b[rows] = _fold(a[rows], b[rows])
+    cell, a, b = grid_lookup(a, b, mesh.tile_q[tile])
+    patch = mesh.tile_patch_start[tile] + cell
+    cell, a, b = grid_lookup(a, b, mesh.patch_k[patch])
     element = mesh.base_start[patch] + cell
     w = np.stack([1.0 - a - b, a, b], axis=1)
     # Descend the split tree: a child is chosen by the largest weight (> 1/2) or the middle one.

@@ -58,6 +58,14 @@ class Settings:
     fallback : when shooting reaches max_iterations unconverged, finish with a direct solve
     (P <= 4000) or Gauss-Seidel, with a warning in the stats.
     element_fraction : element size as a fraction of the scene diagonal when element_size is None.
+    direct_points : points per element over which direct light (emitting patches, lights, sky)
+    is integrated, so an element straddling a shadow edge or a light's footprint gets its mean,
+    not its centre's value (1 = centre only); the rays above are shared among the points.
+    far_ratio, far_rays : (element, patch) pairs farther apart than far_ratio x the patch's radius
+    take the far-field kernel (disk formula at the patch centre, far_rays visibility rays; emitting
+    patches always take the exact one); far_ratio 0 = exact Lambert for every pair.
+    gap_cuts : cut the surface behind a gap (an emitter 1 cm under a ceiling) along the outline of
+    what lies in front, so no patch straddles it (False: fine patches on the gap's tiles instead).
     light_samples : shadow rays per receiver for soft point/spot/sun lights; sky_samples : rays for
     the sky. threads : ray-casting threads. memory_budget : bytes the solve may allocate.
     """
@@ -84,6 +92,10 @@ class Settings:
     element_fraction: float = 1 / 25
     fallback: bool = True
     conserve_energy: bool = True
+    direct_points: int = 16
+    far_ratio: float = 3.0
+    gap_cuts: bool = True
+    far_rays: int = 1
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=2, emitter_rays=16, adaptive=False, max_levels=0),
@@ -308,33 +320,85 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     return tris, signs, skipped, caster_all.rays_cast
 
 
-def _proximity_patch_sizes(scene, caster_all, tris, signs, s, rng, n_probe=32):
-    """(T,) patch sizes: ``s.patch_size``, shrunk to the element size on triangles facing another
-    surface closer than a quarter of the patch size (an emitter 1 cm under a ceiling).
-
-    Near such a gap a large shooting patch would average the bright spot into the dim rest, and
-    the light trapped between the two surfaces would be lost. Probe rays from every active side
-    find the gaps; both the prober and the triangle it hits get fine patches.
-    """
-    sizes = np.full(scene.T, s.patch_size)
-    if s.patch_size <= s.element_size * 1.0001 or len(tris) == 0:
-        return sizes
-    reps = np.repeat(np.arange(len(tris)), n_probe)
-    uv = ffm.stratified_uv(n_probe, len(tris), rng).reshape(-1, 2)
-    pts = meshm.bary_to_points(scene.corners[tris[reps]], uv[:, None, :])[:, 0]
-    nrm = scene.normals[tris[reps]] * signs[reps, None]
+def _gap_points(scene, caster_all, s, pts, nrm, rng, rays=16):
+    """Which points (N,) lie in a gap: all ``rays`` cosine rays from each meet a surface closer
+    than a quarter of the patch size (in a 1 cm gap nearly every ray does; at a room's 3-way
+    corner at most 3 in 4 can, so all 16 at once happen about 1 % of the time).
+    Returns (in_gap (N,), hit, u, v, back, close) of the N x rays probe rays."""
     from .lights import _cosine_dirs
+    p = np.repeat(pts, rays, axis=0)
+    n = np.repeat(nrm, rays, axis=0)
     off = 1e-5 * scene.diagonal
-    hit, t = caster_all.intersect(pts + off * nrm, _cosine_dirs(nrm, rng))
-    close = (hit >= 0) & (t < 0.25 * s.patch_size)
-    # A gap, not a corner: most of a side's probes must find the other surface close by.
-    gap_side = close.reshape(len(tris), n_probe).mean(axis=1) >= 0.5
-    close &= gap_side[reps]
-    near = np.zeros(scene.T, bool)
-    near[tris[gap_side]] = True
-    near[hit[close]] = True
-    sizes[near] = s.element_size
-    return sizes
+    hit, dist, u, v, back = caster_all.intersect(p + off * n, _cosine_dirs(n, rng), barycentrics=True)
+    close = (hit >= 0) & (dist < 0.25 * s.patch_size)
+    return close.reshape(-1, rays).all(axis=1), hit, u, v, back, close
+
+
+def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_probe=16, rays=16):
+    """Gaps in front of the regular tiles: (gap (n,) bool per tile, pairs (m, 2) of (side index,
+    triangle) where a gap point's close rays met that triangle).
+
+    Probe points on every tile cast ``rays`` cosine rays each (``_gap_points``).
+    """
+    n = len(tile_side)
+    if s.patch_size <= s.element_size * 1.0001 or n == 0:
+        return np.zeros(n, bool), np.zeros((0, 2), np.int64)
+    local = ffm.stratified_uv(n_probe, n, rng)                                    # (n, probes, 2)
+    c = tile_uv[:, None]                                                           # (n, 1, 3, 2)
+    uv = (c[..., 0, :] + local[..., 0:1] * (c[..., 1, :] - c[..., 0, :])
+          + local[..., 1:2] * (c[..., 2, :] - c[..., 0, :])).reshape(-1, 2)
+    reps = np.repeat(np.arange(n), n_probe)
+    tri = tris[tile_side[reps]]
+    pts = meshm.bary_to_points(scene.corners[tri], uv[:, None, :])[:, 0]
+    nrm = scene.normals[tri] * signs[tile_side[reps], None]
+    gap_point, hit, _, _, _, close = _gap_points(scene, caster_all, s, pts, nrm, rng, rays)
+    close &= np.repeat(gap_point, rays)
+    pairs = np.unique(np.stack([np.repeat(tile_side[reps], rays)[close], hit[close]], 1), axis=0)
+    return gap_point.reshape(n, n_probe).any(axis=1), pairs
+
+
+def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
+    """{side index: (L, 2, 2) lines in its (u, v)}: the outlines, projected on each gap side, of the
+    objects its gap points face (edges of their triangles not perpendicular to the side, used by
+    one such triangle only, and within the gap's depth of the side's plane). Sides whose outline
+    would take more than ``max_lines`` lines are left out (their tiles get fine patches instead).
+    """
+    cuts = {}
+    depth = 0.25 * s.patch_size
+    q = max(scene.diagonal, 1e-30) * 1e-7
+    for side in np.unique(pairs[:, 0]):
+        t, sign = tris[side], float(signs[side])
+        nA = scene.normals[t] * sign
+        objs = np.unique(scene.object_id[pairs[pairs[:, 0] == side, 1]])
+        cand = np.flatnonzero(np.isin(scene.object_id, objs) & scene.valid & (scene.object_id != scene.object_id[t]))
+        cand = cand[np.abs(scene.normals[cand] @ nA) > 0.1]
+        if cand.size == 0:
+            continue
+        # Outline edges: used by one facing triangle (vertices welded by position).
+        C = scene.corners[cand]                                                      # (c, 3, 3)
+        ends = np.stack([C, np.roll(C, -1, axis=1)], 2).reshape(-1, 2, 3)             # (3c, 2, 3)
+        key = np.round(ends / q).astype(np.int64).reshape(-1, 6)
+        key = np.where((key[:, :3] < key[:, 3:]).all(axis=1)[:, None] | (key[:, 0] < key[:, 3])[:, None],
+                       key, np.concatenate([key[:, 3:], key[:, :3]], 1))
+        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        edges = ends[cnt[inv.reshape(-1)] == 1]
+        A0 = scene.corners[t, 0]
+        height = (edges - A0) @ nA                                                   # (e, 2)
+        edges = edges[(np.abs(height) <= depth).all(axis=1)]
+        if len(edges) == 0:
+            continue
+        if len(edges) > max_lines:
+            continue
+        # Project on the side's plane and express in its barycentrics.
+        flat = edges - ((edges - A0) @ nA)[..., None] * nA
+        e1, e2 = scene.corners[t, 1] - A0, scene.corners[t, 2] - A0
+        G = np.array([[e1 @ e1, e1 @ e2], [e1 @ e2, e2 @ e2]])
+        rhs = np.stack([(flat - A0) @ e1, (flat - A0) @ e2], -1)                     # (e, 2, 2)
+        uv = np.linalg.solve(G, rhs.reshape(-1, 2).T).T.reshape(-1, 2, 2)
+        pieces = meshm.cut_triangle(uv)
+        if len(pieces) > 1:
+            cuts[int(side)] = pieces
+    return cuts
 
 
 def _occlusion_possible(scene, max_triangles=200):
@@ -404,6 +468,7 @@ class _FormFactors:
         self.closure = np.zeros(len(mesh.patches))
         self._gain_leaves = -1
         em = _emits(scene)[mesh.patches.tri]
+        self._emitting = em
         self.samples = np.where(em, settings.emitter_rays, settings.rays_per_ff)
 
     def _side_id(self, cells):
@@ -417,22 +482,43 @@ class _FormFactors:
 
     def _fill(self, rows, cols):
         el, pa = self.mesh.elements, self.mesh.patches
-        for S in np.unique(self.samples[cols]):
-            cs = cols[self.samples[cols] == S]
-            per = max(1, 2_000_000 // max(len(rows), 1))
-            for lo in range(0, len(cs), per):
-                c = cs[lo:lo + per]
-                self.progress.check()
-                check = None if self.occl is None else \
-                    self.occl[self._side_id(el)[rows]][:, self._side_id(pa)[c]]
-                self.pairs_total += len(rows) * len(c)
-                if check is not None:
-                    self.pairs_skipped += int(check.size - np.count_nonzero(check))
-                F, rays = ffm.form_factor_block(el.centroid[rows], el.normal[rows], pa.vertices[c], pa.normal[c],
-                                                int(S), check, self.caster, self.offset, self.rng, self.s.threads,
-                                                row_ids=rows, col_ids=c, seed=self.s.seed)
-                self.rays += rays
-                self.F[rows[:, None], c[None, :]] = F.astype(np.float32)
+        em = _emits(self.scene)[pa.tri]
+        for emitting in (True, False):
+            cs_all = cols[em[cols] == emitting]
+            # Emitters' columns are integrated over each element (direct light varies fastest),
+            # the others are taken at the element's centre.
+            k = max(1, int(self.s.direct_points)) if emitting else 1
+            for S in np.unique(self.samples[cs_all]):
+                cs = cs_all[self.samples[cs_all] == S]
+                per = max(1, 2_000_000 // max(len(rows) * k, 1))
+                for lo in range(0, len(cs), per):
+                    self._fill_block(rows, cs[lo:lo + per], int(S), k)
+
+    def _fill_block(self, rows, c, S, k):
+        """F[rows][:, c]: the mean over k stratified points per element (the centre when k = 1)
+        of the point-to-patch form factors, S visibility rays per pair in all (at least one per point)."""
+        el, pa = self.mesh.elements, self.mesh.patches
+        self.progress.check()
+        check = None if self.occl is None else self.occl[self._side_id(el)[rows]][:, self._side_id(pa)[c]]
+        self.pairs_total += len(rows) * len(c)
+        if check is not None:
+            self.pairs_skipped += int(check.size - np.count_nonzero(check))
+        if k == 1:
+            x, nx, ids = el.centroid[rows], el.normal[rows], rows
+        else:
+            uv = ffm.stratified_uv(k, len(rows), None, keys=rows.astype(np.uint64) + np.uint64(self.s.seed << 32))
+            x = meshm.bary_to_points(el.vertices[rows], uv).reshape(-1, 3)
+            nx = np.repeat(el.normal[rows], k, axis=0)
+            ids = (rows[:, None] * k + np.arange(k)[None, :]).ravel() + (1 << 40)
+            check = None if check is None else np.repeat(check, k, axis=0)
+            S = max(1, -(-S // k))
+        far = dict(far_ratio=self.s.far_ratio, far_rays=self.s.far_rays) if not self._emitting[c].any() else {}
+        F, rays = ffm.form_factor_block(x, nx, pa.vertices[c], pa.normal[c], S, check, self.caster, self.offset,
+                                        self.rng, self.s.threads, row_ids=ids, col_ids=c, seed=self.s.seed, **far)
+        if k > 1:
+            F = F.reshape(len(rows), k, len(c)).mean(axis=1)
+        self.rays += rays
+        self.F[rows[:, None], c[None, :]] = F.astype(np.float32)
 
     def columns(self, cols):
         """Make sure columns ``cols`` are computed for every leaf element (and their gains)."""
@@ -639,8 +725,13 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # whatever the seed, so solutions with different seeds compare element by element.
     mesh_rng = np.random.default_rng(0x5EED)
     tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, mesh_rng)
-    patch_sizes = _proximity_patch_sizes(scene, caster_all, tris, signs, s, mesh_rng)
-    mesh = meshm.build_two_level(scene, tris, signs, s.element_size, patch_sizes)
+    # Gaps (a light 1 cm under a ceiling): cut the sides behind them along the outline of what
+    # lies in front, or, where that outline is too intricate, give their tiles fine patches.
+    _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
+    gap, pairs = _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, mesh_rng)
+    cuts = _gap_cuts(scene, s, tris, signs, pairs) if s.gap_cuts else {}
+    fine = gap | np.isin(tile_side, pairs[:, 0]) if not s.gap_cuts else gap
+    mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size, fine=fine, cuts=cuts)
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
@@ -657,8 +748,16 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     emitted = float(np.pi * np.sum(E_p.sum(axis=1) * patches.area))
 
     def lights_at(idx):
-        return direct_from_lights(scene, caster, el.centroid[idx], el.normal[idx], ffs.offset, rng,
-                                  s.light_samples, s.sky_samples)
+        """H (len(idx), 3) of the singular lights and the sky, averaged over each element."""
+        k = max(1, int(s.direct_points))
+        if k == 1 or not scene.lights:
+            return direct_from_lights(scene, caster, el.centroid[idx], el.normal[idx], ffs.offset, rng,
+                                      s.light_samples, s.sky_samples)
+        uv = ffm.stratified_uv(k, len(idx), rng)
+        pts = meshm.bary_to_points(mesh.elements.vertices[idx], uv).reshape(-1, 3)
+        Hk = direct_from_lights(scene, caster, pts, np.repeat(mesh.elements.normal[idx], k, axis=0), ffs.offset,
+                                rng, max(1, -(-s.light_samples // k)), max(1, -(-s.sky_samples // k)))
+        return Hk.reshape(len(idx), k, 3).mean(axis=1)
 
     # First bounce of the singular lights and the sky at every element centre.
     H_lights = np.zeros((len(el), 3))

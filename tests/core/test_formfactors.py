@@ -99,7 +99,9 @@ def _hole_scene():
 
 def _hole_error(rays):
     scene = _hole_scene()
-    sol = core.solve(scene, core.Settings(element_size=0.1, adaptive=False, emitter_rays=rays, seed=3))
+    # Centre collocation (direct_points=1): the exact answer below is the point value at centres.
+    sol = core.solve(scene, core.Settings(element_size=0.1, adaptive=False, emitter_rays=rays, seed=3,
+                                          direct_points=1))
     sel = scene.object_id[sol.element_triangle] == 0
     c = sol.element_vertices[sel].mean(axis=1)
     # Seen from (px, py), the hole projects onto the emitter plane as a square of side 1 centred
@@ -117,3 +119,87 @@ def test_visibility_error_shrinks_with_rays():
     # Stratified visibility: error falls at least like 1 / sqrt(rays): 64x rays -> < 1/3 the error.
     assert e_many < 0.05
     assert e_many < e_few / 3
+
+
+def test_far_field_kernel_matches_lambert_beyond_three_radii():
+    # Receiver points at 3-20 patch radii from random (often elongated) triangles, facing them
+    # within about 60 degrees, no occluders: the disk formula at the centre against Lambert's exact
+    # one. Measured (2000 pairs): bias -0.6 % at 3-4 radii, -0.05 % beyond 10; 99th percentile
+    # 5.2 % at 3-4 radii (grazing pairs, up to 10 %), 0.55 % beyond 10. Single pairs may be off by
+    # a few %; what reaches an element is a sum over many patches, where the bias is what counts.
+    from core import formfactors as ffm
+    from core.raycast import RayCaster
+    rng = np.random.default_rng(4)
+    n = 600
+    tri = rng.normal(size=(n, 3, 3)) * 0.1
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    centre = tri.mean(axis=1)
+    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(axis=1)
+    ratio = rng.uniform(3.0, 20.0, n)
+    out = normal + 0.5 * rng.normal(size=(n, 3))
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    out *= np.sign(np.einsum("ij,ij->i", out, normal))[:, None]
+    x = centre + (radius * ratio)[:, None] * out
+    nx = -out + 0.3 * rng.normal(size=(n, 3))
+    nx /= np.linalg.norm(nx, axis=1, keepdims=True)
+    empty = RayCaster(np.zeros((0, 3, 3)), np.zeros(0, np.int64), np.zeros(3), 1.0)
+    err, at = [], []
+    for i in range(n):
+        args = (x[i:i + 1], nx[i:i + 1], tri[i:i + 1], normal[i:i + 1], 0, None, empty, 1e-6, rng)
+        f_exact = ffm.form_factor_block(*args, threads=1)[0][0, 0]
+        f_far = ffm.form_factor_block(*args, threads=1, far_ratio=3.0)[0][0, 0]
+        if f_exact > 0 and f_far != f_exact:            # pairs that took the far kernel
+            err.append(f_far / f_exact - 1)
+            at.append(ratio[i])
+    err, at = np.array(err), np.array(at)
+    assert len(err) > 300
+    assert abs(err.mean()) < 0.01
+    assert np.percentile(np.abs(err), 99) < 0.06 and np.abs(err).max() < 0.12
+    assert np.percentile(np.abs(err[at > 10]), 99) < 0.01
+
+
+def test_gap_side_is_cut_along_the_outline_in_front():
+    # A light 1 cm under a ceiling: the ceiling's tiles follow the light's outline, so no patch
+    # is partly over the light and partly beside it.
+    from core import mesh as meshm
+    ceiling = rect_z(-1, 1, -1, 1, 2.0, up=False)
+    light = rect_z(-0.235, 0.235, -0.19, 0.19, 1.99, up=True)
+    scene = quads_scene([ceiling, light], [0.5, 0.0], [0.0, 17.0], two_sided=[False, False])
+    sol = core.solve(scene, core.Settings(element_size=0.2, adaptive=False))
+    pa = sol._patches
+    on_ceiling = scene.object_id[pa.tri] == 0
+    xy = pa.vertices[on_ceiling][:, :, :2]
+    inside = (np.abs(xy[..., 0]) <= 0.235 + 1e-9) & (np.abs(xy[..., 1]) <= 0.19 + 1e-9)
+    # Every corner of a ceiling patch over the light's footprint lies inside it (or on its edge).
+    centre_in = (np.abs(xy.mean(axis=1)[:, 0]) < 0.235) & (np.abs(xy.mean(axis=1)[:, 1]) < 0.19)
+    assert centre_in.any()
+    assert inside[centre_in].all()
+    # The cut tiles cover the ceiling exactly once.
+    assert pa.area[on_ceiling].sum() == pytest.approx(4.0, rel=1e-9)
+
+
+def test_locate_finds_the_cut_tile_of_any_point():
+    from core import mesh as meshm
+    from core import samples
+    scene, _ = samples.cornell_box_scene()
+    tris = np.flatnonzero(scene.valid)
+    signs = np.ones(len(tris), np.int8)
+    _, tile_side, _ = meshm.tile_grid(scene, tris, 1.2)
+    lines = np.array([[[0.3, -1], [0.3, 2]], [[-1, 0.2], [2, 0.25]], [[0, 0.9], [0.9, 0]]])
+    cuts = {0: meshm.cut_triangle(lines), 3: meshm.cut_triangle(lines[:1])}
+    assert len(cuts[0]) > 6
+    fine = np.arange(len(tile_side)) % 2 == 0
+    m = meshm.build_two_level(scene, tris, signs, 0.3, 1.2, fine=fine, cuts=cuts)
+    rng = np.random.default_rng(1)
+    N = 20000
+    side = rng.integers(0, len(tris), N)
+    side[:6000] = np.repeat([0, 3], 3000)
+    a, b = rng.random(N), rng.random(N)
+    swap = a + b > 1
+    a[swap], b[swap] = 1 - a[swap], 1 - b[swap]
+    el, pa, w = meshm.locate(m, side, a, b)
+    assert np.all(m.element_patch[el] == pa) and np.all(m.elements.tri[el] == tris[side])
+    uv = np.einsum("nk,nkd->nd", w, m.elements.uv[el])
+    assert np.abs(uv - np.stack([a, b], 1)).max() < 1e-9
+    assert m.elements.area.sum() == pytest.approx(scene.areas[tris].sum(), rel=1e-12)
