@@ -5,9 +5,12 @@ Pipeline (every arrow takes arrays and returns arrays)::
 
     Scene ──unwrap──▶ Unwrap (per-triangle UVs (T,3,2), atlas sizes)
           ──rasterize──▶ TexelSamples (per atlas: subsample position/normal/triangle per texel)
-          ──fix_leaks──▶ samples inside or behind geometry dropped, the rest kept per texel only
+          ──fix_leaks──▶ samples inside or behind geometry dropped (back faces all round, or
+                         inside a closed object by ray parity), the rest kept per texel only
                          where they see the texel's anchor sample (no light through walls)
-          ──core.incoming_at──▶ H per sample ──average per texel──▶ image (H, W, 3)
+          ──pierced──▶ samples near a surface that passes through theirs (an intersection line)
+          ──core.incoming_at──▶ H per sample (final gather at pierced samples)
+          ──average per texel──▶ image (H, W, 3)
           ──fill/dilate──▶ every texel a bilinear lookup inside a chart can touch has a value
           ──stitch_seams──▶ both sides of a UV cut over a smooth surface agree
           ──write_exr──▶ half-float EXR (temporary name, then os.replace)
@@ -69,6 +72,10 @@ class LightmapSettings:
         error of 64 per sample in half the time.
     leak_fix : drop samples inside or behind geometry and keep, per texel, only samples that see the
         texel's anchor sample.
+    pierce_gather : where another surface passes through the baked one (a box sunk into a floor
+        or through a wall), the elements straddle the intersection line and interpolating them
+        carries light across it; samples within two element sizes of such a line take their
+        indirect light by final gather instead (with visibility, so nothing crosses the line).
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
         hit back faces of non-emissive triangles, (0, 1]; typical 0.75 (a single-sided wall covers about
@@ -95,6 +102,7 @@ class LightmapSettings:
     final_gather: bool = False
     direct_samples: int | None = 16
     leak_fix: bool = True
+    pierce_gather: bool = True
     leak_rays: int = 16
     backface_fraction: float = 0.75
     fill_rings: int = 2
@@ -742,13 +750,14 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
 # ---------------------------------------------------------------------------------------------
 
 class _Rays:
-    """Embree scene of the shadow-casting triangles, shifted to its centre for float32 precision."""
+    """Embree scene of the shadow-casting triangles (or of ``rows``), shifted to its centre for
+    float32 precision."""
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, rows=None):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
-        self.rows = np.flatnonzero(scene.valid & scene.casts_shadows)
+        self.rows = np.flatnonzero(scene.valid & scene.casts_shadows) if rows is None else np.asarray(rows)
         lo, hi = scene.bounds
         self.centre = 0.5 * (lo + hi)
         self.eps = max(scene.diagonal, 1e-9) * 1e-5
@@ -758,6 +767,14 @@ class _Rays:
             self._scene = rtcore_scene.EmbreeScene()
             soup = np.ascontiguousarray(scene.corners[self.rows] - self.centre, np.float32)
             TriangleMesh(self._scene, soup)
+
+    def closed_objects(self, scene: Scene):
+        """A _Rays of only the closed objects among these triangles (``_closed_rows``), or None;
+        built once and kept (the bake shares one _Rays across its images)."""
+        if not hasattr(self, "_closed"):
+            rows = _closed_rows(scene, self.rows)
+            self._closed = _Rays(scene, rows) if rows.size else None
+        return self._closed
 
     def first_hit(self, origins, dirs):
         """(tri (R,) int scene row or -1, t (R,) float) of the first hits."""
@@ -791,14 +808,83 @@ def _frame(n):
     return t, b
 
 
+def _closed_rows(scene: Scene, rows: np.ndarray) -> np.ndarray:
+    """The subset of ``rows`` whose objects are closed, consistently oriented surfaces.
+
+    Corners are welded by position (1e-7 of the scene's size); an object is closed when each of
+    its directed edges occurs once and its reverse once (every edge between exactly two
+    triangles that wind it oppositely): a box with its bottom, a merged room, not a lone plane.
+    """
+    rows = np.asarray(rows, np.int64)
+    if rows.size == 0:
+        return rows
+    q = max(scene.diagonal, 1e-30) * 1e-7
+    _, vid = np.unique(np.round(scene.corners[rows].reshape(-1, 3) / q).astype(np.int64), axis=0,
+                       return_inverse=True)
+    vid = vid.reshape(-1, 3)
+    _, obj = np.unique(scene.object_id[rows], return_inverse=True)
+    nv = int(vid.max()) + 1
+    a, b = vid.reshape(-1), np.roll(vid, -1, axis=1).reshape(-1)
+    o = np.repeat(obj, 3)
+    proper = a != b
+    fwd = np.stack([o * nv + a, b], 1)
+    rev = np.stack([o * nv + b, a], 1)
+    _, ids = np.unique(np.concatenate([fwd, rev]), axis=0, return_inverse=True)
+    ids = ids.reshape(-1)
+    fwd_id, rev_id = ids[:len(fwd)], ids[len(fwd):]
+    counts = np.bincount(fwd_id, minlength=int(ids.max()) + 1)
+    has_rev = counts[rev_id] == 1
+    edge_ok = (counts[fwd_id] == 1) & has_rev
+    bad = np.zeros(int(obj.max()) + 1, bool)
+    np.logical_or.at(bad, o[proper], ~edge_ok[proper])
+    return rows[~bad[obj]]
+
+
+def _buried(scene: Scene, closed: _Rays, origin, dirs, max_hits=64):
+    """(R,) bool: the ray from ``origin`` (R, 3) along unit ``dirs`` crosses the surface of some
+    closed object of ``closed`` an odd number of times, the first time from its back: the
+    origin lies in that object's solid (parity, so planes crossing the solid do not matter)."""
+    R = len(origin)
+    out = np.zeros(R, bool)
+    if closed._scene is None or R == 0:
+        return out
+    rec_ray, rec_obj, rec_back = [], [], []
+    live = np.arange(R)
+    o = origin.copy()
+    for _step in range(max_hits):
+        tri, t = closed.first_hit(o[live], dirs[live])
+        hit = tri >= 0
+        if not hit.any():
+            break
+        live, tri, t = live[hit], tri[hit], t[hit]
+        rec_ray.append(live)
+        rec_obj.append(scene.object_id[tri])
+        rec_back.append(np.einsum("rd,rd->r", dirs[live], scene.normals[tri]) > 0)
+        o[live] = o[live] + (t + closed.eps)[:, None] * dirs[live]
+    if not rec_ray:
+        return out
+    ray, obj, back = np.concatenate(rec_ray), np.concatenate(rec_obj), np.concatenate(rec_back)
+    key = ray.astype(np.int64) * (int(scene.object_id.max()) + 1) + obj
+    # np.unique's first index is the earliest crossing of that object (hits were recorded in order).
+    _, first, count = np.unique(key, return_index=True, return_counts=True)
+    inside = (count % 2 == 1) & back[first]
+    out[ray[first[inside]]] = True
+    return out
+
+
 def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, rays: _Rays | None = None):
     """(S,) bool keep-mask: False for samples inside or behind geometry, or cut off from their texel.
 
-    Two tests, both with rays:
+    Three tests, all with rays:
     1. Inside: ``leak_rays`` stratified cosine rays over the sample's front hemisphere; if at least
        ``backface_fraction`` of them hit back faces of non-emissive triangles, the sample lies inside
        geometry (under a box standing on it, inside a wall crossing it) and is dropped.
-    2. Coherence: each texel's anchor is its kept sample nearest the texel centre; another sample of
+    2. Inside a closed object: the same rays, counted against the closed objects alone (see
+       ``_closed_rows``); a sample is dropped when at least ``backface_fraction`` of them leave
+       some closed object's solid (an odd number of crossings, the first from its back). This
+       catches what test 1 misses when another surface passes through the solid: a box sunk into
+       a floor and through a wall shows the floor sample under it the wall's front face inside.
+    3. Coherence: each texel's anchor is its kept sample nearest the texel centre; another sample of
        the texel is kept only if the segment between the two, lifted half a texel off the surface,
        is free (a thin wall standing on a floor cuts its texels in two; only the anchor's side counts).
     """
@@ -818,6 +904,8 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     emissive = scene.emission.max(axis=1) > 0
     back = np.zeros(S, np.int64)
     origin = samples.position + rays.eps * n
+    closed = rays.closed_objects(scene)
+    buried = np.zeros(S, np.int64)
     for k in range(K):
         u1 = (ii[k] + rng.random(S)) / g
         u2 = (jj[k] + rng.random(S)) / int(np.ceil(K / g))
@@ -830,7 +918,9 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         is_back = np.zeros(S, bool)
         is_back[hit] = (facing > 0) & ~emissive[tri[hit]]
         back += is_back
-    keep = back < settings.backface_fraction * K
+        if closed is not None:
+            buried += _buried(scene, closed, origin, d)
+    keep = (back < settings.backface_fraction * K) & (buried < settings.backface_fraction * K)
 
     # Coherence: each texel's anchor is its kept sample nearest the texel centre.
     W = samples.width
@@ -859,6 +949,57 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         blocked = rays.occluded(p0, dirs, np.where(ok, length, 0.0))
         keep[others[blocked & ok]] = False
     return keep
+
+
+def pierced(scene: Scene, samples: TexelSamples, keep: np.ndarray, reach: float, rays: _Rays | None = None,
+            directions: int = 8, seed: int = 0) -> np.ndarray:
+    """(S,) bool: kept samples within ``reach`` metres of a line where another surface passes
+    through theirs (a box sunk into the floor, a beam through a wall).
+
+    From each sample, ``directions`` segments of length ``reach`` run along its surface (evenly
+    spread, randomly turned per sample), once just above it and once just below it (4 ray
+    epsilons off). A surface that passes through blocks the same direction on both sides, and
+    the sample's own surface goes on beyond it (a short probe across the surface there finds the
+    sample's own object). Not counted: a surface that stands on the sample's (a wall on a floor,
+    a box resting on it: one side only) and a surface the sample's ends on (the side of a box
+    resting on the floor: nothing of the box beyond the floor).
+    """
+    S = len(samples.texel)
+    out = np.zeros(S, bool)
+    idx = np.flatnonzero(keep)
+    if idx.size == 0 or reach <= 0:
+        return out
+    rays = rays or _Rays(scene)
+    rng = np.random.default_rng(seed)
+    n = samples.normal[idx]
+    t, b = _frame(n)
+    lift = 4.0 * rays.eps
+    p = samples.position[idx]
+    own = scene.object_id[samples.triangle[idx]]
+    turn = rng.random(idx.size) * 2 * np.pi / directions
+    both = np.zeros(idx.size, bool)
+    for k in range(directions):
+        todo = np.flatnonzero(~both)
+        if todo.size == 0:
+            break
+        ang = turn[todo] + 2 * np.pi * k / directions
+        d = np.cos(ang)[:, None] * t[todo] + np.sin(ang)[:, None] * b[todo]
+        tri, dist = rays.first_hit(p[todo] + lift * n[todo], d)
+        up = (tri >= 0) & (dist < reach)
+        sel, d, dist = todo[up], d[up], dist[up]
+        if sel.size == 0:
+            continue
+        down = rays.occluded(p[sel] - lift * n[sel], d, np.full(sel.size, float(reach)))
+        sel, d, dist = sel[down], d[down], dist[down]
+        if sel.size == 0:
+            continue
+        # Does the sample's own surface go on beyond the blocker? Probe across it just past it.
+        q = p[sel] + (dist + 4.0 * rays.eps)[:, None] * d + 2.0 * lift * n[sel]
+        tri_q, dist_q = rays.first_hit(q, -n[sel])
+        goes_on = (tri_q >= 0) & (dist_q < 4.0 * lift) & (scene.object_id[np.maximum(tri_q, 0)] == own[sel])
+        both[sel[goes_on]] = True
+    out[idx] = both
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1175,6 +1316,12 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         timings["leaks"] += time.perf_counter() - t0
         stats["dropped_inside"] += int(np.count_nonzero(~keep))
         stats["samples"] += int(keep.size)
+        # Samples near an intersection line gather their indirect light instead of interpolating it.
+        gather = np.zeros(keep.size, bool)
+        element_size = getattr(getattr(solution, "settings", None), "element_size", None)
+        if settings.leak_fix and settings.pierce_gather and not settings.final_gather and element_size:
+            gather = pierced(scene, smp, keep, 2.0 * float(element_size), rays, seed=settings.seed)
+        stats["pierced"] = stats.get("pierced", 0) + int(np.count_nonzero(gather))
 
         # Evaluate the kept samples: H per sample, in chunks so progress and cancel stay live.
         t0 = time.perf_counter()
@@ -1185,11 +1332,18 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
             step(base + (0.2 + 0.7 * s / max(idx.size, 1)) / n_img,
                  f"lightmap {a + 1}/{n_img}: light at {idx.size:,} samples")
             sl = idx[s:s + chunk]
-            kwargs = dict(part="all", final_gather=settings.final_gather, direct_samples=settings.direct_samples)
-            if takes_triangles:
-                # Tell the evaluator which triangle each sample lies on (no probe ray needed).
-                kwargs.update(triangles=smp.triangle[sl], uv=smp.bary[sl, 1:])
-            values[s:s + chunk] = incoming(solution, smp.position[sl], smp.normal[sl], **kwargs)
+            out = np.zeros((sl.size, 3))
+            fg = gather[sl]
+            for part_mask, final in ((~fg, settings.final_gather), (fg, True)):
+                if not part_mask.any():
+                    continue
+                sub = sl[part_mask]
+                kwargs = dict(part="all", final_gather=final, direct_samples=settings.direct_samples)
+                if takes_triangles:
+                    # Tell the evaluator which triangle each sample lies on (no probe ray needed).
+                    kwargs.update(triangles=smp.triangle[sub], uv=smp.bary[sub, 1:])
+                out[part_mask] = incoming(solution, smp.position[sub], smp.normal[sub], **kwargs)
+            values[s:s + chunk] = out
         if settings.bake_type == "COMBINED":
             tri = smp.triangle[idx]
             values = scene.emission[tri] + scene.reflectance[tri] * values

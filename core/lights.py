@@ -46,23 +46,73 @@ class Light:
     casts_shadows: bool = True
 
 
+def _radius(name, value):
+    try:
+        r = float(value)
+    except (TypeError, ValueError):
+        r = float("nan")
+    if not np.isfinite(r):
+        from .scene import InputError
+        raise InputError(f"{name}: expected a finite number of metres, got {value!r}")
+    return max(0.0, r)
+
+
+def _flag(name, value):
+    # Only real booleans: bool("False") is True, so a string or a stray number is refused.
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    from .scene import InputError
+    raise InputError(f"{name}: expected True or False, got {value!r}")
+
+
 @dataclass(eq=False)
 class PointLight(Light):
-    """An isotropic point light (a sphere of ``radius`` for soft shadows).
+    """An isotropic point light, optionally with a ``radius`` (soft shadows, softer falloff).
 
-    position : (3,) metres. intensity : (3,) RGB, H = intensity x cos(theta) / r^2 at a receiver
-    at distance r (radiance units x m^2). radius : metres >= 0 (Blender's shadow_soft_size).
+    position : (3,) metres. intensity : (3,) RGB radiant intensity in H units (radiance units x
+    m^2): with radius 0, H = intensity x cos(theta) / d^2 at a receiver at distance d whose normal
+    makes the angle theta with the direction to the light. radius : metres >= 0 (Blender's
+    shadow_soft_size). casts_shadows : bool.
+
+    soft_falloff : bool, Blender's "Soft Falloff" (``use_soft_falloff``, on by default in
+    Blender, off by default here so that radius-0 and sphere lights keep their plain 1/d^2).
+    What Cycles does (intern/cycles/kernel/light/point.h, point_light_sample; spot.h likewise;
+    the Blender sync sets ``is_sphere = !use_soft_falloff`` and both shapes get the radiance
+    L = intensity / (pi R^2) in these units):
+
+    * soft_falloff False, radius R > 0: a sphere of radius R, sampled over the cone it subtends,
+      sin^2(sigma) = R^2 / d^2. Fully above the receiver's horizon this is exactly the point
+      light, H = intensity cos / d^2; inside the sphere (d <= R) H = intensity / R^2.
+    * soft_falloff True, radius R > 0: a disk of radius R centred on the light and always turned
+      to face the receiver (ls->Ng = -D, pdf = t^2 / (pi R^2 cos_light)), i.e. a Lambertian disk
+      of radiance L. A receiver on the axis of a disk gets E = pi L sin^2(sigma) cos(theta) with
+      sin^2(sigma) = R^2 / (d^2 + R^2) while the disk is wholly above its horizon, so
+
+          H = intensity x cos(theta) / (d^2 + R^2)                (never infinite, even at d = 0)
+
+      Measured against a Cycles bake (tests/data/cycles_light_point_radius_soft.npz, R = 0.3 m,
+      1 m over a plane): Cycles / this = 1.00001 in the mean, 0.03% per-texel RMSE
+      (radiosity_addon/light_convert.py, tests/blender/test_light_conversion.py).
+
+    Both shapes subtend a cone of half-angle sigma; where it straddles the receiver's horizon
+    (|cos theta| < sin sigma) the clipped cone's exact cosine integral is used (Snyder 1996,
+    "Area light sources for real-time graphics"; the form in Lagarde & de Rousiers 2014,
+    "Moving Frostbite to PBR", eq. 27), see ``_cone_cosine``. Soft shadows average shadow rays
+    to points spread over the light's disk; with soft_falloff each ray is weighted by its
+    share of the disk's light, cos_receiver x cos_disk / t^2, as Cycles' estimator weights it.
     """
 
     position: np.ndarray
     intensity: np.ndarray
     radius: float = 0.0
     casts_shadows: bool = True
+    soft_falloff: bool = False
 
     def __post_init__(self):
         self.position = _vec3("PointLight.position", self.position)
         self.intensity = _colour("PointLight.intensity", self.intensity)
-        self.radius = max(0.0, float(self.radius))
+        self.radius = _radius("PointLight.radius", self.radius)
+        self.soft_falloff = _flag("PointLight.soft_falloff", self.soft_falloff)
 
 
 @dataclass(eq=False)
@@ -71,7 +121,11 @@ class SpotLight(Light):
 
     direction : (3,) the cone axis (where the light points). spot_size : full cone angle, radians
     in (0, pi]. spot_blend : [0, 1], the fraction of the cone over which it fades (Blender's
-    smoothstep). Other fields as ``PointLight``; ``intensity`` is the on-axis value.
+    smoothstep). Other fields as ``PointLight`` (``radius``, ``soft_falloff``: the same sphere
+    or receiver-facing disk and the same falloff, H = intensity x cone x cos / (d^2 + R^2) with
+    soft_falloff); ``intensity`` is the on-axis value. The cone is evaluated for the direction
+    from the light's centre; Cycles evaluates it per sampled point of the sphere / disk, which
+    differs only inside the blend band, within atan(R / d) of its edge.
     """
 
     position: np.ndarray
@@ -81,6 +135,7 @@ class SpotLight(Light):
     spot_blend: float = 0.15
     radius: float = 0.0
     casts_shadows: bool = True
+    soft_falloff: bool = False
 
     def __post_init__(self):
         self.position = _vec3("SpotLight.position", self.position)
@@ -88,7 +143,8 @@ class SpotLight(Light):
         self.intensity = _colour("SpotLight.intensity", self.intensity)
         self.spot_size = float(np.clip(self.spot_size, 1e-6, np.pi))
         self.spot_blend = float(np.clip(self.spot_blend, 0.0, 1.0))
-        self.radius = max(0.0, float(self.radius))
+        self.radius = _radius("SpotLight.radius", self.radius)
+        self.soft_falloff = _flag("SpotLight.soft_falloff", self.soft_falloff)
 
     def cone_factor(self, to_receiver: np.ndarray) -> np.ndarray:
         """(N,) attenuation in [0, 1] for unit directions (N, 3) from the light to receivers.
@@ -138,6 +194,50 @@ class Sky:
         self.radiance = _colour("Sky.radiance", self.radiance)
 
 
+def _cone_cosine(cos, sin2):
+    """(N,) the cosine-weighted solid angle of a cone, over pi sin^2(sigma): 1 x cos when whole.
+
+    cos : (N,) cos(theta), the receiver's normal against the cone's axis. sin2 : (N,)
+    sin^2(sigma) of the cone's half-angle, in [0, 1]. Returns g with
+    integral over the cone of max(n . w, 0) dw = pi sin^2(sigma) g, so g = max(cos, 0) while the
+    cone is wholly above the horizon (cos^2 >= sin^2 sigma) or wholly below (then 0), and in the
+    band between, the closed form of Snyder (1996) / Lagarde & de Rousiers (2014, eq. 27):
+    x = cot(sigma), y = -x cot(theta),
+    pi sin^2(sigma) g = (cos acos(y) - x sin(theta) sqrt(1 - y^2)) sin^2(sigma)
+                        + atan(sin(theta) sqrt(1 - y^2) / x).
+    Checked against Monte Carlo to 1e-4 for sigma 0.1-1.2 rad over theta 0-pi.
+    """
+    cos = np.asarray(cos, np.float64)
+    sin2 = np.broadcast_to(np.asarray(sin2, np.float64), cos.shape)
+    g = np.maximum(cos, 0.0)
+    band = (cos * cos < sin2) & (sin2 > 0)
+    if band.any():
+        c, s2 = cos[band], np.minimum(sin2[band], 1.0)
+        sin = np.sqrt(np.maximum(1.0 - c * c, 0.0))
+        x = np.sqrt(np.maximum(1.0 / s2 - 1.0, 0.0))
+        y = np.clip(-x * c / np.maximum(sin, 1e-300), -1.0, 1.0)
+        q = sin * np.sqrt(1.0 - y * y)
+        e = (c * np.arccos(y) - x * q) * s2 + np.arctan2(q, x)
+        g = g.copy()
+        g[band] = np.maximum(e, 0.0) / (np.pi * s2)
+    return g
+
+
+def _falloff(light, cos, d2):
+    """(N,) H per unit intensity of a point or spot light (before its cone) at squared distances
+    ``d2`` (N,) with cos(theta) ``cos`` (N,); see ``PointLight`` for the shapes and the source."""
+    R2 = light.radius ** 2
+    if R2 == 0.0:
+        return np.maximum(cos, 0.0) / d2
+    if light.soft_falloff:
+        # The receiver-facing disk: H = I g / (d^2 + R^2), sin^2(sigma) = R^2 / (d^2 + R^2).
+        D2 = d2 + R2
+        return _cone_cosine(cos, R2 / D2) / D2
+    # The sphere: I g / d^2 outside (sin^2 sigma = R^2 / d^2); L = I / R^2 everywhere inside.
+    outside = d2 > R2
+    return np.where(outside, _cone_cosine(cos, np.minimum(R2 / d2, 1.0)) / np.maximum(d2, R2), 1.0 / R2)
+
+
 def _cosine_dirs(normals, rng):
     """(N, 3) cosine-weighted random directions about unit ``normals`` (N, 3)."""
     from .formfactors import random_frames
@@ -181,7 +281,7 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             r2 = np.maximum(np.einsum("ij,ij->i", vec, vec), 1e-300)
             to_light = vec / np.sqrt(r2)[:, None]
             cos = np.einsum("ij,ij->i", to_light, nx)
-            value = (np.maximum(cos, 0) / r2)[:, None] * light.intensity
+            value = _falloff(light, cos, r2)[:, None] * light.intensity
             if isinstance(light, SpotLight):
                 value = value * light.cone_factor(-to_light)[:, None]
             soft = light.radius > 0
@@ -203,7 +303,18 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             dist = np.linalg.norm(dirs, axis=1) - offset
         occ = caster.occluded(org[rep], dirs, dist).reshape(len(lit), n_rays)
         vis = np.ones(N)
-        vis[lit] = 1.0 - occ.mean(axis=1)
+        if soft and not isinstance(light, SunLight) and light.soft_falloff:
+            # Each point of the disk carries cos_receiver x cos_disk / t^2 of its light.
+            to_pt = target - x[rep]
+            t2 = np.maximum(np.einsum("ij,ij->i", to_pt, to_pt), 1e-300)
+            w = (np.maximum(np.einsum("ij,ij->i", to_pt, nx[rep]), 0.0)
+                 * np.abs(np.einsum("ij,ij->i", to_pt, to_light[rep])) / (t2 * t2)).reshape(len(lit), n_rays)
+            wsum = w.sum(axis=1)
+            free = np.where(wsum > 0, ((1.0 - occ) * w).sum(axis=1) / np.maximum(wsum, 1e-300),
+                            1.0 - occ.mean(axis=1))
+            vis[lit] = free
+        else:
+            vis[lit] = 1.0 - occ.mean(axis=1)
         H += value * vis[:, None]
     if scene.sky is not None and scene.sky.radiance.max() > 0:
         rep = np.repeat(np.arange(N), sky_samples)

@@ -28,8 +28,9 @@ Point (W): Cycles' point light radiates S / (4 pi) W/sr in every direction, so
     H = S cos / (4 pi^2 d^2) beyond it (measured 1.0001). With Soft Falloff ON (Blender's
     default) Cycles treats it as a disk of radius R facing the receiver, and
     H = S cos / (4 pi^2 (d^2 + R^2)): measured ratio to the sphere 0.921 at d = 1.00-1.05 m with
-    R = 0.3 m against 1 / (1 + R^2/d^2) = 0.922, 0.9665 vs 0.9663 at d = 1.5-1.7 m. The core's
-    PointLight has no such field yet: ``soft_falloff`` is passed when the dataclass has it.
+    R = 0.3 m against 1 / (1 + R^2/d^2) = 0.922, 0.9665 vs 0.9663 at d = 1.5-1.7 m. Passed on as
+    core.PointLight / SpotLight ``soft_falloff`` (core/lights.py derives it from Cycles' point.h:
+    a Lambertian disk turned to the receiver); measured with it, Cycles / ours = 1.00001, 0.03%.
 Spot (W): the same intensity as a point light of that power (the cone does not concentrate it),
     times Cycles' spot attenuation smoothstep((cos a - cos(size/2)) / (blend (1 - cos(size/2)))),
     zero outside the cone: exactly core.lights.SpotLight.cone_factor. Measured on a 70 degree /
@@ -58,14 +59,16 @@ over Cycles' +-1/4 texel bake jitter; Blender 5.0.1):
 
     point                        1.00002   0.06%     area_square        1.00000   0.05%
     point_radius_sphere          1.00001   0.04%     area_rectangle     0.99999   0.06%
-    point_radius_soft            0.95749   7.49% (*) area_disk          0.99998   0.06%
+    point_radius_soft            1.00001   0.03% (*) area_disk          0.99998   0.06%
     point_temperature_exposure   1.00000   0.03%     area_ellipse       0.99998   0.08%
     point_nodes                  1.00000   0.06%     area_unnormalized  0.99999   0.05%
     spot (blend 0.4)             0.99988   0.28%     area_scaled        0.99999   0.05%
     spot_hard (blend 0)          0.99921   1.06%     world              1.00001   0.00%
     sun                          1.00000   0.00%     sun_angle          1.00001   0.01%
 
-    (*) until core.PointLight gains soft_falloff (H = I cos / (d^2 + R^2)); with it, exact.
+    (*) with core.PointLight(soft_falloff=True), H = I cos / (d^2 + R^2); it was 0.95749 / 7.49%
+        with the sphere's I cos / d^2 before the core had the field. Through the whole pipeline
+        (export, solve, incoming_at) ours / Cycles = 0.99999, 0.03% (sphere: 0.99999, 0.04%).
 
 Both functions take Blender data and return core objects, nothing else; they never modify the
 scene. Approximations are appended to the optional ``warnings`` list as one sentence each.

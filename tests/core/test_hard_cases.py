@@ -152,3 +152,297 @@ def test_random_pairs_are_reciprocal(seed):
     if scale < 1e-4:
         return                       # the two hardly see each other: nothing to compare
     assert abs(a - b) <= 0.08 * scale + 1e-5
+
+
+# --------------------------------------------------------------------------------------------
+# Leaks: zero-thickness walls lit from outside, objects passing through each other
+# --------------------------------------------------------------------------------------------
+
+from core import lightmap as lm  # noqa: E402
+
+ROOM = (3.0, 3.0, 2.0)
+WINDOW = (1.2, 2.2, 0.8, 1.6)          # y0, y1, z0, z1 of the hole in the x = 3 wall
+
+
+def _sun(elevation_deg, azimuth_deg=30.0, angle_deg=0.0):
+    """A sun of H = 1 on a surface facing it, shining from +x (azimuth about z from -x)."""
+    el, az = np.radians(elevation_deg), np.radians(azimuth_deg)
+    d = (-np.cos(el) * np.cos(az), -np.cos(el) * np.sin(az), -np.sin(el))
+    return core.SunLight(direction=d, irradiance=(1.0, 1.0, 1.0), angle=np.radians(angle_deg))
+
+
+def room_faces(window=False):
+    """Inward-facing zero-thickness quads of the room [0, 3] x [0, 3] x [0, 2], corners shared
+    exactly (no T-junctions); with ``window`` the x = 3 wall is a 3 x 3 grid of quads without
+    its centre (the hole WINDOW), still T-junction free."""
+    sx, sy, sz = ROOM
+    f = {"Floor": [rect_z(0, sx, 0, sy, 0)], "Ceiling": [rect_z(0, sx, 0, sy, sz, up=False)],
+         "WallY0": [[(0, 0, 0), (0, 0, sz), (sx, 0, sz), (sx, 0, 0)]],
+         "WallY1": [[(0, sy, 0), (sx, sy, 0), (sx, sy, sz), (0, sy, sz)]],
+         "WallX0": [[(0, 0, 0), (0, sy, 0), (0, sy, sz), (0, 0, sz)]]}
+    ys, zs = [0, WINDOW[0], WINDOW[1], sy], [0, WINDOW[2], WINDOW[3], sz]
+    f["WallX1"] = [[(sx, ys[i], zs[j]), (sx, ys[i], zs[j + 1]), (sx, ys[i + 1], zs[j + 1]), (sx, ys[i + 1], zs[j])]
+                   for i in range(3) for j in range(3) if not (window and i == 1 and j == 1)]
+    return f
+
+
+def _object(quads, reflectance):
+    """One object from quads, corners welded (shared vertices along every shared edge)."""
+    P = np.array([p for q in quads for p in q], float)
+    pos, inv = np.unique(np.round(P, 9), axis=0, return_inverse=True)
+    inv = inv.reshape(-1, 4)
+    tris = np.concatenate([inv[:, [0, 1, 2]], inv[:, [0, 2, 3]]])
+    return {"positions": pos, "triangles": tris, "reflectance": np.asarray(reflectance, float),
+            "emission": np.zeros(3)}
+
+
+def room_scene(sun, two_sided=True, welded=False, window=False, reflectance=0.5, ground=False):
+    faces = room_faces(window)
+    if welded:
+        objs = {"Room": _object([q for qs in faces.values() for q in qs], reflectance)}
+    else:
+        objs = {k: _object(v, reflectance) for k, v in faces.items()}
+    interior = list(objs)
+    if ground:
+        # A lit ground all round the room (not under it), its inner edges on the walls' feet.
+        sx, sy, m = ROOM[0], ROOM[1], 3.0
+        objs["Ground"] = _object([rect_z(-m, sx + m, -m, 0, 0), rect_z(-m, sx + m, sy, sy + m, 0),
+                                  rect_z(-m, 0, 0, sy, 0), rect_z(sx, sx + m, 0, sy, 0)], reflectance)
+    scene, names = samples.scene_from_objects(objs, lights=[sun])
+    if not two_sided:
+        scene = core.Scene(scene.positions, scene.triangles, scene.reflectance, scene.emission,
+                           object_id=scene.object_id, two_sided=np.zeros(scene.T, bool), lights=[sun])
+    return scene, names, [names.index(n) for n in interior]
+
+
+def _texels(res, scene, a, st):
+    """Per texel of lightmap ``a``: mean sample position (H*W, 3), sample count (H*W,), and the
+    samples themselves (TexelSamples) exactly as the bake rasterised them."""
+    smp = lm.rasterize(scene, res.unwrap, a, st.supersample, st.footprint)
+    n = smp.width * smp.height
+    cnt = np.bincount(smp.texel, minlength=n)
+    pos = np.stack([np.bincount(smp.texel, smp.position[:, k], minlength=n) for k in range(3)], 1)
+    return pos / np.maximum(cnt, 1)[:, None], cnt, smp
+
+
+def _near_edges(pos, texel):
+    """(N,) bool: texel positions within 1.5 texels of the room's corner lines (any two of
+    x in {0, 3}, y in {0, 3}, z in {0, 2} at once: wall/floor, wall/ceiling, wall/wall)."""
+    close = [np.minimum(np.abs(pos[:, k]), np.abs(pos[:, k] - ROOM[k])) < 1.5 * texel for k in range(3)]
+    return (close[0] & close[1]) | (close[0] & close[2]) | (close[1] & close[2])
+
+
+@pytest.mark.parametrize("two_sided,welded,elevation,angle", [
+    (True, False, 10.0, 0.0), (False, False, 10.0, 0.0), (True, True, 3.0, 0.0), (True, False, 25.0, 5.0)])
+def test_sealed_room_of_zero_thickness_walls_stays_dark_under_an_outside_sun(two_sided, welded, elevation, angle):
+    # A closed room of zero-thickness quads (separate objects with shared corners, or one welded
+    # object), a sun outside at 3-25 degrees above the horizon, no sky: nothing inside, not in
+    # the elements, not in any texel, in particular not along the corner lines where walls meet
+    # the floor, the ceiling and each other (the classic leak spot).
+    sun = _sun(elevation, angle_deg=angle)
+    scene, names, interior = room_scene(sun, two_sided=two_sided, welded=welded)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    inside = sol.element_side == 1            # every face's front is the room's inside
+    outside = sol.element_side == -1
+    assert sol.element_incoming[inside].max() == 0.0
+    assert sol.element_radiance[inside].max() == 0.0
+    if two_sided:
+        # The outside is lit: the sunward wall x = 3 gets cos(elevation) cos(30 deg).
+        assert sol.element_incoming[outside, 0].max() == pytest.approx(
+            np.cos(np.radians(elevation)) * np.cos(np.radians(30.0)), rel=1e-3)
+    st = lm.LightmapSettings(texels_per_meter=16)
+    res = lm.bake_lightmaps(sol, scene, st, names)
+    texel = 1.0 / 16
+    corner_texels = 0
+    for a, lmap in enumerate(res.lightmaps):
+        assert lmap.image.max() == 0.0, f"{names[lmap.objects[0]]}: light inside the sealed room"
+        pos, cnt, _ = _texels(res, scene, a, st)
+        near = _near_edges(pos, texel) & (cnt > 0)
+        kind = lmap.kind.reshape(-1)[near]
+        # The corner texels were evaluated (not dropped as "inside geometry" and left black).
+        assert np.all((kind == lm.KIND_COVERED) | (kind == lm.KIND_TOUCHED))
+        corner_texels += int(near.sum())
+    assert corner_texels > 500
+    assert res.stats["dropped_inside"] == 0 and res.stats["pierced"] == 0
+
+
+def _interior_max(sol, scene, interior):
+    sel = np.isin(scene.object_id[sol.element_triangle], interior) & (sol.element_side == 1)
+    return float(sol.element_incoming[sel].max()), float(sol.element_incoming[~sel].max())
+
+
+def test_sealed_room_on_lit_ground_geometry_is_tight():
+    # The same room standing on a lit ground (light now bounces around outside): with the
+    # ambient term off, the inside is exactly black (ray-cast form factors and shadow rays never
+    # pass the zero-thickness walls or their feet on the ground).
+    scene, names, interior = room_scene(_sun(10.0), ground=True)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW", ambient=False))
+    inside, outside = _interior_max(sol, scene, interior)
+    assert inside == 0.0 and outside > 0.5
+    st = lm.LightmapSettings(texels_per_meter=16, objects=tuple(interior))
+    res = lm.bake_lightmaps(sol, scene, st, names)
+    assert max(m.image.max() for m in res.lightmaps) == 0.0
+
+
+@pytest.mark.xfail(reason="the ambient term (core/solve.py _display_H) adds the unshot power's "
+                          "estimate to every element, also to a sealed room no light can reach "
+                          "(measured 3.2e-5 of the outside's 0.92 at tolerance 1e-3); proposed fix: "
+                          "add it only to elements that received light", strict=False)
+def test_sealed_room_on_lit_ground_gets_no_ambient_light():
+    scene, names, interior = room_scene(_sun(10.0), ground=True)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    inside, outside = _interior_max(sol, scene, interior)
+    assert inside <= 1e-6 * outside
+
+
+def _window_lit(points, sun):
+    """(N,) bool: floor points the sun reaches through WINDOW (the walls are opaque)."""
+    back = -sun.direction                               # towards the sun
+    s = (ROOM[0] - points[:, 0]) / back[0]              # distance to the window's plane x = 3
+    y = points[:, 1] + s * back[1]
+    z = points[:, 2] + s * back[2]
+    return (y > WINDOW[0]) & (y < WINDOW[1]) & (z > WINDOW[2]) & (z < WINDOW[3])
+
+
+def test_room_with_a_window_is_lit_only_through_it():
+    # The sealed room with a 1 x 0.8 m hole in its sunward wall. Black walls (no bounces): the
+    # floor is exactly the sun's patch through the window, texel by texel, and every other
+    # interior surface is black. With reflectance 0.5 the patch lights the rest of the room
+    # by bounces, far below the patch itself.
+    sun = _sun(35.0, azimuth_deg=15.0)                  # its patch falls on the floor alone
+    H_sun = np.sin(np.radians(35.0))                    # on the floor
+    st = lm.LightmapSettings(texels_per_meter=16)
+    scene, names, interior = room_scene(sun, window=True, reflectance=0.0)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    floor = names.index("Floor")
+    # Elements: wholly inside the window's patch H_sun, wholly outside it 0, between in between
+    # (tested on a fine barycentric grid of points per element).
+    el_floor = (scene.object_id[sol.element_triangle] == floor) & (sol.element_side == 1)
+    g = np.array([(i, j) for i in range(9) for j in range(9 - i)]) / 8.0
+    bary = np.c_[g, 1.0 - g.sum(axis=1)]
+    pts = np.einsum("gk,ekd->egd", bary, sol.element_vertices[el_floor])
+    frac = _window_lit(pts.reshape(-1, 3), sun).reshape(len(pts), -1).mean(axis=1)
+    direct = sol.element_direct[el_floor, 0]
+    assert np.allclose(direct[frac == 1], H_sun, rtol=1e-9) and np.all(direct[frac == 0] == 0.0)
+    assert (frac == 1).sum() >= 5 and (frac == 0).sum() >= 100
+    assert np.all((direct >= 0) & (direct <= H_sun * (1 + 1e-9)))
+    res = lm.bake_lightmaps(sol, scene, st, names)
+    lit_texels = 0
+    for a, lmap in enumerate(res.lightmaps):
+        img = lmap.image[..., 0].reshape(-1)
+        if lmap.objects != [floor]:
+            assert img.max() == 0.0, f"{names[lmap.objects[0]]}: light that did not come through the window"
+            continue
+        # Floor texels: the mean over the bake's own samples of "the sun reaches it", x H_sun.
+        _, cnt, smp = _texels(res, scene, a, st)
+        frac = np.bincount(smp.texel, _window_lit(smp.position, sun), minlength=cnt.size) / np.maximum(cnt, 1)
+        covered = lmap.kind.reshape(-1) == lm.KIND_COVERED
+        per_sample = 1.0 / st.supersample ** 2
+        err = np.abs(img[covered] - frac[covered] * H_sun)
+        assert np.percentile(err, 99) < 1e-6 and err.max() <= per_sample * H_sun + 1e-6
+        assert np.all(img[covered & (frac == 0)] == 0.0)
+        lit_texels = int(np.count_nonzero(covered & (frac == 1)))
+        assert np.allclose(img[covered & (frac == 1)], H_sun, rtol=1e-6)
+    # The patch is a 1 m x (0.8 / tan 35 deg) m parallelogram: about 290 texels at 16 texels/m.
+    assert lit_texels > 150
+
+    # With bounces: everything inside is lit a little, the patch a lot more.
+    scene, names, interior = room_scene(sun, window=True, reflectance=0.5)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    res = lm.bake_lightmaps(sol, scene, st, names)
+    for a, lmap in enumerate(res.lightmaps):
+        img = lmap.image[..., 0].reshape(-1)
+        covered = lmap.kind.reshape(-1) == lm.KIND_COVERED
+        assert img[covered].min() > 0, f"{names[lmap.objects[0]]}: a texel without bounce light"
+        if lmap.objects == [floor]:
+            _, cnt, smp = _texels(res, scene, a, st)
+            frac = np.bincount(smp.texel, _window_lit(smp.position, sun), minlength=cnt.size) / np.maximum(cnt, 1)
+            patch, dark = img[covered & (frac == 1)], img[covered & (frac == 0)]
+            # Measured: the patch at least 0.58, the rest of the floor at most 0.0103.
+            assert patch.min() > H_sun and patch.min() > 20 * dark.max()
+
+
+def sunk_box_bake(z0, tpm=12.0, **lightmap_kw):
+    """A 4 x 4 m floor, a 2.5 m wall along its back edge y = 2, and a closed 1 m box centred on
+    the wall (y 1.5-2.5, so the wall passes through it) whose bottom is at ``z0``: -0.3 sinks
+    it 0.3 m into the floor, 0 rests it on the floor. Reflectance 0.5, a sun from the front."""
+    floor = samples.quad([(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], (0.5, 0.5, 0.5))
+    wall = samples.quad([(-2, 2, 0), (2, 2, 0), (2, 2, 2.5), (-2, 2, 2.5)], (0.5, 0.5, 0.5))
+    box = samples.box((0.0, 2.0, z0), (1.0, 1.0, 1.0), 0.0, (0.5, 0.5, 0.5), bottom=True)
+    sun = core.SunLight(direction=(0.3, 0.6, -0.75), irradiance=(1.0, 1.0, 1.0))
+    scene, names = samples.scene_from_objects({"Floor": floor, "Wall": wall, "Box": box}, lights=[sun])
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    st = lm.LightmapSettings(texels_per_meter=tpm, **lightmap_kw)
+    res = lm.bake_lightmaps(sol, scene, st, names)
+    out = {}
+    for a, lmap in enumerate(res.lightmaps):
+        pos, cnt, _ = _texels(res, scene, a, st)
+        out[names[lmap.objects[0]]] = (pos, cnt > 0, lmap.image[..., 0].reshape(-1), lmap.kind.reshape(-1))
+    return out, 1.0 / tpm, res, sol, scene
+
+
+def _band_mean(pos, has, img, axis, lo, hi, **ranges):
+    sel = has & (pos[:, axis] > lo) & (pos[:, axis] < hi)
+    for ax, (a, b) in ranges.items():
+        k = "xyz".index(ax)
+        sel &= (pos[:, k] > a) & (pos[:, k] < b)
+    assert sel.sum() >= 3
+    return float(img[sel].mean())
+
+
+@pytest.fixture(scope="module")
+def sunk_and_resting():
+    return sunk_box_bake(-0.3), sunk_box_bake(0.0)
+
+
+def test_box_through_floor_and_wall_leaks_nothing_inside_or_behind(sunk_and_resting):
+    (maps, texel, res, sol, scene), _ = sunk_and_resting
+    pos, has, img, kind = maps["Floor"]
+    # Floor under the box (its footprint x in [-0.5, 0.5], y in [1.5, 2]): black deeper than
+    # 1.5 texels in (the texels nearer the edge carry the visible neighbours' light for
+    # bilinear lookups, by design), and dropped as inside geometry, not evaluated.
+    deep = has & (np.abs(pos[:, 0]) < 0.5 - 1.5 * texel) & (pos[:, 1] > 1.5 + 1.5 * texel)
+    assert deep.sum() >= 10
+    assert img[deep].max() == 0.0 and np.all(kind[deep] == lm.KIND_INSIDE)
+    # The wall inside the box (x in [-0.5, 0.5], z below the box's top at 0.7): black too.
+    pos, has, img, kind = maps["Wall"]
+    deep = has & (np.abs(pos[:, 0]) < 0.5 - 1.5 * texel) & (pos[:, 2] < 0.7 - 1.5 * texel)
+    assert deep.sum() >= 10 and img[deep].max() == 0.0
+    # The box below the floor and behind the wall gets (almost) nothing: no direct light there,
+    # and no indirect light interpolated across the intersection lines (pierced samples gather).
+    pos, has, img, kind = maps["Box"]
+    lit = img[has & (pos[:, 2] > 0.1) & (pos[:, 1] < 1.9)].mean()
+    below = has & (pos[:, 2] < -1.5 * texel)
+    behind = has & (pos[:, 1] > 2 + 1.5 * texel)
+    assert below.sum() > 100 and behind.sum() > 100
+    assert img[below].max() < 1e-3 * lit, f"light under the floor: {img[below].max() / lit:.2e} of the lit box"
+    assert img[behind].max() < 5e-3 * lit, f"light behind the wall: {img[behind].max() / lit:.2e} of the lit box"
+    assert res.stats["pierced"] > 0
+
+
+def test_box_through_floor_and_wall_has_no_halo_along_the_lines(sunk_and_resting):
+    (sunk, texel, *_), (rest, *_) = sunk_and_resting
+    t = texel
+    for maps in (sunk, rest):
+        pos, has, img, _ = maps["Floor"]
+        # Floor in front of the box's front face (y = 1.5) and beside its lit side (x = -0.5):
+        # the texel row along the line is not brighter than the rows two to four texels out.
+        line = _band_mean(pos, has, img, 1, 1.5 - t, 1.5, x=(-0.4, 0.4))
+        ref = _band_mean(pos, has, img, 1, 1.5 - 4 * t, 1.5 - 2 * t, x=(-0.4, 0.4))
+        assert line <= 1.02 * ref, (line, ref)
+        line = _band_mean(pos, has, img, 0, -0.5 - t, -0.5, y=(1.55, 1.95))
+        ref = _band_mean(pos, has, img, 0, -0.5 - 4 * t, -0.5 - 2 * t, y=(1.55, 1.95))
+        assert line <= 1.02 * ref, (line, ref)
+        # The box's front face just above the floor against a little higher up, and the wall
+        # beside the box's side against a little farther along.
+        pos, has, img, _ = maps["Box"]
+        front = dict(y=(1.5 - t, 1.5 + 1e-3), x=(-0.4, 0.4))
+        assert _band_mean(pos, has, img, 2, 0.0, t, **front) <= 1.02 * _band_mean(pos, has, img, 2, 2 * t, 4 * t, **front)
+        pos, has, img, _ = maps["Wall"]
+        line = _band_mean(pos, has, img, 0, -0.5 - t, -0.5, z=(0.1, 0.6))
+        ref = _band_mean(pos, has, img, 0, -0.5 - 4 * t, -0.5 - 2 * t, z=(0.1, 0.6))
+        assert line <= 1.02 * ref, (line, ref)
+    # Sunk or resting, the floor along the box's front reads the same within 10%.
+    lines = [_band_mean(m["Floor"][0], m["Floor"][1], m["Floor"][2], 1, 1.5 - t, 1.5, x=(-0.4, 0.4))
+             for m in (sunk, rest)]
+    assert lines[0] == pytest.approx(lines[1], rel=0.1)

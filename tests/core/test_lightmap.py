@@ -481,3 +481,15 @@ def test_thin_wall_on_a_floor_keeps_its_sides_apart():
         lit_value = np.mean(d[:, 2] / r ** 3)
         v = img[t // W, t % W, 0]
         assert v < 0.05 * lit_value or abs(v - lit_value) < 0.1 * lit_value, (v, lit_value)
+
+
+def test_closed_objects_are_found_by_their_edges():
+    # The parity test of fix_leaks counts crossings of closed objects only: a box with its bottom
+    # is closed, one without is not, a lone quad is not; nor is a box whose faces are separate
+    # objects (each alone is open).
+    objs = {"Closed": samples.box((0, 0, 0), (1, 1, 1), 10.0, (0.5, 0.5, 0.5), bottom=True),
+            "Open": samples.box((3, 0, 0), (1, 1, 1), 0.0, (0.5, 0.5, 0.5)),
+            "Quad": samples.quad([(0, 0, 5), (1, 0, 5), (1, 1, 5), (0, 1, 5)], (0.5, 0.5, 0.5))}
+    scene, names = samples.scene_from_objects(objs)
+    rows = lm._closed_rows(scene, np.arange(scene.T))
+    assert sorted(set(scene.object_id[rows].tolist())) == [names.index("Closed")]
