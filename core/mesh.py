@@ -229,7 +229,13 @@ def cut_triangle(lines, min_area=1e-6):
             else:
                 nxt += [a, b]
         polys = nxt
-    tris = [np.stack([poly[0], poly[i], poly[i + 1]]) for poly in polys for i in range(1, len(poly) - 1)]
+    tris = []
+    for poly in polys:
+        # Drop repeated and collinear corners (a line through a corner), then fan.
+        keep = [pt for i, pt in enumerate(poly) if np.hypot(*(pt - poly[i - 1])) > 1e-12]
+        pts = [pt for i, pt in enumerate(keep)
+               if abs(np.cross(pt - keep[i - 1], keep[(i + 1) % len(keep)] - pt)) > 1e-12]
+        tris += [np.stack([pts[0], pts[i], pts[i + 1]]) for i in range(1, len(pts) - 1)]
     return np.array(tris).reshape(-1, 3, 2)
 
 
@@ -238,10 +244,11 @@ def _local_in_tiles(uv, tile_uv):
     c0 = tile_uv[:, 0]
     e1, e2 = tile_uv[:, 1] - c0, tile_uv[:, 2] - c0
     det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    det = np.where(np.abs(det) > 1e-300, det, 1e-300)
     d = uv[:, None, :] - c0[None]                                                   # (n, m, 2)
     a = (d[..., 0] * e2[None, :, 1] - d[..., 1] * e2[None, :, 0]) / det[None]
     b = (e1[None, :, 0] * d[..., 1] - e1[None, :, 1] * d[..., 0]) / det[None]
-    best = np.minimum(np.minimum(a, b), 1.0 - a - b).argmax(axis=1)
+    best = np.nan_to_num(np.minimum(np.minimum(a, b), 1.0 - a - b), nan=-np.inf).argmax(axis=1)
     rows = np.arange(len(uv))
     return best, a[rows, best], b[rows, best]
 

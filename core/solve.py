@@ -485,14 +485,37 @@ class _FormFactors:
         em = _emits(self.scene)[pa.tri]
         for emitting in (True, False):
             cs_all = cols[em[cols] == emitting]
-            # Emitters' columns are integrated over each element (direct light varies fastest),
-            # the others are taken at the element's centre.
-            k = max(1, int(self.s.direct_points)) if emitting else 1
+            # Every column at the element centres; emitters' columns then integrated over the
+            # elements close to them (within 3 sums of radii), where direct light varies fastest.
             for S in np.unique(self.samples[cs_all]):
                 cs = cs_all[self.samples[cs_all] == S]
-                per = max(1, 2_000_000 // max(len(rows) * k, 1))
+                per = max(1, 2_000_000 // max(len(rows), 1))
                 for lo in range(0, len(cs), per):
-                    self._fill_block(rows, cs[lo:lo + per], int(S), k)
+                    self._fill_block(rows, cs[lo:lo + per], int(S), 1)
+            k = max(1, int(self.s.direct_points))
+            if emitting and k > 1 and cs_all.size:
+                self._integrate_near(rows, cs_all, k)
+
+    def _integrate_near(self, rows, cols, k):
+        """Replace F[rows][:, cols] by k-point element integrals where element and patch are close."""
+        el, pa = self.mesh.elements, self.mesh.patches
+        r_e = np.linalg.norm(el.vertices[rows] - el.centroid[rows][:, None], axis=2).max(axis=1)
+        r_p = np.linalg.norm(pa.vertices[cols] - pa.centroid[cols][:, None], axis=2).max(axis=1)
+        d2 = np.sum((el.centroid[rows][:, None, :] - pa.centroid[cols][None, :, :]) ** 2, axis=2)
+        near = d2 < (3.0 * (r_e[:, None] + r_p[None, :])) ** 2
+        sub = np.flatnonzero(near.any(axis=1))
+        for S in np.unique(self.samples[cols]):
+            cs = np.flatnonzero(self.samples[cols] == S)
+            rs = sub[near[np.ix_(sub, cs)].any(axis=1)]
+            per = max(1, 2_000_000 // max(len(cs) * k, 1))
+            for lo in range(0, len(rs), per):
+                r = rs[lo:lo + per]
+                old = self.F[np.ix_(rows[r], cols[cs])].copy()
+                self._fill_block(rows[r], cols[cs], int(S), k)
+                keep = ~near[np.ix_(r, cs)]
+                block = self.F[np.ix_(rows[r], cols[cs])]
+                block[keep] = old[keep]
+                self.F[np.ix_(rows[r], cols[cs])] = block
 
     def _fill_block(self, rows, c, S, k):
         """F[rows][:, c]: the mean over k stratified points per element (the centre when k = 1)

@@ -203,3 +203,20 @@ def test_locate_finds_the_cut_tile_of_any_point():
     uv = np.einsum("nk,nkd->nd", w, m.elements.uv[el])
     assert np.abs(uv - np.stack([a, b], 1)).max() < 1e-9
     assert m.elements.area.sum() == pytest.approx(scene.areas[tris].sum(), rel=1e-12)
+
+
+def test_cut_triangle_tiles_exactly_with_one_orientation():
+    # Random lines, some through corners or along edges: the pieces cover the unit triangle
+    # exactly once, all with the parent's orientation, none degenerate.
+    from core import mesh as meshm
+    rng = np.random.default_rng(0)
+    for it in range(500):
+        lines = rng.random((rng.integers(1, 8), 2, 2)) * 1.4 - 0.2
+        if it % 3 == 0:
+            lines[0] = [[0, 0], [1, 0]] if it % 2 else [[0, 1], [1, 0]]
+            lines[-1, 0] = [0, 0]
+        t = meshm.cut_triangle(lines)
+        e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+        area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        assert area.sum() == pytest.approx(0.5, abs=1e-9)
+        assert (area > 1e-9).all()
