@@ -53,7 +53,7 @@ BOUNCES = 64
 # Cycles sample counts to sweep and our presets (name, core.Settings.from_quality args).
 SCENES = {
     "cornell_box": dict(blend="sample_blends/cornell_box.blend", texels_per_meter=8.0,
-                        ref_spp=32768, cycles_spp=[16, 64, 256, 1024, 4096],
+                        ref_spp=32768, cycles_spp=[16, 64, 256, 1024, 4096, 8192],
                         ours=["PREVIEW", "MEDIUM", "HIGH"]),
     "sun_room": dict(blend="sample_blends/sun_room.blend", texels_per_meter=4.0,
                      ref_spp=32768, cycles_spp=[16, 64, 256, 1024],

@@ -98,7 +98,7 @@ class Settings:
     far_rays: int = 1
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
-        "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=2, emitter_rays=16, adaptive=False, max_levels=0),
+        "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=4, emitter_rays=32, adaptive=False, max_levels=0),
         "MEDIUM": dict(element_fraction=1 / 28, rays_per_ff=4, emitter_rays=32, adaptive=False),
         "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, adaptive=False),
         "PRODUCTION": dict(element_fraction=1 / 55, rays_per_ff=8, emitter_rays=128, adaptive=False),
@@ -642,9 +642,14 @@ class _FormFactors:
         area = mesh.weight(leaves)
         rho = self.scene.reflectance[mesh.elements.tri[leaves]]
         w = area / mesh.patches.area[patch_of]
+        # Per-patch sums of element rows: rows sorted by patch, then one reduceat per channel.
+        order = np.argsort(patch_of, kind="stable")
+        sorted_patch = patch_of[order]
+        starts = np.flatnonzero(np.r_[True, sorted_patch[1:] != sorted_patch[:-1]])
+        Fs = Fl[order]
         for c in range(3):
             g = np.zeros((P, len(cols)))
-            np.add.at(g, patch_of, (w * rho[:, c])[:, None] * Fl)
+            g[sorted_patch[starts]] = np.add.reduceat((w * rho[:, c])[order, None] * Fs, starts, axis=0)
             self.gain[cols, :, c] = g.T
         self.closure[cols] = (area @ Fl) / mesh.patches.area[cols]
 
@@ -883,7 +888,8 @@ def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
     """H at leaves (E_leaf, 3) as displayed: with the ambient term of what is still unshot.
 
     Cohen et al.'s (1988) ambient term, scaled by the fraction of shot power that landed on
-    elements (``closure``), so an open scene does not get the closed-room estimate.
+    elements (``closure``), so an open scene does not get the closed-room estimate, and added
+    only to elements light has reached (a sealed room beside lit ground stays black).
     """
     out = H[leaves].copy()
     if s.ambient and s.method == "shooting":
@@ -894,7 +900,9 @@ def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
         done = ffs.done
         closure = float(np.average(ffs.closure[done], weights=A[done])) if done.any() else 1.0
         ambient = closure * (unshot * A[:, None]).sum(axis=0) / A.sum() / np.maximum(1.0 - closure * rho, 1e-3)
-        out += ambient
+        # Only where light has already arrived: a sealed room beside lit surfaces stays black.
+        reached = H[leaves].max(axis=1) > 0
+        out[reached] += ambient
     return out
 
 

@@ -286,11 +286,9 @@ def test_sealed_room_on_lit_ground_geometry_is_tight():
     assert max(m.image.max() for m in res.lightmaps) == 0.0
 
 
-@pytest.mark.xfail(reason="the ambient term (core/solve.py _display_H) adds the unshot power's "
-                          "estimate to every element, also to a sealed room no light can reach "
-                          "(measured 3.2e-5 of the outside's 0.92 at tolerance 1e-3); proposed fix: "
-                          "add it only to elements that received light", strict=False)
 def test_sealed_room_on_lit_ground_gets_no_ambient_light():
+    # The ambient term goes only to elements light has reached (it put 3.2e-5 of the outside's
+    # 0.92 into the sealed room when it went to every element).
     scene, names, interior = room_scene(_sun(10.0), ground=True)
     sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
     inside, outside = _interior_max(sol, scene, interior)
