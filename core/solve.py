@@ -98,10 +98,11 @@ class Settings:
     far_rays: int = 1
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
-        "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=4, emitter_rays=32, adaptive=False, max_levels=0),
-        "MEDIUM": dict(element_fraction=1 / 28, rays_per_ff=4, emitter_rays=32, adaptive=False),
-        "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, adaptive=False),
-        "PRODUCTION": dict(element_fraction=1 / 55, rays_per_ff=8, emitter_rays=128, adaptive=False),
+        "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
+                        max_levels=0),
+        "MEDIUM": dict(element_fraction=1 / 28, rays_per_ff=4, emitter_rays=32, far_rays=2, adaptive=False),
+        "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, far_rays=4, adaptive=False),
+        "PRODUCTION": dict(element_fraction=1 / 55, rays_per_ff=8, emitter_rays=128, far_rays=8, adaptive=False),
     }
 
     @classmethod
@@ -357,6 +358,21 @@ def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_pr
     return gap_point.reshape(n, n_probe).any(axis=1), pairs
 
 
+def _gap_patches(scene, caster_all, s, mesh, sides, rng, n_probe=4):
+    """(P,) bool: patches of ``sides`` (indices into the active sides) with a probe point in a gap."""
+    pa = mesh.patches
+    out = np.zeros(len(pa), bool)
+    sidx = mesh.side_lookup[2 * pa.tri + (pa.side < 0)]
+    cand = np.flatnonzero(np.isin(sidx, sides))
+    if cand.size == 0:
+        return out
+    uv = ffm.stratified_uv(n_probe, len(cand), rng)
+    pts = meshm.bary_to_points(pa.vertices[cand], uv).reshape(-1, 3)
+    g = _gap_points(scene, caster_all, s, pts, np.repeat(pa.normal[cand], n_probe, axis=0), rng)[0]
+    out[cand[g.reshape(-1, n_probe).any(axis=1)]] = True
+    return out
+
+
 def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
     """{side index: (L, 2, 2) lines in its (u, v)}: the outlines, projected on each gap side, of the
     objects its gap points face (edges of their triangles not perpendicular to the side, used by
@@ -453,7 +469,7 @@ def _occlusion_possible(scene, max_triangles=200):
 class _FormFactors:
     """F (E_total, P) float32, columns computed on demand, rows added when elements split."""
 
-    def __init__(self, scene, mesh, settings, caster, caster_all, rng, occl, progress):
+    def __init__(self, scene, mesh, settings, caster, caster_all, rng, occl, progress, in_gap=None):
         self.scene, self.mesh, self.s = scene, mesh, settings
         self.caster, self.caster_all, self.rng, self.occl, self.progress = caster, caster_all, rng, occl, progress
         self.F = np.zeros((len(mesh.elements), len(mesh.patches)), np.float32)
@@ -469,7 +485,11 @@ class _FormFactors:
         self._gain_leaves = -1
         em = _emits(scene)[mesh.patches.tri]
         self._emitting = em
-        self.samples = np.where(em, settings.emitter_rays, settings.rays_per_ff)
+        # Emitters, and patches inside a gap (seen from the room only through a slit, and as bright
+        # as a light), take emitter_rays and the exact kernel: one far ray through a 1 cm slit
+        # would make the light they pass on all or nothing.
+        self._exact = em | (np.zeros(len(em), bool) if in_gap is None else in_gap)
+        self.samples = np.where(self._exact, settings.emitter_rays, settings.rays_per_ff)
 
     def _side_id(self, cells):
         return 2 * cells.tri + (cells.side < 0)
@@ -535,7 +555,7 @@ class _FormFactors:
             ids = (rows[:, None] * k + np.arange(k)[None, :]).ravel() + (1 << 40)
             check = None if check is None else np.repeat(check, k, axis=0)
             S = max(1, -(-S // k))
-        far = dict(far_ratio=self.s.far_ratio, far_rays=self.s.far_rays) if not self._emitting[c].any() else {}
+        far = dict(far_ratio=self.s.far_ratio, far_rays=self.s.far_rays) if not self._exact[c].any() else {}
         F, rays = ffm.form_factor_block(x, nx, pa.vertices[c], pa.normal[c], S, check, self.caster, self.offset,
                                         self.rng, self.s.threads, row_ids=ids, col_ids=c, seed=self.s.seed, **far)
         if k > 1:
@@ -758,15 +778,16 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
     gap, pairs = _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, mesh_rng)
     cuts = _gap_cuts(scene, s, tris, signs, pairs) if s.gap_cuts else {}
-    fine = gap | np.isin(tile_side, pairs[:, 0]) if not s.gap_cuts else gap
+    fine = (gap | np.isin(tile_side, pairs[:, 0])) if not s.gap_cuts else gap
     mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size, fine=fine, cuts=cuts)
+    in_gap = _gap_patches(scene, caster_all, s, mesh, np.union1d(tile_side[gap], pairs[:, 0]), mesh_rng)
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
     pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")
 
     occl = _occlusion_possible(scene)
-    ffs = _FormFactors(scene, mesh, s, caster, caster_all, rng, occl, pg)
+    ffs = _FormFactors(scene, mesh, s, caster, caster_all, rng, occl, pg, in_gap)
     pg.ff_clock = lambda: ffs.seconds
     patches = mesh.patches
     el = mesh.elements
@@ -855,7 +876,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         pg.stage("refinement")
     pg.stage("solve")
     leaves = mesh.leaves
-    H_final = _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves)
+    H_final = _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves, reached_only=True)
     stats.n_elements = int(len(leaves))
     stats.n_patches = int(P)
     stats.n_sides = int(len(tris))
@@ -884,12 +905,14 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     return Solution(scene, s, mesh, ffs, H_final, H_lights, E_p, shot, stats)
 
 
-def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
+def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves, reached_only=False):
     """H at leaves (E_leaf, 3) as displayed: with the ambient term of what is still unshot.
 
     Cohen et al.'s (1988) ambient term, scaled by the fraction of shot power that landed on
-    elements (``closure``), so an open scene does not get the closed-room estimate, and added
-    only to elements light has reached (a sealed room beside lit ground stays black).
+    elements (``closure``), so an open scene does not get the closed-room estimate. Progressive
+    displays add it everywhere (light has not reached most elements yet: that is what it
+    estimates); the final result (``reached_only``) only where light has arrived, so a sealed
+    room beside lit ground stays black.
     """
     out = H[leaves].copy()
     if s.ambient and s.method == "shooting":
@@ -901,7 +924,7 @@ def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves):
         closure = float(np.average(ffs.closure[done], weights=A[done])) if done.any() else 1.0
         ambient = closure * (unshot * A[:, None]).sum(axis=0) / A.sum() / np.maximum(1.0 - closure * rho, 1e-3)
         # Only where light has already arrived: a sealed room beside lit surfaces stays black.
-        reached = H[leaves].max(axis=1) > 0
+        reached = H[leaves].max(axis=1) > 0 if reached_only else np.ones(len(leaves), bool)
         out[reached] += ambient
     return out
 
