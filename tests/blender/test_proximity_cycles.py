@@ -1,0 +1,295 @@
+"""The "proximity" hard cases of issue 6 against Cycles: surfaces that nearly touch (bpy module).
+
+"An emitter 1 cm under a ceiling, two walls meeting at 1 degree, a small element touching a large
+one: within 5 % of a Cycles reference, no spikes." Each scene is built in bpy by
+tools/make_cycles_proximity_refs.py (the same code that baked the cached references in
+tests/data/cycles_proximity_<case>.npz: Cycles DIFFUSE Direct + Indirect, clamping and adaptive
+sampling off, two seeds), exported with ``radiosity_addon.export``, solved at MEDIUM, and our
+LIGHT value is evaluated with ``core.incoming_at`` at exactly the points Cycles' bake samples for
+every texel (``texel_points``: +-1/4 texel around the centre, inside the centre's triangle).
+
+  wedge    two 1 x 1 m walls at 1 degree, a sun 0.5 degrees above the floor wall shining into
+           the opening; both inner faces baked (32 x 32).
+  cube     a 5 cm cube resting on a 4 x 4 m floor in an open box under an area light; the 0.4 m
+           floor tile around it (64 x 64, 6.25 mm texels) and the cube's faces (8 x 8 each).
+  ceiling  the Cornell box (the light 1 cm under the ceiling, open front): its ceiling against
+           the cached Cornell lightmap reference (tests/data/cycles_cornell_lightmap.npz, 65536
+           spp), on the layout that reference was baked on.
+
+Per baked surface: the mean of ours / Cycles within 5 % (the issue's bound), the per-texel
+relative RMSE (RMSE over the texels / Cycles' mean) within the bound measured here plus margin,
+and no spikes: every texel's ratio ours / Cycles below 1.5, outside the texels excluded below.
+Texels excluded, and why:
+  * cube: the 8 x 8 floor texels under the cube and the cube's bottom face (they touch each
+    other: no light, invisible; the cube's outline lies on texel boundaries, so no other texel's
+    samples reach the contact line);
+  * ceiling: texels whose sample box (+-1/4 texel) comes within 1 cm (the gap) of the light's
+    outline projected on the ceiling (13 texels): there H drops from ~2.3 x the light's radiance
+    to ~0.1 x across about a centimetre, so the texel's value depends on where its samples land
+    (measured there: mean ratio 1.23, ratio 0.84..2.23); and the texels within one texel of the
+    ceiling's boundary, where it meets the walls at 90 degrees (65 texels; another edge than the
+    one this case is about; measured there: mean ratio 1.22-1.28, ratio 1.08..1.66, brighter in
+    the corner line);
+  * wedge: none (the texels next to the shared edge are compared: ratio 0.97 there).
+
+Measured (December 2026, MEDIUM, the same under bpy 5.0.1 and 4.5.15; ratio = ours / Cycles):
+  wedge    both faces: mean 1.000, texel RMSE 1.8 %, ratio 0.94..1.16 (Cycles 16384 spp, noise 0.24 %)
+  cube     floor tile: mean 0.994, RMSE 2.2 %, ratio 0.21..1.39 (the low end: xfail);
+           cube sides: mean 1.025, RMSE 13.6 %, worst 5.5 (xfail); top: exact (Cycles 16384 spp,
+           noise 0.05-0.19 %)
+  ceiling  mean 0.966-0.969, RMSE 30 %, ratio 0.41..6.3 (xfail; Cycles 65536 spp, noise 0.9 %)
+The reasons, with the numbers, are in XFAIL.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from tools import make_cycles_proximity_refs as refs  # noqa: E402
+
+DATA = ROOT / "tests" / "data"
+MEAN_TOL = 0.05          # the issue's bound
+SPIKE = 1.5              # no texel above 1.5 x Cycles
+
+HOLE = 1 / 1.5           # nor below 1 / 1.5 x Cycles (a dark halo is a spike too)
+
+# (case, baked object, texel group) -> per-texel relative RMSE bound: what was measured (December
+# 2026, MEDIUM, bpy 5.0.1 and 4.5.15 alike) plus margin, never above the issue's 5 %.
+RMSE_BOUND = {
+    ("wedge", "WedgeFloor", "face"): 0.03,        # measured 1.84 %
+    ("wedge", "WedgeLid", "face"): 0.03,          # measured 1.83 %
+    ("cube", "FloorTile", "around"): 0.035,       # measured 2.23 %
+    ("cube", "Cube", "sides"): 0.05,              # measured 13.6 %: xfail
+    ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
+    ("ceiling", "Ceiling", "away"): 0.05,         # measured 28-30 %: xfail
+}
+
+# Where we are outside the issue's bounds: (case, object, group, metric) -> the measured numbers.
+_SIDES = ("the side faces away from the light get only indirect light; Cycles shows it falling from "
+          "1.6-1.9 to 0.42-0.75 in the bottom 12 mm (they look at the cube's own shadow on the floor), "
+          "ours interpolates each face's two triangle elements (MEDIUM's element size here is 21 cm) and "
+          "ramps 1.9 -> 2.3 the other way")
+_CEILING = ("the ceiling texels inside the light's footprint (H ~ 38 = 2.3 x the light's radiance, mostly "
+            "interreflection in the 1 cm gap) read 5 % low (ratio 0.86-1.03), which is most of the "
+            "squared error, and the texels 1-2 texels (7-13 cm) outside the outline read 2.3 x Cycles on "
+            "average: the gap's light is interpolated out of the footprint from the elements")
+XFAIL = {
+    ("cube", "FloorTile", "around", "hole"):
+        "measured lowest ratio 0.21 (mean 0.994, RMSE 2.2 % fine): floor texels in the cube's umbra "
+        "6-12 mm from its -X/-Y faces read 0.05 against Cycles' 0.20-0.27, the light those faces "
+        "reflect onto the floor beside them (interpolated from the tile's 9 cm elements, not seen)",
+    ("cube", "Cube", "sides", "rmse"): "measured per-texel RMSE 13.6 % (Cycles' noise 0.19 %; mean "
+        "ratio 1.025): " + _SIDES,
+    ("cube", "Cube", "sides", "spike"): "measured worst ratio 5.46 (bottom row of the -X face: ours "
+        "2.2, Cycles 0.42): " + _SIDES,
+    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 28-30 % (R/G/B; Cycles' noise "
+        "0.90 %; mean ratio 0.966-0.970): " + _CEILING,
+    ("ceiling", "Ceiling", "away", "spike"): "measured worst ratio 6.3, 7-13 cm outside the light's "
+        "outline: " + _CEILING,
+    ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.41, 3-7 cm outside the light's "
+        "outline: " + _CEILING,
+}
+
+
+def _core():
+    import core
+    return core
+
+
+def _reference(case):
+    if case == "ceiling":
+        npz, meta = refs.CORNELL["npz"], refs.CORNELL["json"]
+    else:
+        npz, meta = DATA / f"cycles_proximity_{case}.npz", DATA / f"cycles_proximity_{case}.json"
+    if not npz.exists():
+        pytest.skip(f"no cached Cycles reference {npz.name}; run tools/make_cycles_proximity_refs.py")
+    return np.load(npz), json.loads(Path(meta).read_text())
+
+
+def _build_ceiling():
+    """The Cornell box in bpy on the reference's lightmap layout; {"Ceiling": (W, H)}, layout check."""
+    from core import lightmap, samples
+    from tools import make_cycles_lightmap_ref as cornell_ref
+
+    _, meta = _reference("ceiling")
+    objects = samples.cornell_box()
+    order = list(objects)
+    scene_arrays, names = samples.scene_from_objects(objects)
+    layout = lightmap.unwrap(scene_arrays, cornell_ref.layout_settings(), names)
+    sizes = cornell_ref.build_cornell(bpy, objects, layout, order)
+    name = refs.CORNELL["object"]
+    assert list(sizes[name]) == meta["objects"][name]["size"], (
+        "the Cornell reference was baked on another layout: re-run tools/make_cycles_lightmap_ref.py")
+    return {name: sizes[name]}, "Lightmap"
+
+
+def _evaluate(case):
+    """Build, export, solve at MEDIUM and evaluate every baked texel: dict with images and timings."""
+    from radiosity_addon import export
+    core = _core()
+
+    if case == "ceiling":
+        sizes, uv_map = _build_ceiling()
+    else:
+        sizes, uv_map = refs.build_case(case), refs.UV_MAP
+    t0 = time.perf_counter()
+    scene, info = export.export_scene(bpy.context)
+    t1 = time.perf_counter()
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
+    t2 = time.perf_counter()
+    images, geometry = {}, {}
+    for name, (W, H) in sizes.items():
+        ob = bpy.data.objects[name]
+        tris = refs.bake_triangles(ob, uv_map)
+        (exp,) = [o for o in info.objects if o.name == name]
+        rows = exp.tri_start + np.arange(len(tris["positions"]))
+        assert exp.tri_end - exp.tri_start == len(rows)
+        assert np.allclose(scene.corners[rows], tris["positions"], atol=1e-6)
+        tp = refs.texel_points(tris, W, H, sub=4)
+        # The triangle under each point is known: pass it (a short probe ray could find the
+        # other wall of the wedge first, 0.3 mm away at the first texel).
+        value = core.incoming_at(sol, tp["points"], tp["normals"], triangles=rows[tp["tri"]], uv=tp["bary"])
+        per_texel = np.stack([np.bincount(tp["owner"], tp["weight"] * value[:, c], len(tp["texel"]))
+                              for c in range(3)], axis=1)
+        img = np.zeros((H * W, 3))
+        img[tp["texel"]] = per_texel
+        have = np.zeros(H * W, bool)
+        have[tp["texel"]] = True
+        images[name] = (img.reshape(H, W, 3), have.reshape(H, W))
+        # Texel centre positions (weighted sample centroid) for the exclusion masks.
+        centroid = np.stack([np.bincount(tp["owner"], tp["weight"] * tp["points"][:, k], len(tp["texel"]))
+                             for k in range(3)], axis=1)
+        pos = np.full((H * W, 3), np.nan)
+        pos[tp["texel"]] = centroid
+        geometry[name] = pos.reshape(H, W, 3)
+    t3 = time.perf_counter()
+    return dict(images=images, geometry=geometry, sizes=sizes, scene=scene, sol=sol,
+                seconds=dict(export=t1 - t0, solve=t2 - t1, texels=t3 - t2),
+                elements=len(sol.element_area))
+
+
+def _groups(case, name, H, W, pos):
+    """{group: (H, W) bool} of the texels compared, with the exclusions of the module docstring."""
+    every = np.ones((H, W), bool)
+    if case == "wedge":
+        return {"face": every}
+    if case == "cube" and name == "FloorTile":
+        c = 0.5 * refs.CUBE
+        under = (np.abs(pos[..., 0]) < c) & (np.abs(pos[..., 1]) < c)
+        return {"around": every & ~under}
+    if case == "cube" and name == "Cube":
+        face = np.full((H, W), -1)
+        for f in range(6):
+            col, row = f % 3, f // 3
+            x0, y0 = col * refs.CUBE_STRIDE + 1, row * refs.CUBE_STRIDE + 1
+            face[y0:y0 + refs.CUBE_TILE, x0:x0 + refs.CUBE_TILE] = f
+        return {"sides": (face >= 0) & (face < 4), "top": face == 4}
+    if case == "ceiling":
+        from core import samples
+        light = np.asarray(samples.cornell_box()["Light"]["positions"], float)
+        (x0, y0), (x1, y1) = light[:, :2].min(axis=0), light[:, :2].max(axis=0)
+        texel = 1.0 / json.loads(Path(refs.CORNELL["json"]).read_text())["texels_per_meter"]
+        reach = 0.25 * texel + 0.01                      # the sample box + the gap
+        x, y = pos[..., 0], pos[..., 1]
+        inside_x, inside_y = (x > x0 - reach) & (x < x1 + reach), (y > y0 - reach) & (y < y1 + reach)
+        near = ((np.abs(x - x0) < reach) | (np.abs(x - x1) < reach)) & inside_y
+        near |= ((np.abs(y - y0) < reach) | (np.abs(y - y1) < reach)) & inside_x
+        # Texels within one texel of the ceiling's boundary, where it meets the walls at 90 degrees.
+        wall = np.max(np.abs(pos[..., :2]), axis=-1) > 1.0 - texel
+        return {"away": every & ~near & ~wall, "on_outline": near, "wall_edge": wall & ~near}
+    raise KeyError((case, name))
+
+
+def _figures(ours, cyc, half):
+    """Mean ratio (3,), relative RMSE (3,), worst / lowest ratio (channel sum), Cycles' noise."""
+    mean_ratio = ours.mean(axis=0) / cyc.mean(axis=0)
+    rmse = np.sqrt(np.mean((ours - cyc) ** 2, axis=0)) / cyc.mean(axis=0)
+    ratio = ours.sum(axis=1) / np.maximum(cyc.sum(axis=1), 1e-12)
+    noise = float(np.sqrt(np.mean(half ** 2)) / cyc.mean())
+    return dict(mean_ratio=mean_ratio, rmse=rmse, worst=float(ratio.max()), lowest=float(ratio.min()),
+                noise=noise, texels=len(ours), ratio=ratio)
+
+
+_CACHE = {}
+
+
+def case_figures(case):
+    """{(object, group): figures} for ``case``, computed once per session."""
+    if case in _CACHE:
+        return _CACHE[case]
+    ref, meta = _reference(case)
+    ev = _evaluate(case)
+    out = {}
+    for name, (W, H) in ev["sizes"].items():
+        img, have = ev["images"][name]
+        mask = ref[name + "__mask"] & have
+        for group, sel in _groups(case, name, H, W, ev["geometry"][name]).items():
+            m = mask & sel
+            out[(name, group)] = _figures(img[m], ref[name][m].astype(np.float64),
+                                          ref[name + "__half"][m].astype(np.float64))
+    lines = [f"{case}: {meta['samples']} spp Cycles ({meta.get('seconds', 0):.0f} s, Blender "
+             f"{meta['blender']}); ours MEDIUM {ev['elements']} elements, export "
+             f"{ev['seconds']['export']:.1f} s, solve {ev['seconds']['solve']:.1f} s, texels "
+             f"{ev['seconds']['texels']:.1f} s"]
+    for (name, group), f in out.items():
+        lines.append(f"  {name:10s} {group:18s} {f['texels']:5d} texels  mean ratio "
+                     f"{np.round(f['mean_ratio'], 4)}  texel RMSE {np.round(100 * f['rmse'], 2)} %  "
+                     f"ratio {f['lowest']:.3f}..{f['worst']:.3f}  (Cycles noise {100 * f['noise']:.2f} %)")
+    print("\n".join(lines))
+    _CACHE[case] = (out, "\n".join(lines), ev)
+    return _CACHE[case]
+
+
+PARAMS = [pytest.param(c, o, g, id=f"{c}-{o}-{g}") for (c, o, g) in RMSE_BOUND]
+
+
+def _check(ok, case, name, group, metric, text):
+    """Assert ``ok``; a known shortfall (XFAIL) xfails with its measured numbers, strictly: once it
+    passes, the entry must go."""
+    reason = XFAIL.get((case, name, group, metric))
+    if reason is None:
+        assert ok, text
+    elif ok:
+        pytest.fail(f"{case}/{name}/{group} {metric} is now within bound: remove its XFAIL entry\n{text}")
+    else:
+        pytest.xfail(reason)
+
+
+@pytest.mark.parametrize("case,name,group", PARAMS)
+def test_mean_within_five_percent_of_cycles(case, name, group):
+    figures, text, _ = case_figures(case)
+    f = figures[(name, group)]
+    _check(bool(np.all(np.abs(f["mean_ratio"] - 1.0) < MEAN_TOL)), case, name, group, "mean", text)
+
+
+@pytest.mark.parametrize("case,name,group", PARAMS)
+def test_texel_rmse_within_measured_bound(case, name, group):
+    figures, text, _ = case_figures(case)
+    f = figures[(name, group)]
+    _check(bool(np.all(f["rmse"] < RMSE_BOUND[(case, name, group)])), case, name, group, "rmse", text)
+
+
+@pytest.mark.parametrize("case,name,group", PARAMS)
+def test_no_spikes(case, name, group):
+    figures, text, _ = case_figures(case)
+    f = figures[(name, group)]
+    _check(f["worst"] < SPIKE, case, name, group, "spike", text)
+
+
+@pytest.mark.parametrize("case,name,group", PARAMS)
+def test_no_dark_holes(case, name, group):
+    figures, text, _ = case_figures(case)
+    f = figures[(name, group)]
+    _check(f["lowest"] > HOLE, case, name, group, "hole", text)
