@@ -130,7 +130,8 @@ class TwoLevelMesh:
     (E,), element_level (E,), element_children (E,) (first of 4 children, -1 for a leaf);
     base_start (P,): first level-0 element of each patch; element_live (E,): False for buried
     elements (inside closed volumes: under a box standing on a floor), which take no part in patch
-    averages. After ``bury``, patches.area is the live area.
+    averages. After ``bury``, patches.area is the live area. patch_gap (P,) bool or None: patches
+    inside a gap (set by the solve; their corners are not welded to the rest).
     """
 
     sides_tri: np.ndarray
@@ -150,6 +151,7 @@ class TwoLevelMesh:
     element_children: np.ndarray
     base_start: np.ndarray
     element_live: np.ndarray = None
+    patch_gap: np.ndarray = None
 
     def weight(self, idx) -> np.ndarray:
         """(len(idx),) m^2: element areas for patch averages; 0 for buried elements."""

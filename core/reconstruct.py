@@ -24,13 +24,18 @@ class Weld:
     area: np.ndarray
 
 
-def weld_corners(scene, elements, leaves) -> Weld:
-    """Weld the corners of ``leaves`` (L,) of ``elements`` (mesh.Cells) into shared vertices."""
+def weld_corners(scene, elements, leaves, region=None) -> Weld:
+    """Weld the corners of ``leaves`` (L,) of ``elements`` (mesh.Cells) into shared vertices.
+
+    region : None or (L,) int: corners weld only within the same region (the inside of a gap's
+    footprint and the rest, so light does not smear across the light's outline).
+    """
     q = max(scene.diagonal, 1e-30) * 1e-7
     pts = elements.vertices[leaves].reshape(-1, 3)
-    key = np.empty((len(pts), 4), np.int64)
+    key = np.empty((len(pts), 5), np.int64)
     key[:, :3] = np.round(pts / q).astype(np.int64)
     key[:, 3] = np.repeat(scene.smooth_group[elements.tri[leaves]], 3)
+    key[:, 4] = 0 if region is None else np.repeat(np.asarray(region, np.int64), 3)
     _, vid = np.unique(key, axis=0, return_inverse=True)
     return Weld(vid=vid.reshape(-1), normal=elements.normal[leaves], area=elements.area[leaves])
 

@@ -44,7 +44,10 @@ class Solution:
         self.patch_radiance = shot.copy()
         self.patch_emission = E_p
         self._patches = mesh.patches
-        self._weld = weld_corners(scene, el, leaves)
+        # Corners on a gap's outline are not shared between its inside and the rest.
+        gap = getattr(mesh, "patch_gap", None)
+        self._weld = weld_corners(scene, el, leaves,
+                                  None if gap is None else gap[mesh.element_patch[leaves]].astype(np.int64))
         self._corner_cache = {}
         # Leaf position of every element id, for looking up located elements.
         self._leaf_pos = np.full(len(el), -1, np.int64)

@@ -781,6 +781,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     fine = (gap | np.isin(tile_side, pairs[:, 0])) if not s.gap_cuts else gap
     mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size, fine=fine, cuts=cuts)
     in_gap = _gap_patches(scene, caster_all, s, mesh, np.union1d(tile_side[gap], pairs[:, 0]), mesh_rng)
+    mesh.patch_gap = in_gap
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")

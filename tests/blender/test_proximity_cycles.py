@@ -37,7 +37,8 @@ Measured (December 2026, MEDIUM, the same under bpy 5.0.1 and 4.5.15; ratio = ou
   cube     floor tile: mean 0.994, RMSE 2.2 %, ratio 0.21..1.39 (the low end: xfail);
            cube sides: mean 1.025, RMSE 13.6 %, worst 5.5 (xfail); top: exact (Cycles 16384 spp,
            noise 0.05-0.19 %)
-  ceiling  mean 0.966-0.969, RMSE 30 %, ratio 0.41..6.3 (xfail; Cycles 65536 spp, noise 0.9 %)
+  ceiling  mean 0.971-0.974, RMSE 22-24 %, ratio 0.41..3.9 (xfail; Cycles 65536 spp, noise 0.9 %;
+           before corners stopped welding across the light's outline: RMSE 28-30 %, worst 6.3)
 The reasons, with the numbers, are in XFAIL.
 """
 
@@ -73,7 +74,7 @@ RMSE_BOUND = {
     ("cube", "FloorTile", "around"): 0.035,       # measured 2.23 %
     ("cube", "Cube", "sides"): 0.05,              # measured 13.6 %: xfail
     ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
-    ("ceiling", "Ceiling", "away"): 0.05,         # measured 28-30 %: xfail
+    ("ceiling", "Ceiling", "away"): 0.05,         # measured 22-24 %: xfail
 }
 
 # Where we are outside the issue's bounds: (case, object, group, metric) -> the measured numbers.
@@ -83,8 +84,9 @@ _SIDES = ("the side faces away from the light get only indirect light; Cycles sh
           "ramps 1.9 -> 2.3 the other way")
 _CEILING = ("the ceiling texels inside the light's footprint (H ~ 38 = 2.3 x the light's radiance, mostly "
             "interreflection in the 1 cm gap) read 5 % low (ratio 0.86-1.03), which is most of the "
-            "squared error, and the texels 1-2 texels (7-13 cm) outside the outline read 2.3 x Cycles on "
-            "average: the gap's light is interpolated out of the footprint from the elements")
+            "squared error, and the texels 1-2 texels (7-13 cm) outside the outline read up to 3.9 x "
+            "Cycles: the light escaping the gap falls off within the first element row outside the "
+            "outline, which holds one value (final gather there: worst 1.4, RMSE 21 %)")
 XFAIL = {
     ("cube", "FloorTile", "around", "hole"):
         "measured lowest ratio 0.21 (mean 0.994, RMSE 2.2 % fine): floor texels in the cube's umbra "
@@ -94,9 +96,9 @@ XFAIL = {
         "ratio 1.025): " + _SIDES,
     ("cube", "Cube", "sides", "spike"): "measured worst ratio 5.46 (bottom row of the -X face: ours "
         "2.2, Cycles 0.42): " + _SIDES,
-    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 28-30 % (R/G/B; Cycles' noise "
-        "0.90 %; mean ratio 0.966-0.970): " + _CEILING,
-    ("ceiling", "Ceiling", "away", "spike"): "measured worst ratio 6.3, 7-13 cm outside the light's "
+    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 22-24 % (R/G/B; Cycles' noise "
+        "0.90 %; mean ratio 0.971-0.974): " + _CEILING,
+    ("ceiling", "Ceiling", "away", "spike"): "measured worst ratio 3.9, 7-13 cm outside the light's "
         "outline: " + _CEILING,
     ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.41, 3-7 cm outside the light's "
         "outline: " + _CEILING,
