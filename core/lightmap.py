@@ -76,6 +76,10 @@ class LightmapSettings:
         or through a wall), the elements straddle the intersection line and interpolating them
         carries light across it; samples within two element sizes of such a line take their
         indirect light by final gather instead (with visibility, so nothing crosses the line).
+    gap_gather : samples on or next to a gap's footprint (the ceiling over a light 1 cm under it,
+        within the gap patches' radius plus two element sizes) take their indirect light by final
+        gather: the light escaping the gap falls off within the first element outside it, faster
+        than interpolated elements can follow.
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
         hit back faces of non-emissive triangles, (0, 1]; typical 0.75 (a single-sided wall covers about
@@ -103,6 +107,7 @@ class LightmapSettings:
     direct_samples: int | None = 16
     leak_fix: bool = True
     pierce_gather: bool = True
+    gap_gather: bool = True
     leak_rays: int = 16
     backface_fraction: float = 0.75
     fill_rings: int = 2
@@ -951,6 +956,37 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     return keep
 
 
+def near_gap(solution, positions, normals, reach: float, chunk: int = 4096) -> np.ndarray:
+    """(N,) bool: points within ``reach`` metres (plus the patch's radius) of a bright patch inside
+    a gap, on a surface facing the same way (solution._mesh.patch_gap; none without it).
+
+    Bright: reflecting more than twice the area-weighted mean of the patches that do not emit (the
+    ceiling over a light 1 cm under it); a dark gap (the floor under a box resting on it) has no
+    light to escape. positions (N, 3) m, normals (N, 3) unit: surface points, as given to
+    core.incoming_at.
+    """
+    out = np.zeros(len(positions), bool)
+    mesh = getattr(solution, "_mesh", None)
+    gap = getattr(mesh, "patch_gap", None)
+    if gap is None or not np.any(gap):
+        return out
+    pa = mesh.patches
+    refl = np.maximum(solution.patch_radiance - solution.patch_emission, 0.0).sum(axis=1)
+    dark = solution.patch_emission.max(axis=1) <= 0
+    mean = np.average(refl[dark], weights=pa.area[dark]) if dark.any() else 0.0
+    g = np.flatnonzero(gap & (refl > 2.0 * mean))
+    if g.size == 0:
+        return out
+    c, n = pa.centroid[g], pa.normal[g]
+    rad = np.linalg.norm(pa.vertices[g] - c[:, None], axis=2).max(axis=1) + reach
+    for lo in range(0, len(positions), chunk):
+        sl = slice(lo, lo + chunk)
+        d2 = np.sum((positions[sl, None, :] - c[None]) ** 2, axis=2)
+        facing = normals[sl] @ n.T > 0.9
+        out[sl] = np.any((d2 < rad[None] ** 2) & facing, axis=1)
+    return out
+
+
 def pierced(scene: Scene, samples: TexelSamples, keep: np.ndarray, reach: float, rays: _Rays | None = None,
             directions: int = 8, seed: int = 0) -> np.ndarray:
     """(S,) bool: kept samples within ``reach`` metres of a line where another surface passes
@@ -1322,6 +1358,11 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         if settings.leak_fix and settings.pierce_gather and not settings.final_gather and element_size:
             gather = pierced(scene, smp, keep, 2.0 * float(element_size), rays, seed=settings.seed)
         stats["pierced"] = stats.get("pierced", 0) + int(np.count_nonzero(gather))
+        if settings.gap_gather and not settings.final_gather and element_size:
+            near = keep.copy()
+            near[keep] = near_gap(solution, smp.position[keep], smp.normal[keep], 2.0 * float(element_size))
+            stats["near_gap"] = stats.get("near_gap", 0) + int(np.count_nonzero(near & ~gather))
+            gather |= near
 
         # Evaluate the kept samples: H per sample, in chunks so progress and cancel stay live.
         t0 = time.perf_counter()

@@ -37,8 +37,9 @@ Measured (December 2026, MEDIUM, the same under bpy 5.0.1 and 4.5.15; ratio = ou
   cube     floor tile: mean 0.994, RMSE 2.2 %, ratio 0.21..1.39 (the low end: xfail);
            cube sides: mean 1.025, RMSE 13.6 %, worst 5.5 (xfail); top: exact (Cycles 16384 spp,
            noise 0.05-0.19 %)
-  ceiling  mean 0.971-0.974, RMSE 22-24 %, ratio 0.41..3.9 (xfail; Cycles 65536 spp, noise 0.9 %;
-           before corners stopped welding across the light's outline: RMSE 28-30 %, worst 6.3)
+  ceiling  mean 0.974-0.976, RMSE 20-21 %, ratio 0.56..1.16 (RMSE and the low end xfail; Cycles
+           65536 spp, noise 0.9 %; before corners stopped welding across the light's outline and
+           texels next to it took final gather: RMSE 28-30 %, ratio 0.41..6.3)
 The reasons, with the numbers, are in XFAIL.
 """
 
@@ -74,7 +75,7 @@ RMSE_BOUND = {
     ("cube", "FloorTile", "around"): 0.035,       # measured 2.23 %
     ("cube", "Cube", "sides"): 0.05,              # measured 13.6 %: xfail
     ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
-    ("ceiling", "Ceiling", "away"): 0.05,         # measured 22-24 %: xfail
+    ("ceiling", "Ceiling", "away"): 0.05,         # measured 20-21 %: xfail
 }
 
 # Where we are outside the issue's bounds: (case, object, group, metric) -> the measured numbers.
@@ -84,9 +85,8 @@ _SIDES = ("the side faces away from the light get only indirect light; Cycles sh
           "ramps 1.9 -> 2.3 the other way")
 _CEILING = ("the ceiling texels inside the light's footprint (H ~ 38 = 2.3 x the light's radiance, mostly "
             "interreflection in the 1 cm gap) read 5 % low (ratio 0.86-1.03), which is most of the "
-            "squared error, and the texels 1-2 texels (7-13 cm) outside the outline read up to 3.9 x "
-            "Cycles: the light escaping the gap falls off within the first element row outside the "
-            "outline, which holds one value (final gather there: worst 1.4, RMSE 21 %)")
+            "squared error; outside the outline the texels take final gather (gap_gather), which "
+            "brought the ring from up to 3.9 x Cycles down to 1.16 x, but a few still read 0.56 x")
 XFAIL = {
     ("cube", "FloorTile", "around", "hole"):
         "measured lowest ratio 0.21 (mean 0.994, RMSE 2.2 % fine): floor texels in the cube's umbra "
@@ -96,11 +96,9 @@ XFAIL = {
         "ratio 1.025): " + _SIDES,
     ("cube", "Cube", "sides", "spike"): "measured worst ratio 5.46 (bottom row of the -X face: ours "
         "2.2, Cycles 0.42): " + _SIDES,
-    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 22-24 % (R/G/B; Cycles' noise "
-        "0.90 %; mean ratio 0.971-0.974): " + _CEILING,
-    ("ceiling", "Ceiling", "away", "spike"): "measured worst ratio 3.9, 7-13 cm outside the light's "
-        "outline: " + _CEILING,
-    ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.41, 3-7 cm outside the light's "
+    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 20-21 % (R/G/B; Cycles' noise "
+        "0.90 %; mean ratio 0.974-0.976): " + _CEILING,
+    ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.56, outside the light's "
         "outline: " + _CEILING,
 }
 
@@ -141,6 +139,7 @@ def _evaluate(case):
     """Build, export, solve at MEDIUM and evaluate every baked texel: dict with images and timings."""
     from radiosity_addon import export
     core = _core()
+    from core import lightmap as lm
 
     if case == "ceiling":
         sizes, uv_map = _build_ceiling()
@@ -163,6 +162,11 @@ def _evaluate(case):
         # The triangle under each point is known: pass it (a short probe ray could find the
         # other wall of the wedge first, 0.3 mm away at the first texel).
         value = core.incoming_at(sol, tp["points"], tp["normals"], triangles=rows[tp["tri"]], uv=tp["bary"])
+        # As core.lightmap.bake_lightmaps does (gap_gather): final gather next to a gap.
+        near = lm.near_gap(sol, tp["points"], tp["normals"], 2.0 * sol.settings.element_size)
+        if near.any():
+            value[near] = core.incoming_at(sol, tp["points"][near], tp["normals"][near], final_gather=True,
+                                           triangles=rows[tp["tri"][near]], uv=tp["bary"][near])
         per_texel = np.stack([np.bincount(tp["owner"], tp["weight"] * value[:, c], len(tp["texel"]))
                               for c in range(3)], axis=1)
         img = np.zeros((H * W, 3))
