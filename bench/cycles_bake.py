@@ -237,3 +237,57 @@ def bake_diffuse(objects=None, *, uv_map, resolution, samples, blend_path=None, 
             for img in images.values():
                 bpy.data.images.remove(img)
     return result
+
+
+def bake_two_seeds(objects, *, uv_map, resolution, samples, threads, progress=None, log=None):
+    """A reference bake: two independent Cycles bakes (seeds 1 and 2) of ``samples`` / 2 each.
+
+    Returns (arrays, record, results, seconds): arrays per object name: the mean image (float32),
+    ``name + "__mask"`` (texels both bakes wrote) and ``name + "__half"`` (half their difference,
+    which estimates the mean's own noise); record per name: dict(mean (3,), texels, size,
+    texel_noise = RMS of the half difference / mean, texel_noise_rel_p95 = 95th percentile of its
+    per-texel relative size); results: the two bakes; seconds: the bake calls' total.
+    """
+    half = max(1, int(samples) // 2)
+    results, seconds = [], 0.0
+    for seed in (1, 2):
+        t0 = time.perf_counter()
+        res = bake_diffuse(list(objects), uv_map=uv_map, resolution=resolution, samples=half, seed=seed,
+                           threads=threads, max_bounces=64, diffuse_bounces=64, filter_width=1.0,
+                           progress=progress)
+        seconds += res.seconds
+        if log is not None:
+            log(f"seed {seed}: {res.seconds:.1f} s in the bake ({time.perf_counter() - t0:.1f} s total)")
+        results.append(res)
+    arrays, record = {}, {}
+    for name in objects:
+        a, b = results[0].images[name], results[1].images[name]
+        mask = results[0].masks[name] & results[1].masks[name]
+        mean = 0.5 * (a + b)
+        diff = 0.5 * (a - b)
+        arrays[name] = mean.astype(np.float32)
+        arrays[name + "__mask"] = mask
+        arrays[name + "__half"] = diff.astype(np.float32)
+        m = mean[mask].mean(axis=0)
+        rel = np.abs(diff)[mask][:, 0] / np.maximum(mean[mask][:, 0], 1e-12)
+        record[name] = dict(mean=m.tolist(), texels=int(mask.sum()), size=list(_resolution_of(resolution, name)),
+                            texel_noise=float(np.sqrt(np.mean(diff[mask] ** 2)) / max(m.mean(), 1e-12)),
+                            texel_noise_rel_p95=float(np.percentile(rel, 95)) if rel.size else 0.0)
+    return arrays, record, results, seconds
+
+
+def diffuse_material(name, color=(1.0, 1.0, 1.0)):
+    """A new material that is one pure Diffuse BSDF of ``color`` (linear RGB), roughness 0."""
+    import bpy
+
+    mat = bpy.data.materials.new(name)
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True          # always on (and deprecated) from Blender 5.0
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (*map(float, color), 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.0
+    nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    return mat

@@ -147,6 +147,10 @@ def build_case(name):
     import bpy
 
     case = CASES[name]
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from bench.cycles_bake import diffuse_material
+
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
 
@@ -158,16 +162,7 @@ def build_case(name):
     uv.uv.foreach_set("vector", [0, 0, 1, 0, 1, 1, 0, 1])
     plane = bpy.data.objects.new("Plane", mesh)
     scene.collection.objects.link(plane)
-    mat = bpy.data.materials.new("White")
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True      # always on (and deprecated) from Blender 5.0
-    nt = mat.node_tree
-    nt.nodes.clear()
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    bsdf.inputs["Color"].default_value = (1, 1, 1, 1)
-    nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
-    mesh.materials.append(mat)
+    mesh.materials.append(diffuse_material("White"))
 
     if "geometry" in case:
         _add_geometry(scene, case["geometry"])

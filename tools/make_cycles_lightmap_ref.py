@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -106,7 +105,7 @@ def main(argv=None):
     import bpy
     sys.path.insert(0, str(ROOT))
     from core import lightmap, samples
-    from bench.cycles_bake import bake_diffuse
+    from bench.cycles_bake import bake_two_seeds
 
     # The layout: exactly what core.lightmap.unwrap gives the same scene.
     objects = samples.cornell_box()
@@ -116,32 +115,12 @@ def main(argv=None):
     sizes = build_cornell(bpy, objects, layout, order)
     bpy.context.scene.cycles.pixel_filter_type = "BOX"
 
-    # Two bakes with different seeds at half the samples each.
+    # Two bakes with different seeds at half the samples each: mean, noise estimate, per-object means.
+    arrays, record, results, seconds = bake_two_seeds(
+        order, uv_map="Lightmap", resolution=sizes, samples=args.samples, threads=args.threads,
+        progress=lambda i, n, nm: print(f"{nm} ({i + 1}/{n})", file=sys.stderr, flush=True),
+        log=lambda msg: print(msg, file=sys.stderr, flush=True))
     half = max(1, args.samples // 2)
-    results, seconds = [], 0.0
-    for seed in (1, 2):
-        t0 = time.perf_counter()
-        res = bake_diffuse(order, uv_map="Lightmap", resolution=sizes, samples=half, seed=seed,
-                           threads=args.threads, max_bounces=64, diffuse_bounces=64, filter_width=1.0,
-                           progress=lambda i, n, nm: print(f"seed {seed}: {nm} ({i + 1}/{n})", file=sys.stderr, flush=True))
-        seconds += res.seconds
-        print(f"seed {seed}: {res.seconds:.1f} s in the bake ({time.perf_counter() - t0:.1f} s total)",
-              file=sys.stderr, flush=True)
-        results.append(res)
-
-    # Mean, noise estimate and per-object means over the written texels.
-    arrays, record = {}, {}
-    for name in order:
-        a, b = results[0].images[name], results[1].images[name]
-        mask = results[0].masks[name] & results[1].masks[name]
-        mean = 0.5 * (a + b)
-        arrays[name] = mean.astype(np.float32)
-        arrays[name + "__mask"] = mask
-        arrays[name + "__half"] = (0.5 * (a - b)).astype(np.float32)
-        m = mean[mask].mean(axis=0)
-        noise = float(np.sqrt(np.mean((0.5 * (a - b))[mask] ** 2)) / max(m.mean(), 1e-12))
-        record[name] = dict(mean=m.tolist(), texels=int(mask.sum()), size=list(sizes[name]),
-                            texel_noise=noise)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / f"{NAME}.npz", **arrays)

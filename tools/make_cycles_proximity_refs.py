@@ -50,7 +50,6 @@ import argparse
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -111,19 +110,10 @@ def _reset():
 
 def _diffuse(name, rho=REFLECTANCE):
     """A pure Diffuse BSDF material of reflectance ``rho``."""
-    import bpy
-
-    mat = bpy.data.materials.new(name)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True          # always on (and deprecated) from Blender 5.0
-    nt = mat.node_tree
-    nt.nodes.clear()
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    bsdf.inputs["Color"].default_value = (rho, rho, rho, 1.0)
-    bsdf.inputs["Roughness"].default_value = 0.0
-    nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
-    return mat
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from bench.cycles_bake import diffuse_material
+    return diffuse_material(name, (rho, rho, rho))
 
 
 def _mesh_object(scene, name, verts, faces, loop_uvs=None, material=None):
@@ -324,33 +314,14 @@ def bake_case(name, samples, threads=2, out=DATA):
     import bpy
 
     sys.path.insert(0, str(ROOT))
-    from bench.cycles_bake import bake_diffuse
+    from bench.cycles_bake import bake_two_seeds
 
     sizes = build_case(name)
     bpy.context.scene.cycles.pixel_filter_type = "BOX"
+    arrays, record, results, seconds = bake_two_seeds(
+        list(sizes), uv_map=UV_MAP, resolution=sizes, samples=samples, threads=threads,
+        log=lambda msg: print(f"{name} {msg}", file=sys.stderr, flush=True))
     half = max(1, samples // 2)
-    results, seconds = [], 0.0
-    for seed in (1, 2):
-        t0 = time.perf_counter()
-        res = bake_diffuse(list(sizes), uv_map=UV_MAP, resolution=sizes, samples=half, seed=seed,
-                           threads=threads, max_bounces=64, diffuse_bounces=64, filter_width=1.0)
-        seconds += res.seconds
-        print(f"{name} seed {seed}: {res.seconds:.1f} s in the bake ({time.perf_counter() - t0:.1f} s)",
-              file=sys.stderr, flush=True)
-        results.append(res)
-    arrays, record = {}, {}
-    for ob in sizes:
-        a, b = results[0].images[ob], results[1].images[ob]
-        mask = results[0].masks[ob] & results[1].masks[ob]
-        mean = 0.5 * (a + b)
-        arrays[ob] = mean.astype(np.float32)
-        arrays[ob + "__mask"] = mask
-        arrays[ob + "__half"] = (0.5 * (a - b)).astype(np.float32)
-        m = mean[mask].mean(axis=0)
-        rel = np.abs(0.5 * (a - b))[mask][:, 0] / np.maximum(mean[mask][:, 0], 1e-12)
-        record[ob] = dict(mean=m.tolist(), texels=int(mask.sum()), size=list(sizes[ob]),
-                          texel_noise=float(np.sqrt(np.mean((0.5 * (a - b))[mask] ** 2)) / max(m.mean(), 1e-12)),
-                          texel_noise_rel_p95=float(np.percentile(rel, 95)))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stem = f"cycles_proximity_{name}"
