@@ -18,11 +18,12 @@ from .scene import InputError
 PARTS = ("all", "direct", "indirect")
 
 
-def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True):
+def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, far=False):
     """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter.
 
     A pair's ray budget follows its share of the point's unoccluded light: ``samples`` above
-    10 %, a quarter of them above 1 %, two rays below.
+    10 %, a quarter of them above 1 %, two rays below. far : pairs beyond the solve's far_ratio
+    patch radii take the far-field kernel (for the indirect gather; direct light stays exact).
     """
     pa = sol._patches
     N = len(x)
@@ -34,7 +35,8 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True):
     th = sol.settings.threads
     for lo in range(0, N, per):
         rows = slice(lo, min(N, lo + per))
-        F0, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, 0, None, sol._caster, sol._offset, rng, th)
+        kw = dict(far_ratio=sol.settings.far_ratio, far_rays=0) if far else {}
+        F0, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, 0, None, sol._caster, sol._offset, rng, th, **kw)
         if not adaptive:
             F, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, samples, None, sol._caster, sol._offset, rng, th)
             out[rows] = F @ val
@@ -47,8 +49,10 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True):
         for mask, S in budgets:
             mask &= F0 > 0
             if mask.any():
+                if far:
+                    kw["far_rays"] = S
                 Fs, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, S, mask, sol._caster,
-                                              sol._offset, rng, th)
+                                              sol._offset, rng, th, **kw)
                 F[mask] = Fs[mask]
         out[rows] = F @ val
     return out
@@ -94,7 +98,7 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
         if final_gather:
             reflected = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
             cols = np.flatnonzero(reflected.max(axis=1) > 0)
-            H += _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng)
+            H += _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, far=True)
         else:
             if triangles is None:
                 tri, u, v, side = _locate(sol, x, nx)
