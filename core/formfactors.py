@@ -16,6 +16,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from .mesh import bary_to_points
+
 
 
 # Live pairs per numpy slice: temporaries of a few MB stay in cache.
@@ -291,8 +293,7 @@ def _patch_points(src_vertices, col_ids, seed):
     key = (np.uint64(seed) * np.uint64(2_654_435_761) + ids) * np.uint64(4)
     shift = np.stack([hash_uniform(key + np.uint64(1)), hash_uniform(key + np.uint64(2))], 1)       # (C, 2)
     uv = square_to_triangle((stratified_pattern(_FAR_POINTS)[None] + shift[:, None, :]) % 1.0)      # (C, 16, 2)
-    v0 = src_vertices[:, None, 0]
-    return v0 + uv[..., 0:1] * (src_vertices[:, None, 1] - v0) + uv[..., 1:2] * (src_vertices[:, None, 2] - v0)
+    return bary_to_points(src_vertices, uv)
 
 
 def _far_visibility(x, nx, targets, ri, ci, n_rays, caster, offset, rng, row_ids, col_ids, seed):

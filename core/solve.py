@@ -325,14 +325,15 @@ def _gap_points(scene, caster_all, s, pts, nrm, rng, rays=16):
     """Which points (N,) lie in a gap: all ``rays`` cosine rays from each meet a surface closer
     than a quarter of the patch size (in a 1 cm gap nearly every ray does; at a room's 3-way
     corner at most 3 in 4 can, so all 16 at once happen about 1 % of the time).
-    Returns (in_gap (N,), hit, u, v, back, close) of the N x rays probe rays."""
+    Returns (in_gap (N,), hit, close): the triangle each of the N x rays probe rays met and
+    whether it was that close."""
     from .lights import _cosine_dirs
     p = np.repeat(pts, rays, axis=0)
     n = np.repeat(nrm, rays, axis=0)
     off = 1e-5 * scene.diagonal
-    hit, dist, u, v, back = caster_all.intersect(p + off * n, _cosine_dirs(n, rng), barycentrics=True)
+    hit, dist = caster_all.intersect(p + off * n, _cosine_dirs(n, rng))
     close = (hit >= 0) & (dist < 0.25 * s.patch_size)
-    return close.reshape(-1, rays).all(axis=1), hit, u, v, back, close
+    return close.reshape(-1, rays).all(axis=1), hit, close
 
 
 def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_probe=16, rays=16):
@@ -352,7 +353,7 @@ def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_pr
     tri = tris[tile_side[reps]]
     pts = meshm.bary_to_points(scene.corners[tri], uv[:, None, :])[:, 0]
     nrm = scene.normals[tri] * signs[tile_side[reps], None]
-    gap_point, hit, _, _, _, close = _gap_points(scene, caster_all, s, pts, nrm, rng, rays)
+    gap_point, hit, close = _gap_points(scene, caster_all, s, pts, nrm, rng, rays)
     close &= np.repeat(gap_point, rays)
     pairs = np.unique(np.stack([np.repeat(tile_side[reps], rays)[close], hit[close]], 1), axis=0)
     return gap_point.reshape(n, n_probe).any(axis=1), pairs
@@ -401,9 +402,7 @@ def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
         A0 = scene.corners[t, 0]
         height = (edges - A0) @ nA                                                   # (e, 2)
         edges = edges[(np.abs(height) <= depth).all(axis=1)]
-        if len(edges) == 0:
-            continue
-        if len(edges) > max_lines:
+        if len(edges) == 0 or len(edges) > max_lines:
             continue
         # Project on the side's plane and express in its barycentrics.
         flat = edges - ((edges - A0) @ nA)[..., None] * nA
@@ -501,10 +500,8 @@ class _FormFactors:
         self.seconds += time.perf_counter() - t0
 
     def _fill(self, rows, cols):
-        el, pa = self.mesh.elements, self.mesh.patches
-        em = _emits(self.scene)[pa.tri]
         for emitting in (True, False):
-            cs_all = cols[em[cols] == emitting]
+            cs_all = cols[self._emitting[cols] == emitting]
             # Every column at the element centres; emitters' columns then integrated over the
             # elements close to them (within 3 sums of radii), where direct light varies fastest.
             for S in np.unique(self.samples[cs_all]):

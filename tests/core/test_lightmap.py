@@ -421,18 +421,10 @@ def cornell():
 
 
 @pytest.mark.skipif(not os.path.exists(REF), reason="run tools/make_cycles_lightmap_ref.py first")
-def test_cornell_box_lightmap_close_to_cycles(cornell):
-    # No object's mean may drift far: measured December 2026 at MEDIUM, every mean within 4 % of
-    # Cycles (the ceiling's hot spot over the light is the hard texel case, FACTS.md).
-    errors, lines = cornell
-    for n in WALLS:
-        assert np.abs(errors[n]["mean_rel"]).max() < 0.06, f"{n}: mean off Cycles\n" + "\n".join(lines)
-    assert np.median([e["texel_error"] for e in errors.values()]) < 0.06, "\n".join(lines)
-
-
-@pytest.mark.skipif(not os.path.exists(REF), reason="run tools/make_cycles_lightmap_ref.py first")
 def test_cornell_box_lightmap_matches_cycles(cornell):
-    # The target: every wall's mean within 5% of Cycles, median texel error within 5%.
+    # The target: every wall's mean within 5% of Cycles, median texel error within 5%
+    # (measured December 2026 at MEDIUM: means within 3 %, median 3.8-4.1 %; the ceiling's hot
+    # spot over the light is the hard texel case, FACTS.md).
     errors, lines = cornell
     for n in WALLS:
         assert np.abs(errors[n]["mean_rel"]).max() < 0.05, f"{n}: mean off Cycles\n" + "\n".join(lines)
