@@ -395,8 +395,10 @@ def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
         C = scene.corners[cand]                                                      # (c, 3, 3)
         ends = np.stack([C, np.roll(C, -1, axis=1)], 2).reshape(-1, 2, 3)             # (3c, 2, 3)
         key = np.round(ends / q).astype(np.int64).reshape(-1, 6)
-        key = np.where((key[:, :3] < key[:, 3:]).all(axis=1)[:, None] | (key[:, 0] < key[:, 3])[:, None],
-                       key, np.concatenate([key[:, 3:], key[:, :3]], 1))
+        # Both directions of an edge get one key: its endpoints in lexicographic order.
+        d = key[:, :3] - key[:, 3:]
+        first = d[np.arange(len(d)), np.argmax(d != 0, axis=1)]
+        key = np.where((first > 0)[:, None], np.concatenate([key[:, 3:], key[:, :3]], 1), key)
         _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
         edges = ends[cnt[inv.reshape(-1)] == 1]
         A0 = scene.corners[t, 0]

@@ -220,3 +220,22 @@ def test_cut_triangle_tiles_exactly_with_one_orientation():
         area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
         assert area.sum() == pytest.approx(0.5, abs=1e-9)
         assert (area > 1e-9).all()
+
+
+def test_gap_outline_ignores_edges_shared_inside_the_object_in_front():
+    # A light made of 2 x 2 quads has interior edges (some along y, constant x); only its outline
+    # may cut the ceiling, so the ceiling gets the same patches as under a one-quad light.
+    ceiling = rect_z(-1, 1, -1, 1, 2.0, up=False)
+    one = [rect_z(-0.235, 0.235, -0.19, 0.19, 1.99, up=True)]
+    four = [rect_z(x0, x1, y0, y1, 1.99, up=True)
+            for x0, x1 in ((-0.235, 0.0), (0.0, 0.235)) for y0, y1 in ((-0.19, 0.0), (0.0, 0.19))]
+    counts = []
+    for lights in (one, four):
+        s = quads_scene([ceiling] + lights, [0.5] + [0.0] * len(lights), [0.0] + [17.0] * len(lights),
+                        two_sided=[False] * (1 + len(lights)))
+        oid = np.r_[np.zeros(2, int), np.ones(s.T - 2, int)]          # the quads are one object
+        scene = core.Scene(s.positions, s.triangles, s.reflectance, s.emission, object_id=oid,
+                           two_sided=s.two_sided)
+        sol = core.solve(scene, core.Settings(element_size=0.2, adaptive=False))
+        counts.append(int(np.sum(oid[sol._patches.tri] == 0)))
+    assert counts[0] == counts[1]
