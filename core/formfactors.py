@@ -201,7 +201,7 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
             F += Ff
             fi, fc = np.nonzero(far & (Ff > 0) & (True if check is None else check))
             if fi.size and far_rays > 0 and not caster.empty:
-                targets = _patch_points(src_vertices, col_ids, seed)
+                targets = _patch_points(src_vertices, col_ids, seed, offset)
                 for lo in range(0, fi.size, 4 * _SLICE):
                     sl = slice(lo, lo + 4 * _SLICE)
                     vis, r = _far_visibility(x, nx, targets, fi[sl], fc[sl], far_rays, caster, offset, rng,
@@ -256,6 +256,7 @@ def _pairs_slice(x, nx, src_vertices, hp, ri, ci, samples, check, caster, offset
         else:
             shift = rng.random((chunk.size, 2))
         uv = square_to_triangle((pattern[None] + shift[:, None, :]) % 1.0)   # (n, S, 2)
+        uv = _inset_uv(uv, rc, 4.0 * offset)
         # Segments in Embree's unit space, float32: from the offset origin to just short of
         # each sample point (no normalisation needed).
         inv = 1.0 / caster.scale
@@ -286,14 +287,30 @@ def _pairs_slice(x, nx, src_vertices, hp, ri, ci, samples, check, caster, offset
 _FAR_POINTS = 16
 
 
-def _patch_points(src_vertices, col_ids, seed):
+def _inset_uv(uv, corners, dist):
+    """Barycentrics (n, S, 2) moved towards their triangle's centroid so that points on its outline
+    end about ``dist`` metres inside it (at most a quarter of the way). corners (n, 3, 3).
+
+    Visibility rays stop a ray offset short of their target; a target on a patch's edge where a
+    zero-thickness wall stands on it (the ground outside a room) would let the ray stop before
+    the wall and count as unoccluded.
+    """
+    e = corners - np.roll(corners, 1, axis=1)
+    perim = np.linalg.norm(e, axis=2).sum(axis=1)
+    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    r_in = area2 / np.maximum(perim, 1e-300)                   # inradius of each triangle
+    lam = np.minimum(0.25, dist / np.maximum(r_in, 1e-300))[:, None, None]
+    return (1.0 - lam) * uv + lam / 3.0
+
+
+def _patch_points(src_vertices, col_ids, seed, offset=0.0):
     """(C, 16, 3) stratified points on each source patch (a 4 x 4 pattern, rotated per patch)."""
     C = len(src_vertices)
     ids = np.arange(C, dtype=np.uint64) if col_ids is None else np.asarray(col_ids, np.uint64)
     key = (np.uint64(seed) * np.uint64(2_654_435_761) + ids) * np.uint64(4)
     shift = np.stack([hash_uniform(key + np.uint64(1)), hash_uniform(key + np.uint64(2))], 1)       # (C, 2)
     uv = square_to_triangle((stratified_pattern(_FAR_POINTS)[None] + shift[:, None, :]) % 1.0)      # (C, 16, 2)
-    return bary_to_points(src_vertices, uv)
+    return bary_to_points(src_vertices, _inset_uv(uv, src_vertices, 4.0 * offset))
 
 
 def _far_visibility(x, nx, targets, ri, ci, n_rays, caster, offset, rng, row_ids, col_ids, seed):

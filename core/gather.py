@@ -101,11 +101,13 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
             H += _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, far=True)
         else:
             if triangles is None:
+                # The probe ray finds a triangle of the scene the mesh lies on (merged or input).
                 tri, u, v, side = _locate(sol, x, nx)
+                ok = tri >= 0
+                H[ok] += sol._sample_mesh(tri[ok], u[ok], v[ok], side[ok], "indirect")
             else:
                 tri = np.asarray(triangles, np.int64)
                 u, v = np.asarray(uv, np.float64)[:, 0], np.asarray(uv, np.float64)[:, 1]
                 side = np.where(np.einsum("ij,ij->i", nx, sol.scene.normals[tri]) >= 0, 1, -1)
-            ok = tri >= 0
-            H[ok] += sol.sample(tri[ok], u[ok], v[ok], side[ok], "indirect")
+                H += sol.sample(tri, u, v, side, "indirect")
     return H

@@ -80,6 +80,13 @@ class LightmapSettings:
         within the gap patches' radius plus two element sizes) take their indirect light by final
         gather: the light escaping the gap falls off within the first element outside it, faster
         than interpolated elements can follow.
+    corner_gather : samples within ``corner_reach`` of a surface standing on theirs (the corner
+        where two walls or a wall and the ceiling meet, the foot of a box on a floor) take their
+        indirect light by final gather: within a few centimetres of a concave corner the light
+        falls off faster than interpolated elements can follow (Cornell box: the texel row along
+        each corner read 1.3-1.5x Cycles' bake).
+    corner_reach : how far from such a surface, in texels (typical 1.5); the reach in metres is
+        this over the object's texel density, at most one element size.
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
         hit back faces of non-emissive triangles, (0, 1]; typical 0.75 (a single-sided wall covers about
@@ -108,6 +115,8 @@ class LightmapSettings:
     leak_fix: bool = True
     pierce_gather: bool = True
     gap_gather: bool = True
+    corner_gather: bool = True
+    corner_reach: float = 1.5
     leak_rays: int = 16
     backface_fraction: float = 0.75
     fill_rings: int = 2
@@ -987,6 +996,49 @@ def near_gap(solution, positions, normals, reach: float, chunk: int = 4096) -> n
     return out
 
 
+def _inset(scene: Scene, tri, bary, dist):
+    """Positions (N, 3) and barycentrics (N, 3) of points ``bary`` (N, 3) on triangles ``tri`` (N,)
+    moved ``dist`` metres towards each triangle's centroid (at most a quarter of the way)."""
+    c = scene.corners[tri]
+    pos = np.einsum("nk,nkd->nd", bary, c)
+    reach = np.linalg.norm(c.mean(axis=1) - pos, axis=1)
+    lam = np.minimum(0.25, dist / np.maximum(reach, 1e-300))[:, None]
+    bary = (1.0 - lam) * bary + lam / 3.0
+    return np.einsum("nk,nkd->nd", bary, c), bary
+
+
+def near_corner(scene: Scene, samples: TexelSamples, keep: np.ndarray, reach, rays: _Rays | None = None,
+                directions: int = 8, seed: int = 0) -> np.ndarray:
+    """(S,) bool: kept samples within ``reach`` metres (scalar or (S,)) of a surface that stands
+    on theirs: some segment along the sample's surface, just above it (4 ray epsilons), meets a
+    surface within ``reach`` (a concave corner between two walls, the foot of a box on a floor).
+
+    ``directions`` segments per sample, evenly spread and randomly turned per sample.
+    """
+    S = len(samples.texel)
+    out = np.zeros(S, bool)
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return out
+    reach = np.broadcast_to(np.asarray(reach, np.float64), (S,))[idx]
+    rays = rays or _Rays(scene)
+    rng = np.random.default_rng(seed)
+    n = samples.normal[idx]
+    t, b = _frame(n)
+    p = samples.position[idx] + 4.0 * rays.eps * n
+    turn = rng.random(idx.size) * 2 * np.pi / directions
+    hit = np.zeros(idx.size, bool)
+    for k in range(directions):
+        todo = np.flatnonzero(~hit & (reach > 0))
+        if todo.size == 0:
+            break
+        ang = turn[todo] + 2 * np.pi * k / directions
+        d = np.cos(ang)[:, None] * t[todo] + np.sin(ang)[:, None] * b[todo]
+        hit[todo] = rays.occluded(p[todo], d, reach[todo])
+    out[idx] = hit
+    return out
+
+
 def pierced(scene: Scene, samples: TexelSamples, keep: np.ndarray, reach: float, rays: _Rays | None = None,
             directions: int = 8, seed: int = 0) -> np.ndarray:
     """(S,) bool: kept samples within ``reach`` metres of a line where another surface passes
@@ -1363,6 +1415,13 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
             near[keep] = near_gap(solution, smp.position[keep], smp.normal[keep], 2.0 * float(element_size))
             stats["near_gap"] = stats.get("near_gap", 0) + int(np.count_nonzero(near & ~gather))
             gather |= near
+        if settings.corner_gather and not settings.final_gather and settings.leak_fix:
+            reach = settings.corner_reach * smp.texel_size.reshape(-1)[smp.texel]
+            if element_size:
+                reach = np.minimum(reach, float(element_size))
+            corner = near_corner(scene, smp, keep & ~gather, reach, rays, seed=settings.seed)
+            stats["near_corner"] = stats.get("near_corner", 0) + int(np.count_nonzero(corner))
+            gather |= corner
 
         # Evaluate the kept samples: H per sample, in chunks so progress and cancel stay live.
         t0 = time.perf_counter()
@@ -1380,10 +1439,15 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
                     continue
                 sub = sl[part_mask]
                 kwargs = dict(part="all", final_gather=final, direct_samples=settings.direct_samples)
+                pos, bary = smp.position[sub], smp.bary[sub]
+                if final:
+                    # Gathered samples step a few ray offsets into their triangle: on the foot line
+                    # of a wall, rays towards the ground beyond it would graze the crack between them.
+                    pos, bary = _inset(scene, smp.triangle[sub], bary, 8.0 * getattr(solution, "_offset", 0.0))
                 if takes_triangles:
                     # Tell the evaluator which triangle each sample lies on (no probe ray needed).
-                    kwargs.update(triangles=smp.triangle[sub], uv=smp.bary[sub, 1:])
-                out[part_mask] = incoming(solution, smp.position[sub], smp.normal[sub], **kwargs)
+                    kwargs.update(triangles=smp.triangle[sub], uv=bary[:, 1:])
+                out[part_mask] = incoming(solution, pos, smp.normal[sub], **kwargs)
             values[s:s + chunk] = out
         if settings.bake_type == "COMBINED":
             tri = smp.triangle[idx]

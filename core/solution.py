@@ -18,24 +18,33 @@ class Solution:
     element_radiance (E, 3) outgoing radiance with emission (COMBINED), element_incoming (E, 3)
     H = irradiance / pi (LIGHT), element_direct (E, 3) the part of H from emitters, lights, sky.
     patch_radiance (P, 3): the patches' solved outgoing radiance. stats: ``core.Stats``.
+
+    The mesh may lie on a merged copy of the scene (``core.merge``: flat regions triangulated
+    afresh); ``scene`` is always the input one, and every triangle index this class takes or
+    returns (element_triangle, ``sample``, ``chosen_side``) is an input triangle (for an element
+    of a merged region: one triangle of that region, with the same object and attributes).
     """
 
-    def __init__(self, scene, settings, mesh, ffs, H, H_lights, E_p, shot, stats):
+    def __init__(self, scene, settings, mesh, ffs, H, H_lights, E_p, shot, stats, mesh_scene=None, cmap=None):
         self.scene, self.settings, self.stats = scene, settings, stats
+        self._mscene = scene if mesh_scene is None else mesh_scene
+        self._cmap = cmap
         self._mesh = mesh
         self._caster, self._caster_all, self._offset = ffs.caster, ffs.caster_all, ffs.offset
         leaves = mesh.leaves
         el = mesh.elements
         self._leaves = leaves
-        self.element_triangle = el.tri[leaves]
+        self._element_ctri = el.tri[leaves]
+        self.element_triangle = self._element_ctri if cmap is None else cmap.rep[self._element_ctri]
         self.element_side = el.side[leaves]
         self.element_vertices = el.vertices[leaves]
         self.element_normal = el.normal[leaves]
         self.element_area = el.area[leaves]
         self.element_incoming = H
-        rho = scene.reflectance[self.element_triangle]
-        emits = (self.element_side > 0) | scene.two_sided[self.element_triangle]
-        self.element_emission = np.where(emits[:, None], scene.emission[self.element_triangle], 0.0)
+        ms = self._mscene
+        rho = ms.reflectance[self._element_ctri]
+        emits = (self.element_side > 0) | ms.two_sided[self._element_ctri]
+        self.element_emission = np.where(emits[:, None], ms.emission[self._element_ctri], 0.0)
         self.element_radiance = self.element_emission + rho * H
         # The direct part: singular lights + sky, plus every emitting patch's own emission.
         emitters = np.flatnonzero(E_p.max(axis=1) > 0)
@@ -46,7 +55,7 @@ class Solution:
         self._patches = mesh.patches
         # Corners on a gap's outline are not shared between its inside and the rest.
         gap = getattr(mesh, "patch_gap", None)
-        self._weld = weld_corners(scene, el, leaves,
+        self._weld = weld_corners(ms, el, leaves,
                                   None if gap is None else gap[mesh.element_patch[leaves]].astype(np.int64))
         self._corner_cache = {}
         # Leaf position of every element id, for looking up located elements.
@@ -82,22 +91,33 @@ class Solution:
         (< 1e-3 of the back's light) while the back is lit: a plane lit only from behind, a wall
         with flipped normals.
         """
-        T = self.scene.T
+        T = self._mscene.T
         lum = self.element_incoming.sum(axis=1) * self.element_area
         tot = np.zeros((T, 2))
-        np.add.at(tot, (self.element_triangle, (self.element_side < 0).astype(int)), lum)
+        np.add.at(tot, (self._element_ctri, (self.element_side < 0).astype(int)), lum)
         has = np.zeros((T, 2), bool)
-        has[self.element_triangle, (self.element_side < 0).astype(int)] = True
+        has[self._element_ctri, (self.element_side < 0).astype(int)] = True
         side = np.where(has[:, 0], 1, 0).astype(np.int8)
         side[has[:, 1] & (~has[:, 0] | (tot[:, 0] < 1e-3 * tot[:, 1]))] = -1
-        return side
+        if self._cmap is None:
+            return side
+        # Each input triangle shows the side of the merged triangle under its centroid.
+        n = self.scene.T
+        ctri, _, _ = self._cmap.to_coarse(self.scene, self._mscene, np.arange(n), np.full(n, 1 / 3), np.full(n, 1 / 3))
+        return np.where(self.scene.valid, side[ctri], 0).astype(np.int8)
 
     def sample(self, triangles, u, v, side, quantity: str = "incoming") -> np.ndarray:
         """(N, 3) smooth values at barycentrics (u, v) (N,) of ``triangles`` (N,) on ``side`` (N,).
 
         Interpolates the element-corner reconstruction in the leaf element containing each point;
-        points on a side without elements get 0.
+        points on a side without elements get 0. ``triangles`` are input triangles.
         """
+        if self._cmap is not None:
+            triangles, u, v = self._cmap.to_coarse(self.scene, self._mscene, triangles, u, v)
+        return self._sample_mesh(triangles, u, v, side, quantity)
+
+    def _sample_mesh(self, triangles, u, v, side, quantity: str = "incoming") -> np.ndarray:
+        """``sample`` on the triangles of the scene the mesh lies on (merged or input)."""
         triangles = np.asarray(triangles, np.int64)
         side = np.asarray(side)
         sidx = self._mesh.side_lookup[2 * triangles + (side < 0)]

@@ -19,12 +19,15 @@ import numpy as np
 from . import formfactors as ffm
 from . import mesh as meshm
 from .lights import SunLight, direct_from_lights
+from .merge import merge_coplanar
 from .raycast import RayCaster
 from .reconstruct import corner_values, weld_corners
 from .scene import InputError, Scene
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 METHODS = ("shooting", "gauss_seidel", "jacobi", "direct")
+# Coplanar merging traces outlines in Python; beyond this many triangles it is skipped.
+_MERGE_MAX_TRIANGLES = 200_000
 
 
 class Cancelled(Exception):
@@ -68,6 +71,12 @@ class Settings:
     what lies in front, so no patch straddles it (False: fine patches on the gap's tiles instead).
     light_samples : shadow rays per receiver for soft point/spot/sun lights; sky_samples : rays for
     the sky. threads : ray-casting threads. memory_budget : bytes the solve may allocate.
+    near_detail : rounds of the near-field correction (``_NearDetail``): a receiver close to a
+    patch takes that patch's elements' radiance weighted by how much of its light each element
+    gives, not the patch's mean (0 = off; 2 typical).
+    merge_coplanar : mesh flat regions of many triangles (a wall triangulated as a grid) as a few
+    large triangles (``core.merge``), so the element size, not the triangulation, sets the element
+    and patch counts; the solution still answers on the input triangles.
     """
 
     method: str = "shooting"
@@ -96,6 +105,8 @@ class Settings:
     far_ratio: float = 3.0
     gap_cuts: bool = True
     far_rays: int = 1
+    merge_coplanar: bool = True
+    near_detail: int = 2
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
@@ -165,6 +176,8 @@ class Stats:
     n_buried: int = 0
     closure: float = 0.0
     visibility_pairs_skipped: float = 0.0
+    n_merged_triangles: int = 0
+    near_pairs: int = 0
     warnings: list = field(default_factory=list)
 
     def summary(self) -> str:
@@ -756,6 +769,14 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             f"{est['patches']} patches) but the budget is {s.memory_budget / 2**30:.1f} GiB: raise the "
             f"element size (now {s.element_size:.3g} m) or the patch size (now {s.patch_size:.3g} m)")
     rng = np.random.default_rng(s.seed)
+    input_scene, cmap = scene, None
+    if s.merge_coplanar and scene.T <= _MERGE_MAX_TRIANGLES:
+        pg.report(0.0, "merging coplanar triangles")
+        merged, cmap = merge_coplanar(scene)
+        if merged.T < scene.T:
+            scene = merged
+        else:
+            cmap = None
     pg.report(0.0, "building ray-tracing scenes")
 
     # Ray scenes: occluders (shadow casters) and everything that can be seen (for probes, hemicube).
@@ -823,6 +844,12 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         return out
 
     refl_e = lambda idx: scene.reflectance[mesh.elements.tri[idx]]  # noqa: E731
+
+    def E_el(idx):
+        """Emission (len(idx), 3) of elements ``idx`` on their side."""
+        t = mesh.elements.tri[idx]
+        on = (mesh.elements.side[idx] > 0) | scene.two_sided[t]
+        return np.where(on[:, None], scene.emission[t], 0.0)
     light_power = float(np.pi * np.sum(aggregate(refl_e(leaves) * H_lights[leaves], leaves).sum(axis=1)
                                        * patches.area)) if scene.lights or scene.sky else 0.0
     total_power = emitted + light_power
@@ -842,10 +869,31 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             def watch(shot_now, H_now):
                 lv = mesh.leaves
                 Hd = _display_H(s, mesh, ffs, H_now, shot_now, E_p, aggregate, refl_e, lv)
-                observer(time.perf_counter() - t_start, mesh.elements.tri[lv], mesh.elements.area[lv], Hd)
+                tri_lv = mesh.elements.tri[lv] if cmap is None else cmap.rep[mesh.elements.tri[lv]]
+                observer(time.perf_counter() - t_start, tri_lv, mesh.elements.area[lv], Hd)
         _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e, total_power, stats, pg, t0,
                     watch)
         pg.stage("solve")
+        if s.near_detail > 0 and not s.adaptive:
+            # Near pairs see the patch's elements, not its mean: add the difference as a source
+            # term and let the solver carry its consequences on (twice: the source depends on B).
+            detail = _NearDetail(s, mesh, ffs, leaves, ~ffs._emitting)
+            delta = np.zeros_like(H)
+            for _ in range(int(s.near_detail)):
+                B_e = E_el(leaves) + refl_e(leaves) * H[leaves]
+                new = np.zeros_like(H)
+                new[leaves] = detail.correction(B_e, aggregate(B_e, leaves))
+                base = H - delta
+                new = np.maximum(new, -base)          # the correction never makes light negative
+                H[:] = base + new
+                delta = new
+                # Each round gets the full shot budget again (it starts from a converged state).
+                s_round = replace(s, max_iterations=stats.iterations + s.max_iterations)
+                stats.converged = False
+                _run_method(s_round, mesh, ffs, E_p, shot, H, H_lights + delta, leaves, aggregate, refl_e,
+                            total_power, stats, pg, t0, watch)
+            stats.near_pairs = detail.pairs
+            pg.stage("near detail")
         # Adaptive refinement: split leaves whose corners disagree with them, within the level bound.
         if not s.adaptive or levels_done >= s.max_levels:
             break
@@ -902,7 +950,69 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
                               f"{stats.iterations} iterations (bound {s.max_iterations})")
     pg.report(1.0, "done")
     from .solution import Solution
-    return Solution(scene, s, mesh, ffs, H_final, H_lights, E_p, shot, stats)
+    stats.n_merged_triangles = 0 if cmap is None else int(np.count_nonzero(cmap.merged))
+    return Solution(input_scene, s, mesh, ffs, H_final, H_lights, E_p, shot, stats, mesh_scene=scene, cmap=cmap)
+
+
+class _NearDetail:
+    """The near-field correction of two-level radiosity: a receiver j close to patch p (within
+    ``far_ratio`` of its radius, or with p crossing j's horizon) gets F_jp B~_jp instead of
+    F_jp B_p, B~_jp the mean of p's element radiances weighted by w_je = A_e cos_j cos_e /
+    (pi r^2 + A_e) r^-2 (each element's unoccluded share of p's light at j, the disk formula;
+    F_jp keeps the patch's visibility). Far away the weights are uniform and B~ = B_p; close by
+    the near elements dominate: the foot of a wall sees the dark edge of the floor beside it,
+    not the floor patch's bright mean. The weights depend on geometry only and are kept.
+
+    cols : (P,) bool, patches that take part (emitters do not: their radiance is uniform).
+    """
+
+    def __init__(self, s, mesh, ffs, leaves, cols):
+        el, pa = mesh.elements, mesh.patches
+        self.leaves = leaves
+        ep = mesh.element_patch[leaves]
+        order = np.argsort(ep, kind="stable")
+        starts = np.searchsorted(ep[order], np.arange(len(pa) + 1))
+        x, nx = el.centroid[leaves], el.normal[leaves]
+        A = mesh.weight(leaves)
+        rad2 = np.max(np.sum((pa.vertices - pa.centroid[:, None, :]) ** 2, axis=2), axis=1)
+        F = ffs.F if len(leaves) == ffs.F.shape[0] else ffs.F[leaves]
+        self.blocks = []
+        self.pairs = 0
+        for p in np.flatnonzero(cols & ffs.done):
+            mem = order[starts[p]:starts[p + 1]]                 # leaf positions of p's elements
+            if mem.size < 2:
+                continue
+            d = x - pa.centroid[p]
+            hc = -np.einsum("ij,ij->i", d, nx)         # patch centre height over receiver planes
+            d2 = np.einsum("ij,ij->i", d, d)
+            near = (F[:, p] > 0) & ((d2 <= s.far_ratio ** 2 * rad2[p]) | (hc * hc <= rad2[p]) | (hc <= 0))
+            rows = np.flatnonzero(near)
+            if rows.size == 0:
+                continue
+            # w (rows, members): the disk formula from each receiver to each member element.
+            r = x[mem][None, :, :] - x[rows][:, None, :]
+            r2 = np.maximum(np.einsum("ijk,ijk->ij", r, r), 1e-300)
+            cj = np.maximum(np.einsum("ijk,ik->ij", r, nx[rows]), 0.0)
+            ce = np.maximum(-np.einsum("ijk,jk->ij", r, nx[mem]), 0.0)
+            w = A[mem][None, :] * cj * ce / (r2 * (np.pi * r2 + A[mem][None, :]))
+            tot = w.sum(axis=1)
+            ok = tot > 0
+            if not ok.any():
+                continue
+            rows, w = rows[ok], (w[ok] / tot[ok, None]).astype(np.float32)
+            f = F[rows, p].astype(np.float64)
+            self.blocks.append((p, rows, mem, w, f, A[rows] * f / max(float(np.sum(A[rows] * f)), 1e-300)))
+            self.pairs += rows.size
+
+    def correction(self, B_e, B_p):
+        """(E_leaf, 3): sum over near pairs of F_jp (B~_jp - B_p), from element radiances B_e
+        (E_leaf, 3) and patch means B_p (P, 3); per patch the power it moves sums to zero over its
+        near receivers (the patch still sends A_p B_p in all, so a closed room stays a furnace)."""
+        out = np.zeros_like(B_e)
+        for p, rows, mem, w, f, share in self.blocks:
+            dev = w @ B_e[mem] - B_p[p][None, :]
+            out[rows] += f[:, None] * (dev - share @ dev)
+        return out
 
 
 def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves, reached_only=False):

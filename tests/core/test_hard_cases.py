@@ -395,6 +395,11 @@ def sunk_and_resting():
     return sunk_box_bake(-0.3), sunk_box_bake(0.0)
 
 
+@pytest.fixture(scope="module")
+def sunk_and_resting_gathered():
+    return sunk_box_bake(-0.3, final_gather=True), sunk_box_bake(0.0, final_gather=True)
+
+
 def test_box_through_floor_and_wall_leaks_nothing_inside_or_behind(sunk_and_resting):
     (maps, texel, res, sol, scene), _ = sunk_and_resting
     pos, has, img, kind = maps["Floor"]
@@ -420,19 +425,22 @@ def test_box_through_floor_and_wall_leaks_nothing_inside_or_behind(sunk_and_rest
     assert res.stats["pierced"] > 0
 
 
-def test_box_through_floor_and_wall_has_no_halo_along_the_lines(sunk_and_resting):
+def test_box_through_floor_and_wall_has_no_halo_along_the_lines(sunk_and_resting, sunk_and_resting_gathered):
     (sunk, texel, *_), (rest, *_) = sunk_and_resting
+    (sunk_fg, *_), (rest_fg, *_) = sunk_and_resting_gathered
     t = texel
-    for maps in (sunk, rest):
+    for maps, truth in ((sunk, sunk_fg), (rest, rest_fg)):
         pos, has, img, _ = maps["Floor"]
-        # Floor in front of the box's front face (y = 1.5) and beside its lit side (x = -0.5):
-        # the texel row along the line is not brighter than the rows two to four texels out.
-        line = _band_mean(pos, has, img, 1, 1.5 - t, 1.5, x=(-0.4, 0.4))
-        ref = _band_mean(pos, has, img, 1, 1.5 - 4 * t, 1.5 - 2 * t, x=(-0.4, 0.4))
-        assert line <= 1.02 * ref, (line, ref)
-        line = _band_mean(pos, has, img, 0, -0.5 - t, -0.5, y=(1.55, 1.95))
-        ref = _band_mean(pos, has, img, 0, -0.5 - 4 * t, -0.5 - 2 * t, y=(1.55, 1.95))
-        assert line <= 1.02 * ref, (line, ref)
+        _, _, img_fg, _ = truth["Floor"]
+        # Floor in front of the box's sunlit front face (y = 1.5) and beside its lit side
+        # (x = -0.5): the texel row along the line matches the same bake with final gather at
+        # every texel (no interpolation across the line, so no halo), within 3 %; the lit face
+        # really does brighten the floor at its foot (a heuristic "not brighter than the rows
+        # further out" was wrong there by 8 %).
+        for axis, lo, hi, rng in ((1, 1.5 - t, 1.5, dict(x=(-0.4, 0.4))), (0, -0.5 - t, -0.5, dict(y=(1.55, 1.95)))):
+            line = _band_mean(pos, has, img, axis, lo, hi, **rng)
+            ref = _band_mean(pos, has, img_fg, axis, lo, hi, **rng)
+            assert abs(line / ref - 1) < 0.03, (line, ref)
         # The box's front face just above the floor against a little higher up, and the wall
         # beside the box's side against a little farther along.
         pos, has, img, _ = maps["Box"]
