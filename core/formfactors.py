@@ -90,6 +90,32 @@ def lambert_clipped(rel, normal):
     return np.where(last >= 0, np.minimum(F, 1.0), 0.0)
 
 
+def element_weights(x, nx, centres, normals, areas):
+    """(n, k) unoccluded shares of k small source elements in the light they give n points:
+    w_ij = A_j cos_i cos_j / (r^2 (pi r^2 + A_j)) (the disk formula per element), each row
+    normalised to sum 1 (all zero when no element is above the point's horizon).
+
+    x, nx : (n, 3) points (m) and unit normals; centres, normals : (k, 3); areas : (k,) m^2.
+    """
+    r = centres[None, :, :] - x[:, None, :]
+    r2 = np.maximum(np.einsum("ijk,ijk->ij", r, r), 1e-300)
+    ci = np.maximum(np.einsum("ijk,ik->ij", r, nx), 0.0)
+    cj = np.maximum(-np.einsum("ijk,jk->ij", r, normals), 0.0)
+    w = areas[None, :] * ci * cj / (r2 * (np.pi * r2 + areas[None, :]))
+    tot = w.sum(axis=1, keepdims=True)
+    return np.where(tot > 0, w / np.where(tot > 0, tot, 1.0), 0.0)
+
+
+def near_pairs(x, nx, vertices, centroid, far_ratio):
+    """(n, C) bool: point/patch pairs close enough that the patch's radiance varies across what
+    the point sees of it: within ``far_ratio`` patch radii, or the patch not wholly above the
+    point's horizon. x, nx : (n, 3); vertices (C, 3, 3); centroid (C, 3)."""
+    rad2 = np.max(np.sum((vertices - centroid[:, None, :]) ** 2, axis=2), axis=1)
+    hc = nx @ centroid.T - np.einsum("ij,ij->i", x, nx)[:, None]
+    d2 = np.einsum("ij,ij->i", x, x)[:, None] - 2.0 * x @ centroid.T + np.einsum("ij,ij->i", centroid, centroid)[None]
+    return (d2 <= far_ratio ** 2 * rad2[None]) | (hc * hc <= rad2[None]) | (hc <= 0)
+
+
 def hash_uniform(keys: np.ndarray) -> np.ndarray:
     """Uniform floats in [0, 1) from integer keys (any shape): splitmix64, order-independent.
 

@@ -55,6 +55,33 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
                                               sol._offset, rng, th, **kw)
                 F[mask] = Fs[mask]
         out[rows] = F @ val
+        if far and getattr(sol.settings, "near_detail", 0) > 0:
+            out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F), 0.0)
+    return out
+
+
+def _near_detail(sol, x, nx, cols, F):
+    """(N, 3): what the points gain when the patches ``cols`` close to them give their elements'
+    reflected radiance, weighted by each element's share of the light (``formfactors.element_weights``),
+    instead of the patch mean (as the solve's near-field detail does). F (N, C): the form factors."""
+    out = np.zeros((len(x), 3))
+    pa = sol._patches
+    near = ffm.near_pairs(x, nx, pa.vertices[cols], pa.centroid[cols], sol.settings.far_ratio) & (F > 0)
+    if not near.any():
+        return out
+    order, starts = sol._patch_members()
+    B_e = sol.element_radiance - sol.element_emission
+    B_p = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
+    c_e, n_e, A_e = sol._element_centres(), sol.element_normal, sol._mesh.weight(sol._leaves)
+    for j in np.flatnonzero(near.any(axis=0)):
+        p = cols[j]
+        mem = order[starts[p]:starts[p + 1]]
+        if mem.size < 2:
+            continue
+        rows = np.flatnonzero(near[:, j])
+        w = ffm.element_weights(x[rows], nx[rows], c_e[mem], n_e[mem], A_e[mem])
+        ok = w.sum(axis=1) > 0
+        out[rows[ok]] += F[rows[ok], j][:, None] * (w[ok] @ B_e[mem] - B_p[p][None, :])
     return out
 
 

@@ -204,14 +204,9 @@ def _poly_area(poly):
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
-def cut_triangle(lines, min_area=1e-6):
-    """Triangles (n, 3, 2) in (u, v) tiling the unit triangle cut along ``lines`` (L, 2, 2).
-
-    Each line (two points) splits every convex piece it crosses in two, unless a part would be
-    smaller than ``min_area`` (of the unit triangle's 1/2); the convex pieces are fanned into
-    triangles with the parent's orientation.
-    """
-    polys = [_UNIT.copy()]
+def _split(polys, lines, min_area):
+    """Convex polygons (list of (n, 2)) cut along every line (L, 2, 2) that crosses them, unless a
+    part would be smaller than ``min_area``."""
     for p, q in np.asarray(lines, np.float64).reshape(-1, 2, 2):
         d = q - p
         length = float(np.hypot(d[0], d[1]))
@@ -231,6 +226,32 @@ def cut_triangle(lines, min_area=1e-6):
             else:
                 nxt += [a, b]
         polys = nxt
+    return polys
+
+
+def inside_outline(point, segments):
+    """Is ``point`` (2,) inside the closed outline made of ``segments`` (L, 2, 2)? (even-odd rule)"""
+    a, b = segments[:, 0], segments[:, 1]
+    up = (a[:, 1] > point[1]) != (b[:, 1] > point[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = a[:, 0] + (point[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    return bool(np.count_nonzero(up & (x > point[0])) % 2)
+
+
+def cut_triangle(lines, min_area=1e-6, rim=None):
+    """Triangles (n, 3, 2) in (u, v) tiling the unit triangle cut along ``lines`` (L, 2, 2).
+
+    Each line (two points) splits every convex piece it crosses in two, unless a part would be
+    smaller than ``min_area`` (of the unit triangle's 1/2); the convex pieces are fanned into
+    triangles with the parent's orientation. rim : (lines (K, 2, 2), inside(point (2,)) -> bool)
+    or None: pieces whose centroid is inside are cut along those lines too.
+    """
+    polys = _split([_UNIT.copy()], lines, min_area)
+    if rim is not None:
+        # Rim bands: pieces inside the outline are cut again along lines parallel to it.
+        rim_lines, inside = rim
+        polys = [q for poly in polys
+                 for q in (_split([poly], rim_lines, min_area) if inside(poly.mean(axis=0)) else [poly])]
     tris = []
     for poly in polys:
         # Drop repeated and collinear corners (a line through a corner), then fan.

@@ -62,6 +62,19 @@ class Solution:
         self._leaf_pos = np.full(len(el), -1, np.int64)
         self._leaf_pos[leaves] = np.arange(len(leaves))
 
+    def _patch_members(self):
+        """(order (E,), starts (P + 1,)): leaf positions grouped by patch; patch p's leaves are
+        order[starts[p]:starts[p + 1]]."""
+        if not hasattr(self, "_members"):
+            ep = self._mesh.element_patch[self._leaves]
+            order = np.argsort(ep, kind="stable")
+            self._members = (order, np.searchsorted(ep[order], np.arange(len(self._patches) + 1)))
+        return self._members
+
+    def _element_centres(self) -> np.ndarray:
+        """(E, 3) leaf element centroids, m."""
+        return self.element_vertices.mean(axis=1)
+
     @property
     def E(self) -> int:
         return int(len(self.element_triangle))

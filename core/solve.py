@@ -71,6 +71,8 @@ class Settings:
     what lies in front, so no patch straddles it (False: fine patches on the gap's tiles instead).
     light_samples : shadow rays per receiver for soft point/spot/sun lights; sky_samples : rays for
     the sky. threads : ray-casting threads. memory_budget : bytes the solve may allocate.
+    gap_rim : where a side is cut along a gap's outline, cut it again this many gap heights inside
+    the outline (0 = not): the light that escapes a gap comes from its rim, darker than its inside.
     near_detail : rounds of the near-field correction (``_NearDetail``): a receiver close to a
     patch takes that patch's elements' radiance weighted by how much of its light each element
     gives, not the patch's mean (0 = off; 2 typical).
@@ -107,6 +109,7 @@ class Settings:
     far_rays: int = 1
     merge_coplanar: bool = True
     near_detail: int = 2
+    gap_rim: float = 2.0
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
@@ -388,12 +391,13 @@ def _gap_patches(scene, caster_all, s, mesh, sides, rng, n_probe=4):
 
 
 def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
-    """{side index: (L, 2, 2) lines in its (u, v)}: the outlines, projected on each gap side, of the
+    """({side index: (n, 3, 2) cut pieces in its (u, v)}, {side index: (n,) bool, piece inside the
+    outline}): the sides cut along the outlines, projected on each gap side, of the
     objects its gap points face (edges of their triangles not perpendicular to the side, used by
     one such triangle only, and within the gap's depth of the side's plane). Sides whose outline
     would take more than ``max_lines`` lines are left out (their tiles get fine patches instead).
     """
-    cuts = {}
+    cuts, inside = {}, {}
     depth = 0.25 * s.patch_size
     q = max(scene.diagonal, 1e-30) * 1e-7
     for side in np.unique(pairs[:, 0]):
@@ -404,31 +408,78 @@ def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
         cand = cand[np.abs(scene.normals[cand] @ nA) > 0.1]
         if cand.size == 0:
             continue
-        # Outline edges: used by one facing triangle (vertices welded by position).
-        C = scene.corners[cand]                                                      # (c, 3, 3)
-        ends = np.stack([C, np.roll(C, -1, axis=1)], 2).reshape(-1, 2, 3)             # (3c, 2, 3)
-        key = np.round(ends / q).astype(np.int64).reshape(-1, 6)
-        # Both directions of an edge get one key: its endpoints in lexicographic order.
-        d = key[:, :3] - key[:, 3:]
-        first = d[np.arange(len(d)), np.argmax(d != 0, axis=1)]
-        key = np.where((first > 0)[:, None], np.concatenate([key[:, 3:], key[:, :3]], 1), key)
-        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        edges = ends[cnt[inv.reshape(-1)] == 1]
         A0 = scene.corners[t, 0]
+        e1, e2 = scene.corners[t, 1] - A0, scene.corners[t, 2] - A0
+        G = np.array([[e1 @ e1, e1 @ e2], [e1 @ e2, e2 @ e2]])
+
+        def to_uv(pts):
+            """Barycentrics (..., 2) on side triangle t of points (..., 3) in its plane."""
+            rhs = np.stack([(pts - A0) @ e1, (pts - A0) @ e2], -1)
+            return np.linalg.solve(G, rhs.reshape(-1, 2).T).T.reshape(pts.shape[:-1] + (2,))
+
+        edges = _outline_edges(scene, cand, q)
         height = (edges - A0) @ nA                                                   # (e, 2)
-        edges = edges[(np.abs(height) <= depth).all(axis=1)]
+        within = (np.abs(height) <= depth).all(axis=1)
+        edges, height = edges[within], height[within]
         if len(edges) == 0 or len(edges) > max_lines:
             continue
         # Project on the side's plane and express in its barycentrics.
-        flat = edges - ((edges - A0) @ nA)[..., None] * nA
-        e1, e2 = scene.corners[t, 1] - A0, scene.corners[t, 2] - A0
-        G = np.array([[e1 @ e1, e1 @ e2], [e1 @ e2, e2 @ e2]])
-        rhs = np.stack([(flat - A0) @ e1, (flat - A0) @ e2], -1)                     # (e, 2, 2)
-        uv = np.linalg.solve(G, rhs.reshape(-1, 2).T).T.reshape(-1, 2, 2)
-        pieces = meshm.cut_triangle(uv)
+        flat = edges - height[..., None] * nA
+        uv = to_uv(flat)
+        gap_h = np.abs(height).mean(axis=1)                                          # (e,) gap heights
+        rim = _rim_lines(s, nA, flat, gap_h, uv, to_uv)
+        pieces = meshm.cut_triangle(uv, rim=rim)
         if len(pieces) > 1:
             cuts[int(side)] = pieces
-    return cuts
+            inside[int(side)] = np.array([meshm.inside_outline(p.mean(axis=0), uv) for p in pieces])
+            continue
+        # Not cut: the whole side lies in the gap (the back of a light 1 cm under a ceiling).
+        # Its own outline is the gap's rim: cut bands along it too.
+        own = np.flatnonzero((scene.object_id == scene.object_id[t]) & scene.valid
+                             & (np.abs(scene.normals @ nA) > 1 - 1e-6))
+        own_edges = _outline_edges(scene, own, q)
+        own_h = (own_edges - A0) @ nA
+        own_edges = own_edges[(np.abs(own_h) <= 1e-6 * scene.diagonal).all(axis=1)]
+        if s.gap_rim <= 0 or len(own_edges) == 0 or len(own_edges) > max_lines:
+            continue
+        own_uv = to_uv(own_edges)
+        h = float(np.median(np.abs((scene.corners[cand].mean(axis=1) - A0) @ nA)))
+        rim = _rim_lines(s, nA, own_edges, np.full(len(own_edges), h), own_uv, to_uv)
+        pieces = meshm.cut_triangle(np.zeros((0, 2, 2)), rim=rim)
+        if len(pieces) > 1:
+            cuts[int(side)] = pieces
+            inside[int(side)] = np.ones(len(pieces), bool)
+    return cuts, inside
+
+
+def _outline_edges(scene, rows, q):
+    """(e, 2, 3) edges of triangles ``rows`` used by one of them only (vertices welded on a grid
+    of ``q`` metres): the outline of what they cover."""
+    C = scene.corners[rows]                                                          # (c, 3, 3)
+    ends = np.stack([C, np.roll(C, -1, axis=1)], 2).reshape(-1, 2, 3)                 # (3c, 2, 3)
+    key = np.round(ends / q).astype(np.int64).reshape(-1, 6)
+    # Both directions of an edge get one key: its endpoints in lexicographic order.
+    d = key[:, :3] - key[:, 3:]
+    first = d[np.arange(len(d)), np.argmax(d != 0, axis=1)]
+    key = np.where((first > 0)[:, None], np.concatenate([key[:, 3:], key[:, :3]], 1), key)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return ends[cnt[inv.reshape(-1)] == 1]
+
+
+def _rim_lines(s, nA, flat, gap_h, uv, to_uv):
+    """Rim cuts for ``meshm.cut_triangle``: lines parallel to the outline segments ``flat``
+    (e, 2, 3) (in the side's plane, normal nA; ``uv`` their barycentrics), ``s.gap_rim`` gap heights
+    ``gap_h`` (e,) inside it, with the inside test of that outline; None when gap_rim is 0.
+    The light escaping a gap comes from its first few heights, darker than the gap's inside."""
+    if s.gap_rim <= 0:
+        return None
+    along = flat[:, 1] - flat[:, 0]
+    m = np.cross(nA, along)
+    m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
+    mid_uv = to_uv(0.5 * (flat[:, 0] + flat[:, 1]) + 1e-3 * gap_h[:, None] * m)
+    inward = np.array([1.0 if meshm.inside_outline(p, uv) else -1.0 for p in mid_uv])
+    shift = (s.gap_rim * gap_h * inward)[:, None, None] * m[:, None, :]
+    return to_uv(flat + shift), lambda p, uv=uv: meshm.inside_outline(p, uv)
 
 
 def _occlusion_possible(scene, max_triangles=200):
@@ -502,7 +553,8 @@ class _FormFactors:
         # Emitters, and patches inside a gap (seen from the room only through a slit, and as bright
         # as a light), take emitter_rays and the exact kernel: one far ray through a 1 cm slit
         # would make the light they pass on all or nothing.
-        self._exact = em | (np.zeros(len(em), bool) if in_gap is None else in_gap)
+        self._gap = np.zeros(len(em), bool) if in_gap is None else np.asarray(in_gap, bool)
+        self._exact = em | self._gap
         self.samples = np.where(self._exact, settings.emitter_rays, settings.rays_per_ff)
 
     def _side_id(self, cells):
@@ -524,9 +576,12 @@ class _FormFactors:
                 per = max(1, 2_000_000 // max(len(rows), 1))
                 for lo in range(0, len(cs), per):
                     self._fill_block(rows, cs[lo:lo + per], int(S), 1)
+            # Emitters and patches inside a gap: their near receivers are large against the
+            # distance (a light 1 cm under a ceiling), so the centre alone is a poor quadrature.
             k = max(1, int(self.s.direct_points))
-            if emitting and k > 1 and cs_all.size:
-                self._integrate_near(rows, cs_all, k)
+            ex = cs_all[self._exact[cs_all]]
+            if k > 1 and ex.size:
+                self._integrate_near(rows, ex, k)
 
     def _integrate_near(self, rows, cols, k):
         """Replace F[rows][:, cols] by k-point element integrals where element and patch are close."""
@@ -627,9 +682,11 @@ class _FormFactors:
         """Scale the columns of enclosed patches so all their power lands (sum_e A_e F_ep = A_p).
 
         The exact per-pair formula leaves quadrature error where receivers are large against
-        their distance (a light 1 cm under a ceiling); in a closed room that error would be
-        amplified by 1 / (1 - rho). Only the near-field entries are rescaled; open patches keep
-        their computed columns.
+        their distance; in a closed room that error would be amplified by 1 / (1 - rho). Only the
+        near-field entries are rescaled; open patches keep their computed columns, and so do
+        patches inside a gap (a light 1 cm under a ceiling): their near receivers are integrated
+        over points instead, and scaling them up put the missing power back into the gap, whose
+        light then escaped into the room 3-5 % too bright (Cornell box walls against Cycles).
         """
         cols = cols[self.closed[cols]]
         if cols.size == 0:
@@ -797,10 +854,16 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # lies in front, or, where that outline is too intricate, give their tiles fine patches.
     _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
     gap, pairs = _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, mesh_rng)
-    cuts = _gap_cuts(scene, s, tris, signs, pairs) if s.gap_cuts else {}
+    cuts, inside = _gap_cuts(scene, s, tris, signs, pairs) if s.gap_cuts else ({}, {})
     fine = (gap | np.isin(tile_side, pairs[:, 0])) if not s.gap_cuts else gap
     mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size, fine=fine, cuts=cuts)
     in_gap = _gap_patches(scene, caster_all, s, mesh, np.union1d(tile_side[gap], pairs[:, 0]), mesh_rng)
+    # Every piece inside a cut outline is in the gap, its rim bands too (their probes near the
+    # slit see out of it, so the probe test alone would miss them).
+    for side, flags in inside.items():
+        for t in mesh.tile_start[side] + np.flatnonzero(flags):
+            p0 = mesh.tile_patch_start[t]
+            in_gap[p0:p0 + int(mesh.tile_q[t]) ** 2] = True
     mesh.patch_gap = in_gap
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
@@ -892,6 +955,8 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
                 stats.converged = False
                 _run_method(s_round, mesh, ffs, E_p, shot, H, H_lights + delta, leaves, aggregate, refl_e,
                             total_power, stats, pg, t0, watch)
+                # Negative unshot light (the correction took some away) can be shot below zero.
+                np.maximum(H, 0.0, out=H)
             stats.near_pairs = detail.pairs
             pg.stage("near detail")
         # Adaptive refinement: split leaves whose corners disagree with them, within the level bound.
@@ -974,7 +1039,6 @@ class _NearDetail:
         starts = np.searchsorted(ep[order], np.arange(len(pa) + 1))
         x, nx = el.centroid[leaves], el.normal[leaves]
         A = mesh.weight(leaves)
-        rad2 = np.max(np.sum((pa.vertices - pa.centroid[:, None, :]) ** 2, axis=2), axis=1)
         F = ffs.F if len(leaves) == ffs.F.shape[0] else ffs.F[leaves]
         self.blocks = []
         self.pairs = 0
@@ -982,24 +1046,15 @@ class _NearDetail:
             mem = order[starts[p]:starts[p + 1]]                 # leaf positions of p's elements
             if mem.size < 2:
                 continue
-            d = x - pa.centroid[p]
-            hc = -np.einsum("ij,ij->i", d, nx)         # patch centre height over receiver planes
-            d2 = np.einsum("ij,ij->i", d, d)
-            near = (F[:, p] > 0) & ((d2 <= s.far_ratio ** 2 * rad2[p]) | (hc * hc <= rad2[p]) | (hc <= 0))
-            rows = np.flatnonzero(near)
+            near = ffm.near_pairs(x, nx, pa.vertices[p:p + 1], pa.centroid[p:p + 1], s.far_ratio)[:, 0]
+            rows = np.flatnonzero(near & (F[:, p] > 0))
             if rows.size == 0:
                 continue
-            # w (rows, members): the disk formula from each receiver to each member element.
-            r = x[mem][None, :, :] - x[rows][:, None, :]
-            r2 = np.maximum(np.einsum("ijk,ijk->ij", r, r), 1e-300)
-            cj = np.maximum(np.einsum("ijk,ik->ij", r, nx[rows]), 0.0)
-            ce = np.maximum(-np.einsum("ijk,jk->ij", r, nx[mem]), 0.0)
-            w = A[mem][None, :] * cj * ce / (r2 * (np.pi * r2 + A[mem][None, :]))
-            tot = w.sum(axis=1)
-            ok = tot > 0
+            w = ffm.element_weights(x[rows], nx[rows], x[mem], nx[mem], A[mem])
+            ok = w.sum(axis=1) > 0
             if not ok.any():
                 continue
-            rows, w = rows[ok], (w[ok] / tot[ok, None]).astype(np.float32)
+            rows, w = rows[ok], w[ok].astype(np.float32)
             f = F[rows, p].astype(np.float64)
             self.blocks.append((p, rows, mem, w, f, A[rows] * f / max(float(np.sum(A[rows] * f)), 1e-300)))
             self.pairs += rows.size
@@ -1036,6 +1091,7 @@ def _display_H(s, mesh, ffs, H, shot, E_p, aggregate, refl_e, leaves, reached_on
         # Only where light has already arrived: a sealed room beside lit surfaces stays black.
         reached = H[leaves].max(axis=1) > 0 if reached_only else np.ones(len(leaves), bool)
         out[reached] += ambient
+        np.maximum(out, 0.0, out=out)     # negative unshot light (overshooting) never shows as negative
     return out
 
 

@@ -441,15 +441,14 @@ def test_box_through_floor_and_wall_has_no_halo_along_the_lines(sunk_and_resting
             line = _band_mean(pos, has, img, axis, lo, hi, **rng)
             ref = _band_mean(pos, has, img_fg, axis, lo, hi, **rng)
             assert abs(line / ref - 1) < 0.03, (line, ref)
-        # The box's front face just above the floor against a little higher up, and the wall
-        # beside the box's side against a little farther along.
-        pos, has, img, _ = maps["Box"]
-        front = dict(y=(1.5 - t, 1.5 + 1e-3), x=(-0.4, 0.4))
-        assert _band_mean(pos, has, img, 2, 0.0, t, **front) <= 1.02 * _band_mean(pos, has, img, 2, 2 * t, 4 * t, **front)
-        pos, has, img, _ = maps["Wall"]
-        line = _band_mean(pos, has, img, 0, -0.5 - t, -0.5, z=(0.1, 0.6))
-        ref = _band_mean(pos, has, img, 0, -0.5 - 4 * t, -0.5 - 2 * t, z=(0.1, 0.6))
-        assert line <= 1.02 * ref, (line, ref)
+        # The box's front face just above the floor, and the wall beside the box's side: the
+        # same against the final-gather bake.
+        for name, axis, lo, hi, rng in (("Box", 2, 0.0, t, dict(y=(1.5 - t, 1.5 + 1e-3), x=(-0.4, 0.4))),
+                                        ("Wall", 0, -0.5 - t, -0.5, dict(z=(0.1, 0.6)))):
+            pos, has, img, _ = maps[name]
+            line = _band_mean(pos, has, img, axis, lo, hi, **rng)
+            ref = _band_mean(pos, has, truth[name][2], axis, lo, hi, **rng)
+            assert abs(line / ref - 1) < 0.03, (name, line, ref)
     # Sunk or resting, the floor along the box's front reads the same within 10%.
     lines = [_band_mean(m["Floor"][0], m["Floor"][1], m["Floor"][2], 1, 1.5 - t, 1.5, x=(-0.4, 0.4))
              for m in (sunk, rest)]
