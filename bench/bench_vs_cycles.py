@@ -54,10 +54,10 @@ BOUNCES = 64
 SCENES = {
     "cornell_box": dict(blend="sample_blends/cornell_box.blend", texels_per_meter=8.0,
                         ref_spp=32768, cycles_spp=[16, 64, 256, 1024, 4096, 8192],
-                        ours=["PREVIEW", "MEDIUM", "HIGH"]),
+                        ours=["PREVIEW", "MEDIUM", "HIGH", "PRODUCTION"]),
     "sun_room": dict(blend="sample_blends/sun_room.blend", texels_per_meter=4.0,
                      ref_spp=32768, cycles_spp=[16, 64, 256, 1024],
-                     ours=["PREVIEW", "MEDIUM"]),
+                     ours=["PREVIEW", "MEDIUM", "HIGH"]),
     "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
                           ref_spp=4096, cycles_spp=[16, 64, 256],
                           ours=["PREVIEW", "MEDIUM"]),

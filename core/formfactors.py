@@ -168,7 +168,7 @@ def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
 
 
 def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=2,
-                      row_ids=None, col_ids=None, seed=0, far_ratio=0.0, far_rays=1):
+                      row_ids=None, col_ids=None, seed=0, far_ratio=0.0, far_rays=1, mask=None):
     """Form factors F (R, C) from R receiver points to C source patches, with visibility.
 
     x : (R, 3) receiver points, metres; nx : (R, 3) their unit normals (facing the lit side).
@@ -183,6 +183,7 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     (Wallace, Elmquist & Haines 1989; exact on a disk's axis, within about 1 % of Lambert's formula
     beyond 3 radii, see tests/core/test_formfactors.py) and ``far_rays`` visibility rays
     (``_far_visibility``); 0 = every pair exact.
+    mask : (R, C) bool or None: only these pairs are evaluated (the others stay 0).
     Returns (F (R, C) float64, rays cast). Rows are split across ``threads`` (numpy and Embree
     both release the GIL).
     """
@@ -196,7 +197,7 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
                 x[a[0]], nx[a[0]], src_vertices, src_normal, samples,
                 None if check is None else check[a[0]], caster, offset, a[1], threads=1,
                 row_ids=None if row_ids is None else row_ids[a[0]], col_ids=col_ids, seed=seed,
-                far_ratio=far_ratio, far_rays=far_rays),
+                far_ratio=far_ratio, far_rays=far_rays, mask=None if mask is None else mask[a[0]]),
                 zip(parts, rngs)))
         return np.concatenate([r[0] for r in res]), sum(r[1] for r in res)
     C = len(src_vertices)
@@ -207,6 +208,8 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     centroid = src_vertices.mean(axis=1)
     ahead = x @ src_normal.T - _dot(centroid, src_normal)[None, :]                                 # (R, C)
     front = ahead > offset * 1e-3
+    if mask is not None:
+        front &= mask
     rays = 0
     near = front
     if far_ratio > 0:

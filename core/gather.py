@@ -51,8 +51,8 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
             if mask.any():
                 if far:
                     kw["far_rays"] = S
-                Fs, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, S, mask, sol._caster,
-                                              sol._offset, rng, th, **kw)
+                Fs, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, S, None, sol._caster,
+                                              sol._offset, rng, th, mask=mask, **kw)
                 F[mask] = Fs[mask]
         out[rows] = F @ val
         if far and getattr(sol.settings, "near_detail", 0) > 0:

@@ -112,11 +112,11 @@ class Settings:
     gap_rim: float = 2.0
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
-        "PREVIEW": dict(element_fraction=1 / 12, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
+        "PREVIEW": dict(element_fraction=1 / 8, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
                         max_levels=0),
-        "MEDIUM": dict(element_fraction=1 / 28, rays_per_ff=4, emitter_rays=32, far_rays=2, adaptive=False),
-        "HIGH": dict(element_fraction=1 / 40, rays_per_ff=6, emitter_rays=64, far_rays=4, adaptive=False),
-        "PRODUCTION": dict(element_fraction=1 / 55, rays_per_ff=8, emitter_rays=128, far_rays=8, adaptive=False),
+        "MEDIUM": dict(element_fraction=1 / 16, rays_per_ff=4, emitter_rays=32, far_rays=2, adaptive=False),
+        "HIGH": dict(element_fraction=1 / 28, rays_per_ff=6, emitter_rays=64, far_rays=4, adaptive=False),
+        "PRODUCTION": dict(element_fraction=1 / 40, rays_per_ff=8, emitter_rays=128, far_rays=8, adaptive=False),
     }
 
     @classmethod

@@ -324,7 +324,7 @@ def test_room_with_a_window_is_lit_only_through_it():
     frac = _window_lit(pts.reshape(-1, 3), sun).reshape(len(pts), -1).mean(axis=1)
     direct = sol.element_direct[el_floor, 0]
     assert np.allclose(direct[frac == 1], H_sun, rtol=1e-9) and np.all(direct[frac == 0] == 0.0)
-    assert (frac == 1).sum() >= 5 and (frac == 0).sum() >= 100
+    assert (frac == 1).sum() >= 5 and (frac == 0).sum() >= 50
     assert np.all((direct >= 0) & (direct <= H_sun * (1 + 1e-9)))
     res = lm.bake_lightmaps(sol, scene, st, names)
     lit_texels = 0
