@@ -1007,27 +1007,26 @@ def _inset(scene: Scene, tri, bary, dist):
     return np.einsum("nk,nkd->nd", bary, c), bary
 
 
-def near_corner(scene: Scene, samples: TexelSamples, keep: np.ndarray, reach, rays: _Rays | None = None,
-                directions: int = 8, seed: int = 0) -> np.ndarray:
-    """(S,) bool: kept samples within ``reach`` metres (scalar or (S,)) of a surface that stands
-    on theirs: some segment along the sample's surface, just above it (4 ray epsilons), meets a
+def near_corner(scene: Scene, positions, normals, reach, rays: _Rays | None = None, directions: int = 8,
+                seed: int = 0) -> np.ndarray:
+    """(N,) bool: surface points within ``reach`` metres (scalar or (N,)) of a surface that stands
+    on theirs: some segment along the point's surface, just above it (4 ray epsilons), meets a
     surface within ``reach`` (a concave corner between two walls, the foot of a box on a floor).
 
-    ``directions`` segments per sample, evenly spread and randomly turned per sample.
+    positions, normals : (N, 3) m and unit normals (the lit side). ``directions`` segments per
+    point, evenly spread and randomly turned per point.
     """
-    S = len(samples.texel)
-    out = np.zeros(S, bool)
-    idx = np.flatnonzero(keep)
-    if idx.size == 0:
-        return out
-    reach = np.broadcast_to(np.asarray(reach, np.float64), (S,))[idx]
+    N = len(positions)
+    reach = np.broadcast_to(np.asarray(reach, np.float64), (N,))
+    hit = np.zeros(N, bool)
+    if N == 0:
+        return hit
     rays = rays or _Rays(scene)
     rng = np.random.default_rng(seed)
-    n = samples.normal[idx]
+    n = np.asarray(normals, np.float64)
     t, b = _frame(n)
-    p = samples.position[idx] + 4.0 * rays.eps * n
-    turn = rng.random(idx.size) * 2 * np.pi / directions
-    hit = np.zeros(idx.size, bool)
+    p = np.asarray(positions, np.float64) + 4.0 * rays.eps * n
+    turn = rng.random(N) * 2 * np.pi / directions
     for k in range(directions):
         todo = np.flatnonzero(~hit & (reach > 0))
         if todo.size == 0:
@@ -1035,8 +1034,7 @@ def near_corner(scene: Scene, samples: TexelSamples, keep: np.ndarray, reach, ra
         ang = turn[todo] + 2 * np.pi * k / directions
         d = np.cos(ang)[:, None] * t[todo] + np.sin(ang)[:, None] * b[todo]
         hit[todo] = rays.occluded(p[todo], d, reach[todo])
-    out[idx] = hit
-    return out
+    return hit
 
 
 def pierced(scene: Scene, samples: TexelSamples, keep: np.ndarray, reach: float, rays: _Rays | None = None,
@@ -1419,7 +1417,10 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
             reach = settings.corner_reach * smp.texel_size.reshape(-1)[smp.texel]
             if element_size:
                 reach = np.minimum(reach, float(element_size))
-            corner = near_corner(scene, smp, keep & ~gather, reach, rays, seed=settings.seed)
+            todo = np.flatnonzero(keep & ~gather)
+            corner = np.zeros(keep.size, bool)
+            corner[todo] = near_corner(scene, smp.position[todo], smp.normal[todo], reach[todo], rays,
+                                       seed=settings.seed)
             stats["near_corner"] = stats.get("near_corner", 0) + int(np.count_nonzero(corner))
             gather |= corner
 

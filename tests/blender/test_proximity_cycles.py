@@ -32,14 +32,18 @@ Texels excluded, and why:
     the corner line);
   * wedge: none (the texels next to the shared edge are compared: ratio 0.97 there).
 
-Measured (December 2026, MEDIUM, the same under bpy 5.0.1 and 4.5.15; ratio = ours / Cycles):
-  wedge    both faces: mean 1.000, texel RMSE 1.8 %, ratio 0.94..1.16 (Cycles 16384 spp, noise 0.24 %)
-  cube     floor tile: mean 0.994, RMSE 2.2 %, ratio 0.21..1.39 (the low end: xfail);
-           cube sides: mean 1.025, RMSE 13.6 %, worst 5.5 (xfail); top: exact (Cycles 16384 spp,
-           noise 0.05-0.19 %)
-  ceiling  mean 0.974-0.976, RMSE 20-21 %, ratio 0.56..1.16 (RMSE and the low end xfail; Cycles
-           65536 spp, noise 0.9 %; before corners stopped welding across the light's outline and
-           texels next to it took final gather: RMSE 28-30 %, ratio 0.41..6.3)
+Measured (December 2026, MEDIUM, bpy 5.0.1; ratio = ours / Cycles), with coplanar merging,
+near-field detail (near receivers see a patch's elements, not its mean), gap rims and corner
+gather (points within 1.5 texels of a surface standing on theirs take final gather, as the
+lightmap bake does):
+  wedge    both faces: mean 1.001-1.002, texel RMSE 1.1-1.2 %, ratio 0.93..1.08 (was 1.8 %,
+           0.94..1.16; Cycles 16384 spp, noise 0.24 %)
+  cube     floor tile: mean 0.996, RMSE 1.8 %, ratio 0.59..3.16 (both ends: xfail; was 0.21..1.39);
+           cube sides: mean 1.016, RMSE 10.4 %, worst 5.0 (xfail; was 13.6 %, 5.5); top: exact
+           (Cycles 16384 spp, noise 0.05-0.19 %)
+  ceiling  mean 0.996-0.997, RMSE 9.4-10.5 %, ratio 0.47..1.09 (RMSE and the low end xfail; was
+           mean 0.975, RMSE 20-21 %, 0.56..1.16); on the light's outline ratio 0.96..1.09 (was
+           0.84..2.23), at the wall edge 0.65..1.17 (was 1.08..1.66) (Cycles 65536 spp, noise 0.9 %)
 The reasons, with the numbers, are in XFAIL.
 """
 
@@ -70,35 +74,36 @@ HOLE = 1 / 1.5           # nor below 1 / 1.5 x Cycles (a dark halo is a spike to
 # (case, baked object, texel group) -> per-texel relative RMSE bound: what was measured (December
 # 2026, MEDIUM, bpy 5.0.1 and 4.5.15 alike) plus margin, never above the issue's 5 %.
 RMSE_BOUND = {
-    ("wedge", "WedgeFloor", "face"): 0.03,        # measured 1.84 %
-    ("wedge", "WedgeLid", "face"): 0.03,          # measured 1.83 %
-    ("cube", "FloorTile", "around"): 0.035,       # measured 2.23 %
-    ("cube", "Cube", "sides"): 0.05,              # measured 13.6 %: xfail
+    ("wedge", "WedgeFloor", "face"): 0.025,       # measured 1.18 %
+    ("wedge", "WedgeLid", "face"): 0.025,         # measured 1.13 %
+    ("cube", "FloorTile", "around"): 0.03,        # measured 1.76 %
+    ("cube", "Cube", "sides"): 0.05,              # measured 10.4 %: xfail
     ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
-    ("ceiling", "Ceiling", "away"): 0.05,         # measured 20-21 %: xfail
+    ("ceiling", "Ceiling", "away"): 0.05,         # measured 9.4-10.5 %: xfail
 }
 
 # Where we are outside the issue's bounds: (case, object, group, metric) -> the measured numbers.
-_SIDES = ("the side faces away from the light get only indirect light; Cycles shows it falling from "
-          "1.6-1.9 to 0.42-0.75 in the bottom 12 mm (they look at the cube's own shadow on the floor), "
-          "ours interpolates each face's two triangle elements (MEDIUM's element size here is 21 cm) and "
-          "ramps 1.9 -> 2.3 the other way")
-_CEILING = ("the ceiling texels inside the light's footprint (H ~ 38 = 2.3 x the light's radiance, mostly "
-            "interreflection in the 1 cm gap) read 5 % low (ratio 0.86-1.03), which is most of the "
-            "squared error; outside the outline the texels take final gather (gap_gather), which "
-            "brought the ring from up to 3.9 x Cycles down to 1.16 x, but a few still read 0.56 x")
+_CONTACT = ("the 5 cm cube's faces are one element each at MEDIUM and the floor's elements beside "
+            "it 9 cm: the light changes within millimetres of the contact line (Cycles: the sides "
+            "fall from 1.6-1.9 to 0.42-0.75 in their bottom 12 mm, the floor in the umbra beside "
+            "them reads 0.5-0.8), and neither the face's one element nor the gathered floor texels "
+            "(which see that element) can follow: it needs elements refined towards contact lines")
+_CEILING = ("the ceiling texels inside the light's footprint (H ~ 38 = 2.3 x the light's radiance, "
+            "mostly interreflection in the 1 cm gap) hold most of the squared error (ratio "
+            "0.86-1.09); a few texels just outside the outline read 0.47 x")
 XFAIL = {
     ("cube", "FloorTile", "around", "hole"):
-        "measured lowest ratio 0.21 (mean 0.994, RMSE 2.2 % fine): floor texels in the cube's umbra "
-        "6-12 mm from its -X/-Y faces read 0.05 against Cycles' 0.20-0.27, the light those faces "
-        "reflect onto the floor beside them (interpolated from the tile's 9 cm elements, not seen)",
-    ("cube", "Cube", "sides", "rmse"): "measured per-texel RMSE 13.6 % (Cycles' noise 0.19 %; mean "
-        "ratio 1.025): " + _SIDES,
-    ("cube", "Cube", "sides", "spike"): "measured worst ratio 5.46 (bottom row of the -X face: ours "
-        "2.2, Cycles 0.42): " + _SIDES,
-    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 20-21 % (R/G/B; Cycles' noise "
-        "0.90 %; mean ratio 0.974-0.976): " + _CEILING,
-    ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.56, outside the light's "
+        "measured lowest ratio 0.59 (mean 0.996, RMSE 1.8 % fine; was 0.21): " + _CONTACT,
+    ("cube", "FloorTile", "around", "spike"):
+        "measured worst ratio 3.16 (floor texels 3 mm from the cube's -X face, in its umbra: ours "
+        "1.5-1.9, Cycles 0.5-0.77; they take final gather now and see the face's one element, "
+        "which is too bright at its foot): " + _CONTACT,
+    ("cube", "Cube", "sides", "rmse"): "measured per-texel RMSE 10.4 % (Cycles' noise 0.19 %; mean "
+        "ratio 1.016): " + _CONTACT,
+    ("cube", "Cube", "sides", "spike"): "measured worst ratio 5.0 (bottom row of the -X face): " + _CONTACT,
+    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 9.4-10.5 % (R/G/B; Cycles' noise "
+        "0.90 %; mean ratio 0.996-0.997): " + _CEILING,
+    ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.47, outside the light's "
         "outline: " + _CEILING,
 }
 
@@ -162,8 +167,16 @@ def _evaluate(case):
         # The triangle under each point is known: pass it (a short probe ray could find the
         # other wall of the wedge first, 0.3 mm away at the first texel).
         value = core.incoming_at(sol, tp["points"], tp["normals"], triangles=rows[tp["tri"]], uv=tp["bary"])
-        # As core.lightmap.bake_lightmaps does (gap_gather): final gather next to a gap.
+        # As core.lightmap.bake_lightmaps does (gap_gather, corner_gather): final gather next to
+        # a gap, and within 1.5 texels (at most an element) of a surface standing on this one.
         near = lm.near_gap(sol, tp["points"], tp["normals"], 2.0 * sol.settings.element_size)
+        P, UV = tris["positions"], tris["uv"] * np.array([W, H])
+        a3 = 0.5 * np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+        e1, e2 = UV[:, 1] - UV[:, 0], UV[:, 2] - UV[:, 0]
+        a2 = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        texel_m = np.sqrt(a3 / np.maximum(a2, 1e-300))[tp["tri"]]          # metres per texel
+        reach = np.minimum(1.5 * texel_m, sol.settings.element_size)
+        near |= lm.near_corner(scene, tp["points"], tp["normals"], reach)
         if near.any():
             value[near] = core.incoming_at(sol, tp["points"][near], tp["normals"][near], final_gather=True,
                                            triangles=rows[tp["tri"][near]], uv=tp["bary"][near])
