@@ -85,8 +85,9 @@ class LightmapSettings:
         indirect light by final gather: within a few centimetres of a concave corner the light
         falls off faster than interpolated elements can follow (Cornell box: the texel row along
         each corner read 1.3-1.5x Cycles' bake).
-    corner_reach : how far from such a surface, in texels (typical 1.5); the reach in metres is
-        this over the object's texel density, at most one element size.
+    corner_reach : how far from such a surface, in texels (typical 0.75: the texels on the corner;
+        1.5 cost the computer room 60 % more bake time for a worse median); in metres this times
+        the texel's size, at most one element size.
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
         hit back faces of non-emissive triangles, (0, 1]; typical 0.75 (a single-sided wall covers about
@@ -116,7 +117,7 @@ class LightmapSettings:
     pierce_gather: bool = True
     gap_gather: bool = True
     corner_gather: bool = True
-    corner_reach: float = 1.5
+    corner_reach: float = 0.75
     leak_rays: int = 16
     backface_fraction: float = 0.75
     fill_rings: int = 2
@@ -965,8 +966,8 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     return keep
 
 
-def near_gap(solution, positions, normals, reach: float, chunk: int = 4096) -> np.ndarray:
-    """(N,) bool: points within ``reach`` metres (plus the patch's radius) of a bright patch inside
+def near_gap(solution, positions, normals, reach, chunk: int = 4096) -> np.ndarray:
+    """(N,) bool: points within ``reach`` metres (scalar or (N,); plus the patch's radius) of a bright patch inside
     a gap, on a surface facing the same way (solution._mesh.patch_gap; none without it).
 
     Bright: reflecting more than twice the area-weighted mean of the patches that do not emit (the
@@ -987,12 +988,13 @@ def near_gap(solution, positions, normals, reach: float, chunk: int = 4096) -> n
     if g.size == 0:
         return out
     c, n = pa.centroid[g], pa.normal[g]
-    rad = np.linalg.norm(pa.vertices[g] - c[:, None], axis=2).max(axis=1) + reach
+    rad = np.linalg.norm(pa.vertices[g] - c[:, None], axis=2).max(axis=1)
+    reach = np.broadcast_to(np.asarray(reach, np.float64), (len(positions),))
     for lo in range(0, len(positions), chunk):
         sl = slice(lo, lo + chunk)
         d2 = np.sum((positions[sl, None, :] - c[None]) ** 2, axis=2)
         facing = normals[sl] @ n.T > 0.9
-        out[sl] = np.any((d2 < rad[None] ** 2) & facing, axis=1)
+        out[sl] = np.any((d2 < (rad[None] + reach[sl, None]) ** 2) & facing, axis=1)
     return out
 
 
@@ -1410,7 +1412,10 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         stats["pierced"] = stats.get("pierced", 0) + int(np.count_nonzero(gather))
         if settings.gap_gather and not settings.final_gather and element_size:
             near = keep.copy()
-            near[keep] = near_gap(solution, smp.position[keep], smp.normal[keep], 2.0 * float(element_size))
+            # Two elements beyond the gap patch, at most four texels (coarse elements would take
+            # half a room).
+            reach = np.minimum(2.0 * float(element_size), 4.0 * smp.texel_size.reshape(-1)[smp.texel[keep]])
+            near[keep] = near_gap(solution, smp.position[keep], smp.normal[keep], reach)
             stats["near_gap"] = stats.get("near_gap", 0) + int(np.count_nonzero(near & ~gather))
             gather |= near
         if settings.corner_gather and not settings.final_gather and settings.leak_fix:

@@ -427,11 +427,15 @@ def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
         flat = edges - height[..., None] * nA
         uv = to_uv(flat)
         gap_h = np.abs(height).mean(axis=1)                                          # (e,) gap heights
-        rim = _rim_lines(s, nA, flat, gap_h, uv, to_uv)
+        # Only a gap with light in it needs rims and gap patches: what lies in front emits (a
+        # light 1 cm under a ceiling), not a keyboard resting on a desk.
+        bright = bool(np.any(_emits(scene)[cand]))
+        rim = _rim_lines(s, nA, flat, gap_h, uv, to_uv) if bright else None
         pieces = meshm.cut_triangle(uv, rim=rim)
         if len(pieces) > 1:
             cuts[int(side)] = pieces
-            inside[int(side)] = np.array([meshm.inside_outline(p.mean(axis=0), uv) for p in pieces])
+            if bright:
+                inside[int(side)] = np.array([meshm.inside_outline(p.mean(axis=0), uv) for p in pieces])
             continue
         # Not cut: the whole side lies in the gap (the back of a light 1 cm under a ceiling).
         # Its own outline is the gap's rim: cut bands along it too.
@@ -440,7 +444,7 @@ def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
         own_edges = _outline_edges(scene, own, q)
         own_h = (own_edges - A0) @ nA
         own_edges = own_edges[(np.abs(own_h) <= 1e-6 * scene.diagonal).all(axis=1)]
-        if s.gap_rim <= 0 or len(own_edges) == 0 or len(own_edges) > max_lines:
+        if s.gap_rim <= 0 or len(own_edges) == 0 or len(own_edges) > max_lines or not _emits(scene)[t]:
             continue
         own_uv = to_uv(own_edges)
         h = float(np.median(np.abs((scene.corners[cand].mean(axis=1) - A0) @ nA)))
@@ -534,7 +538,7 @@ def _occlusion_possible(scene, max_triangles=200):
 class _FormFactors:
     """F (E_total, P) float32, columns computed on demand, rows added when elements split."""
 
-    def __init__(self, scene, mesh, settings, caster, caster_all, rng, occl, progress, in_gap=None):
+    def __init__(self, scene, mesh, settings, caster, caster_all, rng, occl, progress, in_gap=None, lit_gap=None):
         self.scene, self.mesh, self.s = scene, mesh, settings
         self.caster, self.caster_all, self.rng, self.occl, self.progress = caster, caster_all, rng, occl, progress
         self.F = np.zeros((len(mesh.elements), len(mesh.patches)), np.float32)
@@ -555,6 +559,9 @@ class _FormFactors:
         # would make the light they pass on all or nothing.
         self._gap = np.zeros(len(em), bool) if in_gap is None else np.asarray(in_gap, bool)
         self._exact = em | self._gap
+        # Receivers close to these take k-point integrals: emitters, and the pieces inside the
+        # outline of an emitter in front (the ceiling over a light, the light's back).
+        self._integrate = em | (np.zeros(len(em), bool) if lit_gap is None else np.asarray(lit_gap, bool))
         self.samples = np.where(self._exact, settings.emitter_rays, settings.rays_per_ff)
 
     def _side_id(self, cells):
@@ -579,7 +586,7 @@ class _FormFactors:
             # Emitters and patches inside a gap: their near receivers are large against the
             # distance (a light 1 cm under a ceiling), so the centre alone is a poor quadrature.
             k = max(1, int(self.s.direct_points))
-            ex = cs_all[self._exact[cs_all]]
+            ex = cs_all[self._integrate[cs_all]]
             if k > 1 and ex.size:
                 self._integrate_near(rows, ex, k)
 
@@ -860,10 +867,12 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     in_gap = _gap_patches(scene, caster_all, s, mesh, np.union1d(tile_side[gap], pairs[:, 0]), mesh_rng)
     # Every piece inside a cut outline is in the gap, its rim bands too (their probes near the
     # slit see out of it, so the probe test alone would miss them).
+    lit_gap = np.zeros(len(in_gap), bool)
     for side, flags in inside.items():
         for t in mesh.tile_start[side] + np.flatnonzero(flags):
             p0 = mesh.tile_patch_start[t]
-            in_gap[p0:p0 + int(mesh.tile_q[t]) ** 2] = True
+            lit_gap[p0:p0 + int(mesh.tile_q[t]) ** 2] = True
+    in_gap |= lit_gap
     mesh.patch_gap = in_gap
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
     stats.n_back_sides_skipped = skipped
@@ -871,7 +880,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")
 
     occl = _occlusion_possible(scene)
-    ffs = _FormFactors(scene, mesh, s, caster, caster_all, rng, occl, pg, in_gap)
+    ffs = _FormFactors(scene, mesh, s, caster, caster_all, rng, occl, pg, in_gap, lit_gap)
     pg.ff_clock = lambda: ffs.seconds
     patches = mesh.patches
     el = mesh.elements
