@@ -127,6 +127,8 @@ class Scene:
 
         # Mask degenerate triangles: zero area relative to the scene, or repeated indices.
         corners = self.positions[self.triangles]
+        corners.setflags(write=False)
+        self._corners = corners                 # read by every stage: gathered once
         cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         double_area = np.linalg.norm(cross, axis=1)
         extent = float(np.ptp(self.positions[np.unique(self.triangles)], axis=0).max()) if V else 0.0
@@ -147,8 +149,8 @@ class Scene:
 
     @property
     def corners(self) -> np.ndarray:
-        """(T, 3, 3) float: the corner positions of every triangle, metres."""
-        return self.positions[self.triangles]
+        """(T, 3, 3) float: the corner positions of every triangle, metres (read-only)."""
+        return self._corners
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
