@@ -583,12 +583,14 @@ class _FormFactors:
                 per = max(1, 2_000_000 // max(len(rows), 1))
                 for lo in range(0, len(cs), per):
                     self._fill_block(rows, cs[lo:lo + per], int(S), 1)
-            # Emitters and patches inside a gap: their near receivers are large against the
+            # Emitters and patches inside a lit gap: their near receivers are large against the
             # distance (a light 1 cm under a ceiling), so the centre alone is a poor quadrature.
+            # A gap patch's receivers outside the gap see it through the slit only: centres do.
             k = max(1, int(self.s.direct_points))
             ex = cs_all[self._integrate[cs_all]]
             if k > 1 and ex.size:
-                self._integrate_near(rows, ex, k)
+                in_gap_rows = rows[self._gap[self.mesh.element_patch[rows]]]
+                self._integrate_near(rows if emitting else in_gap_rows, ex, k)
 
     def _integrate_near(self, rows, cols, k):
         """Replace F[rows][:, cols] by k-point element integrals where element and patch are close."""
