@@ -552,6 +552,7 @@ class _FormFactors:
         self.seconds = 0.0
         self.closure = np.zeros(len(mesh.patches))
         self._gain_leaves = -1
+        self._gained = np.zeros(len(mesh.patches), bool)
         em = _emits(scene)[mesh.patches.tri]
         self._emitting = em
         # Emitters, and patches inside a gap (seen from the room only through a slit, and as bright
@@ -724,8 +725,10 @@ class _FormFactors:
         if self.gain is None or self.gain.shape[1] != P or self._gain_leaves != len(leaves):
             self.gain = np.zeros((P, P, 3), np.float32)
             self.closure = np.zeros(P)
+            self._gained = np.zeros(P, bool)
         self._gain_leaves = len(leaves)
-        self._gain_columns(np.flatnonzero(self.done))
+        # Same leaves: only the columns computed since the last refresh need their gains.
+        self._gain_columns(np.flatnonzero(self.done & ~self._gained))
 
     def _gain_columns(self, cols):
         """gain[p, q, c] = sum over q's elements e of (A_e / A_q) rho_e,c F_ep (stored by shooter p,
@@ -750,6 +753,7 @@ class _FormFactors:
             g[sorted_patch[starts]] = np.add.reduceat((w * rho[:, c])[order, None] * Fs, starts, axis=0)
             self.gain[cols, :, c] = g.T
         self.closure[cols] = (area @ Fl) / mesh.patches.area[cols]
+        self._gained[cols] = True
 
     def all_columns(self, report=None):
         todo = np.flatnonzero(~self.done)
