@@ -36,8 +36,10 @@ Measured (December 2026, MEDIUM, bpy 5.0.1; ratio = ours / Cycles), with coplana
 near-field detail (near receivers see a patch's elements, not its mean), gap rims and corner
 gather (points within 1.5 texels of a surface standing on theirs take final gather, as the
 lightmap bake does):
-  wedge    both faces: mean 1.001-1.002, texel RMSE 1.1-1.2 %, ratio 0.93..1.08 (was 1.8 %,
-           0.94..1.16; Cycles 16384 spp, noise 0.24 %)
+  wedge    both faces: mean 1.004, texel RMSE 2.6 %, ratio 0.94..1.24 (was 1.8 %, 0.94..1.16
+           with MEDIUM's old, finer elements: 1600 elements now, 4399 then; with rims cut in
+           this dark gap too it measured 1.1-1.2 %, but rims are kept for gaps with an emitter
+           in front, where they pay; Cycles 16384 spp, noise 0.24 %)
   cube     floor tile: mean 0.996, RMSE 1.8 %, ratio 0.59..3.16 (both ends: xfail; was 0.21..1.39);
            cube sides: mean 1.016, RMSE 10.4 %, worst 5.0 (xfail; was 13.6 %, 5.5); top: exact
            (Cycles 16384 spp, noise 0.05-0.19 %)
@@ -74,8 +76,8 @@ HOLE = 1 / 1.5           # nor below 1 / 1.5 x Cycles (a dark halo is a spike to
 # (case, baked object, texel group) -> per-texel relative RMSE bound: what was measured (December
 # 2026, MEDIUM, bpy 5.0.1 and 4.5.15 alike) plus margin, never above the 5 %.
 RMSE_BOUND = {
-    ("wedge", "WedgeFloor", "face"): 0.025,       # measured 1.18 %
-    ("wedge", "WedgeLid", "face"): 0.025,         # measured 1.13 %
+    ("wedge", "WedgeFloor", "face"): 0.035,       # measured 2.60 % (1.84 % before this session)
+    ("wedge", "WedgeLid", "face"): 0.035,         # measured 2.63 % (1.83 %)
     ("cube", "FloorTile", "around"): 0.03,        # measured 1.76 %
     ("cube", "Cube", "sides"): 0.05,              # measured 10.4 %: xfail
     ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
