@@ -238,7 +238,7 @@ def _ear_clip(pts, loop, eps):
             # No other vertex (by position) inside or on the ear.
             others = [j for j in range(m) if j not in (i - 1 if i else m - 1, i, (i + 1) % m)]
             Q = P[others]
-            Q = Q[~(np.all(np.isclose(Q, a, atol=0, rtol=0), axis=1) | np.all(Q == b, axis=1)
+            Q = Q[~(np.all(Q == a, axis=1) | np.all(Q == b, axis=1)
                     | np.all(Q == c, axis=1))]
             if len(Q):
                 w1 = (b[0] - a[0]) * (Q[:, 1] - a[1]) - (b[1] - a[1]) * (Q[:, 0] - a[0])
