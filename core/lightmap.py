@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .mesh import inset_bary
 from .scene import InputError, Scene
 
 BAKE_TYPES = ("LIGHT", "COMBINED")
@@ -998,17 +999,6 @@ def near_gap(solution, positions, normals, reach, chunk: int = 4096) -> np.ndarr
     return out
 
 
-def _inset(scene: Scene, tri, bary, dist):
-    """Positions (N, 3) and barycentrics (N, 3) of points ``bary`` (N, 3) on triangles ``tri`` (N,)
-    moved ``dist`` metres towards each triangle's centroid (at most a quarter of the way)."""
-    c = scene.corners[tri]
-    pos = np.einsum("nk,nkd->nd", bary, c)
-    reach = np.linalg.norm(c.mean(axis=1) - pos, axis=1)
-    lam = np.minimum(0.25, dist / np.maximum(reach, 1e-300))[:, None]
-    bary = (1.0 - lam) * bary + lam / 3.0
-    return np.einsum("nk,nkd->nd", bary, c), bary
-
-
 def near_corner(scene: Scene, positions, normals, reach, rays: _Rays | None = None, directions: int = 8,
                 seed: int = 0) -> np.ndarray:
     """(N,) bool: surface points within ``reach`` metres (scalar or (N,)) of a surface that stands
@@ -1449,7 +1439,9 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
                 if final:
                     # Gathered samples step a few ray offsets into their triangle: on the foot line
                     # of a wall, rays towards the ground beyond it would graze the crack between them.
-                    pos, bary = _inset(scene, smp.triangle[sub], bary, 8.0 * getattr(solution, "_offset", 0.0))
+                    corners = scene.corners[smp.triangle[sub]]
+                    bary = inset_bary(corners, bary, 8.0 * getattr(solution, "_offset", 0.0))
+                    pos = np.einsum("nk,nkd->nd", bary, corners)
                 if takes_triangles:
                     # Tell the evaluator which triangle each sample lies on (no probe ray needed).
                     kwargs.update(triangles=smp.triangle[sub], uv=bary[:, 1:])

@@ -26,15 +26,14 @@ from .scene import Scene
 class CoarseMap:
     """Input triangles -> merged triangles.
 
-    region (T,) int: the region of every input triangle; region_start (R + 1,) and region_tris (K,)
-    list each region's merged triangles (CSR); rep (K,) int: an input triangle of each merged
-    triangle's region (it has the same attributes and object). merged (T,) bool: the input triangle
-    was merged into a larger polygon.
+    region (T,) int: the region of every input triangle; region_start (R + 1,): region r's merged
+    triangles are region_start[r] .. region_start[r + 1] - 1 (stored region by region); rep (K,)
+    int: an input triangle of each merged triangle's region (it has the same attributes and
+    object). merged (T,) bool: the input triangle was merged into a larger polygon.
     """
 
     region: np.ndarray
     region_start: np.ndarray
-    region_tris: np.ndarray
     rep: np.ndarray
     merged: np.ndarray
 
@@ -49,12 +48,12 @@ class CoarseMap:
         r = self.region[tri]
         lo, hi = self.region_start[r], self.region_start[r + 1]
         best = np.full(tri.size, -np.inf)
-        out_t = self.region_tris[lo].copy()
+        out_t = lo.copy()
         out_u = np.zeros(tri.size)
         out_v = np.zeros(tri.size)
         for k in range(int((hi - lo).max()) if tri.size else 0):
             sel = np.flatnonzero(hi - lo > k)
-            ct = self.region_tris[lo[sel] + k]
+            ct = lo[sel] + k
             cu, cv = _barycentric(p[sel], coarse.corners[ct])
             score = np.minimum(np.minimum(cu, cv), 1.0 - cu - cv)
             better = score > best[sel]
@@ -362,6 +361,6 @@ def merge_coplanar(scene: Scene, min_triangles: int = 3) -> tuple[Scene, CoarseM
                    casts_shadows=scene.casts_shadows[src], receives_light=scene.receives_light[src],
                    smooth_group=scene.smooth_group[src], lights=scene.lights, sky=scene.sky)
     region_start = np.r_[0, np.cumsum(counts)].astype(np.int64)
-    cmap = CoarseMap(region=region, region_start=region_start, region_tris=np.arange(K, dtype=np.int64),
+    cmap = CoarseMap(region=region, region_start=region_start,
                      rep=src.astype(np.int64), merged=merged)
     return coarse, cmap

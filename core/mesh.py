@@ -71,6 +71,19 @@ def bary_to_points(corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return c0 + uv[..., 0:1] * e1 + uv[..., 1:2] * e2
 
 
+def inset_bary(corners: np.ndarray, bary: np.ndarray, dist) -> np.ndarray:
+    """Barycentrics (N, 3) of points ``bary`` (N, 3) on triangles ``corners`` (N, 3, 3) moved
+    ``dist`` metres towards each triangle's centroid (at most a quarter of the way there).
+
+    Rays from a point exactly on a junction (a wall's foot line, a corner) start on the other
+    surface's plane; a few ray offsets inside, they do not.
+    """
+    pos = np.einsum("nk,nkd->nd", bary, corners)
+    reach = np.linalg.norm(corners.mean(axis=1) - pos, axis=1)
+    lam = np.minimum(0.25, dist / np.maximum(reach, 1e-300))[:, None]
+    return (1.0 - lam) * bary + lam / 3.0
+
+
 @dataclass
 class Cells:
     """A set of triangle-side cells (patches or elements). N cells.
@@ -156,6 +169,13 @@ class TwoLevelMesh:
     def weight(self, idx) -> np.ndarray:
         """(len(idx),) m^2: element areas for patch averages; 0 for buried elements."""
         return self.elements.area[idx] * self.element_live[idx]
+
+    def members(self, leaves) -> tuple[np.ndarray, np.ndarray]:
+        """(order (L,), starts (P + 1,)): positions in ``leaves`` (L,) grouped by patch; patch p's
+        are order[starts[p]:starts[p + 1]]."""
+        ep = self.element_patch[leaves]
+        order = np.argsort(ep, kind="stable")
+        return order, np.searchsorted(ep[order], np.arange(len(self.patches) + 1))
 
     @property
     def leaves(self) -> np.ndarray:

@@ -152,6 +152,13 @@ class Scene:
         """(T, 3, 3) float: the corner positions of every triangle, metres (read-only)."""
         return self._corners
 
+    def side_emission(self, tri, side) -> np.ndarray:
+        """(N, 3) emitted radiance of triangles ``tri`` (N,) on ``side`` (N,) (+1 front, -1 back):
+        their emission where that side emits (the front, or both when two-sided), else 0."""
+        tri = np.asarray(tri, np.int64)
+        on = (np.asarray(side) > 0) | self.two_sided[tri]
+        return np.where(on[:, None], self.emission[tri], 0.0)
+
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds (lo (3,), hi (3,)) of the valid triangles, metres."""

@@ -43,8 +43,7 @@ class Solution:
         self.element_incoming = H
         ms = self._mscene
         rho = ms.reflectance[self._element_ctri]
-        emits = (self.element_side > 0) | ms.two_sided[self._element_ctri]
-        self.element_emission = np.where(emits[:, None], ms.emission[self._element_ctri], 0.0)
+        self.element_emission = ms.side_emission(self._element_ctri, self.element_side)
         self.element_radiance = self.element_emission + rho * H
         # The direct part: singular lights + sky, plus every emitting patch's own emission.
         emitters = np.flatnonzero(E_p.max(axis=1) > 0)
@@ -66,9 +65,7 @@ class Solution:
         """(order (E,), starts (P + 1,)): leaf positions grouped by patch; patch p's leaves are
         order[starts[p]:starts[p + 1]]."""
         if not hasattr(self, "_members"):
-            ep = self._mesh.element_patch[self._leaves]
-            order = np.argsort(ep, kind="stable")
-            self._members = (order, np.searchsorted(ep[order], np.arange(len(self._patches) + 1)))
+            self._members = self._mesh.members(self._leaves)
         return self._members
 
     def _element_centres(self) -> np.ndarray:
@@ -169,18 +166,14 @@ class Solution:
             # Step each corner a few ray offsets into its triangle: exactly on a junction with a
             # wall, every shadow ray would start on that wall's plane and be blocked at t = 0.
             corners = self.scene.corners[tris[ok]]
-            k = ok % 3
-            reach = np.linalg.norm(corners.mean(axis=1) - corners[np.arange(ok.size), k], axis=1)
-            lam = np.minimum(0.25, 8.0 * self._offset / np.maximum(reach, 1e-300))
-            u[ok] = np.where(k == 1, 1.0 - 2.0 * lam / 3.0, lam / 3.0)
-            v[ok] = np.where(k == 2, 1.0 - 2.0 * lam / 3.0, lam / 3.0)
-            pts = corners[:, 0] + u[ok, None] * (corners[:, 1] - corners[:, 0]) + v[ok, None] * (corners[:, 2] - corners[:, 0])
+            bary = meshm.inset_bary(corners, np.eye(3)[ok % 3], 8.0 * self._offset)
+            u[ok], v[ok] = bary[:, 1], bary[:, 2]
+            pts = np.einsum("nk,nkd->nd", bary, corners)
             nrm = self.scene.normals[tris[ok]] * sides[ok, None]
-            H = incoming_at(self, pts, nrm, triangles=tris[ok], uv=np.stack([u[ok], v[ok]], 1))
+            H = incoming_at(self, pts, nrm, triangles=tris[ok], uv=bary[:, 1:])
             if quantity == "radiance":
                 t = tris[ok]
-                emits = (sides[ok] > 0) | self.scene.two_sided[t]
-                H = np.where(emits[:, None], self.scene.emission[t], 0.0) + self.scene.reflectance[t] * H
+                H = self.scene.side_emission(t, sides[ok]) + self.scene.reflectance[t] * H
             vals[ok] = H
         return vals.reshape(T, 3, 3)
 

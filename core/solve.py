@@ -891,8 +891,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     patches = mesh.patches
     el = mesh.elements
     P = len(patches)
-    em_tri = scene.emission[patches.tri]
-    E_p = np.where(((patches.side > 0) | scene.two_sided[patches.tri])[:, None], em_tri, 0.0)
+    E_p = scene.side_emission(patches.tri, patches.side)
     emitted = float(np.pi * np.sum(E_p.sum(axis=1) * patches.area))
 
     def lights_at(idx):
@@ -922,12 +921,6 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         return out
 
     refl_e = lambda idx: scene.reflectance[mesh.elements.tri[idx]]  # noqa: E731
-
-    def E_el(idx):
-        """Emission (len(idx), 3) of elements ``idx`` on their side."""
-        t = mesh.elements.tri[idx]
-        on = (mesh.elements.side[idx] > 0) | scene.two_sided[t]
-        return np.where(on[:, None], scene.emission[t], 0.0)
     light_power = float(np.pi * np.sum(aggregate(refl_e(leaves) * H_lights[leaves], leaves).sum(axis=1)
                                        * patches.area)) if scene.lights or scene.sky else 0.0
     total_power = emitted + light_power
@@ -958,7 +951,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             detail = _NearDetail(s, mesh, ffs, leaves, ~ffs._emitting)
             delta = np.zeros_like(H)
             for _ in range(int(s.near_detail)):
-                B_e = E_el(leaves) + refl_e(leaves) * H[leaves]
+                B_e = scene.side_emission(el.tri[leaves], el.side[leaves]) + refl_e(leaves) * H[leaves]
                 new = np.zeros_like(H)
                 new[leaves] = detail.correction(B_e, aggregate(B_e, leaves))
                 base = H - delta
@@ -1048,21 +1041,19 @@ class _NearDetail:
 
     def __init__(self, s, mesh, ffs, leaves, cols):
         el, pa = mesh.elements, mesh.patches
-        self.leaves = leaves
-        ep = mesh.element_patch[leaves]
-        order = np.argsort(ep, kind="stable")
-        starts = np.searchsorted(ep[order], np.arange(len(pa) + 1))
+        order, starts = mesh.members(leaves)
         x, nx = el.centroid[leaves], el.normal[leaves]
         A = mesh.weight(leaves)
         F = ffs.F if len(leaves) == ffs.F.shape[0] else ffs.F[leaves]
+        use = np.flatnonzero(cols & ffs.done)
+        near = ffm.near_pairs(x, nx, pa.vertices[use], pa.centroid[use], s.far_ratio) & (F[:, use] > 0)
         self.blocks = []
         self.pairs = 0
-        for p in np.flatnonzero(cols & ffs.done):
+        for j, p in enumerate(use):
             mem = order[starts[p]:starts[p + 1]]                 # leaf positions of p's elements
             if mem.size < 2:
                 continue
-            near = ffm.near_pairs(x, nx, pa.vertices[p:p + 1], pa.centroid[p:p + 1], s.far_ratio)[:, 0]
-            rows = np.flatnonzero(near & (F[:, p] > 0))
+            rows = np.flatnonzero(near[:, j])
             if rows.size == 0:
                 continue
             w = ffm.element_weights(x[rows], nx[rows], x[mem], nx[mem], A[mem])
