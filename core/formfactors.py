@@ -167,7 +167,7 @@ def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
     return np.stack([1.0 - sa, ab[..., 1] * sa], axis=-1)
 
 
-def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=2,
+def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=1,
                       row_ids=None, col_ids=None, seed=0, far_ratio=0.0, far_rays=1, mask=None):
     """Form factors F (R, C) from R receiver points to C source patches, with visibility.
 
@@ -189,16 +189,15 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     """
     R = len(x)
     if threads > 1 and R >= 256:
-        from concurrent.futures import ThreadPoolExecutor
+        from .raycast import thread_pool
         parts = np.array_split(np.arange(R), threads)
         rngs = rng.spawn(threads)
-        with ThreadPoolExecutor(threads) as pool:
-            res = list(pool.map(lambda a: form_factor_block(
-                x[a[0]], nx[a[0]], src_vertices, src_normal, samples,
-                None if check is None else check[a[0]], caster, offset, a[1], threads=1,
-                row_ids=None if row_ids is None else row_ids[a[0]], col_ids=col_ids, seed=seed,
-                far_ratio=far_ratio, far_rays=far_rays, mask=None if mask is None else mask[a[0]]),
-                zip(parts, rngs)))
+        res = list(thread_pool(threads).map(lambda a: form_factor_block(
+            x[a[0]], nx[a[0]], src_vertices, src_normal, samples,
+            None if check is None else check[a[0]], caster, offset, a[1], threads=1,
+            row_ids=None if row_ids is None else row_ids[a[0]], col_ids=col_ids, seed=seed,
+            far_ratio=far_ratio, far_rays=far_rays, mask=None if mask is None else mask[a[0]]),
+            zip(parts, rngs)))
         return np.concatenate([r[0] for r in res]), sum(r[1] for r in res)
     C = len(src_vertices)
     F = np.zeros((R, C))

@@ -65,6 +65,12 @@ class LightmapSettings:
     supersample : subsamples per texel side (supersample^2 per texel), 1..8; typical 2.
     footprint : the central fraction of each texel the subsamples cover, (0, 1]; 0.5 (+-1/4 texel)
         is what Cycles' bake does and keeps shadow edges sharp, 1 averages over the whole texel.
+    centre_triangle : a texel whose centre lies on a triangle takes its subsamples from that
+        triangle only, as Cycles' bake does (its jitter retries until it lands on the centre's
+        triangle). Where a light's outline or a wall's foot runs along a triangle edge through a
+        texel, the texel then reads the side its centre is on, not a blend of both (Cornell box
+        ceiling around the light: 87 % -> see docs/benchmarks.md); False averages every covered
+        subsample.
     bake_type : 'LIGHT' (H, incoming light only) or 'COMBINED' (emission + reflectance x H).
     final_gather : gather indirect light per sample from the element solution (slower, sharper)
         instead of interpolating it from the elements.
@@ -111,6 +117,7 @@ class LightmapSettings:
     object_texels_per_meter: dict = field(default_factory=dict)
     supersample: int = 2
     footprint: float = 0.5
+    centre_triangle: bool = True
     bake_type: str = "LIGHT"
     final_gather: bool = False
     direct_samples: int | None = 16
@@ -558,9 +565,9 @@ class TexelSamples:
     at the nearest point of a triangle to the centre of a texel that no triangle covers but a
     bilinear lookup inside a chart touches.
     texel_chart : (H, W) int, the chart each texel belongs to (-1: none touches it).
-    centre_inside : (H, W) bool, texel centre inside or on the edge of a triangle: the texels a
-        Cycles bake of the same layout writes itself rather than by its margin (it writes one of
-        two chart-border rows whose centres lie exactly on the border).
+    centre_inside : (H, W) bool, the texel's centre as Blender's bake rasteriser places it, the
+        point (0.501, 0.502) into the texel, lies on a triangle: the texels a Cycles bake of the
+        same layout writes itself rather than by its margin.
     touched : (H, W) bool, texels some bilinear lookup inside a triangle reads.
     texel_size : (H, W) float, metres per texel of the chart there (0 where untouched).
     xy : (S, 2) float, each sample's position in texel coordinates.
@@ -661,12 +668,13 @@ def _box_overlaps_triangle(cx, cy, half, a, b, c):
 
 
 def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int = 2,
-              footprint: float = 1.0) -> TexelSamples:
+              footprint: float = 1.0, centre_triangle: bool = False) -> TexelSamples:
     """Subsample every texel of image ``atlas_index`` that its triangles cover or bilinear lookups touch.
 
     Covered texels get supersample^2 regular subsamples over the central ``footprint`` fraction of
     the texel (1: the whole texel; 0.5: the middle half, +-1/4 texel, as Cycles' bake jitters)
-    and keep those inside a triangle; texels that
+    and keep those inside a triangle (``centre_triangle``: only those inside the triangle under
+    the texel's centre, as Cycles' bake; the centre itself if none is); texels that
     no subsample lands in but a bilinear lookup inside a triangle touches get one sample at the
     point of the chart nearest to their centre.
     """
@@ -690,6 +698,10 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
     hi = np.clip(hi, 0, [W, H])
     s_tri, s_texel, s_bary = [], [], []
     centre_inside = np.zeros(H * W, bool)
+    # The triangle under each texel's centre (-1: none) and how deep inside it the centre lies.
+    centre_tri = np.full(H * W, -1, np.int64)
+    centre_depth = np.full(H * W, -np.inf)
+    centre_bary = np.zeros((H * W, 3))
     for rep, ix, iy in _pairs_in_boxes(lo, hi, chunk=max(1, 2_000_000 // (S * S))):
         for k in range(S * S):
             p = np.stack([ix + ox[k], iy + oy[k]], 1)
@@ -698,13 +710,35 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
             s_tri.append(rep[inside])
             s_texel.append((iy * W + ix)[inside])
             s_bary.append(bary[inside])
-        centre = np.stack([ix + 0.5, iy + 0.5], 1)
+        # Blender's bake rasteriser takes the point (0.501, 0.502) into the texel as its centre
+        # (bake.cc: "a small offset to the UVs" so that a centre is never on two triangles).
+        centre = np.stack([ix + 0.501, iy + 0.502], 1)
         bc = _barycentric(centre, a[rep], b[rep], c[rep])
-        inside_c = (bc >= -1e-9).all(axis=1)
-        centre_inside[(iy * W + ix)[inside_c]] = True
+        depth = bc.min(axis=1)
+        inside_c = depth >= -1e-9
+        flat_c = (iy * W + ix)[inside_c]
+        centre_inside[flat_c] = True
+        # Deepest first so that the last write per texel is its deepest triangle.
+        order = np.argsort(depth[inside_c])
+        flat_o, rep_o, d_o = flat_c[order], rep[inside_c][order], depth[inside_c][order]
+        deeper = d_o > centre_depth[flat_o]
+        centre_tri[flat_o[deeper]] = rep_o[deeper]
+        centre_bary[flat_o[deeper]] = bc[inside_c][order][deeper]
+        centre_depth[flat_o[deeper]] = d_o[deeper]
     s_tri = np.concatenate(s_tri) if s_tri else np.zeros(0, np.int64)
     s_texel = np.concatenate(s_texel) if s_texel else np.zeros(0, np.int64)
     s_bary = np.concatenate(s_bary) if s_bary else np.zeros((0, 3))
+    if centre_triangle:
+        # As Cycles' bake: a texel whose centre lies on a triangle samples that triangle only
+        # (its jitter retries until it lands there), and its centre if no subsample does.
+        own = centre_tri[s_texel]
+        keep = (own < 0) | (own == s_tri)
+        s_tri, s_texel, s_bary = s_tri[keep], s_texel[keep], s_bary[keep]
+        lonely = np.flatnonzero(centre_tri >= 0)
+        lonely = lonely[np.bincount(s_texel, minlength=H * W)[lonely] == 0]
+        s_tri = np.concatenate([s_tri, centre_tri[lonely]])
+        s_texel = np.concatenate([s_texel, lonely])
+        s_bary = np.concatenate([s_bary, centre_bary[lonely]])
     covered = np.zeros(H * W, bool)
     covered[s_texel] = True
 
@@ -1384,7 +1418,7 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         # Rasterise the image's triangles into texel subsamples.
         step(base, f"lightmap {a + 1}/{n_img}: rasterising {W}x{H}")
         t0 = time.perf_counter()
-        smp = rasterize(scene, layout, a, settings.supersample, settings.footprint)
+        smp = rasterize(scene, layout, a, settings.supersample, settings.footprint, settings.centre_triangle)
         timings["raster"] += time.perf_counter() - t0
 
         # Drop samples inside geometry and samples cut off from their texel's anchor.

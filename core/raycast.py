@@ -1,4 +1,4 @@
-"""The one embreex wrapper: float32 cast, origin shift and scale, scaled ray offsets, two threads.
+"""The one embreex wrapper: float32 cast, origin shift and scale, scaled ray offsets, optional threads.
 
 Embree works in float32 and has no near limit on rays. So the scene is shifted to its centre and
 scaled to unit size before it reaches Embree (a 1 km scene is as precise as a 1 m one), every
@@ -17,6 +17,17 @@ import numpy as np
 
 # Rays per thread chunk: large enough to amortise the call, small enough to balance two cores.
 _CHUNK = 1 << 17
+
+_POOLS: dict = {}
+
+
+def thread_pool(threads: int) -> ThreadPoolExecutor:
+    """The process's one pool of ``threads`` workers, made on first use and kept: starting
+    threads per call cost PREVIEW on the Cornell box 0.18 s of about 1.3 s (90 thread starts)."""
+    pool = _POOLS.get(int(threads))
+    if pool is None:
+        pool = _POOLS[int(threads)] = ThreadPoolExecutor(int(threads), thread_name_prefix="radiosity")
+    return pool
 
 
 def _import_embree():
@@ -38,10 +49,10 @@ class RayCaster:
     corners : (T, 3, 3) float, metres; the triangles that rays can hit.
     ids : (T,) int, what ``intersect`` reports for a hit on each triangle (default arange).
     centre, scale : the similarity that maps metres to Embree's unit box (default: from corners).
-    threads : worker threads per query (2 on this machine's kind).
+    threads : worker threads per query (1: see core.Settings.threads).
     """
 
-    def __init__(self, corners, ids=None, centre=None, scale=None, threads=2):
+    def __init__(self, corners, ids=None, centre=None, scale=None, threads=1):
         corners = np.asarray(corners, dtype=np.float64)
         if centre is None:
             lo, hi = corners.reshape(-1, 3).min(0), corners.reshape(-1, 3).max(0)
@@ -74,8 +85,7 @@ class RayCaster:
         bounds = [(lo, min(R, lo + _CHUNK)) for lo in range(0, R, _CHUNK)]
         if (threads or self.threads) == 1 or len(bounds) == 1:
             return [fn(lo, hi) for lo, hi in bounds]
-        with ThreadPoolExecutor(self.threads) as pool:
-            return list(pool.map(lambda b: fn(*b), bounds))
+        return list(thread_pool(self.threads).map(lambda b: fn(*b), bounds))
 
     def occluded(self, origins, dirs, dist, threads=None):
         """(R,) bool: does anything lie along each ray before ``dist`` (R,) metres?

@@ -228,7 +228,7 @@ def room_scene(sun, two_sided=True, welded=False, window=False, reflectance=0.5,
 def _texels(res, scene, a, st):
     """Per texel of lightmap ``a``: mean sample position (H*W, 3), sample count (H*W,), and the
     samples themselves (TexelSamples) exactly as the bake rasterised them."""
-    smp = lm.rasterize(scene, res.unwrap, a, st.supersample, st.footprint)
+    smp = lm.rasterize(scene, res.unwrap, a, st.supersample, st.footprint, st.centre_triangle)
     n = smp.width * smp.height
     cnt = np.bincount(smp.texel, minlength=n)
     pos = np.stack([np.bincount(smp.texel, smp.position[:, k], minlength=n) for k in range(3)], 1)

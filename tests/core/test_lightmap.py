@@ -39,11 +39,12 @@ def two_objects(floor, other):
     return samples.scene_from_objects({"Floor": floor, "Other": other})
 
 
-def texel_footprint_average(fn, layout, scene, a, n=8, footprint=1.0):
+def texel_footprint_average(fn, layout, scene, a, n=8, footprint=1.0, centre_triangle=False):
     """(H, W) average of fn(points (N,3)) over each texel's footprint (its central ``footprint``
-    fraction) inside the atlas' triangles, with n x n points."""
+    fraction) inside the atlas' triangles (the centre's triangle only if ``centre_triangle``),
+    with n x n points."""
     W, H = layout.atlases[a].width, layout.atlases[a].height
-    smp = lm.rasterize(scene, layout, a, supersample=n, footprint=footprint)
+    smp = lm.rasterize(scene, layout, a, supersample=n, footprint=footprint, centre_triangle=centre_triangle)
     inside = ~smp.clamped
     vals = fn(smp.position[inside])
     acc = np.bincount(smp.texel[inside], vals, minlength=W * H)
@@ -70,7 +71,7 @@ def test_plane_under_small_area_emitter_matches_lambert():
     img = floor_map.image[..., 0]
     exact, covered = texel_footprint_average(
         lambda p: lambert_F(p, np.tile([0, 0, 1.0], (len(p), 1)), lamp_corners), res.unwrap, scene, 0,
-        footprint=st.footprint)
+        footprint=st.footprint, centre_triangle=st.centre_triangle)
     check = floor_map.kind == lm.KIND_COVERED
     assert check.sum() >= 32 * 32
     rel = np.abs(img[check] - exact[check]) / exact[check]
@@ -316,6 +317,33 @@ def test_unwrap_from_user_uvs():
     res = lm.bake_lightmaps(None, scene, lm.LightmapSettings(texels_per_meter=16), names, layout=lay,
                             incoming=smooth_field)
     assert np.count_nonzero(res.lightmaps[0].kind == lm.KIND_COVERED) >= 28 * 28
+
+
+def test_texel_samples_only_its_centres_triangle_as_cycles_does():
+    # A unit quad split along its diagonal, UVs = xy, 16 x 16 texels: the diagonal runs through
+    # the centres of the texels (i, i). Blender's bake rasteriser puts a texel's centre at
+    # (0.501, 0.502) into the texel, so those centres lie on the upper triangle (y > x), and
+    # Cycles' jitter retries until every sample lands on the centre's triangle.
+    plane = samples.quad([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], (0.5, 0.5, 0.5))
+    scene, names = samples.scene_from_objects({"A": plane})
+    uv = scene.positions[scene.triangles][..., :2]
+    lay = lm.unwrap_from_uvs(scene, lm.LightmapSettings(texels_per_meter=16), {0: uv}, names)
+    assert lay.atlases[0].width == 16
+    upper = int(np.flatnonzero((scene.triangles == 3).any(axis=1))[0])   # the triangle holding (0, 1)
+    diagonal = np.arange(16) * 16 + np.arange(16)
+    for centre_triangle in (True, False):
+        smp = lm.rasterize(scene, lay, 0, supersample=4, footprint=0.5, centre_triangle=centre_triangle)
+        inside = ~smp.clamped
+        tris_per_texel = {}
+        for t, tri in zip(smp.texel[inside], smp.triangle[inside]):
+            tris_per_texel.setdefault(int(t), set()).add(int(tri))
+        on_diagonal = [tris_per_texel[int(t)] for t in diagonal]
+        if centre_triangle:
+            assert max(len(v) for v in tris_per_texel.values()) == 1
+            assert all(v == {upper} for v in on_diagonal)
+            assert np.bincount(smp.texel[inside], minlength=256).min() >= 1
+        else:
+            assert all(len(v) == 2 for v in on_diagonal)
 
 
 # --------------------------------------------------------------------------------------------
