@@ -11,8 +11,7 @@ the UV map "BenchLightmap", then
     core.lightmap.bake_lightmaps on the same layout, LIGHT values), recording seconds and the
     error of bench.metrics (per object relative RMSE, median and area-weighted mean).
 Seconds: Cycles' = the bake calls only (bench.cycles_bake); ours = solve + lightmap bake (the
-unwrap is shared, its time reported apart). Both on the same 2-core machine; Cycles with 2
-threads, ours with 1 (core.Settings' default: a second thread buys nothing, see its docstring).
+unwrap is shared, its time reported apart). Both on the same 2-core machine, 2 threads.
 
 References (not the sweep points, which are timed afresh) are cached in bench/cache/ (keyed by scene, density, samples, seed, Blender version).
 Results go to bench/cache/results_<scene>.json; ``--report`` (or the end of a full run) writes
@@ -404,7 +403,7 @@ def write_report(results):
         "fill the same texels. Cycles: DIFFUSE bake, Direct + Indirect (light only, no Color), CPU, "
         f"2 threads, clamping off, adaptive sampling off, {BOUNCES} bounces, seconds = the bake "
         "calls only. Ours: `core.solve` with `Settings.from_quality(...)` + "
-        "`core.lightmap.bake_lightmaps` (LIGHT), 1 thread (core.Settings' default), seconds = solve "
+        "`core.lightmap.bake_lightmaps` (LIGHT), 2 threads (core.Settings' default), seconds = solve "
         "+ lightmap bake (the shared unwrap "
         "is listed apart). Error (bench/metrics.py): per object, RMSE over the texels both bakes "
         "cover divided by the reference's mean there; median and area-weighted mean over objects.",

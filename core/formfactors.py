@@ -22,6 +22,9 @@ from .mesh import bary_to_points
 
 # Live pairs per numpy slice: temporaries of a few MB stay in cache.
 _SLICE = 16384
+# Pairs x rays below which a block runs on one thread: smaller blocks lose more to the GIL (numpy
+# and embreex hand it back and forth) than the second core gains.
+_SPLIT_WORK = 4_000_000
 
 
 def _dot(a, b):
@@ -188,7 +191,7 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     both release the GIL).
     """
     R = len(x)
-    if threads > 1 and R >= 256:
+    if threads > 1 and R >= 256 and R * len(src_vertices) * max(int(samples), 1) >= _SPLIT_WORK:
         from .raycast import thread_pool
         parts = np.array_split(np.arange(R), threads)
         rngs = rng.spawn(threads)

@@ -49,7 +49,7 @@ class RayCaster:
     corners : (T, 3, 3) float, metres; the triangles that rays can hit.
     ids : (T,) int, what ``intersect`` reports for a hit on each triangle (default arange).
     centre, scale : the similarity that maps metres to Embree's unit box (default: from corners).
-    threads : worker threads per query (1: see core.Settings.threads).
+    threads : worker threads per query (core.Settings.threads).
     """
 
     def __init__(self, corners, ids=None, centre=None, scale=None, threads=1):

@@ -70,9 +70,10 @@ class Settings:
     gap_cuts : cut the surface behind a gap (an emitter 1 cm under a ceiling) along the outline of
     what lies in front, so no patch straddles it (False: fine patches on the gap's tiles instead).
     light_samples : shadow rays per receiver for soft point/spot/sun lights; sky_samples : rays for
-    the sky. threads : ray-casting threads, default 1: embreex and numpy's small blocks contend for
-    the GIL, so 2 threads made PREVIEW on the Cornell box slower (1.3-1.6 s against 1.0-1.05 s)
-    and the computer room no faster (21 s against 22.6 s). memory_budget : bytes the solve may allocate.
+    the sky. threads : ray-casting threads for large form-factor blocks (smaller ones run on one:
+    with embreex and numpy handing the GIL back and forth, splitting every block made PREVIEW on
+    the Cornell box slower, 1.3-1.6 s against 1.0 s; PRODUCTION's solve takes 37 s with 2
+    threads, 46 s with 1). memory_budget : bytes the solve may allocate.
     gap_rim : where a side is cut along a gap's outline, cut it again this many gap heights inside
     the outline (0 = not): the light that escapes a gap comes from its rim, darker than its inside.
     near_detail : rounds of the near-field correction (``_NearDetail``): a receiver close to a
@@ -100,7 +101,7 @@ class Settings:
     overshoot: float = 1.0
     light_samples: int = 16
     sky_samples: int = 64
-    threads: int = 1
+    threads: int = 2
     memory_budget: int = 4 << 30
     element_fraction: float = 1 / 25
     fallback: bool = True
