@@ -11,7 +11,7 @@ the UV map "BenchLightmap", then
     core.lightmap.bake_lightmaps on the same layout, LIGHT values), recording seconds and the
     error of bench.metrics (per object relative RMSE, median and area-weighted mean).
 Seconds: Cycles' = the bake calls only (bench.cycles_bake); ours = solve + lightmap bake (the
-unwrap is shared, its time reported apart). Both on the same 2-core machine, 2 threads.
+unwrap is shared, its time reported apart); points under 10 s are the median of 3 runs. Both on the same 2-core machine, 2 threads.
 
 References (not the sweep points, which are timed afresh) are cached in bench/cache/ (keyed by scene, density, samples, seed, Blender version).
 Results go to bench/cache/results_<scene>.json; ``--report`` (or the end of a full run) writes
@@ -48,6 +48,10 @@ CACHE = ROOT / "bench" / "cache"
 DOCS = ROOT / "docs"
 UV_NAME = "BenchLightmap"
 BOUNCES = 64
+# A point whose first run takes under REPEAT_BELOW seconds (either baker) is run REPEATS times and
+# its median time reported: a one-second point moved by 40 % between runs on this shared machine.
+REPEATS = 3
+REPEAT_BELOW = 10.0
 
 # Per scene: the .blend, the lightmap density (texels per metre), the reference's samples, the
 # Cycles sample counts to sweep and our presets (name, core.Settings.from_quality args).
@@ -231,8 +235,11 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
             out["cycles"].append(done[spp])
             continue
         img, mask, secs = cycles_bake(p, spp, seed=1, cache=False)    # timed afresh every run
+        runs = [secs] + [cycles_bake(p, spp, seed=1, cache=False)[2]
+                         for _ in range(REPEATS - 1 if secs < REPEAT_BELOW else 0)]
+        secs = float(np.median(runs))
         e = errors(p, img, mask, ref_img, ref_mask)
-        out["cycles"].append(dict(spp=spp, seconds=secs, error_median=e.median,
+        out["cycles"].append(dict(spp=spp, seconds=secs, runs=runs, error_median=e.median,
                                   error_area=e.area_weighted, per_object=e.per_object,
                                   mean_ratio=e.mean_ratio, load=os.getloadavg()[0]))
         log(f"{name}: Cycles {spp:6d} spp {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
@@ -247,12 +254,14 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
             out["ours"].append(done[quality])
             continue
         img, mask, secs, stats = ours_bake(p, quality)
+        runs = [secs] + [ours_bake(p, quality)[2] for _ in range(REPEATS - 1 if secs < REPEAT_BELOW else 0)]
+        secs = float(np.median(runs))
         e = errors(p, img, mask, ref_img, ref_mask)
         # Keep our images beside the reference's for diagnosis (bench/cache, not committed).
         np.savez_compressed(CACHE / f"ours_{name}_{quality}.npz", names=np.array(list(img)),
                             **{f"img_{i}": img[n] for i, n in enumerate(img)},
                             **{f"mask_{i}": mask[n] for i, n in enumerate(img)})
-        out["ours"].append(dict(quality=quality, seconds=secs, error_median=e.median,
+        out["ours"].append(dict(quality=quality, seconds=secs, runs=runs, error_median=e.median,
                                 error_area=e.area_weighted, per_object=e.per_object,
                                 mean_ratio=e.mean_ratio, load=os.getloadavg()[0], **stats))
         log(f"{name}: ours {quality:10s} {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
@@ -405,7 +414,8 @@ def write_report(results):
         "calls only. Ours: `core.solve` with `Settings.from_quality(...)` + "
         "`core.lightmap.bake_lightmaps` (LIGHT), 2 threads (core.Settings' default), seconds = solve "
         "+ lightmap bake (the shared unwrap "
-        "is listed apart). Error (bench/metrics.py): per object, RMSE over the texels both bakes "
+        f"is listed apart). A point whose first run takes under {REPEAT_BELOW:g} s is run {REPEATS} times "
+        "and its median time listed (either baker). Error (bench/metrics.py): per object, RMSE over the texels both bakes "
         "cover divided by the reference's mean there; median and area-weighted mean over objects.",
         "",
         "Reference check: the reference is baked at N samples (seed 0) and again at N/4 (seed 2). "

@@ -95,6 +95,9 @@ class LightmapSettings:
     corner_reach : how far from such a surface, in texels (typical 0.75: the texels on the corner;
         1.5 cost the computer room 60 % more bake time for a worse median); in metres this times
         the texel's size, at most one element size.
+    valid_fraction : a texel keeps its samples only if at least this fraction of them passed the
+        leak tests, [0, 1]; typical 0.5. Below it the texel counts as inside geometry and takes
+        its visible neighbours' value (0: any visible sample sets the texel).
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
         hit back faces of non-emissive triangles, (0, 1]; typical 0.75 (a single-sided wall covers about
@@ -126,6 +129,7 @@ class LightmapSettings:
     gap_gather: bool = True
     corner_gather: bool = True
     corner_reach: float = 0.75
+    valid_fraction: float = 0.5
     leak_rays: int = 16
     backface_fraction: float = 0.75
     fill_rings: int = 2
@@ -148,6 +152,8 @@ class LightmapSettings:
             raise InputError(f"bake_type: expected one of {BAKE_TYPES}, got {self.bake_type!r}")
         if not (0 < float(self.footprint) <= 1):
             raise InputError(f"footprint: expected (0, 1], got {self.footprint!r}")
+        if not (0 <= float(self.valid_fraction) <= 1):
+            raise InputError(f"valid_fraction: expected [0, 1], got {self.valid_fraction!r}")
         if not (0 < float(self.backface_fraction) <= 1):
             raise InputError(f"backface_fraction: expected (0, 1], got {self.backface_fraction!r}")
         for oid, tpm in dict(self.object_texels_per_meter).items():
@@ -667,6 +673,59 @@ def _box_overlaps_triangle(cx, cy, half, a, b, c):
     return ok
 
 
+def _sample_partial_texels(texels, tris, W, uv, S, footprint):
+    """Subsamples of the part of each texel's footprint that its centre's triangle covers.
+
+    texels (n,) flat texel indices, tris (n,) their centres' triangles (rows of ``uv``), uv (T, 3, 2)
+    texel coordinates, S the regular grid's side, footprint as in ``rasterize``. The part is found
+    on a 4S x 4S grid over the footprint; then a G x G grid is laid over its bounding box, G the
+    smallest of S..4S that puts at least S^2 points inside (4S: all that land). A strip half a
+    texel wide so gets S^2 points spread over it, not two of the regular grid's.
+    Returns (texel (m,), triangle (m,), bary (m, 3)).
+    """
+    a, b, c = uv[tris, 0], uv[tris, 1], uv[tris, 2]
+    iy, ix = np.divmod(texels, W)
+    lo_f, hi_f = 0.5 - 0.5 * footprint, 0.5 + 0.5 * footprint
+
+    def grid(x0, x1, y0, y1, G, which):
+        t = (np.arange(G) + 0.5) / G
+        gx = x0[:, None, None] + (x1 - x0)[:, None, None] * t[None, None, :]
+        gy = y0[:, None, None] + (y1 - y0)[:, None, None] * t[None, :, None]
+        pts = np.stack(np.broadcast_arrays(gx, gy), -1).reshape(len(x0), G * G, 2)
+        rep = np.repeat(which, G * G)
+        bary = _barycentric(pts.reshape(-1, 2), a[rep], b[rep], c[rep])
+        return bary.reshape(len(x0), G * G, 3), (bary >= -1e-9).all(axis=1).reshape(len(x0), G * G), pts
+
+    # The covered part's bounding box, from a fine grid over the footprint.
+    F = 4 * S
+    one = np.ones(len(texels))
+    _, inside, pts = grid(ix + lo_f * one, ix + hi_f * one, iy + lo_f * one, iy + hi_f * one, F,
+                          np.arange(len(texels)))
+    h = 0.5 * footprint / F
+    big = np.where(inside[..., None], pts, np.nan)
+    with np.errstate(invalid="ignore"):
+        x0 = np.clip(np.nanmin(big[..., 0], axis=1) - h, ix + lo_f, ix + hi_f)
+        x1 = np.clip(np.nanmax(big[..., 0], axis=1) + h, ix + lo_f, ix + hi_f)
+        y0 = np.clip(np.nanmin(big[..., 1], axis=1) - h, iy + lo_f, iy + hi_f)
+        y1 = np.clip(np.nanmax(big[..., 1], axis=1) + h, iy + lo_f, iy + hi_f)
+    found = inside.any(axis=1)
+    out_t, out_tri, out_b = [], [], []
+    todo = np.flatnonzero(found)
+    for G in range(S, 4 * S + 1):
+        if todo.size == 0:
+            break
+        bary, ins, _ = grid(x0[todo], x1[todo], y0[todo], y1[todo], G, todo)
+        done = (ins.sum(axis=1) >= S * S) | (G == 4 * S)
+        r, k = np.nonzero(ins & done[:, None])
+        out_t.append(texels[todo][r])
+        out_tri.append(tris[todo][r])
+        out_b.append(bary[r, k])
+        todo = todo[~done]
+    if not out_t:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
+    return np.concatenate(out_t), np.concatenate(out_tri), np.concatenate(out_b)
+
+
 def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int = 2,
               footprint: float = 1.0, centre_triangle: bool = False) -> TexelSamples:
     """Subsample every texel of image ``atlas_index`` that its triangles cover or bilinear lookups touch.
@@ -734,6 +793,20 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
         own = centre_tri[s_texel]
         keep = (own < 0) | (own == s_tri)
         s_tri, s_texel, s_bary = s_tri[keep], s_texel[keep], s_bary[keep]
+        # Texels left with fewer than S^2 subsamples (the centre's triangle covers part of the
+        # footprint: a thin strip, a chart's border) sample that part alone, so their value is a
+        # mean over it, not one or two points (sun room, a table leg's 4 cm faces: 31 % -> 11 %).
+        counts = np.bincount(s_texel, minlength=H * W)
+        sparse = np.flatnonzero((centre_tri >= 0) & (counts < S * S))
+        if sparse.size:
+            texel_f, tri_f, bary_f = _sample_partial_texels(sparse, centre_tri[sparse], W, uv, S, footprint)
+            n_new = np.bincount(texel_f, minlength=H * W)
+            redo = sparse[n_new[sparse] > counts[sparse]]
+            drop = np.isin(s_texel, redo)
+            take = np.isin(texel_f, redo)
+            s_tri = np.concatenate([s_tri[~drop], tri_f[take]])
+            s_texel = np.concatenate([s_texel[~drop], texel_f[take]])
+            s_bary = np.concatenate([s_bary[~drop], bary_f[take]])
         lonely = np.flatnonzero(centre_tri >= 0)
         lonely = lonely[np.bincount(s_texel, minlength=H * W)[lonely] == 0]
         s_tri = np.concatenate([s_tri, centre_tri[lonely]])
@@ -1425,6 +1498,12 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         step(base + 0.1 / n_img, f"lightmap {a + 1}/{n_img}: leak tests")
         t0 = time.perf_counter()
         keep = fix_leaks(scene, smp, settings, rays)
+        if settings.leak_fix and settings.valid_fraction > 0:
+            # A texel whose samples lie mostly inside geometry is left to the fill, as one whose
+            # samples all do: a sliver of visible floor at a cabinet's foot would set it alone.
+            n_all = np.bincount(smp.texel, minlength=W * H)
+            n_kept = np.bincount(smp.texel[keep], minlength=W * H)
+            keep &= (n_kept >= settings.valid_fraction * np.maximum(n_all, 1))[smp.texel]
         timings["leaks"] += time.perf_counter() - t0
         stats["dropped_inside"] += int(np.count_nonzero(~keep))
         stats["samples"] += int(keep.size)
