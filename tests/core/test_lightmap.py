@@ -166,6 +166,33 @@ def test_box_on_floor_no_light_under_it_no_dark_halo(angle):
     assert floor_map.image[under].max() < 1e-3
 
 
+def test_texel_mostly_under_a_box_goes_to_the_fill():
+    # The 17-degree box: a texel whose centre lies just inside the box's outline has most of its
+    # footprint (+-1/4 texel) under the box; it is left to the fill (LightmapSettings.valid_fraction)
+    # instead of being set by its few visible samples. One whose centre lies just outside keeps
+    # its samples. Texels within half a texel of a box corner are left out (the outline bends).
+    scene, res = box_on_floor_bake(angle=17.0)
+    (floor_map,) = res.lightmaps
+    layout = res.unwrap
+    W, H = layout.atlases[0].width, layout.atlases[0].height
+    texel_m = 1.0 / 16.0
+    rows = np.flatnonzero(layout.triangle_atlas == 0)
+    uvs, xyz = layout.triangle_uv[rows].reshape(-1, 2), scene.corners[rows].reshape(-1, 3)
+    coef, *_ = np.linalg.lstsq(np.c_[uvs, np.ones(len(uvs))], xyz[:, :2], rcond=None)
+    U, V = np.meshgrid((np.arange(W) + 0.501) / W, (np.arange(H) + 0.502) / H)
+    centre_xy = np.c_[U.ravel(), V.ravel(), np.ones(U.size)] @ coef
+    d = (_inside_box_distance(centre_xy, 17.0) / texel_m).reshape(H, W)
+    a = np.radians(17.0)
+    corners = np.array([[np.cos(a) * x - np.sin(a) * y, np.sin(a) * x + np.cos(a) * y]
+                        for x in (-0.5, 0.5) for y in (-0.5, 0.5)])
+    far = (np.linalg.norm(centre_xy[:, None, :] - corners[None], axis=2).min(axis=1) > 0.5 * texel_m).reshape(H, W)
+    just_in = far & (d > 0.08) & (d < 0.25) & floor_map.centre_inside
+    just_out = far & (d < -0.08) & (d > -0.25) & floor_map.centre_inside
+    assert just_in.sum() >= 5 and just_out.sum() >= 5
+    assert not np.any(floor_map.kind[just_in] == lm.KIND_COVERED)
+    assert np.all(floor_map.kind[just_out] == lm.KIND_COVERED)
+
+
 # --------------------------------------------------------------------------------------------
 # Dilation and seams (with a smooth made-up light field: no solve needed)
 # --------------------------------------------------------------------------------------------
@@ -341,7 +368,14 @@ def test_texel_samples_only_its_centres_triangle_as_cycles_does():
         if centre_triangle:
             assert max(len(v) for v in tris_per_texel.values()) == 1
             assert all(v == {upper} for v in on_diagonal)
-            assert np.bincount(smp.texel[inside], minlength=256).min() >= 1
+            # The half of the footprint the centre's triangle covers gets a full set of samples
+            # spread over it: its centroid lies 1/6 of the footprint (0.5 texel) up and left.
+            counts = np.bincount(smp.texel[inside], minlength=256)
+            assert counts.min() >= 16
+            for t in diagonal[1:-1]:
+                mine = inside & (smp.texel == t)
+                offset = smp.xy[mine].mean(axis=0) - (np.array([t % 16, t // 16]) + 0.5)
+                assert np.allclose(offset, [-0.5 / 6, 0.5 / 6], atol=0.02), offset
         else:
             assert all(len(v) == 2 for v in on_diagonal)
 
