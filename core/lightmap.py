@@ -96,7 +96,7 @@ class LightmapSettings:
         1.5 cost the computer room 60 % more bake time for a worse median); in metres this times
         the texel's size, at most one element size.
     valid_fraction : a texel keeps its samples only if at least this fraction of them passed the
-        leak tests, [0, 1]; typical 0.5. Below it the texel counts as inside geometry and takes
+        inside tests of ``fix_leaks``, [0, 1]; typical 0.5. Below it the texel counts as inside geometry and takes
         its visible neighbours' value (0: any visible sample sets the texel).
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
@@ -793,11 +793,14 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
         own = centre_tri[s_texel]
         keep = (own < 0) | (own == s_tri)
         s_tri, s_texel, s_bary = s_tri[keep], s_texel[keep], s_bary[keep]
-        # Texels left with fewer than S^2 subsamples (the centre's triangle covers part of the
-        # footprint: a thin strip, a chart's border) sample that part alone, so their value is a
-        # mean over it, not one or two points (sun room, a table leg's 4 cm faces: 31 % -> 11 %).
+        # Texels left with at most one subsample (the centre's triangle covers a sliver of the
+        # footprint: a thin strip, a chart's corner) sample that sliver alone, so their value is
+        # a mean over it, not one point (sun room, a table leg's 4 cm faces: 31 % -> 10 %). Not
+        # for texels with two or more: their extra points would land on the contact lines along
+        # chart borders, where the gathered light is least accurate (computer room desks under
+        # their keyboards: 7.1 % -> 10.5 % when every partial texel was resampled).
         counts = np.bincount(s_texel, minlength=H * W)
-        sparse = np.flatnonzero((centre_tri >= 0) & (counts < S * S))
+        sparse = np.flatnonzero((centre_tri >= 0) & (counts <= min(1, S * S - 1)))
         if sparse.size:
             texel_f, tri_f, bary_f = _sample_partial_texels(sparse, centre_tri[sparse], W, uv, S, footprint)
             n_new = np.bincount(texel_f, minlength=H * W)
@@ -999,6 +1002,8 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     """(S,) bool keep-mask: False for samples inside or behind geometry, or cut off from their texel.
 
     Three tests, all with rays:
+    Samples of a texel that has fewer than ``valid_fraction`` of its samples left after tests 1
+    and 2 are all dropped (the texel goes to the fill).
     1. Inside: ``leak_rays`` stratified cosine rays over the sample's front hemisphere; if at least
        ``backface_fraction`` of them hit back faces of non-emissive triangles, the sample lies inside
        geometry (under a box standing on it, inside a wall crossing it) and is dropped.
@@ -1044,6 +1049,12 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         if closed is not None:
             buried += _buried(scene, closed, origin, d)
     keep = (back < settings.backface_fraction * K) & (buried < settings.backface_fraction * K)
+    if settings.valid_fraction > 0:
+        # A texel whose samples lie mostly inside geometry is left to the fill, as one whose
+        # samples all do: a sliver of visible floor at a cabinet's foot would set it alone.
+        n_all = np.bincount(samples.texel, minlength=samples.width * samples.height)
+        n_kept = np.bincount(samples.texel[keep], minlength=samples.width * samples.height)
+        keep &= (n_kept >= settings.valid_fraction * np.maximum(n_all, 1))[samples.texel]
 
     # Coherence: each texel's anchor is its kept sample nearest the texel centre.
     W = samples.width
@@ -1498,12 +1509,6 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         step(base + 0.1 / n_img, f"lightmap {a + 1}/{n_img}: leak tests")
         t0 = time.perf_counter()
         keep = fix_leaks(scene, smp, settings, rays)
-        if settings.leak_fix and settings.valid_fraction > 0:
-            # A texel whose samples lie mostly inside geometry is left to the fill, as one whose
-            # samples all do: a sliver of visible floor at a cabinet's foot would set it alone.
-            n_all = np.bincount(smp.texel, minlength=W * H)
-            n_kept = np.bincount(smp.texel[keep], minlength=W * H)
-            keep &= (n_kept >= settings.valid_fraction * np.maximum(n_all, 1))[smp.texel]
         timings["leaks"] += time.perf_counter() - t0
         stats["dropped_inside"] += int(np.count_nonzero(~keep))
         stats["samples"] += int(keep.size)

@@ -166,6 +166,19 @@ def test_box_on_floor_no_light_under_it_no_dark_halo(angle):
     assert floor_map.image[under].max() < 1e-3
 
 
+def test_a_sliver_of_a_texel_is_sampled_along_its_length():
+    # A triangle 0.1 texel wide and a texel tall inside texel (3, 3): none or one of the regular
+    # 2 x 2 points (+-1/8 texel) lands on it; the sliver sampler puts 4 points on it, spread over
+    # the part of it inside the footprint (+-1/4 texel: y from 3.25 to 3.75).
+    uv = np.array([[[3.5, 2.9], [3.6, 2.9], [3.6, 4.1]]])
+    texel, tri, bary = lm._sample_partial_texels(np.array([3 * 8 + 3]), np.array([0]), 8, uv, 2, 0.5)
+    assert len(texel) >= 4 and np.all(texel == 27) and np.all(tri == 0)
+    assert np.all(bary >= -1e-9)
+    xy = np.einsum("nk,kd->nd", bary, uv[0])
+    assert np.all((xy >= 3.25 - 1e-9) & (xy <= 3.75 + 1e-9))
+    assert xy[:, 1].max() - xy[:, 1].min() > 0.25
+
+
 def test_texel_mostly_under_a_box_goes_to_the_fill():
     # The 17-degree box: a texel whose centre lies just inside the box's outline has most of its
     # footprint (+-1/4 texel) under the box; it is left to the fill (LightmapSettings.valid_fraction)
@@ -368,14 +381,14 @@ def test_texel_samples_only_its_centres_triangle_as_cycles_does():
         if centre_triangle:
             assert max(len(v) for v in tris_per_texel.values()) == 1
             assert all(v == {upper} for v in on_diagonal)
-            # The half of the footprint the centre's triangle covers gets a full set of samples
-            # spread over it: its centroid lies 1/6 of the footprint (0.5 texel) up and left.
+            # The half of the footprint the centre's triangle covers keeps the regular points on
+            # it: their centroid lies near that half's, 1/6 of the footprint up and left.
             counts = np.bincount(smp.texel[inside], minlength=256)
-            assert counts.min() >= 16
+            assert counts.min() >= 6
             for t in diagonal[1:-1]:
                 mine = inside & (smp.texel == t)
                 offset = smp.xy[mine].mean(axis=0) - (np.array([t % 16, t // 16]) + 0.5)
-                assert np.allclose(offset, [-0.5 / 6, 0.5 / 6], atol=0.02), offset
+                assert np.allclose(offset, [-0.5 / 6, 0.5 / 6], atol=0.03), offset
         else:
             assert all(len(v) == 2 for v in on_diagonal)
 
@@ -522,7 +535,8 @@ def test_thin_wall_on_a_floor_keeps_its_sides_apart():
     expect = d[:, 2] / r / r ** 2   # H = I cos / r^2
     assert np.percentile(np.abs(value[lit] - expect) / expect, 99) < 0.05
     # The texels the wall cuts hold one side's light, not a mix of both (a mix is a leak).
-    smp = lm.rasterize(scene, lay, 0, supersample=2)
+    st = lm.LightmapSettings()
+    smp = lm.rasterize(scene, lay, 0, st.supersample, st.footprint, st.centre_triangle)   # as the bake
     inside = ~smp.clamped
     side = smp.position[:, 0] > 0.06
     W = lay.atlases[0].width
