@@ -85,6 +85,9 @@ def remove_result_objects(scene):
         count += 1
         if mesh is not None and mesh.users == 0 and RESULT_KEY in mesh.keys():
             bpy.data.meshes.remove(mesh)
+    # A result mesh whose object was never made (a write that failed between the two).
+    for mesh in [m for m in bpy.data.meshes if RESULT_KEY in m.keys() and m.users == 0]:
+        bpy.data.meshes.remove(mesh)
     for coll in [c for c in bpy.data.collections if _is_results_collection(c, scene)]:
         if len(coll.all_objects) == 0 and len(coll.children) == 0:
             bpy.data.collections.remove(coll)
@@ -178,6 +181,7 @@ def _results_collection(scene):
 def _new_mesh(name, positions, faces, values):
     """A mesh from (N, 3) positions, (F, 3) triangles and (N, 3) POINT colours, via foreach_set."""
     mesh = bpy.data.meshes.new(name)
+    mesh[RESULT_KEY] = 1                 # first: a failure below still leaves it to the clearing
     N, F = len(positions), len(faces)
     mesh.vertices.add(N)
     mesh.vertices.foreach_set("co", positions.astype(np.float32).ravel())
@@ -231,9 +235,96 @@ def write_element_meshes(context, info, solution, bake_type):
     return [f"Added {made} element mesh{'es' if made != 1 else ''} to the '{coll.name}' collection"]
 
 
+class _PreviousResults:
+    """The Color Attributes outputs of earlier bakes, set aside while a new bake writes its own.
+
+    ``take`` copies every bake-made attribute (values, type, domain, markers, and whether it was
+    the active and render colour) and moves the result objects' marker aside, so the new write's
+    clearing leaves them (they stay where they are, under their names, until the write is done);
+    ``restore`` puts the attributes and markers back after the new write failed and was removed;
+    ``discard`` deletes the set-aside objects after it succeeded and gives the new ones their
+    names back (they were made while the old ones held them: 'Floor_radiosity.001').
+    """
+
+    ASIDE = "radiosity_result_previous"
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.attributes = []
+        self.objects = []
+
+    @classmethod
+    def take(cls, scene):
+        prev = cls(scene)
+        for mesh in _scene_meshes(scene):
+            if ATTR_KEY not in mesh.keys():
+                continue
+            colours = mesh.color_attributes
+            attr = colours.get(mesh[ATTR_KEY])
+            if attr is None:
+                continue
+            buf = np.empty(len(attr.data) * 4, np.float32)
+            attr.data.foreach_get("color", buf)
+            prev.attributes.append(dict(
+                mesh=mesh, name=attr.name, data_type=attr.data_type, domain=attr.domain, values=buf,
+                props={k: mesh[k] for k in (ATTR_KEY, PREV_ACTIVE_KEY, PREV_RENDER_KEY) if k in mesh.keys()},
+                active=colours.active_color_name == attr.name,
+                render=getattr(colours, "default_color_name", None) == attr.name))
+        for ob in [ob for ob in scene.objects if RESULT_KEY in ob.keys()]:
+            ob[cls.ASIDE] = ob[RESULT_KEY]
+            del ob[RESULT_KEY]
+            prev.objects.append(ob)
+        return prev
+
+    def restore(self):
+        for ob in self.objects:
+            ob[RESULT_KEY] = ob[self.ASIDE]
+            del ob[self.ASIDE]
+        for a in self.attributes:
+            mesh = a["mesh"]
+            attr = mesh.color_attributes.new(a["name"], a["data_type"], a["domain"])
+            attr.data.foreach_set("color", a["values"])
+            for k, v in a["props"].items():
+                mesh[k] = v
+            if a["active"]:
+                mesh.color_attributes.active_color_name = attr.name
+            if a["render"]:
+                _set_render_colour(mesh.color_attributes, attr.name)
+            mesh.update()
+
+    def discard(self):
+        for ob in self.objects:
+            mesh = ob.data
+            bpy.data.objects.remove(ob, do_unlink=True)
+            if mesh is not None and mesh.users == 0 and RESULT_KEY in mesh.keys():
+                bpy.data.meshes.remove(mesh)
+        for coll in [c for c in bpy.data.collections if _is_results_collection(c, self.scene)]:
+            if len(coll.all_objects) == 0 and len(coll.children) == 0:
+                bpy.data.collections.remove(coll)
+        for ob in [ob for ob in self.scene.objects if RESULT_KEY in ob.keys()]:
+            for block in (ob, ob.data):
+                base, dot, num = block.name.rpartition(".")
+                if dot and num.isdigit() and len(num) == 3:
+                    block.name = base           # Blender keeps the suffix if the name is taken
+
+
 def write_vertex_colors(context, info, solution, props):
-    """Replace the Color Attributes outputs of earlier bakes with this solution's. Returns notes."""
-    clear_vertex_results(context.scene)
-    if props.vertex_mode == 'ELEMENT_MESH':
-        return write_element_meshes(context, info, solution, props.bake_type)
-    return write_mesh_vertices(context, info, solution, props.bake_type)
+    """Replace the Color Attributes outputs of earlier bakes with this solution's. Returns notes.
+
+    All or nothing: if the write fails, what it added is removed and the earlier bake's outputs
+    are put back as they were, then the error propagates.
+    """
+    scene = context.scene
+    previous = _PreviousResults.take(scene)
+    try:
+        clear_vertex_results(scene)
+        if props.vertex_mode == 'ELEMENT_MESH':
+            notes = write_element_meshes(context, info, solution, props.bake_type)
+        else:
+            notes = write_mesh_vertices(context, info, solution, props.bake_type)
+    except BaseException:
+        clear_vertex_results(scene)
+        previous.restore()
+        raise
+    previous.discard()
+    return notes

@@ -267,7 +267,9 @@ def finish(context, job, output, progress=None, cancel=None):
 
     progress / cancel: "write-back: ..." steps; cancel is honoured up to the moment the file (or
     the output folder) would change. An error while writing removes what this write-back added,
-    restores the previous lightmap files and raises ``BakeFailed``.
+    puts the previous bake's colour attributes and element meshes back (lightmaps: restores the
+    previous lightmap files; their images and material hooks in the .blend are removed) and
+    raises ``BakeFailed``.
     """
     core = get_core()
     step = _steps(progress, cancel, "writing the results")
@@ -281,11 +283,8 @@ def finish(context, job, output, progress=None, cancel=None):
     try:
         if job.options.target == 'VERTEX_COLORS':
             step(1.0, "write-back: colour attributes")      # the last moment to cancel
-            try:
-                notes = apply.write_vertex_colors(context, job.info, solution, job.options)
-            except BaseException:
-                apply.clear_vertex_results(context.scene)  # no half-written results
-                raise
+            # All or nothing: on an error the earlier bake's outputs are put back.
+            notes = apply.write_vertex_colors(context, job.info, solution, job.options)
         else:
             # ``step`` reports and checks cancel; apply_lightmaps calls it only before the point
             # where files or the .blend change.
@@ -296,7 +295,8 @@ def finish(context, job, output, progress=None, cancel=None):
         raise
     except Exception as exc:
         lost = ("the previous bake's results were removed from the file (its lightmap files are kept)"
-                if had_results else "nothing was changed")
+                if had_results and job.options.target != 'VERTEX_COLORS' else
+                "the previous bake's results are as they were" if had_results else "nothing was changed")
         raise BakeFailed(f"Bake failed during writing the results: {type(exc).__name__}: {exc}; {lost}") from exc
     return notes + list(getattr(solution.stats, "warnings", []) or [])
 

@@ -144,6 +144,19 @@ def test_switching_modes_replaces_previous_outputs(sample):
     assert not [ob for ob in bpy.data.objects if "radiosity_result" in ob.keys()]
 
 
+def test_element_mesh_rebake_replaces_the_objects_under_their_names(sample):
+    # The new element meshes are made while the old ones still exist (so a failed write can put
+    # them back); once the old ones are gone the new ones take their names, not 'Floor_radiosity.001'.
+    scene = sample("cornell_box", vertex_mode='ELEMENT_MESH', **FAST)
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    first = sorted(ob.name for ob in scene.objects if "radiosity_result" in ob.keys())
+    assert bpy.ops.radiosity.bake() == {'FINISHED'}
+    second = [ob for ob in scene.objects if "radiosity_result" in ob.keys()]
+    assert sorted(ob.name for ob in second) == first
+    assert all(ob.data.name == ob.name for ob in second)
+    assert len([c for c in bpy.data.collections if c.name.startswith("Radiosity Results")]) == 1
+
+
 @pytest.mark.parametrize("mode", ["MESH_VERTICES", "ELEMENT_MESH"])
 def test_clear_removes_everything_and_keeps_user_data(sample, mode):
     sample("cornell_box", vertex_mode=mode, **FAST)

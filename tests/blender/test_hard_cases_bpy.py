@@ -418,15 +418,16 @@ def test_exception_at_every_stage_is_named_and_changes_nothing(sample, tmp_path,
     assert full_state(out) == before
 
 
-@pytest.mark.parametrize("target", ["VERTEX_COLORS", "IMAGE_TEXTURES"])
-def test_rebake_failing_in_the_file_write_back_says_what_it_removed(sample, tmp_path, monkeypatch, target):
-    """A re-bake whose write into the .blend fails half-way (the second object): the previous
-    bake's results cannot be kept (they were being replaced), so they are removed completely, the
-    file is as before the first bake, and the message says so; lightmap files stay as the
-    previous bake wrote them."""
+@pytest.mark.parametrize("target,mode", [("VERTEX_COLORS", "MESH_VERTICES"), ("VERTEX_COLORS", "ELEMENT_MESH"),
+                                         ("IMAGE_TEXTURES", "MESH_VERTICES")])
+def test_rebake_failing_in_the_file_write_back_says_what_it_removed(sample, tmp_path, monkeypatch, target, mode):
+    """A re-bake whose write into the .blend fails half-way (the second object). Colour
+    attributes: the previous bake's outputs are put back exactly as they were and the message
+    says so. Lightmaps: the previous bake's images and hooks are removed completely (the file is
+    as before the first bake, and the message says so); its lightmap files stay as it wrote them."""
     from radiosity_addon import apply, lightmap_apply, operators
     out = tmp_path / "maps"
-    sample("white_room", target=target, output_dir=str(out), texels_per_meter=4.0, **FAST)
+    sample("white_room", target=target, vertex_mode=mode, output_dir=str(out), texels_per_meter=4.0, **FAST)
     pristine = full_state()
     job = operators.prepare(bpy.context)
     output = operators.compute(job)
@@ -435,8 +436,14 @@ def test_rebake_failing_in_the_file_write_back_says_what_it_removed(sample, tmp_
     assert full_state() != pristine
     owner, name = (apply, "_make_active") if target == 'VERTEX_COLORS' else (lightmap_apply, "hook_material")
     _raise_on_call(monkeypatch, owner, name, "injected failure", 1)
+    if target == 'VERTEX_COLORS':
+        first = full_state()
+        with pytest.raises(operators.BakeFailed, match="previous bake's results are as they were"):
+            operators.finish(bpy.context, job, output)
+        assert full_state() == first
+        return
     with pytest.raises(operators.BakeFailed, match="previous bake's results were removed"):
-        operators.finish(bpy.context, job, _brighter(output) if target == 'IMAGE_TEXTURES' else output)
+        operators.finish(bpy.context, job, _brighter(output))
     assert full_state() == pristine
     assert files_in(out) == files
 
