@@ -76,6 +76,10 @@ class Settings:
     threads, 46 s with 1). memory_budget : bytes the solve may allocate.
     gap_rim : where a side is cut along a gap's outline, cut it again this many gap heights inside
     the outline (0 = not): the light that escapes a gap comes from its rim, darker than its inside.
+    contact_levels : split levels for elements along a contact line, where another surface stands
+    on theirs (a box's foot on a floor, the floor round it), before the solve (0 = not): there the
+    light changes within millimetres. Each level splits the leaves within their own size of such a
+    surface (``_refine_contacts``).
     near_detail : rounds of the near-field correction (``_NearDetail``): a receiver close to a
     patch takes that patch's elements' radiance weighted by how much of its light each element
     gives, not the patch's mean (0 = off; 2 typical).
@@ -113,13 +117,17 @@ class Settings:
     merge_coplanar: bool = True
     near_detail: int = 2
     gap_rim: float = 2.0
+    contact_levels: int = 0
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 8, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
                         max_levels=0),
-        "MEDIUM": dict(element_fraction=1 / 16, rays_per_ff=4, emitter_rays=32, far_rays=2, adaptive=False),
-        "HIGH": dict(element_fraction=1 / 28, rays_per_ff=6, emitter_rays=64, far_rays=4, adaptive=False),
-        "PRODUCTION": dict(element_fraction=1 / 40, rays_per_ff=8, emitter_rays=128, far_rays=8, adaptive=False),
+        "MEDIUM": dict(element_fraction=1 / 16, rays_per_ff=4, emitter_rays=32, far_rays=2, adaptive=False,
+                       contact_levels=5),
+        "HIGH": dict(element_fraction=1 / 28, rays_per_ff=6, emitter_rays=64, far_rays=4, adaptive=False,
+                     contact_levels=5),
+        "PRODUCTION": dict(element_fraction=1 / 40, rays_per_ff=8, emitter_rays=128, far_rays=8, adaptive=False,
+                           contact_levels=5),
     }
 
     @classmethod
@@ -180,6 +188,7 @@ class Stats:
     refinement_levels: int = 0
     form_factor_rays: int = 0
     n_buried: int = 0
+    n_contact_split: int = 0
     closure: float = 0.0
     visibility_pairs_skipped: float = 0.0
     n_merged_triangles: int = 0
@@ -487,6 +496,71 @@ def _rim_lines(s, nA, flat, gap_h, uv, to_uv):
     inward = np.array([1.0 if meshm.inside_outline(p, uv) else -1.0 for p in mid_uv])
     shift = (s.gap_rim * gap_h * inward)[:, None, None] * m[:, None, :]
     return to_uv(flat + shift), lambda p, uv=uv: meshm.inside_outline(p, uv)
+
+
+def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size, directions=8,
+                     max_fraction=0.25, warnings=None):
+    """Split live leaf elements along contact lines, ``levels`` times; returns how many were split.
+
+    A leaf is split when one of ``directions`` rays from its centre along its surface, lifted 4
+    offsets off it, meets a surface within its size (longest edge) and one of the two objects is
+    smaller than 3 element sizes (a 5 cm cube on a floor: its faces and the floor round it; not a
+    room's own corners). Its children are tested again at their own size on the next level, so
+    the refinement narrows towards the line. At most ``max_fraction`` of the leaves (or 1000)
+    are split in all; the level that would pass that is not made (a warning says so).
+    """
+    total = 0
+    if int(levels) <= 0:
+        return 0
+    # Each object's size (its bounding box diagonal), and what counts as small: 3 element sizes.
+    oid = scene.object_id[scene.valid]
+    pts = scene.corners[scene.valid]
+    n_obj = int(scene.object_id.max()) + 1
+    lo = np.full((n_obj, 3), np.inf)
+    hi = np.full((n_obj, 3), -np.inf)
+    np.minimum.at(lo, oid, pts.min(axis=1))
+    np.maximum.at(hi, oid, pts.max(axis=1))
+    obj_size = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), np.inf)
+    small_object = 3.0 * element_size
+    budget = max(int(max_fraction * len(mesh.leaves)), 1000)
+    for _ in range(int(levels)):
+        leaves = mesh.leaves
+        leaves = leaves[mesh.element_live[leaves]]
+        if leaves.size == 0:
+            break
+        el = mesh.elements
+        v = el.vertices[leaves]
+        size = np.linalg.norm(v - np.roll(v, 1, axis=1), axis=2).max(axis=1)
+        n = el.normal[leaves]
+        # Two tangents per element and a random turn, so the rays spread evenly round the centre.
+        helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+        t = np.cross(n, helper)
+        t /= np.linalg.norm(t, axis=1, keepdims=True)
+        b = np.cross(n, t)
+        origin = el.centroid[leaves] + 4.0 * offset * n
+        turn = rng.random(len(leaves)) * 2 * np.pi / directions
+        own = obj_size[scene.object_id[el.tri[leaves]]]
+        hit = np.zeros(len(leaves), bool)
+        for k in range(directions):
+            todo = np.flatnonzero(~hit)
+            ang = turn[todo] + 2 * np.pi * k / directions
+            d = np.cos(ang)[:, None] * t[todo] + np.sin(ang)[:, None] * b[todo]
+            tri, dist = caster_all.intersect(origin[todo], d)
+            near = (tri >= 0) & (dist < size[todo])
+            # Only where one of the two objects is small against the elements: a room's own
+            # corners are resolved by its elements and the lightmap's corner gather.
+            small = np.minimum(own[todo], obj_size[scene.object_id[np.maximum(tri, 0)]]) < small_object
+            hit[todo] = near & small
+        if not hit.any():
+            break
+        if total + int(hit.sum()) > budget:
+            if warnings is not None:
+                warnings.append(f"contact refinement stopped at its bound ({total} of {len(mesh.leaves)} elements "
+                                f"split; a scene of many small objects: lower contact_levels or the element size)")
+            break
+        meshm.split_elements(scene, mesh, leaves[hit])
+        total += int(hit.sum())
+    return total
 
 
 def _occlusion_possible(scene, max_triangles=200):
@@ -884,6 +958,8 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     in_gap |= lit_gap
     mesh.patch_gap = in_gap
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
+    stats.n_contact_split = _refine_contacts(scene, mesh, caster_all, s.contact_levels, 2e-5 * scene.diagonal,
+                                             mesh_rng, s.element_size, warnings=stats.warnings)
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
     pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")

@@ -40,8 +40,10 @@ lightmap bake does):
            with MEDIUM's old, finer elements: 1600 elements now, 4399 then; with rims cut in
            this dark gap too it measured 1.1-1.2 %, but rims are kept for gaps with an emitter
            in front, where they pay; Cycles 16384 spp, noise 0.24 %)
-  cube     floor tile: mean 0.996, RMSE 1.8 %, ratio 0.59..3.16 (both ends: xfail; was 0.21..1.39);
-           cube sides: mean 1.016, RMSE 10.4 %, worst 5.0 (xfail; was 13.6 %, 5.5); top: exact
+  cube     with contact refinement (Settings.contact_levels, 5 at MEDIUM: the cube's faces and
+           the floor round it split towards the contact line, 3169 -> 4984 elements, solve 0.6
+           -> 1.0 s): floor tile mean 0.998, RMSE 1.1 %, ratio 0.71..1.28 (was 0.59..3.16); cube
+           sides mean 0.995, RMSE 1.9 %, ratio 0.85..1.22 (was 10.4 %, worst 5.0); top exact
            (Cycles 16384 spp, noise 0.05-0.19 %)
   ceiling  mean 0.996-0.997, RMSE 9.4-10.5 %, ratio 0.47..1.09 (RMSE and the low end xfail; was
            mean 0.975, RMSE 20-21 %, 0.56..1.16); on the light's outline ratio 0.96..1.09 (was
@@ -78,31 +80,17 @@ HOLE = 1 / 1.5           # nor below 1 / 1.5 x Cycles (a dark halo is a spike to
 RMSE_BOUND = {
     ("wedge", "WedgeFloor", "face"): 0.035,       # measured 2.60 % (1.84 % before this session)
     ("wedge", "WedgeLid", "face"): 0.035,         # measured 2.63 % (1.83 %)
-    ("cube", "FloorTile", "around"): 0.03,        # measured 1.76 %
-    ("cube", "Cube", "sides"): 0.05,              # measured 10.4 %: xfail
+    ("cube", "FloorTile", "around"): 0.03,        # measured 1.11 % (1.76 % before contact refinement)
+    ("cube", "Cube", "sides"): 0.035,             # measured 1.94 % (10.4 % before contact refinement)
     ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
     ("ceiling", "Ceiling", "away"): 0.05,         # measured 9.4-10.5 %: xfail
 }
 
 # Where we are outside the issue's bounds: (case, object, group, metric) -> the measured numbers.
-_CONTACT = ("the 5 cm cube's faces are one element each at MEDIUM and the floor's elements beside "
-            "it 9 cm: the light changes within millimetres of the contact line (Cycles: the sides "
-            "fall from 1.6-1.9 to 0.42-0.75 in their bottom 12 mm, the floor in the umbra beside "
-            "them reads 0.5-0.8), and neither the face's one element nor the gathered floor texels "
-            "(which see that element) can follow: it needs elements refined towards contact lines")
 _CEILING = ("the ceiling texels inside the light's footprint (H ~ 38 = 2.3 x the light's radiance, "
             "mostly interreflection in the 1 cm gap) hold most of the squared error (ratio "
             "0.86-1.09); a few texels just outside the outline read 0.47 x")
 XFAIL = {
-    ("cube", "FloorTile", "around", "hole"):
-        "measured lowest ratio 0.59 (mean 0.996, RMSE 1.8 % fine; was 0.21): " + _CONTACT,
-    ("cube", "FloorTile", "around", "spike"):
-        "measured worst ratio 3.16 (floor texels 3 mm from the cube's -X face, in its umbra: ours "
-        "1.5-1.9, Cycles 0.5-0.77; they take final gather now and see the face's one element, "
-        "which is too bright at its foot): " + _CONTACT,
-    ("cube", "Cube", "sides", "rmse"): "measured per-texel RMSE 10.4 % (Cycles' noise 0.19 %; mean "
-        "ratio 1.016): " + _CONTACT,
-    ("cube", "Cube", "sides", "spike"): "measured worst ratio 5.0 (bottom row of the -X face): " + _CONTACT,
     ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 9.4-10.5 % (R/G/B; Cycles' noise "
         "0.90 %; mean ratio 0.996-0.997): " + _CEILING,
     ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.47, outside the light's "

@@ -1,0 +1,72 @@
+"""Contact refinement (core.Settings.contact_levels): elements narrow towards the line where a
+small object stands on a surface, and nowhere else."""
+
+import numpy as np
+
+import core
+from core import samples
+
+
+def _cube_on_floor(cube=0.05):
+    floor = samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5))
+    block = samples.box((0.0, 0.0, 0.0), (cube, cube, cube), 0.0, (0.5, 0.5, 0.5))
+    lamp = samples.quad([(-0.2, -0.2, 1.0), (-0.2, 0.2, 1.0), (0.2, 0.2, 1.0), (0.2, -0.2, 1.0)], (0, 0, 0),
+                        (5.0, 5.0, 5.0))
+    return samples.scene_from_objects({"Floor": floor, "Cube": block, "Lamp": lamp})
+
+
+def _leaf_levels(sol, scene, object_id):
+    mesh = sol._mesh
+    leaves = mesh.leaves
+    mine = scene.object_id[mesh.elements.tri[leaves]] == object_id
+    return mesh.elements, leaves[mine], mesh.element_level[leaves[mine]]
+
+
+def test_elements_narrow_towards_a_small_cube_foot_and_only_there():
+    scene, names = _cube_on_floor()
+    base = core.solve(scene, core.Settings.from_quality("MEDIUM", contact_levels=0))
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM", contact_levels=4))
+    assert base.stats.n_contact_split == 0 and sol.stats.n_contact_split > 0
+    assert not sol.stats.warnings
+    # The cube's faces: their deepest elements touch the floor (z = 0), none of the top's split.
+    el, leaves, level = _leaf_levels(sol, scene, names.index("Cube"))
+    deep = leaves[level == level.max()]
+    assert level.max() == 4
+    v = el.vertices[deep]
+    size = np.linalg.norm(v - np.roll(v, 1, axis=1), axis=2).max(axis=1)
+    assert np.all(v[..., 2].min(axis=1) < 3.0 * size)        # within three of their sizes of the floor
+    assert v[..., 2].min(axis=1).max() < 0.25 * 0.05
+    top = np.abs(el.normal[leaves][:, 2] - 1) < 1e-9
+    assert np.all(level[top] == 0)
+    # The floor: split only near the cube (within an element size of its outline).
+    el, leaves, level = _leaf_levels(sol, scene, names.index("Floor"))
+    split = level > 0
+    assert split.any()
+    reach = 0.025 + sol.settings.element_size * 1.5
+    assert np.all(np.abs(el.centroid[leaves[split]][:, :2]).max(axis=1) < reach)
+    # The light is conserved either way: total reflected power within 2 %.
+    p0 = float(np.sum(base.element_area[:, None] * base.element_radiance))
+    p1 = float(np.sum(sol.element_area[:, None] * sol.element_radiance))
+    assert abs(p1 / p0 - 1) < 0.02
+
+
+def test_a_room_of_large_objects_gets_no_contact_splits():
+    # The Cornell box's boxes are larger than 3 MEDIUM elements: its corners are left to the
+    # elements and the lightmap's corner gather.
+    scene, _ = samples.cornell_box_scene()
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
+    assert sol.stats.n_contact_split == 0
+
+
+def test_contact_refinement_stops_at_its_bound_and_says_so():
+    # Many small cubes: the first level would split more than a quarter of the elements.
+    objects = {"Floor": samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5)),
+               "Lamp": samples.quad([(-0.2, -0.2, 1.0), (-0.2, 0.2, 1.0), (0.2, 0.2, 1.0), (0.2, -0.2, 1.0)],
+                                    (0, 0, 0), (5.0, 5.0, 5.0))}
+    for i, x in enumerate(np.linspace(-0.9, 0.9, 10)):
+        for j, y in enumerate(np.linspace(-0.9, 0.9, 10)):
+            objects[f"C{i}{j}"] = samples.box((x, y, 0.0), (0.04, 0.04, 0.04), 0.0, (0.5, 0.5, 0.5))
+    scene, _ = samples.scene_from_objects(objects)
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
+    assert any("contact refinement stopped at its bound" in w for w in sol.stats.warnings)
+    assert np.all(np.isfinite(sol.element_radiance))
