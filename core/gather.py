@@ -46,14 +46,22 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
         budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4)),
                    (share <= 0.01, 2)]
         F = np.zeros_like(F0)
+        xr, nr = x[rows], nx[rows]
         for mask, S in budgets:
             mask &= F0 > 0
             if mask.any():
                 if far:
                     kw["far_rays"] = S
-                Fs, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, S, None, sol._caster,
-                                              sol._offset, rng, th, mask=mask, **kw)
-                F[mask] = Fs[mask]
+                # Only the rows and columns the budget touches: the block's dense set-up is
+                # R x C, and the larger budgets hold a few patches per point.
+                r_sel = np.flatnonzero(mask.any(axis=1))
+                c_sel = np.flatnonzero(mask.any(axis=0))
+                sub = mask[np.ix_(r_sel, c_sel)]
+                Fs, _ = ffm.form_factor_block(xr[r_sel], nr[r_sel], verts[c_sel], nrm[c_sel], S, None, sol._caster,
+                                              sol._offset, rng, th, mask=sub, **kw)
+                block = F[np.ix_(r_sel, c_sel)]
+                block[sub] = Fs[sub]
+                F[np.ix_(r_sel, c_sel)] = block
         out[rows] = F @ val
         if far and getattr(sol.settings, "near_detail", 0) > 0:
             out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F), 0.0)
