@@ -68,9 +68,9 @@ class LightmapSettings:
     centre_triangle : a texel whose centre lies on a triangle takes its subsamples from that
         triangle only, as Cycles' bake does (its jitter retries until it lands on the centre's
         triangle). Where a light's outline or a wall's foot runs along a triangle edge through a
-        texel, the texel then reads the side its centre is on, not a blend of both (Cornell box
-        ceiling around the light: 87 % -> see docs/benchmarks.md); False averages every covered
-        subsample.
+        texel, the texel then reads the side its centre is on, not a blend of both (the Cornell
+        ceiling at 8 texels/m: 94 % -> 20 % error); a texel left with at most one subsample there
+        samples that sliver on its own grid. False averages every covered subsample.
     bake_type : 'LIGHT' (H, incoming light only) or 'COMBINED' (emission + reflectance x H).
     final_gather : gather indirect light per sample from the element solution (slower, sharper)
         instead of interpolating it from the elements.
@@ -96,8 +96,8 @@ class LightmapSettings:
         1.5 cost the computer room 60 % more bake time for a worse median); in metres this times
         the texel's size, at most one element size.
     valid_fraction : a texel keeps its samples only if at least this fraction of them passed the
-        inside tests of ``fix_leaks``, [0, 1]; typical 0.5. Below it the texel counts as inside geometry and takes
-        its visible neighbours' value (0: any visible sample sets the texel).
+        inside tests of ``fix_leaks``, [0, 1]; typical 0.5. Below it the texel counts as inside
+        geometry and takes its visible neighbours' value (0: any visible sample sets the texel).
     leak_rays : probe rays per sample for the inside test, 4..256; typical 16.
     backface_fraction : a sample is inside geometry when at least this fraction of its probe rays
         hit back faces of non-emissive triangles, (0, 1]; typical 0.75 (a single-sided wall covers about
@@ -733,7 +733,8 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
     Covered texels get supersample^2 regular subsamples over the central ``footprint`` fraction of
     the texel (1: the whole texel; 0.5: the middle half, +-1/4 texel, as Cycles' bake jitters)
     and keep those inside a triangle (``centre_triangle``: only those inside the triangle under
-    the texel's centre, as Cycles' bake; the centre itself if none is); texels that
+    the texel's centre, as Cycles' bake; a texel left with at most one of them samples that
+    triangle's part of the footprint on its own grid, ``_sample_partial_texels``); texels that
     no subsample lands in but a bilinear lookup inside a triangle touches get one sample at the
     point of the chart nearest to their centre.
     """
@@ -1001,9 +1002,8 @@ def _buried(scene: Scene, closed: _Rays, origin, dirs, max_hits=64):
 def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, rays: _Rays | None = None):
     """(S,) bool keep-mask: False for samples inside or behind geometry, or cut off from their texel.
 
-    Three tests, all with rays:
-    Samples of a texel that has fewer than ``valid_fraction`` of its samples left after tests 1
-    and 2 are all dropped (the texel goes to the fill).
+    Three tests, all with rays (after tests 1 and 2, a texel with fewer than ``valid_fraction`` of
+    its samples left loses them all and goes to the fill):
     1. Inside: ``leak_rays`` stratified cosine rays over the sample's front hemisphere; if at least
        ``backface_fraction`` of them hit back faces of non-emissive triangles, the sample lies inside
        geometry (under a box standing on it, inside a wall crossing it) and is dropped.

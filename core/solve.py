@@ -220,6 +220,8 @@ def estimate(scene: Scene, settings: Settings | None = None) -> dict:
     P = float(np.sum(sides * m ** 2))
     if s.adaptive and s.max_levels > 0:
         E *= 1.5
+    if s.contact_levels > 0:
+        E += 3 * max(_CONTACT_FRACTION * E, _CONTACT_MIN)     # _refine_contacts' bound, 3 new leaves a split
     # F (E x P float32) dominates; per-element and per-patch arrays are small beside it.
     nbytes = E * P * 4 + E * 400 + P * 200 + (3 * P * P * 8 if s.method in ("gauss_seidel", "direct") else 0)
     return dict(elements=int(E), patches=int(P), bytes=int(nbytes))
@@ -498,16 +500,21 @@ def _rim_lines(s, nA, flat, gap_h, uv, to_uv):
     return to_uv(flat + shift), lambda p, uv=uv: meshm.inside_outline(p, uv)
 
 
+# Contact refinement splits at most this fraction of the leaves, or this many (``_refine_contacts``).
+_CONTACT_FRACTION = 0.1
+_CONTACT_MIN = 1000
+
+
 def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size, directions=8,
-                     max_fraction=0.25, warnings=None):
+                     warnings=None):
     """Split live leaf elements along contact lines, ``levels`` times; returns how many were split.
 
     A leaf is split when one of ``directions`` rays from its centre along its surface, lifted 4
     offsets off it, meets a surface within its size (longest edge) and one of the two objects is
     smaller than 3 element sizes (a 5 cm cube on a floor: its faces and the floor round it; not a
     room's own corners). Its children are tested again at their own size on the next level, so
-    the refinement narrows towards the line. At most ``max_fraction`` of the leaves (or 1000)
-    are split in all; the level that would pass that is not made (a warning says so).
+    the refinement narrows towards the line. At most a tenth of the leaves (or 1000) are split in
+    all (``estimate`` counts that); the level that would pass it is not made (a warning says so).
     """
     total = 0
     if int(levels) <= 0:
@@ -522,7 +529,7 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
     np.maximum.at(hi, oid, pts.max(axis=1))
     obj_size = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), np.inf)
     small_object = 3.0 * element_size
-    budget = max(int(max_fraction * len(mesh.leaves)), 1000)
+    budget = max(int(_CONTACT_FRACTION * len(mesh.leaves)), _CONTACT_MIN)
     for _ in range(int(levels)):
         leaves = mesh.leaves
         leaves = leaves[mesh.element_live[leaves]]

@@ -59,7 +59,7 @@ def test_a_room_of_large_objects_gets_no_contact_splits():
 
 
 def test_contact_refinement_stops_at_its_bound_and_says_so():
-    # Many small cubes: the first level would split more than a quarter of the elements.
+    # Many small cubes: the first level would split more than a tenth of the elements (and 1000).
     objects = {"Floor": samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5)),
                "Lamp": samples.quad([(-0.2, -0.2, 1.0), (-0.2, 0.2, 1.0), (0.2, 0.2, 1.0), (0.2, -0.2, 1.0)],
                                     (0, 0, 0), (5.0, 5.0, 5.0))}
