@@ -11,7 +11,8 @@ the UV map "BenchLightmap", then
     core.lightmap.bake_lightmaps on the same layout, LIGHT values), recording seconds and the
     error of bench.metrics (per object relative RMSE, median and area-weighted mean).
 Seconds: Cycles' = the bake calls only (bench.cycles_bake); ours = solve + lightmap bake (the
-unwrap is shared, its time reported apart); points under 10 s are the median of 3 runs. Both on the same 2-core machine, 2 threads.
+unwrap is shared, its time reported apart); points under 10 s are the median of 3 runs. Both on
+the same 2-core machine, 2 threads.
 
 References (not the sweep points, which are timed afresh) are cached in bench/cache/ (keyed by scene, density, samples, seed, Blender version).
 Results go to bench/cache/results_<scene>.json; ``--report`` (or the end of a full run) writes
@@ -184,6 +185,13 @@ def ours_bake(p, quality):
     return images, masks, t2 - t0, stats
 
 
+def _repeated(first, again):
+    """(median seconds, runs): ``first`` and, if it was under REPEAT_BELOW, REPEATS - 1 more
+    runs of ``again()`` (seconds each)."""
+    runs = [first] + [again() for _ in range(REPEATS - 1 if first < REPEAT_BELOW else 0)]
+    return float(np.median(runs)), runs
+
+
 def errors(p, images, masks, ref_images, ref_masks):
     """bench.metrics over the prepared objects, on texels both bakes cover."""
     both = {n: ref_masks[n] & masks[n] for n in ref_images}
@@ -235,9 +243,7 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
             out["cycles"].append(done[spp])
             continue
         img, mask, secs = cycles_bake(p, spp, seed=1, cache=False)    # timed afresh every run
-        runs = [secs] + [cycles_bake(p, spp, seed=1, cache=False)[2]
-                         for _ in range(REPEATS - 1 if secs < REPEAT_BELOW else 0)]
-        secs = float(np.median(runs))
+        secs, runs = _repeated(secs, lambda: cycles_bake(p, spp, seed=1, cache=False)[2])
         e = errors(p, img, mask, ref_img, ref_mask)
         out["cycles"].append(dict(spp=spp, seconds=secs, runs=runs, error_median=e.median,
                                   error_area=e.area_weighted, per_object=e.per_object,
@@ -254,8 +260,7 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
             out["ours"].append(done[quality])
             continue
         img, mask, secs, stats = ours_bake(p, quality)
-        runs = [secs] + [ours_bake(p, quality)[2] for _ in range(REPEATS - 1 if secs < REPEAT_BELOW else 0)]
-        secs = float(np.median(runs))
+        secs, runs = _repeated(secs, lambda: ours_bake(p, quality)[2])
         e = errors(p, img, mask, ref_img, ref_mask)
         # Keep our images beside the reference's for diagnosis (bench/cache, not committed).
         np.savez_compressed(CACHE / f"ours_{name}_{quality}.npz", names=np.array(list(img)),
@@ -412,10 +417,10 @@ def write_report(results):
         "fill the same texels. Cycles: DIFFUSE bake, Direct + Indirect (light only, no Color), CPU, "
         f"2 threads, clamping off, adaptive sampling off, {BOUNCES} bounces, seconds = the bake "
         "calls only. Ours: `core.solve` with `Settings.from_quality(...)` + "
-        "`core.lightmap.bake_lightmaps` (LIGHT), 2 threads (core.Settings' default), seconds = solve "
-        "+ lightmap bake (the shared unwrap "
-        f"is listed apart). A point whose first run takes under {REPEAT_BELOW:g} s is run {REPEATS} times "
-        "and its median time listed (either baker). Error (bench/metrics.py): per object, RMSE over the texels both bakes "
+        "`core.lightmap.bake_lightmaps` (LIGHT), 2 threads (core.Settings' default), seconds = "
+        "solve + lightmap bake (the shared unwrap is listed apart). A point whose first run takes "
+        f"under {REPEAT_BELOW:g} s is run {REPEATS} times and its median time listed (either baker). "
+        "Error (bench/metrics.py): per object, RMSE over the texels both bakes "
         "cover divided by the reference's mean there; median and area-weighted mean over objects.",
         "",
         "Reference check: the reference is baked at N samples (seed 0) and again at N/4 (seed 2). "

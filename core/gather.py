@@ -59,9 +59,8 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
                 sub = mask[np.ix_(r_sel, c_sel)]
                 Fs, _ = ffm.form_factor_block(xr[r_sel], nr[r_sel], verts[c_sel], nrm[c_sel], S, None, sol._caster,
                                               sol._offset, rng, th, mask=sub, **kw)
-                block = F[np.ix_(r_sel, c_sel)]
-                block[sub] = Fs[sub]
-                F[np.ix_(r_sel, c_sel)] = block
+                ri, ci = np.nonzero(sub)
+                F[r_sel[ri], c_sel[ci]] = Fs[ri, ci]
         out[rows] = F @ val
         if far and getattr(sol.settings, "near_detail", 0) > 0:
             out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F), 0.0)

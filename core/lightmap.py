@@ -698,9 +698,7 @@ def _sample_partial_texels(texels, tris, W, uv, S, footprint):
 
     # The covered part's bounding box, from a fine grid over the footprint.
     F = 4 * S
-    one = np.ones(len(texels))
-    _, inside, pts = grid(ix + lo_f * one, ix + hi_f * one, iy + lo_f * one, iy + hi_f * one, F,
-                          np.arange(len(texels)))
+    _, inside, pts = grid(ix + lo_f, ix + hi_f, iy + lo_f, iy + hi_f, F, np.arange(len(texels)))
     h = 0.5 * footprint / F
     big = np.where(inside[..., None], pts, np.nan)
     with np.errstate(invalid="ignore"):
@@ -853,10 +851,7 @@ def rasterize(scene: Scene, layout: Unwrap, atlas_index: int, supersample: int =
     all_bary /= all_bary.sum(axis=1, keepdims=True)
     # Inset every sample a hair towards its triangle's centroid: a sample exactly on an edge where
     # another surface meets this one (a wall on a floor) is otherwise on both at once.
-    inset = 2e-4 * max(scene.diagonal, 1e-12)
-    to_centre = 1.0 / 3.0 - all_bary
-    reach = np.linalg.norm(np.einsum("sk,skd->sd", to_centre, corners3[all_tri]), axis=1)
-    all_bary = all_bary + to_centre * np.minimum(0.25, inset / np.maximum(reach, 1e-300))[:, None]
+    all_bary = inset_bary(corners3[all_tri], all_bary, 2e-4 * max(scene.diagonal, 1e-12))
     position = np.einsum("sk,skd->sd", all_bary, corners3[all_tri])
     normal = scene.normals[rows[all_tri]]
     xy = np.einsum("sk,skd->sd", all_bary, uv[all_tri])

@@ -116,11 +116,15 @@ class Cells:
         return int(self.tri.shape[0])
 
 
+def longest_edge(corners: np.ndarray) -> np.ndarray:
+    """(N,) m: the longest edge of each triangle ``corners`` (N, 3, 3)."""
+    return np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+
+
 def subdivision_levels(scene, tris, size):
     """(n,) int >= 1: grid resolution so that cells of triangles ``tris`` have edges <= ``size``
     (a length, or (n,) lengths)."""
-    c = scene.corners[tris]
-    edges = np.linalg.norm(c - np.roll(c, 1, axis=1), axis=2).max(axis=1)
+    edges = longest_edge(scene.corners[tris])
     return np.maximum(1, np.ceil(edges / size - 1e-9)).astype(np.int64)
 
 
@@ -329,7 +333,7 @@ def build_two_level(scene, sides_tri, sides_sign, element_size, patch_size, fine
     # side's grids; a cut tile sizes its own from its longest edge.
     tri = sides_tri[tile_side]
     corners = bary_to_points(scene.corners[tri], tile_uv)
-    edge = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+    edge = longest_edge(corners)
     cut_tile = is_cut[tile_side]
     q_cut = np.maximum(1, np.ceil(edge / patch_size - 1e-9)).astype(np.int64)
     k_cut = np.maximum(1, np.ceil(edge / element_size / q_cut - 1e-9)).astype(np.int64)

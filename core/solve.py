@@ -536,14 +536,11 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
         if leaves.size == 0:
             break
         el = mesh.elements
-        v = el.vertices[leaves]
-        size = np.linalg.norm(v - np.roll(v, 1, axis=1), axis=2).max(axis=1)
+        size = meshm.longest_edge(el.vertices[leaves])
         n = el.normal[leaves]
         # Two tangents per element and a random turn, so the rays spread evenly round the centre.
-        helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-        t = np.cross(n, helper)
-        t /= np.linalg.norm(t, axis=1, keepdims=True)
-        b = np.cross(n, t)
+        frames = ffm.fixed_frames(n)
+        t, b = frames[:, 0], frames[:, 1]
         origin = el.centroid[leaves] + 4.0 * offset * n
         turn = rng.random(len(leaves)) * 2 * np.pi / directions
         own = obj_size[scene.object_id[el.tri[leaves]]]

@@ -78,20 +78,28 @@ def remove_result_objects(scene):
 
     Returns the number of objects removed. Results of other scenes are left alone.
     """
-    count = 0
-    for ob in [ob for ob in scene.objects if RESULT_KEY in ob.keys()]:
-        mesh = ob.data
-        bpy.data.objects.remove(ob, do_unlink=True)
-        count += 1
-        if mesh is not None and mesh.users == 0 and RESULT_KEY in mesh.keys():
-            bpy.data.meshes.remove(mesh)
+    objects = [ob for ob in scene.objects if RESULT_KEY in ob.keys()]
+    for ob in objects:
+        _remove_result_object(ob)
     # A result mesh whose object was never made (a write that failed between the two).
     for mesh in [m for m in bpy.data.meshes if RESULT_KEY in m.keys() and m.users == 0]:
         bpy.data.meshes.remove(mesh)
+    _remove_empty_results_collections(scene)
+    return len(objects)
+
+
+def _remove_result_object(ob):
+    """Remove a result object, and its mesh once nothing else uses it."""
+    mesh = ob.data
+    bpy.data.objects.remove(ob, do_unlink=True)
+    if mesh is not None and mesh.users == 0 and RESULT_KEY in mesh.keys():
+        bpy.data.meshes.remove(mesh)
+
+
+def _remove_empty_results_collections(scene):
     for coll in [c for c in bpy.data.collections if _is_results_collection(c, scene)]:
         if len(coll.all_objects) == 0 and len(coll.children) == 0:
             bpy.data.collections.remove(coll)
-    return count
 
 
 def clear_vertex_results(scene):
@@ -294,13 +302,8 @@ class _PreviousResults:
 
     def discard(self):
         for ob in self.objects:
-            mesh = ob.data
-            bpy.data.objects.remove(ob, do_unlink=True)
-            if mesh is not None and mesh.users == 0 and RESULT_KEY in mesh.keys():
-                bpy.data.meshes.remove(mesh)
-        for coll in [c for c in bpy.data.collections if _is_results_collection(c, self.scene)]:
-            if len(coll.all_objects) == 0 and len(coll.children) == 0:
-                bpy.data.collections.remove(coll)
+            _remove_result_object(ob)
+        _remove_empty_results_collections(self.scene)
         for ob in [ob for ob in self.scene.objects if RESULT_KEY in ob.keys()]:
             for block in (ob, ob.data):
                 base, dot, num = block.name.rpartition(".")

@@ -294,9 +294,12 @@ def finish(context, job, output, progress=None, cancel=None):
     except (BakeError, core.Cancelled):
         raise
     except Exception as exc:
-        lost = ("the previous bake's results were removed from the file (its lightmap files are kept)"
-                if had_results and job.options.target != 'VERTEX_COLORS' else
-                "the previous bake's results are as they were" if had_results else "nothing was changed")
+        if not had_results:
+            lost = "nothing was changed"
+        elif job.options.target == 'VERTEX_COLORS':
+            lost = "the previous bake's results are as they were"
+        else:
+            lost = "the previous bake's results were removed from the file (its lightmap files are kept)"
         raise BakeFailed(f"Bake failed during writing the results: {type(exc).__name__}: {exc}; {lost}") from exc
     return notes + list(getattr(solution.stats, "warnings", []) or [])
 
