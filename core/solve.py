@@ -80,6 +80,13 @@ class Settings:
     on theirs (a box's foot on a floor, the floor round it), before the solve (0 = not): there the
     light changes within millimetres. Each level splits the leaves within their own size of such a
     surface (``_refine_contacts``).
+    gap_elements : in a gap with light in it (a light 1 cm under a ceiling), split the elements
+    until their longest edge is at most this many gap heights (at most two levels; 0 = not;
+    ``_refine_gaps``): the ceiling over the light and the light's back light each other many
+    times over and the radiance falls towards the rim. On at HIGH and PRODUCTION: at MEDIUM on
+    the Cornell box (16 texels/m) it takes the ceiling over the light from 2.0 % to 0.9 % per
+    texel, a surface the light hides from below, for 20 % more time there and 65 % more in the
+    computer room (six such lights).
     near_detail : rounds of the near-field correction (``_NearDetail``): a receiver close to a
     patch takes that patch's elements' radiance weighted by how much of its light each element
     gives, not the patch's mean (0 = off; 2 typical).
@@ -118,6 +125,7 @@ class Settings:
     near_detail: int = 2
     gap_rim: float = 2.0
     contact_levels: int = 0
+    gap_elements: float = 0.0
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 8, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
@@ -125,9 +133,9 @@ class Settings:
         "MEDIUM": dict(element_fraction=1 / 16, rays_per_ff=4, emitter_rays=32, far_rays=2, adaptive=False,
                        contact_levels=5),
         "HIGH": dict(element_fraction=1 / 28, rays_per_ff=6, emitter_rays=64, far_rays=4, adaptive=False,
-                     contact_levels=5),
+                     contact_levels=5, gap_elements=5.0),
         "PRODUCTION": dict(element_fraction=1 / 40, rays_per_ff=8, emitter_rays=128, far_rays=8, adaptive=False,
-                           contact_levels=5),
+                           contact_levels=5, gap_elements=5.0),
     }
 
     @classmethod
@@ -189,6 +197,7 @@ class Stats:
     form_factor_rays: int = 0
     n_buried: int = 0
     n_contact_split: int = 0
+    n_gap_split: int = 0
     closure: float = 0.0
     visibility_pairs_skipped: float = 0.0
     n_merged_triangles: int = 0
@@ -222,6 +231,8 @@ def estimate(scene: Scene, settings: Settings | None = None) -> dict:
         E *= 1.5
     if s.contact_levels > 0:
         E += 3 * max(_CONTACT_FRACTION * E, _CONTACT_MIN)     # _refine_contacts' bound, 3 new leaves a split
+    if s.gap_elements > 0:
+        E += 3 * max(_CONTACT_FRACTION * E, _CONTACT_MIN)     # _refine_gaps' bound (the same)
     # F (E x P float32) dominates; per-element and per-patch arrays are small beside it.
     nbytes = E * P * 4 + E * 400 + P * 200 + (3 * P * P * 8 if s.method in ("gauss_seidel", "direct") else 0)
     return dict(elements=int(E), patches=int(P), bytes=int(nbytes))
@@ -406,12 +417,13 @@ def _gap_patches(scene, caster_all, s, mesh, sides, rng, n_probe=4):
 
 def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
     """({side index: (n, 3, 2) cut pieces in its (u, v)}, {side index: (n,) bool, piece inside the
-    outline}): the sides cut along the outlines, projected on each gap side, of the
+    outline}, {side index: gap height, m} of the sides with light in their gap): the sides cut
+    along the outlines, projected on each gap side, of the
     objects its gap points face (edges of their triangles not perpendicular to the side, used by
     one such triangle only, and within the gap's depth of the side's plane). Sides whose outline
     would take more than ``max_lines`` lines are left out (their tiles get fine patches instead).
     """
-    cuts, inside = {}, {}
+    cuts, inside, heights = {}, {}, {}
     depth = 0.25 * s.patch_size
     q = max(scene.diagonal, 1e-30) * 1e-7
     for side in np.unique(pairs[:, 0]):
@@ -450,6 +462,7 @@ def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
             cuts[int(side)] = pieces
             if bright:
                 inside[int(side)] = np.array([meshm.inside_outline(p.mean(axis=0), uv) for p in pieces])
+                heights[int(side)] = float(np.median(gap_h))
             continue
         # Not cut: the whole side lies in the gap (the back of a light 1 cm under a ceiling).
         # Its own outline is the gap's rim: cut bands along it too.
@@ -467,7 +480,8 @@ def _gap_cuts(scene, s, tris, signs, pairs, max_lines=24):
         if len(pieces) > 1:
             cuts[int(side)] = pieces
             inside[int(side)] = np.ones(len(pieces), bool)
-    return cuts, inside
+            heights[int(side)] = h
+    return cuts, inside, heights
 
 
 def _outline_edges(scene, rows, q):
@@ -500,9 +514,56 @@ def _rim_lines(s, nA, flat, gap_h, uv, to_uv):
     return to_uv(flat + shift), lambda p, uv=uv: meshm.inside_outline(p, uv)
 
 
-# Contact refinement splits at most this fraction of the leaves, or this many (``_refine_contacts``).
+# Contact refinement splits at most this fraction of the leaves, or this many (``_refine_contacts``);
+# gap refinement as many again (``_refine_gaps``).
 _CONTACT_FRACTION = 0.1
 _CONTACT_MIN = 1000
+# Gap refinement splits an element while it is larger than this fraction of a square of the target
+# edge.
+_GAP_AREA = 0.25
+
+
+def _refine_gaps(scene, mesh, lit_gap, gap_heights, gap_elements, levels=2, warnings=None):
+    """Split the elements of lit gap patches (``lit_gap`` (P,) bool) until their longest edge is at
+    most ``gap_elements`` gap heights; returns how many were split.
+
+    gap_heights : {side index: gap height, m} from ``_gap_cuts``. In a gap with light in it (a
+    light 1 cm under a ceiling) the ceiling and the light's back light each other many times
+    over (H there is 20 x the room's mean) and the light escapes at the rim, so the radiance
+    falls from the middle to the rim over a few gap heights: at MEDIUM's element size (0.2 m in
+    the Cornell box) the ceiling over the light was 2 % off, the largest error of the lightmap.
+    Measured there: uniform elements of 5 gap heights 3.5 % texel RMSE; graded ones (fine at the
+    rim only) 4.5-8.9 % for as many or more elements. An element long but thin (a sliver along
+    the rim) is not split further: 4-way splits keep its shape, and the Cornell box's rim
+    slivers made 3700 elements of 1 cm^2 (762 with the area test: 3.9 % against 3.5 %). At most a
+    tenth of the leaves (or 1000) are split, as contact refinement (``estimate`` counts both);
+    the level that would pass that is not made (a warning says so).
+    """
+    if gap_elements <= 0 or not gap_heights or not lit_gap.any():
+        return 0
+    total, budget = 0, max(int(_CONTACT_FRACTION * len(mesh.leaves)), _CONTACT_MIN)
+    for _ in range(int(levels)):
+        leaves = mesh.leaves
+        el = mesh.elements
+        leaves = leaves[lit_gap[mesh.element_patch[leaves]] & mesh.element_live[leaves]]
+        side = mesh.side_lookup[2 * el.tri[leaves] + (el.side[leaves] < 0)]
+        target = np.full(len(leaves), np.inf)
+        for sd, h in gap_heights.items():
+            target[side == sd] = gap_elements * h
+        # Long and large: a sliver along the rim is not split into ever thinner slivers.
+        split = leaves[(meshm.longest_edge(el.vertices[leaves]) > target) & (el.area[leaves] > _GAP_AREA * target ** 2)]
+        if split.size == 0:
+            break
+        if total + split.size > budget:
+            if warnings is not None:
+                warnings.append(f"gap refinement stopped at its bound ({total} of {len(mesh.leaves)} elements "
+                                f"split: a large emitter very close to a surface; raise gap_elements)")
+            break
+        meshm.split_elements(scene, mesh, split)
+        total += int(split.size)
+    return total
+
+
 
 
 def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size, directions=8,
@@ -948,7 +1009,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # lies in front, or, where that outline is too intricate, give their tiles fine patches.
     _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
     gap, pairs = _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, mesh_rng)
-    cuts, inside = _gap_cuts(scene, s, tris, signs, pairs) if s.gap_cuts else ({}, {})
+    cuts, inside, gap_heights = _gap_cuts(scene, s, tris, signs, pairs) if s.gap_cuts else ({}, {}, {})
     fine = (gap | np.isin(tile_side, pairs[:, 0])) if not s.gap_cuts else gap
     mesh = meshm.build_two_level(scene, tris, signs, s.element_size, s.patch_size, fine=fine, cuts=cuts)
     in_gap = _gap_patches(scene, caster_all, s, mesh, np.union1d(tile_side[gap], pairs[:, 0]), mesh_rng)
@@ -962,8 +1023,10 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     in_gap |= lit_gap
     mesh.patch_gap = in_gap
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
+    stats.n_gap_split = _refine_gaps(scene, mesh, lit_gap, gap_heights, s.gap_elements, warnings=stats.warnings)
     stats.n_contact_split = _refine_contacts(scene, mesh, caster_all, s.contact_levels, 2e-5 * scene.diagonal,
                                              mesh_rng, s.element_size, warnings=stats.warnings)
+
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
     pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")
@@ -1031,7 +1094,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         if s.near_detail > 0 and not s.adaptive:
             # Near pairs see the patch's elements, not its mean: add the difference as a source
             # term and let the solver carry its consequences on (twice: the source depends on B).
-            detail = _NearDetail(s, mesh, ffs, leaves, ~ffs._emitting)
+            detail = _NearDetail(s, mesh, ffs, leaves)
             delta = np.zeros_like(H)
             for _ in range(int(s.near_detail)):
                 B_e = scene.side_emission(el.tri[leaves], el.side[leaves]) + refl_e(leaves) * H[leaves]
@@ -1119,16 +1182,18 @@ class _NearDetail:
     the near elements dominate: the foot of a wall sees the dark edge of the floor beside it,
     not the floor patch's bright mean. The weights depend on geometry only and are kept.
 
-    cols : (P,) bool, patches that take part (emitters do not: their radiance is uniform).
+    Emitters take part too: their emission is uniform (it cancels in B~ - B_p), what they reflect
+    is not (the back of a light 1 cm under a ceiling reflects more than it emits, brightest in the
+    middle of the gap; leaving emitters out put the ceiling there 3 % low).
     """
 
-    def __init__(self, s, mesh, ffs, leaves, cols):
+    def __init__(self, s, mesh, ffs, leaves):
         el, pa = mesh.elements, mesh.patches
         order, starts = mesh.members(leaves)
         x, nx = el.centroid[leaves], el.normal[leaves]
         A = mesh.weight(leaves)
         F = ffs.F if len(leaves) == ffs.F.shape[0] else ffs.F[leaves]
-        use = np.flatnonzero(cols & ffs.done)
+        use = np.flatnonzero(ffs.done)
         near = ffm.near_pairs(x, nx, pa.vertices[use], pa.centroid[use], s.far_ratio) & (F[:, use] > 0)
         self.blocks = []
         self.pairs = 0

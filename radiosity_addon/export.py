@@ -297,11 +297,14 @@ def _convert_lights(light_convert, ob, depsgraph, matrix, info, lights, extra):
         info.note(w)
 
 
-def export_scene(context, depsgraph=None):
+def export_scene(context, depsgraph=None, progress=None):
     """Export the visible, included objects of ``context``'s view layer to a ``core.Scene``.
 
     Returns (scene, info): ``core.Scene`` in world space (metres), ``ExportInfo``. Raises
     ``ExportError`` when no triangle is left to bake (message in the user's words).
+    progress : callable(fraction, message) or None, called before each object's mesh is read
+    ("export: reading 'Name'"); it may raise (a cancel) and the export stops there, having
+    changed nothing (each evaluated mesh is freed as soon as it was read).
     """
     core = get_core()
     depsgraph = depsgraph or context.evaluated_depsgraph_get()
@@ -388,6 +391,8 @@ def export_scene(context, depsgraph=None):
         # Evaluate each distinct (object, data) once; instances reuse the arrays.
         key = (ob.name, ob.data.name if ob.data is not None else None)
         if key not in cache:
+            if progress is not None:
+                progress(0.0, f"export: reading '{orig.name}'")
             try:
                 mesh = ob.to_mesh()
             except RuntimeError as exc:

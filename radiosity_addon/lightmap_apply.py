@@ -16,7 +16,8 @@ A bake of lightmaps is four steps, split so the slow one needs no bpy:
    the last bake wrote: the UV map ``Lightmap`` (through ``ExportInfo.loop_indices``; the user's
    UV maps are never touched), one float image per atlas loaded back from its EXR (Blender's own
    EXR save would store sRGB-encoded values: FACTS.md), ``object.radiosity.lightmap``, and the
-   material hook. If that fails, what it added is removed and the previous files are restored.
+   material hook. If that fails, what it added is removed and the previous files and the previous
+   bake's UVs, images and hooks are put back.
 
 Lightmaps go to mesh objects of their own only. Instances (collection, particle and geometry-node
 instances), linked data, curves and text, and objects whose modifiers change the topology cast
@@ -29,7 +30,8 @@ The material hook adds nodes only: UV Map -> Image Texture (Linear, Extend) [-> 
 the exact target over an 'All' output, so EEVEE and the Material Preview show the baked light while
 Cycles still renders the user's material, whose nodes and links stay as they were. Everything a
 bake added carries the custom property ``radiosity_lightmap`` and ``clear_lightmaps`` removes
-exactly that.
+exactly that. A re-bake is all or nothing: the previous bake's UV maps, hooks, pointers and images
+are recorded before it writes and put back if it fails (``_PreviousLightmaps``).
 """
 
 from __future__ import annotations
@@ -545,6 +547,96 @@ def clear_lightmaps(objects):
             bpy.data.images.remove(img)
 
 
+class _PreviousLightmaps:
+    """What earlier bakes wrote on the baked objects, set aside while a new bake writes its own.
+
+    ``take`` records each object's lightmap pointer, each mesh's bake-made UV map (name, values,
+    whether it was the active or render map), each material's hook (image, UV map, bake type)
+    and every lightmap image (where it points), and gives those images a fake user so the new
+    write's clearing keeps them. ``restore`` (after the new write failed and was removed, and the
+    previous files were put back) re-creates them as they were and reloads the images from their
+    files; ``discard`` (after it succeeded) drops the fake users and the images nothing uses.
+    """
+
+    def __init__(self):
+        self.pointers, self.uvs, self.hooks, self.images = {}, {}, {}, {}
+
+    @classmethod
+    def take(cls, objects):
+        prev = cls()
+        for img in bpy.data.images:
+            if TAG in img.keys():
+                prev.images[img.name] = (img.filepath, img.use_fake_user)
+                img.use_fake_user = True
+        for ob in objects:
+            settings = getattr(ob, "radiosity", None)
+            if settings is not None and getattr(settings, "lightmap", None) is not None:
+                prev.pointers[ob.name] = settings.lightmap.name
+            if ob.type != 'MESH' or ob.data is None:
+                continue
+            mesh = ob.data
+            layer = mesh.uv_layers.get(mesh.get(UV_TAG) or "")
+            if layer is not None and mesh.name_full not in prev.uvs:
+                buf = np.empty(len(mesh.loops) * 2, np.float32)
+                layer.uv.foreach_get("vector", buf)
+                active = mesh.uv_layers.active
+                render = next((lay.name for lay in mesh.uv_layers if lay.active_render), None)
+                prev.uvs[mesh.name_full] = (layer.name, buf, active.name if active else None, render)
+            for slot in ob.material_slots:
+                mat = slot.material
+                if mat is None or mat.node_tree is None or mat.name_full in prev.hooks:
+                    continue
+                ours = [n for n in mat.node_tree.nodes if TAG in n.keys()]
+                tex = next((n for n in ours if n.bl_idname == "ShaderNodeTexImage"), None)
+                uvn = next((n for n in ours if n.bl_idname == "ShaderNodeUVMap"), None)
+                if tex is None or tex.image is None or uvn is None:
+                    continue
+                light = any(n.bl_idname == "ShaderNodeMix" for n in ours)
+                prev.hooks[mat.name_full] = (tex.image.name, uvn.uv_map, 'LIGHT' if light else 'COMBINED')
+        return prev
+
+    def _release_images(self):
+        for name, (_, fake) in self.images.items():
+            img = bpy.data.images.get(name)
+            if img is not None:
+                img.use_fake_user = fake
+
+    def restore(self):
+        """Put the set-aside bake back (the new one's UVs, hooks and images already removed)."""
+        for name, (path, _) in self.images.items():
+            img = bpy.data.images.get(name)
+            if img is not None:
+                img.filepath = path
+                img.reload()
+        for mesh_name, (layer_name, buf, active, render) in self.uvs.items():
+            mesh = bpy.data.meshes.get(mesh_name)
+            if mesh is None:
+                continue
+            layer = mesh.uv_layers.get(layer_name) or mesh.uv_layers.new(name=layer_name, do_init=False)
+            layer.uv.foreach_set("vector", buf)
+            mesh[UV_TAG] = layer.name
+            if active is not None and mesh.uv_layers.get(active) is not None:
+                mesh.uv_layers.active = mesh.uv_layers[active]
+            if render is not None and mesh.uv_layers.get(render) is not None:
+                mesh.uv_layers[render].active_render = True
+        for mat_name, (image, uv_name, bake_type) in self.hooks.items():
+            mat, img = bpy.data.materials.get(mat_name), bpy.data.images.get(image)
+            if mat is not None and img is not None:
+                hook_material(mat, img, uv_name, bake_type)
+        for ob_name, image in self.pointers.items():
+            ob, img = bpy.data.objects.get(ob_name), bpy.data.images.get(image)
+            if ob is not None and img is not None:
+                ob.radiosity.lightmap = img
+        self._release_images()
+
+    def discard(self):
+        """The new bake stands: the set-aside images lose their fake user, unused ones go."""
+        self._release_images()
+        for img in [i for i in bpy.data.images if TAG in i.keys()]:
+            if img.users == 0:
+                bpy.data.images.remove(img)
+
+
 def apply_lightmaps(context, export_info, solution, props, result=None, settings=None, paths=None,
                     progress=None, cancel=None):
     """Bake (if ``result`` is None) and write lightmaps into the file; returns report lines.
@@ -554,7 +646,8 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
     / ``write_files`` when the caller ran them already (e.g. bake_texels on the worker thread).
     Raises BakeError on what the user can fix (budget, unwritable folder); nothing in the file
     or the folder changes before every EXR is written, and a failure after that removes what this
-    call added and puts the previous files back. progress(fraction, message) gets the write-back
+    call added and puts the previous bake back, files and .blend (``_PreviousLightmaps``): all or
+    nothing. progress(fraction, message) gets the write-back
     steps before that point only (it may raise core.Cancelled to stop).
     """
     core, lm = _lightmap_core()
@@ -587,6 +680,7 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
                              progress=progress)
         paths = staged.paths
     blend_changed = False
+    previous = None
     try:
         if progress is not None:
             progress(1.0, "write-back: updating the .blend file")     # the last moment to cancel
@@ -595,14 +689,22 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
                 staged.commit()
             except OSError as exc:
                 raise _error(f"Could not write the lightmaps into {staged.folder}: {exc}") from None
+        previous = _PreviousLightmaps.take([ob for _, ob in pairs])
         blend_changed = True
         notes += _write_back(export_info, result, settings, pairs, paths, reuse)
-    except BaseException:
+    except BaseException as exc:
         if blend_changed:
-            clear_lightmaps([ob for _, ob in pairs])   # what this call added (and the last bake's)
+            clear_lightmaps([ob for _, ob in pairs])   # what this call added
         if staged is not None:
             staged.rollback()                          # the previous files back
+        if previous is not None:
+            try:
+                previous.restore()                     # and the previous bake in the .blend
+            except Exception as again:  # noqa: BLE001 - the first error is the one to report
+                exc.add_note(f"putting the previous lightmaps back failed too ({type(again).__name__}: {again}); "
+                             f"their files are intact: bake again or Clear Results")
         raise
+    previous.discard()
     if staged is not None:
         staged.finish()
     seconds = result.stats.get("seconds", {})

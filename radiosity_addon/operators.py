@@ -108,8 +108,8 @@ def _lightmap_module():
 def prepare(context, progress=None, cancel=None):
     """Validate and export; returns a ``BakeJob`` or raises ``BakeError`` in the user's words.
 
-    progress / cancel as for ``bake``: "export: ..." steps, cancel checked between them (the
-    export itself reads bpy in one go)."""
+    progress / cancel as for ``bake``: "export: ..." steps, cancel checked between them and
+    before each object the export reads."""
     core = get_core()
     step = _steps(progress, cancel, "export")
     props = context.scene.radiosity
@@ -129,7 +129,7 @@ def prepare(context, progress=None, cancel=None):
     # Export the scene to arrays (the only bpy read of the bake).
     step(0.0, "export: reading the scene")
     try:
-        scene, info = export.export_scene(context)
+        scene, info = export.export_scene(context, progress=step)
     except export.ExportError as exc:
         raise BakeError(str(exc)) from None
     except core.InputError as exc:
@@ -294,12 +294,7 @@ def finish(context, job, output, progress=None, cancel=None):
     except (BakeError, core.Cancelled):
         raise
     except Exception as exc:
-        if not had_results:
-            lost = "nothing was changed"
-        elif job.options.target == 'VERTEX_COLORS':
-            lost = "the previous bake's results are as they were"
-        else:
-            lost = "the previous bake's results were removed from the file (its lightmap files are kept)"
+        lost = "the previous bake's results are as they were" if had_results else "nothing was changed"
         raise BakeFailed(f"Bake failed during writing the results: {type(exc).__name__}: {exc}; {lost}") from exc
     return notes + list(getattr(solution.stats, "warnings", []) or [])
 

@@ -274,8 +274,11 @@ def texel_points(tris, W, H, sub=4, half=0.25, tries=10):
     uv = tris["uv"] * np.array([W, H], float)          # texel units
     T = len(uv)
     cols, rows = np.meshgrid(np.arange(W), np.arange(H))
-    centre = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], 1)
-    # The triangle under each texel centre (the first one, for centres on a shared edge).
+    # Blender's bake rasteriser takes the point (0.501, 0.502) into the texel as its centre
+    # (bake.cc offsets the UVs "so that a centre is never on two triangles"; core.lightmap does
+    # the same): on a quad's diagonal through texel centres that decides the triangle.
+    centre = np.stack([cols.ravel() + 0.501, rows.ravel() + 0.502], 1)
+    # The triangle under each texel centre (the first one, should a centre still lie on an edge).
     owner_tri = np.full(len(centre), -1)
     for t in range(T):
         lo, hi = uv[t].min(axis=0), uv[t].max(axis=0)

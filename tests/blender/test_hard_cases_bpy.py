@@ -306,20 +306,27 @@ def test_too_fine_elements_suggest_an_element_size_that_fits(addon):
 
 # --- 2. Cancel at every stage ----------------------------------------------------------------------
 
-# stage: (the progress message at which cancel is requested, a word the Cancelled message must hold)
+# stage: (asked(messages so far) -> True once cancel is requested, a word the Cancelled message must
+# hold); ``_at`` asks at the first message that matches.
+def _at(match):
+    return lambda seen: any(match(m) for m in seen)
+
+
 CANCEL_AT = {
-    "export": (lambda m: m.startswith("export:"), "export"),
-    "meshing": (lambda m: m == "building ray-tracing scenes", "meshing"),
+    "export": (_at(lambda m: m.startswith("export:")), "export"),
+    # Part-way through the export: before the second object's mesh is read.
+    "export, part-way": (lambda seen: sum(m.startswith("export: reading '") for m in seen) >= 2, "export"),
+    "meshing": (_at(lambda m: m == "building ray-tracing scenes"), "meshing"),
     # Shooting computes form factors on demand: right after its first report it computes the
     # column of the first patch it shoots, and the core checks cancel per block of form factors.
-    "form factors": (lambda m: m.startswith("shooting:"), "form factors"),
-    "solve": (lambda m: m.startswith("solving ("), "solve"),
-    "write-back": (lambda m: m.startswith("write-back:"), "writing the results"),
+    "form factors": (_at(lambda m: m.startswith("shooting:")), "form factors"),
+    "solve": (_at(lambda m: m.startswith("solving (")), "solve"),
+    "write-back": (_at(lambda m: m.startswith("write-back:")), "writing the results"),
     # Image Textures only: after the first EXR was written (to a temporary name), and after all of
     # them, just before the .blend changes.
-    "write-back, one file written": (lambda m: m.startswith("write-back:") and "lightmap 2/" in m,
+    "write-back, one file written": (_at(lambda m: m.startswith("write-back:") and "lightmap 2/" in m),
                                      "writing the results"),
-    "write-back, before the .blend": (lambda m: m.startswith("write-back: updating"), "writing the results"),
+    "write-back, before the .blend": (_at(lambda m: m.startswith("write-back: updating")), "writing the results"),
 }
 CANCEL_CASES = [(t, s) for t in ("VERTEX_COLORS", "IMAGE_TEXTURES") for s in CANCEL_AT
                 if t == "IMAGE_TEXTURES" or not s.startswith("write-back,")]
@@ -339,9 +346,9 @@ def test_cancel_at_every_stage_changes_nothing(sample, tmp_path, target, stage):
         seen.append(str(message))
 
     with pytest.raises(core.Cancelled) as info:
-        operators.bake(bpy.context, progress=progress, cancel=lambda: any(asked(m) for m in seen))
+        operators.bake(bpy.context, progress=progress, cancel=lambda: asked(seen))
     # Honoured at the next check: nothing of a later step was reported.
-    assert seen and asked(seen[-1]), seen[-4:]
+    assert seen and asked(seen) and not asked(seen[:-1]), seen[-4:]
     message = str(info.value)
     assert "cancelled" in message.lower() and word in message and "nothing was changed" in message, message
     assert full_state(out) == before
@@ -349,14 +356,15 @@ def test_cancel_at_every_stage_changes_nothing(sample, tmp_path, target, stage):
 
 # --- 3. An exception at every stage ----------------------------------------------------------------
 
-def _raise_on_call(monkeypatch, owner, name, text, after=0):
-    """Make ``owner.name`` raise RuntimeError(text) from its (after + 1)-th call on."""
+def _raise_on_call(monkeypatch, owner, name, text, after=0, once=False):
+    """Make ``owner.name`` raise RuntimeError(text) from its (after + 1)-th call on (only on that
+    call if ``once``: a passing fault, so that what runs after it can call the function again)."""
     original = getattr(owner, name)
     calls = [0]
 
     def broken(*args, **kwargs):
         calls[0] += 1
-        if calls[0] > after:
+        if calls[0] > after and not (once and calls[0] > after + 1):
             raise RuntimeError(text)
         return original(*args, **kwargs)
 
@@ -420,11 +428,12 @@ def test_exception_at_every_stage_is_named_and_changes_nothing(sample, tmp_path,
 
 @pytest.mark.parametrize("target,mode", [("VERTEX_COLORS", "MESH_VERTICES"), ("VERTEX_COLORS", "ELEMENT_MESH"),
                                          ("IMAGE_TEXTURES", "MESH_VERTICES")])
-def test_rebake_failing_in_the_file_write_back_says_what_it_removed(sample, tmp_path, monkeypatch, target, mode):
-    """A re-bake whose write into the .blend fails half-way (the second object). Colour
-    attributes: the previous bake's outputs are put back exactly as they were and the message
-    says so. Lightmaps: the previous bake's images and hooks are removed completely (the file is
-    as before the first bake, and the message says so); its lightmap files stay as it wrote them."""
+def test_rebake_failing_in_the_file_write_back_puts_the_previous_bake_back(sample, tmp_path, monkeypatch, target,
+                                                                           mode):
+    """A re-bake whose write into the .blend fails half-way (the second object): the previous
+    bake's outputs are put back exactly as they were (colour attributes; lightmaps: UV maps,
+    images and where they point, material hooks, lightmap pointers, and the files on disk) and
+    the message says so."""
     from radiosity_addon import apply, lightmap_apply, operators
     out = tmp_path / "maps"
     sample("white_room", target=target, vertex_mode=mode, output_dir=str(out), texels_per_meter=4.0, **FAST)
@@ -433,19 +442,22 @@ def test_rebake_failing_in_the_file_write_back_says_what_it_removed(sample, tmp_
     output = operators.compute(job)
     operators.finish(bpy.context, job, output)
     files = files_in(out)
-    assert full_state() != pristine
+    first = full_state()
+    assert first != pristine
     owner, name = (apply, "_make_active") if target == 'VERTEX_COLORS' else (lightmap_apply, "hook_material")
-    _raise_on_call(monkeypatch, owner, name, "injected failure", 1)
-    if target == 'VERTEX_COLORS':
-        first = full_state()
-        with pytest.raises(operators.BakeFailed, match="previous bake's results are as they were"):
-            operators.finish(bpy.context, job, output)
-        assert full_state() == first
-        return
-    with pytest.raises(operators.BakeFailed, match="previous bake's results were removed"):
-        operators.finish(bpy.context, job, _brighter(output))
-    assert full_state() == pristine
+    # A passing fault: putting the previous hooks back calls hook_material again.
+    calls = _raise_on_call(monkeypatch, owner, name, "injected failure", 1, once=True)
+    again = output if target == 'VERTEX_COLORS' else _brighter(output)
+    with pytest.raises(operators.BakeFailed, match="previous bake's results are as they were"):
+        operators.finish(bpy.context, job, again)
+    assert calls[0] > 1, "the failure was never injected"
+    assert full_state() == first
     assert files_in(out) == files
+    if target == 'IMAGE_TEXTURES':
+        # The images show the previous files' pixels again, and a later re-bake still works.
+        monkeypatch.undo()
+        operators.finish(bpy.context, job, again)
+        assert files_in(out) != files
 
 
 def test_operator_reports_the_failing_stage(sample, monkeypatch):

@@ -26,10 +26,13 @@ Texels excluded, and why:
   * ceiling: texels whose sample box (+-1/4 texel) comes within 1 cm (the gap) of the light's
     outline projected on the ceiling (13 texels): there H drops from ~2.3 x the light's radiance
     to ~0.1 x across about a centimetre, so the texel's value depends on where its samples land
-    (measured there: mean ratio 1.23, ratio 0.84..2.23); and the texels within one texel of the
-    ceiling's boundary, where it meets the walls at 90 degrees (65 texels; another edge than the
-    one this case is about; measured there: mean ratio 1.22-1.28, ratio 1.08..1.66, brighter in
-    the corner line);
+    (measured there: mean ratio 0.99, ratio 0.92..1.04); and the outer ring of texels, where the
+    ceiling meets the walls at 90 degrees (63 texels; another edge than the one this case is
+    about; measured there: mean ratio 1.09-1.12, ratio 1.00..1.28, brighter in the corner line).
+    The ceiling over the light (inside its outline, hidden by it from below) is its own group,
+    "footprint": lit ~20 x more than the rest by the gap's interreflection, its texels' errors,
+    measured against the rest's mean, would swamp the rest's (2 % there read as 8.5 % of the
+    whole ceiling's RMSE, the figure this case used to report);
   * wedge: none (the texels next to the shared edge are compared: ratio 0.97 there).
 
 Measured (December 2026, MEDIUM, bpy 5.0.1; ratio = ours / Cycles), with coplanar merging,
@@ -45,10 +48,14 @@ lightmap bake does):
            -> 1.0 s): floor tile mean 0.998, RMSE 1.1 %, ratio 0.71..1.28 (was 0.59..3.16); cube
            sides mean 0.995, RMSE 1.9 %, ratio 0.85..1.22 (was 10.4 %, worst 5.0); top exact
            (Cycles 16384 spp, noise 0.05-0.19 %)
-  ceiling  mean 0.996-0.997, RMSE 9.4-10.5 %, ratio 0.47..1.09 (RMSE and the low end xfail; was
-           mean 0.975, RMSE 20-21 %, 0.56..1.16); on the light's outline ratio 0.96..1.09 (was
-           0.84..2.23), at the wall edge 0.65..1.17 (was 1.08..1.66) (Cycles 65536 spp, noise 0.9 %)
-The reasons, with the numbers, are in XFAIL.
+  ceiling  away from the light: mean 0.989, RMSE 2.7-3.3 % (Cycles' own noise there 2.3 %),
+           ratio 0.92..1.07; footprint: mean 0.998, RMSE 1.7-2.0 %, ratio 0.97..1.04 (was 3 %
+           low before emitters took part in near detail; 0.9 % with Settings.gap_elements, on
+           at HIGH); on the light's outline ratio 0.92..1.04 (Cycles 65536 spp). Two earlier
+           figures (ratio 0.47 beside the light, RMSE 9.4-10.5 % over both groups) came from
+           texels on the ceiling quad's diagonal: this harness took their centre at (0.5, 0.5),
+           Blender's bake at (0.501, 0.502), so they sampled the other triangle than Cycles did.
+Shortfalls, if any, are listed in XFAIL with their numbers.
 """
 
 from __future__ import annotations
@@ -83,19 +90,12 @@ RMSE_BOUND = {
     ("cube", "FloorTile", "around"): 0.03,        # measured 1.11 % (1.76 % before contact refinement)
     ("cube", "Cube", "sides"): 0.035,             # measured 1.94 % (10.4 % before contact refinement)
     ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
-    ("ceiling", "Ceiling", "away"): 0.05,         # measured 9.4-10.5 %: xfail
+    ("ceiling", "Ceiling", "away"): 0.04,         # measured 2.72-3.31 % (Cycles' noise 2.27 %)
+    ("ceiling", "Ceiling", "footprint"): 0.03,    # measured 1.68-1.97 % (9.4-10.5 % for both, xfail, before)
 }
 
 # Where we are outside the issue's bounds: (case, object, group, metric) -> the measured numbers.
-_CEILING = ("the ceiling texels inside the light's footprint (H ~ 38 = 2.3 x the light's radiance, "
-            "mostly interreflection in the 1 cm gap) hold most of the squared error (ratio "
-            "0.86-1.09); a few texels just outside the outline read 0.47 x")
-XFAIL = {
-    ("ceiling", "Ceiling", "away", "rmse"): "measured per-texel RMSE 9.4-10.5 % (R/G/B; Cycles' noise "
-        "0.90 %; mean ratio 0.996-0.997): " + _CEILING,
-    ("ceiling", "Ceiling", "away", "hole"): "measured lowest ratio 0.47, outside the light's "
-        "outline: " + _CEILING,
-}
+XFAIL = {}
 
 
 def _core():
@@ -215,9 +215,15 @@ def _groups(case, name, H, W, pos):
         inside_x, inside_y = (x > x0 - reach) & (x < x1 + reach), (y > y0 - reach) & (y < y1 + reach)
         near = ((np.abs(x - x0) < reach) | (np.abs(x - x1) < reach)) & inside_y
         near |= ((np.abs(y - y0) < reach) | (np.abs(y - y1) < reach)) & inside_x
-        # Texels within one texel of the ceiling's boundary, where it meets the walls at 90 degrees.
-        wall = np.max(np.abs(pos[..., :2]), axis=-1) > 1.0 - texel
-        return {"away": every & ~near & ~wall, "on_outline": near, "wall_edge": wall & ~near}
+        # The outer ring of texels (centres within 3/4 texel of the ceiling's boundary), where the
+        # ceiling meets the walls at 90 degrees.
+        wall = np.max(np.abs(pos[..., :2]), axis=-1) > 1.0 - 0.75 * texel
+        # Inside the outline: the ceiling over the light, hidden by it from below, lit ~20 x more
+        # than the rest (the 1 cm gap's interreflection): its own group, so that its texels'
+        # error is measured against its own level and does not swamp the rest's.
+        footprint = inside_x & inside_y & ~near & ~wall
+        return {"away": every & ~near & ~wall & ~footprint, "footprint": footprint, "on_outline": near,
+                "wall_edge": wall & ~near}
     raise KeyError((case, name))
 
 

@@ -1,0 +1,63 @@
+"""Gap refinement (core.Settings.gap_elements): in a gap with light in it (the Cornell box's light
+1 cm under the ceiling) elements are split towards a few gap heights, there and nowhere else."""
+
+import numpy as np
+
+import core
+from core import mesh as meshm
+from core import samples
+
+
+def _footprint(scene, names):
+    light = scene.corners[scene.object_id == names.index("Light")]
+    return light[..., :2].min(axis=(0, 1)), light[..., :2].max(axis=(0, 1))
+
+
+def test_the_lit_gap_is_split_and_nothing_else():
+    scene, names = samples.cornell_box_scene()
+    base = core.solve(scene, core.Settings.from_quality("MEDIUM"))
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM", gap_elements=5.0))
+    assert base.stats.n_gap_split == 0 and sol.stats.n_gap_split > 0
+    assert sol.stats.n_contact_split == 0                 # every split below is the gap's
+    assert not sol.stats.warnings, sol.stats.warnings
+    mesh = sol._mesh
+    leaves = mesh.leaves
+    el = mesh.elements
+    split = leaves[mesh.element_level[leaves] > 0]
+    # Only the ceiling over the light and the light's back, inside the light's outline.
+    obj = scene.object_id[el.tri[split]]
+    assert set(np.unique(obj)) == {names.index("Ceiling"), names.index("Light")}
+    lo, hi = _footprint(scene, names)
+    c = el.centroid[split]
+    assert np.all((c[:, :2] > lo - 1e-9) & (c[:, :2] < hi + 1e-9))
+    assert np.all(c[:, 2] > 2.0 - 0.01 - 1e-9)
+    # Each split leaf is at most 5 gap heights long, or a sliver along the rim smaller than a
+    # quarter of a 5 cm square (not split into thinner slivers).
+    target = 5.0 * 0.01
+    size = meshm.longest_edge(el.vertices[split])
+    assert np.all((size <= target * (1 + 1e-6)) | (el.area[split] <= 0.25 * target ** 2 * (1 + 1e-6)))
+    # Bounded by the contact refinement's bound, and the same light leaves the light.
+    assert sol.stats.n_gap_split <= max(0.1 * len(base._mesh.leaves), 1000)
+    assert abs(sol.stats.energy_balance) < 5e-3
+    p0 = float(np.sum(base.element_area[:, None] * base.element_radiance))
+    p1 = float(np.sum(sol.element_area[:, None] * sol.element_radiance))
+    assert abs(p1 / p0 - 1) < 0.01
+
+
+def test_the_bound_counts_in_the_estimate():
+    scene, _ = samples.cornell_box_scene()
+    off = core.estimate(scene, core.Settings.from_quality("MEDIUM"))
+    on = core.estimate(scene, core.Settings.from_quality("MEDIUM", gap_elements=5.0))
+    assert on["elements"] >= off["elements"] + 3 * 1000
+    assert on["bytes"] > off["bytes"]
+
+
+def test_a_dark_gap_gets_no_gap_splits():
+    # A box resting 1 cm above a floor under a lamp: a gap, but no light in it to trap.
+    floor = samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5))
+    slab = samples.box((0.0, 0.0, 0.01), (0.5, 0.5, 0.05), 0.0, (0.5, 0.5, 0.5), bottom=True)
+    lamp = samples.quad([(-0.2, -0.2, 1.0), (-0.2, 0.2, 1.0), (0.2, 0.2, 1.0), (0.2, -0.2, 1.0)], (0, 0, 0),
+                        (5.0, 5.0, 5.0))
+    scene, _ = samples.scene_from_objects({"Floor": floor, "Slab": slab, "Lamp": lamp})
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM", gap_elements=5.0))
+    assert sol.stats.n_gap_split == 0
