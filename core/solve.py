@@ -530,14 +530,14 @@ def _refine_gaps(scene, mesh, lit_gap, gap_heights, gap_elements, levels=2, warn
     gap_heights : {side index: gap height, m} from ``_gap_cuts``. In a gap with light in it (a
     light 1 cm under a ceiling) the ceiling and the light's back light each other many times
     over (H there is 20 x the room's mean) and the light escapes at the rim, so the radiance
-    falls from the middle to the rim over a few gap heights: at MEDIUM's element size (0.2 m in
-    the Cornell box) the ceiling over the light was 2 % off, the largest error of the lightmap.
-    Measured there: uniform elements of 5 gap heights 3.5 % texel RMSE; graded ones (fine at the
-    rim only) 4.5-8.9 % for as many or more elements. An element long but thin (a sliver along
-    the rim) is not split further: 4-way splits keep its shape, and the Cornell box's rim
-    slivers made 3700 elements of 1 cm^2 (762 with the area test: 3.9 % against 3.5 %). At most a
-    tenth of the leaves (or 1000) are split, as contact refinement (``estimate`` counts both);
-    the level that would pass that is not made (a warning says so).
+    falls from the middle to the rim over a few gap heights, faster than MEDIUM's elements (0.2 m
+    in the Cornell box) follow. Measured there (texel RMSE of the ceiling over the light against
+    Cycles, 16 texels/m): 2.0 % without, 0.9 % with (762 more elements). An element long but
+    thin (a sliver along the rim) is not split further: 4-way splits keep its shape, and without
+    that test the rim slivers made 3700 more elements of 1 cm^2 for 0.8 %. Graded elements (fine
+    at the rim only) measured 0.9-2.1 % for as many or more. At most a tenth of the leaves (or
+    1000) are split, as contact refinement (``estimate`` counts both); the level that would pass
+    that is not made (a warning says so).
     """
     if gap_elements <= 0 or not gap_heights or not lit_gap.any():
         return 0
@@ -1097,7 +1097,9 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             detail = _NearDetail(s, mesh, ffs, leaves)
             delta = np.zeros_like(H)
             for _ in range(int(s.near_detail)):
-                B_e = scene.side_emission(el.tri[leaves], el.side[leaves]) + refl_e(leaves) * H[leaves]
+                # Reflected radiance only: an emitter's emission is uniform over its patch and
+                # would cancel in B~ - B_p only up to the weights' rounding (a light is bright).
+                B_e = refl_e(leaves) * H[leaves]
                 new = np.zeros_like(H)
                 new[leaves] = detail.correction(B_e, aggregate(B_e, leaves))
                 base = H - delta
@@ -1182,9 +1184,10 @@ class _NearDetail:
     the near elements dominate: the foot of a wall sees the dark edge of the floor beside it,
     not the floor patch's bright mean. The weights depend on geometry only and are kept.
 
-    Emitters take part too: their emission is uniform (it cancels in B~ - B_p), what they reflect
-    is not (the back of a light 1 cm under a ceiling reflects more than it emits, brightest in the
-    middle of the gap; leaving emitters out put the ceiling there 3 % low).
+    Emitters take part too, with what they reflect (the caller passes reflected radiance: the
+    emission is uniform and would only cancel): the back of a light 1 cm under a ceiling reflects
+    more than it emits, brightest in the middle of the gap; leaving emitters out put the ceiling
+    there 3 % low.
     """
 
     def __init__(self, s, mesh, ffs, leaves):

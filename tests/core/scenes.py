@@ -43,6 +43,11 @@ def object_mean(sol, scene, obj, quantity="radiance"):
     return (vals * sol.element_area[sel, None]).sum(axis=0) / sol.element_area[sel].sum()
 
 
+def outgoing_power(sol):
+    """Sum over elements of area x outgoing radiance (3,): W / pi, emission included."""
+    return np.sum(sol.element_area[:, None] * sol.element_radiance, axis=0)
+
+
 def parallel_rect_ff(a, b, h):
     """Point-to-parallel-rectangle form factor with the rectangle's corner above the point.
 

@@ -6,6 +6,8 @@ import numpy as np
 import core
 from core import samples
 
+from scenes import outgoing_power
+
 
 def _cube_on_floor(cube=0.05):
     floor = samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5))
@@ -45,9 +47,7 @@ def test_elements_narrow_towards_a_small_cube_foot_and_only_there():
     reach = 0.025 + sol.settings.element_size * 1.5
     assert np.all(np.abs(el.centroid[leaves[split]][:, :2]).max(axis=1) < reach)
     # The light is conserved either way: total reflected power within 2 %.
-    p0 = float(np.sum(base.element_area[:, None] * base.element_radiance))
-    p1 = float(np.sum(sol.element_area[:, None] * sol.element_radiance))
-    assert abs(p1 / p0 - 1) < 0.02
+    assert np.all(np.abs(outgoing_power(sol) / outgoing_power(base) - 1) < 0.02)
 
 
 def test_a_room_of_large_objects_gets_no_contact_splits():

@@ -7,6 +7,8 @@ import core
 from core import mesh as meshm
 from core import samples
 
+from scenes import outgoing_power
+
 
 def _footprint(scene, names):
     light = scene.corners[scene.object_id == names.index("Light")]
@@ -39,9 +41,7 @@ def test_the_lit_gap_is_split_and_nothing_else():
     # Bounded by the contact refinement's bound, and the same light leaves the light.
     assert sol.stats.n_gap_split <= max(0.1 * len(base._mesh.leaves), 1000)
     assert abs(sol.stats.energy_balance) < 5e-3
-    p0 = float(np.sum(base.element_area[:, None] * base.element_radiance))
-    p1 = float(np.sum(sol.element_area[:, None] * sol.element_radiance))
-    assert abs(p1 / p0 - 1) < 0.01
+    assert np.all(np.abs(outgoing_power(sol) / outgoing_power(base) - 1) < 0.01)
 
 
 def test_the_bound_counts_in_the_estimate():
