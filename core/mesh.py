@@ -441,22 +441,26 @@ def locate(mesh: TwoLevelMesh, side_idx, u, v):
     return element, patch, w
 
 
-def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8):
-    """Mark elements buried inside closed volumes and shrink patch areas to their live part.
+def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None):
+    """Mark elements buried inside closed volumes and shrink patch areas to their live part;
+    returns how many of ``leaves`` (default: every leaf) were buried.
 
     An element is buried when every probe ray from its centre meets the back of a side that has
     no elements (the inside of a closed box, the floor under it). Without this, a floor patch
     half under a box would average its dark buried half into the light it shoots, and lose power.
+    An element whose centre is under a small box but which reaches out from under it is split by
+    contact refinement, and its children are tested again (``leaves``).
     """
     from .lights import _cosine_dirs
     el = mesh.elements
-    idx = mesh.leaves
+    idx = mesh.leaves if leaves is None else np.asarray(leaves, np.int64)
     reps = np.repeat(idx, n_probe)
     dirs = _cosine_dirs(el.normal[reps], rng)
     hit, _, _, _, back = caster_all.intersect(el.centroid[reps] + offset * el.normal[reps], dirs, barycentrics=True)
     dead_ray = (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
     buried = dead_ray.reshape(len(idx), n_probe).all(axis=1)
-    mesh.element_live[idx[buried]] = False
-    live_area = np.bincount(mesh.element_patch[idx], mesh.weight(idx), minlength=len(mesh.patches))
+    mesh.element_live[idx] = ~buried
+    every = mesh.leaves
+    live_area = np.bincount(mesh.element_patch[every], mesh.weight(every), minlength=len(mesh.patches))
     mesh.patches.area = np.maximum(live_area, 1e-300)
     return int(buried.sum())

@@ -570,6 +570,10 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
                      warnings=None):
     """Split live leaf elements along contact lines, ``levels`` times; returns how many were split.
 
+    Buried leaves larger than the object over their centre are split too: most of such a leaf
+    lies outside (at HIGH on the proximity case a 19 cm floor element west of a 5 cm cube had
+    its centre under it and was buried whole, and the cube's foot read 5x Cycles); the caller
+    buries the children again.
     A leaf is split when one of ``directions`` rays from its centre along its surface, lifted 4
     offsets off it, meets a surface within its size (longest edge) and one of the two objects is
     smaller than 3 element sizes (a 5 cm cube on a floor: its faces and the floor round it; not a
@@ -593,7 +597,6 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
     budget = max(int(_CONTACT_FRACTION * len(mesh.leaves)), _CONTACT_MIN)
     for _ in range(int(levels)):
         leaves = mesh.leaves
-        leaves = leaves[mesh.element_live[leaves]]
         if leaves.size == 0:
             break
         el = mesh.elements
@@ -605,6 +608,7 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
         origin = el.centroid[leaves] + 4.0 * offset * n
         turn = rng.random(len(leaves)) * 2 * np.pi / directions
         own = obj_size[scene.object_id[el.tri[leaves]]]
+        live = mesh.element_live[leaves]
         hit = np.zeros(len(leaves), bool)
         for k in range(directions):
             todo = np.flatnonzero(~hit)
@@ -614,8 +618,11 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
             near = (tri >= 0) & (dist < size[todo])
             # Only where one of the two objects is small against the elements: a room's own
             # corners are resolved by its elements and the lightmap's corner gather.
-            small = np.minimum(own[todo], obj_size[scene.object_id[np.maximum(tri, 0)]]) < small_object
-            hit[todo] = near & small
+            other = obj_size[scene.object_id[np.maximum(tri, 0)]]
+            small = np.minimum(own[todo], other) < small_object
+            # A buried leaf only if it is larger than the object over its centre: then most of
+            # it lies outside (a 19 cm floor element under a 5 cm cube).
+            hit[todo] = near & small & (live[todo] | (size[todo] > other))
         if not hit.any():
             break
         if total + int(hit.sum()) > budget:
@@ -1024,8 +1031,15 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     mesh.patch_gap = in_gap
     stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
     stats.n_gap_split = _refine_gaps(scene, mesh, lit_gap, gap_heights, s.gap_elements, warnings=stats.warnings)
+    n_before = len(mesh.elements)
     stats.n_contact_split = _refine_contacts(scene, mesh, caster_all, s.contact_levels, 2e-5 * scene.diagonal,
                                              mesh_rng, s.element_size, warnings=stats.warnings)
+    # The children of split elements are buried or not on their own (a buried parent's may
+    # reach out from under the box).
+    new_leaves = mesh.leaves[mesh.leaves >= n_before]
+    if new_leaves.size:
+        stats.n_buried = int(np.count_nonzero(~mesh.element_live[mesh.leaves[mesh.leaves < n_before]]))
+        stats.n_buried += meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves)
 
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")

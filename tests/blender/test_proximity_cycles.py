@@ -45,9 +45,10 @@ lightmap bake does):
            in front, where they pay; Cycles 16384 spp, noise 0.24 %)
   cube     with contact refinement (Settings.contact_levels, 5 at MEDIUM: the cube's faces and
            the floor round it split towards the contact line, 3169 -> 4984 elements, solve 0.6
-           -> 1.0 s): floor tile mean 0.998, RMSE 1.1 %, ratio 0.71..1.28 (was 0.59..3.16); cube
-           sides mean 0.995, RMSE 1.9 %, ratio 0.85..1.22 (was 10.4 %, worst 5.0); top exact
-           (Cycles 16384 spp, noise 0.05-0.19 %)
+           -> 1.3 s): floor tile mean 0.998, RMSE 1.05 %, ratio 0.68..1.18 (was 0.59..3.16); cube
+           sides mean 0.994, RMSE 2.0 %, ratio 0.84..1.32 (was 10.4 %, worst 5.0; at HIGH 5.3 %,
+           worst 3.6, was 8.3 % and 5.0 before buried floor elements larger than the cube were
+           split); top exact (Cycles 16384 spp, noise 0.05-0.19 %)
   ceiling  away from the light: mean 0.989, RMSE 2.7-3.3 % (Cycles' own noise there 2.3 %),
            ratio 0.92..1.07; footprint: mean 0.998, RMSE 1.7-2.0 %, ratio 0.97..1.04 (was 3 %
            low before emitters took part in near detail; 0.9 % with Settings.gap_elements, on
@@ -87,8 +88,8 @@ HOLE = 1 / 1.5           # nor below 1 / 1.5 x Cycles (a dark halo is a spike to
 RMSE_BOUND = {
     ("wedge", "WedgeFloor", "face"): 0.035,       # measured 2.60 % (1.84 % before this session)
     ("wedge", "WedgeLid", "face"): 0.035,         # measured 2.63 % (1.83 %)
-    ("cube", "FloorTile", "around"): 0.03,        # measured 1.11 % (1.76 % before contact refinement)
-    ("cube", "Cube", "sides"): 0.035,             # measured 1.94 % (10.4 % before contact refinement)
+    ("cube", "FloorTile", "around"): 0.03,        # measured 1.05 % (1.76 % before contact refinement)
+    ("cube", "Cube", "sides"): 0.035,             # measured 2.02 % (10.4 % before contact refinement)
     ("cube", "Cube", "top"): 0.01,                # measured 0.04 %
     ("ceiling", "Ceiling", "away"): 0.04,         # measured 2.72-3.31 % (Cycles' noise 2.27 %)
     ("ceiling", "Ceiling", "footprint"): 0.03,    # measured 1.68-1.97 % (9.4-10.5 % for both, xfail, before)

@@ -2,6 +2,7 @@
 small object stands on a surface, and nowhere else."""
 
 import numpy as np
+import pytest
 
 import core
 from core import samples
@@ -70,3 +71,28 @@ def test_contact_refinement_stops_at_its_bound_and_says_so():
     sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
     assert any("contact refinement stopped at its bound" in w for w in sol.stats.warnings)
     assert np.all(np.isfinite(sol.element_radiance))
+
+
+def test_an_element_partly_under_a_small_box_is_not_buried_whole():
+    # A 5 cm cube centred on a floor element's centre: that element's centre is buried, its
+    # corners are not. It stays live and is split; only its children wholly under the cube are
+    # buried, so the live floor is the floor minus the cube's footprint (at HIGH on the proximity
+    # case the whole element was buried and the cube's foot read 5x Cycles).
+    floor = samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5))
+    lamp = samples.quad([(-0.2, -0.2, 1.0), (-0.2, 0.2, 1.0), (0.2, 0.2, 1.0), (0.2, -0.2, 1.0)], (0, 0, 0),
+                        (5.0, 5.0, 5.0))
+    bare, _ = samples.scene_from_objects({"Floor": floor, "Lamp": lamp})
+    settings = core.Settings.from_quality("MEDIUM", diagonal=bare.diagonal)
+    probe = core.solve(bare, settings)
+    up = (probe.element_normal[:, 2] > 0.5) & (np.abs(probe.element_vertices[:, :, 2]).max(axis=1) < 1e-9)
+    centre = probe.element_vertices[np.flatnonzero(up)[0]].mean(axis=0)
+    cube = 0.05
+    block = samples.box((centre[0], centre[1], 0.0), (cube, cube, cube), 0.0, (0.5, 0.5, 0.5), bottom=True)
+    scene, names = samples.scene_from_objects({"Floor": floor, "Lamp": lamp, "Cube": block})
+    sol = core.solve(scene, settings)
+    mesh = sol._mesh
+    leaves = mesh.leaves
+    on_floor = (scene.object_id[mesh.elements.tri[leaves]] == names.index("Floor")) & (mesh.elements.normal[leaves][:, 2] > 0.5)
+    live_area = float(np.sum(mesh.weight(leaves[on_floor])))
+    assert live_area == pytest.approx(4.0 - cube ** 2, abs=cube ** 2)
+    assert sol.stats.n_buried > 0 and sol.stats.n_contact_split > 0
