@@ -18,12 +18,13 @@ from .scene import InputError
 PARTS = ("all", "direct", "indirect")
 
 
-def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, far=False):
+def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, far=False, detail=None):
     """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter.
 
     A pair's ray budget follows its share of the point's unoccluded light: ``samples`` above
     10 %, a quarter of them above 1 %, two rays below. far : pairs beyond the solve's far_ratio
     patch radii take the far-field kernel (for the indirect gather; direct light stays exact).
+    detail : ``_corner_detail`` or None, for the near-field detail (``_near_detail``).
     """
     pa = sol._patches
     N = len(x)
@@ -63,14 +64,15 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
                 F[r_sel[ri], c_sel[ci]] = Fs[ri, ci]
         out[rows] = F @ val
         if far and getattr(sol.settings, "near_detail", 0) > 0:
-            out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F), 0.0)
+            out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F, detail), 0.0)
     return out
 
 
-def _near_detail(sol, x, nx, cols, F):
+def _near_detail(sol, x, nx, cols, F, detail=None):
     """(N, 3): what the points gain when the patches ``cols`` close to them give their elements'
     reflected radiance, weighted by each element's share of the light (``formfactors.element_weights``),
-    instead of the patch mean (as the solve's near-field detail does). F (N, C): the form factors."""
+    instead of the patch mean (as the solve's near-field detail does). F (N, C): the form factors.
+    detail : ``_corner_detail`` or None: elements near a corner take part as their sub-triangles."""
     out = np.zeros((len(x), 3))
     pa = sol._patches
     near = ffm.near_pairs(x, nx, pa.vertices[cols], pa.centroid[cols], sol.settings.far_ratio) & (F > 0)
@@ -86,10 +88,100 @@ def _near_detail(sol, x, nx, cols, F):
         if mem.size < 2:
             continue
         rows = np.flatnonzero(near[:, j])
-        w = ffm.element_weights(x[rows], nx[rows], c_e[mem], n_e[mem], A_e[mem])
+        c_m, n_m, A_m, B_m = c_e[mem], n_e[mem], A_e[mem], B_e[mem]
+        if detail is not None and detail.has[mem].any():
+            sub = detail.has[mem]
+            parts = np.concatenate([np.arange(detail.start[q], detail.start[q + 1]) for q in mem[sub]])
+            owner = detail.owner[parts]
+            c_m = np.concatenate([c_m[~sub], detail.centre[parts]])
+            n_m = np.concatenate([n_m[~sub], n_e[owner]])
+            A_m = np.concatenate([A_m[~sub], A_e[owner] * detail.fraction[parts]])
+            B_m = np.concatenate([B_m[~sub], detail.reflected[parts]])
+        w = ffm.element_weights(x[rows], nx[rows], c_m, n_m, A_m)
         ok = w.sum(axis=1) > 0
-        out[rows[ok]] += F[rows[ok], j][:, None] * (w[ok] @ B_e[mem] - B_p[p][None, :])
+        out[rows[ok]] += F[rows[ok], j][:, None] * (w[ok] @ B_m - B_p[p][None, :])
     return out
+
+
+class _CornerDetail:
+    """Elements near a corner as sub-triangles with their own gathered radiance (see
+    ``_corner_detail``). has (E,) bool per leaf; start (E + 1,): leaf q's sub-triangles are
+    start[q]:start[q + 1] of owner (M,), centre (M, 3) m, fraction (M,) of the leaf's area,
+    reflected (M, 3) radiance."""
+
+    def __init__(self, has, start, owner, centre, fraction, reflected):
+        self.has, self.start, self.owner = has, start, owner
+        self.centre, self.fraction, self.reflected = centre, fraction, reflected
+
+
+def _split4(V):
+    """(K, 3, 3) triangles, m -> (4K, 3, 3) midpoint children, four per triangle in order."""
+    v0, v1, v2 = V[:, 0], V[:, 1], V[:, 2]
+    m01, m12, m20 = 0.5 * (v0 + v1), 0.5 * (v1 + v2), 0.5 * (v2 + v0)
+    kids = [(v0, m01, m20), (m01, v1, m12), (m20, m12, v2), (m01, m12, m20)]
+    return np.stack([np.stack(k, 1) for k in kids], 1).reshape(-1, 3, 3)
+
+
+def _near_a_corner(sol, V, n, directions=8):
+    """(K,) bool: triangles V (K, 3, 3) whose centre is within their size (longest edge) of a
+    surface standing on theirs: one of ``directions`` rays along the surface from the centre,
+    4 ray offsets off it, meets something that near (as contact refinement probes)."""
+    c = V.mean(axis=1)
+    size = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
+    frames = ffm.fixed_frames(n)
+    origin = c + 4.0 * sol._offset * n
+    hit = np.zeros(len(c), bool)
+    for k in range(directions):
+        todo = np.flatnonzero(~hit)
+        ang = 2 * np.pi * k / directions
+        d = np.cos(ang) * frames[todo, 0] + np.sin(ang) * frames[todo, 1]
+        tri, dist = sol._caster_all.intersect(origin[todo], d)
+        hit[todo] = (tri >= 0) & (dist < size[todo])
+    return hit
+
+
+def _corner_detail(sol, levels, rng):
+    """The elements within their size of a surface standing on theirs (a wall's top under the
+    ceiling, its foot on the floor) split ``levels`` times, each level only where the piece is
+    still that near the corner, and each piece's radiance gathered (reflectance x H by final
+    gather, one bounce beyond the solve's element): ``_CornerDetail``, cached per level count.
+
+    Near a concave corner the light on each surface falls off within centimetres, and an element
+    there carries its mean: a point on the ceiling 1 cm from a wall saw the wall's top element at
+    that mean and read 9-12 % above Cycles (Cornell box, 16 texels/m, MEDIUM); with two levels
+    0.8-1.0 %. The pieces' own gather uses the elements, not this detail.
+    """
+    cache = sol.__dict__.setdefault("_corner_details", {})
+    if levels in cache:
+        return cache[levels]
+    V, n = sol.element_vertices, sol.element_normal
+    L = np.flatnonzero(_near_a_corner(sol, V, n) & (sol._mesh.weight(sol._leaves) > 0))
+    tri_v, owner, frac = V[L], L, np.ones(len(L))
+    for level in range(int(levels)):
+        deeper = np.ones(len(owner), bool) if level == 0 else _near_a_corner(sol, tri_v, n[owner])
+        kids = _split4(tri_v[deeper])
+        tri_v = np.concatenate([tri_v[~deeper], kids])
+        owner = np.concatenate([owner[~deeper], np.repeat(owner[deeper], 4)])
+        frac = np.concatenate([frac[~deeper], np.repeat(frac[deeper] / 4, 4)])
+    order = np.argsort(owner, kind="stable")
+    tri_v, owner, frac = tri_v[order], owner[order], frac[order]
+    centre = tri_v.mean(axis=1)
+    nrm = n[owner]
+    H = incoming_at(sol, centre, nrm, part="direct") + _gathered(sol, centre, nrm, rng)
+    reflected = sol._mscene.reflectance[sol._element_ctri[owner]] * H
+    has = np.zeros(len(V), bool)
+    has[L] = True
+    start = np.searchsorted(owner, np.arange(len(V) + 1))
+    cache[levels] = _CornerDetail(has, start, owner, centre, frac, reflected)
+    return cache[levels]
+
+
+def _gathered(sol, x, nx, rng, detail=None):
+    """(N, 3) indirect H at points by final gather from every patch's reflected radiance."""
+    reflected = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
+    cols = np.flatnonzero(reflected.max(axis=1) > 0)
+    return _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, far=True,
+                               detail=detail)
 
 
 def _locate(sol, x, nx):
@@ -102,7 +194,7 @@ def _locate(sol, x, nx):
 
 
 def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = False, direct_samples=None,
-                triangles=None, uv=None, seed=None):
+                triangles=None, uv=None, seed=None, corner_detail: int = 0):
     """H (N, 3) = irradiance / pi at surface points: the LIGHT bake value.
 
     points : (N, 3) m, on surfaces of the solved scene; normals : (N, 3) unit, the lit side.
@@ -110,6 +202,9 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
     patches instead of interpolating the elements. direct_samples : visibility rays per
     (point, emitting patch) (default: max(settings.emitter_rays, 64)). triangles (N,) and uv
     (N, 2) : where the caller knows the triangle under each point (else found by a short ray).
+    corner_detail : with final_gather, elements near a concave corner take part in the near field
+    as sub-triangles this many levels deep with their own gathered light (``_corner_detail``;
+    0 = the elements as they are).
     """
     if part not in PARTS:
         raise InputError(f"part: expected one of {PARTS}, got {part!r}")
@@ -130,9 +225,8 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
                                 sol.settings.light_samples, sol.settings.sky_samples)
     if part in ("all", "indirect"):
         if final_gather:
-            reflected = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
-            cols = np.flatnonzero(reflected.max(axis=1) > 0)
-            H += _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, far=True)
+            detail = _corner_detail(sol, int(corner_detail), rng) if int(corner_detail) > 0 else None
+            H += _gathered(sol, x, nx, rng, detail)
         else:
             if triangles is None:
                 # The probe ray finds a triangle of the scene the mesh lies on (merged or input).

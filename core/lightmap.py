@@ -92,6 +92,12 @@ class LightmapSettings:
         indirect light by final gather: within a few centimetres of a concave corner the light
         falls off faster than interpolated elements can follow (Cornell box: the texel row along
         each corner read 1.3-1.5x Cycles' bake).
+    corner_detail : levels of sub-triangles that stand in for the elements near a corner in those
+        samples' gather, each with its own gathered light (``core.gather._corner_detail``; 0 = off).
+        Where texels are much finer than the elements: at 16 texels/m on the Cornell box (MEDIUM,
+        0.22 m elements) the ceiling's texel ring along the walls goes from 9-12 % above Cycles to
+        within 1 % with 2 levels, for 4 s more; at 8 texels/m the texels average the fall-off
+        away (median 2.98 -> 2.96 %) and the bake takes twice as long, so it is off by default.
     corner_reach : how far from such a surface, in texels (typical 0.75: the texels on the corner;
         1.5 cost the computer room 60 % more bake time for a worse median); in metres this times
         the texel's size, at most one element size.
@@ -129,6 +135,7 @@ class LightmapSettings:
     gap_gather: bool = True
     corner_gather: bool = True
     corner_reach: float = 0.75
+    corner_detail: int = 0
     valid_fraction: float = 0.5
     leak_rays: int = 16
     backface_fraction: float = 0.75
@@ -156,6 +163,8 @@ class LightmapSettings:
             raise InputError(f"valid_fraction: expected [0, 1], got {self.valid_fraction!r}")
         if not (0 < float(self.backface_fraction) <= 1):
             raise InputError(f"backface_fraction: expected (0, 1], got {self.backface_fraction!r}")
+        if not (0 <= int(self.corner_detail) <= 3):
+            raise InputError(f"corner_detail: expected 0..3 levels, got {self.corner_detail!r}")
         for oid, tpm in dict(self.object_texels_per_meter).items():
             if not (0 < float(tpm) <= 1e4):
                 raise InputError(f"object_texels_per_meter[{oid}]: expected (0, 10000], got {tpm!r}")
@@ -163,6 +172,7 @@ class LightmapSettings:
         self.max_resolution = int(self.max_resolution)
         self.padding = int(self.padding)
         self.supersample = int(self.supersample)
+        self.corner_detail = int(self.corner_detail)
         self.leak_rays = int(np.clip(self.leak_rays, 4, 256))
         self.fill_rings = int(np.clip(self.fill_rings, 0, 4))
         self.object_texels_per_meter = {int(k): float(v) for k, v in dict(self.object_texels_per_meter).items()}
@@ -1475,8 +1485,9 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         import inspect
         params = inspect.signature(incoming).parameters
         takes_triangles = "triangles" in params and "uv" in params
+        takes_detail = "corner_detail" in params
     except (TypeError, ValueError):
-        takes_triangles = False
+        takes_triangles = takes_detail = False
 
     # Refuse before allocating anything if the texels would not fit the budget.
     est = check_budget(scene, settings, names)
@@ -1548,6 +1559,8 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
                     continue
                 sub = sl[part_mask]
                 kwargs = dict(part="all", final_gather=final, direct_samples=settings.direct_samples)
+                if final and settings.corner_detail > 0 and takes_detail:
+                    kwargs["corner_detail"] = int(settings.corner_detail)
                 pos, bary = smp.position[sub], smp.bary[sub]
                 if final:
                     # Gathered samples step a few ray offsets into their triangle: on the foot line

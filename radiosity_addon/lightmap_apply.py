@@ -158,6 +158,7 @@ def lightmap_settings(context, info, props, scene=None):
         supersample=int(getattr(props, "lightmap_supersample", 2) or 2),
         bake_type=str(getattr(props, "bake_type", "LIGHT")),
         final_gather=bool(getattr(props, "final_gather", False)),
+        corner_detail=int(getattr(props, "lightmap_corner_detail", 0) or 0),
         memory_budget=int(getattr(props, "lightmap_memory_budget", 0) or 2 * 1024 ** 3),
         objects=tuple(oid for oid, _ in pairs),
     )

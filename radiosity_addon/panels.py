@@ -57,6 +57,7 @@ class RADIOSITY_PT_bake_images(bpy.types.Panel):
         col.prop(props, "lightmap_padding")
         col.prop(props, "lightmap_supersample")
         col.prop(props, "final_gather")
+        col.prop(props, "lightmap_corner_detail")
         col.prop(props, "reuse_lightmap_uv")
         col.prop(props, "lightmap_preview")
 

@@ -98,6 +98,13 @@ class RadiositySceneSettings(bpy.types.PropertyGroup):
         description="Gather indirect light per texel with rays instead of interpolating the element solution "
                     "(Image Textures only; on/off). Slower, smoother in corners. Typical: off while lighting, "
                     "on for the final bake")
+    lightmap_corner_detail: IntProperty(
+        name="Corner Detail", default=0, min=0, max=3,
+        description="Levels of finer pieces, each gathering its own light, that stand in for the elements "
+                    "along concave corners (where walls meet) when texels are much finer than the elements "
+                    "(Image Textures only). Range 0 (off) to 3; 2 takes the texels along a room's corners from "
+                    "about 10 % too bright to within 1 % at 16 texels/m, and makes the bake slower. Typical: 0, "
+                    "or 2 for fine lightmaps of rooms")
     reuse_lightmap_uv: BoolProperty(
         name="Reuse Lightmap UVs", default=False,
         description="Bake onto each object's existing \"Lightmap\" UV map instead of unwrapping it again "

@@ -245,3 +245,14 @@ def test_reuse_existing_lightmap_uv_when_asked(scene):
     assert px[..., 0].max() > 0.1
     bpy.ops.radiosity.clear()
     assert floor.data.uv_layers.keys() == ["UVMap", "Lightmap"]   # the user's map stays
+
+
+def test_corner_detail_reaches_the_lightmap_bake(scene):
+    """The panel's Corner Detail goes into LightmapSettings, and a bake with it is whole."""
+    from radiosity_addon import operators
+    scene["props"].lightmap_corner_detail = 2
+    job = operators.prepare(bpy.context)
+    assert job.lightmap_settings.corner_detail == 2
+    _bake()
+    px = _pixels(scene["floor"].radiosity.lightmap)
+    assert np.all(np.isfinite(px)) and px[..., :3].max() > 0

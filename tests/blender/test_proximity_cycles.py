@@ -28,7 +28,8 @@ Texels excluded, and why:
     to ~0.1 x across about a centimetre, so the texel's value depends on where its samples land
     (measured there: mean ratio 0.99, ratio 0.92..1.04); and the outer ring of texels, where the
     ceiling meets the walls at 90 degrees (63 texels; another edge than the one this case is
-    about; measured there: mean ratio 1.09-1.12, ratio 1.00..1.28, brighter in the corner line).
+    about; measured there: mean ratio 1.09-1.12, ratio 1.00..1.28, brighter in the corner line;
+    with LightmapSettings.corner_detail = 2, 1.008-1.010: its own test at the end).
     The ceiling over the light (inside its outline, hidden by it from below) is its own group,
     "footprint": lit ~20 x more than the rest by the gap's interreflection, its texels' errors,
     measured against the rest's mean, would swamp the rest's (2 % there read as 8.5 % of the
@@ -131,8 +132,9 @@ def _build_ceiling():
     return {name: sizes[name]}, "Lightmap"
 
 
-def _evaluate(case):
-    """Build, export, solve at MEDIUM and evaluate every baked texel: dict with images and timings."""
+def _evaluate(case, corner_detail=0):
+    """Build, export, solve at MEDIUM and evaluate every baked texel: dict with images and timings.
+    corner_detail : as ``LightmapSettings.corner_detail`` (0, the default, or levels)."""
     from radiosity_addon import export
     core = _core()
     from core import lightmap as lm
@@ -170,7 +172,8 @@ def _evaluate(case):
         near |= lm.near_corner(scene, tp["points"], tp["normals"], reach)
         if near.any():
             value[near] = core.incoming_at(sol, tp["points"][near], tp["normals"][near], final_gather=True,
-                                           triangles=rows[tp["tri"][near]], uv=tp["bary"][near])
+                                           triangles=rows[tp["tri"][near]], uv=tp["bary"][near],
+                                           corner_detail=corner_detail)
         per_texel = np.stack([np.bincount(tp["owner"], tp["weight"] * value[:, c], len(tp["texel"]))
                               for c in range(3)], axis=1)
         img = np.zeros((H * W, 3))
@@ -241,12 +244,13 @@ def _figures(ours, cyc, half):
 _CACHE = {}
 
 
-def case_figures(case):
+def case_figures(case, corner_detail=0):
     """{(object, group): figures} for ``case``, computed once per session."""
-    if case in _CACHE:
-        return _CACHE[case]
+    key = (case, corner_detail)
+    if key in _CACHE:
+        return _CACHE[key]
     ref, meta = _reference(case)
-    ev = _evaluate(case)
+    ev = _evaluate(case, corner_detail)
     out = {}
     for name, (W, H) in ev["sizes"].items():
         img, have = ev["images"][name]
@@ -264,8 +268,8 @@ def case_figures(case):
                      f"{np.round(f['mean_ratio'], 4)}  texel RMSE {np.round(100 * f['rmse'], 2)} %  "
                      f"ratio {f['lowest']:.3f}..{f['worst']:.3f}  (Cycles noise {100 * f['noise']:.2f} %)")
     print("\n".join(lines))
-    _CACHE[case] = (out, "\n".join(lines), ev)
-    return _CACHE[case]
+    _CACHE[key] = (out, "\n".join(lines), ev)
+    return _CACHE[key]
 
 
 PARAMS = [pytest.param(c, o, g, id=f"{c}-{o}-{g}") for (c, o, g) in RMSE_BOUND]
@@ -309,3 +313,19 @@ def test_no_dark_holes(case, name, group):
     figures, text, _ = case_figures(case)
     f = figures[(name, group)]
     _check(f["lowest"] > HOLE, case, name, group, "hole", text)
+
+
+def test_corner_detail_puts_the_ceiling_edge_within_five_percent():
+    """LightmapSettings.corner_detail = 2 on the Cornell ceiling (16 texels/m, MEDIUM): the outer
+    ring of texels, where the ceiling meets the walls, was 9-12 % above Cycles with the elements
+    as they are (the wall's top element at its mean); with sub-triangles that gather their own
+    light it is within the issue's 5 % (measured mean 1.008-1.010, RMSE 2.7-3.2 %), and nothing
+    else on the ceiling moves by more than the noise."""
+    base, _, _ = case_figures("ceiling")
+    figures, text, _ = case_figures("ceiling", corner_detail=2)
+    edge, edge0 = figures[("Ceiling", "wall_edge")], base[("Ceiling", "wall_edge")]
+    assert np.all(np.abs(edge["mean_ratio"] - 1.0) < MEAN_TOL), text
+    assert np.all(edge["rmse"] < 0.045) and np.all(edge["rmse"] < 0.5 * edge0["rmse"]), text
+    assert edge["worst"] < SPIKE and edge["lowest"] > HOLE, text
+    for group in ("away", "footprint"):
+        assert np.all(figures[("Ceiling", group)]["rmse"] < RMSE_BOUND[("ceiling", "Ceiling", group)]), text
