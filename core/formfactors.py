@@ -402,6 +402,26 @@ def fixed_frames(normals):
     return np.stack([t, np.cross(n, t), n], axis=1)
 
 
+def along_surface(caster, points, normals, offset, accept, directions=8, turn=None):
+    """(N,) bool: does one of ``directions`` rays from each of ``points`` (N, 3) along its surface
+    (unit ``normals`` (N, 3); lifted 4 ``offset`` off it; evenly spread, turned by ``turn`` (N,)
+    radians) meet a triangle that ``accept(rows, tri, dist)`` takes? ``rows`` index the points
+    still open, ``tri`` (>= 0) and ``dist`` (m) are their hits. Directions are tried in order and a
+    point stops at its first accepted hit."""
+    frames = fixed_frames(normals)
+    origin = points + 4.0 * offset * normals
+    turn = np.zeros(len(points)) if turn is None else turn
+    hit = np.zeros(len(points), bool)
+    for k in range(directions):
+        todo = np.flatnonzero(~hit)
+        ang = turn[todo] + 2 * np.pi * k / directions
+        d = np.cos(ang)[:, None] * frames[todo, 0] + np.sin(ang)[:, None] * frames[todo, 1]
+        tri, dist = caster.intersect(origin[todo], d)
+        ok = tri >= 0
+        hit[todo[ok]] = accept(todo[ok], tri[ok], dist[ok])
+    return hit
+
+
 def random_frames(normals, rng):
     """(N, 3, 3) orthonormal frames with z = normal, randomly rotated about it (anti-aliasing)."""
     t, b, n = np.moveaxis(fixed_frames(normals), 1, 0)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import formfactors as ffm
+from . import mesh as meshm
 from .lights import direct_from_lights
 from .scene import InputError
 
@@ -105,39 +106,22 @@ def _near_detail(sol, x, nx, cols, F, detail=None):
 
 class _CornerDetail:
     """Elements near a corner as sub-triangles with their own gathered radiance (see
-    ``_corner_detail``). has (E,) bool per leaf; start (E + 1,): leaf q's sub-triangles are
-    start[q]:start[q + 1] of owner (M,), centre (M, 3) m, fraction (M,) of the leaf's area,
-    reflected (M, 3) radiance."""
+    ``_corner_detail``). start (E + 1,): leaf q's sub-triangles are start[q]:start[q + 1] of
+    owner (M,), centre (M, 3) m, fraction (M,) of the leaf's area, reflected (M, 3) radiance;
+    has (E,) bool: the leaf has any."""
 
-    def __init__(self, has, start, owner, centre, fraction, reflected):
-        self.has, self.start, self.owner = has, start, owner
+    def __init__(self, start, owner, centre, fraction, reflected):
+        self.start, self.owner = start, owner
         self.centre, self.fraction, self.reflected = centre, fraction, reflected
+        self.has = np.diff(start) > 0
 
 
-def _split4(V):
-    """(K, 3, 3) triangles, m -> (4K, 3, 3) midpoint children, four per triangle in order."""
-    v0, v1, v2 = V[:, 0], V[:, 1], V[:, 2]
-    m01, m12, m20 = 0.5 * (v0 + v1), 0.5 * (v1 + v2), 0.5 * (v2 + v0)
-    kids = [(v0, m01, m20), (m01, v1, m12), (m20, m12, v2), (m01, m12, m20)]
-    return np.stack([np.stack(k, 1) for k in kids], 1).reshape(-1, 3, 3)
-
-
-def _near_a_corner(sol, V, n, directions=8):
+def _near_a_corner(sol, V, n):
     """(K,) bool: triangles V (K, 3, 3) whose centre is within their size (longest edge) of a
-    surface standing on theirs: one of ``directions`` rays along the surface from the centre,
-    4 ray offsets off it, meets something that near (as contact refinement probes)."""
-    c = V.mean(axis=1)
-    size = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
-    frames = ffm.fixed_frames(n)
-    origin = c + 4.0 * sol._offset * n
-    hit = np.zeros(len(c), bool)
-    for k in range(directions):
-        todo = np.flatnonzero(~hit)
-        ang = 2 * np.pi * k / directions
-        d = np.cos(ang) * frames[todo, 0] + np.sin(ang) * frames[todo, 1]
-        tri, dist = sol._caster_all.intersect(origin[todo], d)
-        hit[todo] = (tri >= 0) & (dist < size[todo])
-    return hit
+    surface standing on theirs (rays along the surface, as contact refinement probes)."""
+    size = meshm.longest_edge(V)
+    return ffm.along_surface(sol._caster_all, V.mean(axis=1), n, sol._offset,
+                             lambda rows, tri, dist: dist < size[rows])
 
 
 def _corner_detail(sol, levels, rng):
@@ -159,7 +143,7 @@ def _corner_detail(sol, levels, rng):
     tri_v, owner, frac = V[L], L, np.ones(len(L))
     for level in range(int(levels)):
         deeper = np.ones(len(owner), bool) if level == 0 else _near_a_corner(sol, tri_v, n[owner])
-        kids = _split4(tri_v[deeper])
+        kids = meshm.children(tri_v[deeper])
         tri_v = np.concatenate([tri_v[~deeper], kids])
         owner = np.concatenate([owner[~deeper], np.repeat(owner[deeper], 4)])
         frac = np.concatenate([frac[~deeper], np.repeat(frac[deeper] / 4, 4)])
@@ -169,10 +153,8 @@ def _corner_detail(sol, levels, rng):
     nrm = n[owner]
     H = incoming_at(sol, centre, nrm, part="direct") + _gathered(sol, centre, nrm, rng)
     reflected = sol._mscene.reflectance[sol._element_ctri[owner]] * H
-    has = np.zeros(len(V), bool)
-    has[L] = True
     start = np.searchsorted(owner, np.arange(len(V) + 1))
-    cache[levels] = _CornerDetail(has, start, owner, centre, frac, reflected)
+    cache[levels] = _CornerDetail(start, owner, centre, frac, reflected)
     return cache[levels]
 
 

@@ -369,13 +369,19 @@ _CHILDREN = np.array([[[1, 0, 0], [.5, .5, 0], [.5, 0, .5]],
                       [[0, .5, .5], [.5, 0, .5], [.5, .5, 0]]])  # (4 children, 3 corners, 3 weights)
 
 
+def children(corners: np.ndarray) -> np.ndarray:
+    """(4W, 3, D): the four midpoint children of each triangle ``corners`` (W, 3, D), in
+    ``_CHILDREN`` order (barycentric (D = 2) or positions (D = 3))."""
+    return np.einsum("ckj,wjd->wckd", _CHILDREN, corners).reshape(-1, 3, corners.shape[-1])
+
+
 def split_elements(scene, mesh: TwoLevelMesh, which: np.ndarray) -> np.ndarray:
     """Split leaf elements ``which`` (W,) into 4 children each; returns the new indices (4W,)."""
     which = np.asarray(which, np.int64)
     if which.size == 0:
         return which
     uv = mesh.elements.uv[which]                                   # (W, 3, 2)
-    child_uv = np.einsum("ckj,wjd->wckd", _CHILDREN, uv).reshape(-1, 3, 2)
+    child_uv = children(uv)
     start = len(mesh.elements)
     new = Cells.build(scene, np.repeat(mesh.elements.tri[which], 4), np.repeat(mesh.elements.side[which], 4), child_uv)
     el = mesh.elements

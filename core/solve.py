@@ -564,22 +564,20 @@ def _refine_gaps(scene, mesh, lit_gap, gap_heights, gap_elements, levels=2, warn
     return total
 
 
-
-
 def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size, directions=8,
                      warnings=None):
-    """Split live leaf elements along contact lines, ``levels`` times; returns how many were split.
+    """Split leaf elements along contact lines, ``levels`` times; returns how many were split.
 
-    Buried leaves larger than the object over their centre are split too: most of such a leaf
-    lies outside (at HIGH on the proximity case a 19 cm floor element west of a 5 cm cube had
-    its centre under it and was buried whole, and the cube's foot read 5x Cycles); the caller
-    buries the children again.
     A leaf is split when one of ``directions`` rays from its centre along its surface, lifted 4
     offsets off it, meets a surface within its size (longest edge) and one of the two objects is
     smaller than 3 element sizes (a 5 cm cube on a floor: its faces and the floor round it; not a
     room's own corners). Its children are tested again at their own size on the next level, so
-    the refinement narrows towards the line. At most a tenth of the leaves (or 1000) are split in
-    all (``estimate`` counts that); the level that would pass it is not made (a warning says so).
+    the refinement narrows towards the line. A buried leaf is split only if it is larger than the
+    object over its centre: most of it lies outside (at HIGH on the proximity case a 19 cm floor
+    element west of a 5 cm cube had its centre under it and was buried whole, and the cube's
+    foot read 5x Cycles); the caller buries the children again. At most a tenth of the leaves
+    (or 1000) are split in all (``estimate`` counts that); the level that would pass it is not
+    made (a warning says so).
     """
     total = 0
     if int(levels) <= 0:
@@ -601,28 +599,22 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
             break
         el = mesh.elements
         size = meshm.longest_edge(el.vertices[leaves])
-        n = el.normal[leaves]
-        # Two tangents per element and a random turn, so the rays spread evenly round the centre.
-        frames = ffm.fixed_frames(n)
-        t, b = frames[:, 0], frames[:, 1]
-        origin = el.centroid[leaves] + 4.0 * offset * n
-        turn = rng.random(len(leaves)) * 2 * np.pi / directions
         own = obj_size[scene.object_id[el.tri[leaves]]]
         live = mesh.element_live[leaves]
-        hit = np.zeros(len(leaves), bool)
-        for k in range(directions):
-            todo = np.flatnonzero(~hit)
-            ang = turn[todo] + 2 * np.pi * k / directions
-            d = np.cos(ang)[:, None] * t[todo] + np.sin(ang)[:, None] * b[todo]
-            tri, dist = caster_all.intersect(origin[todo], d)
-            near = (tri >= 0) & (dist < size[todo])
-            # Only where one of the two objects is small against the elements: a room's own
-            # corners are resolved by its elements and the lightmap's corner gather.
-            other = obj_size[scene.object_id[np.maximum(tri, 0)]]
-            small = np.minimum(own[todo], other) < small_object
-            # A buried leaf only if it is larger than the object over its centre: then most of
+
+        def accept(rows, tri, dist):
+            # Within the leaf's size, and one of the two objects small against the elements (a
+            # room's own corners are resolved by its elements and the lightmap's corner gather);
+            # a buried leaf only if it is larger than the object over its centre: then most of
             # it lies outside (a 19 cm floor element under a 5 cm cube).
-            hit[todo] = near & small & (live[todo] | (size[todo] > other))
+            other = obj_size[scene.object_id[tri]]
+            small = np.minimum(own[rows], other) < small_object
+            return (dist < size[rows]) & small & (live[rows] | (size[rows] > other))
+
+        # A random turn per leaf, so the rays spread evenly round the centre.
+        turn = rng.random(len(leaves)) * 2 * np.pi / directions
+        hit = ffm.along_surface(caster_all, el.centroid[leaves], el.normal[leaves], offset, accept, directions,
+                                turn)
         if not hit.any():
             break
         if total + int(hit.sum()) > budget:
@@ -1038,8 +1030,8 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # reach out from under the box).
     new_leaves = mesh.leaves[mesh.leaves >= n_before]
     if new_leaves.size:
-        stats.n_buried = int(np.count_nonzero(~mesh.element_live[mesh.leaves[mesh.leaves < n_before]]))
-        stats.n_buried += meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves)
+        meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves)
+        stats.n_buried = int(np.count_nonzero(~mesh.element_live[mesh.leaves]))
 
     stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
@@ -1112,7 +1104,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             delta = np.zeros_like(H)
             for _ in range(int(s.near_detail)):
                 # Reflected radiance only: an emitter's emission is uniform over its patch and
-                # would cancel in B~ - B_p only up to the weights' rounding (a light is bright).
+                # cancels in B~ - B_p; leaving it out makes that exact.
                 B_e = refl_e(leaves) * H[leaves]
                 new = np.zeros_like(H)
                 new[leaves] = detail.correction(B_e, aggregate(B_e, leaves))

@@ -680,8 +680,7 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
         staged = stage_files(result, folder, export_info, preview=bool(getattr(props, "lightmap_preview", False)),
                              progress=progress)
         paths = staged.paths
-    blend_changed = False
-    previous = None
+    previous = None                 # set once the .blend is about to change
     try:
         if progress is not None:
             progress(1.0, "write-back: updating the .blend file")     # the last moment to cancel
@@ -691,10 +690,9 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             except OSError as exc:
                 raise _error(f"Could not write the lightmaps into {staged.folder}: {exc}") from None
         previous = _PreviousLightmaps.take([ob for _, ob in pairs])
-        blend_changed = True
         notes += _write_back(export_info, result, settings, pairs, paths, reuse)
     except BaseException as exc:
-        if blend_changed:
+        if previous is not None:
             clear_lightmaps([ob for _, ob in pairs])   # what this call added
         if staged is not None:
             staged.rollback()                          # the previous files back

@@ -267,9 +267,8 @@ def finish(context, job, output, progress=None, cancel=None):
 
     progress / cancel: "write-back: ..." steps; cancel is honoured up to the moment the file (or
     the output folder) would change. An error while writing removes what this write-back added,
-    puts the previous bake's colour attributes and element meshes back (lightmaps: restores the
-    previous lightmap files; their images and material hooks in the .blend are removed) and
-    raises ``BakeFailed``.
+    puts the previous bake back as it was (colour attributes and element meshes; lightmap files,
+    UV maps, images, material hooks and pointers) and raises ``BakeFailed``.
     """
     core = get_core()
     step = _steps(progress, cancel, "writing the results")
