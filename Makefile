@@ -7,7 +7,7 @@ PYV45 := $(VENV45)/bin/python
 SAMPLE ?= sample_blends/cornell_box.blend
 OUT ?= build/bake
 
-.PHONY: bake test test-core test-blender test-blender45 bench build samples cycles-refs core-demo clean
+.PHONY: bake test test-core test-blender test-blender45 bench bench-scale build samples cycles-refs core-demo clean
 
 $(VENV)/.installed: requirements.txt
 	$(PY) -m venv $(VENV)
@@ -58,6 +58,12 @@ bench: $(VENV)/.installed
 	$(PYV) bench/bench_core.py --out docs/bench_core.md
 	$(PYV) bench/bench_gather_vs_shoot.py
 	$(PYV) bench/bench_vs_cycles.py
+
+# Bake time and memory against scene size: offices of 2k to 1M triangles, end to end through the
+# command line in child processes; writes docs/scale.md and docs/scale.png (minutes to an hour).
+# SCALE_ARGS passes options on, e.g. make bench-scale SCALE_ARGS="--sizes 1,2 --set method=gauss_seidel".
+bench-scale: $(VENV)/.installed
+	$(PYV) bench/bench_scale.py $(SCALE_ARGS)
 
 clean:
 	rm -rf build wheels test_output

@@ -5,7 +5,7 @@ In a real Blender with the extension enabled (``bpy.utils.register_cli_command``
     blender -c radiosity bake a.blend b.blend [--output OUT] [--target VERTEX_COLORS]
                               [--quality PREVIEW] [--bake-type LIGHT] [--vertex-mode ELEMENT_MESH]
                               [--element-size 0.25] [--output-dir DIR] [--texels-per-meter 32]
-                              [--scene NAME]
+                              [--scene NAME] [--set KEY=VALUE ...]
 
 From the repository with the bpy module (registers the add-on itself)::
 
@@ -16,13 +16,25 @@ Each file is opened, baked with its own scene settings (options given here overr
 saved to ``--output`` (lightmaps in a folder relative to the .blend, like the default
 ``//lightmaps/``, go beside the saved file) (a file for one input, a folder for several; without it the input is
 overwritten, Blender keeping a .blend1 backup). A file that fails to open or bake is reported and
-skipped. Progress and a summary go to stderr. Exit status: 0 when every file baked, 1 when any
-failed, 2 for a bad command line.
+skipped. Progress and a summary go to stderr. ``--set KEY=VALUE`` (repeatable) sets a
+``core.Settings`` field on top of the quality preset (``--set method=gauss_seidel --set
+rays_per_ff=8``); an unknown field is a command-line error that lists the valid ones.
+
+For each file, one machine-readable line goes to stdout, also for a refusal or a failure:
+``RADIOSITY_STATS {json}`` with file, ok, message, seconds (total, and per stage: export, the
+core's stages as ``core.Stats.seconds`` names them, core, lightmaps, write, save), triangles,
+objects, estimate (what ``core.estimate`` predicted), settings (resolved element and patch size),
+stats (every count of ``core.Stats``) and lightmaps (texels, images, pixels). Keys a stage did
+not reach are absent.
+
+Exit status: 0 when every file baked, 1 when any failed, 2 for a bad command line.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import os
 import sys
 import time
@@ -57,7 +69,54 @@ def build_parser():
     bake.add_argument("--output-dir", help="folder for lightmap images (Image Textures)")
     bake.add_argument("--texels-per-meter", type=float, help="lightmap density (Image Textures)")
     bake.add_argument("--scene", help="name of the scene to bake (default: the file's active scene)")
+    bake.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                      help="set a core.Settings field over the quality preset (repeatable), e.g. "
+                           "--set method=gauss_seidel --set rays_per_ff=8")
     return parser
+
+
+STATS_PREFIX = "RADIOSITY_STATS "
+_TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off"}
+
+
+def parse_overrides(pairs, settings_cls):
+    """``KEY=VALUE`` strings to {field: value} of the dataclass ``settings_cls`` (core.Settings),
+    each value converted to its field's type (bool: true/false/1/0/yes/no/on/off; int; float;
+    str; ``none`` where the field may be None). Raises ValueError naming the bad pair (and, for an
+    unknown key, the valid ones)."""
+    fields = {f.name: f for f in dataclasses.fields(settings_cls)}
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key, text = key.strip(), text.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+        if key not in fields:
+            raise ValueError(f"--set {key}: not a core.Settings field; valid: {', '.join(sorted(fields))}")
+        kind = str(fields[key].type).replace(" ", "")
+        default = fields[key].default
+        kinds = set(kind.split("|"))
+        if "None" in kinds and text.lower() == "none":
+            out[key] = None
+            continue
+        try:
+            if "bool" in kinds or isinstance(default, bool):
+                if text.lower() not in _TRUE | _FALSE:
+                    raise ValueError("expected true or false")
+                value = text.lower() in _TRUE
+            elif "int" in kinds or (isinstance(default, int) and not isinstance(default, bool)):
+                number = float(text)
+                if number != int(number):
+                    raise ValueError("expected a whole number")
+                value = int(number)
+            elif "float" in kinds or isinstance(default, float):
+                value = float(text)
+            else:
+                value = text
+        except ValueError as exc:
+            raise ValueError(f"--set {key}={text}: {exc} ({kind})") from None
+        out[key] = value
+    return out
 
 
 def _log(text):
@@ -91,10 +150,12 @@ def _apply_options(scene, args):
             setattr(props, name, value)
 
 
-def bake_file(path, out_path, args):
-    """Open, bake and save one file. Returns (ok, message)."""
+def bake_file(path, out_path, args, overrides=None, report=None):
+    """Open, bake and save one file. Returns (ok, message). overrides: core.Settings fields to
+    set; report: a dict that ``operators.bake`` fills (see there), plus the save's seconds."""
     from . import operators, get_core
     core = get_core()
+    report = {} if report is None else report
     if not os.path.isfile(path):
         return False, "no such file"
     try:
@@ -119,7 +180,8 @@ def bake_file(path, out_path, args):
     name = os.path.basename(path)
     t0 = time.perf_counter()
     try:
-        notes, solution = operators.bake(context, progress=operators.StderrProgress(prefix=f"radiosity [{name}]"))
+        notes, solution = operators.bake(context, progress=operators.StderrProgress(prefix=f"radiosity [{name}]"),
+                                         overrides=overrides, report=report)
     except operators.BakeError as exc:
         return False, str(exc)
     except core.Cancelled as exc:
@@ -135,10 +197,12 @@ def bake_file(path, out_path, args):
             props.output_dir = relative_dir
     for line in notes:
         _log(f"radiosity [{name}]: {line}")
+    t_save = time.perf_counter()
     try:
         bpy.ops.wm.save_as_mainfile(filepath=out_path, check_existing=False)
     except Exception as exc:
         return False, f"baked but could not save {out_path}: {exc}"
+    report.setdefault("seconds", {})["save"] = time.perf_counter() - t_save
     stats = solution.stats
     return True, (f"{time.perf_counter() - t0:.1f} s, {getattr(stats, 'n_elements', '?')} elements, "
                   f"saved {out_path}")
@@ -151,17 +215,24 @@ def cli_command(argv):
         args = parser.parse_args(list(argv))
     except SystemExit as exc:  # argparse already printed why
         return 2 if exc.code else 0
+    from . import get_core
     try:
         outputs = _output_paths(args.files, args.output)
+        overrides = parse_overrides(args.overrides, get_core().Settings)
     except ValueError as exc:
         _log(f"radiosity: {exc}")
         return 2
     results = []
     for path, out in zip(args.files, outputs):
         _log(f"radiosity: baking {path}")
-        ok, message = bake_file(os.path.abspath(path), out, args)
+        report = {}
+        t0 = time.perf_counter()
+        ok, message = bake_file(os.path.abspath(path), out, args, overrides, report)
         results.append((path, ok, message))
         _log(f"radiosity: {'done' if ok else 'FAILED'} {path}: {message}")
+        report.setdefault("seconds", {})["total"] = time.perf_counter() - t0
+        print(STATS_PREFIX + json.dumps(dict(file=os.path.abspath(path), ok=ok, message=message, **report),
+                                        default=str), flush=True)
     failed = [r for r in results if not r[1]]
     _log(f"radiosity: {len(results) - len(failed)} of {len(results)} file(s) baked"
          + (", failed: " + ", ".join(os.path.basename(p) for p, _, _ in failed) if failed else ""))

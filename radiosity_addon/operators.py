@@ -105,12 +105,14 @@ def _lightmap_module():
     return optional_module("lightmap_apply")
 
 
-def prepare(context, progress=None, cancel=None):
+def prepare(context, progress=None, cancel=None, overrides=None, report=None):
     """Validate and export; returns a ``BakeJob`` or raises ``BakeError`` in the user's words.
 
     progress / cancel as for ``bake``: "export: ..." steps, cancel checked between them and
-    before each object the export reads."""
+    before each object the export reads. overrides, report: as for ``bake``."""
     core = get_core()
+    t_start = time.perf_counter()
+    report = {} if report is None else report
     step = _steps(progress, cancel, "export")
     props = context.scene.radiosity
     options = SimpleNamespace(target=props.target, bake_type=props.bake_type, vertex_mode=props.vertex_mode)
@@ -143,11 +145,22 @@ def prepare(context, progress=None, cancel=None):
     # Size of the solve before anything large is allocated.
     step(0.0, f"export: {scene.T:,} triangles; estimating the solve")
     settings = solver_settings(props, core)
+    for key, value in (overrides or {}).items():
+        # On the preset's instance, as solver_settings does, so that its derived fields survive.
+        if key not in {f.name for f in dataclasses.fields(settings)}:
+            raise BakeError(f"Bake settings: {key!r} is not a solver setting; valid: "
+                            f"{', '.join(sorted(f.name for f in dataclasses.fields(settings)))}")
+        setattr(settings, key, value)
+    report.update(triangles=int(scene.T), objects=len(info.objects))
     try:
         est = core.estimate(scene, settings)
         resolved = settings.validated(scene)
     except core.InputError as exc:
         raise BakeError(f"Bake settings: {exc}") from None
+    report["estimate"] = {k: int(v) for k, v in est.items()}
+    report["settings"] = dict(method=resolved.method, element_size=resolved.element_size,
+                              patch_size=resolved.patch_size, memory_budget=resolved.memory_budget)
+    report.setdefault("seconds", {})["export"] = time.perf_counter() - t_start
     gib = est["bytes"] / 2 ** 30
     if est["bytes"] > settings.memory_budget:
         raise BakeError(_too_large(core, scene, settings, resolved, est))
@@ -166,6 +179,7 @@ def prepare(context, progress=None, cancel=None):
         if getattr(props, "reuse_lightmap_uv", False):
             job.lightmap_uvs = lightmaps.existing_uvs(info, scene, lightmaps._baked_objects(info, scene))
     step(0.0, "export: done")
+    report["seconds"]["export"] = time.perf_counter() - t_start
     return job
 
 
@@ -218,10 +232,30 @@ def _scaled(progress, lo, hi, prefix=""):
     return lambda fraction, message="": progress(lo + (hi - lo) * float(fraction), prefix + str(message))
 
 
-def compute(job, progress=None, cancel=None):
+def _stats_record(stats):
+    """The counts and figures of a ``core.Stats`` (whatever fields it has) as JSON-ready values:
+    numbers, strings, and dicts or lists of them; per-iteration histories left out."""
+    def plain(value):
+        if isinstance(value, (bool, int, float, str)) or value is None:
+            return value
+        if isinstance(value, np.generic):
+            return value.item()
+        if isinstance(value, dict):
+            return {str(k): plain(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)) and len(value) <= 64:
+            return [plain(v) for v in value]
+        return None
+    fields = dataclasses.fields(stats) if dataclasses.is_dataclass(stats) else ()
+    return {f.name: plain(getattr(stats, f.name)) for f in fields if not f.name.endswith("_history")}
+
+
+def compute(job, progress=None, cancel=None, report=None):
     """Everything slow of a bake, with no bpy (worker-thread safe): the solve, then for Image
-    Textures the lightmap texels. Returns a ``BakeOutput``; raises ``core.Cancelled``."""
+    Textures the lightmap texels. Returns a ``BakeOutput``; raises ``core.Cancelled``.
+    report : as for ``bake``."""
     core = get_core()
+    report = {} if report is None else report
+    seconds = report.setdefault("seconds", {})
     images = job.options.target == 'IMAGE_TEXTURES'
     last = [None]     # the last progress message: which stage a cancel or an error came from
 
@@ -231,17 +265,26 @@ def compute(job, progress=None, cancel=None):
             progress(fraction, message)
 
     try:
+        t0 = time.perf_counter()
         try:
             solution = run_solve(job, _scaled(tracked, 0.0, 0.6 if images else 1.0), cancel)
         except core.InputError as exc:
             raise BakeError(str(exc)) from None
+        seconds["core"] = time.perf_counter() - t0
+        seconds.update({k: float(v) for k, v in solution.stats.seconds.items()})
+        report["stats"] = _stats_record(solution.stats)
         if not images:
             return BakeOutput(solution)
+        t0 = time.perf_counter()
         try:
             texels = _lightmap_module().bake_texels(solution, job.lightmap_settings, job.info, job.lightmap_uvs,
                                                     _scaled(tracked, 0.6, 1.0, "lightmaps: "), cancel)
         except core.InputError as exc:
             raise BakeError(f"Lightmaps: {exc}") from None
+        seconds["lightmaps"] = time.perf_counter() - t0
+        report["lightmaps"] = dict(texels=int(texels.stats.get("texels", 0)), images=len(texels.lightmaps),
+                                   pixels=int(sum(m.image.shape[0] * m.image.shape[1] for m in texels.lightmaps)),
+                                   seconds={k: float(v) for k, v in texels.stats.get("seconds", {}).items()})
         return BakeOutput(solution, texels)
     except BakeError:
         raise
@@ -320,23 +363,32 @@ class StderrProgress:
             self.wm.progress_update(100 * fraction)
 
 
-def bake(context, progress=None, cancel=None):
+def bake(context, progress=None, cancel=None, overrides=None, report=None):
     """A whole bake on the calling (main) thread: prepare, solve, finish.
 
     progress(fraction, message) and cancel() -> bool go to the core. Returns (notes, solution).
+    overrides : {core.Settings field: value} set on the scene's solver settings (the command
+    line's ``--set``); an unknown field is a ``BakeError``. report : a dict the stages fill as
+    they go, also on a refusal or a failure: triangles, objects, estimate, settings (resolved
+    sizes), seconds per stage (export, the core's own stages, core = the whole solve, lightmaps,
+    write), stats (the core.Stats fields) and lightmaps (texels, images, pixels, seconds).
     (The UI's modal path runs the same three steps, with ``compute`` on a worker thread.)
     Raises ``BakeError`` (fixable), ``core.Cancelled`` (nothing written) or ``BakeFailed`` (an
     unexpected error; the message names the stage), each saying what happened.
     """
     core = get_core()
+    report = {} if report is None else report
     try:
-        job = prepare(context, progress, cancel)
+        job = prepare(context, progress, cancel, overrides, report)
     except (BakeError, core.Cancelled):
         raise
     except Exception as exc:
         raise BakeFailed(f"Bake failed during export: {type(exc).__name__}: {exc}; nothing was changed") from exc
-    output = compute(job, progress, cancel)
-    return job.notes + finish(context, job, output, progress, cancel), output.solution
+    output = compute(job, progress, cancel, report)
+    t0 = time.perf_counter()
+    notes = finish(context, job, output, progress, cancel)
+    report["seconds"]["write"] = time.perf_counter() - t0
+    return job.notes + notes, output.solution
 
 
 class BackgroundSolve:

@@ -3,7 +3,7 @@
 Run from the repository root with either bpy venv:
 
     .venv/bin/python sample_blends/make_office.py --n 2 --out sample_blends/office_2x2.blend
-    .venv/bin/python sample_blends/make_office.py --n 8 --plant-triangles 14000 --out build/office_1m.blend
+    .venv/bin/python sample_blends/make_office.py --n 8 --plant-triangles 15000 --out build/office_1m.blend
     .venv/bin/python sample_blends/make_office.py --n 1 --out /tmp/o.blend --render /tmp/o.png
 
 Or from Python (bpy imported): ``build_office(n, path=None, plant_triangles=1280, ...)``.
@@ -23,8 +23,8 @@ Materials are pure diffuse (Specular IOR Level 0, make_samples.material), so Cyc
 measure the same material. Everything random (chair turns, leaf shapes) comes from ``seed``: the
 same arguments give the same file.
 
-Triangle counts (plant_triangles=1280): N=1 about 2.0k, 2: 7.4k, 4: 29k, 8: 116k; N=8 with
-plant_triangles=14000 is about 1M (the ~1M-triangle case of the scale bench: denser plants, not
+Triangle counts (plant_triangles=1280): N=1 1,966, 2: 7,528, 4: 29,704, 8: 118,264; N=8 with
+plant_triangles=15000 is about 1M (the ~1M-triangle case of the scale bench: denser plants, not
 more clusters, so the object count stays that of N=8).
 """
 
@@ -290,7 +290,7 @@ def build_office(n, path=None, plant_triangles=1280, seed=0, chair_segments=3, s
     """Build an office of ``n`` x ``n`` desk clusters in a new (emptied) file; save it to ``path``
     if given (compressed). Returns dict(triangles=int, objects=int, meshes=int, path=path).
 
-    plant_triangles : triangles per plant (>= 1000; 1280 typical, 14000 for the ~1M case at n=8).
+    plant_triangles : triangles per plant (>= 1000; 1280 typical, 15000 for the ~1M case at n=8).
     seed : seeds chair turns and leaf shapes. chair_segments : the chairs' bevel segments.
     sun_strength : W/m^2 (Blender's sun Strength). sky : world colour (radiance).
     panel_radiance : the ceiling panels' emission (colour x strength).

@@ -3,6 +3,7 @@ module has no ``-c``, so it is called directly, and the repo entry points run in
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -93,7 +94,59 @@ def test_repo_entry_points_exit_codes(tmp_path):
     assert proc.returncode == 2, proc.stderr
 
 
-def test_cli_image_textures_go_beside_the_output(addon, tmp_path):
+def stats_lines(out):
+    """The RADIOSITY_STATS records a run printed on stdout."""
+    from radiosity_addon import cli
+    return [json.loads(line[len(cli.STATS_PREFIX):]) for line in out.splitlines()
+            if line.startswith(cli.STATS_PREFIX)]
+
+
+def test_parse_overrides_converts_to_field_types(addon):
+    from radiosity_addon import cli, get_core
+    Settings = get_core().Settings
+    got = cli.parse_overrides(["method=gauss_seidel", "rays_per_ff=8", "tolerance=1e-4", "gap_cuts=off",
+                               "element_size=none", "patch_size=0.5", "memory_budget=8e9"], Settings)
+    assert got == dict(method="gauss_seidel", rays_per_ff=8, tolerance=1e-4, gap_cuts=False, element_size=None,
+                       patch_size=0.5, memory_budget=8_000_000_000)
+    assert type(got["rays_per_ff"]) is int and type(got["gap_cuts"]) is bool
+    with pytest.raises(ValueError, match="not a core.Settings field; valid: .*rays_per_ff"):
+        cli.parse_overrides(["rays_per_ffx=8"], Settings)
+    for bad in ("rays_per_ff=2.5", "gap_cuts=maybe", "tolerance=x", "rays_per_ff"):
+        with pytest.raises(ValueError, match="--set"):
+            cli.parse_overrides([bad], Settings)
+
+
+def test_cli_set_reaches_the_solver_and_stats_line(addon, cornell_copy, tmp_path, capfd):
+    from radiosity_addon import cli
+    out = tmp_path / "out.blend"
+    code = cli.cli_command(["bake", str(cornell_copy), "--output", str(out), *FAST,
+                            "--set", "element_size=0.6", "--set", "rays_per_ff=2"])
+    assert code == 0
+    captured = capfd.readouterr()
+    (rec,) = stats_lines(captured.out)
+    assert rec["ok"] and rec["file"] == str(cornell_copy)
+    assert rec["settings"]["element_size"] == pytest.approx(0.6)     # --set wins over --element-size 0.5
+    assert rec["stats"]["n_elements"] > 0 and rec["stats"]["n_patches"] > 0
+    assert rec["estimate"]["elements"] > 0 and rec["triangles"] > 0
+    assert {"export", "meshing", "form factors", "write", "save", "total"} <= set(rec["seconds"])
+    # An unknown field is a command-line error naming the valid ones; nothing is baked.
+    assert cli.cli_command(["bake", str(cornell_copy), "--set", "no_such_field=1"]) == 2
+    err = capfd.readouterr().err
+    assert "no_such_field" in err and "rays_per_ff" in err
+
+
+def test_cli_refusal_is_a_stats_record(addon, cornell_copy, tmp_path, capfd):
+    from radiosity_addon import cli
+    code = cli.cli_command(["bake", str(cornell_copy), "--output", str(tmp_path / "o.blend"), *FAST,
+                            "--set", "memory_budget=1000"])
+    assert code == 1
+    (rec,) = stats_lines(capfd.readouterr().out)
+    assert not rec["ok"] and rec["message"].startswith("Too many elements")
+    assert rec["estimate"]["bytes"] > 1000 and "stats" not in rec
+    assert not (tmp_path / "o.blend").exists()
+
+
+def test_cli_image_textures_go_beside_the_output(addon, tmp_path, capfd):
     from radiosity_addon import cli, optional_module
     if optional_module("lightmap_apply") is None:
         pytest.skip("lightmap_apply is not installed")
@@ -110,3 +163,8 @@ def test_cli_image_textures_go_beside_the_output(addon, tmp_path):
     assert bpy.context.scene.radiosity.output_dir == "//lightmaps/"
     images = [im for im in bpy.data.images if im.filepath]
     assert images and all(os.path.isfile(bpy.path.abspath(im.filepath)) for im in images)
+    # The stats line counts the texels of the lightmaps written (--texels-per-meter 3).
+    (rec,) = stats_lines(capfd.readouterr().out)
+    assert rec["ok"] and rec["lightmaps"]["images"] == len(maps)
+    assert 0 < rec["lightmaps"]["texels"] <= rec["lightmaps"]["pixels"]
+    assert "lightmaps" in rec["seconds"]
