@@ -136,6 +136,7 @@ def bake(blend, outdir, python, quality, overrides, time_limit):
             stats = json.loads(line[len("RADIOSITY_STATS "):])
     rec = dict(command=" ".join(cmd[1:]), returncode=proc.returncode, wall=wall, timed_out=timed_out,
                rss_bytes=usage.ru_maxrss * 1024 if usage else None,
+               cpu_seconds=usage.ru_utime + usage.ru_stime if usage else None,
                vmhwm_bytes=hwm * 1024 if hwm else None, load_before=list(load), report=stats)
     if timed_out:
         rec["message"] = f"stopped at the time limit ({time_limit:.0f} s)"
@@ -202,6 +203,7 @@ def write_report(data, md_path, png_path):
     ok = [r for r in rows if r["ok"]]
     fit_t = _fit([r["triangles"] for r in ok], [r["wall"] for r in ok])
     fit_m = _fit([r["triangles"] for r in ok], [r["rss_bytes"] for r in ok])
+    fit_c = _fit([r["triangles"] for r in ok], [r.get("cpu_seconds") for r in ok])
     lines = [
         "# Scale: bake cost against scene size",
         "",
@@ -214,14 +216,16 @@ def write_report(data, md_path, png_path):
         "",
         f"Quality {data['quality']}, {TEXELS_PER_METER:g} texels/m, overrides: "
         f"{', '.join(data['overrides']) or 'none'}; time limit {data['time_limit']:.0f} s per size. "
-        "Wall seconds and peak RSS are measured from outside the process (RSS: the child's ru_maxrss; the "
-        "machine has 2 cores shared with other work, load average before each bake in the last column). "
+        "Wall seconds, CPU seconds (user + system) and peak RSS are measured from outside the process (the "
+        "child's rusage from os.wait4). The machine has 2 cores shared with other work (load average before "
+        "each bake in the last column): wall time on a loaded machine runs above CPU time, which moves less "
+        "with the load (2 threads: CPU time can exceed wall time on an idle machine). "
         "Stage seconds, counts, texels and the estimate are the bake's own `RADIOSITY_STATS` line. The core's "
         "stages are as `core.Stats.seconds` names them ('solve' is the iteration; form factors computed "
         "during it are booked under 'form factors').",
         "",
     ]
-    head = ["size", "triangles", "objects", "result", "wall s"] + [f"{s} s" for s in stages] + \
+    head = ["size", "triangles", "objects", "result", "wall s", "CPU s"] + [f"{s} s" for s in stages] + \
         ["peak RSS GB", "elements", "patches", "texels", "estimate: elements x patches, GB", "load"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -231,7 +235,8 @@ def write_report(data, md_path, png_path):
         est = rep.get("estimate") or {}
         lm = rep.get("lightmaps") or {}
         cells = [f"{r['size']} (N={r['n']}, plants {r['plant_triangles']:,})", f"{r['triangles']:,}", str(r["objects"]),
-                 _result_word(r), f"{r['wall']:.1f}"]
+                 _result_word(r), f"{r['wall']:.1f}",
+                 f"{r['cpu_seconds']:.1f}" if r.get("cpu_seconds") is not None else "-"]
         cells += [f"{sec[s]:.1f}" if s in sec else "-" for s in stages]
         cells += [_gb(r.get("rss_bytes")),
                   f"{st['n_elements']:,}" if "n_elements" in st else "-",
@@ -244,11 +249,25 @@ def write_report(data, md_path, png_path):
     if fit_t:
         lines.append(f"**Fitted exponents** (least squares in log-log over the {len(ok)} sizes that baked, "
                      f"{ok[0]['triangles']:,} to {ok[-1]['triangles']:,} triangles): wall time ~ triangles^"
-                     f"{fit_t[0]:.2f}, peak RSS ~ triangles^{fit_m[0]:.2f}."
+                     f"{fit_t[0]:.2f}" + (f", CPU time ~ triangles^{fit_c[0]:.2f}" if fit_c else "")
+                     + f", peak RSS ~ triangles^{fit_m[0]:.2f}."
                      + (" Two points only: a slope through them, not a fit that could show curvature."
                         if len(ok) == 2 else ""))
     else:
         lines.append("**Fitted exponents**: fewer than two sizes baked, no fit.")
+    lines.append("")
+    for r in ok:
+        rep = r.get("report") or {}
+        sec = {k: v for k, v in (rep.get("seconds") or {}).items() if k in stages}
+        st, est = rep.get("stats") or {}, rep.get("estimate") or {}
+        if not sec:
+            continue
+        top = sorted(sec.items(), key=lambda kv: -kv[1])[:2]
+        text = ", ".join(f"{k} {v:.1f} s ({100 * v / r['wall']:.0f} %)" for k, v in top)
+        if est.get("elements") and st.get("n_elements"):
+            text += (f"; elements {st['n_elements']:,} against {est['elements']:,} estimated, patches "
+                     f"{st.get('n_patches', 0):,} against {est.get('patches', 0):,}")
+        lines.append(f"- size {r['size']}: largest stages {text}.")
     lines.append("")
     not_ok = [r for r in rows if not r["ok"]]
     if not_ok:
@@ -287,14 +306,17 @@ def _plot(rows, fit_t, fit_m, png_path, data):
     for ax, key, fit, label in ((ax_t, "wall", fit_t, "wall seconds"), (ax_m, "rss_bytes", fit_m, "peak RSS (GB)")):
         scale = 1.0 if key == "wall" else 2.0 ** -30
         ax.loglog([r["triangles"] for r in ok], [r[key] * scale for r in ok], "o-", color="C0", label="baked")
+        if key == "wall" and any(r.get("cpu_seconds") for r in ok):
+            ax.loglog([r["triangles"] for r in ok], [r.get("cpu_seconds") for r in ok], "^-", color="C2",
+                      alpha=0.7, label="baked: CPU seconds (user + system)")
         if bad:
             ax.loglog([r["triangles"] for r in bad], [max(r[key] or 0, 1e-3) * scale for r in bad], "x", color="C3",
-                      markersize=9, mew=2, label="refused / failed (time or RSS until then)")
+                      markersize=9, mew=2, label="refused / failed (its time or RSS until then)")
             for r in bad:
                 ax.annotate(_result_word(r), (r["triangles"], max(r[key] or 0, 1e-3) * scale),
                             textcoords="offset points", xytext=(4, 6), fontsize=8, color="C3")
         if fit:
-            xs = [min(r["triangles"] for r in rows), max(r["triangles"] for r in rows)]
+            xs = [min(r["triangles"] for r in ok), max(r["triangles"] for r in ok)]     # no extrapolation
             ax.loglog(xs, [fit[1] * x ** fit[0] * scale for x in xs], "--", color="C0", alpha=0.5,
                       label=f"fit over baked: exponent {fit[0]:.2f}")
         if key == "rss_bytes":
@@ -302,16 +324,15 @@ def _plot(rows, fit_t, fit_m, png_path, data):
             est = [(t, b) for t, b in est if b]
             if est:
                 ax.loglog([t for t, _ in est], [b * scale for _, b in est], "s:", color="C1", markersize=4,
-                          label="core.estimate: solver bytes")
-            budget = next(((r.get("report") or {}).get("settings") or {}).get("memory_budget") for r in rows
-                          if (r.get("report") or {}).get("settings")) if any(
-                (r.get("report") or {}).get("settings") for r in rows) else None
+                          label="core.estimate (solver bytes, before allocating)")
+            budgets = [((r.get("report") or {}).get("settings") or {}).get("memory_budget") for r in rows]
+            budget = next((b for b in budgets if b), None)
             if budget:
                 ax.axhline(budget * scale, color="grey", lw=0.8, ls="-.", label="memory budget")
         ax.set_xlabel("triangles")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="best")
     fig.suptitle(f"Office scale bench: {data['quality']}, {TEXELS_PER_METER:g} texels/m"
                  + (f", {', '.join(data['overrides'])}" if data["overrides"] else ""), fontsize=10)
     fig.tight_layout()
