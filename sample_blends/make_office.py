@@ -6,7 +6,10 @@ Run from the repository root with either bpy venv:
     .venv/bin/python sample_blends/make_office.py --n 8 --plant-triangles 15000 --out build/office_1m.blend
     .venv/bin/python sample_blends/make_office.py --n 1 --out /tmp/o.blend --render /tmp/o.png
 
-Or from Python (bpy imported): ``build_office(n, path=None, plant_triangles=1280, ...)``.
+Or from Python (bpy imported): ``build_office(n, path=None, plant_triangles=1280, ...)``. The
+committed sample_blends/office_2x2.blend is written by the 4.5 venv (``.venv45/bin/python ...``),
+like make_samples.py's files, so that Blender 4.5 and 5.0 both open it; both versions make the
+same geometry.
 
 The room (Blender axes: z up, metres): a floor, a ceiling and four walls, each a closed box 0.1 m
 thick (not a plane); the south wall (y < 0) has one window (a hole through the wall) per cluster
