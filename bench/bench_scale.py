@@ -92,15 +92,26 @@ def generate(name, python, reuse=False):
     return path, tris, objects, seconds
 
 
-def _vm_hwm_kb(pid):
+def _vm_kb(pid):
+    """(VmRSS, VmHWM) of process ``pid`` in kB from /proc (None where unreadable)."""
+    got = {}
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1])
+                if line.startswith(("VmRSS:", "VmHWM:")):
+                    got[line[:5]] = int(line.split()[1])
     except OSError:
         pass
-    return None
+    return got.get("VmRSS"), got.get("VmHWM")
+
+
+def _stage_of(line):
+    """The stage a progress line of the CLI names ("radiosity [f]:  60.0%  lightmaps: ..." -> "lightmaps")."""
+    m = re.match(r"radiosity \[.*?\]:\s+[\d.]+%\s+(.*)", line)
+    if not m:
+        return None
+    text = m.group(1)
+    return (text.split(":")[0] if ":" in text else text)[:40]
 
 
 def bake(blend, outdir, python, quality, overrides, time_limit):
@@ -116,12 +127,22 @@ def bake(blend, outdir, python, quality, overrides, time_limit):
     with open(out_path, "w") as out, open(err_path, "w") as err:
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=err)
         hwm, timed_out, status, usage = None, False, 0, None
-        # Poll: the child's own peak RSS (VmHWM) while it runs; os.wait4 gives its ru_maxrss at the end.
+        # Poll: the child's RSS and its peak (VmHWM) while it runs, with the stage its progress
+        # lines (stderr) were in when the RSS peaked; os.wait4 gives its ru_maxrss at the end.
+        peak_rss, peak_stage, stage, err_tail = 0, None, "start", ""
+        reader = open(err_path, errors="replace")
         while True:
             pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
             if pid == proc.pid:
                 break
-            hwm = _vm_hwm_kb(proc.pid) or hwm
+            err_tail += reader.read()
+            *done, err_tail = err_tail.split("\n")
+            for line in done:
+                stage = _stage_of(line) or stage
+            rss, high = _vm_kb(proc.pid)
+            hwm = high or hwm
+            if rss and rss > peak_rss:
+                peak_rss, peak_stage = rss, stage
             if time.perf_counter() - t0 > time_limit:
                 timed_out = True
                 proc.send_signal(signal.SIGKILL)
@@ -129,6 +150,7 @@ def bake(blend, outdir, python, quality, overrides, time_limit):
                 break
             time.sleep(0.25)
         proc.returncode = os.waitstatus_to_exitcode(status)
+        reader.close()
     wall = time.perf_counter() - t0
     stats = None
     for line in out_path.read_text(errors="replace").splitlines():
@@ -137,7 +159,8 @@ def bake(blend, outdir, python, quality, overrides, time_limit):
     rec = dict(command=" ".join(cmd[1:]), returncode=proc.returncode, wall=wall, timed_out=timed_out,
                rss_bytes=usage.ru_maxrss * 1024 if usage else None,
                cpu_seconds=usage.ru_utime + usage.ru_stime if usage else None,
-               vmhwm_bytes=hwm * 1024 if hwm else None, load_before=list(load), report=stats)
+               vmhwm_bytes=hwm * 1024 if hwm else None, peak_stage=peak_stage, load_before=list(load),
+               report=stats)
     if timed_out:
         rec["message"] = f"stopped at the time limit ({time_limit:.0f} s)"
     elif stats is None:
@@ -226,7 +249,7 @@ def write_report(data, md_path, png_path):
         "",
     ]
     head = ["size", "triangles", "objects", "result", "wall s", "CPU s"] + [f"{s} s" for s in stages] + \
-        ["peak RSS GB", "elements", "patches", "texels", "estimate: elements x patches, GB", "load"]
+        ["peak RSS GB", "RSS peaked in", "elements", "patches", "texels", "estimate: elements x patches, GB", "load"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         rep = r.get("report") or {}
@@ -238,7 +261,7 @@ def write_report(data, md_path, png_path):
                  _result_word(r), f"{r['wall']:.1f}",
                  f"{r['cpu_seconds']:.1f}" if r.get("cpu_seconds") is not None else "-"]
         cells += [f"{sec[s]:.1f}" if s in sec else "-" for s in stages]
-        cells += [_gb(r.get("rss_bytes")),
+        cells += [_gb(r.get("rss_bytes")), r.get("peak_stage") or "-",
                   f"{st['n_elements']:,}" if "n_elements" in st else "-",
                   f"{st['n_patches']:,}" if "n_patches" in st else "-",
                   f"{lm['texels']:,}" if "texels" in lm else "-",
@@ -267,6 +290,9 @@ def write_report(data, md_path, png_path):
         if est.get("elements") and st.get("n_elements"):
             text += (f"; elements {st['n_elements']:,} against {est['elements']:,} estimated, patches "
                      f"{st.get('n_patches', 0):,} against {est.get('patches', 0):,}")
+        if est.get("bytes") and r.get("rss_bytes"):
+            text += (f"; peak RSS {_gb(r['rss_bytes'])} GB (in {r.get('peak_stage') or '?'}) against the estimate's "
+                     f"{_gb(est['bytes'])} GB for the solver's arrays")
         lines.append(f"- size {r['size']}: largest stages {text}.")
     lines.append("")
     not_ok = [r for r in rows if not r["ok"]]
