@@ -47,6 +47,7 @@ build: $(VENV)/.installed
 # Sample scenes are written with Blender 4.5 so that both 4.5 and 5.0 open them without loss.
 samples: $(VENV45)/.installed
 	$(PYV45) sample_blends/make_samples.py
+	$(PYV45) sample_blends/make_office.py --n 2 --out sample_blends/office_2x2.blend
 
 # Cycles references the tests read (cached in tests/data; minutes to an hour each on 2 cores).
 cycles-refs: $(VENV)/.installed
