@@ -7,7 +7,7 @@ PYV45 := $(VENV45)/bin/python
 SAMPLE ?= sample_blends/cornell_box.blend
 OUT ?= build/bake
 
-.PHONY: bake test test-core test-blender test-blender45 bench build samples cycles-refs core-demo clean
+.PHONY: bake test test-core test-blender test-blender45 bench build samples cycles-refs core-demo pictures clean
 
 $(VENV)/.installed: requirements.txt
 	$(PY) -m venv $(VENV)
@@ -58,6 +58,11 @@ bench: $(VENV)/.installed
 	$(PYV) bench/bench_core.py --out docs/bench_core.md
 	$(PYV) bench/bench_gather_vs_shoot.py
 	$(PYV) bench/bench_vs_cycles.py
+
+# The README's pictures (docs/pictures/*.png): Cycles renders of our bake beside Cycles' own, and a
+# lightmap sheet; about 5 minutes on 2 cores.
+pictures: $(VENV)/.installed
+	$(PYV) tools/make_pictures.py
 
 clean:
 	rm -rf build wheels test_output
