@@ -47,7 +47,7 @@ MAX_BYTES = 300 * 1024
 #: exposure of both renders, and the objects whose lightmaps go on the atlas sheet.
 SCENES = {
     "cornell_box": dict(
-        blend="sample_blends/cornell_box.blend", camera=((0.0, -3.9, 1.0), (0.0, 0.0, 1.0), 46.0),
+        blend="sample_blends/cornell_box.blend", camera=((0.0, -3.9, 1.0), (0.0, 0.0, 1.0), 53.0),
         size=(440, 440), quality="MEDIUM", texels_per_meter=32.0, cycles_samples=32, exposure=0.6,
         atlases=("BackWall", "Floor", "TallBox")),
     "computer_room": dict(
@@ -274,10 +274,14 @@ def atlas_sheet(entries, path):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("scenes", nargs="*", default=list(SCENES), choices=list(SCENES))
+    ap.add_argument("scenes", nargs="*", metavar="SCENE", help=f"some of {', '.join(SCENES)} (default: all)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "pictures"))
     ap.add_argument("--work", default=str(ROOT / "build" / "pictures"))
     args = ap.parse_args(argv)
+    args.scenes = args.scenes or list(SCENES)
+    unknown = sorted(set(args.scenes) - set(SCENES))
+    if unknown:
+        ap.error(f"unknown scene(s) {unknown}; expected some of {list(SCENES)}")
     out, work = Path(args.out), Path(args.work)
     t_start = time.perf_counter()
     sheet = []
@@ -301,7 +305,7 @@ def main(argv=None):
         side_by_side(read_png(folder / "radiosity.png"), read_png(folder / "cycles.png"), spec, name,
                      out / f"{name}.png")
         sheet += [(name, *lightmaps[obj]) for obj in spec["atlases"] if obj in lightmaps]
-    if sheet:
+    if set(args.scenes) == set(SCENES):     # the sheet shows both scenes
         atlas_sheet(sheet, out / "lightmap_atlases.png")
     log(f"done in {time.perf_counter() - t_start:.0f} s")
     return 0
