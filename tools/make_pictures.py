@@ -44,7 +44,8 @@ MAX_BYTES = 300 * 1024
 
 #: Per scene: the file, the camera (location, point looked at, lens in mm), the picture size of
 #: one panel, the bake's quality and texel density, Cycles' samples for its own render, the
-#: exposure of both renders, and the objects whose lightmaps go on the atlas sheet.
+#: exposure of both renders, and the objects whose lightmaps go on the atlas sheet (a name, or
+#: (name, title) for an image several objects share).
 SCENES = {
     "cornell_box": dict(
         blend="sample_blends/cornell_box.blend", camera=((0.0, -3.9, 1.0), (0.0, 0.0, 1.0), 53.0),
@@ -53,7 +54,7 @@ SCENES = {
     "computer_room": dict(
         blend="sample_blends/computer_room.blend", camera=((3.7, -2.8, 2.0), (-1.5, 0.8, 0.7), 20.0),
         size=(560, 380), quality="MEDIUM", texels_per_meter=10.0, cycles_samples=32, exposure=0.0,
-        atlases=("Floor", "Ceiling", "Desk.00")),
+        atlases=("Floor", "Ceiling", ("Desk.00", "the 12 desks' shared atlas"))),
 }
 
 
@@ -304,7 +305,10 @@ def main(argv=None):
         render(scene, 8, folder / "radiosity.png")
         side_by_side(read_png(folder / "radiosity.png"), read_png(folder / "cycles.png"), spec, name,
                      out / f"{name}.png")
-        sheet += [(name, *lightmaps[obj]) for obj in spec["atlases"] if obj in lightmaps]
+        for entry in spec["atlases"]:
+            obj, title = entry if isinstance(entry, tuple) else (entry, None)
+            image, exr = lightmaps[obj]
+            sheet.append((name, title or image, exr))
     if set(args.scenes) == set(SCENES):     # the sheet shows both scenes
         atlas_sheet(sheet, out / "lightmap_atlases.png")
     log(f"done in {time.perf_counter() - t_start:.0f} s")
