@@ -7,7 +7,7 @@ PYV45 := $(VENV45)/bin/python
 SAMPLE ?= sample_blends/cornell_box.blend
 OUT ?= build/bake
 
-.PHONY: bake test test-core test-blender test-blender45 bench bench-scale build samples cycles-refs core-demo clean
+.PHONY: bake test test-core test-blender test-blender45 bench bench-scale build samples cycles-refs core-demo pictures clean
 
 $(VENV)/.installed: requirements.txt
 	$(PY) -m venv $(VENV)
@@ -65,6 +65,11 @@ bench: $(VENV)/.installed
 # SCALE_ARGS passes options on, e.g. make bench-scale SCALE_ARGS="--sizes 1,2 --set method=gauss_seidel".
 bench-scale: $(VENV)/.installed
 	$(PYV) bench/bench_scale.py $(SCALE_ARGS)
+
+# The README's pictures (docs/pictures/*.png): Cycles renders of our bake beside Cycles' own, and a
+# lightmap sheet; about 5 minutes on 2 cores.
+pictures: $(VENV)/.installed
+	$(PYV) tools/make_pictures.py
 
 clean:
 	rm -rf build wheels test_output
