@@ -1,0 +1,198 @@
+"""Hierarchical radiosity with clustering: ``solve`` for ``Settings(method='hierarchical')``.
+
+Stages (each one module):
+  * ``tree``: clusters (a bounding-volume tree over the active triangle sides) above, each side's
+    midpoint subdivision below, in one node index space;
+  * ``links``: links from the root's link to itself, refined by an error oracle (the power a link
+    would carry, estimated from radiance moments and projected areas; partial visibility by a few
+    rays between stored sample points) down to where each transfer is below the tolerance;
+  * ``solver``: Jacobi gathering with push-pull over the links;
+  * ``solution``: the leaves as the Solution's elements (the add-on and lightmaps read them as
+    they read the two-level mesh's).
+Memory and time grow with links and nodes, not with the square of the scene.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..lights import direct_from_lights
+from . import links as linkm
+from .solver import PushPull
+from .tree import SURFACE, Hierarchy
+
+# Bytes per final link (arrays of links, the solver's basis) and per node (tree arrays).
+LINK_BYTES = 8 + 8 + 8 + 24 + 8 + 80 + 48
+NODE_BYTES = 8 * (3 + 1 + 1 + 1 + 1 + 4 + 1 + 1 + 9 + 3 + 6 + 10 + 48 + 1) + 10 * 3 * 8 + 3 * 8 * 6
+LIGHT_POINTS = 4
+
+
+def estimate(scene, s, n_sides: int) -> dict:
+    """Predicted nodes, links and bytes of a hierarchical solve of ``n_sides`` active sides.
+
+    Links grow as S log S for S sides (initial linking with clusters; Smits et al. 1994); the
+    constant is the one measured on the furnished offices (docs/scale.md). Refinement stops at
+    the memory budget (with a warning), so this is a guide, not a bound.
+    """
+    S = max(int(n_sides), 1)
+    nodes = 8 * S
+    links = int(40 * S * max(np.log2(S), 1.0))
+    return dict(elements=4 * S, nodes=nodes, links=links, patches=0,
+                bytes=int(links * LINK_BYTES + nodes * NODE_BYTES))
+
+
+def _node_materials(scene, h):
+    """(N, 3) emission and reflectance of every surface node (zeros for clusters)."""
+    N = len(h)
+    surf = np.flatnonzero(h.kind == SURFACE)
+    E = np.zeros((N, 3))
+    rho = np.zeros((N, 3))
+    E[surf] = scene.side_emission(h.tri[surf], h.side[surf])
+    rho[surf] = scene.reflectance[h.tri[surf]]
+    return E, rho
+
+
+def _lights_at(scene, h, nodes, caster, offset, rng, s):
+    """(n, 3) H of the singular lights and the sky averaged over LIGHT_POINTS samples of each node,
+    and (n,) the spread of luminance among those points (for light-driven splits)."""
+    n = len(nodes)
+    if n == 0 or not (scene.lights or scene.sky is not None):
+        return np.zeros((n, 3)), np.zeros(n)
+    k = LIGHT_POINTS
+    pts = h.samples[nodes][:, :k].reshape(-1, 3)
+    nrm = np.repeat(h.normal[nodes], k, axis=0)
+    Hk = direct_from_lights(scene, caster, pts, nrm, offset, rng, max(1, s.light_samples // k),
+                            max(1, s.sky_samples // k)).reshape(n, k, 3)
+    lum = Hk @ linkm.LUMA
+    return Hk.mean(axis=1), lum.max(axis=1) - lum.min(axis=1)
+
+
+def _resize(a, n):
+    """``a`` with rows appended (zeros / False) up to ``n`` rows."""
+    if len(a) >= n:
+        return a
+    return np.concatenate([a, np.zeros((n - len(a),) + a.shape[1:], a.dtype)])
+
+
+def _emitting(h, E):
+    """(N,) bool: the node emits or has an emitting side below it."""
+    em = E.max(axis=1) > 0
+    for nodes in reversed(h.by_depth()):
+        ch = h.children[nodes]
+        has = ch[:, 0] >= 0
+        if has.any():
+            em[nodes[has]] |= ((ch[has] >= 0) & em[np.maximum(ch[has], 0)]).any(axis=1)
+    return em
+
+
+def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
+    """Hierarchical solve of ``scene`` (the mesh scene) over sides (tris, signs).
+
+    Returns (h, links, H_leaf (Lv, 3) incoming, H_direct (Lv, 3) its first-bounce part, B (N, 3)
+    radiance of every surface node) and fills ``stats``.
+    """
+    h = Hierarchy.build(scene, tris, signs, rng)
+    pg.report(0.05, f"hierarchy: {len(tris)} sides, {len(h) - len(tris)} clusters")
+    min_edge = float(s.element_size) * float(s.min_element_ratio)
+    has_lights = bool(scene.lights) or scene.sky is not None
+
+    # Singular lights and the sky at the sides; split sides whose sample points disagree (a
+    # shadow edge, a sun patch's outline) while what they would reflect differently is over eps.
+    H_l = np.zeros((len(h), 3))
+    lit = np.zeros(len(h), bool)
+    E, rho = _node_materials(scene, h)
+    leaves = h.leaves()
+    em_power = float(np.sum(h.area[leaves] * (E[leaves] @ linkm.LUMA)))
+    todo = leaves
+    eps = s.link_tolerance * max(em_power, 1e-300)
+    for _ in range(16 if has_lights else 0):
+        if todo.size == 0:
+            break
+        H_l, lit = _resize(H_l, len(h)), _resize(lit, len(h))
+        H_l[todo], spread = _lights_at(scene, h, todo, caster, offset, rng, s)
+        lit[todo] = True
+        lv = h.leaves()
+        lit_power = float(np.sum(h.area[lv] * (scene.reflectance[h.tri[lv]] * H_l[lv]) @ linkm.LUMA))
+        eps = s.link_tolerance * max(em_power + lit_power, 1e-300)
+        rho_lum = scene.reflectance[h.tri[todo]] @ linkm.LUMA
+        todo = h.split(scene, todo[(rho_lum * spread * h.area[todo] > eps) & (h.edge[todo] > min_edge)])
+    pg.stage("direct lights")
+    budget_links = max(int((s.memory_budget - 4 * len(h) * NODE_BYTES) // LINK_BYTES), 1000)
+
+    def oracle_for(B_nodes):
+        E_now, _ = _node_materials(scene, h)
+        return linkm.Oracle(eps=eps, eps_shadow=eps, min_edge=min_edge, near=s.near_ratio,
+                            rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
+                            M_lum=linkm.luminance_moments(h, B_nodes), emits=_emitting(h, E_now),
+                            max_links=budget_links)
+
+    # Links from the root's link to itself, the oracle fed with the first bounce's radiance.
+    E, rho = _node_materials(scene, h)
+    pp = PushPull(h, linkm.Links.empty(), E, rho)
+    B = pp.pull(E[pp.leaves] + rho[pp.leaves] * H_l[pp.leaves])
+    links, lst = linkm.refine(h, scene, caster, offset, oracle_for(B), [h.root], [h.root],
+                              progress=lambda lvl, n: pg.report(0.1, f"linking: level {lvl}, {n:,} links"))
+    pg.stage("links")
+
+    for rnd in range(1 + int(s.relink_rounds)):
+        # The singular lights at leaves made by the refinement, then Jacobi sweeps on the links
+        # (after the first round, from the last round's radiance: new leaves take their parent's).
+        H_l, lit = _resize(H_l, len(h)), _resize(lit, len(h))
+        new = h.leaves()
+        new = new[~lit[new]]
+        if new.size and has_lights:
+            H_l[new] = _lights_at(scene, h, new, caster, offset, rng, s)[0]
+        lit[new] = True
+        E, rho = _node_materials(scene, h)
+        pp = PushPull(h, links, E, rho)
+        lv = pp.leaves
+        B0 = None if rnd == 0 else pp.pull(_inherit(h, pp, B)[lv])
+        H_leaf, B, sweeps, residual, converged = pp.solve(
+            H_l[lv], tolerance=s.tolerance, max_sweeps=s.max_iterations, B0=B0,
+            progress=lambda i, r: pg.report(0.5, f"solving: sweep {i}, residual {r:.2e}"))
+        stats.iterations += sweeps
+        stats.residual, stats.converged = residual, converged
+        pg.stage("solve")
+        if rnd == int(s.relink_rounds):
+            break
+        # Re-examine every link with the solved radiance; refine those now over the tolerance.
+        orc = oracle_for(B)
+        _, _, err, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum)
+        can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
+        redo = (err > eps) & can
+        if not redo.any():
+            break
+        keep = links.take(~redo)
+        orc.max_links = max(budget_links - len(keep), 1000)
+        more, st2 = linkm.refine(h, scene, caster, offset, orc, links.rcv[redo], links.src[redo])
+        for key in ("rays", "candidates", "dropped_behind", "dropped_occluded"):
+            lst[key] += st2[key]
+        lst["capped"] |= st2["capped"]
+        links = linkm.Links.concat([keep, more])
+        pg.stage("links")
+
+    # The first-bounce part: one gather of the emission alone, plus the singular lights.
+    lv = pp.leaves
+    H_em = pp.push(*pp.gather(pp.pull(E[lv])))[lv]
+    H_direct = H_l[lv] + H_em
+    stats.rays_cast += lst["rays"]
+    stats.form_factor_rays = lst["rays"]
+    stats.n_links = len(links)
+    stats.n_nodes = len(h)
+    stats.n_clusters = int(np.count_nonzero(h.kind != SURFACE))
+    depth = h.depth[links.rcv]
+    stats.links_per_level = {int(d): int(c) for d, c in zip(*np.unique(depth, return_counts=True))}
+    if lst["capped"]:
+        stats.warnings.append(f"link refinement stopped at the memory budget ({len(links):,} links): "
+                              "raise memory_budget or link_tolerance")
+    return h, links, H_leaf, H_direct, B
+
+
+def _inherit(h, pp, B):
+    """B (n_old, 3) carried to the current nodes: nodes made since take their parent's radiance."""
+    full = _resize(B, len(h))
+    for nodes in pp.levels[1:]:
+        new = nodes[nodes >= len(B)]
+        if new.size:
+            full[new] = full[h.parent[new]]
+    return full

@@ -1,0 +1,294 @@
+"""Links between hierarchy nodes and their refinement by an error oracle (Hanrahan et al. 1991;
+clusters as in Smits, Arvo & Greenberg 1994).
+
+A link (r <- s) carries light from source node s to receiver node r. Refinement starts from the
+root's link to itself and works on every candidate link of one level at once (arrays, no
+per-link Python):
+  * a link of a cluster to itself becomes the links among its children (and theirs to
+    themselves); a flat surface does not see itself;
+  * pairs wholly behind one another's plane carry nothing and are dropped;
+  * the oracle estimates the power the link would carry, I_s(-w) P_r(w) / (pi d^2), from the
+    source's radiance moments and the receiver's projected area (``tree.basis``); a link whose
+    estimate exceeds ``eps``, or whose nodes are too close for the estimate (their bounding
+    spheres within ``near`` x the sum of their radii), is split at its larger splittable end;
+  * every other link casts visibility rays between stored sample points of its two ends; an
+    unoccluded or wholly occluded one is final (a wholly occluded one is dropped), a partly
+    occluded one carrying more than ``eps_shadow`` is split further (shadow boundaries).
+A surface is splittable while its longest edge exceeds ``min_edge``; clusters always are. Links
+between unsplittable surfaces that are near take the exact point-to-triangle form factor.
+
+``Links`` holds the final links as arrays (L,): rcv, src, the kernel k (see ``solver``), the
+direction w (L, 3) from receiver to source, and V, the visible fraction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import formfactors as ffm
+from .tree import CLUSTER, K_SAMPLES, SURFACE, basis, evaluate
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass
+class Links:
+    """Final links (L,): rcv, src node ids; k kernel; w (L, 3) unit direction rcv -> src; V visibility."""
+
+    rcv: np.ndarray
+    src: np.ndarray
+    k: np.ndarray
+    w: np.ndarray
+    V: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "Links":
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros(0))
+
+    def __len__(self) -> int:
+        return int(len(self.rcv))
+
+    def take(self, keep) -> "Links":
+        return Links(self.rcv[keep], self.src[keep], self.k[keep], self.w[keep], self.V[keep])
+
+    @staticmethod
+    def concat(parts) -> "Links":
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Links.empty()
+        return Links(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("rcv", "src", "k", "w", "V")))
+
+
+@dataclass
+class Oracle:
+    """What refinement needs besides the tree: eps, eps_shadow (power / pi, in radiance x m^2),
+    min_edge (m), near (ratio), rays (visibility rays per link; emitter_rays where the source
+    emits), M_lum (N, 10) luminance radiance moments per node, emits (N,) bool, max_links."""
+
+    eps: float
+    eps_shadow: float
+    min_edge: float
+    near: float
+    rays: int
+    emitter_rays: int
+    M_lum: np.ndarray
+    emits: np.ndarray
+    max_links: int
+
+
+def splittable(h, nodes, min_edge):
+    return (h.kind[nodes] == CLUSTER) | (h.edge[nodes] > min_edge)
+
+
+def _expand_self(h, nodes):
+    """Links among the children of clusters ``nodes`` (and each child's link to itself)."""
+    ch = h.children[nodes]                                            # (n, 4)
+    a = np.repeat(ch[:, :, None], 4, axis=2)
+    b = np.repeat(ch[:, None, :], 4, axis=1)
+    ok = (a >= 0) & (b >= 0)
+    return a[ok], b[ok]
+
+
+def estimate_links(h, r, s, M_lum):
+    """Geometry and the oracle's power estimate of links r <- s: (w (n, 3), dist (n,), err (n,),
+    behind (n,) bool: the pair cannot exchange light).
+
+    err is the power / pi the link would carry, I_s(-w) P_r(w) / (pi d^2), inflated by
+    (d / (d - r_r - r_s))^2 where the nodes come close: then the centre-to-centre estimate no
+    longer bounds what their nearest parts exchange (infinite once the bounding spheres meet).
+    """
+    d = h.centre[s] - h.centre[r]
+    dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    w = d / dist[:, None]
+    rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
+    # A one-sided surface sees nothing wholly behind (or in) its plane.
+    behind = np.zeros(len(r), bool)
+    if rs.any():
+        i = np.flatnonzero(rs)
+        top = _height_above(h, r[i], s[i])
+        behind[i] |= top <= 1e-9 * (h.radius[r[i]] + h.radius[s[i]])
+    if ss.any():
+        i = np.flatnonzero(ss)
+        top = _height_above(h, s[i], r[i])
+        behind[i] |= top <= 1e-9 * (h.radius[r[i]] + h.radius[s[i]])
+    P_r = np.maximum(evaluate(h.moments[r], w), 0.0)
+    P_r = np.where(rs, h.area[r] * np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), P_r)
+    I_s = np.maximum(evaluate(M_lum[s], -w), 0.0)
+    gap = dist - h.radius[r] - h.radius[s]
+    # Close pairs: bound with the whole intensity and area (any orientation) over the gap.
+    I_all = np.maximum(M_lum[s][:, 0], 0.0) / (3.0 / 32.0)
+    close = gap < dist
+    err = I_s * P_r / (np.pi * dist ** 2)
+    with np.errstate(divide="ignore"):
+        bound = I_all * h.area[r] / (np.pi * np.maximum(gap, 0.0) ** 2)
+    err = np.where(close & (gap < 0.5 * dist), np.maximum(err, bound), err)
+    return w, dist, err, behind
+
+
+def _height_above(h, a, b):
+    """(n,) the greatest height of node b above surface a's plane (b's corners if a surface,
+    else its bounding sphere)."""
+    n, c = h.normal[a], h.centre[a]
+    top = np.einsum("ij,ij->i", n, h.centre[b] - c) + h.radius[b]
+    sb = h.kind[b] == SURFACE
+    if sb.any():
+        j = np.flatnonzero(sb)
+        top[j] = np.einsum("ikd,id->ik", h.vertices[b[j]] - c[j][:, None, :], n[j]).max(axis=1)
+    return top
+
+
+def visibility(h, caster, offset, r, s, rays):
+    """(n,) visible fraction of links r <- s: ``rays`` (n,) segments between stored samples."""
+    n = len(r)
+    V = np.ones(n)
+    if n == 0 or caster.empty:
+        return V
+    R = int(rays.max())
+    # Sample pairs (i, j) of a link: a fixed scramble of the K x K grid, rotated per link.
+    K = K_SAMPLES
+    t = np.arange(R)
+    rot = (r * 7919 + s * 104729) % (K * K)
+    pair = (rot[:, None] + t[None, :] * 37) % (K * K)                 # (n, R)
+    use = t[None, :] < rays[:, None]
+    li = np.repeat(np.arange(n), R)[use.reshape(-1)]
+    pi_, pj = (pair // K)[use], (pair % K)[use]
+    p, q = h.samples[r[li], pi_], h.samples[s[li], pj]
+    npn, nq = h.sample_normal[r[li], pi_], h.sample_normal[s[li], pj]
+    v = q - p
+    # Step both ends off their surfaces, towards each other.
+    p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
+    q = q - offset * np.sign(np.einsum("ij,ij->i", nq, v))[:, None] * nq
+    blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=caster.threads)
+    free = np.bincount(li, ~blocked, minlength=n)
+    return free / np.maximum(rays, 1)
+
+
+def kernel(h, r, s, w, dist, V, near):
+    """(n,) kernel k of final links (see ``solver``): what multiplies the source term.
+
+    surface <- surface: F_rs V, the form factor from r's centre to s (disk formula, Wallace et al.
+    1989, or Lambert's exact point-to-triangle formula for ``near`` pairs); surface <- cluster:
+    cos_r V / (pi d^2); cluster <- surface: A_s cos_s V / (pi d^2); cluster <- cluster:
+    V / (pi d^2). The source term is B_s for a surface source and I_s(-w) for a cluster.
+    """
+    rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
+    cos_r = np.where(rs, np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), 1.0)
+    cos_s = np.where(ss, np.maximum(np.einsum("ij,ij->i", h.normal[s], -w), 0.0), 1.0)
+    A_s = np.where(ss, h.area[s], 1.0)
+    d2 = dist ** 2
+    k = V * cos_r * cos_s * A_s / (np.pi * d2)
+    both = rs & ss
+    disk = V * cos_r * cos_s * h.area[s] / (np.pi * d2 + h.area[s])
+    k = np.where(both, disk, k)
+    exact = np.flatnonzero(both & (near | (dist < 3.0 * h.radius[s])))
+    if exact.size:
+        rel = h.vertices[s[exact]] - h.centre[r[exact]][:, None, :]
+        k[exact] = V[exact] * ffm.lambert_clipped(rel, h.normal[r[exact]])
+    return k
+
+
+def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=None, max_rounds=400):
+    """Refine candidate links (cand_r <- cand_s) into final ``Links``; splits surfaces as needed.
+
+    Returns (links, stats) with stats dict(levels, candidates, rays, dropped_behind,
+    dropped_occluded, capped) where capped says the link budget stopped the refinement.
+    """
+    r, s = np.asarray(cand_r, np.int64), np.asarray(cand_s, np.int64)
+    final = []
+    n_final = 0
+    st = dict(levels=0, candidates=0, rays=0, dropped_behind=0, dropped_occluded=0, capped=False)
+    for level in range(max_rounds):
+        if r.size == 0:
+            break
+        st["levels"] = level + 1
+        st["candidates"] += int(r.size)
+        # A cluster's link to itself becomes its children's links; a surface's is dropped.
+        same = r == s
+        if same.any():
+            cl = r[same & (h.kind[r] == CLUSTER)]
+            a, b = _expand_self(h, cl)
+            r, s = np.concatenate([r[~same], a]), np.concatenate([s[~same], b])
+            same = r == s
+            keep_self = same
+            r_self, s_self = r[keep_self], s[keep_self]
+            r, s = r[~keep_self], s[~keep_self]
+        else:
+            r_self = s_self = np.zeros(0, np.int64)
+        # The oracle: what each link would carry, and whether its estimate can be trusted.
+        w, dist, err, behind = estimate_links(h, r, s, oracle.M_lum)
+        st["dropped_behind"] += int(np.count_nonzero(behind))
+        near = dist < oracle.near * (h.radius[r] + h.radius[s])
+        can_r, can_s = splittable(h, r, oracle.min_edge), splittable(h, s, oracle.min_edge)
+        capped = bool(n_final + r.size > oracle.max_links)
+        go = not capped
+        st["capped"] |= bool(capped)
+        split = ~behind & (can_r | can_s) & (err > oracle.eps) & go
+        # The rest are final unless partly occluded and carrying enough to show a shadow edge.
+        fin = np.flatnonzero(~behind & ~split)
+        rays = np.where(oracle.emits[s[fin]], oracle.emitter_rays, oracle.rays)
+        V = visibility(h, caster, offset, r[fin], s[fin], rays)
+        st["rays"] += int(rays.sum())
+        partial = (V > 0) & (V < 1) & (err[fin] > oracle.eps_shadow) & (can_r[fin] | can_s[fin]) & go
+        split[fin[partial]] = True
+        done = fin[~partial & (V > 0)]
+        st["dropped_occluded"] += int(np.count_nonzero(V[~partial] == 0))
+        if done.size:
+            Vd = V[~partial & (V > 0)]
+            k = kernel(h, r[done], s[done], w[done], dist[done], Vd, near[done])
+            final.append(Links(r[done], s[done], k, w[done], Vd))
+            n_final += done.size
+        # Split each refined link at its larger splittable end (surfaces get children now).
+        sp = np.flatnonzero(split)
+        at_r = can_r[sp] & (~can_s[sp] | (h.radius[r[sp]] >= h.radius[s[sp]]))
+        end = np.where(at_r, r[sp], s[sp])
+        need = np.unique(end[(h.kind[end] == SURFACE) & (h.children[end, 0] < 0)])
+        if need.size:
+            new = h.split(scene, need)
+            # New pieces carry their parent's radiance (per area) and emission until solved.
+            par = h.parent[new]
+            oracle.M_lum = np.concatenate([oracle.M_lum, oracle.M_lum[par] * (h.area[new] / h.area[par])[:, None]])
+            oracle.emits = np.concatenate([oracle.emits, oracle.emits[par]])
+        ch = h.children[end]                                          # (m, 4)
+        ok = ch >= 0
+        other = np.where(at_r, s[sp], r[sp])
+        kids = ch[ok]
+        oth = np.repeat(other, ok.sum(axis=1))
+        at = np.repeat(at_r, ok.sum(axis=1))
+        r_new = np.where(at, kids, oth)
+        s_new = np.where(at, oth, kids)
+        r = np.concatenate([r_new, r_self])
+        s = np.concatenate([s_new, s_self])
+        if progress is not None:
+            progress(level, n_final)
+    if r.size:
+        st["capped"] = True
+    return Links.concat(final), st
+
+
+def radiance_moments(h, B_surface):
+    """(N, 10, C) radiance moments: sum over each node's sides of B A basis(n); B_surface (N, C)
+    is every surface node's radiance (clusters' rows ignored)."""
+    N = len(h)
+    C = B_surface.shape[1]
+    M = np.zeros((N, 10, C))
+    surf = np.flatnonzero(h.kind == SURFACE)
+    M[surf] = h.moments[surf][:, :, None] * B_surface[surf][:, None, :]
+    for nodes in reversed(h.by_depth()):
+        cl = nodes[h.kind[nodes] == CLUSTER]
+        if cl.size == 0:
+            continue
+        ch = h.children[cl]
+        ok = ch >= 0
+        M[cl] = np.einsum("nk,nkmc->nmc", ok.astype(np.float64), M[np.where(ok, ch, 0)])
+    return M
+
+
+def luminance_moments(h, B_surface):
+    """(N, 10) moments of luminance radiance (``radiance_moments`` weighted by LUMA)."""
+    return radiance_moments(h, (B_surface @ LUMA)[:, None])[:, :, 0]
+
+
+__all__ = ["Links", "Oracle", "refine", "visibility", "kernel", "radiance_moments", "luminance_moments",
+           "basis", "splittable", "estimate_links"]

@@ -1,0 +1,125 @@
+"""Gathering over links with push-pull (Hanrahan, Salzman & Aupperle 1991), one sweep as arrays.
+
+A sweep, given every surface node's radiance B (N, C):
+  * source terms X (L, C): B_s for a surface source; for a cluster source its radiant intensity
+    towards the receiver, I_s(-w) = M_s . basis(-w) (``links.radiance_moments``), clamped at 0;
+  * gather: a surface receiver adds k X to its H (H = irradiance / pi); a cluster receiver adds
+    k X basis(w) to its quadratic form Q (N, 10, C) of incoming light (``tree.basis``);
+  * push, top down: a cluster's Q goes to its children; a surface under a cluster takes Q at its
+    normal (clamped at 0); a surface's H goes to its children;
+  * at the leaves B = E + rho (H + H_lights); pull, bottom up: a surface's B is the area-weighted
+    mean of its children's.
+Jacobi sweeps from B = E converge like the scene's albedo to the power of the sweep count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .links import radiance_moments
+from .tree import CLUSTER, SURFACE, basis, evaluate
+
+
+class PushPull:
+    """The sweep machinery of one hierarchy and its links (precomputed index structure)."""
+
+    def __init__(self, h, links, emission, reflectance):
+        """emission, reflectance (N, C): per surface node (clusters' rows ignored)."""
+        self.h, self.links = h, links
+        self.N = len(h)
+        self.E, self.rho = emission, reflectance
+        rcv, src = links.rcv, links.src
+        self.surf_src = h.kind[src] == SURFACE
+        self.surf_rcv = h.kind[rcv] == SURFACE
+        self.basis_w = basis(links.w)                                  # (L, 10)
+        self.levels = h.by_depth()
+        self.leaves = h.leaves()
+        self.is_leaf = np.zeros(self.N, bool)
+        self.is_leaf[self.leaves] = True
+        self.any_cluster_src = bool(np.any(~self.surf_src))
+
+    def gather(self, B):
+        """(H_own (N, C), Q_own (N, 10, C)): what each node receives directly over its links."""
+        h, L = self.h, self.links
+        C = B.shape[1]
+        X = B[L.src].copy()
+        if self.any_cluster_src:
+            cs = np.flatnonzero(~self.surf_src)
+            M = radiance_moments(h, B)
+            X[cs] = np.maximum(evaluate(M[L.src[cs]], -L.w[cs]), 0.0)
+        KX = X * L.k[:, None]
+        H_own = np.zeros((self.N, C))
+        sr = np.flatnonzero(self.surf_rcv)
+        for c in range(C):
+            H_own[:, c] = np.bincount(L.rcv[sr], KX[sr, c], minlength=self.N)
+        Q_own = np.zeros((self.N, 10, C))
+        cr = np.flatnonzero(~self.surf_rcv)
+        if cr.size:
+            contrib = self.basis_w[cr][:, :, None] * KX[cr][:, None, :]   # (l, 10, C)
+            for m in range(10):
+                for c in range(C):
+                    Q_own[:, m, c] = np.bincount(L.rcv[cr], contrib[:, m, c], minlength=self.N)
+        return H_own, Q_own
+
+    def push(self, H_own, Q_own):
+        """(N, C) H accumulated down to every surface node (its own links plus its ancestors')."""
+        h = self.h
+        H = H_own.copy()
+        Q = Q_own.copy()
+        for nodes in self.levels[1:]:
+            p = h.parent[nodes]
+            pc = h.kind[p] == CLUSTER
+            # Under a cluster: clusters add its form, surfaces take it at their normal.
+            a = nodes[pc]
+            if a.size:
+                ac = a[h.kind[a] == CLUSTER]
+                Q[ac] += Q[h.parent[ac]]
+                asf = a[h.kind[a] == SURFACE]
+                if asf.size:
+                    H[asf] += np.maximum(evaluate(Q[h.parent[asf]], h.normal[asf]), 0.0)
+            b = nodes[~pc]
+            if b.size:
+                H[b] += H[h.parent[b]]
+        return H
+
+    def pull(self, B_leaf_nodes):
+        """(N, C) radiance of every surface node from its leaves' (rows of ``leaves``)."""
+        h = self.h
+        C = B_leaf_nodes.shape[1]
+        B = np.zeros((self.N, C))
+        B[self.leaves] = B_leaf_nodes
+        for nodes in reversed(self.levels):
+            inner = nodes[(h.kind[nodes] == SURFACE) & ~self.is_leaf[nodes]]
+            if inner.size == 0:
+                continue
+            ch = h.children[inner]
+            a = h.area[ch]
+            B[inner] = np.einsum("nk,nkc->nc", a, B[ch]) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
+        return B
+
+    def solve(self, H_lights_leaf, tolerance=1e-3, max_sweeps=200, B0=None, progress=None):
+        """Jacobi sweeps to convergence. H_lights_leaf (Lv, C): singular lights + sky at the leaves.
+
+        Returns (H_leaf (Lv, C) incoming, B (N, C) radiance, sweeps, residual, converged): the
+        residual is the last sweep's change of reflected power over the emitted-plus-lit power.
+        """
+        lv = self.leaves
+        E_l, rho_l = self.E[lv], self.rho[lv]
+        A_l = self.h.area[lv]
+        B = self.pull(E_l + rho_l * H_lights_leaf) if B0 is None else B0
+        ref = float(np.sum(A_l[:, None] * (E_l + rho_l * H_lights_leaf))) or 1.0
+        H_leaf = H_lights_leaf.copy()
+        residual, sweeps, converged = np.inf, 0, False
+        for sweeps in range(1, max_sweeps + 1):
+            H_own, Q_own = self.gather(B)
+            H_leaf = self.push(H_own, Q_own)[lv] + H_lights_leaf
+            B_leaf = E_l + rho_l * H_leaf
+            change = float(np.sum(A_l[:, None] * np.abs(B_leaf - B[lv])))
+            B = self.pull(B_leaf)
+            residual = change / ref
+            if progress is not None:
+                progress(sweeps, residual)
+            if residual < tolerance:
+                converged = True
+                break
+        return H_leaf, B, sweeps, residual, converged

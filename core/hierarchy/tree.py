@@ -1,0 +1,283 @@
+"""The scene's hierarchy: clusters above the triangle sides, each side's subdivision below.
+
+One node index space holds both kinds. Surface nodes are pieces of one triangle side (the side's
+root is the whole triangle; a surface node splits into its four midpoint children on demand).
+Cluster nodes form a binary bounding-volume tree over the side roots, built top-down by median
+splits of the roots' centroids along each group's longest axis, one level of the tree at a time
+with array operations (no per-node Python).
+
+Per node (N): kind (N,) int8 (CLUSTER | SURFACE), centre (N, 3) m (area-weighted centroid),
+radius (N,) m (bounding sphere about the centre), area (N,) m^2 (sum over the node's sides),
+parent (N,) (-1 at the root), depth (N,), children (N, 4) (-1 padded; clusters have 2, split
+surfaces 4). Surface nodes also have tri (N,) input triangle, side (N,) +1 / -1, vertices
+(N, 3, 3) m, normal (N, 3) (the side's, unit), uv (N, 3, 2) barycentrics of the corners on their
+triangle. Every node has ``moments`` (N, 10) of its sides' projected area (``basis``) and
+``samples`` (N, K, 3) points on its surfaces with their normals ``sample_normal`` (N, K, 3), for
+visibility rays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import mesh as meshm
+
+CLUSTER, SURFACE = 0, 1
+K_SAMPLES = 8          # stored sample points per node (visibility rays pick among them)
+_C0, _C1, _C2 = 3.0 / 32.0, 0.5, 15.0 / 32.0
+
+
+def basis(w: np.ndarray) -> np.ndarray:
+    """(N, 10) quadratic basis of unit directions w (N, 3): the terms of max(0, n.w) to second order.
+
+    The clamped cosine's Legendre expansion to l = 2 is max(0, x) ~ 1/4 + x/2 + (5/16) P2(x)
+    = 3/32 + x/2 + (15/32) x^2 (Ramamoorthi & Hanrahan 2001: 0.9 % mean error for irradiance).
+    For a set of sides with normals n_k and areas A_k the projected area towards w is then
+    sum_k A_k max(0, n_k.w) ~ m . basis(w) with m = sum_k A_k basis(n_k) (``moments``): linear in
+    the members, so a cluster's moments are the sum of its children's, and the same expansion of
+    the receiving side (n.w with w the direction to the light) gives a cluster's irradiance as a
+    quadratic form of the receiver's normal. Columns: 1, w (3), ww^T as xx, yy, zz, 2xy, 2xz, 2yz.
+    """
+    w = np.asarray(w, np.float64)
+    x, y, z = w[:, 0], w[:, 1], w[:, 2]
+    return np.stack([np.full(len(w), _C0), _C1 * x, _C1 * y, _C1 * z,
+                     _C2 * x * x, _C2 * y * y, _C2 * z * z,
+                     2 * _C2 * x * y, 2 * _C2 * x * z, 2 * _C2 * y * z], axis=1)
+
+
+def evaluate(m: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """m (N, 10[, C]) moments at unit directions w (N, 3) -> (N[, C]): the quadratic form m(w)."""
+    x, y, z = w[:, 0], w[:, 1], w[:, 2]
+    terms = np.stack([np.ones(len(w)), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z], axis=1)
+    coef = np.array([1.0, 1, 1, 1, 1, 1, 1, 1, 1, 1])
+    if m.ndim == 3:
+        return np.einsum("nk,nkc->nc", terms * coef, m)
+    return np.einsum("nk,nk->n", terms * coef, m)
+
+
+class Hierarchy:
+    """Clusters and surface nodes of a scene's active triangle sides (see the module docstring).
+
+    Build with ``Hierarchy.build(scene, tris, signs, rng)``; split surfaces with ``split``.
+    ``n_roots`` side roots come first (node i < n_roots is side (tris[i], signs[i])), then the
+    clusters (the last cluster built is ``root``), then surface children in the order made.
+    """
+
+    def __init__(self):
+        self._n = 0
+        self._cap = 0
+
+    # -- storage -----------------------------------------------------------------------------
+
+    _FIELDS = dict(kind=((), np.int8, 0), centre=((3,), np.float64, 0.0), radius=((), np.float64, 0.0),
+                   area=((), np.float64, 0.0), parent=((), np.int64, -1), depth=((), np.int64, 0),
+                   children=((4,), np.int64, -1), tri=((), np.int64, -1), side=((), np.int8, 0),
+                   vertices=((3, 3), np.float64, 0.0), normal=((3,), np.float64, 0.0),
+                   uv=((3, 2), np.float64, 0.0), moments=((10,), np.float64, 0.0),
+                   samples=((K_SAMPLES, 3), np.float64, 0.0), sample_normal=((K_SAMPLES, 3), np.float64, 0.0),
+                   edge=((), np.float64, 0.0))
+
+    def _grow(self, n_new: int) -> np.ndarray:
+        """Reserve ``n_new`` nodes; returns their indices."""
+        need = self._n + n_new
+        if need > self._cap:
+            cap = max(need, int(self._cap * 1.5) + 1024)
+            for name, (shape, dtype, fill) in self._FIELDS.items():
+                arr = np.full((cap,) + shape, fill, dtype)
+                if self._cap:
+                    arr[:self._n] = getattr(self, "_" + name)[:self._n]
+                setattr(self, "_" + name, arr)
+            self._cap = cap
+        idx = np.arange(self._n, need)
+        self._n = need
+        return idx
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getattr__(self, name):
+        # Node arrays are views of the first len(self) rows of their storage.
+        if name in Hierarchy._FIELDS:
+            return self.__dict__["_" + name][:self.__dict__["_n"]]
+        raise AttributeError(name)
+
+    # -- construction ------------------------------------------------------------------------
+
+    @classmethod
+    def build(cls, scene, tris, signs, rng) -> "Hierarchy":
+        """The hierarchy of sides (tris (S,), signs (S,) +1 / -1) of ``scene``: roots, then clusters."""
+        h = cls()
+        tris = np.asarray(tris, np.int64)
+        signs = np.asarray(signs, np.int8)
+        S = len(tris)
+        if S == 0:
+            raise ValueError("hierarchy: expected at least one triangle side, got none")
+        roots = h._grow(S)
+        uv = np.broadcast_to(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), (S, 3, 2))
+        h._set_surfaces(scene, roots, tris, signs, uv, depth=np.zeros(S, np.int64), rng=rng)
+        h.n_roots = S
+        h._build_clusters(roots, rng)
+        h._set_depths()
+        return h
+
+    def _set_surfaces(self, scene, idx, tris, signs, uv, depth, rng):
+        """Fill surface nodes ``idx`` from their triangle, side and corner barycentrics uv (n, 3, 2)."""
+        corners = scene.corners[tris]                                    # (n, 3, 3)
+        w = np.concatenate([1.0 - uv.sum(axis=2, keepdims=True), uv], axis=2)   # (n, 3 corners, 3 weights)
+        verts = np.einsum("nkj,njd->nkd", w, corners)
+        n = scene.normals[tris] * signs[:, None].astype(np.float64)
+        area = scene.areas[tris] * np.abs(np.linalg.det(np.concatenate([uv, np.ones((len(idx), 3, 1))], axis=2)))
+        centre = verts.mean(axis=1)
+        self._kind[idx] = SURFACE
+        self._tri[idx] = tris
+        self._side[idx] = signs
+        self._uv[idx] = uv
+        self._vertices[idx] = verts
+        self._normal[idx] = n
+        self._area[idx] = area
+        self._centre[idx] = centre
+        self._radius[idx] = np.linalg.norm(verts - centre[:, None], axis=2).max(axis=1)
+        self._edge[idx] = meshm.longest_edge(verts)
+        self._depth[idx] = depth
+        self._moments[idx] = area[:, None] * basis(n)
+        # Stratified points over the piece, the same pattern for every node (cheap, order-free).
+        bary = _SAMPLE_BARY                                              # (K, 3)
+        self._samples[idx] = np.einsum("kj,njd->nkd", bary, verts)
+        self._sample_normal[idx] = n[:, None, :]
+
+    def _build_clusters(self, roots, rng) -> int:
+        """Binary tree over ``roots``: median splits along each group's longest axis, level by level.
+
+        Each level's groups are contiguous ranges [start, end) of one permutation of the roots; a
+        group of one root is that root, a larger one becomes a cluster whose two halves (after
+        sorting the group along its longest centroid axis) are the next level's groups.
+        Returns the root node.
+        """
+        order = roots.copy()
+        st, en = np.array([0]), np.array([len(order)])
+        par, slot = np.array([-1]), np.array([0])
+        root = None
+        while st.size:
+            # The groups' nodes: single roots as they are, new clusters for the rest.
+            single = (en - st) == 1
+            nodes = np.empty(len(st), np.int64)
+            nodes[single] = order[st[single]]
+            big = np.flatnonzero(~single)
+            if big.size:
+                nodes[big] = self._grow(big.size)
+                self._kind[nodes[big]] = CLUSTER
+            if root is None:
+                root = int(nodes[0])
+            has_p = par >= 0
+            self._parent[nodes[has_p]] = par[has_p]
+            self._children[par[has_p], slot[has_p]] = nodes[has_p]
+            if big.size == 0:
+                break
+            # Sort every cluster's range along its longest centroid axis, then halve it.
+            bs, be = st[big], en[big]
+            lens = be - bs
+            offs = np.r_[0, np.cumsum(lens)[:-1]]
+            seg = np.repeat(np.arange(big.size), lens)
+            pos = np.repeat(bs - offs, lens) + np.arange(int(lens.sum()))
+            c = self.centre[order[pos]]
+            extent = np.maximum.reduceat(c, offs, axis=0) - np.minimum.reduceat(c, offs, axis=0)
+            key = c[np.arange(len(pos)), np.argmax(extent, axis=1)[seg]]
+            order[pos] = order[pos[np.lexsort((key, seg))]]
+            mid = bs + lens // 2
+            st, en = np.concatenate([bs, mid]), np.concatenate([mid, be])
+            par = np.concatenate([nodes[big], nodes[big]])
+            slot = np.concatenate([np.zeros(big.size, np.int64), np.ones(big.size, np.int64)])
+        self.root = root
+        self._aggregate_clusters(rng)
+        return root
+
+    def _set_depths(self):
+        """depth of every node from its parent's, top down (parents are made before children)."""
+        order = self._topological()
+        for lvl in order[1:]:
+            self._depth[lvl] = self._depth[self._parent[lvl]] + 1
+
+    def _topological(self) -> list:
+        """Node index arrays by depth from the root (BFS levels)."""
+        levels = [np.array([self.root])]
+        while True:
+            ch = self.children[levels[-1]].reshape(-1)
+            ch = ch[ch >= 0]
+            if ch.size == 0:
+                return levels
+            levels.append(ch)
+
+    def _aggregate_clusters(self, rng):
+        """Cluster geometry from the children, bottom up: area, centre, radius, moments, samples."""
+        levels = self._topological()
+        for nodes in reversed(levels):
+            cl = nodes[self.kind[nodes] == CLUSTER]
+            if cl.size == 0:
+                continue
+            ch = self.children[cl]                                 # (n, 4)
+            ok = ch >= 0
+            chs = np.where(ok, ch, 0)
+            a = np.where(ok, self.area[chs], 0.0)
+            A = a.sum(axis=1)
+            self._area[cl] = A
+            cen = np.einsum("nk,nkd->nd", a, self.centre[chs]) / np.maximum(A, 1e-300)[:, None]
+            self._centre[cl] = cen
+            reach = np.linalg.norm(self.centre[chs] - cen[:, None], axis=2) + self.radius[chs]
+            self._radius[cl] = np.where(ok, reach, 0.0).max(axis=1)
+            self._edge[cl] = 2.0 * self._radius[cl]
+            self._moments[cl] = np.einsum("nk,nkm->nm", ok.astype(np.float64), self.moments[chs])
+            # K samples drawn from the children's samples with probability proportional to area.
+            p = a / np.maximum(A, 1e-300)[:, None]
+            pick = _draw(p, K_SAMPLES, rng)                        # (n, K) child slot
+            which = rng.integers(0, K_SAMPLES, size=pick.shape)
+            src = chs[np.arange(len(cl))[:, None], pick]
+            self._samples[cl] = self.samples[src, which]
+            self._sample_normal[cl] = self.sample_normal[src, which]
+
+    # -- subdivision -------------------------------------------------------------------------
+
+    def split(self, scene, nodes, rng=None) -> np.ndarray:
+        """Split surface nodes ``nodes`` (W,) without children into four midpoint children each.
+
+        Returns the new node indices (4W,), children of nodes[i] at 4i..4i+3.
+        """
+        nodes = np.asarray(nodes, np.int64)
+        nodes = nodes[(self.kind[nodes] == SURFACE) & (self.children[nodes, 0] < 0)]
+        if nodes.size == 0:
+            return nodes
+        new = self._grow(4 * len(nodes))
+        child_uv = meshm.children(self.uv[nodes])                     # (4W, 3, 2)
+        self._set_surfaces(scene, new, np.repeat(self.tri[nodes], 4), np.repeat(self.side[nodes], 4), child_uv,
+                           depth=np.repeat(self.depth[nodes] + 1, 4), rng=rng)
+        self._parent[new] = np.repeat(nodes, 4)
+        self._children[nodes] = new.reshape(-1, 4)
+        return new
+
+    def leaves(self) -> np.ndarray:
+        """(L,) surface nodes without children."""
+        return np.flatnonzero((self.kind == SURFACE) & (self.children[:, 0] < 0))
+
+    def by_depth(self) -> list:
+        """[(nodes at depth d)] for d = 0, 1, ..., every node once."""
+        d = self.depth
+        order = np.argsort(d, kind="stable")
+        bounds = np.searchsorted(d[order], np.arange(int(d.max()) + 2))
+        return [order[bounds[i]:bounds[i + 1]] for i in range(len(bounds) - 1)]
+
+
+def _draw(p, K, rng):
+    """(n, K) indices drawn from each row's distribution p (n, m)."""
+    cdf = np.cumsum(p, axis=1)
+    cdf[:, -1] = 1.0
+    u = rng.random((len(p), K))
+    return np.minimum((u[:, :, None] > cdf[:, None, :]).sum(axis=2), p.shape[1] - 1)
+
+
+def _sample_pattern(K):
+    """(K, 3) barycentric weights of K stratified, fixed points inside a triangle."""
+    from ..formfactors import square_to_triangle, stratified_pattern
+    uv = square_to_triangle(stratified_pattern(K))
+    return np.concatenate([1.0 - uv.sum(axis=1, keepdims=True), uv], axis=1)
+
+
+_SAMPLE_BARY = _sample_pattern(K_SAMPLES)
