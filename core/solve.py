@@ -25,7 +25,7 @@ from .reconstruct import corner_values, weld_corners
 from .scene import InputError, Scene
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
-METHODS = ("shooting", "gauss_seidel", "jacobi", "direct")
+METHODS = ("shooting", "gauss_seidel", "jacobi", "direct", "hierarchical")
 # Coplanar merging traces outlines in Python; beyond this many triangles it is skipped.
 _MERGE_MAX_TRIANGLES = 200_000
 
@@ -38,7 +38,8 @@ class Cancelled(Exception):
 class Settings:
     """Everything a solve can be asked to do. Lengths in metres; None means "derive from the scene".
 
-    method : 'shooting' (default) | 'gauss_seidel' | 'jacobi' | 'direct'.
+    method : 'shooting' (default) | 'gauss_seidel' | 'jacobi' | 'direct' | 'hierarchical'
+    (hierarchical radiosity with clustering, ``core.hierarchy``: links instead of a matrix).
     element_size : target element edge, m (None: scene diagonal / 25).
     patch_size : target shooting-patch edge, m (None: 4 x element_size).
     tolerance : stop when unshot (or residual) power <= tolerance x emitted power (1e-3 typical).
@@ -90,6 +91,13 @@ class Settings:
     near_detail : rounds of the near-field correction (``_NearDetail``): a receiver close to a
     patch takes that patch's elements' radiance weighted by how much of its light each element
     gives, not the patch's mean (0 = off; 2 typical).
+    link_tolerance : (hierarchical) a link is refined while the power it would carry exceeds this
+    fraction of the scene's emitted plus directly lit power (1e-4 typical; smaller is finer).
+    min_element_ratio : (hierarchical) surfaces are not split below element_size x this (0.5).
+    near_ratio : (hierarchical) links whose nodes' bounding spheres come within this many times
+    the sum of their radii are refined (or, between unsplittable surfaces, take the exact kernel).
+    relink_rounds : (hierarchical) times the links are re-examined with the solved radiance and
+    the solve repeated (1 typical: the first linking knows only the first bounce).
     merge_coplanar : mesh flat regions of many triangles (a wall triangulated as a grid) as a few
     large triangles (``core.merge``), so the element size, not the triangulation, sets the element
     and patch counts; the solution still answers on the input triangles.
@@ -126,6 +134,10 @@ class Settings:
     gap_rim: float = 2.0
     contact_levels: int = 0
     gap_elements: float = 0.0
+    link_tolerance: float = 1e-4
+    min_element_ratio: float = 0.5
+    near_ratio: float = 1.5
+    relink_rounds: int = 1
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 8, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
@@ -202,6 +214,10 @@ class Stats:
     visibility_pairs_skipped: float = 0.0
     n_merged_triangles: int = 0
     near_pairs: int = 0
+    n_links: int = 0
+    n_nodes: int = 0
+    n_clusters: int = 0
+    links_per_level: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
 
     def summary(self) -> str:
@@ -216,12 +232,15 @@ class Stats:
 def estimate(scene: Scene, settings: Settings | None = None) -> dict:
     """Element, patch and memory estimate of a solve, before anything large is allocated.
 
-    Returns dict(elements=int, patches=int, bytes=int) assuming both sides of two-sided triangles
+    Returns dict(elements=int, patches=int, bytes=int) (hierarchical: also nodes, links) assuming both sides of two-sided triangles
     and no adaptive splits beyond the first level (an upper bound for typical scenes).
     """
     s = (settings or Settings()).validated(scene)
     tris = np.flatnonzero(scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0)))
     sides = 1.0 + scene.two_sided[tris]
+    if s.method == "hierarchical":
+        from .hierarchy import estimate as hier_estimate
+        return hier_estimate(scene, s, int(np.sum(sides)))
     n = meshm.subdivision_levels(scene, tris, s.element_size)
     m = meshm.subdivision_levels(scene, tris, s.patch_size)
     k = np.maximum(1, np.ceil(n / m))
@@ -1004,6 +1023,9 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # whatever the seed, so solutions with different seeds compare element by element.
     mesh_rng = np.random.default_rng(0x5EED)
     tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, mesh_rng)
+    stats.n_back_sides_skipped = skipped
+    if s.method == "hierarchical":
+        return _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster_all, rng, pg, stats)
     # Gaps (a light 1 cm under a ceiling): cut the sides behind them along the outline of what
     # lies in front, or, where that outline is too intricate, give their tiles fine patches.
     _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
@@ -1033,7 +1055,6 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves)
         stats.n_buried = int(np.count_nonzero(~mesh.element_live[mesh.leaves]))
 
-    stats.n_back_sides_skipped = skipped
     pg.stage("meshing")
     pg.report(0.05, f"{len(mesh.elements)} elements, {len(mesh.patches)} patches")
 
@@ -1179,6 +1200,29 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     from .solution import Solution
     stats.n_merged_triangles = 0 if cmap is None else int(np.count_nonzero(cmap.merged))
     return Solution(input_scene, s, mesh, ffs, H_final, H_lights, E_p, shot, stats, mesh_scene=scene, cmap=cmap)
+
+
+def _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster_all, rng, pg, stats):
+    """``solve`` by hierarchical radiosity (``core.hierarchy``) on the mesh scene ``scene``."""
+    from . import hierarchy
+    from .hierarchy.solution import HierarchicalSolution
+    pg.stage("meshing")
+    offset = 2e-5 * scene.diagonal
+    h, links, H_leaf, H_direct, B = hierarchy.solve(scene, s, tris, signs, caster, offset, rng, pg, stats)
+    stats.n_elements = int(len(H_leaf))
+    stats.n_patches = 0
+    stats.n_sides = int(len(tris))
+    stats.rays_cast = int(caster.rays_cast + caster_all.rays_cast)
+    stats.seconds = dict(pg.stages)
+    lv = h.leaves()
+    stats.emitted_power = np.pi * float(np.sum(h.area[lv][:, None] * scene.side_emission(h.tri[lv], h.side[lv])))
+    if not stats.converged:
+        stats.warnings.append(f"not converged: residual {stats.residual:.3g} after {stats.iterations} sweeps "
+                              f"(bound {s.max_iterations})")
+    stats.n_merged_triangles = 0 if cmap is None else int(np.count_nonzero(cmap.merged))
+    pg.report(1.0, "done")
+    return HierarchicalSolution(input_scene, s, h, links, H_leaf, H_direct, B, stats, caster, caster_all, offset,
+                                mesh_scene=scene, cmap=cmap)
 
 
 class _NearDetail:
