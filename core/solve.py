@@ -92,12 +92,12 @@ class Settings:
     patch takes that patch's elements' radiance weighted by how much of its light each element
     gives, not the patch's mean (0 = off; 2 typical).
     link_tolerance : (hierarchical) a link is refined while the power it would carry exceeds this
-    fraction of the scene's emitted plus directly lit power (1e-4 typical; smaller is finer).
+    fraction of the scene's emitted plus directly lit power (1e-3 typical; smaller is finer).
     min_element_ratio : (hierarchical) surfaces are not split below element_size x this (0.5).
     near_ratio : (hierarchical) links whose nodes' bounding spheres come within this many times
     the sum of their radii are refined (or, between unsplittable surfaces, take the exact kernel).
     relink_rounds : (hierarchical) times the links are re-examined with the solved radiance and
-    the solve repeated (1 typical: the first linking knows only the first bounce).
+    the solve repeated (3 typical: the first linking knows only the first bounce).
     merge_coplanar : mesh flat regions of many triangles (a wall triangulated as a grid) as a few
     large triangles (``core.merge``), so the element size, not the triangulation, sets the element
     and patch counts; the solution still answers on the input triangles.
@@ -134,10 +134,10 @@ class Settings:
     gap_rim: float = 2.0
     contact_levels: int = 0
     gap_elements: float = 0.0
-    link_tolerance: float = 1e-4
+    link_tolerance: float = 1e-3
     min_element_ratio: float = 0.5
     near_ratio: float = 1.5
-    relink_rounds: int = 1
+    relink_rounds: int = 3
 
     QUALITY = {  # noqa: RUF012 - class-level table of presets, not a field
         "PREVIEW": dict(element_fraction=1 / 8, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
@@ -217,6 +217,7 @@ class Stats:
     n_links: int = 0
     n_nodes: int = 0
     n_clusters: int = 0
+    n_enclosed: int = 0
     links_per_level: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
 
@@ -1208,7 +1209,7 @@ def _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster
     from .hierarchy.solution import HierarchicalSolution
     pg.stage("meshing")
     offset = 2e-5 * scene.diagonal
-    h, links, H_leaf, H_direct, B = hierarchy.solve(scene, s, tris, signs, caster, offset, rng, pg, stats)
+    h, links, H_leaf, H_direct, B = hierarchy.solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats)
     stats.n_elements = int(len(H_leaf))
     stats.n_patches = 0
     stats.n_sides = int(len(tris))

@@ -25,6 +25,8 @@ from .tree import SURFACE, Hierarchy
 LINK_BYTES = 8 + 8 + 8 + 24 + 8 + 80 + 48
 NODE_BYTES = 8 * (3 + 1 + 1 + 1 + 1 + 4 + 1 + 1 + 9 + 3 + 6 + 10 + 48 + 1) + 10 * 3 * 8 + 3 * 8 * 6
 LIGHT_POINTS = 4
+K_PROBE_POINTS = 4
+SOURCE_FACTOR = 8.0    # a source of uneven radiance is split when its links carry this many eps
 
 
 def estimate(scene, s, n_sides: int) -> dict:
@@ -85,7 +87,21 @@ def _emitting(h, E):
     return em
 
 
-def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
+def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
+    """(n,) bool: every one of ``rays`` cosine-distributed probe rays from points of each surface
+    node hits a surface (the node is inside a closed room)."""
+    from ..lights import _cosine_dirs
+    n = len(nodes)
+    if n == 0:
+        return np.zeros(0, bool)
+    k = rays // K_PROBE_POINTS
+    pts = np.repeat(h.samples[nodes][:, :K_PROBE_POINTS], k, axis=1).reshape(-1, 3)
+    nrm = np.repeat(h.normal[nodes], K_PROBE_POINTS * k, axis=0)
+    hit, _ = caster_all.intersect(pts + offset * nrm, _cosine_dirs(nrm, rng))
+    return (hit >= 0).reshape(n, -1).all(axis=1)
+
+
+def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     """Hierarchical solve of ``scene`` (the mesh scene) over sides (tris, signs).
 
     Returns (h, links, H_leaf (Lv, 3) incoming, H_direct (Lv, 3) its first-bounce part, B (N, 3)
@@ -104,6 +120,7 @@ def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
     leaves = h.leaves()
     em_power = float(np.sum(h.area[leaves] * (E[leaves] @ linkm.LUMA)))
     todo = leaves
+    area_total = max(float(h.area[leaves].sum()), 1e-300)
     eps = s.link_tolerance * max(em_power, 1e-300)
     for _ in range(16 if has_lights else 0):
         if todo.size == 0:
@@ -112,28 +129,38 @@ def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
         H_l[todo], spread = _lights_at(scene, h, todo, caster, offset, rng, s)
         lit[todo] = True
         lv = h.leaves()
-        lit_power = float(np.sum(h.area[lv] * (scene.reflectance[h.tri[lv]] * H_l[lv]) @ linkm.LUMA))
+        lit_power = float(np.sum(h.area[lv] * ((scene.reflectance[h.tri[lv]] * H_l[lv]) @ linkm.LUMA)))
         eps = s.link_tolerance * max(em_power + lit_power, 1e-300)
         rho_lum = scene.reflectance[h.tri[todo]] @ linkm.LUMA
         todo = h.split(scene, todo[(rho_lum * spread * h.area[todo] > eps) & (h.edge[todo] > min_edge)])
     pg.stage("direct lights")
+    lv = h.leaves()
+    ref_power = max(em_power + float(np.sum(h.area[lv] * ((scene.reflectance[h.tri[lv]] * H_l[lv]) @ linkm.LUMA))),
+                    1e-300)
     budget_links = max(int((s.memory_budget - 4 * len(h) * NODE_BYTES) // LINK_BYTES), 1000)
 
     def oracle_for(B_nodes):
         E_now, _ = _node_materials(scene, h)
         return linkm.Oracle(eps=eps, eps_shadow=eps, min_edge=min_edge, near=s.near_ratio,
                             rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
-                            M_lum=linkm.luminance_moments(h, B_nodes), emits=_emitting(h, E_now),
+                            M_lum=linkm.luminance_moments(h, B_nodes), B_max=linkm.brightest(h, B_nodes),
+                            emits=_emitting(h, E_now),
                             max_links=budget_links)
 
-    # Links from the root's link to itself, the oracle fed with the first bounce's radiance.
+    # Links from the root's link to itself, the oracle fed with the first bounce's radiance plus
+    # an ambient estimate (the emitted and lit power spread over every side, times the bounce
+    # series 1 / (1 - mean albedo)): a wall no light reaches directly still reflects.
     E, rho = _node_materials(scene, h)
     pp = PushPull(h, linkm.Links.empty(), E, rho)
-    B = pp.pull(E[pp.leaves] + rho[pp.leaves] * H_l[pp.leaves])
+    lv = pp.leaves
+    rho_mean = float(np.average(rho[lv] @ linkm.LUMA, weights=h.area[lv]))
+    H_amb = ref_power / max(float(h.area[lv].sum()), 1e-300) / max(1.0 - rho_mean, 0.05)
+    B = pp.pull(E[lv] + rho[lv] * (H_l[lv] + H_amb))
     links, lst = linkm.refine(h, scene, caster, offset, oracle_for(B), [h.root], [h.root],
                               progress=lambda lvl, n: pg.report(0.1, f"linking: level {lvl}, {n:,} links"))
     pg.stage("links")
 
+    enc, probed = np.zeros(len(h), bool), np.zeros(len(h), bool)
     for rnd in range(1 + int(s.relink_rounds)):
         # The singular lights at leaves made by the refinement, then Jacobi sweeps on the links
         # (after the first round, from the last round's radiance: new leaves take their parent's).
@@ -146,6 +173,12 @@ def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
         E, rho = _node_materials(scene, h)
         pp = PushPull(h, links, E, rho)
         lv = pp.leaves
+        enc = _resize(enc, len(h))
+        probe = lv[~probed[lv]] if len(probed) >= len(h) else lv[~_resize(probed, len(h))[lv]]
+        probed = _resize(probed, len(h))
+        enc[probe] = _enclosed(h, probe, caster_all, offset, rng)
+        probed[probe] = True
+        F_sum = pp.normalise(enc[lv])
         B0 = None if rnd == 0 else pp.pull(_inherit(h, pp, B)[lv])
         H_leaf, B, sweeps, residual, converged = pp.solve(
             H_l[lv], tolerance=s.tolerance, max_sweeps=s.max_iterations, B0=B0,
@@ -155,16 +188,30 @@ def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
         pg.stage("solve")
         if rnd == int(s.relink_rounds):
             break
+        # Visibility samples where the light leaves from, and every link's visibility again.
+        h.resample(h.area * (B @ linkm.LUMA), rng)
+        links = _revisit(h, links, caster, offset, s, E)
         # Re-examine every link with the solved radiance; refine those now over the tolerance.
         orc = oracle_for(B)
-        _, _, err, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum)
+        _, _, err, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum, orc.B_max)
         can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
         redo = (err > eps) & can
-        if not redo.any():
+        # A source of uneven radiance (the ceiling round a light 1 cm under it) whose links each
+        # carry under eps but together much more is split: its links go to its children.
+        total = np.bincount(links.src, err, minlength=len(h))
+        B_lum = B @ linkm.LUMA
+        uneven = (orc.B_max > 1.5 * np.maximum(B_lum, 1e-300)) & (total > SOURCE_FACTOR * eps) & \
+            (h.children[:, 0] >= 0)
+        by_src = uneven[links.src] & ~redo
+        if not (redo.any() or by_src.any()):
             break
-        keep = links.take(~redo)
+        keep = links.take(~(redo | by_src))
+        ch = h.children[links.src[by_src]]
+        ok = ch >= 0
+        cand_r = np.concatenate([links.rcv[redo], np.repeat(links.rcv[by_src], ok.sum(axis=1))])
+        cand_s = np.concatenate([links.src[redo], ch[ok]])
         orc.max_links = max(budget_links - len(keep), 1000)
-        more, st2 = linkm.refine(h, scene, caster, offset, orc, links.rcv[redo], links.src[redo])
+        more, st2 = linkm.refine(h, scene, caster, offset, orc, cand_r, cand_s)
         for key in ("rays", "candidates", "dropped_behind", "dropped_occluded"):
             lst[key] += st2[key]
         lst["capped"] |= st2["capped"]
@@ -173,7 +220,9 @@ def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
 
     # The first-bounce part: one gather of the emission alone, plus the singular lights.
     lv = pp.leaves
-    H_em = pp.push(*pp.gather(pp.pull(E[lv])))[lv]
+    H_em = pp.push(*pp.gather(pp.pull(E[lv])))[lv] * pp.leaf_scale[:, None]
+    stats.closure = float(np.average(np.minimum(F_sum, 1.0), weights=h.area[lv]))
+    stats.n_enclosed = int(np.count_nonzero(enc[lv]))
     H_direct = H_l[lv] + H_em
     stats.rays_cast += lst["rays"]
     stats.form_factor_rays = lst["rays"]
@@ -186,6 +235,30 @@ def solve(scene, s, tris, signs, caster, offset, rng, pg, stats):
         stats.warnings.append(f"link refinement stopped at the memory budget ({len(links):,} links): "
                               "raise memory_budget or link_tolerance")
     return h, links, H_leaf, H_direct, B
+
+
+def _revisit(h, links, caster, offset, s, E):
+    """``links`` whose source has children, with their visibility cast again to the source's
+    current samples (``Hierarchy.resample``; the kernel is proportional to it). A link that now
+    finds no ray through keeps k = 0 (a later visit may open it again): dropping those, and
+    never links found closed, would lose light on average."""
+    em = _emitting(h, E)
+    inner = np.flatnonzero(h.children[links.src, 0] >= 0)
+    rays = np.where(em[links.src[inner]], int(s.emitter_rays), int(s.rays_per_ff))
+    V_new = linkm.visibility(h, caster, offset, links.rcv[inner], links.src[inner], rays)
+    k, V = links.k.copy(), links.V.copy()
+    base = np.where(links.V[inner] > 0, links.k[inner] / np.maximum(links.V[inner], 1e-300), np.nan)
+    # Links at k = 0 have lost their unoccluded kernel: recover it from geometry.
+    lost = np.isnan(base)
+    if lost.any():
+        idx = inner[lost]
+        d = h.centre[links.src[idx]] - h.centre[links.rcv[idx]]
+        dist = np.linalg.norm(d, axis=1)
+        near = dist < s.near_ratio * (h.radius[links.rcv[idx]] + h.radius[links.src[idx]])
+        base[lost] = linkm.kernel(h, links.rcv[idx], links.src[idx], links.w[idx], dist, np.ones(idx.size), near)
+    k[inner] = base * V_new
+    V[inner] = V_new
+    return linkm.Links(links.rcv, links.src, k, links.w, V)
 
 
 def _inherit(h, pp, B):

@@ -28,9 +28,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import formfactors as ffm
-from .tree import CLUSTER, K_SAMPLES, SURFACE, basis, evaluate
+from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magnitude
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
+FINE_LEVELS = 4        # levels below min_edge that links carrying much more than eps may split
+FINE_FACTOR = 16.0
+RECEIVER_POINTS = 4    # receiver points over which close surface pairs' form factors are averaged
 
 
 @dataclass
@@ -65,7 +68,8 @@ class Links:
 class Oracle:
     """What refinement needs besides the tree: eps, eps_shadow (power / pi, in radiance x m^2),
     min_edge (m), near (ratio), rays (visibility rays per link; emitter_rays where the source
-    emits), M_lum (N, 10) luminance radiance moments per node, emits (N,) bool, max_links."""
+    emits), M_lum (N, 18) luminance radiance moments per node, B_max (N,) the largest luminance
+    radiance of a side under each node, emits (N,) bool, max_links."""
 
     eps: float
     eps_shadow: float
@@ -74,12 +78,19 @@ class Oracle:
     rays: int
     emitter_rays: int
     M_lum: np.ndarray
+    B_max: np.ndarray
     emits: np.ndarray
     max_links: int
 
 
-def splittable(h, nodes, min_edge):
-    return (h.kind[nodes] == CLUSTER) | (h.edge[nodes] > min_edge)
+def splittable(h, nodes, min_edge, err=None, eps=None):
+    """(n,) bool: clusters, and surfaces with an edge over ``min_edge``; with ``err`` (n,), also
+    surfaces down to min_edge / FINE_LEVELS^2 for links carrying over FINE_FACTOR x ``eps`` (the
+    rim of a light 1 cm under a ceiling: there a link's source straddles light and shadow)."""
+    ok = (h.kind[nodes] == CLUSTER) | (h.edge[nodes] > min_edge)
+    if err is not None:
+        ok |= (h.edge[nodes] > min_edge / 2 ** FINE_LEVELS) & (err > FINE_FACTOR * eps)
+    return ok
 
 
 def _expand_self(h, nodes):
@@ -91,11 +102,14 @@ def _expand_self(h, nodes):
     return a[ok], b[ok]
 
 
-def estimate_links(h, r, s, M_lum):
+def estimate_links(h, r, s, M_lum, B_max=None):
     """Geometry and the oracle's power estimate of links r <- s: (w (n, 3), dist (n,), err (n,),
     behind (n,) bool: the pair cannot exchange light).
 
-    err is the power / pi the link would carry, I_s(-w) P_r(w) / (pi d^2), inflated by
+    err is the power / pi the link would carry, I_s(-w) P_r(w) / (pi d^2): the B x F x A of
+    Hanrahan et al. (with B_max (N,), the source's intensity taken at its brightest side's
+    radiance: a coarse source that holds a bright hidden part, the ceiling over a light, is split
+    apart; its samples need not see that part), inflated by
     (d / (d - r_r - r_s))^2 where the nodes come close: then the centre-to-centre estimate no
     longer bounds what their nearest parts exchange (infinite once the bounding spheres meet).
     """
@@ -116,9 +130,12 @@ def estimate_links(h, r, s, M_lum):
     P_r = np.maximum(evaluate(h.moments[r], w), 0.0)
     P_r = np.where(rs, h.area[r] * np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), P_r)
     I_s = np.maximum(evaluate(M_lum[s], -w), 0.0)
+    if B_max is not None:
+        P_s = np.maximum(evaluate(h.moments[s], -w), 0.0)
+        I_s = np.maximum(I_s, B_max[s] * P_s)
     gap = dist - h.radius[r] - h.radius[s]
     # Close pairs: bound with the whole intensity and area (any orientation) over the gap.
-    I_all = np.maximum(M_lum[s][:, 0], 0.0) / (3.0 / 32.0)
+    I_all = magnitude(M_lum[s])
     close = gap < dist
     err = I_s * P_r / (np.pi * dist ** 2)
     with np.errstate(divide="ignore"):
@@ -154,8 +171,8 @@ def visibility(h, caster, offset, r, s, rays):
     use = t[None, :] < rays[:, None]
     li = np.repeat(np.arange(n), R)[use.reshape(-1)]
     pi_, pj = (pair // K)[use], (pair % K)[use]
-    p, q = h.samples[r[li], pi_], h.samples[s[li], pj]
-    npn, nq = h.sample_normal[r[li], pi_], h.sample_normal[s[li], pj]
+    p, q = h.samples[r[li], pi_], h.src_samples[s[li], pj]
+    npn, nq = h.sample_normal[r[li], pi_], h.src_sample_normal[s[li], pj]
     v = q - p
     # Step both ends off their surfaces, towards each other.
     p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
@@ -182,10 +199,18 @@ def kernel(h, r, s, w, dist, V, near):
     both = rs & ss
     disk = V * cos_r * cos_s * h.area[s] / (np.pi * d2 + h.area[s])
     k = np.where(both, disk, k)
-    exact = np.flatnonzero(both & (near | (dist < 3.0 * h.radius[s])))
+    # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
+    exact = np.flatnonzero(both & (near | (dist < 3.0 * (h.radius[s] + h.radius[r]))))
     if exact.size:
-        rel = h.vertices[s[exact]] - h.centre[r[exact]][:, None, :]
-        k[exact] = V[exact] * ffm.lambert_clipped(rel, h.normal[r[exact]])
+        P = RECEIVER_POINTS
+        pts = h.samples[r[exact]][:, :P]                                    # (m, P, 3)
+        rel = h.vertices[s[exact]][:, None, :, :] - pts[:, :, None, :]      # (m, P, 3, 3)
+        nrm = np.repeat(h.normal[r[exact]], P, axis=0)
+        F = ffm.lambert_clipped(rel.reshape(-1, 3, 3), nrm).reshape(-1, P)
+        # Lambert's formula ignores the source's orientation: a side radiates only to its front.
+        front = np.einsum("mpd,md->mp", pts - h.vertices[s[exact]][:, None, 0, :], h.normal[s[exact]]) > 0
+        F = np.where(front, F, 0.0).mean(axis=1)
+        k[exact] = V[exact] * F
     return k
 
 
@@ -217,27 +242,33 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         else:
             r_self = s_self = np.zeros(0, np.int64)
         # The oracle: what each link would carry, and whether its estimate can be trusted.
-        w, dist, err, behind = estimate_links(h, r, s, oracle.M_lum)
+        w, dist, err, behind = estimate_links(h, r, s, oracle.M_lum, oracle.B_max)
         st["dropped_behind"] += int(np.count_nonzero(behind))
+        r, s, w, dist, err = r[~behind], s[~behind], w[~behind], dist[~behind], err[~behind]
+        # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
+        # ceiling over a light, hidden from the room by it, never splits the room).
+        rays = np.where(oracle.emits[s], oracle.emitter_rays, oracle.rays)
+        V = visibility(h, caster, offset, r, s, rays)
+        st["rays"] += int(rays.sum())
+        # (A few rays can all miss a partly visible pair: one that would split is never dropped.)
+        seen = (V > 0) | (err > oracle.eps)
+        st["dropped_occluded"] += int(np.count_nonzero(~seen))
+        r, s, w, dist, err, V = r[seen], s[seen], w[seen], dist[seen], err[seen], V[seen]
         near = dist < oracle.near * (h.radius[r] + h.radius[s])
-        can_r, can_s = splittable(h, r, oracle.min_edge), splittable(h, s, oracle.min_edge)
         capped = bool(n_final + r.size > oracle.max_links)
         go = not capped
-        st["capped"] |= bool(capped)
-        split = ~behind & (can_r | can_s) & (err > oracle.eps) & go
-        # The rest are final unless partly occluded and carrying enough to show a shadow edge.
-        fin = np.flatnonzero(~behind & ~split)
-        rays = np.where(oracle.emits[s[fin]], oracle.emitter_rays, oracle.rays)
-        V = visibility(h, caster, offset, r[fin], s[fin], rays)
-        st["rays"] += int(rays.sum())
-        partial = (V > 0) & (V < 1) & (err[fin] > oracle.eps_shadow) & (can_r[fin] | can_s[fin]) & go
-        split[fin[partial]] = True
-        done = fin[~partial & (V > 0)]
-        st["dropped_occluded"] += int(np.count_nonzero(V[~partial] == 0))
+        st["capped"] |= capped
+        # Split where the link would carry over eps; where it is partly occluded and carries much
+        # more, down to FINE_LEVELS below min_edge (the rim of a light 1 cm under a ceiling).
+        can_r, can_s = splittable(h, r, oracle.min_edge), splittable(h, s, oracle.min_edge)
+        partial = V < 1
+        can_r |= partial & splittable(h, r, oracle.min_edge, err, oracle.eps)
+        can_s |= partial & splittable(h, s, oracle.min_edge, err, oracle.eps)
+        split = (can_r | can_s) & (err > np.where(partial, oracle.eps_shadow, oracle.eps)) & go
+        done = np.flatnonzero(~split)
         if done.size:
-            Vd = V[~partial & (V > 0)]
-            k = kernel(h, r[done], s[done], w[done], dist[done], Vd, near[done])
-            final.append(Links(r[done], s[done], k, w[done], Vd))
+            k = kernel(h, r[done], s[done], w[done], dist[done], V[done], near[done])
+            final.append(Links(r[done], s[done], k, w[done], V[done]))
             n_final += done.size
         # Split each refined link at its larger splittable end (surfaces get children now).
         sp = np.flatnonzero(split)
@@ -250,6 +281,7 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
             par = h.parent[new]
             oracle.M_lum = np.concatenate([oracle.M_lum, oracle.M_lum[par] * (h.area[new] / h.area[par])[:, None]])
             oracle.emits = np.concatenate([oracle.emits, oracle.emits[par]])
+            oracle.B_max = np.concatenate([oracle.B_max, oracle.B_max[par]])
         ch = h.children[end]                                          # (m, 4)
         ok = ch >= 0
         other = np.where(at_r, s[sp], r[sp])
@@ -268,11 +300,11 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
 
 
 def radiance_moments(h, B_surface):
-    """(N, 10, C) radiance moments: sum over each node's sides of B A basis(n); B_surface (N, C)
+    """(N, 18, C) radiance moments: sum over each node's sides of B A basis(n); B_surface (N, C)
     is every surface node's radiance (clusters' rows ignored)."""
     N = len(h)
     C = B_surface.shape[1]
-    M = np.zeros((N, 10, C))
+    M = np.zeros((N, N_MOMENTS, C))
     surf = np.flatnonzero(h.kind == SURFACE)
     M[surf] = h.moments[surf][:, :, None] * B_surface[surf][:, None, :]
     for nodes in reversed(h.by_depth()):
@@ -285,8 +317,22 @@ def radiance_moments(h, B_surface):
     return M
 
 
+def brightest(h, B_surface):
+    """(N,) the largest luminance radiance of a surface node under each node (itself included)."""
+    out = np.zeros(len(h))
+    surf = h.kind == SURFACE
+    out[surf] = B_surface[surf] @ LUMA
+    for nodes in reversed(h.by_depth()):
+        ch = h.children[nodes]
+        has = ch[:, 0] >= 0
+        if has.any():
+            c = ch[has]
+            out[nodes[has]] = np.maximum(out[nodes[has]], np.where(c >= 0, out[np.maximum(c, 0)], 0.0).max(axis=1))
+    return out
+
+
 def luminance_moments(h, B_surface):
-    """(N, 10) moments of luminance radiance (``radiance_moments`` weighted by LUMA)."""
+    """(N, 18) moments of luminance radiance (``radiance_moments`` weighted by LUMA)."""
     return radiance_moments(h, (B_surface @ LUMA)[:, None])[:, :, 0]
 
 

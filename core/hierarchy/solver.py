@@ -4,9 +4,9 @@ A sweep, given every surface node's radiance B (N, C):
   * source terms X (L, C): B_s for a surface source; for a cluster source its radiant intensity
     towards the receiver, I_s(-w) = M_s . basis(-w) (``links.radiance_moments``), clamped at 0;
   * gather: a surface receiver adds k X to its H (H = irradiance / pi); a cluster receiver adds
-    k X basis(w) to its quadratic form Q (N, 10, C) of incoming light (``tree.basis``);
+    k X basis(w) to its binned form Q (N, 18, C) of incoming light (``tree.basis``);
   * push, top down: a cluster's Q goes to its children; a surface under a cluster takes Q at its
-    normal (clamped at 0); a surface's H goes to its children;
+    normal; a surface's H goes to its children;
   * at the leaves B = E + rho (H + H_lights); pull, bottom up: a surface's B is the area-weighted
     mean of its children's.
 Jacobi sweeps from B = E converge like the scene's albedo to the power of the sweep count.
@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from .links import radiance_moments
-from .tree import CLUSTER, SURFACE, basis, evaluate
+from .tree import CLUSTER, N_MOMENTS, SURFACE, basis, evaluate
 
 
 class PushPull:
@@ -37,6 +37,25 @@ class PushPull:
         self.is_leaf = np.zeros(self.N, bool)
         self.is_leaf[self.leaves] = True
         self.any_cluster_src = bool(np.any(~self.surf_src))
+        # Per-leaf factor on the gathered light (``normalise``); 1 until set.
+        self.leaf_scale = np.ones(len(self.leaves))
+
+    def normalise(self, enclosed):
+        """Make the form factors of every leaf that probe rays found ``enclosed`` (Lv,) bool (a
+        closed room) sum to 1, where they are within 20-25 % of it: furnace-exact closed rooms.
+
+        The sum is one gather of radiance 1 from every surface. It departs from 1 because each
+        link's kernel is evaluated at its receiver's centre (a leaf sees its ancestors' links as
+        their centres saw them) and clusters' intensities are second-order expansions.
+        """
+        ones = np.ones((self.N, 1))
+        F_sum = self.push(*self.gather(ones))[self.leaves, 0]
+        # Only a kernel error is corrected: enclosed leaves whose links fall far short are buried
+        # (under a box), and ones far over inherit partly visible links from coarse ancestors (the
+        # ceiling over a light 1 cm under it): both are left as they are.
+        scale = np.where(enclosed & (F_sum > 0.8) & (F_sum < 1.25), 1.0 / np.maximum(F_sum, 1e-12), 1.0)
+        self.leaf_scale = np.where(F_sum > 0, scale, 1.0)
+        return F_sum
 
     def gather(self, B):
         """(H_own (N, C), Q_own (N, 10, C)): what each node receives directly over its links."""
@@ -52,11 +71,11 @@ class PushPull:
         sr = np.flatnonzero(self.surf_rcv)
         for c in range(C):
             H_own[:, c] = np.bincount(L.rcv[sr], KX[sr, c], minlength=self.N)
-        Q_own = np.zeros((self.N, 10, C))
+        Q_own = np.zeros((self.N, N_MOMENTS, C))
         cr = np.flatnonzero(~self.surf_rcv)
         if cr.size:
             contrib = self.basis_w[cr][:, :, None] * KX[cr][:, None, :]   # (l, 10, C)
-            for m in range(10):
+            for m in range(N_MOMENTS):
                 for c in range(C):
                     Q_own[:, m, c] = np.bincount(L.rcv[cr], contrib[:, m, c], minlength=self.N)
         return H_own, Q_own
@@ -76,7 +95,7 @@ class PushPull:
                 Q[ac] += Q[h.parent[ac]]
                 asf = a[h.kind[a] == SURFACE]
                 if asf.size:
-                    H[asf] += np.maximum(evaluate(Q[h.parent[asf]], h.normal[asf]), 0.0)
+                    H[asf] += evaluate(Q[h.parent[asf]], h.normal[asf])
             b = nodes[~pc]
             if b.size:
                 H[b] += H[h.parent[b]]
@@ -112,7 +131,7 @@ class PushPull:
         residual, sweeps, converged = np.inf, 0, False
         for sweeps in range(1, max_sweeps + 1):
             H_own, Q_own = self.gather(B)
-            H_leaf = self.push(H_own, Q_own)[lv] + H_lights_leaf
+            H_leaf = self.push(H_own, Q_own)[lv] * self.leaf_scale[:, None] + H_lights_leaf
             B_leaf = E_l + rho_l * H_leaf
             change = float(np.sum(A_l[:, None] * np.abs(B_leaf - B[lv])))
             B = self.pull(B_leaf)

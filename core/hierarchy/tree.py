@@ -11,7 +11,7 @@ radius (N,) m (bounding sphere about the centre), area (N,) m^2 (sum over the no
 parent (N,) (-1 at the root), depth (N,), children (N, 4) (-1 padded; clusters have 2, split
 surfaces 4). Surface nodes also have tri (N,) input triangle, side (N,) +1 / -1, vertices
 (N, 3, 3) m, normal (N, 3) (the side's, unit), uv (N, 3, 2) barycentrics of the corners on their
-triangle. Every node has ``moments`` (N, 10) of its sides' projected area (``basis``) and
+triangle. Every node has ``moments`` (N, 18) of its sides' projected area (``basis``) and
 ``samples`` (N, K, 3) points on its surfaces with their normals ``sample_normal`` (N, K, 3), for
 visibility rays.
 """
@@ -24,35 +24,50 @@ from .. import mesh as meshm
 
 CLUSTER, SURFACE = 0, 1
 K_SAMPLES = 8          # stored sample points per node (visibility rays pick among them)
-_C0, _C1, _C2 = 3.0 / 32.0, 0.5, 15.0 / 32.0
+
+
+N_BINS = 6                 # orientation bins of the projected-area representation
+N_MOMENTS = 3 * N_BINS
+
+
+def bin_of(n: np.ndarray) -> np.ndarray:
+    """(N,) orientation bin of unit vectors n (N, 3): 2 x dominant axis + (its component < 0)."""
+    a = np.argmax(np.abs(n), axis=1)
+    return 2 * a + (n[np.arange(len(n)), a] < 0)
 
 
 def basis(w: np.ndarray) -> np.ndarray:
-    """(N, 10) quadratic basis of unit directions w (N, 3): the terms of max(0, n.w) to second order.
+    """(N, 18) unit vectors w (N, 3) placed in their orientation bin (6 bins x 3 components).
 
-    The clamped cosine's Legendre expansion to l = 2 is max(0, x) ~ 1/4 + x/2 + (5/16) P2(x)
-    = 3/32 + x/2 + (15/32) x^2 (Ramamoorthi & Hanrahan 2001: 0.9 % mean error for irradiance).
-    For a set of sides with normals n_k and areas A_k the projected area towards w is then
-    sum_k A_k max(0, n_k.w) ~ m . basis(w) with m = sum_k A_k basis(n_k) (``moments``): linear in
-    the members, so a cluster's moments are the sum of its children's, and the same expansion of
-    the receiving side (n.w with w the direction to the light) gives a cluster's irradiance as a
-    quadratic form of the receiver's normal. Columns: 1, w (3), ww^T as xx, yy, zz, 2xy, 2xz, 2yz.
+    A set of sides with normals n_k and areas A_k projects sum_k A_k max(0, n_k.w) towards w.
+    Grouping the sides by orientation bin (the dominant axis of the normal, with its sign) and
+    summing each group's vector area a_b = sum A_k n_k, the projection is sum_b max(0, a_b.w):
+    exact while the sides of one bin are all on the same side of w's horizon (always, for sides
+    of one normal per bin: walls, floors, boxes at any rotation about one axis; a wall's two
+    sides fall in opposite bins). Linear in the members, so a cluster's ``moments`` (its vector
+    areas, flattened) are the sum of its children's. The same form accumulates a cluster's
+    incoming light by direction (``solver``), evaluated at each member's normal.
     """
     w = np.asarray(w, np.float64)
-    x, y, z = w[:, 0], w[:, 1], w[:, 2]
-    return np.stack([np.full(len(w), _C0), _C1 * x, _C1 * y, _C1 * z,
-                     _C2 * x * x, _C2 * y * y, _C2 * z * z,
-                     2 * _C2 * x * y, 2 * _C2 * x * z, 2 * _C2 * y * z], axis=1)
+    out = np.zeros((len(w), N_BINS, 3))
+    out[np.arange(len(w)), bin_of(w)] = w
+    return out.reshape(len(w), N_MOMENTS)
 
 
 def evaluate(m: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """m (N, 10[, C]) moments at unit directions w (N, 3) -> (N[, C]): the quadratic form m(w)."""
-    x, y, z = w[:, 0], w[:, 1], w[:, 2]
-    terms = np.stack([np.ones(len(w)), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z], axis=1)
-    coef = np.array([1.0, 1, 1, 1, 1, 1, 1, 1, 1, 1])
+    """m (N, 18[, C]) binned vectors at unit directions w (N, 3) -> (N[, C]): sum_b max(0, m_b.w)."""
     if m.ndim == 3:
-        return np.einsum("nk,nkc->nc", terms * coef, m)
-    return np.einsum("nk,nk->n", terms * coef, m)
+        d = np.einsum("nbdc,nd->nbc", m.reshape(len(m), N_BINS, 3, m.shape[2]), w)
+    else:
+        d = np.einsum("nbd,nd->nb", m.reshape(len(m), N_BINS, 3), w)
+    return np.maximum(d, 0.0).sum(axis=1)
+
+
+def magnitude(m: np.ndarray) -> np.ndarray:
+    """(N[, C]) sum over bins of |m_b|: the projected area (or intensity) bound in any direction."""
+    if m.ndim == 3:
+        return np.linalg.norm(m.reshape(len(m), N_BINS, 3, m.shape[2]), axis=2).sum(axis=1)
+    return np.linalg.norm(m.reshape(len(m), N_BINS, 3), axis=2).sum(axis=1)
 
 
 class Hierarchy:
@@ -73,8 +88,10 @@ class Hierarchy:
                    area=((), np.float64, 0.0), parent=((), np.int64, -1), depth=((), np.int64, 0),
                    children=((4,), np.int64, -1), tri=((), np.int64, -1), side=((), np.int8, 0),
                    vertices=((3, 3), np.float64, 0.0), normal=((3,), np.float64, 0.0),
-                   uv=((3, 2), np.float64, 0.0), moments=((10,), np.float64, 0.0),
+                   uv=((3, 2), np.float64, 0.0), moments=((N_MOMENTS,), np.float64, 0.0),
                    samples=((K_SAMPLES, 3), np.float64, 0.0), sample_normal=((K_SAMPLES, 3), np.float64, 0.0),
+                   src_samples=((K_SAMPLES, 3), np.float64, 0.0),
+                   src_sample_normal=((K_SAMPLES, 3), np.float64, 0.0),
                    edge=((), np.float64, 0.0))
 
     def _grow(self, n_new: int) -> np.ndarray:
@@ -144,6 +161,8 @@ class Hierarchy:
         bary = _SAMPLE_BARY                                              # (K, 3)
         self._samples[idx] = np.einsum("kj,njd->nkd", bary, verts)
         self._sample_normal[idx] = n[:, None, :]
+        self._src_samples[idx] = self._samples[idx]
+        self._src_sample_normal[idx] = n[:, None, :]
 
     def _build_clusters(self, roots, rng) -> int:
         """Binary tree over ``roots``: median splits along each group's longest axis, level by level.
@@ -226,13 +245,47 @@ class Hierarchy:
             self._radius[cl] = np.where(ok, reach, 0.0).max(axis=1)
             self._edge[cl] = 2.0 * self._radius[cl]
             self._moments[cl] = np.einsum("nk,nkm->nm", ok.astype(np.float64), self.moments[chs])
-            # K samples drawn from the children's samples with probability proportional to area.
-            p = a / np.maximum(A, 1e-300)[:, None]
-            pick = _draw(p, K_SAMPLES, rng)                        # (n, K) child slot
-            which = rng.integers(0, K_SAMPLES, size=pick.shape)
-            src = chs[np.arange(len(cl))[:, None], pick]
-            self._samples[cl] = self.samples[src, which]
-            self._sample_normal[cl] = self.sample_normal[src, which]
+            self._draw_samples(cl, a, rng)
+
+    def _draw_samples(self, nodes, weight, rng, kind="samples"):
+        """Give ``nodes`` K samples (``kind``: 'samples' or 'src_samples', with their normals)
+        drawn from their children's with probability ``weight`` (n, 4)."""
+        ch = self.children[nodes]
+        chs = np.where(ch >= 0, ch, 0)
+        p = np.where(ch >= 0, weight, 0.0)
+        p = p / np.maximum(p.sum(axis=1, keepdims=True), 1e-300)
+        pick = _draw(p, K_SAMPLES, rng)                            # (n, K) child slot
+        which = rng.integers(0, K_SAMPLES, size=pick.shape)
+        src = chs[np.arange(len(nodes))[:, None], pick]
+        pts, nrm = getattr(self, kind), getattr(self, kind.replace("samples", "sample_normal"))
+        getattr(self, "_" + kind)[nodes] = pts[src, which]
+        getattr(self, "_" + kind.replace("samples", "sample_normal"))[nodes] = nrm[src, which]
+        if kind == "samples":
+            self._src_samples[nodes] = self._samples[nodes]
+            self._src_sample_normal[nodes] = self._sample_normal[nodes]
+
+    def resample(self, power, rng, floor=0.05):
+        """Draw every inner node's source samples (``src_samples``: where visibility rays to it
+        end when it sends light) from its children's in proportion to their ``power`` (N,)
+        (luminance radiance x area), plus ``floor`` of the area share, bottom up.
+
+        A visibility ray to a source then tests where its light leaves from: a ceiling piece
+        round a light 1 cm under it is bright only over the light, where the room cannot see it,
+        and samples spread by area would find it visible. Receiving keeps the area samples.
+        """
+        pw = np.asarray(power, np.float64).copy()
+        for nodes in reversed(self.by_depth()):
+            inner = nodes[self.children[nodes, 0] >= 0]
+            if inner.size == 0:
+                continue
+            ch = self.children[inner]
+            chs = np.where(ch >= 0, ch, 0)
+            a = np.where(ch >= 0, self.area[chs], 0.0)
+            p = np.where(ch >= 0, pw[chs], 0.0)
+            w = p / np.maximum(p.sum(axis=1, keepdims=True), 1e-300) + \
+                floor * a / np.maximum(a.sum(axis=1, keepdims=True), 1e-300)
+            self._draw_samples(inner, w, rng, kind="src_samples")
+            pw[inner] = p.sum(axis=1)
 
     # -- subdivision -------------------------------------------------------------------------
 
