@@ -994,6 +994,11 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     if not scene.has_light:
         raise InputError("no light in the scene: no emissive triangle, light or sky with non-zero strength")
     est = estimate(scene, s)
+    if est["bytes"] > s.memory_budget and s.method == "hierarchical":
+        raise InputError(
+            f"the hierarchical solve would need about {est['bytes'] / 2**30:.1f} GiB (about {est['nodes']:,} "
+            f"nodes and {est['links']:,} links) but the budget is {s.memory_budget / 2**30:.1f} GiB: raise "
+            f"memory_budget or link_tolerance (now {s.link_tolerance:g})")
     if est["bytes"] > s.memory_budget:
         raise InputError(
             f"the solve would need about {est['bytes'] / 2**30:.1f} GiB ({est['elements']} elements x "

@@ -1,0 +1,124 @@
+"""Hierarchical radiosity (``Settings(method='hierarchical')``, ``core.hierarchy``): the tree,
+the projected-area representation, and solutions against analytic answers and the two-level solver."""
+
+import numpy as np
+import pytest
+
+import core
+from core.hierarchy.tree import CLUSTER, SURFACE, Hierarchy, basis, evaluate
+from core.samples import quad, room, scene_from_objects
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+def _room_scene(emitting=("Ceiling",), rho=0.5, size=(4.0, 3.0, 2.5)):
+    objs = room(size)
+    for name, o in objs.items():
+        o["emission"] = np.ones(3) if (emitting == "all" or name in emitting) else np.zeros(3)
+        o["reflectance"] = np.full(3, rho)
+    scene, names = scene_from_objects(objs, two_sided=np.zeros(2 * len(objs), bool))
+    return scene, names
+
+
+def _object_means(sol, scene, names, quantity):
+    H = sol.values(quantity) @ LUMA
+    oid = scene.object_id[sol.element_triangle]
+    return np.array([np.average(H[oid == o], weights=sol.element_area[oid == o]) for o in range(len(names))])
+
+
+def test_projected_area_is_exact_for_one_normal_per_bin():
+    # A box's six faces (one normal per bin) and a wall's two sides: sum_k A_k max(0, n_k.w) exactly.
+    rng = np.random.default_rng(3)
+    normals = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+    c, s = np.cos(0.3), np.sin(0.3)
+    normals[:4, :2] = normals[:4, :2] @ np.array([[c, -s], [s, c]])      # turned about z, as the Cornell boxes
+    areas = rng.uniform(0.1, 2.0, 6)
+    m = (areas[:, None] * basis(normals)).sum(axis=0)
+    w = rng.normal(size=(500, 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    exact = (areas[None, :] * np.maximum(w @ normals.T, 0.0)).sum(axis=1)
+    np.testing.assert_allclose(evaluate(np.repeat(m[None], 500, axis=0), w), exact, rtol=1e-12, atol=1e-12)
+
+
+def test_tree_covers_every_side_once_and_sums_its_children():
+    scene, _ = core.samples.cornell_box_scene()
+    tris = np.arange(scene.T)
+    h = Hierarchy.build(scene, tris, np.ones(scene.T, np.int8), np.random.default_rng(0))
+    assert h.kind[h.root] == CLUSTER and h.parent[h.root] == -1
+    # Every side root reaches the root, once.
+    for leaf in range(h.n_roots):
+        a, steps = leaf, 0
+        while h.parent[a] >= 0:
+            a, steps = h.parent[a], steps + 1
+            assert steps < 64
+        assert a == h.root
+    cl = np.flatnonzero(h.kind == CLUSTER)
+    ch = h.children[cl]
+    np.testing.assert_allclose(h.area[cl], np.where(ch >= 0, h.area[np.maximum(ch, 0)], 0).sum(axis=1))
+    np.testing.assert_allclose(h.area[h.root], scene.areas.sum())
+    # Children enclose: each child's bounding sphere lies in its parent's.
+    kids = ch[ch >= 0]
+    par = h.parent[kids]
+    reach = np.linalg.norm(h.centre[kids] - h.centre[par], axis=1) + h.radius[kids]
+    assert np.all(reach <= h.radius[par] * (1 + 1e-9) + 1e-12)
+    # Splitting a side gives four children of a quarter of its area each.
+    new = h.split(scene, [0])
+    assert len(new) == 4 and np.all(h.kind[new] == SURFACE)
+    np.testing.assert_allclose(h.area[new], h.area[0] / 4)
+
+
+def test_closed_room_is_furnace_exact():
+    # Every wall emits 1 with albedo 0.5 in a closed room: H = E / (1 - rho) = 2 everywhere.
+    scene, names = _room_scene("all")
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical"))
+    H = sol.element_incoming @ LUMA
+    assert abs(np.average(H, weights=sol.element_area) - 2.0) < 0.01
+    assert sol.stats.converged and sol.stats.n_links > 0
+
+
+def test_parallel_plates_match_the_analytic_form_factor():
+    # Two 1 m squares 1 m apart, one emitting 1: the other's mean H is F = 0.1998 (Howell C-11).
+    objs = {"Emitter": quad([(0, 0, 1), (0, 1, 1), (1, 1, 1), (1, 0, 1)], (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
+            "Receiver": quad([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], (0.5, 0.5, 0.5))}
+    scene, names = scene_from_objects(objs, two_sided=np.zeros(4, bool))
+    sol = core.solve(scene, core.Settings(method="hierarchical", element_size=0.1))
+    means = _object_means(sol, scene, names, "incoming")
+    assert means[1] == pytest.approx(0.1998, rel=0.02)
+
+
+def test_lit_room_agrees_with_the_two_level_solver():
+    # A closed room lit by its ceiling: direct and indirect light per wall within 2 %.
+    scene, names = _room_scene(("Ceiling",))
+    hier = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical"))
+    two = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    for q in ("direct", "indirect"):
+        a, b = _object_means(hier, scene, names, q), _object_means(two, scene, names, q)
+        lit = b > 1e-6
+        np.testing.assert_allclose(a[lit], b[lit], rtol=0.02, err_msg=q)
+
+
+def test_solution_answers_like_the_two_level_one():
+    # The add-on's and the lightmaps' queries work on the hierarchy's leaves.
+    scene, names = _room_scene(("Ceiling",))
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical"))
+    corners = sol.triangle_corner_values("incoming")
+    assert corners.shape == (scene.T, 3, 3) and np.all(np.isfinite(corners)) and corners.min() >= 0
+    tri = np.array([0, 0, 1])
+    vals = sol.sample(tri, np.array([0.2, 0.3, 0.1]), np.array([0.2, 0.3, 0.5]), np.ones(3), "incoming")
+    floor = _object_means(sol, scene, names, "incoming")[0]
+    assert np.all(np.abs(vals @ LUMA / floor - 1) < 0.3)
+    pts = np.array([[2.0, 1.5, 0.0], [1.0, 1.0, 0.0]])
+    H = core.incoming_at(sol, pts, np.array([[0, 0, 1.0], [0, 0, 1.0]]))
+    assert np.all(np.abs(H @ LUMA / floor - 1) < 0.3)
+
+
+def test_link_refinement_stops_at_the_memory_budget_and_says_so():
+    scene, names = _room_scene(("Ceiling",))
+    free = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical"))
+    s = core.Settings.from_quality("PREVIEW", method="hierarchical")
+    s.memory_budget = core.estimate(scene, s)["bytes"]          # passes the check before allocating
+    tight = core.solve(scene, s)
+    assert tight.stats.n_links < free.stats.n_links
+    assert any("memory budget" in w for w in tight.stats.warnings)
+    assert not any("memory budget" in w for w in free.stats.warnings)
+    assert np.all(np.isfinite(tight.element_incoming)) and tight.element_incoming.min() >= 0
