@@ -26,7 +26,8 @@ LINK_BYTES = 8 + 8 + 8 + 24 + 8 + 80 + 48
 NODE_BYTES = 8 * (3 + 1 + 1 + 1 + 1 + 4 + 1 + 1 + 9 + 3 + 6 + 10 + 48 + 1) + 10 * 3 * 8 + 3 * 8 * 6
 LIGHT_POINTS = 4
 K_PROBE_POINTS = 4
-SOURCE_FACTOR = 8.0    # a source of uneven radiance is split when its links carry this many eps
+SOURCE_FACTOR = 8.0
+MAX_SWEEPS = 1000      # Jacobi sweeps per solve at most (albedo 0.99 needs about 700 for 1e-3)    # a source of uneven radiance is split when its links carry this many eps
 
 
 def estimate(scene, s, n_sides: int) -> dict:
@@ -181,7 +182,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         F_sum = pp.normalise(enc[lv])
         B0 = None if rnd == 0 else pp.pull(_inherit(h, pp, B)[lv])
         H_leaf, B, sweeps, residual, converged = pp.solve(
-            H_l[lv], tolerance=s.tolerance, max_sweeps=s.max_iterations, B0=B0,
+            H_l[lv], tolerance=s.tolerance, max_sweeps=min(int(s.max_iterations), MAX_SWEEPS), B0=B0,
             progress=lambda i, r: pg.report(0.5, f"solving: sweep {i}, residual {r:.2e}"))
         stats.iterations += sweeps
         stats.residual, stats.converged = residual, converged
@@ -193,7 +194,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         links = _revisit(h, links, caster, offset, s, E)
         # Re-examine every link with the solved radiance; refine those now over the tolerance.
         orc = oracle_for(B)
-        _, _, err, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum, orc.B_max)
+        _, _, err, _, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum, orc.B_max)
         can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
         redo = (err > eps) & can
         # A source of uneven radiance (the ceiling round a light 1 cm under it) whose links each

@@ -104,14 +104,15 @@ def _expand_self(h, nodes):
 
 def estimate_links(h, r, s, M_lum, B_max=None):
     """Geometry and the oracle's power estimate of links r <- s: (w (n, 3), dist (n,), err (n,),
-    behind (n,) bool: the pair cannot exchange light).
+    behind (n,) bool: the pair cannot exchange light, est (n,): err before the inflation).
 
     err is the power / pi the link would carry, I_s(-w) P_r(w) / (pi d^2): the B x F x A of
     Hanrahan et al. (with B_max (N,), the source's intensity taken at its brightest side's
     radiance: a coarse source that holds a bright hidden part, the ceiling over a light, is split
     apart; its samples need not see that part), inflated by
     (d / (d - r_r - r_s))^2 where the nodes come close: then the centre-to-centre estimate no
-    longer bounds what their nearest parts exchange (infinite once the bounding spheres meet).
+    longer bounds what their nearest parts exchange (infinite once the bounding spheres meet,
+    but never more than the source sends or the receiver could take at the source's radiance).
     """
     d = h.centre[s] - h.centre[r]
     dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
@@ -137,11 +138,16 @@ def estimate_links(h, r, s, M_lum, B_max=None):
     # Close pairs: bound with the whole intensity and area (any orientation) over the gap.
     I_all = magnitude(M_lum[s])
     close = gap < dist
-    err = I_s * P_r / (np.pi * dist ** 2)
+    est = I_s * P_r / (np.pi * dist ** 2)
+    err = est
     with np.errstate(divide="ignore"):
         bound = I_all * h.area[r] / (np.pi * np.maximum(gap, 0.0) ** 2)
+    # The bound never exceeds what the pair can exchange at all: all the source sends (I_all),
+    # or the receiver's area lit at the source's brightest radiance (F <= 1).
+    B_top = I_all / np.maximum(h.area[s], 1e-300) if B_max is None else np.maximum(B_max[s], 0.0)
+    bound = np.minimum(bound, np.minimum(I_all, h.area[r] * B_top))
     err = np.where(close & (gap < 0.5 * dist), np.maximum(err, bound), err)
-    return w, dist, err, behind
+    return w, dist, err, behind, est
 
 
 def _height_above(h, a, b):
@@ -199,6 +205,10 @@ def kernel(h, r, s, w, dist, V, near):
     both = rs & ss
     disk = V * cos_r * cos_s * h.area[s] / (np.pi * d2 + h.area[s])
     k = np.where(both, disk, k)
+    # No link gives its receiver more than the source's radiance (F <= 1): a cluster pair
+    # accepted close, for the little it carries, has a 1 / d^2 that would otherwise run away.
+    P_s = np.where(ss, 1.0, np.maximum(evaluate(h.moments[s], -w), 1e-300))
+    k = np.minimum(k, 1.0 / P_s)
     # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
     exact = np.flatnonzero(both & (near | (dist < 3.0 * (h.radius[s] + h.radius[r]))))
     if exact.size:
@@ -242,9 +252,10 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         else:
             r_self = s_self = np.zeros(0, np.int64)
         # The oracle: what each link would carry, and whether its estimate can be trusted.
-        w, dist, err, behind = estimate_links(h, r, s, oracle.M_lum, oracle.B_max)
+        w, dist, err, behind, est = estimate_links(h, r, s, oracle.M_lum, oracle.B_max)
         st["dropped_behind"] += int(np.count_nonzero(behind))
-        r, s, w, dist, err = r[~behind], s[~behind], w[~behind], dist[~behind], err[~behind]
+        keep = ~behind
+        r, s, w, dist, err, est = r[keep], s[keep], w[keep], dist[keep], err[keep], est[keep]
         # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
         # ceiling over a light, hidden from the room by it, never splits the room).
         rays = np.where(oracle.emits[s], oracle.emitter_rays, oracle.rays)
@@ -253,17 +264,18 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         # (A few rays can all miss a partly visible pair: one that would split is never dropped.)
         seen = (V > 0) | (err > oracle.eps)
         st["dropped_occluded"] += int(np.count_nonzero(~seen))
-        r, s, w, dist, err, V = r[seen], s[seen], w[seen], dist[seen], err[seen], V[seen]
+        r, s, w, dist, err, est, V = r[seen], s[seen], w[seen], dist[seen], err[seen], est[seen], V[seen]
         near = dist < oracle.near * (h.radius[r] + h.radius[s])
         capped = bool(n_final + r.size > oracle.max_links)
         go = not capped
         st["capped"] |= capped
-        # Split where the link would carry over eps; where it is partly occluded and carries much
-        # more, down to FINE_LEVELS below min_edge (the rim of a light 1 cm under a ceiling).
+        # Split where the link would carry over eps; where it is partly occluded and its estimate
+        # (not the close-pair bound) is much more, down to FINE_LEVELS below min_edge (the rim of
+        # a light 1 cm under a ceiling).
         can_r, can_s = splittable(h, r, oracle.min_edge), splittable(h, s, oracle.min_edge)
         partial = V < 1
-        can_r |= partial & splittable(h, r, oracle.min_edge, err, oracle.eps)
-        can_s |= partial & splittable(h, s, oracle.min_edge, err, oracle.eps)
+        can_r |= partial & splittable(h, r, oracle.min_edge, est, oracle.eps)
+        can_s |= partial & splittable(h, s, oracle.min_edge, est, oracle.eps)
         split = (can_r | can_s) & (err > np.where(partial, oracle.eps_shadow, oracle.eps)) & go
         done = np.flatnonzero(~split)
         if done.size:

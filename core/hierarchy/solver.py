@@ -136,6 +136,8 @@ class PushPull:
             change = float(np.sum(A_l[:, None] * np.abs(B_leaf - B[lv])))
             B = self.pull(B_leaf)
             residual = change / ref
+            if not np.isfinite(residual):
+                raise FloatingPointError(f"hierarchical solve diverged at sweep {sweeps} (residual {residual})")
             if progress is not None:
                 progress(sweeps, residual)
             if residual < tolerance:
