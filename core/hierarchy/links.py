@@ -1,0 +1,352 @@
+"""Links between hierarchy nodes and their refinement by an error oracle (Hanrahan et al. 1991;
+clusters as in Smits, Arvo & Greenberg 1994).
+
+A link (r <- s) carries light from source node s to receiver node r. Refinement starts from the
+root's link to itself and works on every candidate link of one level at once (arrays, no
+per-link Python):
+  * a link of a cluster to itself becomes the links among its children (and theirs to
+    themselves); a flat surface does not see itself;
+  * pairs wholly behind one another's plane carry nothing and are dropped;
+  * the oracle estimates the power the link would carry, I_s(-w) P_r(w) / (pi d^2), from the
+    source's radiance moments and the receiver's projected area (``tree.basis``); a link whose
+    estimate exceeds ``eps``, or whose nodes are too close for the estimate (their bounding
+    spheres within ``near`` x the sum of their radii), is split at its larger splittable end;
+  * every other link casts visibility rays between stored sample points of its two ends; an
+    unoccluded or wholly occluded one is final (a wholly occluded one is dropped), a partly
+    occluded one carrying more than ``eps_shadow`` is split further (shadow boundaries).
+A surface is splittable while its longest edge exceeds ``min_edge``; clusters always are. Links
+between unsplittable surfaces that are near take the exact point-to-triangle form factor.
+
+``Links`` holds the final links as arrays (L,): rcv, src, the kernel k (see ``solver``), the
+direction w (L, 3) from receiver to source, and V, the visible fraction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import formfactors as ffm
+from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magnitude
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+FINE_LEVELS = 4        # levels below min_edge that links carrying much more than eps may split
+FINE_FACTOR = 16.0
+RECEIVER_POINTS = 4    # receiver points over which close surface pairs' form factors are averaged
+
+
+@dataclass
+class Links:
+    """Final links (L,): rcv, src node ids; k kernel; w (L, 3) unit direction rcv -> src; V visibility."""
+
+    rcv: np.ndarray
+    src: np.ndarray
+    k: np.ndarray
+    w: np.ndarray
+    V: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "Links":
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros(0))
+
+    def __len__(self) -> int:
+        return int(len(self.rcv))
+
+    def take(self, keep) -> "Links":
+        return Links(self.rcv[keep], self.src[keep], self.k[keep], self.w[keep], self.V[keep])
+
+    @staticmethod
+    def concat(parts) -> "Links":
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Links.empty()
+        return Links(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("rcv", "src", "k", "w", "V")))
+
+
+@dataclass
+class Oracle:
+    """What refinement needs besides the tree: eps, eps_shadow (power / pi, in radiance x m^2),
+    min_edge (m), near (ratio), rays (visibility rays per link; emitter_rays where the source
+    emits), M_lum (N, 18) luminance radiance moments per node, B_max (N,) the largest luminance
+    radiance of a side under each node, emits (N,) bool, max_links."""
+
+    eps: float
+    eps_shadow: float
+    min_edge: float
+    near: float
+    rays: int
+    emitter_rays: int
+    M_lum: np.ndarray
+    B_max: np.ndarray
+    emits: np.ndarray
+    max_links: int
+
+
+def splittable(h, nodes, min_edge, err=None, eps=None):
+    """(n,) bool: clusters, and surfaces with an edge over ``min_edge``; with ``err`` (n,), also
+    surfaces down to min_edge / FINE_LEVELS^2 for links carrying over FINE_FACTOR x ``eps`` (the
+    rim of a light 1 cm under a ceiling: there a link's source straddles light and shadow)."""
+    ok = (h.kind[nodes] == CLUSTER) | (h.edge[nodes] > min_edge)
+    if err is not None:
+        ok |= (h.edge[nodes] > min_edge / 2 ** FINE_LEVELS) & (err > FINE_FACTOR * eps)
+    return ok
+
+
+def _expand_self(h, nodes):
+    """Links among the children of clusters ``nodes`` (and each child's link to itself)."""
+    ch = h.children[nodes]                                            # (n, 4)
+    a = np.repeat(ch[:, :, None], 4, axis=2)
+    b = np.repeat(ch[:, None, :], 4, axis=1)
+    ok = (a >= 0) & (b >= 0)
+    return a[ok], b[ok]
+
+
+def estimate_links(h, r, s, M_lum, B_max=None):
+    """Geometry and the oracle's power estimate of links r <- s: (w (n, 3), dist (n,), err (n,),
+    behind (n,) bool: the pair cannot exchange light, est (n,): err before the inflation).
+
+    err is the power / pi the link would carry, I_s(-w) P_r(w) / (pi d^2): the B x F x A of
+    Hanrahan et al. (with B_max (N,), the source's intensity taken at its brightest side's
+    radiance: a coarse source that holds a bright hidden part, the ceiling over a light, is split
+    apart; its samples need not see that part), inflated by
+    (d / (d - r_r - r_s))^2 where the nodes come close: then the centre-to-centre estimate no
+    longer bounds what their nearest parts exchange (infinite once the bounding spheres meet,
+    but never more than the source sends or the receiver could take at the source's radiance).
+    """
+    d = h.centre[s] - h.centre[r]
+    dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    w = d / dist[:, None]
+    rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
+    # A one-sided surface sees nothing wholly behind (or in) its plane.
+    behind = np.zeros(len(r), bool)
+    if rs.any():
+        i = np.flatnonzero(rs)
+        top = _height_above(h, r[i], s[i])
+        behind[i] |= top <= 1e-9 * (h.radius[r[i]] + h.radius[s[i]])
+    if ss.any():
+        i = np.flatnonzero(ss)
+        top = _height_above(h, s[i], r[i])
+        behind[i] |= top <= 1e-9 * (h.radius[r[i]] + h.radius[s[i]])
+    P_r = np.maximum(evaluate(h.moments[r], w), 0.0)
+    P_r = np.where(rs, h.area[r] * np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), P_r)
+    I_s = np.maximum(evaluate(M_lum[s], -w), 0.0)
+    if B_max is not None:
+        P_s = np.maximum(evaluate(h.moments[s], -w), 0.0)
+        I_s = np.maximum(I_s, B_max[s] * P_s)
+    gap = dist - h.radius[r] - h.radius[s]
+    # Close pairs: bound with the whole intensity and area (any orientation) over the gap.
+    I_all = magnitude(M_lum[s])
+    close = gap < dist
+    est = I_s * P_r / (np.pi * dist ** 2)
+    err = est
+    with np.errstate(divide="ignore"):
+        bound = I_all * h.area[r] / (np.pi * np.maximum(gap, 0.0) ** 2)
+    # The bound never exceeds what the pair can exchange at all: all the source sends (I_all),
+    # or the receiver's area lit at the source's brightest radiance (F <= 1).
+    B_top = I_all / np.maximum(h.area[s], 1e-300) if B_max is None else np.maximum(B_max[s], 0.0)
+    bound = np.minimum(bound, np.minimum(I_all, h.area[r] * B_top))
+    err = np.where(close & (gap < 0.5 * dist), np.maximum(err, bound), err)
+    return w, dist, err, behind, est
+
+
+def _height_above(h, a, b):
+    """(n,) the greatest height of node b above surface a's plane (b's corners if a surface,
+    else its bounding sphere)."""
+    n, c = h.normal[a], h.centre[a]
+    top = np.einsum("ij,ij->i", n, h.centre[b] - c) + h.radius[b]
+    sb = h.kind[b] == SURFACE
+    if sb.any():
+        j = np.flatnonzero(sb)
+        top[j] = np.einsum("ikd,id->ik", h.vertices[b[j]] - c[j][:, None, :], n[j]).max(axis=1)
+    return top
+
+
+def visibility(h, caster, offset, r, s, rays):
+    """(n,) visible fraction of links r <- s: ``rays`` (n,) segments between stored samples."""
+    n = len(r)
+    V = np.ones(n)
+    if n == 0 or caster.empty:
+        return V
+    R = int(rays.max())
+    # Sample pairs (i, j) of a link: a fixed scramble of the K x K grid, rotated per link.
+    K = K_SAMPLES
+    t = np.arange(R)
+    rot = (r * 7919 + s * 104729) % (K * K)
+    pair = (rot[:, None] + t[None, :] * 37) % (K * K)                 # (n, R)
+    use = t[None, :] < rays[:, None]
+    li = np.repeat(np.arange(n), R)[use.reshape(-1)]
+    pi_, pj = (pair // K)[use], (pair % K)[use]
+    p, q = h.samples[r[li], pi_], h.src_samples[s[li], pj]
+    npn, nq = h.sample_normal[r[li], pi_], h.src_sample_normal[s[li], pj]
+    v = q - p
+    # Step both ends off their surfaces, towards each other.
+    p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
+    q = q - offset * np.sign(np.einsum("ij,ij->i", nq, v))[:, None] * nq
+    blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=caster.threads)
+    free = np.bincount(li, ~blocked, minlength=n)
+    return free / np.maximum(rays, 1)
+
+
+def kernel(h, r, s, w, dist, V, near):
+    """(n,) kernel k of final links (see ``solver``): what multiplies the source term.
+
+    surface <- surface: F_rs V, the form factor from r's centre to s (disk formula, Wallace et al.
+    1989, or Lambert's exact point-to-triangle formula for ``near`` pairs); surface <- cluster:
+    cos_r V / (pi d^2); cluster <- surface: A_s cos_s V / (pi d^2); cluster <- cluster:
+    V / (pi d^2). The source term is B_s for a surface source and I_s(-w) for a cluster.
+    """
+    rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
+    cos_r = np.where(rs, np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), 1.0)
+    cos_s = np.where(ss, np.maximum(np.einsum("ij,ij->i", h.normal[s], -w), 0.0), 1.0)
+    A_s = np.where(ss, h.area[s], 1.0)
+    d2 = dist ** 2
+    k = V * cos_r * cos_s * A_s / (np.pi * d2)
+    both = rs & ss
+    disk = V * cos_r * cos_s * h.area[s] / (np.pi * d2 + h.area[s])
+    k = np.where(both, disk, k)
+    # No link gives its receiver more than the source's radiance (F <= 1): a cluster pair
+    # accepted close, for the little it carries, has a 1 / d^2 that would otherwise run away.
+    P_s = np.where(ss, 1.0, np.maximum(evaluate(h.moments[s], -w), 1e-300))
+    k = np.minimum(k, 1.0 / P_s)
+    # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
+    exact = np.flatnonzero(both & (near | (dist < 3.0 * (h.radius[s] + h.radius[r]))))
+    if exact.size:
+        P = RECEIVER_POINTS
+        pts = h.samples[r[exact]][:, :P]                                    # (m, P, 3)
+        rel = h.vertices[s[exact]][:, None, :, :] - pts[:, :, None, :]      # (m, P, 3, 3)
+        nrm = np.repeat(h.normal[r[exact]], P, axis=0)
+        F = ffm.lambert_clipped(rel.reshape(-1, 3, 3), nrm).reshape(-1, P)
+        # Lambert's formula ignores the source's orientation: a side radiates only to its front.
+        front = np.einsum("mpd,md->mp", pts - h.vertices[s[exact]][:, None, 0, :], h.normal[s[exact]]) > 0
+        F = np.where(front, F, 0.0).mean(axis=1)
+        k[exact] = V[exact] * F
+    return k
+
+
+def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=None, max_rounds=400):
+    """Refine candidate links (cand_r <- cand_s) into final ``Links``; splits surfaces as needed.
+
+    Returns (links, stats) with stats dict(levels, candidates, rays, dropped_behind,
+    dropped_occluded, capped) where capped says the link budget stopped the refinement.
+    """
+    r, s = np.asarray(cand_r, np.int64), np.asarray(cand_s, np.int64)
+    final = []
+    n_final = 0
+    st = dict(levels=0, candidates=0, rays=0, dropped_behind=0, dropped_occluded=0, capped=False)
+    for level in range(max_rounds):
+        if r.size == 0:
+            break
+        st["levels"] = level + 1
+        st["candidates"] += int(r.size)
+        # A cluster's link to itself becomes its children's links; a surface's is dropped.
+        same = r == s
+        if same.any():
+            cl = r[same & (h.kind[r] == CLUSTER)]
+            a, b = _expand_self(h, cl)
+            r, s = np.concatenate([r[~same], a]), np.concatenate([s[~same], b])
+            same = r == s
+            keep_self = same
+            r_self, s_self = r[keep_self], s[keep_self]
+            r, s = r[~keep_self], s[~keep_self]
+        else:
+            r_self = s_self = np.zeros(0, np.int64)
+        # The oracle: what each link would carry, and whether its estimate can be trusted.
+        w, dist, err, behind, est = estimate_links(h, r, s, oracle.M_lum, oracle.B_max)
+        st["dropped_behind"] += int(np.count_nonzero(behind))
+        keep = ~behind
+        r, s, w, dist, err, est = r[keep], s[keep], w[keep], dist[keep], err[keep], est[keep]
+        # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
+        # ceiling over a light, hidden from the room by it, never splits the room).
+        rays = np.where(oracle.emits[s], oracle.emitter_rays, oracle.rays)
+        V = visibility(h, caster, offset, r, s, rays)
+        st["rays"] += int(rays.sum())
+        # (A few rays can all miss a partly visible pair: one that would split is never dropped.)
+        seen = (V > 0) | (err > oracle.eps)
+        st["dropped_occluded"] += int(np.count_nonzero(~seen))
+        r, s, w, dist, err, est, V = r[seen], s[seen], w[seen], dist[seen], err[seen], est[seen], V[seen]
+        near = dist < oracle.near * (h.radius[r] + h.radius[s])
+        capped = bool(n_final + r.size > oracle.max_links)
+        go = not capped
+        st["capped"] |= capped
+        # Split where the link would carry over eps; where it is partly occluded and its estimate
+        # (not the close-pair bound) is much more, down to FINE_LEVELS below min_edge (the rim of
+        # a light 1 cm under a ceiling).
+        can_r, can_s = splittable(h, r, oracle.min_edge), splittable(h, s, oracle.min_edge)
+        partial = V < 1
+        can_r |= partial & splittable(h, r, oracle.min_edge, est, oracle.eps)
+        can_s |= partial & splittable(h, s, oracle.min_edge, est, oracle.eps)
+        split = (can_r | can_s) & (err > np.where(partial, oracle.eps_shadow, oracle.eps)) & go
+        done = np.flatnonzero(~split)
+        if done.size:
+            k = kernel(h, r[done], s[done], w[done], dist[done], V[done], near[done])
+            final.append(Links(r[done], s[done], k, w[done], V[done]))
+            n_final += done.size
+        # Split each refined link at its larger splittable end (surfaces get children now).
+        sp = np.flatnonzero(split)
+        at_r = can_r[sp] & (~can_s[sp] | (h.radius[r[sp]] >= h.radius[s[sp]]))
+        end = np.where(at_r, r[sp], s[sp])
+        need = np.unique(end[(h.kind[end] == SURFACE) & (h.children[end, 0] < 0)])
+        if need.size:
+            new = h.split(scene, need)
+            # New pieces carry their parent's radiance (per area) and emission until solved.
+            par = h.parent[new]
+            oracle.M_lum = np.concatenate([oracle.M_lum, oracle.M_lum[par] * (h.area[new] / h.area[par])[:, None]])
+            oracle.emits = np.concatenate([oracle.emits, oracle.emits[par]])
+            oracle.B_max = np.concatenate([oracle.B_max, oracle.B_max[par]])
+        ch = h.children[end]                                          # (m, 4)
+        ok = ch >= 0
+        other = np.where(at_r, s[sp], r[sp])
+        kids = ch[ok]
+        oth = np.repeat(other, ok.sum(axis=1))
+        at = np.repeat(at_r, ok.sum(axis=1))
+        r_new = np.where(at, kids, oth)
+        s_new = np.where(at, oth, kids)
+        r = np.concatenate([r_new, r_self])
+        s = np.concatenate([s_new, s_self])
+        if progress is not None:
+            progress(level, n_final)
+    if r.size:
+        st["capped"] = True
+    return Links.concat(final), st
+
+
+def radiance_moments(h, B_surface):
+    """(N, 18, C) radiance moments: sum over each node's sides of B A basis(n); B_surface (N, C)
+    is every surface node's radiance (clusters' rows ignored)."""
+    N = len(h)
+    C = B_surface.shape[1]
+    M = np.zeros((N, N_MOMENTS, C))
+    surf = np.flatnonzero(h.kind == SURFACE)
+    M[surf] = h.moments[surf][:, :, None] * B_surface[surf][:, None, :]
+    for nodes in reversed(h.by_depth()):
+        cl = nodes[h.kind[nodes] == CLUSTER]
+        if cl.size == 0:
+            continue
+        ch = h.children[cl]
+        ok = ch >= 0
+        M[cl] = np.einsum("nk,nkmc->nmc", ok.astype(np.float64), M[np.where(ok, ch, 0)])
+    return M
+
+
+def brightest(h, B_surface):
+    """(N,) the largest luminance radiance of a surface node under each node (itself included)."""
+    out = np.zeros(len(h))
+    surf = h.kind == SURFACE
+    out[surf] = B_surface[surf] @ LUMA
+    for nodes in reversed(h.by_depth()):
+        ch = h.children[nodes]
+        has = ch[:, 0] >= 0
+        if has.any():
+            c = ch[has]
+            out[nodes[has]] = np.maximum(out[nodes[has]], np.where(c >= 0, out[np.maximum(c, 0)], 0.0).max(axis=1))
+    return out
+
+
+def luminance_moments(h, B_surface):
+    """(N, 18) moments of luminance radiance (``radiance_moments`` weighted by LUMA)."""
+    return radiance_moments(h, (B_surface @ LUMA)[:, None])[:, :, 0]
+
+
+__all__ = ["Links", "Oracle", "refine", "visibility", "kernel", "radiance_moments", "luminance_moments",
+           "basis", "splittable", "estimate_links"]
