@@ -38,8 +38,8 @@ def estimate(scene, s, n_sides: int) -> dict:
     the memory budget (with a warning), so this is a guide, not a bound.
     """
     S = max(int(n_sides), 1)
-    nodes = 8 * S
-    links = int(40 * S * max(np.log2(S), 1.0))
+    nodes = 3 * S
+    links = int(2 * S * max(np.log2(S), 1.0))
     return dict(elements=4 * S, nodes=nodes, links=links, patches=0,
                 bytes=int(links * LINK_BYTES + nodes * NODE_BYTES))
 
