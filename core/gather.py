@@ -159,7 +159,10 @@ def _corner_detail(sol, levels, rng):
 
 
 def _gathered(sol, x, nx, rng, detail=None):
-    """(N, 3) indirect H at points by final gather from every patch's reflected radiance."""
+    """(N, 3) indirect H at points by final gather from every patch's reflected radiance (a
+    solution without patches of every surface, the hierarchical one, answers itself)."""
+    if hasattr(sol, "gathered_indirect"):
+        return sol.gathered_indirect(x, nx)
     reflected = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
     cols = np.flatnonzero(reflected.max(axis=1) > 0)
     return _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, far=True,
@@ -207,7 +210,8 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
                                 sol.settings.light_samples, sol.settings.sky_samples)
     if part in ("all", "indirect"):
         if final_gather:
-            detail = _corner_detail(sol, int(corner_detail), rng) if int(corner_detail) > 0 else None
+            detail = _corner_detail(sol, int(corner_detail), rng) \
+                if int(corner_detail) > 0 and not hasattr(sol, "gathered_indirect") else None
             H += _gathered(sol, x, nx, rng, detail)
         else:
             if triangles is None:

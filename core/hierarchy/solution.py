@@ -2,7 +2,8 @@
 
 Elements are the leaf surface nodes. Direct light at texels (``core.incoming_at``) integrates the
 emitting sides exactly, as with the two-level mesh; their sides are this solution's patches.
-Indirect light at a point is interpolated from the leaf under it (corner reconstruction).
+Indirect light at a point is interpolated from the leaf under it (corner reconstruction), also
+where the lightmap asks for a final gather (near corners, contacts and gaps).
 """
 
 from __future__ import annotations
@@ -62,6 +63,18 @@ class HierarchicalSolution(Solution):
 
     def _patch_members(self):
         raise NotImplementedError("the hierarchical solution has no patches of elements")
+
+    def gathered_indirect(self, x, nx) -> np.ndarray:
+        """(N, 3) indirect H at points x (N, 3) with normals nx, for the final-gather queries of
+        ``core.incoming_at``: interpolated from the leaf under each point (found by a short ray
+        back along the normal). The links are not evaluated per point: a texel's gather is its
+        leaf's value."""
+        from ..gather import _locate
+        out = np.zeros((len(x), 3))
+        tri, u, v, side = _locate(self, x, nx)
+        ok = tri >= 0
+        out[ok] = self._sample_mesh(tri[ok], u[ok], v[ok], side[ok], "indirect")
+        return out
 
     def _sample_mesh(self, triangles, u, v, side, quantity: str = "incoming") -> np.ndarray:
         """``sample`` on the mesh scene's triangles: descend from each side's root to its leaf."""
