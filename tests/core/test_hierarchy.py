@@ -122,3 +122,21 @@ def test_link_refinement_stops_at_the_memory_budget_and_says_so():
     assert any("memory budget" in w for w in tight.stats.warnings)
     assert not any("memory budget" in w for w in free.stats.warnings)
     assert np.all(np.isfinite(tight.element_incoming)) and tight.element_incoming.min() >= 0
+
+
+def test_lightmaps_from_the_hierarchy_match_the_two_level_ones():
+    # The Cornell box at 8 texels/m: every object's mean texel within 6 % of the two-level bake
+    # (direct light per texel is the same computation; the indirect part comes from the leaves).
+    from core.lightmap import LightmapSettings, bake_lightmaps, unwrap
+    scene, names = core.samples.cornell_box_scene()
+    ls = LightmapSettings(texels_per_meter=8)
+    layout = unwrap(scene, ls, names)
+    maps = {}
+    for method in ("shooting", "hierarchical"):
+        sol = core.solve(scene, core.Settings.from_quality("PREVIEW", method=method))
+        maps[method] = bake_lightmaps(sol, scene, ls, names, layout=layout).lightmaps
+    for two, hier in zip(maps["shooting"], maps["hierarchical"]):
+        covered = two.kind == 1
+        a, b = hier.image[covered] @ LUMA, two.image[covered] @ LUMA
+        assert np.all(np.isfinite(a)) and a.min() >= 0
+        assert a.mean() == pytest.approx(b.mean(), rel=0.06), names[two.objects[0]]
