@@ -140,8 +140,8 @@ def estimate_links(h, r, s, M_lum, B_max=None):
     close = gap < dist
     est = I_s * P_r / (np.pi * dist ** 2)
     err = est
-    with np.errstate(divide="ignore"):
-        bound = I_all * h.area[r] / (np.pi * np.maximum(gap, 0.0) ** 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = np.where(I_all > 0, I_all * h.area[r] / (np.pi * np.maximum(gap, 0.0) ** 2), 0.0)
     # The bound never exceeds what the pair can exchange at all: all the source sends (I_all),
     # or the receiver's area lit at the source's brightest radiance (F <= 1).
     B_top = I_all / np.maximum(h.area[s], 1e-300) if B_max is None else np.maximum(B_max[s], 0.0)
