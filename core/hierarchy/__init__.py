@@ -142,7 +142,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
 
     def oracle_for(B_nodes):
         E_now, _ = _node_materials(scene, h)
-        return linkm.Oracle(eps=eps, eps_shadow=eps, min_edge=min_edge, near=s.near_ratio,
+        return linkm.Oracle(eps=eps, min_edge=min_edge, near=s.near_ratio,
                             rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
                             M_lum=linkm.luminance_moments(h, B_nodes), B_max=linkm.brightest(h, B_nodes),
                             emits=_emitting(h, E_now),

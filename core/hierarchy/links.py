@@ -8,12 +8,12 @@ per-link Python):
     themselves); a flat surface does not see itself;
   * pairs wholly behind one another's plane carry nothing and are dropped;
   * the oracle estimates the power the link would carry, I_s(-w) P_r(w) / (pi d^2), from the
-    source's radiance moments and the receiver's projected area (``tree.basis``); a link whose
-    estimate exceeds ``eps``, or whose nodes are too close for the estimate (their bounding
-    spheres within ``near`` x the sum of their radii), is split at its larger splittable end;
-  * every other link casts visibility rays between stored sample points of its two ends; an
-    unoccluded or wholly occluded one is final (a wholly occluded one is dropped), a partly
-    occluded one carrying more than ``eps_shadow`` is split further (shadow boundaries).
+    source's radiance moments and the receiver's projected area (``tree.basis``), bounded more
+    cautiously where the nodes come close (``estimate_links``); a link over ``eps`` is split at
+    its larger splittable end;
+  * visibility rays between stored sample points of the two ends come first: a wholly occluded
+    link that would not split is dropped; a partly occluded one whose estimate is far over
+    ``eps`` may split below ``min_edge`` (shadow boundaries, the rim of a light in a gap).
 A surface is splittable while its longest edge exceeds ``min_edge``; clusters always are. Links
 between unsplittable surfaces that are near take the exact point-to-triangle form factor.
 
@@ -66,13 +66,12 @@ class Links:
 
 @dataclass
 class Oracle:
-    """What refinement needs besides the tree: eps, eps_shadow (power / pi, in radiance x m^2),
+    """What refinement needs besides the tree: eps (power / pi, in radiance x m^2),
     min_edge (m), near (ratio), rays (visibility rays per link; emitter_rays where the source
     emits), M_lum (N, 18) luminance radiance moments per node, B_max (N,) the largest luminance
     radiance of a side under each node, emits (N,) bool, max_links."""
 
     eps: float
-    eps_shadow: float
     min_edge: float
     near: float
     rays: int
@@ -276,7 +275,7 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         partial = V < 1
         can_r |= partial & splittable(h, r, oracle.min_edge, est, oracle.eps)
         can_s |= partial & splittable(h, s, oracle.min_edge, est, oracle.eps)
-        split = (can_r | can_s) & (err > np.where(partial, oracle.eps_shadow, oracle.eps)) & go
+        split = (can_r | can_s) & (err > oracle.eps) & go
         done = np.flatnonzero(~split)
         if done.size:
             k = kernel(h, r[done], s[done], w[done], dist[done], V[done], near[done])
