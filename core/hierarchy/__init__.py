@@ -38,8 +38,8 @@ def estimate(scene, s, n_sides: int) -> dict:
     the memory budget (with a warning), so this is a guide, not a bound.
     """
     S = max(int(n_sides), 1)
-    nodes = 8 * S
-    links = int(40 * S * max(np.log2(S), 1.0))
+    nodes = 3 * S
+    links = int(2 * S * max(np.log2(S), 1.0))
     return dict(elements=4 * S, nodes=nodes, links=links, patches=0,
                 bytes=int(links * LINK_BYTES + nodes * NODE_BYTES))
 
@@ -142,7 +142,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
 
     def oracle_for(B_nodes):
         E_now, _ = _node_materials(scene, h)
-        return linkm.Oracle(eps=eps, eps_shadow=eps, min_edge=min_edge, near=s.near_ratio,
+        return linkm.Oracle(eps=eps, min_edge=min_edge, near=s.near_ratio,
                             rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
                             M_lum=linkm.luminance_moments(h, B_nodes), B_max=linkm.brightest(h, B_nodes),
                             emits=_emitting(h, E_now),
