@@ -1,6 +1,6 @@
 """Radiosity core: pure Python/NumPy, never imports bpy (relative imports only).
 
-Public API (see README.md, "Core API"):
+Public API (see docs/api.md):
     Scene, InputError, Settings, Solution, Stats, Cancelled, solve, estimate, incoming_at,
     lights.PointLight / SpotLight / SunLight / Sky.
 """

@@ -52,7 +52,7 @@ class Settings:
     adaptive : split elements where radiance changes faster than ``contrast_threshold`` (off by
     default: on the Cornell box it sharpens contact shadows at the elements but biases the
     indirect light 2-4 % high against a path-traced reference, while uniform elements of the same
-    count converge to it; see the README).
+    count converge to it; see docs/architecture.md).
     contrast_threshold : relative change between an element and its corners' averages (0.15).
     max_levels : bound on adaptive split levels (2 typical).
     ambient : add the ambient term of the unshot power to partial results (Cohen et al. 1988).

@@ -11,11 +11,12 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, P
                        StringProperty)
 
 QUALITY_ITEMS = (
-    ('PREVIEW', "Preview", "Coarse elements and loose convergence: seconds on a room, for checking light "
-                           "placement"),
-    ('MEDIUM', "Medium", "Balanced elements and convergence: under a minute on a typical room"),
-    ('HIGH', "High", "Fine elements, adaptive refinement at shadow edges, tight convergence"),
-    ('PRODUCTION', "Production", "Finest elements and convergence for final lightmaps; slowest"),
+    ('PREVIEW', "Preview", "Coarse elements (scene diagonal / 8), 4 visibility rays: seconds on a room, for "
+                           "checking light placement"),
+    ('MEDIUM', "Medium", "Elements of diagonal / 16, refinement along contact lines: under a minute on a "
+                         "typical room"),
+    ('HIGH', "High", "Elements of diagonal / 28, more rays, finer elements in lit gaps"),
+    ('PRODUCTION', "Production", "Elements of diagonal / 40, the most rays, for final lightmaps; slowest"),
 )
 
 TARGET_ITEMS = (
