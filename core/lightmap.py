@@ -1639,11 +1639,13 @@ def _oiio():
     return oiio
 
 
-def write_exr(path, image, compression="zip"):
+def write_exr(path, image, compression="zip", attributes=None):
     """Write ``image`` (H, W, C) float (row 0 at v = 0) as a half-float EXR, atomically.
 
     The file is written under a temporary name in the same folder and renamed over ``path`` only
     when complete, so a failed write leaves any previous file intact. Raises OSError on failure.
+    attributes : {name: str} extra header attributes (e.g. who wrote the file), read back with
+    ``read_exr_attributes``. No write time is recorded, so the same image gives the same bytes.
     """
     oiio = _oiio()
     image = np.ascontiguousarray(np.asarray(image, np.float32)[::-1])
@@ -1661,6 +1663,9 @@ def write_exr(path, image, compression="zip"):
             raise OSError(f"cannot create EXR writer for {tmp}: {oiio.geterror()}")
         spec = oiio.ImageSpec(W, H, C, "half")
         spec.attribute("compression", compression)
+        spec.attribute("DateTime", "")      # no write time: the same image gives the same bytes
+        for name, value in dict(attributes or {}).items():
+            spec.attribute(str(name), str(value))
         if not out.open(tmp, spec):
             raise OSError(f"cannot open {tmp} for writing: {out.geterror()}")
         ok = out.write_image(image)
@@ -1685,6 +1690,20 @@ def read_exr(path):
     finally:
         inp.close()
     return np.ascontiguousarray(np.asarray(data, np.float32)[::-1])
+
+
+def read_exr_attributes(path, names):
+    """{name: str} of the header attributes ``names`` of an image file ('' for one not there).
+    Raises OSError if the file cannot be read."""
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise OSError(f"cannot read {path}: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        return {name: str(spec.get_string_attribute(name)) for name in names}
+    finally:
+        inp.close()
 
 
 def tonemap(image, exposure=None):

@@ -15,7 +15,10 @@ From the repository with the bpy module (registers the add-on itself)::
 Each file is opened, baked with its own scene settings (options given here override them) and
 saved to ``--output`` (lightmaps in a folder relative to the .blend, like the default
 ``//lightmaps/``, go beside the saved file) (a file for one input, a folder for several; without it the input is
-overwritten, Blender keeping a .blend1 backup). A file that fails to open or bake is reported and
+overwritten, Blender keeping a .blend1 backup). Lightmaps are always written as files (never packed),
+named ``<blend name>_<scene>_Lightmap <object>.exr`` and owned by the saved file: files that share a
+lightmaps folder keep their own, and a file another .blend wrote is never overwritten (that bake
+fails, naming the file and its owner). A file that fails to open or bake is reported and
 skipped. Progress and a summary go to stderr. Exit status: 0 when every file baked, 1 when any
 failed, 2 for a bad command line.
 """
@@ -119,7 +122,8 @@ def bake_file(path, out_path, args):
     name = os.path.basename(path)
     t0 = time.perf_counter()
     try:
-        notes, solution = operators.bake(context, progress=operators.StderrProgress(prefix=f"radiosity [{name}]"))
+        notes, solution = operators.bake(context, progress=operators.StderrProgress(prefix=f"radiosity [{name}]"),
+                                         blend_path=out_path, force_files=True)
     except operators.BakeError as exc:
         return False, str(exc)
     except core.Cancelled as exc:

@@ -38,7 +38,10 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import sys
+import tempfile
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,6 +54,8 @@ UV_NAME = "Lightmap"
 UV_TAG = "radiosity_lightmap_uv"    # mesh custom property: the name of the UV map a bake created
 PREV_ACTIVE_NODE = "radiosity_prev_active_node"
 NODE_PREFIX = "Radiosity Lightmap"
+OWNER_BLEND = "radiosity:blend"     # EXR header: the .blend that wrote the file, relative to the file's folder
+OWNER_SCENE = "radiosity:scene"     # EXR header: the scene of that .blend
 
 
 class LightmapError(Exception):
@@ -244,6 +249,130 @@ def _safe(name):
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "lightmap"
 
 
+def _same_path(a, b):
+    return os.path.normcase(os.path.realpath(a)) == os.path.normcase(os.path.realpath(b))
+
+
+@dataclass
+class Owner:
+    """Whose lightmap files a bake writes: the .blend (absolute path; '' while it was never saved)
+    and the scene. Every file name starts with ``prefix`` (``<blend name>_<scene>_``), and every EXR
+    records its owner in its header (``OWNER_BLEND``, relative to the file's folder so that a project
+    folder can move, and ``OWNER_SCENE``); a bake overwrites only files whose header names it."""
+
+    blend: str
+    scene: str
+
+    @property
+    def prefix(self):
+        stem = os.path.splitext(os.path.basename(self.blend))[0] if self.blend else "untitled"
+        return _safe(f"{stem}_{self.scene}") + "_"
+
+    def attributes(self, folder):
+        """The EXR header attributes of a file of this owner written into ``folder``."""
+        blend = ""
+        if self.blend:
+            try:
+                blend = os.path.relpath(os.path.abspath(self.blend), os.path.abspath(folder))
+            except ValueError:       # another drive on Windows
+                blend = os.path.abspath(self.blend)
+        return {OWNER_BLEND: blend.replace(os.sep, "/"), OWNER_SCENE: self.scene}
+
+    def describe(self):
+        where = f"'{self.blend}'" if self.blend else "an unsaved .blend"
+        return f"{where}, scene '{self.scene}'"
+
+
+def this_owner(context, blend_path=None):
+    """The Owner of a bake of ``context.scene`` saved as ``blend_path`` (default: the open file)."""
+    blend = bpy.data.filepath if blend_path is None else blend_path
+    return Owner(os.path.abspath(blend) if blend else "", context.scene.name)
+
+
+def file_owner(path):
+    """(blend path or '', scene) a lightmap file records (the blend resolved against the file's
+    folder), or None when the file records none (not written by a bake, or unreadable). A PNG
+    preview belongs to whoever owns the EXR beside it."""
+    _core, lm = _lightmap_core()
+    if path.lower().endswith(".png"):
+        exr = os.path.splitext(path)[0] + ".exr"
+        return file_owner(exr) if os.path.isfile(exr) else None
+    try:
+        ensure_oiio()
+        attrs = lm.read_exr_attributes(path, (OWNER_BLEND, OWNER_SCENE))
+    except (OSError, Exception):  # noqa: BLE001 - a file we cannot read is not ours
+        return None
+    if not attrs[OWNER_SCENE]:
+        return None
+    blend = attrs[OWNER_BLEND]
+    if blend:
+        blend = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(path)), blend))
+    return blend, attrs[OWNER_SCENE]
+
+
+def _images_pointing_at(path):
+    return any(TAG in img.keys() and img.packed_file is None and img.filepath
+               and _same_path(bpy.path.abspath(img.filepath), path) for img in bpy.data.images)
+
+
+def check_owner(path, owner):
+    """Refuse (BakeError) to overwrite ``path`` unless a bake of ``owner`` wrote it: its header names
+    the same .blend and scene (for a file written while the .blend was unsaved, the scene and an
+    image of this file showing it)."""
+    if not os.path.lexists(path):
+        return
+    found = file_owner(path)
+    if found is not None:
+        blend, scene = found
+        if scene == owner.scene:
+            if blend and owner.blend and _same_path(blend, owner.blend):
+                return
+            if not blend and _images_pointing_at(path):
+                return
+        who = f"'{blend}', scene '{scene}'" if blend else f"an unsaved .blend, scene '{scene}'"
+        why = f"it belongs to {who}"
+    else:
+        why = "no radiosity bake recorded itself as its owner (it is not a lightmap this add-on wrote)"
+    raise _error(f"Lightmap file {path} already exists and {why}; this bake ({owner.describe()}) never "
+                 f"overwrites another file's lightmaps: choose another Output Folder, or move that file away")
+
+
+@dataclass
+class Storage:
+    """Where a bake's lightmaps go. mode 'FILES': EXRs in ``folder`` (absolute); 'PACK': float images
+    packed into the .blend (``folder`` is None), with ``display_folder`` as their file path for a
+    later *Unpack Resources*. reason : in words, for the panel and the report."""
+
+    mode: str
+    folder: str | None
+    display_folder: str
+    reason: str
+
+
+def storage(props, blend_path, force_files=False):
+    """The ``Storage`` of a bake with scene settings ``props`` in a .blend at ``blend_path`` ('' if
+    never saved). Files where a folder exists: an absolute Output Folder, or one relative to a saved
+    .blend; packed when the user asked (Pack into .blend) or the .blend was never saved and the
+    folder is relative to it (or empty). ``force_files`` (the batch command) refuses instead of packing."""
+    raw = (getattr(props, "output_dir", "") or "").strip()
+    relative = not raw or raw.startswith("//") or not os.path.isabs(raw)
+    display = raw or "//lightmaps/"
+    packed_asked = bool(getattr(props, "pack_lightmaps", False)) and not force_files
+    if packed_asked:
+        return Storage('PACK', None, display, "Pack into .blend is on")
+    if not relative:
+        return Storage('FILES', raw, raw, f"written to {raw}")
+    if blend_path:
+        rel = raw[2:] if raw.startswith("//") else raw
+        folder = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(blend_path)), rel or "lightmaps"))
+        return Storage('FILES', folder, display, f"written to {folder}")
+    if force_files:
+        raise _error(f"Save the .blend file first: the output folder '{raw}' is relative to it (or choose an "
+                     f"absolute output folder)")
+    return Storage('PACK', None, display, "packed into the .blend: it was never saved, and the output folder "
+                                          f"'{display}' is relative to it (save it first to write files)")
+
+
 def image_names(result, info):
     """One datablock/file name per image: ``Lightmap <object>`` alone, ``Lightmap Atlas <i>`` shared."""
     names = []
@@ -332,23 +461,37 @@ class StagedFiles:
         self._moved = []
 
 
-def stage_files(result, folder, info, preview=False, progress=None):
+def file_paths(result, folder, info, owner, preview=False):
+    """The final paths of ``result``'s files in ``folder``: (EXR paths, all paths incl. previews)."""
+    exrs = [os.path.join(folder, owner.prefix + _safe(name) + ".exr") for name in image_names(result, info)]
+    every = list(exrs) + ([os.path.splitext(p)[0] + ".png" for p in exrs] if preview else [])
+    return exrs, every
+
+
+def stage_files(result, folder, info, preview=False, progress=None, owner=None):
     """Write every image of ``result`` as a half-float EXR (and a PNG preview) under a temporary
     name in ``folder``; returns the ``StagedFiles`` (commit them to put them in place).
 
+    owner : the ``Owner`` of the files (default: an unsaved .blend's scene 'Scene'): file names
+    start with its prefix, each EXR records it, and an existing file another owner wrote is
+    refused (BakeError naming the file and its owner) before anything is written.
     progress(fraction, message) is called before each image (it may raise core.Cancelled); on any
     error or cancel the temporary files are removed and nothing in ``folder`` changed."""
     ensure_oiio()
     _core, lm = _lightmap_core()
-    staged = StagedFiles(folder)
+    owner = owner or Owner("", "Scene")
     names = image_names(result, info)
+    exrs, every = file_paths(result, folder, info, owner, preview)
+    for path in every:
+        check_owner(path, owner)
+    attributes = owner.attributes(folder)
+    staged = StagedFiles(folder)
     try:
-        for i, (name, lmap) in enumerate(zip(names, result.lightmaps)):
-            path = os.path.join(folder, _safe(name) + ".exr")
+        for i, (name, lmap, path) in enumerate(zip(names, result.lightmaps, exrs)):
             if progress is not None:
                 progress(1.0, f"write-back: writing lightmap {i + 1}/{len(names)} ({name})")
             try:
-                staged.write(path, lambda p, img=lmap.image: lm.write_exr(p, img))
+                staged.write(path, lambda p, img=lmap.image: lm.write_exr(p, img, attributes=attributes))
                 if preview:
                     staged.write(os.path.splitext(path)[0] + ".png", lambda p, img=lmap.image: lm.write_png(p, img))
             except (OSError, ValueError) as exc:
@@ -360,10 +503,10 @@ def stage_files(result, folder, info, preview=False, progress=None):
     return staged
 
 
-def write_files(result, folder, info, preview=False):
+def write_files(result, folder, info, preview=False, owner=None):
     """Write every image of ``result`` as a half-float EXR into ``folder``, all or none; returns
     the paths."""
-    staged = stage_files(result, folder, info, preview)
+    staged = stage_files(result, folder, info, preview, owner=owner)
     try:
         staged.commit()
     except OSError as exc:
@@ -416,22 +559,37 @@ def write_uvs(ob, exp, layout, oid, reuse=False):
     return layer.name, conflicts
 
 
-def _load_image(name, path):
-    """A float image datablock showing exactly the EXR at ``path`` (linear)."""
+def _load_image(name, path, packed_as=None):
+    """A float image datablock showing exactly the EXR at ``path`` (linear).
+
+    packed_as : None for an image that points at ``path``; else the file path to show for an
+    image packed into the .blend (``path`` is then a temporary file). A packed image, or one that
+    replaces a packed one, is always a new datablock (the previous one stays as it was until the
+    write-back succeeded: ``_settle_names`` gives the new one its name then)."""
     img = bpy.data.images.get(name)
-    if img is not None and TAG in img.keys():
+    if packed_as is None and img is not None and TAG in img.keys() and img.packed_file is None:
         img.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
         img.reload()
-    else:
-        img = bpy.data.images.load(path, check_existing=False)
-        img.name = name
-        img[TAG] = 1
-        if bpy.data.filepath:
-            try:
-                img.filepath = bpy.path.relpath(path)
-            except ValueError:  # another drive on Windows
-                pass
+        return img
+    img = bpy.data.images.load(path, check_existing=False)
+    img.name = name
+    img[TAG] = 1
+    if packed_as is not None:
+        img.pack()
+        img.filepath_raw = packed_as
+    elif bpy.data.filepath:
+        try:
+            img.filepath = bpy.path.relpath(path)
+        except ValueError:  # another drive on Windows
+            pass
     return img
+
+
+def _settle_names(images, names):
+    """Give each new image its wanted name once the previous bake's image of that name is gone."""
+    for img, name in zip(images, names):
+        if img.name != name and bpy.data.images.get(name) is None:
+            img.name = name
 
 
 def _tag(node, label):
@@ -606,7 +764,7 @@ class _PreviousLightmaps:
         """Put the set-aside bake back (the new one's UVs, hooks and images already removed)."""
         for name, (path, _) in self.images.items():
             img = bpy.data.images.get(name)
-            if img is not None:
+            if img is not None and img.packed_file is None:   # packed ones were never touched
                 img.filepath = path
                 img.reload()
         for mesh_name, (layer_name, buf, active, render) in self.uvs.items():
@@ -639,12 +797,15 @@ class _PreviousLightmaps:
 
 
 def apply_lightmaps(context, export_info, solution, props, result=None, settings=None, paths=None,
-                    progress=None, cancel=None):
+                    progress=None, cancel=None, blend_path=None, force_files=False):
     """Bake (if ``result`` is None) and write lightmaps into the file; returns report lines.
 
     export_info : radiosity_addon.export.ExportInfo of the bake. solution : core.Solution.
     props : scene.radiosity. result / settings / paths : from ``bake_texels`` / ``lightmap_settings``
     / ``write_files`` when the caller ran them already (e.g. bake_texels on the worker thread).
+    blend_path : the .blend the result will be saved as (default: the open file; the batch command
+    passes its output file): it owns the files (``Owner``) and places a relative Output Folder.
+    force_files : write files even where the bake would pack the images (``storage``).
     Raises BakeError on what the user can fix (budget, unwritable folder); nothing in the file
     or the folder changes before every EXR is written, and a failure after that removes what this
     call added and puts the previous bake back, files and .blend (``_PreviousLightmaps``): all or
@@ -671,15 +832,27 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             raise _error(f"Lightmaps: {exc}") from None
     notes += list(result.warnings)
 
-    # Files first, under temporary names: nothing changes unless every EXR was written.
+    # Files first, under temporary names: nothing changes unless every EXR was written. Packed
+    # images are written the same way into a temporary folder, and packed from there.
     staged = None
+    owner = this_owner(context, blend_path)
+    where = storage(props, owner.blend, force_files)
+    packed_as, scratch = None, None
     if paths is None:
-        folder = bpy.path.abspath(getattr(props, "output_dir", "//lightmaps/") or "//lightmaps/")
-        if folder.startswith("//") or not os.path.isabs(folder):
-            raise _error(f"Save the .blend file first: the output folder '{props.output_dir}' is relative to it")
-        staged = stage_files(result, folder, export_info, preview=bool(getattr(props, "lightmap_preview", False)),
-                             progress=progress)
+        folder = where.folder
+        if where.mode == 'PACK':
+            scratch = folder = tempfile.mkdtemp(prefix="radiosity-lightmaps-")
+        try:
+            staged = stage_files(result, folder, export_info, progress=progress, owner=owner,
+                                 preview=bool(getattr(props, "lightmap_preview", False)) and scratch is None)
+        except BaseException:
+            if scratch is not None:
+                shutil.rmtree(scratch, ignore_errors=True)
+            raise
         paths = staged.paths
+        if scratch is not None:
+            shown = where.display_folder.replace("\\", "/")
+            packed_as = [shown.rstrip("/") + "/" + os.path.basename(p) for p in paths]
     previous = None                 # set once the .blend is about to change
     try:
         if progress is not None:
@@ -690,7 +863,8 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             except OSError as exc:
                 raise _error(f"Could not write the lightmaps into {staged.folder}: {exc}") from None
         previous = _PreviousLightmaps.take([ob for _, ob in pairs])
-        notes += _write_back(export_info, result, settings, pairs, paths, reuse)
+        lines, images = _write_back(export_info, result, settings, pairs, paths, reuse, packed_as)
+        notes += lines
     except BaseException as exc:
         if previous is not None:
             clear_lightmaps([ob for _, ob in pairs])   # what this call added
@@ -703,13 +877,21 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
                 exc.add_note(f"putting the previous lightmaps back failed too ({type(again).__name__}: {again}); "
                              f"their files are intact: bake again or Clear Results")
         raise
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
     previous.discard()
+    _settle_names(images, image_names(result, export_info))
     if staged is not None:
         staged.finish()
     seconds = result.stats.get("seconds", {})
     total = sum(seconds.values()) if seconds else 0.0
+    if packed_as is not None:
+        where_text = f"{where.reason}; File > External Data > Unpack Resources writes them to {where.display_folder}"
+    else:
+        where_text = f"written to {os.path.dirname(paths[0]) if paths else '?'} (files of {owner.describe()})"
     notes.append(f"Lightmaps: {len(paths)} image(s), {result.stats.get('texels', 0):,} texels, "
-                 f"{total:.1f} s, written to {os.path.dirname(paths[0]) if paths else '?'}")
+                 f"{total:.1f} s, {where_text}")
     return notes
 
 
@@ -741,13 +923,15 @@ def _not_baked_notes(info, scene):
     return notes
 
 
-def _write_back(export_info, result, settings, pairs, paths, reuse):
+def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=None):
     """The .blend part of ``apply_lightmaps``: replace what the last bake wrote on ``pairs``' objects
-    with this result's UVs, images and material hooks. Returns report lines."""
+    with this result's UVs, images and material hooks. Returns (report lines, the images).
+    packed_as : per image, the file path a packed image shows (None: images point at ``paths``)."""
     notes = []
     clear_lightmaps([ob for _, ob in pairs])
     names = image_names(result, export_info)
-    images = [_load_image(n, p) for n, p in zip(names, paths)]
+    images = [_load_image(n, p, None if packed_as is None else packed_as[i])
+              for i, (n, p) in enumerate(zip(names, paths))]
     layout = result.unwrap
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
@@ -783,4 +967,4 @@ def _write_back(export_info, result, settings, pairs, paths, reuse):
             hooked[mat.name_full] = (image.name, ob.name)
             if not hook_material(mat, image, uv_name, bake_type):
                 notes.append(f"{mat.name}: not a node material; lightmap not shown")
-    return notes
+    return notes, images

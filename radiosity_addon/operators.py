@@ -105,11 +105,11 @@ def _lightmap_module():
     return optional_module("lightmap_apply")
 
 
-def prepare(context, progress=None, cancel=None):
+def prepare(context, progress=None, cancel=None, blend_path=None, force_files=False):
     """Validate and export; returns a ``BakeJob`` or raises ``BakeError`` in the user's words.
 
     progress / cancel as for ``bake``: "export: ..." steps, cancel checked between them and
-    before each object the export reads."""
+    before each object the export reads. blend_path / force_files as for ``finish``."""
     core = get_core()
     step = _steps(progress, cancel, "export")
     props = context.scene.radiosity
@@ -120,11 +120,9 @@ def prepare(context, progress=None, cancel=None):
         if _lightmap_module() is None:
             raise BakeError("Image Textures needs the lightmap module (lightmap_apply), which is not "
                             "installed; choose Target: Color Attributes")
-        if props.output_dir.startswith("//") and not bpy.data.filepath:
-            raise BakeError(f"Save the .blend file first: the output folder '{props.output_dir}' is relative "
-                            f"to it (or choose an absolute output folder)")
-        if not props.output_dir.strip():
-            raise BakeError("Choose an output folder for the lightmap images")
+        # Files or images packed into the .blend (an unsaved file packs; the batch command refuses).
+        owner = _lightmap_module().this_owner(context, blend_path)
+        _lightmap_module().storage(props, owner.blend, force_files)
 
     # Export the scene to arrays (the only bpy read of the bake).
     step(0.0, "export: reading the scene")
@@ -262,8 +260,11 @@ def _has_results(context, target):
     return lightmaps is not None and any(lightmaps.TAG in img.keys() for img in bpy.data.images)
 
 
-def finish(context, job, output, progress=None, cancel=None):
+def finish(context, job, output, progress=None, cancel=None, blend_path=None, force_files=False):
     """Write a ``BakeOutput`` (or a bare solution) into the file (main thread). Returns report lines.
+
+    blend_path : the .blend the result will be saved as (default: the open file): it owns the
+    lightmap files. force_files : write lightmap files, never pack them (the batch command).
 
     progress / cancel: "write-back: ..." steps; cancel is honoured up to the moment the file (or
     the output folder) would change. An error while writing removes what this write-back added,
@@ -289,7 +290,8 @@ def finish(context, job, output, progress=None, cancel=None):
             # where files or the .blend change.
             notes = list(lightmaps.apply_lightmaps(context, job.info, solution, context.scene.radiosity,
                                                    result=output.lightmaps, settings=job.lightmap_settings,
-                                                   progress=step) or [])
+                                                   progress=step, blend_path=blend_path,
+                                                   force_files=force_files) or [])
     except (BakeError, core.Cancelled):
         raise
     except Exception as exc:
@@ -320,8 +322,10 @@ class StderrProgress:
             self.wm.progress_update(100 * fraction)
 
 
-def bake(context, progress=None, cancel=None):
+def bake(context, progress=None, cancel=None, blend_path=None, force_files=False):
     """A whole bake on the calling (main) thread: prepare, solve, finish.
+
+    blend_path / force_files: as for ``finish`` (the batch command passes the file it saves to).
 
     progress(fraction, message) and cancel() -> bool go to the core. Returns (notes, solution).
     (The UI's modal path runs the same three steps, with ``compute`` on a worker thread.)
@@ -330,13 +334,13 @@ def bake(context, progress=None, cancel=None):
     """
     core = get_core()
     try:
-        job = prepare(context, progress, cancel)
+        job = prepare(context, progress, cancel, blend_path, force_files)
     except (BakeError, core.Cancelled):
         raise
     except Exception as exc:
         raise BakeFailed(f"Bake failed during export: {type(exc).__name__}: {exc}; nothing was changed") from exc
     output = compute(job, progress, cancel)
-    return job.notes + finish(context, job, output, progress, cancel), output.solution
+    return job.notes + finish(context, job, output, progress, cancel, blend_path, force_files), output.solution
 
 
 class BackgroundSolve:

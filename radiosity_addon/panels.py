@@ -51,6 +51,7 @@ class RADIOSITY_PT_bake_images(bpy.types.Panel):
         props = context.scene.radiosity
         col = layout.column()
         col.prop(props, "output_dir")
+        col.prop(props, "pack_lightmaps")
         col.prop(props, "texels_per_meter")
         col.prop(props, "max_resolution")
         col.prop(props, "shared_atlas")

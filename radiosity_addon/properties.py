@@ -76,7 +76,14 @@ class RadiositySceneSettings(bpy.types.PropertyGroup):
         name="Output Folder", default="//lightmaps/", subtype='DIR_PATH',
         options={'PATH_SUPPORTS_BLEND_RELATIVE'},
         description="Folder for the lightmap EXR files (Image Textures only); \"//\" means relative to the "
-                    ".blend file, which must then be saved first. Typical: //lightmaps/")
+                    ".blend file. Files are named <blend name>_<scene>_Lightmap <object>.exr and a bake never "
+                    "overwrites a file another .blend or scene wrote. In a file that was never saved (or when "
+                    "empty) the lightmaps are packed into the .blend instead. Typical: //lightmaps/")
+    pack_lightmaps: BoolProperty(
+        name="Pack into .blend", default=False,
+        description="Keep the lightmaps as float images packed inside the .blend instead of EXR files in the "
+                    "Output Folder (Image Textures only; on/off). A file that was never saved packs anyway; the "
+                    "batch command always writes files. Typical: off")
     texels_per_meter: FloatProperty(
         name="Texels per Meter", default=32.0, min=1.0, max=4096.0, soft_max=512.0,
         description="Lightmap density, in texels per metre of surface (Image Textures only). Range 1 to 4096; "

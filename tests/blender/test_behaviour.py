@@ -210,7 +210,9 @@ def test_refuses_huge_element_count_with_estimate(sample):
     refused(r"Too many elements: about [\d,]+ elements .* GB")
 
 
-def test_refuses_relative_output_folder_in_unsaved_file(addon):
+def test_unsaved_file_with_relative_output_folder_is_not_refused_for_it(addon):
+    """An unsaved file packs its lightmaps (test_lightmap_files.py): the bake goes on to the next
+    check (here: nothing to bake) instead of asking to save first."""
     from radiosity_addon import optional_module
     bpy.ops.wm.read_homefile(use_empty=True)
     props = bpy.context.scene.radiosity
@@ -219,7 +221,7 @@ def test_refuses_relative_output_folder_in_unsaved_file(addon):
     if optional_module("lightmap_apply") is None:
         refused("lightmap module")
     else:
-        refused("Save the .blend file first")
+        refused("Nothing to bake")
 
 
 def test_results_of_other_scenes_are_left_alone(sample):

@@ -180,13 +180,19 @@ def test_existing_lightmap_uv_is_kept_unless_reused(scene):
     assert "Lightmap" in floor.data.uv_layers.keys() and "Lightmap Radiosity" not in floor.data.uv_layers.keys()
 
 
-def test_unsaved_file_with_relative_folder_is_refused(scene):
+def test_unsaved_file_with_relative_folder_packs_its_lightmaps(scene):
+    """Never saved: the lightmaps are float images packed into the .blend (more in
+    test_lightmap_files.py); the batch command's files-only mode refuses instead."""
     from radiosity_addon import operators
     scene["props"].output_dir = "//lightmaps/"
     before = _state()
-    with pytest.raises(operators.BakeError):
-        operators.bake(bpy.context)
+    with pytest.raises(operators.BakeError, match="Save the .blend file first"):
+        operators.bake(bpy.context, force_files=True)
     assert _state() == before
+    _bake()
+    img = scene["floor"].radiosity.lightmap
+    assert img is not None and img.packed_file is not None
+    assert not list(scene["tmp"].iterdir())
 
 
 def _split_polygons(info, layout, oid):
