@@ -144,7 +144,7 @@ def write_mesh_vertices(context, info, solution, bake_type):
         mesh = ob.data
         if mesh.name_full in done:
             notes.append(f"'{eo.name}' shares its mesh with '{done[mesh.name_full]}': its colours show "
-                         f"'{done[mesh.name_full]}''s light (make the mesh single-user to bake both)")
+                         f"'{done[mesh.name_full]}''s light (Write To: Element Mesh gives each its own)")
             continue
         existing = mesh.color_attributes.get(ATTRIBUTE)
         if existing is not None and mesh.get(ATTR_KEY) != ATTRIBUTE:

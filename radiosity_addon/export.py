@@ -46,6 +46,12 @@ class ExportedObject:
     matrix_world : (4, 4) float, the transform applied to its vertices.
     n_loops : loops of the evaluated mesh. why_not_writable : the reason, in words, when not
         ``writable``. is_light : triangles a lamp became (from light_convert).
+    data_name : ``name_full`` of the original object's data (mesh) ('' for lamps): objects with
+        the same data and ``writable`` are linked duplicates (their triangles are the same mesh
+        triangles in the same order).
+    modified : a local mesh object whose modifiers change its topology: its triangles are the
+        evaluated mesh's (what the user sees), ``loop_indices`` its loops; results reach it through
+        the end of its modifier stack (``lightmap_apply``), never through the original mesh.
     """
 
     name: str
@@ -60,6 +66,8 @@ class ExportedObject:
     n_loops: int = 0
     why_not_writable: str = ""
     is_light: bool = False
+    data_name: str = ""
+    modified: bool = False
 
 
 @dataclass
@@ -320,7 +328,8 @@ def export_scene(context, depsgraph=None, progress=None):
     offset = 0
     cache = {}
 
-    def add(arrays, M, name, ob_settings, slot_materials, writable, why, is_instance, instancer):
+    def add(arrays, M, name, ob_settings, slot_materials, writable, why, is_instance, instancer, data_name="",
+            modified=False):
         nonlocal offset
         co, tv, tl, tp, tm = arrays["co"], arrays["tv"], arrays["tl"], arrays["tp"], arrays["tm"]
         if len(tv) == 0:
@@ -358,7 +367,8 @@ def export_scene(context, depsgraph=None, progress=None):
         info.objects.append(ExportedObject(
             name=name, tri_start=start, tri_end=start + n, loop_indices=tl.astype(np.int64),
             polygon_index=tp.astype(np.int64), writable=writable, is_instance=is_instance,
-            instancer=instancer, matrix_world=M, n_loops=arrays["n_loops"], why_not_writable=why))
+            instancer=instancer, matrix_world=M, n_loops=arrays["n_loops"], why_not_writable=why,
+            data_name=data_name, modified=modified))
 
     def settings_of(ob):
         rs = getattr(ob, "radiosity", None)
@@ -408,13 +418,19 @@ def export_scene(context, depsgraph=None, progress=None):
         arrays = cache[key]
         if arrays is None:
             continue
-        if inst.is_instance:
+        modified = False
+        if inst.is_instance and owner == orig:
+            writable, why = False, f"the geometry-node instances of '{owner.name}'"
+        elif inst.is_instance:
             writable, why = False, f"'{orig.name}' is an instance (from '{owner.name}')"
         else:
             why = _writable_reason(orig, arrays)
             writable = not why
+            modified = (not writable and orig.type == 'MESH' and orig.library is None
+                        and orig.data.library is None)
         add(arrays, M, orig.name, settings_of(orig), arrays["materials"], writable, why,
-            bool(inst.is_instance), owner.name if inst.is_instance else None)
+            bool(inst.is_instance), owner.name if inst.is_instance else None,
+            orig.data.name_full if orig.data is not None else "", modified)
 
     # Lights that the converter turned into emissive triangles (area lights) join as geometry.
     for name, item in extra:

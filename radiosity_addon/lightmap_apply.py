@@ -54,6 +54,8 @@ UV_NAME = "Lightmap"
 UV_TAG = "radiosity_lightmap_uv"    # mesh custom property: the name of the UV map a bake created
 PREV_ACTIVE_NODE = "radiosity_prev_active_node"
 NODE_PREFIX = "Radiosity Lightmap"
+SCALE_KEY = "radiosity_lightmap_scale"    # object property (su, sv, 1): its region's size in the atlas
+OFFSET_KEY = "radiosity_lightmap_offset"  # object property (ou, ov, 0): its region's corner in the atlas
 OWNER_BLEND = "radiosity:blend"     # EXR header: the .blend that wrote the file, relative to the file's folder
 OWNER_SCENE = "radiosity:scene"     # EXR header: the scene of that .blend
 
@@ -101,10 +103,11 @@ def ensure_oiio():
 # --- Settings (main thread) ---------------------------------------------------------------------
 
 def _baked_objects(info, scene):
-    """[(object id, bpy object)] of the exported objects whose own mesh can take a lightmap."""
+    """[(object id, bpy object)] of the exported objects that can take a lightmap: their own mesh,
+    or (``ExportedObject.modified``) the end of their modifier stack."""
     out = []
     for oid, exp in enumerate(info.objects):
-        if getattr(exp, "is_light", False) or not exp.writable:
+        if getattr(exp, "is_light", False) or not (exp.writable or getattr(exp, "modified", False)):
             continue
         ob = bpy.data.objects.get(exp.name)
         if ob is None or ob.type != 'MESH':
@@ -175,9 +178,9 @@ def existing_uvs(info, scene, pairs):
     out = {}
     for oid, ob in pairs:
         layer = ob.data.uv_layers.get(UV_NAME)
-        if layer is None:
-            continue
         exp = info.objects[oid]
+        if layer is None or getattr(exp, "modified", False):   # the mesh's UVs are not the evaluated mesh's
+            continue
         uv = np.empty(len(ob.data.loops) * 2, np.float32)
         layer.uv.foreach_get("vector", uv)
         out[oid] = uv.reshape(-1, 2)[exp.loop_indices].astype(np.float64)
@@ -217,9 +220,38 @@ def bake_texels(solution, settings, info, uvs=None, progress=None, cancel=None):
             import dataclasses
             other = lm.unwrap(scene, dataclasses.replace(settings, objects=tuple(rest)), names, polygons)
             layout = _merge_layouts(layout, other)
+        regions = {}
     else:
-        layout = lm.unwrap(scene, settings, names, polygons)
-    return lm.bake_lightmaps(solution, scene, settings, names, layout=layout, progress=progress, cancel=cancel)
+        dups, mirrored = duplicate_groups(info, settings.objects)
+        layout, regions = _regions_module().unwrap_shared(scene, settings, dups, names, polygons, mirrored,
+                                                          unwrapper=lm.unwrap)
+    result = lm.bake_lightmaps(solution, scene, settings, names, layout=layout, progress=progress, cancel=cancel)
+    result.regions = regions
+    return result
+
+
+def _regions_module():
+    core = get_core()
+    return __import__(core.__name__ + ".regions", fromlist=["regions"])
+
+
+def duplicate_groups(info, objects=None):
+    """Linked duplicates among the exported objects ``objects`` (ids; None: all): lists of object ids
+    that share one mesh (``ExportedObject.data_name``) with the same triangles, in export order, and
+    the set of those whose transform mirrors (their triangle corners run the other way)."""
+    by_mesh = {}
+    for oid in (range(len(info.objects)) if objects is None else objects):
+        exp = info.objects[oid]
+        if exp.writable and not exp.is_instance and not exp.is_light and exp.data_name:
+            by_mesh.setdefault(exp.data_name, []).append(int(oid))
+    groups, mirrored = [], set()
+    for oids in by_mesh.values():
+        first = np.sort(np.asarray(info.objects[oids[0]].loop_indices), axis=1)
+        same = [o for o in oids if np.array_equal(np.sort(np.asarray(info.objects[o].loop_indices), axis=1), first)]
+        if len(same) > 1:
+            groups.append(same)
+            mirrored.update(o for o in same if np.linalg.det(np.asarray(info.objects[o].matrix_world)[:3, :3]) < 0)
+    return groups, mirrored
 
 
 def polygon_ids(info, T):
@@ -535,18 +567,29 @@ def _uv_layer(mesh, reuse):
     return layer, False
 
 
-def write_uvs(ob, exp, layout, oid, reuse=False):
+def write_uvs(ob, exp, layout, oid, reuse=False, region=None):
     """Write the layout's UVs of object ``oid`` into its mesh's lightmap UV map; returns
-    (layer name, number of face corners whose triangles disagreed about their UV)."""
+    (layer name, number of face corners whose triangles disagreed about their UV).
+    region : (4,) (scale u, v, offset u, v) of a linked duplicate's region: the mesh gets the
+    unit layout ``(atlas uv - offset) / scale``, which every object using the mesh shares."""
     mesh = ob.data
-    rows = np.arange(exp.tri_start, exp.tri_end)
     layer, is_user = _uv_layer(mesh, reuse)
     if is_user:
         return layer.name, 0
-    n_loops = len(mesh.loops)
+    uv, conflicts = loop_uvs(exp, layout, len(mesh.loops), region)
+    layer.uv.foreach_set("vector", uv.astype(np.float32).reshape(-1))
+    return layer.name, conflicts
+
+
+def loop_uvs(exp, layout, n_loops, region=None):
+    """(n_loops, 2) UV per face corner of exported object ``exp`` from the layout (the unit layout
+    for a ``region``), and the number of corners whose triangles disagreed about their UV."""
+    rows = np.arange(exp.tri_start, exp.tri_end)
     uv = np.zeros((n_loops, 2), np.float64)
     loops = np.asarray(exp.loop_indices).reshape(-1)
     tri_uv = layout.triangle_uv[rows].reshape(-1, 2)
+    if region is not None:
+        tri_uv = (tri_uv - np.asarray(region[2:])) / np.asarray(region[:2])
     baked = np.repeat(layout.triangle_atlas[rows] >= 0, 3)
     # A polygon's corners are shared by its triangles: the first baked triangle's UV wins, and
     # corners another triangle wanted elsewhere are counted.
@@ -555,8 +598,112 @@ def write_uvs(ob, exp, layout, oid, reuse=False):
     pick = order[first]
     uv[lo] = tri_uv[pick]
     conflicts = int(np.count_nonzero(baked & (np.abs(uv[loops] - tri_uv).max(axis=1) > 1e-6)))
+    return uv, conflicts
+
+
+# --- Modified objects: the UVs through the end of the modifier stack ------------------------------
+
+CARRY_NAME = "Radiosity Lightmap UV"    # the modifier, its node group and the helper object
+
+
+def carry_name(ob):
+    """The UV map name a modified object's lightmap UVs get on its evaluated mesh: ``Lightmap``
+    unless the user's mesh has a map of that name."""
+    return UV_NAME if ob.data.uv_layers.get(UV_NAME) is None else f"{UV_NAME} Radiosity"
+
+
+def _carry_modifiers(ob):
+    return [m for m in ob.modifiers if m.type == 'NODES' and m.node_group is not None
+            and TAG in m.node_group.keys()]
+
+
+def carry_uvs(ob, exp, layout, oid, depsgraph):
+    """Give the evaluated mesh of a modified object (modifiers that change its topology) the
+    layout's UVs, the mesh itself untouched: a helper object holds a copy of the evaluated mesh
+    with the UVs per face corner, and a Geometry Nodes modifier added at the end of the stack
+    copies them onto the evaluated mesh by corner index (Object Info -> Sample Index -> Store
+    Named Attribute, 2D vector on the face corners: a UV map). Returns (UV map name, conflicts).
+    Raises LightmapError if the evaluated mesh no longer has the exported corner count."""
+    name = carry_name(ob)
+    mesh = bpy.data.meshes.new_from_object(ob.evaluated_get(depsgraph))
+    mesh.name = f"{CARRY_NAME} {ob.name}"
+    mesh[TAG] = 1
+    if len(mesh.loops) != exp.n_loops:
+        n = len(mesh.loops)
+        bpy.data.meshes.remove(mesh)
+        raise LightmapError(f"{ob.name}: its evaluated mesh has {n} face corners, the bake exported "
+                            f"{exp.n_loops}; did its modifiers change during the bake? Bake again")
+    uv, conflicts = loop_uvs(exp, layout, exp.n_loops)
+    for layer in list(mesh.uv_layers):
+        mesh.uv_layers.remove(layer)
+    mesh.materials.clear()
+    layer = mesh.uv_layers.new(name=name, do_init=False)
     layer.uv.foreach_set("vector", uv.astype(np.float32).reshape(-1))
-    return layer.name, conflicts
+    helper = bpy.data.objects.new(f"{CARRY_NAME} {ob.name}", mesh)
+    helper[TAG] = 1
+    ng = bpy.data.node_groups.new(f"{CARRY_NAME} {ob.name}", 'GeometryNodeTree')
+    ng[TAG] = 1
+    ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
+    ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
+    nodes, links = ng.nodes, ng.links
+    gin, gout = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
+    info = nodes.new("GeometryNodeObjectInfo")
+    info.inputs["Object"].default_value = helper
+    attr = nodes.new("GeometryNodeInputNamedAttribute")
+    attr.data_type = 'FLOAT_VECTOR'
+    attr.inputs["Name"].default_value = name
+    sample = nodes.new("GeometryNodeSampleIndex")
+    sample.data_type, sample.domain = 'FLOAT_VECTOR', 'CORNER'
+    index = nodes.new("GeometryNodeInputIndex")
+    store = nodes.new("GeometryNodeStoreNamedAttribute")
+    store.data_type, store.domain = 'FLOAT2', 'CORNER'
+    store.inputs["Name"].default_value = name
+    links.new(info.outputs["Geometry"], sample.inputs["Geometry"])
+    links.new(attr.outputs["Attribute"], sample.inputs["Value"])
+    links.new(index.outputs["Index"], sample.inputs["Index"])
+    links.new(gin.outputs[0], store.inputs["Geometry"])
+    links.new(sample.outputs[0], store.inputs["Value"])
+    links.new(store.outputs["Geometry"], gout.inputs[0])
+    for k, node in enumerate((gin, info, attr, index, sample, store, gout)):
+        node.location = (200 * k, 0)
+    mod = ob.modifiers.new(CARRY_NAME, 'NODES')
+    mod.node_group = ng
+    return name, conflicts
+
+
+def remove_carry(ob):
+    """Remove the lightmap UV modifier of ``ob`` (the node group and helper go once unused)."""
+    found = False
+    for mod in _carry_modifiers(ob):
+        ob.modifiers.remove(mod)
+        found = True
+    return found
+
+
+def _settle_carry_names(objects):
+    """After a re-bake: the new modifier's node group, helper object and mesh take the plain names
+    once the previous bake's are gone."""
+    for ob in objects:
+        if ob.type != 'MESH':
+            continue
+        want = f"{CARRY_NAME} {ob.name}"
+        for mod in _carry_modifiers(ob):
+            ng = mod.node_group
+            info = next((n for n in ng.nodes if n.bl_idname == "GeometryNodeObjectInfo"), None)
+            helper = info.inputs["Object"].default_value if info is not None else None
+            for block, coll in ((ng, bpy.data.node_groups), (helper, bpy.data.objects),
+                                (getattr(helper, "data", None), bpy.data.meshes)):
+                if block is not None and block.name != want and coll.get(want) is None:
+                    block.name = want
+
+
+def _drop_unused_carry_data():
+    for ng in [g for g in bpy.data.node_groups if TAG in g.keys() and g.users == 0]:
+        bpy.data.node_groups.remove(ng)
+    for helper in [o for o in bpy.data.objects if TAG in o.keys() and o.users == 0]:
+        bpy.data.objects.remove(helper)
+    for mesh in [m for m in bpy.data.meshes if TAG in m.keys() and m.users == 0]:
+        bpy.data.meshes.remove(mesh)
 
 
 def _load_image(name, path, packed_as=None):
@@ -611,8 +758,12 @@ def _principled(tree):
     return None
 
 
-def hook_material(mat, image, uv_name, bake_type):
-    """Add the lightmap display nodes to ``mat`` (added nodes only, all tagged)."""
+def hook_material(mat, image, uv_name, bake_type, regions=False):
+    """Add the lightmap display nodes to ``mat`` (added nodes only, all tagged).
+
+    regions : the image holds regions of linked duplicates: the UV goes through each object's own
+    scale and offset (Attribute nodes of type Object reading ``SCALE_KEY`` / ``OFFSET_KEY``, set on
+    every object the image serves), so one material shows each object its own region."""
     if mat is None or mat.node_tree is None:
         return False
     tree = mat.node_tree
@@ -628,7 +779,24 @@ def hook_material(mat, image, uv_name, bake_type):
     tex.interpolation = 'Linear'
     tex.extension = 'EXTEND'
     tex.location = (x0 + 200, y0)
-    links.new(uvn.outputs["UV"], tex.inputs["Vector"])
+    if regions:
+        scale = _tag(nodes.new("ShaderNodeAttribute"), "Region Scale")
+        scale.attribute_type = 'OBJECT'
+        scale.attribute_name = SCALE_KEY
+        scale.location = (x0, y0 - 200)
+        offset = _tag(nodes.new("ShaderNodeAttribute"), "Region Offset")
+        offset.attribute_type = 'OBJECT'
+        offset.attribute_name = OFFSET_KEY
+        offset.location = (x0, y0 - 400)
+        fit = _tag(nodes.new("ShaderNodeVectorMath"), "Region")
+        fit.operation = 'MULTIPLY_ADD'
+        fit.location = (x0 + 100, y0 - 100)
+        links.new(uvn.outputs["UV"], fit.inputs[0])
+        links.new(scale.outputs["Vector"], fit.inputs[1])
+        links.new(offset.outputs["Vector"], fit.inputs[2])
+        links.new(fit.outputs["Vector"], tex.inputs["Vector"])
+    else:
+        links.new(uvn.outputs["UV"], tex.inputs["Vector"])
     colour = tex.outputs["Color"]
     if bake_type == 'LIGHT':
         # Light only: the viewport shows base colour x H, with the material's own Base Color.
@@ -685,8 +853,12 @@ def clear_lightmaps(objects):
         settings = getattr(ob, "radiosity", None)
         if settings is not None and getattr(settings, "lightmap", None) is not None:
             settings.lightmap = None
+        for key in (SCALE_KEY, OFFSET_KEY):
+            if key in ob.keys():
+                del ob[key]
         if ob.type != 'MESH' or ob.data is None:
             continue
+        remove_carry(ob)
         mesh = ob.data
         if mesh.name_full not in done_meshes:
             done_meshes.add(mesh.name_full)
@@ -704,6 +876,7 @@ def clear_lightmaps(objects):
     for img in [i for i in bpy.data.images if TAG in i.keys()]:
         if img.users == 0:
             bpy.data.images.remove(img)
+    _drop_unused_carry_data()
 
 
 class _PreviousLightmaps:
@@ -718,7 +891,8 @@ class _PreviousLightmaps:
     """
 
     def __init__(self):
-        self.pointers, self.uvs, self.hooks, self.images = {}, {}, {}, {}
+        self.pointers, self.uvs, self.hooks, self.images, self.regions = {}, {}, {}, {}, {}
+        self.carries = {}    # object name: [node group names of its lightmap UV modifiers]
 
     @classmethod
     def take(cls, objects):
@@ -731,6 +905,14 @@ class _PreviousLightmaps:
             settings = getattr(ob, "radiosity", None)
             if settings is not None and getattr(settings, "lightmap", None) is not None:
                 prev.pointers[ob.name] = settings.lightmap.name
+            if SCALE_KEY in ob.keys() and OFFSET_KEY in ob.keys():
+                prev.regions[ob.name] = (tuple(ob[SCALE_KEY]), tuple(ob[OFFSET_KEY]))
+            if ob.type == 'MESH':
+                groups = [m.node_group for m in _carry_modifiers(ob)]
+                if groups:
+                    prev.carries[ob.name] = [(g.name, g.use_fake_user) for g in groups]
+                    for g in groups:
+                        g.use_fake_user = True      # kept (with its helper) while the new bake writes
             if ob.type != 'MESH' or ob.data is None:
                 continue
             mesh = ob.data
@@ -751,7 +933,8 @@ class _PreviousLightmaps:
                 if tex is None or tex.image is None or uvn is None:
                     continue
                 light = any(n.bl_idname == "ShaderNodeMix" for n in ours)
-                prev.hooks[mat.name_full] = (tex.image.name, uvn.uv_map, 'LIGHT' if light else 'COMBINED')
+                regions = any(n.bl_idname == "ShaderNodeAttribute" for n in ours)
+                prev.hooks[mat.name_full] = (tex.image.name, uvn.uv_map, 'LIGHT' if light else 'COMBINED', regions)
         return prev
 
     def _release_images(self):
@@ -759,6 +942,11 @@ class _PreviousLightmaps:
             img = bpy.data.images.get(name)
             if img is not None:
                 img.use_fake_user = fake
+        for groups in self.carries.values():
+            for name, fake in groups:
+                ng = bpy.data.node_groups.get(name)
+                if ng is not None:
+                    ng.use_fake_user = fake
 
     def restore(self):
         """Put the set-aside bake back (the new one's UVs, hooks and images already removed)."""
@@ -778,10 +966,20 @@ class _PreviousLightmaps:
                 mesh.uv_layers.active = mesh.uv_layers[active]
             if render is not None and mesh.uv_layers.get(render) is not None:
                 mesh.uv_layers[render].active_render = True
-        for mat_name, (image, uv_name, bake_type) in self.hooks.items():
+        for mat_name, (image, uv_name, bake_type, regions) in self.hooks.items():
             mat, img = bpy.data.materials.get(mat_name), bpy.data.images.get(image)
             if mat is not None and img is not None:
-                hook_material(mat, img, uv_name, bake_type)
+                hook_material(mat, img, uv_name, bake_type, regions)
+        for ob_name, (scale, offset) in self.regions.items():
+            ob = bpy.data.objects.get(ob_name)
+            if ob is not None:
+                ob[SCALE_KEY], ob[OFFSET_KEY] = scale, offset
+        for ob_name, groups in self.carries.items():
+            ob = bpy.data.objects.get(ob_name)
+            for name, _fake in groups:
+                ng = bpy.data.node_groups.get(name)
+                if ob is not None and ng is not None:
+                    ob.modifiers.new(CARRY_NAME, 'NODES').node_group = ng
         for ob_name, image in self.pointers.items():
             ob, img = bpy.data.objects.get(ob_name), bpy.data.images.get(image)
             if ob is not None and img is not None:
@@ -794,6 +992,7 @@ class _PreviousLightmaps:
         for img in [i for i in bpy.data.images if TAG in i.keys()]:
             if img.users == 0:
                 bpy.data.images.remove(img)
+        _drop_unused_carry_data()
 
 
 def apply_lightmaps(context, export_info, solution, props, result=None, settings=None, paths=None,
@@ -882,6 +1081,7 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             shutil.rmtree(scratch, ignore_errors=True)
     previous.discard()
     _settle_names(images, image_names(result, export_info))
+    _settle_carry_names([ob for _, ob in pairs])
     if staged is not None:
         staged.finish()
     seconds = result.stats.get("seconds", {})
@@ -892,7 +1092,30 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
         where_text = f"written to {os.path.dirname(paths[0]) if paths else '?'} (files of {owner.describe()})"
     notes.append(f"Lightmaps: {len(paths)} image(s), {result.stats.get('texels', 0):,} texels, "
                  f"{total:.1f} s, {where_text}")
+    notes.append(object_summary(export_info, scene, pairs, getattr(result, "regions", None) or {}))
     return notes
+
+
+def object_summary(info, scene, pairs, regions):
+    """One report line: what each exported object got, by kind (the panel's words, ``plan``)."""
+    kinds = {"lightmap": [], "shared region": [], "lightmap (evaluated mesh)": [], "shadow only": []}
+    baked = {oid for oid, _ in pairs}
+    instances = {}
+    for oid, exp in enumerate(info.objects):
+        if getattr(exp, "is_light", False):
+            continue
+        if oid in baked:
+            kind = ("shared region" if oid in regions else
+                    "lightmap (evaluated mesh)" if getattr(exp, "modified", False) else "lightmap")
+            kinds[kind].append(exp.name)
+        elif exp.is_instance:
+            instances.setdefault(exp.instancer, []).append(exp.name)
+        else:
+            kinds["shadow only"].append(exp.name)
+    kinds["shadow only"] += [f"{who} (its geometry-node instances)" if set(names) == {who} else
+                             f"{who} (instances of {', '.join(sorted(set(names)))})" for who, names in instances.items()]
+    parts = [f"{kind}: {', '.join(names)}" for kind, names in kinds.items() if names]
+    return "Objects: " + "; ".join(parts)
 
 
 def _not_baked_notes(info, scene):
@@ -900,7 +1123,7 @@ def _not_baked_notes(info, scene):
     data, topology-changing modifiers), naming the objects."""
     reasons = {}
     for exp in info.objects:
-        if exp.writable or getattr(exp, "is_light", False):
+        if exp.writable or getattr(exp, "is_light", False) or getattr(exp, "modified", False):
             continue
         rows = slice(exp.tri_start, exp.tri_end)
         if not (scene.receives_light[rows] & scene.valid[rows]).any():
@@ -910,7 +1133,10 @@ def _not_baked_notes(info, scene):
     notes = []
     for why, count in reasons.items():
         times = f" ({count} instances)" if count > 1 else ""
-        if "instance" in why:
+        if "geometry-node instances" in why:
+            fix = ("Blender gives a shader no per-instance value the bake could use for them here; to bake them, "
+                   "realise them (a Realize Instances node, or Object > Convert > Mesh)")
+        elif "instance" in why:
             fix = "to bake it, make it real first (Object > Apply > Make Instances Real)"
         elif "modifiers" in why:
             fix = "apply the modifiers to bake it"
@@ -933,6 +1159,10 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
     images = [_load_image(n, p, None if packed_as is None else packed_as[i])
               for i, (n, p) in enumerate(zip(names, paths))]
     layout = result.unwrap
+    depsgraph = bpy.context.evaluated_depsgraph_get() if any(
+        getattr(export_info.objects[oid], "modified", False) for oid, _ in pairs) else None
+    regions = getattr(result, "regions", None) or {}
+    region_images = {layout.object_atlas[o] for o in regions if o in layout.object_atlas}
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
     for oid, ob in pairs:
@@ -941,18 +1171,38 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
             continue
         exp = export_info.objects[oid]
         mesh_name = ob.data.name_full
-        if mesh_name in written_meshes:
-            notes.append(f"{ob.name}: shares its mesh with {written_meshes[mesh_name]}, whose lightmap UVs it shows")
+        region = regions.get(oid)
+        uv_name = None
+        if getattr(exp, "modified", False):
+            uv_name, conflicts = carry_uvs(ob, exp, layout, oid, depsgraph)
+            notes.append(f"{ob.name}: its modifiers change its topology: baked as shown (the evaluated mesh, "
+                         f"{exp.tri_end - exp.tri_start:,} triangles); the lightmap UVs reach it through the "
+                         f"'{CARRY_NAME}' Geometry Nodes modifier at the end of its stack (its mesh is untouched)")
+        elif mesh_name in written_meshes:
+            if region is not None:
+                notes.append(f"{ob.name}: linked duplicate of {written_meshes[mesh_name]} (mesh '{ob.data.name}'): "
+                             f"its own region of '{names[layout.object_atlas[oid]]}'")
+            else:
+                notes.append(f"{ob.name}: shares its mesh with {written_meshes[mesh_name]}, whose lightmap UVs it "
+                             f"shows")
         else:
-            uv_name, conflicts = write_uvs(ob, exp, layout, oid, reuse)
+            uv_name, conflicts = write_uvs(ob, exp, layout, oid, reuse, region)
             written_meshes[mesh_name] = ob.name
+            if region is not None:
+                notes.append(f"{ob.name}: mesh '{ob.data.name}' shared by linked duplicates: one lightmap UV layout, "
+                             f"each object its own region of '{names[layout.object_atlas[oid]]}'")
             if conflicts:
                 notes.append(f"{ob.name}: {conflicts} face corners lie on a lightmap chart border inside a polygon; "
                              f"triangulate the mesh for exact lightmap UVs there")
+        if layout.object_atlas[oid] in region_images:
+            # Every object an image with regions serves reads its own scale and offset.
+            r = region if region is not None else (1.0, 1.0, 0.0, 0.0)
+            ob[SCALE_KEY] = (float(r[0]), float(r[1]), 1.0)
+            ob[OFFSET_KEY] = (float(r[2]), float(r[3]), 0.0)
         image = images[layout.object_atlas[oid]]
         if hasattr(ob, "radiosity"):
             ob.radiosity.lightmap = image
-        uv_name = ob.data.get(UV_TAG) or UV_NAME
+        uv_name = uv_name or ob.data.get(UV_TAG) or UV_NAME
         if not ob.material_slots or all(s.material is None for s in ob.material_slots):
             notes.append(f"{ob.name}: no material, so the lightmap is not shown in the viewport")
         for slot in ob.material_slots:
@@ -965,6 +1215,6 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
                                  f"{hooked[mat.name_full][1]} (bake them into one image: Shared Atlas)")
                 continue
             hooked[mat.name_full] = (image.name, ob.name)
-            if not hook_material(mat, image, uv_name, bake_type):
+            if not hook_material(mat, image, uv_name, bake_type, layout.object_atlas[oid] in region_images):
                 notes.append(f"{mat.name}: not a node material; lightmap not shown")
     return notes, images

@@ -81,6 +81,34 @@ class RADIOSITY_PT_bake_vertex(bpy.types.Panel):
         layout.prop(context.scene.radiosity, "vertex_mode")
 
 
+class RADIOSITY_PT_bake_objects(bpy.types.Panel):
+    """What the next bake will do to each object, and why (``plan.bake_plan``)."""
+
+    bl_label = "Objects"
+    bl_parent_id = "RADIOSITY_PT_bake"
+    bl_space_type = 'PROPERTIES'
+    bl_region_type = 'WINDOW'
+    bl_context = "render"
+    bl_options = {'DEFAULT_CLOSED'}
+    MAX_ROWS = 40
+
+    def draw(self, context):
+        from . import plan
+        items = plan.bake_plan(context)
+        col = self.layout.column(align=True)
+        if not items:
+            col.label(text="No visible object is included in the bake", icon='INFO')
+            return
+        for item in items[:self.MAX_ROWS]:
+            row = col.row()
+            row.label(text=f"{item.name}: {item.label}", icon=plan.ICONS[item.kind])
+            sub = col.row()
+            sub.scale_y = 0.7
+            sub.label(text=f"    {item.reason}")
+        if len(items) > self.MAX_ROWS:
+            col.label(text=f"... and {len(items) - self.MAX_ROWS} more")
+
+
 class RADIOSITY_PT_object(bpy.types.Panel):
     bl_label = "Radiosity"
     bl_space_type = 'PROPERTIES'
@@ -113,7 +141,8 @@ class RADIOSITY_PT_object(bpy.types.Panel):
         col.prop(rs, "lightmap")
 
 
-classes = (RADIOSITY_PT_bake, RADIOSITY_PT_bake_images, RADIOSITY_PT_bake_vertex, RADIOSITY_PT_object)
+classes = (RADIOSITY_PT_bake, RADIOSITY_PT_bake_images, RADIOSITY_PT_bake_vertex, RADIOSITY_PT_bake_objects,
+           RADIOSITY_PT_object)
 
 
 def register():

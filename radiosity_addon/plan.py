@@ -1,0 +1,159 @@
+"""What a bake will do to each object, before it runs: for the panel (``RADIOSITY_PT_bake_objects``).
+
+``bake_plan(context)`` reads the scene's objects (no export, no evaluation: it runs while the panel
+draws) and returns one ``PlanItem`` per object the bake sees, saying what it will get and why:
+
+- ``LIGHTMAP``: a lightmap of its own on its own mesh's ``Lightmap`` UV map;
+- ``SHARED_REGION``: a linked duplicate (its mesh is shared with other baked objects): the mesh is
+  laid out once and the object gets its own region of the image (per-object scale and offset);
+- ``MODIFIED``: its modifiers change its topology: baked on the evaluated mesh (what the viewport
+  shows), the UVs reaching it through a Geometry Nodes modifier at the end of its stack;
+- ``INSTANCES``: a collection instancer (its instances are in the solve, get no lightmap);
+- ``COLOR_ATTRIBUTE`` / ``ELEMENT_MESH``: the Color Attributes target's two ways;
+- ``SHADOW_ONLY``: in the solve (casts shadows, reflects light) but gets no result.
+
+The bake's report says what each object got afterwards (``lightmap_apply.apply_lightmaps``); the
+panel's list is the same rules read from the objects' settings and the view layer's evaluated
+meshes as they are (a modifier that keeps the topology, such as geometry nodes that only add
+instances, leaves a plain lightmap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import bpy
+
+GEOMETRY_TYPES = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}
+# Modifiers that (can) change the face corners of a mesh; the others keep the topology.
+TOPOLOGY_MODIFIERS = {'ARRAY', 'BEVEL', 'BOOLEAN', 'BUILD', 'DECIMATE', 'EDGE_SPLIT', 'MASK', 'MIRROR',
+                      'MULTIRES', 'NODES', 'REMESH', 'SCREW', 'SKIN', 'SOLIDIFY', 'SUBSURF', 'TRIANGULATE',
+                      'WELD', 'WIREFRAME', 'EXPLODE', 'FLUID', 'OCEAN', 'PARTICLE_INSTANCE'}
+
+LIGHTMAP, SHARED_REGION, MODIFIED, INSTANCES, COLOR_ATTRIBUTE, ELEMENT_MESH, SHADOW_ONLY = (
+    "LIGHTMAP", "SHARED_REGION", "MODIFIED", "INSTANCES", "COLOR_ATTRIBUTE", "ELEMENT_MESH", "SHADOW_ONLY")
+LABELS = {LIGHTMAP: "lightmap", SHARED_REGION: "shared region", MODIFIED: "lightmap (evaluated mesh)",
+          INSTANCES: "instances: shadow only", COLOR_ATTRIBUTE: "colour attribute",
+          ELEMENT_MESH: "element mesh", SHADOW_ONLY: "shadow only"}
+ICONS = {LIGHTMAP: 'IMAGE_DATA', SHARED_REGION: 'LINKED', MODIFIED: 'MODIFIER', INSTANCES: 'OUTLINER_OB_GROUP_INSTANCE',
+         COLOR_ATTRIBUTE: 'GROUP_VCOL', ELEMENT_MESH: 'MESH_DATA', SHADOW_ONLY: 'GHOST_ENABLED'}
+
+
+@dataclass
+class PlanItem:
+    """One object: ``kind`` (one of the constants above), ``reason`` in words."""
+
+    name: str
+    kind: str
+    reason: str
+
+    @property
+    def label(self):
+        return LABELS[self.kind]
+
+
+def _visible(ob, view_layer):
+    try:
+        shown = ob.visible_get(view_layer=view_layer)
+    except (RuntimeError, TypeError):
+        shown = not ob.hide_get()
+    return shown and not ob.hide_render
+
+
+def _included(ob):
+    rs = getattr(ob, "radiosity", None)
+    return rs is None or rs.include
+
+
+def _receives(ob):
+    rs = getattr(ob, "radiosity", None)
+    return rs is None or rs.receives_light
+
+
+def _changes_topology(ob, depsgraph=None):
+    """The modifiers of ``ob`` that may change its face corners ([] if none, or if the evaluated mesh
+    of ``depsgraph`` shows they do not)."""
+    mods = [m for m in ob.modifiers if m.type in TOPOLOGY_MODIFIERS and m.show_viewport and m.show_render
+            and not (m.type == 'NODES' and m.node_group is not None and "radiosity_lightmap" in m.node_group.keys())]
+    if mods and depsgraph is not None and ob.type == 'MESH' and ob.data is not None:
+        try:
+            ev = ob.evaluated_get(depsgraph).data     # the evaluated mesh (already there: no evaluation)
+        except (RuntimeError, ReferenceError):
+            return mods
+        if ev is not None and (len(ev.vertices), len(ev.loops), len(ev.polygons)) == \
+                (len(ob.data.vertices), len(ob.data.loops), len(ob.data.polygons)):
+            return []
+    return mods
+
+
+def bake_plan(context):
+    """[PlanItem] for the visible, included geometry and collection-instancing objects of the view
+    layer, in name order."""
+    scene = context.scene
+    props = scene.radiosity
+    view_layer = context.view_layer
+    depsgraph = getattr(view_layer, "depsgraph", None)
+    images = props.target == 'IMAGE_TEXTURES'
+    obs = [ob for ob in view_layer.objects if _visible(ob, view_layer) and _included(ob)
+           and "radiosity_result" not in ob.keys()
+           and (ob.type in GEOMETRY_TYPES or (ob.instance_type == 'COLLECTION' and ob.instance_collection))]
+    # Baked objects per mesh, to find linked duplicates.
+    users = {}
+    for ob in obs:
+        if ob.type == 'MESH' and ob.data is not None and _receives(ob) and not _changes_topology(ob, depsgraph):
+            users.setdefault(ob.data.name_full, []).append(ob.name)
+    items = []
+    for ob in sorted(obs, key=lambda o: o.name):
+        if ob.instance_type == 'COLLECTION' and ob.instance_collection is not None and ob.type == 'EMPTY':
+            coll = ob.instance_collection
+            n = len(coll.all_objects)
+            items.append(PlanItem(ob.name, INSTANCES, f"instances collection '{coll.name}' ({n} object"
+                                  f"{'s' if n != 1 else ''}): they cast shadows and receive light in the solve but "
+                                  f"get no lightmap or colour attribute (Blender gives a collection instance no "
+                                  f"face corners of its own); Object > Apply > Make Instances Real to bake them"))
+            continue
+        if not _receives(ob):
+            items.append(PlanItem(ob.name, SHADOW_ONLY, "Receives Light is off: it casts shadows only"))
+            continue
+        if ob.type != 'MESH':
+            what = f"a {ob.type.lower()}, not a mesh"
+            if not images and props.vertex_mode == 'ELEMENT_MESH':
+                items.append(PlanItem(ob.name, ELEMENT_MESH, f"{what}: a new object at element resolution"))
+            else:
+                items.append(PlanItem(ob.name, SHADOW_ONLY, f"{what}: no face corners of its own (convert it to a "
+                                                            f"mesh, or Color Attributes > Element Mesh)"))
+            continue
+        if ob.library is not None or (ob.data is not None and ob.data.library is not None):
+            items.append(PlanItem(ob.name, SHADOW_ONLY, "linked from a library: make it local to bake it"))
+            continue
+        mods = _changes_topology(ob, depsgraph)
+        gn = [m for m in mods if m.type == 'NODES']
+        if not images:
+            if props.vertex_mode == 'ELEMENT_MESH':
+                items.append(PlanItem(ob.name, ELEMENT_MESH, "a new object at element resolution; the original "
+                                                             "stays as it is"))
+            elif mods:
+                items.append(PlanItem(ob.name, SHADOW_ONLY, f"its modifiers ({', '.join(m.name for m in mods)}) "
+                                                            f"may change its topology: Write To: Element Mesh bakes it"))
+            elif len(users.get(ob.data.name_full, ())) > 1:
+                first = users[ob.data.name_full][0]
+                items.append(PlanItem(ob.name, COLOR_ATTRIBUTE if first == ob.name else SHADOW_ONLY,
+                                      f"shares its mesh with {', '.join(n for n in users[ob.data.name_full] if n != ob.name)}"
+                                      f": one colour attribute for all (the first's light); Write To: Element Mesh "
+                                      f"gives each its own"))
+            else:
+                items.append(PlanItem(ob.name, COLOR_ATTRIBUTE, "a colour attribute on its own mesh"))
+            continue
+        if mods:
+            extra = "; instances its Geometry Nodes make get no lightmap" if gn else ""
+            items.append(PlanItem(ob.name, MODIFIED, f"its modifiers ({', '.join(m.name for m in mods)}) change its "
+                                                     f"topology: baked as shown, the UVs through a modifier at the end "
+                                                     f"of its stack (its mesh is untouched){extra}"))
+        elif len(users.get(ob.data.name_full, ())) > 1:
+            others = [n for n in users[ob.data.name_full] if n != ob.name]
+            items.append(PlanItem(ob.name, SHARED_REGION, f"linked duplicate (mesh '{ob.data.name}' shared with "
+                                                          f"{', '.join(others[:3])}{' ...' if len(others) > 3 else ''}): "
+                                                          f"its own region of one layout"))
+        else:
+            items.append(PlanItem(ob.name, LIGHTMAP, "its own mesh"))
+    return items
