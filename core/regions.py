@@ -11,6 +11,12 @@ Each object's region is baked with its own triangles, so each gets the light whe
 
 Objects that do not share a mesh keep their xatlas packing (their atlas UV is their mesh UV, scale
 1, offset 0); in an image that also holds regions, that packing is one more rectangle.
+
+Instances of a collection (an *instance set*: several instancers, each placing the same member
+objects) take two steps, since a shader sees one value per object and one per instancer: the
+members are packed once into a *tile* (each member's region of the tile: its *member region*,
+an Object attribute), and every instancer gets a tile of the atlas (its *tile region*, an Instancer
+attribute): ``atlas uv = (unit uv * member scale + member offset) * tile scale + tile offset``.
 """
 
 from __future__ import annotations
@@ -21,6 +27,26 @@ import numpy as np
 
 from .lightmap import AtlasLayout, LightmapSettings, Unwrap, _name, baked_objects, unwrap
 from .scene import Scene
+
+
+@dataclasses.dataclass
+class SharedLayout:
+    """What ``unwrap_shared`` returns (it also unpacks as ``unwrap, regions``).
+
+    unwrap : the Unwrap (atlas UVs of every baked triangle).
+    regions : {object id: (4,) (scale u, v, offset u, v)}: the region of the atlas of each object of
+        a duplicate group or instance set; its triangles' unit UV is ``(uv - offset) / scale``.
+    member_regions : {(instance set, member): (4,)}: each member's region of its set's tile.
+    tile_regions : {(instance set, instancer): (4,)}: each instancer's tile in the atlas.
+    """
+
+    unwrap: Unwrap
+    regions: dict
+    member_regions: dict = dataclasses.field(default_factory=dict)
+    tile_regions: dict = dataclasses.field(default_factory=dict)
+
+    def __iter__(self):
+        return iter((self.unwrap, self.regions))
 
 
 def _shelf_pack(sizes, max_side):
@@ -70,7 +96,7 @@ def _groups(objects, settings, duplicates):
 
 
 def unwrap_shared(scene: Scene, settings: LightmapSettings, duplicates, names=None, polygons=None,
-                  mirrored=(), unwrapper=unwrap):
+                  mirrored=(), unwrapper=unwrap, instance_sets=()) -> SharedLayout:
     """``lightmap.unwrap`` with one region per object for objects that share a mesh.
 
     duplicates : sequence of sequences of object ids; each lists objects whose triangles are the
@@ -78,6 +104,9 @@ def unwrap_shared(scene: Scene, settings: LightmapSettings, duplicates, names=No
         places. The first is the *leader*: the mesh is unwrapped on its triangles, at its density.
     mirrored : object ids whose triangles list the mesh's corners in reverse order (a mirrored
         transform flips the winding): their corner UVs are the leader's reversed (or the other way).
+    instance_sets : sequence of instance sets; each a sequence (one per instancer) of sequences (one
+        per member) of object ids (-1 where that instancer has no such member). Column j lists the
+        objects that are member j's mesh: the same mesh triangles, as for ``duplicates``.
     Returns (Unwrap, regions): ``regions`` {object id: (4,) float (scale u, scale v, offset u,
         offset v)} for every object of a duplicate group (``Unwrap.triangle_uv`` of its rows is
         already the atlas UV; its unit UV is ``(uv - offset) / scale``). Objects in no group are
@@ -86,18 +115,32 @@ def unwrap_shared(scene: Scene, settings: LightmapSettings, duplicates, names=No
     """
     objects = baked_objects(scene, settings)
     present = set(objects)
+
+    def same_mesh(g):
+        return len({int(np.count_nonzero(scene.object_id == o)) for o in g}) == 1
+
+    sets = []
+    for tiles in instance_sets:
+        tiles = [[int(o) if int(o) in present else -1 for o in row] for row in tiles]
+        columns = [[row[j] for row in tiles if row[j] >= 0] for j in range(len(tiles[0]) if tiles else 0)]
+        if tiles and all(columns) and all(same_mesh(c) for c in columns):
+            sets.append(tiles)
+    in_sets = {o for tiles in sets for row in tiles for o in row if o >= 0}
     dups = []
     for g in duplicates:
-        g = [int(o) for o in g if int(o) in present]
-        if len(g) > 1:
-            counts = {int(np.count_nonzero(scene.object_id == o)) for o in g}
-            if len(counts) == 1:
-                dups.append(g)
-    if not dups:
-        return unwrapper(scene, settings, names, polygons), {}
+        g = [int(o) for o in g if int(o) in present and int(o) not in in_sets]
+        if len(g) > 1 and same_mesh(g):
+            dups.append(g)
+    # Each member of an instance set is a duplicate group too (its column), laid out once.
+    set_columns = [[[row[j] for row in tiles if row[j] >= 0] for j in range(len(tiles[0]))] for tiles in sets]
+    dups_all = dups + [c for cols in set_columns for c in cols]
+    if not dups_all:
+        return SharedLayout(unwrapper(scene, settings, names, polygons), {})
+    sets_info = [(tiles, [c[0] for c in cols]) for tiles, cols in zip(sets, set_columns)]
+    dups = dups_all
     followers = {o for g in dups for o in g[1:]}
     leaders = {g[0]: g for g in dups}
-    groups = _groups(objects, settings, dups)
+    groups = _groups(objects, settings, dups + [[o for row in tiles for o in row if o >= 0] for tiles, _ in sets_info])
     densities = dict(settings.object_texels_per_meter)
     warnings = []
     for _attempt in range(6):
@@ -108,8 +151,8 @@ def unwrap_shared(scene: Scene, settings: LightmapSettings, duplicates, names=No
                                  atlas_groups=tuple(b for b in base_groups if len(b) > 1),
                                  objects=tuple(o for o in objects if o not in followers))
         base = unwrapper(scene, st, names, polygons)
-        result, regions, too_big = _compose(scene, base, groups, leaders, followers, settings,
-                                            {int(o) for o in mirrored})
+        result, regions, too_big, extra = _compose(scene, base, groups, leaders, followers, settings,
+                                                   {int(o) for o in mirrored}, sets_info)
         if not too_big:
             break
         # Lower the densities of the objects of the images that did not fit, and try again.
@@ -120,13 +163,15 @@ def unwrap_shared(scene: Scene, settings: LightmapSettings, duplicates, names=No
         warnings = [f"{who}: the image of its linked duplicates would exceed {settings.max_resolution} px; "
                     f"their texel density was lowered to fit"]
     result.warnings = list(base.warnings) + warnings
-    return result, regions
+    return SharedLayout(result, regions, *extra)
 
 
-def _compose(scene, base, groups, leaders, followers, settings, mirrored):
-    """Build each group's image from the base unwrap: its objects' xatlas packing (one rectangle)
-    and one copy of each leader's unit layout per object of its duplicate group. Returns
-    (Unwrap, regions, too_big [(group, factor)])."""
+def _compose(scene, base, groups, leaders, followers, settings, mirrored, sets_info=()):
+    """Build each group's image from the base unwrap: its objects' xatlas packing (one rectangle),
+    one copy of each leader's unit layout per object of its duplicate group, and one tile per
+    instancer of each instance set. Returns (Unwrap, regions, too_big [(group, factor)],
+    (member_regions, tile_regions))."""
+    member_regions, tile_regions = {}, {}
     T = scene.T
     tri_atlas = np.full(T, -1, np.int64)
     tri_uv = np.zeros((T, 3, 2), np.float64)
@@ -143,9 +188,11 @@ def _compose(scene, base, groups, leaders, followers, settings, mirrored):
             rows_of[o] = np.flatnonzero(scene.object_id == o)
         return rows_of[o]
 
+    set_leads = {lead for _tiles, leads in sets_info for lead in leads}
     for g in groups:
-        group_leaders = [o for o in g if o in leaders]
-        if not group_leaders:
+        group_leaders = [o for o in g if o in leaders and o not in set_leads]
+        group_sets = [k for k, (_tiles, leads) in enumerate(sets_info) if leads[0] in g]
+        if not group_leaders and not group_sets:
             continue
         # Rectangles: the base images of the group's other objects, then one tile per duplicate.
         rects = []                     # (kind, payload, w, h)
@@ -160,6 +207,18 @@ def _compose(scene, base, groups, leaders, followers, settings, mirrored):
                 continue
             for member in leaders[lead]:
                 rects.append(("tile", (lead, member), base.atlases[a].width, base.atlases[a].height))
+        # Instance sets: the members packed into one tile, one tile per instancer.
+        packed = {}
+        for k in group_sets:
+            tiles, leads = sets_info[k]
+            sizes = [(base.atlases[base.object_atlas[lead]].width, base.atlases[base.object_atlas[lead]].height)
+                     for lead in leads]
+            ppos, TW, TH = _shelf_pack(sizes, max_side)
+            packed[k] = (sizes, ppos, TW, TH)
+            for j, (w, h) in enumerate(sizes):
+                member_regions[(k, j)] = np.array([w / TW, h / TH, ppos[j][0] / TW, ppos[j][1] / TH])
+            for i in range(len(tiles)):
+                rects.append(("set", (k, i), TW, TH))
         pos, AW, AH = _shelf_pack([(r[2], r[3]) for r in rects], max_side)
         if max(AW, AH) > max_side:
             too_big.append((g, 0.97 * max_side / max(AW, AH)))
@@ -178,6 +237,23 @@ def _compose(scene, base, groups, leaders, followers, settings, mirrored):
                     object_atlas[o] = index
                     atlases[index].objects.append(o)
                     handled.add(o)
+                continue
+            if kind == "set":
+                k, i = payload
+                tiles, leads = sets_info[k]
+                sizes, ppos, TW, TH = packed[k]
+                tile_regions[(k, i)] = np.array([TW / AW, TH / AH, x / AW, y / AH])
+                for j, member in enumerate(tiles[i]):
+                    if member >= 0:
+                        w, h = sizes[j]
+                        px, py = ppos[j]
+                        chart_base = _place(scene, base, rows, leads[j], member, np.array([w / AW, h / AH]),
+                                            np.array([(x + px) / AW, (y + py) / AH]), index, mirrored, tri_uv,
+                                            tri_atlas, tri_chart, chart_base, regions)
+                        object_atlas[member] = index
+                        atlases[index].objects.append(member)
+                        used[member] = used.get(leads[j], settings.density(leads[j]))
+                        handled.add(member)
                 continue
             lead, member = payload
             lr, mr = rows(lead), rows(member)
@@ -216,4 +292,27 @@ def _compose(scene, base, groups, leaders, followers, settings, mirrored):
     for o, a in base.object_atlas.items():
         if o not in handled and a in remap:
             object_atlas[o] = remap[a]
-    return Unwrap(atlases, tri_atlas, tri_uv, tri_chart, object_atlas, used, []), regions, too_big
+    return (Unwrap(atlases, tri_atlas, tri_uv, tri_chart, object_atlas, used, []), regions, too_big,
+            (member_regions, tile_regions))
+
+
+def _place(scene, base, rows, lead, member, scale, offset, index, mirrored, tri_uv, tri_atlas, tri_chart,
+           chart_base, regions):
+    """Put ``member``'s triangles into image ``index`` at the leader's unit layout x scale + offset;
+    returns the next free chart id."""
+    lr, mr = rows(lead), rows(member)
+    ok = base.triangle_atlas[lr] >= 0
+    if member != lead:
+        ok &= scene.valid[mr] & scene.receives_light[mr]
+    src, dst = lr[ok], mr[ok]
+    unit = base.triangle_uv[src]
+    if (member in mirrored) != (lead in mirrored):
+        unit = unit[:, ::-1]
+    tri_uv[dst] = unit * scale + offset
+    tri_atlas[dst] = index
+    if src.size:
+        charts = base.triangle_chart[src]
+        tri_chart[dst] = charts - charts.min() + chart_base
+        chart_base = int(tri_chart[dst].max()) + 1
+    regions[member] = np.r_[scale, offset]
+    return chart_base

@@ -56,6 +56,9 @@ PREV_ACTIVE_NODE = "radiosity_prev_active_node"
 NODE_PREFIX = "Radiosity Lightmap"
 SCALE_KEY = "radiosity_lightmap_scale"    # object property (su, sv, 1): its region's size in the atlas
 OFFSET_KEY = "radiosity_lightmap_offset"  # object property (ou, ov, 0): its region's corner in the atlas
+INST_SCALE_KEY = "radiosity_lightmap_instance_scale"    # instancer property (su, sv, 1): its tile's size
+INST_OFFSET_KEY = "radiosity_lightmap_instance_offset"  # instancer property (ou, ov, 0): its tile's corner
+REGION_KEYS = (SCALE_KEY, OFFSET_KEY, INST_SCALE_KEY, INST_OFFSET_KEY)
 OWNER_BLEND = "radiosity:blend"     # EXR header: the .blend that wrote the file, relative to the file's folder
 OWNER_SCENE = "radiosity:scene"     # EXR header: the scene of that .blend
 
@@ -106,8 +109,10 @@ def _baked_objects(info, scene):
     """[(object id, bpy object)] of the exported objects that can take a lightmap: their own mesh,
     or (``ExportedObject.modified``) the end of their modifier stack."""
     out = []
+    instances = instance_sets(info).eligible
     for oid, exp in enumerate(info.objects):
-        if getattr(exp, "is_light", False) or not (exp.writable or getattr(exp, "modified", False)):
+        if getattr(exp, "is_light", False) or not (exp.writable or getattr(exp, "modified", False)
+                                                   or oid in instances):
             continue
         ob = bpy.data.objects.get(exp.name)
         if ob is None or ob.type != 'MESH':
@@ -117,6 +122,93 @@ def _baked_objects(info, scene):
             continue
         out.append((oid, ob))
     return out
+
+
+@dataclass
+class InstanceSets:
+    """Collection instances that get lightmap regions (``core.regions`` instance sets).
+
+    sets : [[[object id or -1 per member] per instancer] per collection]. instancers / members :
+    the bpy object names in the same order. eligible : the object ids in them. why_not : {object
+    id: reason} for collection instances that get none."""
+
+    sets: list
+    instancers: list
+    members: list
+    eligible: set
+    why_not: dict
+
+
+def instance_sets(info):
+    """The ``InstanceSets`` of an export (computed once, reading bpy: call it first on the main
+    thread). A collection instance gets a region when its instancer is an empty instancing a
+    collection, the instanced object is a local mesh whose modifiers keep its topology, no
+    non-instance object of the bake uses that object or its mesh, and each instancer places each
+    object once (not through nested instancing)."""
+    cached = getattr(info, "_lightmap_instance_sets", None)
+    if cached is not None:
+        return cached
+    real_objects = {exp.name for exp in info.objects if not exp.is_instance}
+    real_meshes = set()
+    for exp in info.objects:
+        if not exp.is_instance and exp.data_name:
+            real_meshes.add(exp.data_name)
+    by_coll, why_not, seen = {}, {}, {}
+    for oid, exp in enumerate(info.objects):
+        if not exp.is_instance or getattr(exp, "is_light", False):
+            continue
+        owner = bpy.data.objects.get(exp.instancer or "")
+        ob = bpy.data.objects.get(exp.name)
+        coll = getattr(owner, "instance_collection", None)
+        reason = ""
+        if owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
+            reason = "not a collection instance"
+        elif ob is None or ob.type != 'MESH' or ob.library is not None or ob.data.library is not None:
+            reason = "not a local mesh"
+        elif exp.n_loops != len(ob.data.loops):
+            reason = f"the modifiers of '{ob.name}' change its topology"
+        elif ob.name in real_objects or ob.data.name_full in real_meshes:
+            reason = f"'{ob.name}' (or its mesh) is also in the scene itself"
+        elif ob.name not in coll.all_objects:
+            reason = "a nested instance"
+        if reason:
+            why_not[oid] = reason
+            continue
+        key = (owner.name, ob.name)
+        if key in seen:
+            why_not[oid] = why_not[seen[key]] = "a nested instance"
+            continue
+        seen[key] = oid
+        by_coll.setdefault(coll.name_full, {})[key] = oid
+    # A mesh has one UV map: instanced objects that share a mesh (with each other) get no region.
+    mesh_of = {}
+    for pairs in by_coll.values():
+        for (_owner, name), _oid in pairs.items():
+            mesh_of.setdefault(bpy.data.objects[name].data.name_full, set()).add(name)
+    for pairs in by_coll.values():
+        for (_owner, name), oid in pairs.items():
+            if len(mesh_of[bpy.data.objects[name].data.name_full]) > 1:
+                why_not[oid] = "its mesh is shared by other instanced objects"
+    sets, instancers, members, eligible = [], [], [], set()
+    for coll, pairs in by_coll.items():
+        pairs = {k: o for k, o in pairs.items() if o not in why_not}
+        if not pairs:
+            continue
+        owners = sorted({k[0] for k in pairs})
+        obs = sorted({k[1] for k in pairs})
+        sets.append([[pairs.get((i, m), -1) for m in obs] for i in owners])
+        instancers.append(owners)
+        members.append(obs)
+        eligible.update(pairs.values())
+    result = InstanceSets(sets, instancers, members, eligible, why_not)
+    info._lightmap_instance_sets = result
+    return result
+
+
+def instancer_objects(info):
+    """The instancer objects of the collection instances that get regions (``instance_sets``)."""
+    sets = instance_sets(info)
+    return [bpy.data.objects[n] for names in sets.instancers for n in names if bpy.data.objects.get(n) is not None]
 
 
 def _material_groups(pairs):
@@ -221,12 +313,19 @@ def bake_texels(solution, settings, info, uvs=None, progress=None, cancel=None):
             other = lm.unwrap(scene, dataclasses.replace(settings, objects=tuple(rest)), names, polygons)
             layout = _merge_layouts(layout, other)
         regions = {}
+        shared = None
     else:
-        dups, mirrored = duplicate_groups(info, settings.objects)
-        layout, regions = _regions_module().unwrap_shared(scene, settings, dups, names, polygons, mirrored,
-                                                          unwrapper=lm.unwrap)
+        dups, _ = duplicate_groups(info, settings.objects)
+        mirrored = {oid for oid, exp in enumerate(info.objects)
+                    if np.linalg.det(np.asarray(exp.matrix_world)[:3, :3]) < 0}
+        sets = getattr(info, "_lightmap_instance_sets", None)
+        shared = _regions_module().unwrap_shared(scene, settings, dups, names, polygons, mirrored,
+                                                 unwrapper=lm.unwrap, instance_sets=sets.sets if sets else ())
+        layout, regions = shared
     result = lm.bake_lightmaps(solution, scene, settings, names, layout=layout, progress=progress, cancel=cancel)
     result.regions = regions
+    result.member_regions = shared.member_regions if shared is not None else {}
+    result.tile_regions = shared.tile_regions if shared is not None else {}
     return result
 
 
@@ -577,8 +676,17 @@ def write_uvs(ob, exp, layout, oid, reuse=False, region=None):
     if is_user:
         return layer.name, 0
     uv, conflicts = loop_uvs(exp, layout, len(mesh.loops), region)
-    layer.uv.foreach_set("vector", uv.astype(np.float32).reshape(-1))
+    set_uvs(mesh, layer.name, uv)
     return layer.name, conflicts
+
+
+def set_uvs(mesh, name, uv):
+    """Write (n_loops, 2) UVs into ``mesh``'s UV map ``name`` through its attribute. (A mesh copied
+    with ``Mesh.copy()`` shares its UV buffer with the original until one is written, and
+    ``uv_layers[name].uv.foreach_set`` writes into the shared buffer, changing the copy too, in both
+    bpy 4.5.15 and 5.0.1; the attribute API un-shares it first. The bake writes only UV maps it has
+    just created, so this is a precaution.)"""
+    mesh.attributes[name].data.foreach_set("vector", np.ascontiguousarray(uv, np.float32).reshape(-1))
 
 
 def loop_uvs(exp, layout, n_loops, region=None):
@@ -637,8 +745,8 @@ def carry_uvs(ob, exp, layout, oid, depsgraph):
     for layer in list(mesh.uv_layers):
         mesh.uv_layers.remove(layer)
     mesh.materials.clear()
-    layer = mesh.uv_layers.new(name=name, do_init=False)
-    layer.uv.foreach_set("vector", uv.astype(np.float32).reshape(-1))
+    mesh.uv_layers.new(name=name, do_init=False)
+    set_uvs(mesh, name, uv)
     helper = bpy.data.objects.new(f"{CARRY_NAME} {ob.name}", mesh)
     helper[TAG] = 1
     ng = bpy.data.node_groups.new(f"{CARRY_NAME} {ob.name}", 'GeometryNodeTree')
@@ -758,12 +866,16 @@ def _principled(tree):
     return None
 
 
-def hook_material(mat, image, uv_name, bake_type, regions=False):
+def hook_material(mat, image, uv_name, bake_type, regions=False, instances=False):
     """Add the lightmap display nodes to ``mat`` (added nodes only, all tagged).
 
     regions : the image holds regions of linked duplicates: the UV goes through each object's own
     scale and offset (Attribute nodes of type Object reading ``SCALE_KEY`` / ``OFFSET_KEY``, set on
-    every object the image serves), so one material shows each object its own region."""
+    every object the image serves), so one material shows each object its own region.
+    instances : the image holds collection instances' tiles: that region is then placed in the
+    instancer's tile (Attribute nodes of type Instancer, ``INST_SCALE_KEY`` / ``INST_OFFSET_KEY``;
+    where there is no instancer the attribute reads 0 and its third component, 1 on every
+    instancer, leaves the object's region as it is)."""
     if mat is None or mat.node_tree is None:
         return False
     tree = mat.node_tree
@@ -794,7 +906,33 @@ def hook_material(mat, image, uv_name, bake_type, regions=False):
         links.new(uvn.outputs["UV"], fit.inputs[0])
         links.new(scale.outputs["Vector"], fit.inputs[1])
         links.new(offset.outputs["Vector"], fit.inputs[2])
-        links.new(fit.outputs["Vector"], tex.inputs["Vector"])
+        if instances:
+            iscale = _tag(nodes.new("ShaderNodeAttribute"), "Instance Scale")
+            iscale.attribute_type = 'INSTANCER'
+            iscale.attribute_name = INST_SCALE_KEY
+            iscale.location = (x0 + 100, y0 - 400)
+            ioffset = _tag(nodes.new("ShaderNodeAttribute"), "Instance Offset")
+            ioffset.attribute_type = 'INSTANCER'
+            ioffset.attribute_name = INST_OFFSET_KEY
+            ioffset.location = (x0 + 100, y0 - 600)
+            tile = _tag(nodes.new("ShaderNodeVectorMath"), "Tile")
+            tile.operation = 'MULTIPLY_ADD'
+            tile.location = (x0 + 250, y0 - 300)
+            links.new(fit.outputs["Vector"], tile.inputs[0])
+            links.new(iscale.outputs["Vector"], tile.inputs[1])
+            links.new(ioffset.outputs["Vector"], tile.inputs[2])
+            present = _tag(nodes.new("ShaderNodeSeparateXYZ"), "Has Instancer")
+            present.location = (x0 + 250, y0 - 500)
+            links.new(iscale.outputs["Vector"], present.inputs[0])
+            pick = _tag(nodes.new("ShaderNodeMix"), "Instance or Object")
+            pick.data_type = 'VECTOR'
+            pick.location = (x0 + 400, y0 - 200)
+            links.new(present.outputs["Z"], _socket(pick.inputs, "Factor_Float"))
+            links.new(fit.outputs["Vector"], _socket(pick.inputs, "A_Vector"))
+            links.new(tile.outputs["Vector"], _socket(pick.inputs, "B_Vector"))
+            links.new(_socket(pick.outputs, "Result_Vector"), tex.inputs["Vector"])
+        else:
+            links.new(fit.outputs["Vector"], tex.inputs["Vector"])
     else:
         links.new(uvn.outputs["UV"], tex.inputs["Vector"])
     colour = tex.outputs["Color"]
@@ -845,6 +983,23 @@ def remove_material_hook(mat):
     return bool(ours)
 
 
+def scene_targets(scene):
+    """The objects a lightmap bake of ``scene`` can have written on: its objects and the objects of
+    the collections they instance (their instances get regions)."""
+    out, seen = [], set()
+    todo = list(scene.objects)
+    while todo:
+        ob = todo.pop()
+        if ob.name_full in seen:
+            continue
+        seen.add(ob.name_full)
+        out.append(ob)
+        coll = ob.instance_collection if ob.instance_type == 'COLLECTION' else None
+        if coll is not None:
+            todo.extend(coll.all_objects)
+    return out
+
+
 def clear_lightmaps(objects):
     """Remove everything lightmap bakes added to ``objects``: UV maps, material nodes, the
     ``object.radiosity.lightmap`` pointer, and lightmap images nothing uses any more."""
@@ -853,7 +1008,7 @@ def clear_lightmaps(objects):
         settings = getattr(ob, "radiosity", None)
         if settings is not None and getattr(settings, "lightmap", None) is not None:
             settings.lightmap = None
-        for key in (SCALE_KEY, OFFSET_KEY):
+        for key in REGION_KEYS:
             if key in ob.keys():
                 del ob[key]
         if ob.type != 'MESH' or ob.data is None:
@@ -905,8 +1060,9 @@ class _PreviousLightmaps:
             settings = getattr(ob, "radiosity", None)
             if settings is not None and getattr(settings, "lightmap", None) is not None:
                 prev.pointers[ob.name] = settings.lightmap.name
-            if SCALE_KEY in ob.keys() and OFFSET_KEY in ob.keys():
-                prev.regions[ob.name] = (tuple(ob[SCALE_KEY]), tuple(ob[OFFSET_KEY]))
+            keys = {key: tuple(ob[key]) for key in REGION_KEYS if key in ob.keys()}
+            if keys:
+                prev.regions[ob.name] = keys
             if ob.type == 'MESH':
                 groups = [m.node_group for m in _carry_modifiers(ob)]
                 if groups:
@@ -932,9 +1088,11 @@ class _PreviousLightmaps:
                 uvn = next((n for n in ours if n.bl_idname == "ShaderNodeUVMap"), None)
                 if tex is None or tex.image is None or uvn is None:
                     continue
-                light = any(n.bl_idname == "ShaderNodeMix" for n in ours)
+                light = any(n.bl_idname == "ShaderNodeMix" and n.data_type == 'RGBA' for n in ours)
                 regions = any(n.bl_idname == "ShaderNodeAttribute" for n in ours)
-                prev.hooks[mat.name_full] = (tex.image.name, uvn.uv_map, 'LIGHT' if light else 'COMBINED', regions)
+                instances = any(n.bl_idname == "ShaderNodeAttribute" and n.attribute_type == 'INSTANCER' for n in ours)
+                prev.hooks[mat.name_full] = (tex.image.name, uvn.uv_map, 'LIGHT' if light else 'COMBINED', regions,
+                                             instances)
         return prev
 
     def _release_images(self):
@@ -960,20 +1118,21 @@ class _PreviousLightmaps:
             if mesh is None:
                 continue
             layer = mesh.uv_layers.get(layer_name) or mesh.uv_layers.new(name=layer_name, do_init=False)
-            layer.uv.foreach_set("vector", buf)
+            set_uvs(mesh, layer.name, buf)
             mesh[UV_TAG] = layer.name
             if active is not None and mesh.uv_layers.get(active) is not None:
                 mesh.uv_layers.active = mesh.uv_layers[active]
             if render is not None and mesh.uv_layers.get(render) is not None:
                 mesh.uv_layers[render].active_render = True
-        for mat_name, (image, uv_name, bake_type, regions) in self.hooks.items():
+        for mat_name, (image, uv_name, bake_type, regions, instances) in self.hooks.items():
             mat, img = bpy.data.materials.get(mat_name), bpy.data.images.get(image)
             if mat is not None and img is not None:
-                hook_material(mat, img, uv_name, bake_type, regions)
-        for ob_name, (scale, offset) in self.regions.items():
+                hook_material(mat, img, uv_name, bake_type, regions, instances)
+        for ob_name, keys in self.regions.items():
             ob = bpy.data.objects.get(ob_name)
             if ob is not None:
-                ob[SCALE_KEY], ob[OFFSET_KEY] = scale, offset
+                for key, value in keys.items():
+                    ob[key] = value
         for ob_name, groups in self.carries.items():
             ob = bpy.data.objects.get(ob_name)
             for name, _fake in groups:
@@ -1013,8 +1172,9 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
     """
     core, lm = _lightmap_core()
     scene = solution.scene
-    notes = _not_baked_notes(export_info, scene)
     pairs = _baked_objects(export_info, scene)
+    notes = _not_baked_notes(export_info, scene, {oid for oid, _ in pairs})
+    targets = [ob for _, ob in pairs] + instancer_objects(export_info)
     if not pairs:
         raise _error("Nothing to bake into lightmaps: no included mesh object of its own (instances, "
                      "curves and linked data cannot get a UV map) receives light")
@@ -1061,12 +1221,12 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
                 staged.commit()
             except OSError as exc:
                 raise _error(f"Could not write the lightmaps into {staged.folder}: {exc}") from None
-        previous = _PreviousLightmaps.take([ob for _, ob in pairs])
+        previous = _PreviousLightmaps.take(targets)
         lines, images = _write_back(export_info, result, settings, pairs, paths, reuse, packed_as)
         notes += lines
     except BaseException as exc:
         if previous is not None:
-            clear_lightmaps([ob for _, ob in pairs])   # what this call added
+            clear_lightmaps(targets)                   # what this call added
         if staged is not None:
             staged.rollback()                          # the previous files back
         if previous is not None:
@@ -1098,11 +1258,15 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
 
 def object_summary(info, scene, pairs, regions):
     """One report line: what each exported object got, by kind (the panel's words, ``plan``)."""
-    kinds = {"lightmap": [], "shared region": [], "lightmap (evaluated mesh)": [], "shadow only": []}
+    kinds = {"lightmap": [], "shared region": [], "instance region": [], "lightmap (evaluated mesh)": [],
+             "shadow only": []}
     baked = {oid for oid, _ in pairs}
     instances = {}
     for oid, exp in enumerate(info.objects):
         if getattr(exp, "is_light", False):
+            continue
+        if oid in baked and exp.is_instance:
+            kinds["instance region"].append(f"{exp.name} ({exp.instancer})")
             continue
         if oid in baked:
             kind = ("shared region" if oid in regions else
@@ -1118,24 +1282,28 @@ def object_summary(info, scene, pairs, regions):
     return "Objects: " + "; ".join(parts)
 
 
-def _not_baked_notes(info, scene):
+def _not_baked_notes(info, scene, baked=()):
     """One report line per reason an exported object gets no lightmap (instances, curves, linked
     data, topology-changing modifiers), naming the objects."""
     reasons = {}
-    for exp in info.objects:
-        if exp.writable or getattr(exp, "is_light", False) or getattr(exp, "modified", False):
+    why_not = instance_sets(info).why_not
+    for oid, exp in enumerate(info.objects):
+        if exp.writable or getattr(exp, "is_light", False) or getattr(exp, "modified", False) or oid in baked:
             continue
         rows = slice(exp.tri_start, exp.tri_end)
         if not (scene.receives_light[rows] & scene.valid[rows]).any():
             continue
         why = exp.why_not_writable or f"'{exp.name}' has no mesh of its own"
+        if oid in why_not and "geometry-node" not in why:
+            why = f"{why}, {why_not[oid]}"
         reasons[why] = reasons.get(why, 0) + 1
     notes = []
     for why, count in reasons.items():
         times = f" ({count} instances)" if count > 1 else ""
         if "geometry-node instances" in why:
-            fix = ("Blender gives a shader no per-instance value the bake could use for them here; to bake them, "
-                   "realise them (a Realize Instances node, or Object > Convert > Mesh)")
+            fix = ("the bake gives geometry-node instances no regions of their own (that needs a per-instance "
+                   "attribute stored by the node tree, which it does not add); to bake them, realise them (a "
+                   "Realize Instances node, or Object > Convert > Mesh)")
         elif "instance" in why:
             fix = "to bake it, make it real first (Object > Apply > Make Instances Real)"
         elif "modifiers" in why:
@@ -1154,7 +1322,8 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
     with this result's UVs, images and material hooks. Returns (report lines, the images).
     packed_as : per image, the file path a packed image shows (None: images point at ``paths``)."""
     notes = []
-    clear_lightmaps([ob for _, ob in pairs])
+    sets = instance_sets(export_info)
+    clear_lightmaps([ob for _, ob in pairs] + instancer_objects(export_info))
     names = image_names(result, export_info)
     images = [_load_image(n, p, None if packed_as is None else packed_as[i])
               for i, (n, p) in enumerate(zip(names, paths))]
@@ -1163,6 +1332,11 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
         getattr(export_info.objects[oid], "modified", False) for oid, _ in pairs) else None
     regions = getattr(result, "regions", None) or {}
     region_images = {layout.object_atlas[o] for o in regions if o in layout.object_atlas}
+    member_regions = getattr(result, "member_regions", None) or {}
+    tile_regions = getattr(result, "tile_regions", None) or {}
+    placed = {oid: (k, i, j) for k, tiles in enumerate(sets.sets) for i, row in enumerate(tiles)
+              for j, oid in enumerate(row) if oid >= 0 and (k, i) in tile_regions}
+    instance_images = {layout.object_atlas[o] for o in placed if o in layout.object_atlas}
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
     for oid, ob in pairs:
@@ -1179,7 +1353,11 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
                          f"{exp.tri_end - exp.tri_start:,} triangles); the lightmap UVs reach it through the "
                          f"'{CARRY_NAME}' Geometry Nodes modifier at the end of its stack (its mesh is untouched)")
         elif mesh_name in written_meshes:
-            if region is not None:
+            if oid in placed:
+                k, i, j = placed[oid]
+                notes.append(f"{ob.name} (instance from '{sets.instancers[k][i]}'): its own region of "
+                             f"'{names[layout.object_atlas[oid]]}' (tile {i + 1} of {len(sets.sets[k])})")
+            elif region is not None:
                 notes.append(f"{ob.name}: linked duplicate of {written_meshes[mesh_name]} (mesh '{ob.data.name}'): "
                              f"its own region of '{names[layout.object_atlas[oid]]}'")
             else:
@@ -1188,18 +1366,34 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
         else:
             uv_name, conflicts = write_uvs(ob, exp, layout, oid, reuse, region)
             written_meshes[mesh_name] = ob.name
-            if region is not None:
+            if oid in placed:
+                k, i, j = placed[oid]
+                notes.append(f"{ob.name} (instance from '{sets.instancers[k][i]}'): mesh '{ob.data.name}' laid out "
+                             f"once; each instance its own region of '{names[layout.object_atlas[oid]]}' (tile {i + 1} "
+                             f"of {len(sets.sets[k])}, through the instancer's "
+                             f"{INST_SCALE_KEY} / {INST_OFFSET_KEY})")
+            elif region is not None:
                 notes.append(f"{ob.name}: mesh '{ob.data.name}' shared by linked duplicates: one lightmap UV layout, "
                              f"each object its own region of '{names[layout.object_atlas[oid]]}'")
             if conflicts:
                 notes.append(f"{ob.name}: {conflicts} face corners lie on a lightmap chart border inside a polygon; "
                              f"triangulate the mesh for exact lightmap UVs there")
+        image = images[layout.object_atlas[oid]]
         if layout.object_atlas[oid] in region_images:
-            # Every object an image with regions serves reads its own scale and offset.
+            # Every object an image with regions serves reads its own scale and offset; an instanced
+            # object its region of its collection's tile, each instancer its tile.
             r = region if region is not None else (1.0, 1.0, 0.0, 0.0)
+            if oid in placed:
+                k, i, j = placed[oid]
+                r = member_regions[(k, j)]
+                owner = bpy.data.objects[sets.instancers[k][i]]
+                t = tile_regions[(k, i)]
+                owner[INST_SCALE_KEY] = (float(t[0]), float(t[1]), 1.0)
+                owner[INST_OFFSET_KEY] = (float(t[2]), float(t[3]), 0.0)
+                if hasattr(owner, "radiosity"):
+                    owner.radiosity.lightmap = image
             ob[SCALE_KEY] = (float(r[0]), float(r[1]), 1.0)
             ob[OFFSET_KEY] = (float(r[2]), float(r[3]), 0.0)
-        image = images[layout.object_atlas[oid]]
         if hasattr(ob, "radiosity"):
             ob.radiosity.lightmap = image
         uv_name = uv_name or ob.data.get(UV_TAG) or UV_NAME
@@ -1215,6 +1409,7 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
                                  f"{hooked[mat.name_full][1]} (bake them into one image: Shared Atlas)")
                 continue
             hooked[mat.name_full] = (image.name, ob.name)
-            if not hook_material(mat, image, uv_name, bake_type, layout.object_atlas[oid] in region_images):
+            if not hook_material(mat, image, uv_name, bake_type, layout.object_atlas[oid] in region_images,
+                                 layout.object_atlas[oid] in instance_images):
                 notes.append(f"{mat.name}: not a node material; lightmap not shown")
     return notes, images

@@ -554,7 +554,7 @@ class RADIOSITY_OT_clear(bpy.types.Operator):
                  f"{objects} result object{'s' if objects != 1 else ''}"]
         lightmaps = _lightmap_module()
         if lightmaps is not None:
-            lightmaps.clear_lightmaps(list(context.scene.objects))
+            lightmaps.clear_lightmaps(lightmaps.scene_targets(context.scene))
             parts.append("lightmaps")
         self.report({'INFO'}, "Removed " + ", ".join(parts))
         return {'FINISHED'}

@@ -8,7 +8,10 @@ draws) and returns one ``PlanItem`` per object the bake sees, saying what it wil
   laid out once and the object gets its own region of the image (per-object scale and offset);
 - ``MODIFIED``: its modifiers change its topology: baked on the evaluated mesh (what the viewport
   shows), the UVs reaching it through a Geometry Nodes modifier at the end of its stack;
-- ``INSTANCES``: a collection instancer (its instances are in the solve, get no lightmap);
+- ``INSTANCE_REGION``: a collection instancer whose instanced objects are local meshes that are
+  not in the scene themselves: each instance gets its own region (the object's region of the
+  collection's tile, the instancer's tile of the image);
+- ``INSTANCES``: any other collection instancer (its instances are in the solve, get no lightmap);
 - ``COLOR_ATTRIBUTE`` / ``ELEMENT_MESH``: the Color Attributes target's two ways;
 - ``SHADOW_ONLY``: in the solve (casts shadows, reflects light) but gets no result.
 
@@ -30,12 +33,14 @@ TOPOLOGY_MODIFIERS = {'ARRAY', 'BEVEL', 'BOOLEAN', 'BUILD', 'DECIMATE', 'EDGE_SP
                       'MULTIRES', 'NODES', 'REMESH', 'SCREW', 'SKIN', 'SOLIDIFY', 'SUBSURF', 'TRIANGULATE',
                       'WELD', 'WIREFRAME', 'EXPLODE', 'FLUID', 'OCEAN', 'PARTICLE_INSTANCE'}
 
-LIGHTMAP, SHARED_REGION, MODIFIED, INSTANCES, COLOR_ATTRIBUTE, ELEMENT_MESH, SHADOW_ONLY = (
-    "LIGHTMAP", "SHARED_REGION", "MODIFIED", "INSTANCES", "COLOR_ATTRIBUTE", "ELEMENT_MESH", "SHADOW_ONLY")
+LIGHTMAP, SHARED_REGION, MODIFIED, INSTANCES, COLOR_ATTRIBUTE, ELEMENT_MESH, SHADOW_ONLY, INSTANCE_REGION = (
+    "LIGHTMAP", "SHARED_REGION", "MODIFIED", "INSTANCES", "COLOR_ATTRIBUTE", "ELEMENT_MESH", "SHADOW_ONLY",
+    "INSTANCE_REGION")
 LABELS = {LIGHTMAP: "lightmap", SHARED_REGION: "shared region", MODIFIED: "lightmap (evaluated mesh)",
+          INSTANCE_REGION: "instance regions",
           INSTANCES: "instances: shadow only", COLOR_ATTRIBUTE: "colour attribute",
           ELEMENT_MESH: "element mesh", SHADOW_ONLY: "shadow only"}
-ICONS = {LIGHTMAP: 'IMAGE_DATA', SHARED_REGION: 'LINKED', MODIFIED: 'MODIFIER', INSTANCES: 'OUTLINER_OB_GROUP_INSTANCE',
+ICONS = {INSTANCE_REGION: 'OUTLINER_OB_GROUP_INSTANCE', LIGHTMAP: 'IMAGE_DATA', SHARED_REGION: 'LINKED', MODIFIED: 'MODIFIER', INSTANCES: 'OUTLINER_OB_GROUP_INSTANCE',
          COLOR_ATTRIBUTE: 'GROUP_VCOL', ELEMENT_MESH: 'MESH_DATA', SHADOW_ONLY: 'GHOST_ENABLED'}
 
 
@@ -107,6 +112,23 @@ def bake_plan(context):
         if ob.instance_type == 'COLLECTION' and ob.instance_collection is not None and ob.type == 'EMPTY':
             coll = ob.instance_collection
             n = len(coll.all_objects)
+            meshes = [o for o in coll.all_objects if o.type == 'MESH']
+            in_scene = {o.name for o in view_layer.objects}
+            real_meshes = {o.data.name_full for o in obs if o.type == 'MESH' and o.data is not None}
+            fits = [o for o in meshes if o.library is None and o.data.library is None and o.name not in in_scene
+                    and o.data.name_full not in real_meshes and not _changes_topology(o, depsgraph)]
+            if not images and props.vertex_mode == 'ELEMENT_MESH':
+                items.append(PlanItem(ob.name, ELEMENT_MESH, f"instances collection '{coll.name}': each instance a "
+                                                             f"new object at element resolution"))
+                continue
+            if images and fits:
+                left = [o.name for o in meshes if o not in fits]
+                items.append(PlanItem(ob.name, INSTANCE_REGION, f"instances collection '{coll.name}': "
+                                      f"{', '.join(o.name for o in fits)} each get their own region per instance "
+                                      f"(Object and Instancer attributes)"
+                                      + (f"; {', '.join(left)}: shadow only (in the scene too, modified or "
+                                         f"linked)" if left else "")))
+                continue
             items.append(PlanItem(ob.name, INSTANCES, f"instances collection '{coll.name}' ({n} object"
                                   f"{'s' if n != 1 else ''}): they cast shadows and receive light in the solve but "
                                   f"get no lightmap or colour attribute (Blender gives a collection instance no "

@@ -76,10 +76,11 @@ def test_panel_plan_and_report_say_what_each_object_gets(addon, tmp_path):
     items = {i.name: i for i in plan.bake_plan(bpy.context)}
     kinds = {name: i.kind for name, i in items.items()}
     assert kinds == {"Floor": plan.LIGHTMAP, "Lamp": plan.LIGHTMAP, "ChairA": plan.SHARED_REGION,
-                     "ChairB": plan.SHARED_REGION, "Bevelled": plan.MODIFIED, "Shelf": plan.INSTANCES,
+                     "ChairB": plan.SHARED_REGION, "Bevelled": plan.MODIFIED, "Shelf": plan.INSTANCE_REGION,
                      "Patch": plan.LIGHTMAP, "Rail": plan.SHADOW_ONLY, "Blocker": plan.SHADOW_ONLY}, kinds
     assert "ChairB" in items["ChairA"].reason and "Props" in items["Shelf"].reason
-    assert "Make Instances Real" in items["Shelf"].reason and "Receives Light" in items["Blocker"].reason
+    assert "Vase each get their own region per instance" in items["Shelf"].reason
+    assert "Receives Light" in items["Blocker"].reason
 
     notes, _ = operators.bake(bpy.context)
     line = next(n for n in notes if n.startswith("Objects: "))
@@ -89,11 +90,12 @@ def test_panel_plan_and_report_say_what_each_object_gets(addon, tmp_path):
     assert set(got["shared region"].split(", ")) == {"ChairA", "ChairB"}
     assert got["lightmap (evaluated mesh)"] == "Bevelled"
     shadow = got["shadow only"]
-    assert "Rail" in shadow and "Shelf (instances of Vase)" in shadow
+    assert "Rail" in shadow and "Shelf" not in shadow
+    assert got["instance region"] == "Vase (Shelf)"
     assert "Patch (its geometry-node instances)" in shadow, shadow
     # The other report lines name each instance and what to do.
     text = "\n".join(notes)
-    assert re.search(r"'Vase' is an instance \(from 'Shelf'\).*no lightmap.*Make Instances Real", text), text
+    assert re.search(r"Vase \(instance from 'Shelf'\).*its own region", text), text
     assert re.search(r"the geometry-node instances of 'Patch' \(\d+ instances\).*no lightmap.*Realize Instances",
                      text), text
     # Switching the target to Color Attributes changes the plan accordingly.
@@ -103,3 +105,4 @@ def test_panel_plan_and_report_say_what_each_object_gets(addon, tmp_path):
     bpy.context.scene.radiosity.vertex_mode = 'ELEMENT_MESH'
     kinds = {i.name: i.kind for i in plan.bake_plan(bpy.context)}
     assert kinds["ChairB"] == plan.ELEMENT_MESH and kinds["Rail"] == plan.ELEMENT_MESH
+    assert kinds["Shelf"] == plan.ELEMENT_MESH

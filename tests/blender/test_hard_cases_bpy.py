@@ -617,12 +617,33 @@ def test_mirrored_object_gets_the_lightmap_of_its_unmirrored_twin(addon, tmp_pat
     assert abs(vr.mean() / vl.mean() - 1) < 0.02
 
 
+def instance_lightmap_at_loops(crate, instancer):
+    """(n_loops,) red channel of ``crate``'s lightmap at each face corner as the hook shows it for
+    the instance ``instancer`` makes: (UV x the object's scale + offset) x the instancer's tile."""
+    mesh = crate.data
+    uv = np.empty(len(mesh.loops) * 2, np.float32)
+    mesh.uv_layers[mesh.get("radiosity_lightmap_uv") or "Lightmap"].uv.foreach_get("vector", uv)
+    uv = uv.reshape(-1, 2).astype(np.float64)
+    uv = uv * np.asarray(crate["radiosity_lightmap_scale"])[:2] + np.asarray(crate["radiosity_lightmap_offset"])[:2]
+    uv = uv * np.asarray(instancer["radiosity_lightmap_instance_scale"])[:2] \
+        + np.asarray(instancer["radiosity_lightmap_instance_offset"])[:2]
+    px = _pixels(crate.radiosity.lightmap)[..., 0].astype(np.float64)
+    H, W = px.shape
+    x, y = np.clip(uv[:, 0] * W - 0.5, 0, W - 1), np.clip(uv[:, 1] * H - 0.5, 0, H - 1)
+    x0, y0 = np.minimum(np.floor(x).astype(int), W - 2), np.minimum(np.floor(y).astype(int), H - 2)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * px[y0, x0] + fx * (1 - fy) * px[y0, x0 + 1]
+            + (1 - fx) * fy * px[y0 + 1, x0] + fx * fy * px[y0 + 1, x0 + 1])
+
+
 def test_instanced_collection_occludes_and_receives_and_is_reported(addon, tmp_path):
     """A crate in a collection that is only instanced (not in the scene itself), twice: once as is
-    and once mirrored. In the solve both cast shadows on the floor and receive light; lightmaps are
-    baked for real mesh objects only, so the instances get none and the bake says so, naming them
-    and what to do; the crate's own mesh is left untouched."""
-    from radiosity_addon import operators
+    and once mirrored, at the same distance from the lamp. In the solve both cast shadows on the
+    floor and receive light; each instance gets its own region of the crate's image (issue 15): the
+    crate's mesh is laid out once, the crate's region of the collection's tile is an Object
+    attribute, each instancer's tile an Instancer attribute; the two tops read the same light; the
+    bake says so, naming them; Clear removes all of it."""
+    from radiosity_addon import lightmap_apply, operators
     bpy.ops.wm.read_homefile(use_empty=True)
     floor = _object("Floor", _mesh("Floor", *_grid(-1, 1, -1, 1, 8), _material("White", (0.8,) * 3)))
     _lamp((0.0, 0.0), 0.3, 1.5)
@@ -639,7 +660,7 @@ def test_instanced_collection_occludes_and_receives_and_is_reported(addon, tmp_p
         bpy.context.scene.collection.objects.link(empty)
         instances.append(empty)
     _image_props(tmp_path)
-    before_crate = full_state()["mesh_values"]["Crate"]
+    pristine = full_state()
     job = operators.prepare(bpy.context)
     output = operators.compute(job)
     notes = operators.finish(bpy.context, job, output)
@@ -664,11 +685,24 @@ def test_instanced_collection_occludes_and_receives_and_is_reported(addon, tmp_p
     assert shade((0.5, 0.0)) < 0.4 * lit_floor
     assert shade((0.0, -0.5)) < 0.4 * lit_floor
 
-    # Stated: the instances get no lightmap, and the report says so and what to do.
+    # Each instance its own region: the crate's mesh has one layout, its lightmap is one image, the
+    # instancers' tiles differ; the two tops (same distance from the lamp) read the same light.
     text = "\n".join(notes)
     for name in ("CrateInstance", "MirroredCrateInstance"):
-        assert re.search(rf"'Crate'.*'{name}'.*no lightmap", text), text
-    assert "Make Instances Real" in text
-    assert floor.radiosity.lightmap is not None
-    assert crate.radiosity.lightmap is None and full_state()["mesh_values"]["Crate"] == before_crate
-    assert not [img for img in bpy.data.images if "Crate" in img.name]
+        assert re.search(rf"Crate \(instance from '{name}'\).*its own region", text), text
+    assert "Make Instances Real" not in text
+    assert crate.radiosity.lightmap is not None and floor.radiosity.lightmap is not None
+    assert crate.data.uv_layers.keys() == ["Lightmap"]
+    tiles = {tuple(e["radiosity_lightmap_instance_offset"]) for e in instances}
+    assert len(tiles) == 2
+    top_loops = [i for p in crate.data.polygons if p.normal.z > 0.9 for i in p.loop_indices]
+    tops = [instance_lightmap_at_loops(crate, e)[top_loops].mean() for e in instances]
+    print("instance tops", tops)
+    assert tops[0] > 0.01 and abs(tops[1] / tops[0] - 1) < 0.05
+    # The material reads them: Attribute nodes of type Object and Instancer.
+    attrs = {(n.attribute_type, n.attribute_name) for n in bpy.data.materials["Wood"].node_tree.nodes
+             if n.bl_idname == "ShaderNodeAttribute"}
+    assert attrs == {('OBJECT', lightmap_apply.SCALE_KEY), ('OBJECT', lightmap_apply.OFFSET_KEY),
+                     ('INSTANCER', lightmap_apply.INST_SCALE_KEY), ('INSTANCER', lightmap_apply.INST_OFFSET_KEY)}
+    bpy.ops.radiosity.clear()
+    assert full_state() == pristine

@@ -144,3 +144,4 @@ def test_linked_duplicates_get_their_own_regions(addon, tmp_path, monkeypatch):
     after = full_state(tmp_path)
     after.pop("files"), pristine.pop("files")
     assert after == pristine
+

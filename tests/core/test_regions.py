@@ -93,3 +93,46 @@ def test_shared_atlas_with_other_objects_and_max_resolution():
     a = layout.atlases[layout.object_atlas[0]]
     assert max(a.width, a.height) <= 64
     assert any("lowered" in w for w in layout.warnings)
+
+
+def test_instance_sets_tile_their_members_once_per_instancer():
+    """Two instancers of a collection of two members (a crate and a lid): each member is laid out
+    once, packed into one tile (member regions), each instancer gets a tile of the atlas (tile
+    regions); an instance's atlas UV is (unit x member scale + member offset) x tile scale + tile
+    offset; no texel belongs to two instances; each instance's light equals its own bake's."""
+    crate = samples.box((0.0, 0.0, 0.0), (0.4, 0.4, 0.4), 0.0, (0.7, 0.7, 0.7))
+    lid = samples.quad([(-0.2, -0.2, 0.45), (0.2, -0.2, 0.45), (0.2, 0.2, 0.45), (-0.2, 0.2, 0.45)], (0.7,) * 3)
+    objects = {"Floor": samples.quad([(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], (0.8,) * 3),
+               "Lamp": samples.quad([(-0.25, 0.25, 2), (0.25, 0.25, 2), (0.25, -0.25, 2), (-0.25, -0.25, 2)],
+                                    (0, 0, 0), (10.0, 10.0, 10.0))}
+    for i, x in enumerate((-1.0, 0.0)):
+        objects[f"Crate{i}"] = dict(crate, positions=crate["positions"] + [x, 0.0, 0.0])
+        objects[f"Lid{i}"] = dict(lid, positions=lid["positions"] + [x, 0.0, 0.0])
+    scene, names = samples.scene_from_objects(objects)
+    sets = [[[2, 3], [4, 5]]]        # instancer 0: Crate0, Lid0; instancer 1: Crate1, Lid1
+    baked = (2, 3, 4, 5)
+    st = lm.LightmapSettings(texels_per_meter=24, objects=baked)
+    shared = regions.unwrap_shared(scene, st, [], names, instance_sets=sets)
+    layout = shared.unwrap
+    assert len({layout.object_atlas[o] for o in baked}) == 1
+    assert sorted(shared.tile_regions) == [(0, 0), (0, 1)] and sorted(shared.member_regions) == [(0, 0), (0, 1)]
+    for i, row in enumerate(sets[0]):
+        for j, oid in enumerate(row):
+            ms, mo = shared.member_regions[(0, j)][:2], shared.member_regions[(0, j)][2:]
+            ts, to = shared.tile_regions[(0, i)][:2], shared.tile_regions[(0, i)][2:]
+            assert np.allclose(shared.regions[oid][:2], ms * ts) and np.allclose(shared.regions[oid][2:], mo * ts + to)
+    rows = [np.flatnonzero(scene.object_id == o) for o in (2, 4)]
+    unit = [(layout.triangle_uv[r] - shared.regions[o][2:]) / shared.regions[o][:2] for r, o in zip(rows, (2, 4))]
+    assert np.allclose(unit[0], unit[1], atol=1e-9)
+    smp = lm.rasterize(scene, layout, layout.object_atlas[2], supersample=2)
+    pairs = np.unique(np.c_[smp.texel, scene.object_id[smp.triangle]], axis=0)
+    assert np.unique(pairs[:, 0]).size == len(pairs)
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    res = lm.bake_lightmaps(sol, scene, st, names, layout=layout)
+    alone = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=24, objects=baked), names)
+    img = res.lightmaps[0]
+    for o in baked:
+        mine = (img.kind == lm.KIND_COVERED) & np.isin(img.chart, np.unique(layout.triangle_chart[scene.object_id == o]))
+        own = alone.lightmaps[alone.unwrap.object_atlas[o]]
+        ratio = img.image[mine].mean() / own.image[own.kind == lm.KIND_COVERED].mean()
+        assert abs(ratio - 1) < 0.01, (o, ratio)

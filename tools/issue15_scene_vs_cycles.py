@@ -1,0 +1,410 @@
+"""Issue 15's "Done when": a furnished room with linked-duplicate chairs, a collection-instanced
+shelf, a geometry-nodes scattering of boxes, a bevelled and a subdivided box, baked by the add-on
+(Image Textures, Light) and compared per object (and per instance) with Cycles' bake of a
+single-user, applied copy.
+
+The copy: the file as baked, with the shelves made real (each realised instance its own mesh with
+the UVs its instance shows: its object's region of its instancer's tile), the modifiers applied (the bake's own
+lightmap-UV modifier with them, so each applied mesh carries the UVs the viewport shows), the
+chairs' meshes made single-user and each chair's Lightmap UVs moved into its own region (scale and
+offset from its custom properties), and each compared object given its own copy of its materials
+(without the lightmap hook). Cycles then bakes Diffuse Direct + Indirect (no Color: the add-on's
+Light) of every compared object into an image of its atlas's size on that UV map, so the texels
+line up one to one. Figures per object: mean (ours / Cycles - 1) and the project's texel error
+(bench/metrics.py: RMSE over the texels both cover / Cycles' mean), with Cycles' own noise (two
+seeds at half the samples each) beside it.
+
+    .venv/bin/python tools/issue15_scene_vs_cycles.py [--samples 1024] [--quality MEDIUM]
+                                                       [--texels-per-meter 16] [--out DIR]
+
+Runs in either venv (bpy 5.0.1 or 4.5.15). Prints one line per object and a summary; writes
+``issue15_figures.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import bpy  # noqa: E402
+
+
+# --- The scene ---------------------------------------------------------------------------------
+
+def _material(name, colour, emission=None):
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    bsdf = mat.node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Base Color"].default_value = (*colour, 1.0)
+    bsdf.inputs["Roughness"].default_value = 1.0
+    bsdf.inputs["Specular IOR Level"].default_value = 0.0
+    if emission is not None:
+        bsdf.inputs["Emission Color"].default_value = (*emission, 1.0)
+        bsdf.inputs["Emission Strength"].default_value = 1.0
+    return mat
+
+
+def _mesh(name, parts, mat):
+    """A mesh of boxes and quads: parts = [(verts, faces)]."""
+    verts, faces = [], []
+    for v, f in parts:
+        base = len(verts)
+        verts += [tuple(map(float, p)) for p in v]
+        faces += [[base + i for i in face] for face in f]
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(verts, [], faces)
+    me.update()
+    me.materials.append(mat)
+    return me
+
+
+def _box(lo, hi, bottom=True):
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    v = [(x0, y0, z0), (x1, y0, z0), (x1, y1, z0), (x0, y1, z0),
+         (x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)]
+    f = [(4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)]
+    if bottom:
+        f.append((0, 3, 2, 1))
+    return v, f
+
+
+def _quad(corners):
+    return [tuple(c) for c in corners], [(0, 1, 2, 3)]
+
+
+def _object(name, mesh, collection=None, location=(0, 0, 0), rotation=0.0):
+    ob = bpy.data.objects.new(name, mesh)
+    (collection or bpy.context.scene.collection).objects.link(ob)
+    ob.location = location
+    ob.rotation_euler = (0.0, 0.0, rotation)
+    return ob
+
+
+def _scatter(ob, density, size, seed=3):
+    ng = bpy.data.node_groups.new("Scatter", 'GeometryNodeTree')
+    ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
+    ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
+    n, lk = ng.nodes, ng.links
+    gin, gout = n.new("NodeGroupInput"), n.new("NodeGroupOutput")
+    dist = n.new("GeometryNodeDistributePointsOnFaces")
+    dist.distribute_method = 'POISSON'
+    dist.inputs["Distance Min"].default_value = 1.6 * size
+    dist.inputs["Density Max"].default_value = density
+    dist.inputs["Seed"].default_value = seed
+    cube = n.new("GeometryNodeMeshCube")
+    cube.inputs["Size"].default_value = (size, size, size)
+    shift = n.new("GeometryNodeTransform")
+    shift.inputs["Translation"].default_value = (0.0, 0.0, size / 2)
+    inst = n.new("GeometryNodeInstanceOnPoints")
+    join = n.new("GeometryNodeJoinGeometry")
+    lk.new(gin.outputs[0], dist.inputs["Mesh"])
+    lk.new(dist.outputs["Points"], inst.inputs["Points"])
+    lk.new(cube.outputs["Mesh"], shift.inputs["Geometry"])
+    lk.new(shift.outputs["Geometry"], inst.inputs["Instance"])
+    lk.new(gin.outputs[0], join.inputs[0])
+    lk.new(inst.outputs["Instances"], join.inputs[0])
+    lk.new(join.outputs[0], gout.inputs[0])
+    ob.modifiers.new("Scatter", 'NODES').node_group = ng
+
+
+def build_office(scatter=True):
+    """The test room (5 x 4 x 2.6 m, a 1.2 x 0.6 m ceiling light). Returns {role: [object names]}.
+    scatter : the tray on the table scatters 8 cm boxes with geometry nodes (instances)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    world = bpy.data.worlds.new("Black")
+    scene.world = world
+    white, floor_m, wood, grey = (_material("Wall", (0.8,) * 3), _material("Floor", (0.5, 0.45, 0.4)),
+                                  _material("Wood", (0.55, 0.4, 0.25)), _material("Grey", (0.6,) * 3))
+    X, Y, Z = 5.0, 4.0, 2.6
+    roles = {"plain": [], "duplicates": [], "modified": [], "instances": [], "scattered": []}
+    for name, corners, mat in (
+            ("Floor", [(0, 0, 0), (X, 0, 0), (X, Y, 0), (0, Y, 0)], floor_m),
+            ("Ceiling", [(0, 0, Z), (0, Y, Z), (X, Y, Z), (X, 0, Z)], white),
+            ("WallSouth", [(0, 0, 0), (0, 0, Z), (X, 0, Z), (X, 0, 0)], white),
+            ("WallNorth", [(0, Y, 0), (X, Y, 0), (X, Y, Z), (0, Y, Z)], white),
+            ("WallWest", [(0, 0, 0), (0, Y, 0), (0, Y, Z), (0, 0, Z)], white),
+            ("WallEast", [(X, 0, 0), (X, 0, Z), (X, Y, Z), (X, Y, 0)], white)):
+        _object(name, _mesh(name, [_quad(corners)], mat))
+        roles["plain"].append(name)
+    _object("Light", _mesh("Light", [_quad([(2.0, 1.7, Z - 0.05), (2.0, 2.3, Z - 0.05), (3.2, 2.3, Z - 0.05),
+                                             (3.2, 1.7, Z - 0.05)])], _material("Glow", (0, 0, 0), (12.0,) * 3)))
+    _object("Table", _mesh("Table", [_box((1.8, 1.6, 0.0), (3.0, 2.3, 0.72))], wood))
+    roles["plain"].append("Table")
+    # Linked duplicates: four chairs, one mesh (seat and back), one material.
+    chair = _mesh("Chair", [_box((-0.22, -0.22, 0.0), (0.22, 0.22, 0.45)),
+                            _box((-0.22, 0.17, 0.45), (0.22, 0.22, 0.9), bottom=False)], grey)
+    for name, loc, rot in (("ChairA", (2.1, 1.2, 0), np.pi), ("ChairB", (2.7, 1.2, 0), np.pi),
+                           ("ChairC", (2.1, 2.75, 0), 0.0), ("ChairD", (4.2, 3.2, 0), 0.6)):
+        _object(name, chair, location=loc, rotation=rot)
+        roles["duplicates"].append(name)
+    # A collection-instanced shelf of props, twice along the west wall.
+    props = bpy.data.collections.new("ShelfProps")
+    _object("Board", _mesh("Board", [_box((0.0, 0.0, 0.0), (0.3, 0.9, 1.2))], wood), props)
+    _object("Books", _mesh("Books", [_box((0.05, 0.1, 1.2), (0.25, 0.4, 1.45))], grey), props)
+    for name, y in (("ShelfA", 0.5), ("ShelfB", 2.4)):
+        empty = bpy.data.objects.new(name, None)
+        empty.instance_type, empty.instance_collection = 'COLLECTION', props
+        empty.location = (0.02, y, 0.0)
+        scene.collection.objects.link(empty)
+        roles["instances"].append(name)
+    # A geometry-nodes scattering of boxes on a tray on the table.
+    tray = _object("Tray", _mesh("Tray", [_quad([(2.0, 1.8, 0.721), (2.8, 1.8, 0.721), (2.8, 2.2, 0.721),
+                                                  (2.0, 2.2, 0.721)])], grey))
+    if scatter:
+        _scatter(tray, density=60.0, size=0.08)
+    roles["scattered"].append("Tray")
+    # Modified objects: a bevelled and a subdivided box.
+    bev = _object("Bevelled", _mesh("Bevelled", [_box((3.8, 0.6, 0.0), (4.4, 1.2, 0.6))], grey))
+    m = bev.modifiers.new("Bevel", 'BEVEL')
+    m.width, m.segments = 0.05, 3
+    sub = _object("Subdivided", _mesh("Subdivided", [_box((3.9, 1.8, 0.0), (4.5, 2.4, 0.6))], grey))
+    m = sub.modifiers.new("Bevel", 'BEVEL')
+    m.width = 0.08
+    sub.modifiers.new("Subdivision", 'SUBSURF').levels = 2
+    roles["modified"] += ["Bevelled", "Subdivided"]
+    bpy.context.view_layer.update()
+    return roles
+
+
+# --- The reference: a single-user, applied copy baked by Cycles ---------------------------------------
+
+def realise_copy(compared, instances):
+    """Turn the baked file into the reference scene (see the module docstring).
+
+    compared : names of the objects to compare (updated in place: an instance's key
+    ``'<member> (<instancer>)'`` gets the name of its realised copy). instances : those keys."""
+    from radiosity_addon import lightmap_apply
+    view_layer = bpy.context.view_layer
+
+    def select(names):
+        for ob in view_layer.objects:
+            ob.select_set(ob.name in names)
+        view_layer.objects.active = bpy.data.objects[names[0]] if names else None
+
+    instancers = [ob.name for ob in view_layer.objects if ob.instance_type == 'COLLECTION' and ob.instance_collection]
+    for name in instancers:
+        empty = bpy.data.objects[name]
+        tile = [empty.get(lightmap_apply.INST_SCALE_KEY), empty.get(lightmap_apply.INST_OFFSET_KEY)]
+        before = set(bpy.data.objects.keys())
+        select([name])
+        bpy.ops.object.duplicates_make_real()
+        for new in sorted(set(bpy.data.objects.keys()) - before):
+            ob = bpy.data.objects[new]
+            member = new.rsplit(".", 1)[0]          # a realised copy of 'Board' is 'Board.001
+            key = f"{member} ({name})"
+            if key not in instances or ob.type != 'MESH':
+                continue
+            # Its own mesh, with the UVs the hook shows for this instance.
+            ob.data = ob.data.copy()
+            layer = ob.data.uv_layers[ob.data.get(lightmap_apply.UV_TAG) or "Lightmap"]
+            uv = np.empty(len(ob.data.loops) * 2, np.float32)
+            layer.uv.foreach_get("vector", uv)
+            uv = uv.reshape(-1, 2) * np.asarray(ob[lightmap_apply.SCALE_KEY][:2]) \
+                + np.asarray(ob[lightmap_apply.OFFSET_KEY][:2])
+            uv = uv * np.asarray(tile[0][:2]) + np.asarray(tile[1][:2])
+            ob.data.attributes[layer.name].data.foreach_set("vector", uv.astype(np.float32).ravel())
+            for k in (lightmap_apply.SCALE_KEY, lightmap_apply.OFFSET_KEY):
+                del ob[k]
+            compared[compared.index(key)] = new
+    modified = [ob.name for ob in view_layer.objects if ob.type == 'MESH' and len(ob.modifiers)]
+    if modified:
+        select(modified)
+        bpy.ops.object.convert(target='MESH')
+    # Linked duplicates: single-user meshes, each with its region's UVs (written through the
+    # attribute: uv_layers[...].uv.foreach_set on a copied mesh writes into the buffer the copy
+    # still shares with the original, in bpy 4.5.15 and 5.0.1).
+    shared = [ob for ob in view_layer.objects if ob.type == 'MESH' and lightmap_apply.SCALE_KEY in ob.keys()]
+    if shared:
+        seen = set()
+        for ob in shared:
+            if ob.data.name_full in seen:
+                ob.data = ob.data.copy()
+            seen.add(ob.data.name_full)
+        for ob in shared:
+            layer = ob.data.uv_layers[ob.data.get(lightmap_apply.UV_TAG) or "Lightmap"]
+            uv = np.empty(len(ob.data.loops) * 2, np.float32)
+            layer.uv.foreach_get("vector", uv)
+            uv = uv.reshape(-1, 2) * np.asarray(ob[lightmap_apply.SCALE_KEY][:2]) \
+                + np.asarray(ob[lightmap_apply.OFFSET_KEY][:2])
+            ob.data.attributes[layer.name].data.foreach_set("vector", uv.astype(np.float32).ravel())
+    # Every compared object its own materials, without the hook; a UV map named Lightmap.
+    for name in compared:
+        ob = bpy.data.objects[name]
+        for slot in ob.material_slots:
+            if slot.material is None:
+                continue
+            mat = slot.material.copy()
+            lightmap_apply.remove_material_hook(mat)
+            slot.link = 'OBJECT'
+            slot.material = mat
+        layer = ob.data.uv_layers.get(ob.data.get(lightmap_apply.UV_TAG) or "Lightmap")
+        if layer is None:
+            layer = ob.data.uv_layers.get("Lightmap Radiosity")
+        layer.name = "Lightmap"
+    bpy.context.view_layer.update()
+
+
+def _object_mean(result, info, oid):
+    """Mean of object ``oid``'s covered texels (centres on its triangles) in a lightmap result."""
+    from core import lightmap as lm
+    layout = result.unwrap
+    img = result.lightmaps[layout.object_atlas[oid]]
+    exp = info.objects[oid]
+    charts = np.unique(layout.triangle_chart[exp.tri_start:exp.tri_end])
+    mask = np.isin(img.chart, charts[charts >= 0]) & img.centre_inside & (img.kind == lm.KIND_COVERED)
+    return float(img.image[mask].mean())
+
+
+def _bake_copy_means(operators, in_copy, args):
+    """{object name in the copy: mean texel} of the add-on's bake of the realised copy (the open file)."""
+    job = operators.prepare(bpy.context)
+    output = operators.compute(job)
+    operators.finish(bpy.context, job, output)
+    wanted = set(in_copy.values())
+    out = {}
+    for oid, exp in enumerate(job.info.objects):
+        if exp.name in wanted and not exp.is_instance and oid in output.lightmaps.unwrap.object_atlas:
+            out[exp.name] = _object_mean(output.lightmaps, job.info, oid)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--samples", type=int, default=1024, help="Cycles samples per texel (two seeds at half each)")
+    ap.add_argument("--quality", default="MEDIUM")
+    ap.add_argument("--texels-per-meter", type=float, default=16.0)
+    ap.add_argument("--out", default=None, help="folder for the .blend files, lightmaps and figures")
+    ap.add_argument("--skip-cycles", action="store_true", help="only compare with the add-on's own bake of the copy")
+    ap.add_argument("--no-scatter", action="store_true",
+                    help="leave out the geometry-nodes boxes (their instances get no lightmap; the copy loses them: "
+                         "Convert to Mesh does not realise them)")
+    args = ap.parse_args(argv)
+    out = args.out or tempfile.mkdtemp(prefix="issue15-")
+    os.makedirs(out, exist_ok=True)
+
+    import radiosity_addon
+    radiosity_addon.register()
+    from bench.cycles_bake import bake_diffuse
+    from bench.metrics import relative_rmse
+    from radiosity_addon import operators
+
+    roles = build_office(scatter=not args.no_scatter)
+    blend = os.path.join(out, "office.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    props = bpy.context.scene.radiosity
+    props.target, props.bake_type, props.quality = 'IMAGE_TEXTURES', 'LIGHT', args.quality
+    props.texels_per_meter = args.texels_per_meter
+    t0 = time.perf_counter()
+    job = operators.prepare(bpy.context)
+    output = operators.compute(job)
+    notes = operators.finish(bpy.context, job, output)
+    ours_seconds = time.perf_counter() - t0
+    bpy.ops.wm.save_mainfile()
+    stages = dict(output.solution.stats.seconds)
+    stages.update({f"lightmap {k}": v for k, v in output.lightmaps.stats.get("seconds", {}).items()})
+    print(f"radiosity bake: {ours_seconds:.1f} s, {output.solution.stats.n_elements} elements; "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items()))
+    for line in notes:
+        print("  " + line)
+
+    result = output.lightmaps
+    layout = result.unwrap
+    info = job.info
+    compared = {}
+    for oid, exp in enumerate(info.objects):
+        emissive = job.scene.emission[exp.tri_start:exp.tri_end].max() > 0
+        if oid in layout.object_atlas and not exp.is_light and not emissive:
+            compared[f"{exp.name} ({exp.instancer})" if exp.is_instance else exp.name] = oid
+    keys = list(compared)
+    names_in_copy = list(keys)
+    realise_copy(names_in_copy, {k for k in keys if k.endswith(")")})
+    in_copy = dict(zip(keys, names_in_copy))
+    bpy.ops.wm.save_as_mainfile(filepath=os.path.join(out, "office_reference.blend"))
+    sizes = {in_copy[name]: (layout.atlases[layout.object_atlas[oid]].width,
+                             layout.atlases[layout.object_atlas[oid]].height) for name, oid in compared.items()}
+    half = max(1, args.samples // 2)
+    refs = []
+    cycles_seconds = 0.0
+    for seed in (() if args.skip_cycles else (1, 2)):
+        res = bake_diffuse(objects=list(sizes), uv_map="Lightmap", resolution=sizes, samples=half, seed=seed,
+                           max_bounces=64, diffuse_bounces=64)
+        refs.append(res)
+        cycles_seconds += res.seconds
+    print(f"Cycles: {cycles_seconds:.1f} s for {2 * half} samples per texel")
+    # The add-on's own bake of the copy (every object plain there), after Cycles' (it re-lays out the
+    # copy's UVs): isolates the regions, tiles and carried UVs from the solver's own error.
+    plain = _bake_copy_means(operators, in_copy, args)
+
+    figures = {}
+    kind_of = {}
+    for role, names in roles.items():
+        for n in names:
+            kind_of[n] = role
+    for key in keys:
+        if key.endswith(")"):
+            kind_of[key] = "instances"
+    from core import lightmap as lm
+    for name, oid in compared.items():
+        copy = in_copy[name]
+        a = layout.object_atlas[oid]
+        own = _object_mean(result, info, oid)
+        figures.setdefault(name, {}).update(role=kind_of.get(name, "plain"),
+                                            ours_vs_plain_copy=own / plain[copy] if plain.get(copy) else float("nan"))
+        if args.skip_cycles:
+            continue
+        img = result.lightmaps[a]
+        charts = np.unique(layout.triangle_chart[info.objects[oid].tri_start:info.objects[oid].tri_end])
+        charts = charts[charts >= 0]
+        mask = (np.isin(img.chart, charts) & img.centre_inside & np.isin(img.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED))
+                & refs[0].masks[copy] & refs[1].masks[copy])
+        ref = 0.5 * (refs[0].images[copy] + refs[1].images[copy])
+        ours = img.image[mask].astype(np.float64)
+        theirs = ref[mask].astype(np.float64)
+        noise = float(np.sqrt(np.mean(((refs[0].images[copy] - refs[1].images[copy])[mask] / 2.0) ** 2))
+                      / theirs.mean())
+        figures[name].update(texels=int(mask.sum()),
+                             mean_ratio=float(ours.mean() / theirs.mean()),
+                             texel_error=relative_rmse(ours, theirs), cycles_noise=noise)
+    print(f"{'object':20s} {'role':10s} {'vs plain copy':>13s} {'texels':>6s} {'mean':>7s} {'texel err':>9s} "
+          f"{'Cycles noise':>12s}")
+    for name, f in figures.items():
+        line = f"{name:20s} {f['role']:10s} {100 * (f['ours_vs_plain_copy'] - 1):+12.1f}%"
+        if "mean_ratio" in f:
+            line += (f" {f['texels']:6d} {100 * (f['mean_ratio'] - 1):+6.1f}% {100 * f['texel_error']:8.1f}% "
+                     f"{100 * f['cycles_noise']:11.1f}%")
+        print(line)
+    if args.skip_cycles:
+        special = [abs(f["ours_vs_plain_copy"] - 1) for f in figures.values()
+                   if f["role"] not in ("plain", "scattered")]
+        print(json.dumps(dict(special_worst_vs_plain_copy=max(special)), indent=1))
+        with open(os.path.join(out, "issue15_figures.json"), "w") as fh:
+            json.dump(dict(objects=figures), fh, indent=1)
+        return 0
+    plain_errors = [f["texel_error"] for f in figures.values() if f["role"] == "plain"]
+    special = {n: f for n, f in figures.items() if f["role"] != "plain"}
+    summary = dict(plain_median_texel_error=float(np.median(plain_errors)),
+                   special_worst_mean=max(abs(f["mean_ratio"] - 1) for f in special.values()),
+                   special_worst_texel_error_vs_plain=max(f["texel_error"] for f in special.values())
+                   / float(np.median(plain_errors)),
+                   special_worst_vs_plain_copy=max(abs(f["ours_vs_plain_copy"] - 1) for n, f in special.items()
+                                                   if f["role"] != "scattered"),
+                   ours_seconds=ours_seconds, cycles_seconds=cycles_seconds, samples=2 * half,
+                   quality=args.quality, texels_per_meter=args.texels_per_meter, bpy=bpy.app.version_string)
+    print(json.dumps(summary, indent=1))
+    with open(os.path.join(out, "issue15_figures.json"), "w") as fh:
+        json.dump(dict(objects=figures, summary=summary), fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
