@@ -38,7 +38,10 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import sys
+import tempfile
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,6 +54,13 @@ UV_NAME = "Lightmap"
 UV_TAG = "radiosity_lightmap_uv"    # mesh custom property: the name of the UV map a bake created
 PREV_ACTIVE_NODE = "radiosity_prev_active_node"
 NODE_PREFIX = "Radiosity Lightmap"
+SCALE_KEY = "radiosity_lightmap_scale"    # object property (su, sv, 1): its region's size in the atlas
+OFFSET_KEY = "radiosity_lightmap_offset"  # object property (ou, ov, 0): its region's corner in the atlas
+INST_SCALE_KEY = "radiosity_lightmap_instance_scale"    # instancer property (su, sv, 1): its tile's size
+INST_OFFSET_KEY = "radiosity_lightmap_instance_offset"  # instancer property (ou, ov, 0): its tile's corner
+REGION_KEYS = (SCALE_KEY, OFFSET_KEY, INST_SCALE_KEY, INST_OFFSET_KEY)
+OWNER_BLEND = "radiosity:blend"     # EXR header: the .blend that wrote the file, relative to the file's folder
+OWNER_SCENE = "radiosity:scene"     # EXR header: the scene of that .blend
 
 
 class LightmapError(Exception):
@@ -96,10 +106,13 @@ def ensure_oiio():
 # --- Settings (main thread) ---------------------------------------------------------------------
 
 def _baked_objects(info, scene):
-    """[(object id, bpy object)] of the exported objects whose own mesh can take a lightmap."""
+    """[(object id, bpy object)] of the exported objects that can take a lightmap: their own mesh,
+    or (``ExportedObject.modified``) the end of their modifier stack."""
     out = []
+    instances = instance_sets(info).eligible
     for oid, exp in enumerate(info.objects):
-        if getattr(exp, "is_light", False) or not exp.writable:
+        if getattr(exp, "is_light", False) or not (exp.writable or getattr(exp, "modified", False)
+                                                   or oid in instances):
             continue
         ob = bpy.data.objects.get(exp.name)
         if ob is None or ob.type != 'MESH':
@@ -109,6 +122,93 @@ def _baked_objects(info, scene):
             continue
         out.append((oid, ob))
     return out
+
+
+@dataclass
+class InstanceSets:
+    """Collection instances that get lightmap regions (``core.regions`` instance sets).
+
+    sets : [[[object id or -1 per member] per instancer] per collection]. instancers / members :
+    the bpy object names in the same order. eligible : the object ids in them. why_not : {object
+    id: reason} for collection instances that get none."""
+
+    sets: list
+    instancers: list
+    members: list
+    eligible: set
+    why_not: dict
+
+
+def instance_sets(info):
+    """The ``InstanceSets`` of an export (computed once, reading bpy: call it first on the main
+    thread). A collection instance gets a region when its instancer is an empty instancing a
+    collection, the instanced object is a local mesh whose modifiers keep its topology, no
+    non-instance object of the bake uses that object or its mesh, and each instancer places each
+    object once (not through nested instancing)."""
+    cached = getattr(info, "_lightmap_instance_sets", None)
+    if cached is not None:
+        return cached
+    real_objects = {exp.name for exp in info.objects if not exp.is_instance}
+    real_meshes = set()
+    for exp in info.objects:
+        if not exp.is_instance and exp.data_name:
+            real_meshes.add(exp.data_name)
+    by_coll, why_not, seen = {}, {}, {}
+    for oid, exp in enumerate(info.objects):
+        if not exp.is_instance or getattr(exp, "is_light", False):
+            continue
+        owner = bpy.data.objects.get(exp.instancer or "")
+        ob = bpy.data.objects.get(exp.name)
+        coll = getattr(owner, "instance_collection", None)
+        reason = ""
+        if owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
+            reason = "not a collection instance"
+        elif ob is None or ob.type != 'MESH' or ob.library is not None or ob.data.library is not None:
+            reason = "not a local mesh"
+        elif exp.n_loops != len(ob.data.loops):
+            reason = f"the modifiers of '{ob.name}' change its topology"
+        elif ob.name in real_objects or ob.data.name_full in real_meshes:
+            reason = f"'{ob.name}' (or its mesh) is also in the scene itself"
+        elif ob.name not in coll.all_objects:
+            reason = "a nested instance"
+        if reason:
+            why_not[oid] = reason
+            continue
+        key = (owner.name, ob.name)
+        if key in seen:
+            why_not[oid] = why_not[seen[key]] = "a nested instance"
+            continue
+        seen[key] = oid
+        by_coll.setdefault(coll.name_full, {})[key] = oid
+    # A mesh has one UV map: instanced objects that share a mesh (with each other) get no region.
+    mesh_of = {}
+    for pairs in by_coll.values():
+        for (_owner, name), _oid in pairs.items():
+            mesh_of.setdefault(bpy.data.objects[name].data.name_full, set()).add(name)
+    for pairs in by_coll.values():
+        for (_owner, name), oid in pairs.items():
+            if len(mesh_of[bpy.data.objects[name].data.name_full]) > 1:
+                why_not[oid] = "its mesh is shared by other instanced objects"
+    sets, instancers, members, eligible = [], [], [], set()
+    for coll, pairs in by_coll.items():
+        pairs = {k: o for k, o in pairs.items() if o not in why_not}
+        if not pairs:
+            continue
+        owners = sorted({k[0] for k in pairs})
+        obs = sorted({k[1] for k in pairs})
+        sets.append([[pairs.get((i, m), -1) for m in obs] for i in owners])
+        instancers.append(owners)
+        members.append(obs)
+        eligible.update(pairs.values())
+    result = InstanceSets(sets, instancers, members, eligible, why_not)
+    info._lightmap_instance_sets = result
+    return result
+
+
+def instancer_objects(info):
+    """The instancer objects of the collection instances that get regions (``instance_sets``)."""
+    sets = instance_sets(info)
+    return [bpy.data.objects[n] for names in sets.instancers for n in names if bpy.data.objects.get(n) is not None]
 
 
 def _material_groups(pairs):
@@ -170,9 +270,9 @@ def existing_uvs(info, scene, pairs):
     out = {}
     for oid, ob in pairs:
         layer = ob.data.uv_layers.get(UV_NAME)
-        if layer is None:
-            continue
         exp = info.objects[oid]
+        if layer is None or getattr(exp, "modified", False):   # the mesh's UVs are not the evaluated mesh's
+            continue
         uv = np.empty(len(ob.data.loops) * 2, np.float32)
         layer.uv.foreach_get("vector", uv)
         out[oid] = uv.reshape(-1, 2)[exp.loop_indices].astype(np.float64)
@@ -212,9 +312,45 @@ def bake_texels(solution, settings, info, uvs=None, progress=None, cancel=None):
             import dataclasses
             other = lm.unwrap(scene, dataclasses.replace(settings, objects=tuple(rest)), names, polygons)
             layout = _merge_layouts(layout, other)
+        regions = {}
+        shared = None
     else:
-        layout = lm.unwrap(scene, settings, names, polygons)
-    return lm.bake_lightmaps(solution, scene, settings, names, layout=layout, progress=progress, cancel=cancel)
+        dups, _ = duplicate_groups(info, settings.objects)
+        mirrored = {oid for oid, exp in enumerate(info.objects)
+                    if np.linalg.det(np.asarray(exp.matrix_world)[:3, :3]) < 0}
+        sets = getattr(info, "_lightmap_instance_sets", None)
+        shared = _regions_module().unwrap_shared(scene, settings, dups, names, polygons, mirrored,
+                                                 unwrapper=lm.unwrap, instance_sets=sets.sets if sets else ())
+        layout, regions = shared
+    result = lm.bake_lightmaps(solution, scene, settings, names, layout=layout, progress=progress, cancel=cancel)
+    result.regions = regions
+    result.member_regions = shared.member_regions if shared is not None else {}
+    result.tile_regions = shared.tile_regions if shared is not None else {}
+    return result
+
+
+def _regions_module():
+    core = get_core()
+    return __import__(core.__name__ + ".regions", fromlist=["regions"])
+
+
+def duplicate_groups(info, objects=None):
+    """Linked duplicates among the exported objects ``objects`` (ids; None: all): lists of object ids
+    that share one mesh (``ExportedObject.data_name``) with the same triangles, in export order, and
+    the set of those whose transform mirrors (their triangle corners run the other way)."""
+    by_mesh = {}
+    for oid in (range(len(info.objects)) if objects is None else objects):
+        exp = info.objects[oid]
+        if exp.writable and not exp.is_instance and not exp.is_light and exp.data_name:
+            by_mesh.setdefault(exp.data_name, []).append(int(oid))
+    groups, mirrored = [], set()
+    for oids in by_mesh.values():
+        first = np.sort(np.asarray(info.objects[oids[0]].loop_indices), axis=1)
+        same = [o for o in oids if np.array_equal(np.sort(np.asarray(info.objects[o].loop_indices), axis=1), first)]
+        if len(same) > 1:
+            groups.append(same)
+            mirrored.update(o for o in same if np.linalg.det(np.asarray(info.objects[o].matrix_world)[:3, :3]) < 0)
+    return groups, mirrored
 
 
 def polygon_ids(info, T):
@@ -242,6 +378,130 @@ def _merge_layouts(a, b):
 
 def _safe(name):
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "lightmap"
+
+
+def _same_path(a, b):
+    return os.path.normcase(os.path.realpath(a)) == os.path.normcase(os.path.realpath(b))
+
+
+@dataclass
+class Owner:
+    """Whose lightmap files a bake writes: the .blend (absolute path; '' while it was never saved)
+    and the scene. Every file name starts with ``prefix`` (``<blend name>_<scene>_``), and every EXR
+    records its owner in its header (``OWNER_BLEND``, relative to the file's folder so that a project
+    folder can move, and ``OWNER_SCENE``); a bake overwrites only files whose header names it."""
+
+    blend: str
+    scene: str
+
+    @property
+    def prefix(self):
+        stem = os.path.splitext(os.path.basename(self.blend))[0] if self.blend else "untitled"
+        return _safe(f"{stem}_{self.scene}") + "_"
+
+    def attributes(self, folder):
+        """The EXR header attributes of a file of this owner written into ``folder``."""
+        blend = ""
+        if self.blend:
+            try:
+                blend = os.path.relpath(os.path.abspath(self.blend), os.path.abspath(folder))
+            except ValueError:       # another drive on Windows
+                blend = os.path.abspath(self.blend)
+        return {OWNER_BLEND: blend.replace(os.sep, "/"), OWNER_SCENE: self.scene}
+
+    def describe(self):
+        where = f"'{self.blend}'" if self.blend else "an unsaved .blend"
+        return f"{where}, scene '{self.scene}'"
+
+
+def this_owner(context, blend_path=None):
+    """The Owner of a bake of ``context.scene`` saved as ``blend_path`` (default: the open file)."""
+    blend = bpy.data.filepath if blend_path is None else blend_path
+    return Owner(os.path.abspath(blend) if blend else "", context.scene.name)
+
+
+def file_owner(path):
+    """(blend path or '', scene) a lightmap file records (the blend resolved against the file's
+    folder), or None when the file records none (not written by a bake, or unreadable). A PNG
+    preview belongs to whoever owns the EXR beside it."""
+    _core, lm = _lightmap_core()
+    if path.lower().endswith(".png"):
+        exr = os.path.splitext(path)[0] + ".exr"
+        return file_owner(exr) if os.path.isfile(exr) else None
+    try:
+        ensure_oiio()
+        attrs = lm.read_exr_attributes(path, (OWNER_BLEND, OWNER_SCENE))
+    except (OSError, Exception):  # noqa: BLE001 - a file we cannot read is not ours
+        return None
+    if not attrs[OWNER_SCENE]:
+        return None
+    blend = attrs[OWNER_BLEND]
+    if blend:
+        blend = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(path)), blend))
+    return blend, attrs[OWNER_SCENE]
+
+
+def _images_pointing_at(path):
+    return any(TAG in img.keys() and img.packed_file is None and img.filepath
+               and _same_path(bpy.path.abspath(img.filepath), path) for img in bpy.data.images)
+
+
+def check_owner(path, owner):
+    """Refuse (BakeError) to overwrite ``path`` unless a bake of ``owner`` wrote it: its header names
+    the same .blend and scene (for a file written while the .blend was unsaved, the scene and an
+    image of this file showing it)."""
+    if not os.path.lexists(path):
+        return
+    found = file_owner(path)
+    if found is not None:
+        blend, scene = found
+        if scene == owner.scene:
+            if blend and owner.blend and _same_path(blend, owner.blend):
+                return
+            if not blend and _images_pointing_at(path):
+                return
+        who = f"'{blend}', scene '{scene}'" if blend else f"an unsaved .blend, scene '{scene}'"
+        why = f"it belongs to {who}"
+    else:
+        why = "no radiosity bake recorded itself as its owner (it is not a lightmap this add-on wrote)"
+    raise _error(f"Lightmap file {path} already exists and {why}; this bake ({owner.describe()}) never "
+                 f"overwrites another file's lightmaps: choose another Output Folder, or move that file away")
+
+
+@dataclass
+class Storage:
+    """Where a bake's lightmaps go. mode 'FILES': EXRs in ``folder`` (absolute); 'PACK': float images
+    packed into the .blend (``folder`` is None), with ``display_folder`` as their file path for a
+    later *Unpack Resources*. reason : in words, for the panel and the report."""
+
+    mode: str
+    folder: str | None
+    display_folder: str
+    reason: str
+
+
+def storage(props, blend_path, force_files=False):
+    """The ``Storage`` of a bake with scene settings ``props`` in a .blend at ``blend_path`` ('' if
+    never saved). Files where a folder exists: an absolute Output Folder, or one relative to a saved
+    .blend; packed when the user asked (Pack into .blend) or the .blend was never saved and the
+    folder is relative to it (or empty). ``force_files`` (the batch command) refuses instead of packing."""
+    raw = (getattr(props, "output_dir", "") or "").strip()
+    relative = not raw or raw.startswith("//") or not os.path.isabs(raw)
+    display = raw or "//lightmaps/"
+    packed_asked = bool(getattr(props, "pack_lightmaps", False)) and not force_files
+    if packed_asked:
+        return Storage('PACK', None, display, "Pack into .blend is on")
+    if not relative:
+        return Storage('FILES', raw, raw, f"written to {raw}")
+    if blend_path:
+        rel = raw[2:] if raw.startswith("//") else raw
+        folder = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(blend_path)), rel or "lightmaps"))
+        return Storage('FILES', folder, display, f"written to {folder}")
+    if force_files:
+        raise _error(f"Save the .blend file first: the output folder '{raw}' is relative to it (or choose an "
+                     f"absolute output folder)")
+    return Storage('PACK', None, display, "packed into the .blend: it was never saved, and the output folder "
+                                          f"'{display}' is relative to it (save it first to write files)")
 
 
 def image_names(result, info):
@@ -332,23 +592,37 @@ class StagedFiles:
         self._moved = []
 
 
-def stage_files(result, folder, info, preview=False, progress=None):
+def file_paths(result, folder, info, owner, preview=False):
+    """The final paths of ``result``'s files in ``folder``: (EXR paths, all paths incl. previews)."""
+    exrs = [os.path.join(folder, owner.prefix + _safe(name) + ".exr") for name in image_names(result, info)]
+    every = list(exrs) + ([os.path.splitext(p)[0] + ".png" for p in exrs] if preview else [])
+    return exrs, every
+
+
+def stage_files(result, folder, info, preview=False, progress=None, owner=None):
     """Write every image of ``result`` as a half-float EXR (and a PNG preview) under a temporary
     name in ``folder``; returns the ``StagedFiles`` (commit them to put them in place).
 
+    owner : the ``Owner`` of the files (default: an unsaved .blend's scene 'Scene'): file names
+    start with its prefix, each EXR records it, and an existing file another owner wrote is
+    refused (BakeError naming the file and its owner) before anything is written.
     progress(fraction, message) is called before each image (it may raise core.Cancelled); on any
     error or cancel the temporary files are removed and nothing in ``folder`` changed."""
     ensure_oiio()
     _core, lm = _lightmap_core()
-    staged = StagedFiles(folder)
+    owner = owner or Owner("", "Scene")
     names = image_names(result, info)
+    exrs, every = file_paths(result, folder, info, owner, preview)
+    for path in every:
+        check_owner(path, owner)
+    attributes = owner.attributes(folder)
+    staged = StagedFiles(folder)
     try:
-        for i, (name, lmap) in enumerate(zip(names, result.lightmaps)):
-            path = os.path.join(folder, _safe(name) + ".exr")
+        for i, (name, lmap, path) in enumerate(zip(names, result.lightmaps, exrs)):
             if progress is not None:
                 progress(1.0, f"write-back: writing lightmap {i + 1}/{len(names)} ({name})")
             try:
-                staged.write(path, lambda p, img=lmap.image: lm.write_exr(p, img))
+                staged.write(path, lambda p, img=lmap.image: lm.write_exr(p, img, attributes=attributes))
                 if preview:
                     staged.write(os.path.splitext(path)[0] + ".png", lambda p, img=lmap.image: lm.write_png(p, img))
             except (OSError, ValueError) as exc:
@@ -360,10 +634,10 @@ def stage_files(result, folder, info, preview=False, progress=None):
     return staged
 
 
-def write_files(result, folder, info, preview=False):
+def write_files(result, folder, info, preview=False, owner=None):
     """Write every image of ``result`` as a half-float EXR into ``folder``, all or none; returns
     the paths."""
-    staged = stage_files(result, folder, info, preview)
+    staged = stage_files(result, folder, info, preview, owner=owner)
     try:
         staged.commit()
     except OSError as exc:
@@ -392,18 +666,38 @@ def _uv_layer(mesh, reuse):
     return layer, False
 
 
-def write_uvs(ob, exp, layout, oid, reuse=False):
+def write_uvs(ob, exp, layout, oid, reuse=False, region=None):
     """Write the layout's UVs of object ``oid`` into its mesh's lightmap UV map; returns
-    (layer name, number of face corners whose triangles disagreed about their UV)."""
+    (layer name, number of face corners whose triangles disagreed about their UV).
+    region : (4,) (scale u, v, offset u, v) of a linked duplicate's region: the mesh gets the
+    unit layout ``(atlas uv - offset) / scale``, which every object using the mesh shares."""
     mesh = ob.data
-    rows = np.arange(exp.tri_start, exp.tri_end)
     layer, is_user = _uv_layer(mesh, reuse)
     if is_user:
         return layer.name, 0
-    n_loops = len(mesh.loops)
+    uv, conflicts = loop_uvs(exp, layout, len(mesh.loops), region)
+    set_uvs(mesh, layer.name, uv)
+    return layer.name, conflicts
+
+
+def set_uvs(mesh, name, uv):
+    """Write (n_loops, 2) UVs into ``mesh``'s UV map ``name`` through its attribute. (A mesh copied
+    with ``Mesh.copy()`` shares its UV buffer with the original until one is written, and
+    ``uv_layers[name].uv.foreach_set`` writes into the shared buffer, changing the copy too, in both
+    bpy 4.5.15 and 5.0.1; the attribute API un-shares it first. The bake writes only UV maps it has
+    just created, so this is a precaution.)"""
+    mesh.attributes[name].data.foreach_set("vector", np.ascontiguousarray(uv, np.float32).reshape(-1))
+
+
+def loop_uvs(exp, layout, n_loops, region=None):
+    """(n_loops, 2) UV per face corner of exported object ``exp`` from the layout (the unit layout
+    for a ``region``), and the number of corners whose triangles disagreed about their UV."""
+    rows = np.arange(exp.tri_start, exp.tri_end)
     uv = np.zeros((n_loops, 2), np.float64)
     loops = np.asarray(exp.loop_indices).reshape(-1)
     tri_uv = layout.triangle_uv[rows].reshape(-1, 2)
+    if region is not None:
+        tri_uv = (tri_uv - np.asarray(region[2:])) / np.asarray(region[:2])
     baked = np.repeat(layout.triangle_atlas[rows] >= 0, 3)
     # A polygon's corners are shared by its triangles: the first baked triangle's UV wins, and
     # corners another triangle wanted elsewhere are counted.
@@ -412,26 +706,145 @@ def write_uvs(ob, exp, layout, oid, reuse=False):
     pick = order[first]
     uv[lo] = tri_uv[pick]
     conflicts = int(np.count_nonzero(baked & (np.abs(uv[loops] - tri_uv).max(axis=1) > 1e-6)))
-    layer.uv.foreach_set("vector", uv.astype(np.float32).reshape(-1))
-    return layer.name, conflicts
+    return uv, conflicts
 
 
-def _load_image(name, path):
-    """A float image datablock showing exactly the EXR at ``path`` (linear)."""
+# --- Modified objects: the UVs through the end of the modifier stack ------------------------------
+
+CARRY_NAME = "Radiosity Lightmap UV"    # the modifier, its node group and the helper object
+
+
+def carry_name(ob):
+    """The UV map name a modified object's lightmap UVs get on its evaluated mesh: ``Lightmap``
+    unless the user's mesh has a map of that name."""
+    return UV_NAME if ob.data.uv_layers.get(UV_NAME) is None else f"{UV_NAME} Radiosity"
+
+
+def _carry_modifiers(ob):
+    return [m for m in ob.modifiers if m.type == 'NODES' and m.node_group is not None
+            and TAG in m.node_group.keys()]
+
+
+def carry_uvs(ob, exp, layout, oid, depsgraph):
+    """Give the evaluated mesh of a modified object (modifiers that change its topology) the
+    layout's UVs, the mesh itself untouched: a helper object holds a copy of the evaluated mesh
+    with the UVs per face corner, and a Geometry Nodes modifier added at the end of the stack
+    copies them onto the evaluated mesh by corner index (Object Info -> Sample Index -> Store
+    Named Attribute, 2D vector on the face corners: a UV map). Returns (UV map name, conflicts).
+    Raises LightmapError if the evaluated mesh no longer has the exported corner count."""
+    name = carry_name(ob)
+    mesh = bpy.data.meshes.new_from_object(ob.evaluated_get(depsgraph))
+    mesh.name = f"{CARRY_NAME} {ob.name}"
+    mesh[TAG] = 1
+    if len(mesh.loops) != exp.n_loops:
+        n = len(mesh.loops)
+        bpy.data.meshes.remove(mesh)
+        raise LightmapError(f"{ob.name}: its evaluated mesh has {n} face corners, the bake exported "
+                            f"{exp.n_loops}; did its modifiers change during the bake? Bake again")
+    uv, conflicts = loop_uvs(exp, layout, exp.n_loops)
+    for layer in list(mesh.uv_layers):
+        mesh.uv_layers.remove(layer)
+    mesh.materials.clear()
+    mesh.uv_layers.new(name=name, do_init=False)
+    set_uvs(mesh, name, uv)
+    helper = bpy.data.objects.new(f"{CARRY_NAME} {ob.name}", mesh)
+    helper[TAG] = 1
+    ng = bpy.data.node_groups.new(f"{CARRY_NAME} {ob.name}", 'GeometryNodeTree')
+    ng[TAG] = 1
+    ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
+    ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
+    nodes, links = ng.nodes, ng.links
+    gin, gout = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
+    info = nodes.new("GeometryNodeObjectInfo")
+    info.inputs["Object"].default_value = helper
+    attr = nodes.new("GeometryNodeInputNamedAttribute")
+    attr.data_type = 'FLOAT_VECTOR'
+    attr.inputs["Name"].default_value = name
+    sample = nodes.new("GeometryNodeSampleIndex")
+    sample.data_type, sample.domain = 'FLOAT_VECTOR', 'CORNER'
+    index = nodes.new("GeometryNodeInputIndex")
+    store = nodes.new("GeometryNodeStoreNamedAttribute")
+    store.data_type, store.domain = 'FLOAT2', 'CORNER'
+    store.inputs["Name"].default_value = name
+    links.new(info.outputs["Geometry"], sample.inputs["Geometry"])
+    links.new(attr.outputs["Attribute"], sample.inputs["Value"])
+    links.new(index.outputs["Index"], sample.inputs["Index"])
+    links.new(gin.outputs[0], store.inputs["Geometry"])
+    links.new(sample.outputs[0], store.inputs["Value"])
+    links.new(store.outputs["Geometry"], gout.inputs[0])
+    for k, node in enumerate((gin, info, attr, index, sample, store, gout)):
+        node.location = (200 * k, 0)
+    mod = ob.modifiers.new(CARRY_NAME, 'NODES')
+    mod.node_group = ng
+    return name, conflicts
+
+
+def remove_carry(ob):
+    """Remove the lightmap UV modifier of ``ob`` (the node group and helper go once unused)."""
+    found = False
+    for mod in _carry_modifiers(ob):
+        ob.modifiers.remove(mod)
+        found = True
+    return found
+
+
+def _settle_carry_names(objects):
+    """After a re-bake: the new modifier's node group, helper object and mesh take the plain names
+    once the previous bake's are gone."""
+    for ob in objects:
+        if ob.type != 'MESH':
+            continue
+        want = f"{CARRY_NAME} {ob.name}"
+        for mod in _carry_modifiers(ob):
+            ng = mod.node_group
+            info = next((n for n in ng.nodes if n.bl_idname == "GeometryNodeObjectInfo"), None)
+            helper = info.inputs["Object"].default_value if info is not None else None
+            for block, coll in ((ng, bpy.data.node_groups), (helper, bpy.data.objects),
+                                (getattr(helper, "data", None), bpy.data.meshes)):
+                if block is not None and block.name != want and coll.get(want) is None:
+                    block.name = want
+
+
+def _drop_unused_carry_data():
+    for ng in [g for g in bpy.data.node_groups if TAG in g.keys() and g.users == 0]:
+        bpy.data.node_groups.remove(ng)
+    for helper in [o for o in bpy.data.objects if TAG in o.keys() and o.users == 0]:
+        bpy.data.objects.remove(helper)
+    for mesh in [m for m in bpy.data.meshes if TAG in m.keys() and m.users == 0]:
+        bpy.data.meshes.remove(mesh)
+
+
+def _load_image(name, path, packed_as=None):
+    """A float image datablock showing exactly the EXR at ``path`` (linear).
+
+    packed_as : None for an image that points at ``path``; else the file path to show for an
+    image packed into the .blend (``path`` is then a temporary file). A packed image, or one that
+    replaces a packed one, is always a new datablock (the previous one stays as it was until the
+    write-back succeeded: ``_settle_names`` gives the new one its name then)."""
     img = bpy.data.images.get(name)
-    if img is not None and TAG in img.keys():
+    if packed_as is None and img is not None and TAG in img.keys() and img.packed_file is None:
         img.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
         img.reload()
-    else:
-        img = bpy.data.images.load(path, check_existing=False)
-        img.name = name
-        img[TAG] = 1
-        if bpy.data.filepath:
-            try:
-                img.filepath = bpy.path.relpath(path)
-            except ValueError:  # another drive on Windows
-                pass
+        return img
+    img = bpy.data.images.load(path, check_existing=False)
+    img.name = name
+    img[TAG] = 1
+    if packed_as is not None:
+        img.pack()
+        img.filepath_raw = packed_as
+    elif bpy.data.filepath:
+        try:
+            img.filepath = bpy.path.relpath(path)
+        except ValueError:  # another drive on Windows
+            pass
     return img
+
+
+def _settle_names(images, names):
+    """Give each new image its wanted name once the previous bake's image of that name is gone."""
+    for img, name in zip(images, names):
+        if img.name != name and bpy.data.images.get(name) is None:
+            img.name = name
 
 
 def _tag(node, label):
@@ -453,8 +866,16 @@ def _principled(tree):
     return None
 
 
-def hook_material(mat, image, uv_name, bake_type):
-    """Add the lightmap display nodes to ``mat`` (added nodes only, all tagged)."""
+def hook_material(mat, image, uv_name, bake_type, regions=False, instances=False):
+    """Add the lightmap display nodes to ``mat`` (added nodes only, all tagged).
+
+    regions : the image holds regions of linked duplicates: the UV goes through each object's own
+    scale and offset (Attribute nodes of type Object reading ``SCALE_KEY`` / ``OFFSET_KEY``, set on
+    every object the image serves), so one material shows each object its own region.
+    instances : the image holds collection instances' tiles: that region is then placed in the
+    instancer's tile (Attribute nodes of type Instancer, ``INST_SCALE_KEY`` / ``INST_OFFSET_KEY``;
+    where there is no instancer the attribute reads 0 and its third component, 1 on every
+    instancer, leaves the object's region as it is)."""
     if mat is None or mat.node_tree is None:
         return False
     tree = mat.node_tree
@@ -470,7 +891,50 @@ def hook_material(mat, image, uv_name, bake_type):
     tex.interpolation = 'Linear'
     tex.extension = 'EXTEND'
     tex.location = (x0 + 200, y0)
-    links.new(uvn.outputs["UV"], tex.inputs["Vector"])
+    if regions:
+        scale = _tag(nodes.new("ShaderNodeAttribute"), "Region Scale")
+        scale.attribute_type = 'OBJECT'
+        scale.attribute_name = SCALE_KEY
+        scale.location = (x0, y0 - 200)
+        offset = _tag(nodes.new("ShaderNodeAttribute"), "Region Offset")
+        offset.attribute_type = 'OBJECT'
+        offset.attribute_name = OFFSET_KEY
+        offset.location = (x0, y0 - 400)
+        fit = _tag(nodes.new("ShaderNodeVectorMath"), "Region")
+        fit.operation = 'MULTIPLY_ADD'
+        fit.location = (x0 + 100, y0 - 100)
+        links.new(uvn.outputs["UV"], fit.inputs[0])
+        links.new(scale.outputs["Vector"], fit.inputs[1])
+        links.new(offset.outputs["Vector"], fit.inputs[2])
+        if instances:
+            iscale = _tag(nodes.new("ShaderNodeAttribute"), "Instance Scale")
+            iscale.attribute_type = 'INSTANCER'
+            iscale.attribute_name = INST_SCALE_KEY
+            iscale.location = (x0 + 100, y0 - 400)
+            ioffset = _tag(nodes.new("ShaderNodeAttribute"), "Instance Offset")
+            ioffset.attribute_type = 'INSTANCER'
+            ioffset.attribute_name = INST_OFFSET_KEY
+            ioffset.location = (x0 + 100, y0 - 600)
+            tile = _tag(nodes.new("ShaderNodeVectorMath"), "Tile")
+            tile.operation = 'MULTIPLY_ADD'
+            tile.location = (x0 + 250, y0 - 300)
+            links.new(fit.outputs["Vector"], tile.inputs[0])
+            links.new(iscale.outputs["Vector"], tile.inputs[1])
+            links.new(ioffset.outputs["Vector"], tile.inputs[2])
+            present = _tag(nodes.new("ShaderNodeSeparateXYZ"), "Has Instancer")
+            present.location = (x0 + 250, y0 - 500)
+            links.new(iscale.outputs["Vector"], present.inputs[0])
+            pick = _tag(nodes.new("ShaderNodeMix"), "Instance or Object")
+            pick.data_type = 'VECTOR'
+            pick.location = (x0 + 400, y0 - 200)
+            links.new(present.outputs["Z"], _socket(pick.inputs, "Factor_Float"))
+            links.new(fit.outputs["Vector"], _socket(pick.inputs, "A_Vector"))
+            links.new(tile.outputs["Vector"], _socket(pick.inputs, "B_Vector"))
+            links.new(_socket(pick.outputs, "Result_Vector"), tex.inputs["Vector"])
+        else:
+            links.new(fit.outputs["Vector"], tex.inputs["Vector"])
+    else:
+        links.new(uvn.outputs["UV"], tex.inputs["Vector"])
     colour = tex.outputs["Color"]
     if bake_type == 'LIGHT':
         # Light only: the viewport shows base colour x H, with the material's own Base Color.
@@ -519,6 +983,23 @@ def remove_material_hook(mat):
     return bool(ours)
 
 
+def scene_targets(scene):
+    """The objects a lightmap bake of ``scene`` can have written on: its objects and the objects of
+    the collections they instance (their instances get regions)."""
+    out, seen = [], set()
+    todo = list(scene.objects)
+    while todo:
+        ob = todo.pop()
+        if ob.name_full in seen:
+            continue
+        seen.add(ob.name_full)
+        out.append(ob)
+        coll = ob.instance_collection if ob.instance_type == 'COLLECTION' else None
+        if coll is not None:
+            todo.extend(coll.all_objects)
+    return out
+
+
 def clear_lightmaps(objects):
     """Remove everything lightmap bakes added to ``objects``: UV maps, material nodes, the
     ``object.radiosity.lightmap`` pointer, and lightmap images nothing uses any more."""
@@ -527,8 +1008,12 @@ def clear_lightmaps(objects):
         settings = getattr(ob, "radiosity", None)
         if settings is not None and getattr(settings, "lightmap", None) is not None:
             settings.lightmap = None
+        for key in REGION_KEYS:
+            if key in ob.keys():
+                del ob[key]
         if ob.type != 'MESH' or ob.data is None:
             continue
+        remove_carry(ob)
         mesh = ob.data
         if mesh.name_full not in done_meshes:
             done_meshes.add(mesh.name_full)
@@ -546,6 +1031,7 @@ def clear_lightmaps(objects):
     for img in [i for i in bpy.data.images if TAG in i.keys()]:
         if img.users == 0:
             bpy.data.images.remove(img)
+    _drop_unused_carry_data()
 
 
 class _PreviousLightmaps:
@@ -560,7 +1046,8 @@ class _PreviousLightmaps:
     """
 
     def __init__(self):
-        self.pointers, self.uvs, self.hooks, self.images = {}, {}, {}, {}
+        self.pointers, self.uvs, self.hooks, self.images, self.regions = {}, {}, {}, {}, {}
+        self.carries = {}    # object name: [node group names of its lightmap UV modifiers]
 
     @classmethod
     def take(cls, objects):
@@ -573,6 +1060,15 @@ class _PreviousLightmaps:
             settings = getattr(ob, "radiosity", None)
             if settings is not None and getattr(settings, "lightmap", None) is not None:
                 prev.pointers[ob.name] = settings.lightmap.name
+            keys = {key: tuple(ob[key]) for key in REGION_KEYS if key in ob.keys()}
+            if keys:
+                prev.regions[ob.name] = keys
+            if ob.type == 'MESH':
+                groups = [m.node_group for m in _carry_modifiers(ob)]
+                if groups:
+                    prev.carries[ob.name] = [(g.name, g.use_fake_user) for g in groups]
+                    for g in groups:
+                        g.use_fake_user = True      # kept (with its helper) while the new bake writes
             if ob.type != 'MESH' or ob.data is None:
                 continue
             mesh = ob.data
@@ -592,8 +1088,11 @@ class _PreviousLightmaps:
                 uvn = next((n for n in ours if n.bl_idname == "ShaderNodeUVMap"), None)
                 if tex is None or tex.image is None or uvn is None:
                     continue
-                light = any(n.bl_idname == "ShaderNodeMix" for n in ours)
-                prev.hooks[mat.name_full] = (tex.image.name, uvn.uv_map, 'LIGHT' if light else 'COMBINED')
+                light = any(n.bl_idname == "ShaderNodeMix" and n.data_type == 'RGBA' for n in ours)
+                regions = any(n.bl_idname == "ShaderNodeAttribute" for n in ours)
+                instances = any(n.bl_idname == "ShaderNodeAttribute" and n.attribute_type == 'INSTANCER' for n in ours)
+                prev.hooks[mat.name_full] = (tex.image.name, uvn.uv_map, 'LIGHT' if light else 'COMBINED', regions,
+                                             instances)
         return prev
 
     def _release_images(self):
@@ -601,12 +1100,17 @@ class _PreviousLightmaps:
             img = bpy.data.images.get(name)
             if img is not None:
                 img.use_fake_user = fake
+        for groups in self.carries.values():
+            for name, fake in groups:
+                ng = bpy.data.node_groups.get(name)
+                if ng is not None:
+                    ng.use_fake_user = fake
 
     def restore(self):
         """Put the set-aside bake back (the new one's UVs, hooks and images already removed)."""
         for name, (path, _) in self.images.items():
             img = bpy.data.images.get(name)
-            if img is not None:
+            if img is not None and img.packed_file is None:   # packed ones were never touched
                 img.filepath = path
                 img.reload()
         for mesh_name, (layer_name, buf, active, render) in self.uvs.items():
@@ -614,16 +1118,27 @@ class _PreviousLightmaps:
             if mesh is None:
                 continue
             layer = mesh.uv_layers.get(layer_name) or mesh.uv_layers.new(name=layer_name, do_init=False)
-            layer.uv.foreach_set("vector", buf)
+            set_uvs(mesh, layer.name, buf)
             mesh[UV_TAG] = layer.name
             if active is not None and mesh.uv_layers.get(active) is not None:
                 mesh.uv_layers.active = mesh.uv_layers[active]
             if render is not None and mesh.uv_layers.get(render) is not None:
                 mesh.uv_layers[render].active_render = True
-        for mat_name, (image, uv_name, bake_type) in self.hooks.items():
+        for mat_name, (image, uv_name, bake_type, regions, instances) in self.hooks.items():
             mat, img = bpy.data.materials.get(mat_name), bpy.data.images.get(image)
             if mat is not None and img is not None:
-                hook_material(mat, img, uv_name, bake_type)
+                hook_material(mat, img, uv_name, bake_type, regions, instances)
+        for ob_name, keys in self.regions.items():
+            ob = bpy.data.objects.get(ob_name)
+            if ob is not None:
+                for key, value in keys.items():
+                    ob[key] = value
+        for ob_name, groups in self.carries.items():
+            ob = bpy.data.objects.get(ob_name)
+            for name, _fake in groups:
+                ng = bpy.data.node_groups.get(name)
+                if ob is not None and ng is not None:
+                    ob.modifiers.new(CARRY_NAME, 'NODES').node_group = ng
         for ob_name, image in self.pointers.items():
             ob, img = bpy.data.objects.get(ob_name), bpy.data.images.get(image)
             if ob is not None and img is not None:
@@ -636,15 +1151,19 @@ class _PreviousLightmaps:
         for img in [i for i in bpy.data.images if TAG in i.keys()]:
             if img.users == 0:
                 bpy.data.images.remove(img)
+        _drop_unused_carry_data()
 
 
 def apply_lightmaps(context, export_info, solution, props, result=None, settings=None, paths=None,
-                    progress=None, cancel=None):
+                    progress=None, cancel=None, blend_path=None, force_files=False):
     """Bake (if ``result`` is None) and write lightmaps into the file; returns report lines.
 
     export_info : radiosity_addon.export.ExportInfo of the bake. solution : core.Solution.
     props : scene.radiosity. result / settings / paths : from ``bake_texels`` / ``lightmap_settings``
     / ``write_files`` when the caller ran them already (e.g. bake_texels on the worker thread).
+    blend_path : the .blend the result will be saved as (default: the open file; the batch command
+    passes its output file): it owns the files (``Owner``) and places a relative Output Folder.
+    force_files : write files even where the bake would pack the images (``storage``).
     Raises BakeError on what the user can fix (budget, unwritable folder); nothing in the file
     or the folder changes before every EXR is written, and a failure after that removes what this
     call added and puts the previous bake back, files and .blend (``_PreviousLightmaps``): all or
@@ -653,8 +1172,9 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
     """
     core, lm = _lightmap_core()
     scene = solution.scene
-    notes = _not_baked_notes(export_info, scene)
     pairs = _baked_objects(export_info, scene)
+    notes = _not_baked_notes(export_info, scene, {oid for oid, _ in pairs})
+    targets = [ob for _, ob in pairs] + instancer_objects(export_info)
     if not pairs:
         raise _error("Nothing to bake into lightmaps: no included mesh object of its own (instances, "
                      "curves and linked data cannot get a UV map) receives light")
@@ -671,15 +1191,27 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
             raise _error(f"Lightmaps: {exc}") from None
     notes += list(result.warnings)
 
-    # Files first, under temporary names: nothing changes unless every EXR was written.
+    # Files first, under temporary names: nothing changes unless every EXR was written. Packed
+    # images are written the same way into a temporary folder, and packed from there.
     staged = None
+    owner = this_owner(context, blend_path)
+    where = storage(props, owner.blend, force_files)
+    packed_as, scratch = None, None
     if paths is None:
-        folder = bpy.path.abspath(getattr(props, "output_dir", "//lightmaps/") or "//lightmaps/")
-        if folder.startswith("//") or not os.path.isabs(folder):
-            raise _error(f"Save the .blend file first: the output folder '{props.output_dir}' is relative to it")
-        staged = stage_files(result, folder, export_info, preview=bool(getattr(props, "lightmap_preview", False)),
-                             progress=progress)
+        folder = where.folder
+        if where.mode == 'PACK':
+            scratch = folder = tempfile.mkdtemp(prefix="radiosity-lightmaps-")
+        try:
+            staged = stage_files(result, folder, export_info, progress=progress, owner=owner,
+                                 preview=bool(getattr(props, "lightmap_preview", False)) and scratch is None)
+        except BaseException:
+            if scratch is not None:
+                shutil.rmtree(scratch, ignore_errors=True)
+            raise
         paths = staged.paths
+        if scratch is not None:
+            shown = where.display_folder.replace("\\", "/")
+            packed_as = [shown.rstrip("/") + "/" + os.path.basename(p) for p in paths]
     previous = None                 # set once the .blend is about to change
     try:
         if progress is not None:
@@ -689,11 +1221,12 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
                 staged.commit()
             except OSError as exc:
                 raise _error(f"Could not write the lightmaps into {staged.folder}: {exc}") from None
-        previous = _PreviousLightmaps.take([ob for _, ob in pairs])
-        notes += _write_back(export_info, result, settings, pairs, paths, reuse)
+        previous = _PreviousLightmaps.take(targets)
+        lines, images = _write_back(export_info, result, settings, pairs, paths, reuse, packed_as)
+        notes += lines
     except BaseException as exc:
         if previous is not None:
-            clear_lightmaps([ob for _, ob in pairs])   # what this call added
+            clear_lightmaps(targets)                   # what this call added
         if staged is not None:
             staged.rollback()                          # the previous files back
         if previous is not None:
@@ -703,32 +1236,75 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
                 exc.add_note(f"putting the previous lightmaps back failed too ({type(again).__name__}: {again}); "
                              f"their files are intact: bake again or Clear Results")
         raise
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
     previous.discard()
+    _settle_names(images, image_names(result, export_info))
+    _settle_carry_names([ob for _, ob in pairs])
     if staged is not None:
         staged.finish()
     seconds = result.stats.get("seconds", {})
     total = sum(seconds.values()) if seconds else 0.0
+    if packed_as is not None:
+        where_text = f"{where.reason}; File > External Data > Unpack Resources writes them to {where.display_folder}"
+    else:
+        where_text = f"written to {os.path.dirname(paths[0]) if paths else '?'} (files of {owner.describe()})"
     notes.append(f"Lightmaps: {len(paths)} image(s), {result.stats.get('texels', 0):,} texels, "
-                 f"{total:.1f} s, written to {os.path.dirname(paths[0]) if paths else '?'}")
+                 f"{total:.1f} s, {where_text}")
+    notes.append(object_summary(export_info, scene, pairs, getattr(result, "regions", None) or {}))
     return notes
 
 
-def _not_baked_notes(info, scene):
+def object_summary(info, scene, pairs, regions):
+    """One report line: what each exported object got, by kind (the panel's words, ``plan``)."""
+    kinds = {"lightmap": [], "shared region": [], "instance region": [], "lightmap (evaluated mesh)": [],
+             "shadow only": []}
+    baked = {oid for oid, _ in pairs}
+    instances = {}
+    for oid, exp in enumerate(info.objects):
+        if getattr(exp, "is_light", False):
+            continue
+        if oid in baked and exp.is_instance:
+            kinds["instance region"].append(f"{exp.name} ({exp.instancer})")
+            continue
+        if oid in baked:
+            kind = ("shared region" if oid in regions else
+                    "lightmap (evaluated mesh)" if getattr(exp, "modified", False) else "lightmap")
+            kinds[kind].append(exp.name)
+        elif exp.is_instance:
+            instances.setdefault(exp.instancer, []).append(exp.name)
+        else:
+            kinds["shadow only"].append(exp.name)
+    kinds["shadow only"] += [f"{who} (its geometry-node instances)" if set(names) == {who} else
+                             f"{who} (instances of {', '.join(sorted(set(names)))})" for who, names in instances.items()]
+    parts = [f"{kind}: {', '.join(names)}" for kind, names in kinds.items() if names]
+    return "Objects: " + "; ".join(parts)
+
+
+def _not_baked_notes(info, scene, baked=()):
     """One report line per reason an exported object gets no lightmap (instances, curves, linked
     data, topology-changing modifiers), naming the objects."""
     reasons = {}
-    for exp in info.objects:
-        if exp.writable or getattr(exp, "is_light", False):
+    why_not = instance_sets(info).why_not
+    for oid, exp in enumerate(info.objects):
+        if exp.writable or getattr(exp, "is_light", False) or getattr(exp, "modified", False) or oid in baked:
             continue
         rows = slice(exp.tri_start, exp.tri_end)
         if not (scene.receives_light[rows] & scene.valid[rows]).any():
             continue
         why = exp.why_not_writable or f"'{exp.name}' has no mesh of its own"
+        if oid in why_not and "geometry-node" not in why:
+            why = f"{why}, {why_not[oid]}"
         reasons[why] = reasons.get(why, 0) + 1
     notes = []
     for why, count in reasons.items():
         times = f" ({count} instances)" if count > 1 else ""
-        if "instance" in why:
+        if "geometry-node instances" in why:
+            fix = ("the bake gives geometry-node instances no regions of their own (that needs a per-instance "
+                   "attribute stored by the node tree, which it does not add); to bake them, realise them (a "
+                   "Realize Instances node, or Object > Convert > Mesh)")
+        elif "instance" in why:
             fix = "to bake it, make it real first (Object > Apply > Make Instances Real)"
         elif "modifiers" in why:
             fix = "apply the modifiers to bake it"
@@ -741,14 +1317,26 @@ def _not_baked_notes(info, scene):
     return notes
 
 
-def _write_back(export_info, result, settings, pairs, paths, reuse):
+def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=None):
     """The .blend part of ``apply_lightmaps``: replace what the last bake wrote on ``pairs``' objects
-    with this result's UVs, images and material hooks. Returns report lines."""
+    with this result's UVs, images and material hooks. Returns (report lines, the images).
+    packed_as : per image, the file path a packed image shows (None: images point at ``paths``)."""
     notes = []
-    clear_lightmaps([ob for _, ob in pairs])
+    sets = instance_sets(export_info)
+    clear_lightmaps([ob for _, ob in pairs] + instancer_objects(export_info))
     names = image_names(result, export_info)
-    images = [_load_image(n, p) for n, p in zip(names, paths)]
+    images = [_load_image(n, p, None if packed_as is None else packed_as[i])
+              for i, (n, p) in enumerate(zip(names, paths))]
     layout = result.unwrap
+    depsgraph = bpy.context.evaluated_depsgraph_get() if any(
+        getattr(export_info.objects[oid], "modified", False) for oid, _ in pairs) else None
+    regions = getattr(result, "regions", None) or {}
+    region_images = {layout.object_atlas[o] for o in regions if o in layout.object_atlas}
+    member_regions = getattr(result, "member_regions", None) or {}
+    tile_regions = getattr(result, "tile_regions", None) or {}
+    placed = {oid: (k, i, j) for k, tiles in enumerate(sets.sets) for i, row in enumerate(tiles)
+              for j, oid in enumerate(row) if oid >= 0 and (k, i) in tile_regions}
+    instance_images = {layout.object_atlas[o] for o in placed if o in layout.object_atlas}
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
     for oid, ob in pairs:
@@ -757,18 +1345,58 @@ def _write_back(export_info, result, settings, pairs, paths, reuse):
             continue
         exp = export_info.objects[oid]
         mesh_name = ob.data.name_full
-        if mesh_name in written_meshes:
-            notes.append(f"{ob.name}: shares its mesh with {written_meshes[mesh_name]}, whose lightmap UVs it shows")
+        region = regions.get(oid)
+        uv_name = None
+        if getattr(exp, "modified", False):
+            uv_name, conflicts = carry_uvs(ob, exp, layout, oid, depsgraph)
+            notes.append(f"{ob.name}: its modifiers change its topology: baked as shown (the evaluated mesh, "
+                         f"{exp.tri_end - exp.tri_start:,} triangles); the lightmap UVs reach it through the "
+                         f"'{CARRY_NAME}' Geometry Nodes modifier at the end of its stack (its mesh is untouched)")
+        elif mesh_name in written_meshes:
+            if oid in placed:
+                k, i, j = placed[oid]
+                notes.append(f"{ob.name} (instance from '{sets.instancers[k][i]}'): its own region of "
+                             f"'{names[layout.object_atlas[oid]]}' (tile {i + 1} of {len(sets.sets[k])})")
+            elif region is not None:
+                notes.append(f"{ob.name}: linked duplicate of {written_meshes[mesh_name]} (mesh '{ob.data.name}'): "
+                             f"its own region of '{names[layout.object_atlas[oid]]}'")
+            else:
+                notes.append(f"{ob.name}: shares its mesh with {written_meshes[mesh_name]}, whose lightmap UVs it "
+                             f"shows")
         else:
-            uv_name, conflicts = write_uvs(ob, exp, layout, oid, reuse)
+            uv_name, conflicts = write_uvs(ob, exp, layout, oid, reuse, region)
             written_meshes[mesh_name] = ob.name
+            if oid in placed:
+                k, i, j = placed[oid]
+                notes.append(f"{ob.name} (instance from '{sets.instancers[k][i]}'): mesh '{ob.data.name}' laid out "
+                             f"once; each instance its own region of '{names[layout.object_atlas[oid]]}' (tile {i + 1} "
+                             f"of {len(sets.sets[k])}, through the instancer's "
+                             f"{INST_SCALE_KEY} / {INST_OFFSET_KEY})")
+            elif region is not None:
+                notes.append(f"{ob.name}: mesh '{ob.data.name}' shared by linked duplicates: one lightmap UV layout, "
+                             f"each object its own region of '{names[layout.object_atlas[oid]]}'")
             if conflicts:
                 notes.append(f"{ob.name}: {conflicts} face corners lie on a lightmap chart border inside a polygon; "
                              f"triangulate the mesh for exact lightmap UVs there")
         image = images[layout.object_atlas[oid]]
+        if layout.object_atlas[oid] in region_images:
+            # Every object an image with regions serves reads its own scale and offset; an instanced
+            # object its region of its collection's tile, each instancer its tile.
+            r = region if region is not None else (1.0, 1.0, 0.0, 0.0)
+            if oid in placed:
+                k, i, j = placed[oid]
+                r = member_regions[(k, j)]
+                owner = bpy.data.objects[sets.instancers[k][i]]
+                t = tile_regions[(k, i)]
+                owner[INST_SCALE_KEY] = (float(t[0]), float(t[1]), 1.0)
+                owner[INST_OFFSET_KEY] = (float(t[2]), float(t[3]), 0.0)
+                if hasattr(owner, "radiosity"):
+                    owner.radiosity.lightmap = image
+            ob[SCALE_KEY] = (float(r[0]), float(r[1]), 1.0)
+            ob[OFFSET_KEY] = (float(r[2]), float(r[3]), 0.0)
         if hasattr(ob, "radiosity"):
             ob.radiosity.lightmap = image
-        uv_name = ob.data.get(UV_TAG) or UV_NAME
+        uv_name = uv_name or ob.data.get(UV_TAG) or UV_NAME
         if not ob.material_slots or all(s.material is None for s in ob.material_slots):
             notes.append(f"{ob.name}: no material, so the lightmap is not shown in the viewport")
         for slot in ob.material_slots:
@@ -781,6 +1409,7 @@ def _write_back(export_info, result, settings, pairs, paths, reuse):
                                  f"{hooked[mat.name_full][1]} (bake them into one image: Shared Atlas)")
                 continue
             hooked[mat.name_full] = (image.name, ob.name)
-            if not hook_material(mat, image, uv_name, bake_type):
+            if not hook_material(mat, image, uv_name, bake_type, layout.object_atlas[oid] in region_images,
+                                 layout.object_atlas[oid] in instance_images):
                 notes.append(f"{mat.name}: not a node material; lightmap not shown")
-    return notes
+    return notes, images
