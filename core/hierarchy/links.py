@@ -318,13 +318,11 @@ def radiance_moments(h, B_surface):
     M = np.zeros((N, N_MOMENTS, C))
     surf = np.flatnonzero(h.kind == SURFACE)
     M[surf] = h.moments[surf][:, :, None] * B_surface[surf][:, None, :]
+    # Clusters are binary: each is the sum of its two children, deepest first.
     for nodes in reversed(h.by_depth()):
         cl = nodes[h.kind[nodes] == CLUSTER]
-        if cl.size == 0:
-            continue
-        ch = h.children[cl]
-        ok = ch >= 0
-        M[cl] = np.einsum("nk,nkmc->nmc", ok.astype(np.float64), M[np.where(ok, ch, 0)])
+        if cl.size:
+            M[cl] = M[h.children[cl, 0]] + M[h.children[cl, 1]]
     return M
 
 

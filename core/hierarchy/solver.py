@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from .links import radiance_moments
-from .tree import CLUSTER, N_MOMENTS, SURFACE, basis, evaluate
+from .tree import CLUSTER, N_MOMENTS, SURFACE, bin_of, evaluate
 
 
 class PushPull:
@@ -31,7 +31,13 @@ class PushPull:
         rcv, src = links.rcv, links.src
         self.surf_src = h.kind[src] == SURFACE
         self.surf_rcv = h.kind[rcv] == SURFACE
-        self.basis_w = basis(links.w)                                  # (L, 10)
+        # Cluster receivers add k X w into the bin of w: three entries of Q per link.
+        cr = np.flatnonzero(~self.surf_rcv)
+        self._cr = cr
+        col = 3 * bin_of(links.w[cr])[:, None] + np.arange(3)[None, :]        # (l, 3)
+        self._q_index = (links.rcv[cr][:, None] * N_MOMENTS + col).reshape(-1)
+        self._q_weight = links.w[cr].reshape(-1)
+        self._sr = np.flatnonzero(self.surf_rcv)
         self.levels = h.by_depth()
         self.leaves = h.leaves()
         self.is_leaf = np.zeros(self.N, bool)
@@ -58,7 +64,7 @@ class PushPull:
         return F_sum
 
     def gather(self, B):
-        """(H_own (N, C), Q_own (N, 10, C)): what each node receives directly over its links."""
+        """(H_own (N, C), Q_own (N, 18, C)): what each node receives directly over its links."""
         h, L = self.h, self.links
         C = B.shape[1]
         X = B[L.src].copy()
@@ -68,16 +74,14 @@ class PushPull:
             X[cs] = np.maximum(evaluate(M[L.src[cs]], -L.w[cs]), 0.0)
         KX = X * L.k[:, None]
         H_own = np.zeros((self.N, C))
-        sr = np.flatnonzero(self.surf_rcv)
+        sr, cr = self._sr, self._cr
         for c in range(C):
             H_own[:, c] = np.bincount(L.rcv[sr], KX[sr, c], minlength=self.N)
         Q_own = np.zeros((self.N, N_MOMENTS, C))
-        cr = np.flatnonzero(~self.surf_rcv)
         if cr.size:
-            contrib = self.basis_w[cr][:, :, None] * KX[cr][:, None, :]   # (l, 10, C)
-            for m in range(N_MOMENTS):
-                for c in range(C):
-                    Q_own[:, m, c] = np.bincount(L.rcv[cr], contrib[:, m, c], minlength=self.N)
+            for c in range(C):
+                Q_own[:, :, c] = np.bincount(self._q_index, self._q_weight * np.repeat(KX[cr, c], 3),
+                                             minlength=self.N * N_MOMENTS).reshape(self.N, N_MOMENTS)
         return H_own, Q_own
 
     def push(self, H_own, Q_own):
