@@ -256,23 +256,10 @@ def _compose(scene, base, groups, leaders, followers, settings, mirrored, sets_i
                         handled.add(member)
                 continue
             lead, member = payload
-            lr, mr = rows(lead), rows(member)
-            ok = base.triangle_atlas[lr] >= 0
-            if member != lead:
-                ok &= scene.valid[mr] & scene.receives_light[mr]
-            src, dst = lr[ok], mr[ok]
-            unit = base.triangle_uv[src]
-            if (member in mirrored) != (lead in mirrored):
-                unit = unit[:, ::-1]
-            tri_uv[dst] = unit * scale + offset
-            tri_atlas[dst] = index
-            if src.size:
-                charts = base.triangle_chart[src]
-                tri_chart[dst] = charts - charts.min() + chart_base
-                chart_base = int(tri_chart[dst].max()) + 1
+            chart_base = _place(scene, base, rows, lead, member, scale, offset, index, mirrored, tri_uv, tri_atlas,
+                                tri_chart, chart_base, regions)
             object_atlas[member] = index
             atlases[index].objects.append(member)
-            regions[member] = np.r_[scale, offset]
             used[member] = used.get(lead, settings.density(lead))
             handled.add(member)
     # Images without duplicates: as the base unwrap made them.
