@@ -54,7 +54,12 @@ cycles-refs: $(VENV)/.installed
 	$(PYV) tools/make_cycles_light_refs.py
 	$(PYV) tools/make_cycles_lightmap_ref.py
 
-bench: $(VENV)/.installed
+# Bench-only wheels (pyoidn for Cycles + OIDN) go into .venv on top of requirements.txt.
+$(VENV)/.bench-installed: $(VENV)/.installed requirements-bench.txt
+	$(VENV)/bin/pip install -q -r requirements-bench.txt
+	touch $@
+
+bench: $(VENV)/.bench-installed
 	$(PYV) bench/bench_core.py --out docs/bench_core.md
 	$(PYV) bench/bench_gather_vs_shoot.py
 	$(PYV) bench/bench_vs_cycles.py

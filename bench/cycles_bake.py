@@ -137,8 +137,10 @@ def bake_diffuse(objects=None, *, uv_map, resolution, samples, blend_path=None, 
     scene : optional bpy scene (default: the context scene).
     with_color : also multiply by the diffuse colour (Cycles' COLOR pass filter).
     passes : the light passes, ("DIRECT", "INDIRECT") by default; one of them alone to split.
-    together : bake all objects in one call when no material is shared between them (one scene
-    sync, as a user baking a selection would); else, or if False, one call per object.
+    together : bake all objects in one ``bpy.ops.object.bake`` call (one scene sync, as a user
+    with every object selected does); a material that several of them share is replaced, for the
+    bake only, by a copy per object (object-linked slot), so each object still writes its own
+    image. False: one call per object (Cycles' scene set-up repeated per call).
     The other settings go to ``configure_cycles``. progress(i, n, names) is called per call.
 
     Returns ``BakeResult``. Materials get a temporary Image Texture node, removed afterwards; the
@@ -175,68 +177,111 @@ def bake_diffuse(objects=None, *, uv_map, resolution, samples, blend_path=None, 
     bake.target = "IMAGE_TEXTURES"
     pass_filter = set(passes) | ({"COLOR"} if with_color else set())
 
-    # One bake call for all objects when no material is shared between them (one scene sync, as
-    # a user would bake); otherwise one call per object, so each writes to its own image.
+    # One bake call for all objects (one scene sync, as a user baking a selection would), or one
+    # call per object if asked.
     view_layer = bpy.context.view_layer
     for ob in obs:
         _ensure_material(ob)
+    groups = [obs] if together else [[ob] for ob in obs]
+    result.settings.update(bake_calls=len(groups))
+    # A material several baked objects share gets a copy per object for the bake, so that each
+    # object's Image Texture node (the bake's target) is its own; undone in the finally below.
+    split = _split_shared_materials(obs) if together else []
+
+    try:
+        for k, group in enumerate(groups):
+            _bake_group(k, groups, group, result, resolution, uv_map, pass_filter, view_layer, progress)
+    finally:
+        _restore_materials(split)
+    return result
+
+
+def _split_shared_materials(obs):
+    """Give every object a private copy of each material it shares with another object in ``obs``.
+
+    The copy goes into an object-linked slot, so the mesh (possibly shared) is untouched. Returns
+    [(slot owner, slot index, old link, copy)] for ``_restore_materials``.
+    """
     owners = {}
     for ob in obs:
         for mat in _bake_materials(ob):
-            owners.setdefault(mat.name, set()).add(ob.name)
-    shared = any(len(v) > 1 for v in owners.values())
-    groups = [[ob] for ob in obs] if (shared or not together) else [obs]
-    result.settings.update(bake_calls=len(groups))
+            owners.setdefault(mat.name, []).append(ob)
+    changed = []
+    for ob in obs:
+        for i, slot in enumerate(ob.material_slots):
+            mat = slot.material
+            if mat is None or mat.node_tree is None or len(owners.get(mat.name, ())) < 2:
+                continue
+            copy = mat.copy()
+            old_link = slot.link
+            slot.link = "OBJECT"
+            slot.material = copy
+            changed.append((ob, i, old_link, copy))
+    return changed
 
-    for k, group in enumerate(groups):
-        if progress is not None:
-            progress(k, len(groups), ", ".join(ob.name for ob in group))
-        images, added, old_active = {}, [], {}
-        try:
-            # A fresh float image per object, pre-filled with a sentinel to find uncovered texels.
-            for ob in group:
-                W, H = _resolution_of(resolution, ob.name)
-                img = bpy.data.images.new(f"__bake_{ob.name}", W, H, alpha=True, float_buffer=True)
-                img.pixels.foreach_set(np.full(W * H * 4, _SENTINEL, np.float32))
-                images[ob.name] = img
-                for mat in _bake_materials(ob):
-                    node = mat.node_tree.nodes.new("ShaderNodeTexImage")
-                    node.image = img
-                    mat.node_tree.nodes.active = node
-                    added.append((mat, node))
-                uv_layers = ob.data.uv_layers
-                old_active[ob.name] = uv_layers.active_index
-                uv_layers.active = uv_layers[uv_map]
 
-            for other in view_layer.objects:
-                other.select_set(False)
-            for ob in group:
-                ob.select_set(True)
-            view_layer.objects.active = group[0]
-            t0 = time.perf_counter()
-            bpy.ops.object.bake(type="DIFFUSE", pass_filter=pass_filter, margin=0,
-                                use_clear=False, target="IMAGE_TEXTURES", uv_layer=uv_map)
-            result.seconds += time.perf_counter() - t0
+def _restore_materials(changed):
+    """Undo ``_split_shared_materials``: slots back to their old link, copies removed."""
+    import bpy
 
-            # Read the texels back (row 0 = bottom), mask the ones the bake never wrote.
-            for ob in group:
-                img = images[ob.name]
-                W, H = img.size
-                px = np.empty(W * H * 4, np.float32)
-                img.pixels.foreach_get(px)
-                px = px.reshape(H, W, 4)[:, :, :3]
-                mask = ~np.all(px == _SENTINEL, axis=2)
-                result.images[ob.name] = np.where(mask[:, :, None], px, 0.0).astype(np.float32)
-                result.masks[ob.name] = mask
-        finally:
-            for mat, node in added:
-                mat.node_tree.nodes.remove(node)
-            for ob in group:
-                if ob.name in old_active:
-                    ob.data.uv_layers.active_index = old_active[ob.name]
-            for img in images.values():
-                bpy.data.images.remove(img)
-    return result
+    for ob, i, old_link, copy in reversed(changed):
+        slot = ob.material_slots[i]
+        slot.material = None
+        slot.link = old_link
+        bpy.data.materials.remove(copy)
+
+
+def _bake_group(k, groups, group, result, resolution, uv_map, pass_filter, view_layer, progress):
+    """One ``bpy.ops.object.bake`` call over the objects of ``group``; texels into ``result``."""
+    import bpy
+
+    if progress is not None:
+        progress(k, len(groups), ", ".join(ob.name for ob in group))
+    images, added, old_active = {}, [], {}
+    try:
+        # A fresh float image per object, pre-filled with a sentinel to find uncovered texels.
+        for ob in group:
+            W, H = _resolution_of(resolution, ob.name)
+            img = bpy.data.images.new(f"__bake_{ob.name}", W, H, alpha=True, float_buffer=True)
+            img.pixels.foreach_set(np.full(W * H * 4, _SENTINEL, np.float32))
+            images[ob.name] = img
+            for mat in _bake_materials(ob):
+                node = mat.node_tree.nodes.new("ShaderNodeTexImage")
+                node.image = img
+                mat.node_tree.nodes.active = node
+                added.append((mat, node))
+            uv_layers = ob.data.uv_layers
+            old_active[ob.name] = uv_layers.active_index
+            uv_layers.active = uv_layers[uv_map]
+
+        for other in view_layer.objects:
+            other.select_set(False)
+        for ob in group:
+            ob.select_set(True)
+        view_layer.objects.active = group[0]
+        t0 = time.perf_counter()
+        bpy.ops.object.bake(type="DIFFUSE", pass_filter=pass_filter, margin=0,
+                            use_clear=False, target="IMAGE_TEXTURES", uv_layer=uv_map)
+        result.seconds += time.perf_counter() - t0
+
+        # Read the texels back (row 0 = bottom), mask the ones the bake never wrote.
+        for ob in group:
+            img = images[ob.name]
+            W, H = img.size
+            px = np.empty(W * H * 4, np.float32)
+            img.pixels.foreach_get(px)
+            px = px.reshape(H, W, 4)[:, :, :3]
+            mask = ~np.all(px == _SENTINEL, axis=2)
+            result.images[ob.name] = np.where(mask[:, :, None], px, 0.0).astype(np.float32)
+            result.masks[ob.name] = mask
+    finally:
+        for mat, node in added:
+            mat.node_tree.nodes.remove(node)
+        for ob in group:
+            if ob.name in old_active:
+                ob.data.uv_layers.active_index = old_active[ob.name]
+        for img in images.values():
+            bpy.data.images.remove(img)
 
 
 def bake_two_seeds(objects, *, uv_map, resolution, samples, threads, progress=None, log=None):

@@ -90,3 +90,52 @@ def object_errors(test: dict, ref: dict, masks: dict, areas: dict | None = None)
         report.median = float(np.median(errs))
         report.area_weighted = float(np.sum(w * errs) / np.sum(w))
     return report
+
+
+def texel_relative_errors(test, ref, mask, floor=0.01) -> np.ndarray:
+    """Per-texel relative error |t - r| / r of the RGB means, over ``mask``'s texels.
+
+    test, ref : (H, W, C) float. mask : (H, W) bool. floor : the denominator is at least this
+    fraction of the reference's mean over the mask, so a black reference texel (a surface hidden
+    from every light) gives a large but finite error. Returns (N,) float64, N = mask.sum().
+    """
+    t = np.asarray(test, np.float64)[mask].mean(axis=-1)
+    r = np.asarray(ref, np.float64)[mask].mean(axis=-1)
+    if r.size == 0:
+        return np.zeros(0)
+    denom = np.maximum(r, floor * max(float(r.mean()), 1e-30))
+    return np.abs(t - r) / denom
+
+
+def robust_errors(test: dict, ref: dict, masks: dict, floor=0.01) -> dict:
+    """The robust figure over a scene: median and 95th percentile of per-texel relative error.
+
+    Pools every compared texel of every object (at one texel density a texel stands for the same
+    area everywhere, so this is area-weighted). Returns dict(texel_median, texel_p95, texels).
+    """
+    rel = [texel_relative_errors(test[n], ref[n], masks[n], floor) for n in ref]
+    rel = np.concatenate(rel) if rel else np.zeros(0)
+    if rel.size == 0:
+        return dict(texel_median=float("nan"), texel_p95=float("nan"), texels=0)
+    return dict(texel_median=float(np.median(rel)), texel_p95=float(np.percentile(rel, 95)),
+                texels=int(rel.size))
+
+
+def squared_error_maps(test: dict, ref: dict, masks: dict) -> dict:
+    """Per object, each texel's share of the metric: sum over channels of (t - r)^2 divided by
+    (C x texels x the reference's mean^2), so the map sums to the object's relative RMSE squared.
+
+    Returns name -> (H, W) float64, 0 outside the mask.
+    """
+    out = {}
+    for n in ref:
+        m = np.asarray(masks[n], bool)
+        t = np.asarray(test[n], np.float64)
+        r = np.asarray(ref[n], np.float64)
+        sq = np.zeros(m.shape)
+        if m.any():
+            mean = r[m].mean()
+            if mean > 0:
+                sq[m] = ((t[m] - r[m]) ** 2).sum(axis=-1) / (r.shape[-1] * m.sum() * mean ** 2)
+        out[n] = sq
+    return out
