@@ -1,29 +1,39 @@
-"""Speed against error: our lightmap bake and Cycles' bake on the same lightmap layout (bpy module).
+"""Speed against error: our lightmap bake, Cycles' bake and Cycles + OIDN on the same layout (bpy module).
 
-For each sample scene: open its .blend, export it to a core.Scene (radiosity_addon.export),
-unwrap it once with core.lightmap (one atlas per object), write that layout into every object as
-the UV map "BenchLightmap", then
+For each scene: open its .blend (the office is generated first by sample_blends/make_office.py),
+export it to a core.Scene (radiosity_addon.export), unwrap it once with core.lightmap (one atlas
+per object), write that layout into every object as the UV map "BenchLightmap", then
   * bake a Cycles reference (DIFFUSE, Direct + Indirect, clamping and adaptive sampling off,
     64 bounces, ``ref_spp`` samples, seed 0) and check its own error with a second, independent
     bake at ref_spp / 4 (seed 2): with independent noise, err(N/4 vs N)^2 = e_{N/4}^2 + e_N^2 =
     5 e_N^2, so the reference's own error is e_N = err / sqrt(5);
-  * sweep Cycles' sample count (seed 1; same settings) and our quality presets (core.solve +
-    core.lightmap.bake_lightmaps on the same layout, LIGHT values), recording seconds and the
-    error of bench.metrics (per object relative RMSE, median and area-weighted mean).
-Seconds: Cycles' = the bake calls only (bench.cycles_bake); ours = solve + lightmap bake (the
+  * time Cycles' per-call set-up: a 1-spp bake of every object in one call (after one warm-up
+    call, which also pays the process's one-time start), and the same as one call per object;
+  * sweep Cycles' sample count (seed 1; same settings; every object in ONE bake call, as a user
+    with all objects selected bakes), and each of those bakes denoised by Open Image Denoise's
+    RTLightmap filter (bench/denoise.py: each image whole, uncovered texels filled outward first,
+    masked back; the denoise time is added to the bake's);
+  * our quality presets (core.solve + core.lightmap.bake_lightmaps on the same layout, LIGHT);
+recording seconds and the errors of bench.metrics: per object relative RMSE (median and
+area-weighted mean over objects), the per-texel relative error pooled over the scene (median and
+95th percentile) and where the squared error sits (the objects holding most of it; the texels
+holding half of each one's).
+Seconds: Cycles' = the bake call only (bench.cycles_bake); ours = solve + lightmap bake (the
 unwrap is shared, its time reported apart); points under 10 s are the median of 3 runs. Both on
-the same 2-core machine, 2 threads.
+the same 2-core machine, 2 threads. Headlines are against the better of raw and denoised Cycles.
 
-References (not the sweep points, which are timed afresh) are cached in bench/cache/ (keyed by scene, density, samples, seed, Blender version).
+References (not the sweep points, which are timed afresh) are cached in bench/cache/ (keyed by
+scene, density, samples, seed, Blender version and a hash of the scene's source file).
 Results go to bench/cache/results_<scene>.json; ``--report`` (or the end of a full run) writes
-docs/benchmarks.md and docs/speed_vs_error.png from every results file present.
+docs/benchmarks.md and docs/speed_vs_error.png from every results file present; ``--pictures``
+writes docs/lightmap_crops.png (the same crop from ours, Cycles, Cycles + OIDN, the reference).
 
 Usage:
     .venv/bin/python bench/bench_vs_cycles.py                       # every scene, full sweep
     .venv/bin/python bench/bench_vs_cycles.py cornell_box --quick   # fewer points
     .venv/bin/python bench/bench_vs_cycles.py cornell_box --reference-only
     .venv/bin/python bench/bench_vs_cycles.py cornell_box --resume   # run only missing points
-    .venv/bin/python bench/bench_vs_cycles.py --report
+    .venv/bin/python bench/bench_vs_cycles.py --report [--pictures]
 """
 
 from __future__ import annotations
@@ -43,7 +53,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench.metrics import object_errors, relative_rmse  # noqa: E402
+from bench.metrics import object_errors, robust_errors, squared_error_maps  # noqa: E402
 
 CACHE = ROOT / "bench" / "cache"
 DOCS = ROOT / "docs"
@@ -66,7 +76,19 @@ SCENES = {
     "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
                           ref_spp=4096, cycles_spp=[16, 64, 256],
                           ours=["PREVIEW", "MEDIUM"]),
+    # The furnished office at N = 2 (2 x 2 desk clusters), generated into the cache on first use.
+    "office_2": dict(blend="bench/cache/office_2.blend", texels_per_meter=8.0,
+                     generate=["sample_blends/make_office.py", "--n", "2", "--out"],
+                     source="sample_blends/make_office.py",
+                     ref_spp=8192, cycles_spp=[16, 64, 256, 1024],
+                     ours=["PREVIEW", "MEDIUM"]),
 }
+
+# The picture (--pictures): per row, a scene, an object and a crop of its lightmap (row and column
+# ranges in texels, row 0 at the bottom; None = the whole image) showing a contact shadow and a
+# chart seam; ours at ``quality``, Cycles at the sweep point nearest to ours in time.
+PICTURE = [dict(scene="cornell_box", object="Floor", crop=None, quality="PREVIEW"),
+           dict(scene="cornell_box", object="TallBox", crop=None, quality="PREVIEW")]
 
 
 def log(msg):
@@ -92,9 +114,18 @@ def prepare(name):
     from radiosity_addon import export
 
     cfg = SCENES[name]
-    bpy.ops.wm.open_mainfile(filepath=str(ROOT / cfg["blend"]))
+    blend = ROOT / cfg["blend"]
+    if not blend.exists() and cfg.get("generate"):
+        # A generated scene: run its generator in its own process (it builds a fresh file).
+        import subprocess
+        blend.parent.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, str(ROOT / cfg["generate"][0]), *cfg["generate"][1:], str(blend)]
+        log(f"{name}: generating {blend.name}: {' '.join(cmd[1:])}")
+        subprocess.run(cmd, check=True, cwd=str(ROOT))
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
     p = Prepared()
     p.name = name
+    p.source_hash = source_hash(name)
     p.scene, p.info = export.export_scene(bpy.context)
     names = [o.name for o in p.info.objects]
     p.lm_settings = lm.LightmapSettings(texels_per_meter=cfg["texels_per_meter"], shared_atlas=False,
@@ -127,22 +158,57 @@ def prepare(name):
         p.resolution[o.name] = (atlas.width, atlas.height)
         mask = (p.scene.object_id == oid) & p.scene.valid
         p.areas[o.name] = float(p.scene.areas[mask].sum())
+    p.texel_position = texel_positions(p)
+    finite = {n: np.all(np.isfinite(v), axis=2) for n, v in p.texel_position.items()}
+    p.all_positions = np.concatenate([v[finite[n]] for n, v in p.texel_position.items()])
+    p.all_position_name = np.concatenate([np.full(int(finite[n].sum()), n, dtype=object)
+                                          for n in p.texel_position])
     log(f"{name}: {p.scene.T} triangles, {len(p.objects)} objects baked "
         f"({sum(w * h for w, h in p.resolution.values())} texels), skipped {p.skipped or 'none'}, "
         f"unwrap {p.unwrap_seconds:.2f} s")
     return p
 
 
+def source_hash(name):
+    """First 10 hex digits of the SHA-1 of the file a scene comes from (its .blend, or for a
+    generated scene its generator script): part of every cache key, so an edited scene is re-baked."""
+    import hashlib
+    cfg = SCENES[name]
+    return hashlib.sha1((ROOT / cfg.get("source", cfg["blend"])).read_bytes()).hexdigest()[:10]
+
+
+def texel_positions(p):
+    """{object name: (H, W, 3) float} world position of each texel (mean of its bake samples,
+    core.lightmap.rasterize as our bake samples it); NaN where the object's charts do not reach."""
+    from core import lightmap as lm
+
+    out = {}
+    for oid, name in p.objects.items():
+        ai = p.layout.object_atlas[oid]
+        W, H = p.resolution[name]
+        smp = lm.rasterize(p.scene, p.layout, ai, supersample=2, footprint=0.5, centre_triangle=True)
+        n = np.bincount(smp.texel, minlength=W * H).astype(float)
+        pos = np.stack([np.bincount(smp.texel, smp.position[:, k], minlength=W * H) for k in range(3)], axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pos = pos / n[:, None]
+        pos[n == 0] = np.nan
+        out[name] = pos.reshape(H, W, 3)
+    return out
+
+
 # ---------------------------------------------------------------- Cycles
 
-def cycles_bake(p, spp, seed, cache=True):
-    """Cycles' bake of the prepared scene: (images, masks, seconds), cached on disk if ``cache``."""
+def cycles_bake(p, spp, seed, cache=True, together=True):
+    """Cycles' bake of the prepared scene: (images, masks, seconds), cached on disk if ``cache``.
+
+    together : every object in one bake call (False: one call per object, for the set-up figure).
+    """
     import bpy
     from bench.cycles_bake import bake_diffuse
 
     cfg = SCENES[p.name]
     key = (f"{p.name}_tpm{cfg['texels_per_meter']:g}_spp{spp}_seed{seed}_"
-           f"b{BOUNCES}_{bpy.app.version_string.replace(' ', '')}")
+           f"b{BOUNCES}_{bpy.app.version_string.replace(' ', '')}_{p.source_hash}")
     path = CACHE / f"cycles_{key}.npz"
     if cache and path.exists():
         d = np.load(path, allow_pickle=False)
@@ -151,7 +217,7 @@ def cycles_bake(p, spp, seed, cache=True):
                 {n: d[f"mask_{i}"] for i, n in enumerate(names)}, float(d["seconds"]))
     names = list(p.objects.values())
     res = bake_diffuse(names, uv_map=UV_NAME, resolution=p.resolution, samples=spp, seed=seed,
-                       max_bounces=BOUNCES, diffuse_bounces=BOUNCES, threads=2)
+                       max_bounces=BOUNCES, diffuse_bounces=BOUNCES, threads=2, together=together)
     if not cache:
         return res.images, res.masks, res.seconds
     CACHE.mkdir(parents=True, exist_ok=True)
@@ -198,14 +264,96 @@ def errors(p, images, masks, ref_images, ref_masks):
     return object_errors(images, ref_images, both, areas=p.areas)
 
 
+def measure(p, images, masks, ref_images, ref_masks):
+    """Every figure of one bake against the reference, as a dict for the results file:
+    error_median, error_area, per_object, mean_ratio (bench.metrics.object_errors), texel_median,
+    texel_p95 (bench.metrics.robust_errors) and regions (``regions``)."""
+    both = {n: ref_masks[n] & masks[n] for n in ref_images}
+    e = object_errors(images, ref_images, both, areas=p.areas)
+    rob = robust_errors(images, ref_images, both)
+    return dict(error_median=e.median, error_area=e.area_weighted, per_object=e.per_object,
+                mean_ratio=e.mean_ratio, texel_median=rob["texel_median"], texel_p95=rob["texel_p95"],
+                regions=regions(p, images, both, ref_images))
+
+
+def regions(p, images, masks, ref_images, max_objects=3, cover=0.8):
+    """Where the squared error sits: the objects holding most of the scene's squared relative error
+    (each texel's (test - ref)^2 over its object's reference mean^2, summed over texels: so an
+    object's total is its relative RMSE^2 x its texels), until ``cover`` of it or ``max_objects``;
+    for each, the fewest texels holding half of its own squared error, their centre and extent in
+    metres and the nearest other object there.
+
+    Returns [dict(object, share, half_fraction, half_texels, texels, centre (3,), extent (3,),
+    near, near_distance)], largest share first.
+    """
+    maps = squared_error_maps(images, ref_images, masks)
+    totals = {n: float(maps[n].sum() * masks[n].sum()) for n in maps}
+    scene_total = sum(totals.values())
+    if not scene_total > 0:
+        return []
+    out, covered = [], 0.0
+    for name in sorted(totals, key=lambda n: -totals[n]):
+        if len(out) >= max_objects or covered >= cover:
+            break
+        m = masks[name]
+        flat = maps[name][m]
+        order = np.argsort(-flat)
+        csum = np.cumsum(flat[order])
+        n_half = int(np.searchsorted(csum, 0.5 * csum[-1]) + 1)
+        pos = p.texel_position[name][m][order[:n_half]]
+        pos = pos[np.all(np.isfinite(pos), axis=1)]
+        entry = dict(object=name, share=totals[name] / scene_total, half_texels=n_half,
+                     texels=int(m.sum()), half_fraction=n_half / max(int(m.sum()), 1))
+        if len(pos):
+            centre = pos.mean(axis=0)
+            near, dist = nearest_other(p, name, pos[:64])
+            entry.update(centre=centre.tolist(), extent=(pos.max(axis=0) - pos.min(axis=0)).tolist(),
+                         near=near, near_distance=dist)
+        out.append(entry)
+        covered += entry["share"]
+    return out
+
+
+def nearest_other(p, name, points):
+    """(name, metres): the other baked object whose texels come nearest to any of ``points``
+    (P, 3); (None, nan) if there is none."""
+    others = p.all_position_name != name
+    if not others.any() or not len(points):
+        return None, float("nan")
+    pos, names = p.all_positions[others], p.all_position_name[others]
+    best, best_d = None, float("inf")
+    for lo in range(0, len(pos), 20000):
+        d = np.linalg.norm(pos[None, lo:lo + 20000] - points[:, None], axis=2).min(axis=0)
+        k = int(np.argmin(d))
+        if d[k] < best_d:
+            best, best_d = str(names[lo + k]), float(d[k])
+    return best, best_d
+
+
+def cycles_setup(p):
+    """Cycles' per-call set-up, estimated as the time of a 1-spp bake (the path tracing of one
+    sample per texel is a small part of it): one warm-up call first (the process's first bake also
+    loads the kernels), then the median of REPEATS 1-spp bakes of every object in one call, and
+    of REPEATS 1-spp bakes as one call per object (what the per-object timing used to pay)."""
+    cold = cycles_bake(p, 1, seed=1, cache=False)[2]
+    one = [cycles_bake(p, 1, seed=1, cache=False)[2] for _ in range(REPEATS)]
+    per = [cycles_bake(p, 1, seed=1, cache=False, together=False)[2] for _ in range(REPEATS)]
+    return dict(first_call=cold, one_call=float(np.median(one)), one_call_runs=one,
+                per_object_calls=float(np.median(per)), per_object_runs=per, calls=len(p.objects),
+                load=os.getloadavg()[0])
+
+
 # ---------------------------------------------------------------- the run
 
 def run_scene(name, quick=False, reference_only=False, resume=False):
-    """Run one scene's reference, Cycles sweep and our presets; save results after every point.
+    """Run one scene's reference, Cycles sweep (raw and denoised) and our presets; save results
+    after every point.
 
     resume : keep the points of an earlier (partial) results file of this scene and run only the
     missing ones (the machine is shared and some points take minutes).
     """
+    from bench.denoise import denoise_all
+
     cfg = SCENES[name]
     path = CACHE / f"results_{name}.json"
     earlier = json.loads(path.read_text()) if (resume and path.exists()) else {}
@@ -213,7 +361,11 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
     out = dict(scene=name, blend=cfg["blend"], texels_per_meter=cfg["texels_per_meter"],
                objects=list(p.objects.values()), skipped=p.skipped, areas=p.areas,
                texels=int(sum(w * h for w, h in p.resolution.values())),
-               triangles=int(p.scene.T), unwrap_seconds=p.unwrap_seconds, machine=machine())
+               triangles=int(p.scene.T), unwrap_seconds=p.unwrap_seconds, machine=machine(),
+               source_hash=p.source_hash)
+    if earlier.get("source_hash") not in (None, p.source_hash):
+        log(f"{name}: the scene changed since the earlier results; running every point again")
+        earlier = {}
 
     # The reference and its own error, from an independent bake at a quarter of its samples.
     N = cfg["ref_spp"]
@@ -221,12 +373,15 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
     ref_img, ref_mask, ref_s = cycles_bake(p, N, seed=0)
     log(f"{name}: reference check {N // 4} spp")
     chk_img, chk_mask, chk_s = cycles_bake(p, N // 4, seed=2)
-    chk = errors(p, chk_img, chk_mask, ref_img, ref_mask)
+    chk = measure(p, chk_img, chk_mask, ref_img, ref_mask)
+    s5 = math.sqrt(5)
     out["reference"] = dict(spp=N, seconds=ref_s, check_spp=N // 4, check_seconds=chk_s,
-                            check_error_median=chk.median, check_error_area=chk.area_weighted,
-                            own_error_median=chk.median / math.sqrt(5),
-                            own_error_area=chk.area_weighted / math.sqrt(5))
-    log(f"{name}: reference {ref_s:.1f} s; its own error ~{100 * chk.median / math.sqrt(5):.2f}% (median)")
+                            check_error_median=chk["error_median"], check_error_area=chk["error_area"],
+                            own_error_median=chk["error_median"] / s5,
+                            own_error_area=chk["error_area"] / s5,
+                            own_texel_median=chk["texel_median"] / s5, own_texel_p95=chk["texel_p95"] / s5,
+                            check_per_object=chk["per_object"])
+    log(f"{name}: reference {ref_s:.1f} s; its own error ~{100 * chk['error_median'] / s5:.2f}% (median)")
     if reference_only:
         return out
 
@@ -235,21 +390,45 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
         out["partial"] = partial
         path.write_text(json.dumps(out, indent=1) + "\n")
 
-    # Cycles' sample-count sweep (seed 1: independent of the reference's noise).
-    out["cycles"] = []
+    # Cycles' per-call set-up (also warms the process up before the timed sweep).
+    if "cycles_setup" in earlier:
+        out["cycles_setup"] = earlier["cycles_setup"]
+    else:
+        out["cycles_setup"] = cycles_setup(p)
+        log(f"{name}: Cycles set-up (1-spp bake): one call {out['cycles_setup']['one_call']:.2f} s, "
+            f"{len(p.objects)} calls {out['cycles_setup']['per_object_calls']:.2f} s")
+        save()
+
+    # Cycles' sample-count sweep (seed 1: independent of the reference's noise), each bake also
+    # denoised by OIDN's RTLightmap filter.
+    out["cycles"], out["cycles_oidn"] = [], []
     done = {r["spp"]: r for r in earlier.get("cycles", [])}
+    done_dn = {r["spp"]: r for r in earlier.get("cycles_oidn", [])}
     for spp in (cfg["cycles_spp"][:3] if quick else cfg["cycles_spp"]):
-        if spp in done:
+        if spp in done and spp in done_dn:
             out["cycles"].append(done[spp])
+            out["cycles_oidn"].append(done_dn[spp])
             continue
         img, mask, secs = cycles_bake(p, spp, seed=1, cache=False)    # timed afresh every run
         secs, runs = _repeated(secs, lambda: cycles_bake(p, spp, seed=1, cache=False)[2])
-        e = errors(p, img, mask, ref_img, ref_mask)
-        out["cycles"].append(dict(spp=spp, seconds=secs, runs=runs, error_median=e.median,
-                                  error_area=e.area_weighted, per_object=e.per_object,
-                                  mean_ratio=e.mean_ratio, load=os.getloadavg()[0]))
-        log(f"{name}: Cycles {spp:6d} spp {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
-            f"area {100 * e.area_weighted:6.2f}%")
+        # Kept for --pictures (bench/cache, not committed).
+        np.savez_compressed(CACHE / f"sweep_{name}_spp{spp}_{p.source_hash}.npz", names=np.array(list(img)),
+                            **{f"img_{i}": img[n] for i, n in enumerate(img)},
+                            **{f"mask_{i}": mask[n] for i, n in enumerate(img)})
+        e = measure(p, img, mask, ref_img, ref_mask)
+        out["cycles"].append(dict(spp=spp, seconds=secs, runs=runs, load=os.getloadavg()[0], **e))
+        log(f"{name}: Cycles {spp:6d} spp {secs:8.2f} s  error median {100 * e['error_median']:6.2f}%  "
+            f"area {100 * e['error_area']:6.2f}%  texel median/p95 {100 * e['texel_median']:.1f}/"
+            f"{100 * e['texel_p95']:.1f}%")
+        dn, dn_s = denoise_all(img, mask)
+        dn_runs = [dn_s] + [denoise_all(img, mask)[1] for _ in range(REPEATS - 1)]
+        dn_s = float(np.median(dn_runs))
+        e = measure(p, dn, mask, ref_img, ref_mask)
+        out["cycles_oidn"].append(dict(spp=spp, seconds=secs + dn_s, bake_seconds=secs, denoise_seconds=dn_s,
+                                       denoise_runs=dn_runs, load=os.getloadavg()[0], **e))
+        log(f"{name}: Cycles {spp:6d} spp + OIDN {secs + dn_s:8.2f} s (denoise {dn_s:.2f} s)  error median "
+            f"{100 * e['error_median']:6.2f}%  area {100 * e['error_area']:6.2f}%  texel median/p95 "
+            f"{100 * e['texel_median']:.1f}/{100 * e['texel_p95']:.1f}%")
         save()
 
     # Our presets on the same layout.
@@ -261,16 +440,16 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
             continue
         img, mask, secs, stats = ours_bake(p, quality)
         secs, runs = _repeated(secs, lambda: ours_bake(p, quality)[2])
-        e = errors(p, img, mask, ref_img, ref_mask)
+        e = measure(p, img, mask, ref_img, ref_mask)
         # Keep our images beside the reference's for diagnosis (bench/cache, not committed).
         np.savez_compressed(CACHE / f"ours_{name}_{quality}.npz", names=np.array(list(img)),
                             **{f"img_{i}": img[n] for i, n in enumerate(img)},
                             **{f"mask_{i}": mask[n] for i, n in enumerate(img)})
-        out["ours"].append(dict(quality=quality, seconds=secs, runs=runs, error_median=e.median,
-                                error_area=e.area_weighted, per_object=e.per_object,
-                                mean_ratio=e.mean_ratio, load=os.getloadavg()[0], **stats))
-        log(f"{name}: ours {quality:10s} {secs:8.2f} s  error median {100 * e.median:6.2f}%  "
-            f"area {100 * e.area_weighted:6.2f}%  ({stats['elements']} elements)")
+        out["ours"].append(dict(quality=quality, seconds=secs, runs=runs, load=os.getloadavg()[0],
+                                **e, **stats))
+        log(f"{name}: ours {quality:10s} {secs:8.2f} s  error median {100 * e['error_median']:6.2f}%  "
+            f"area {100 * e['error_area']:6.2f}%  texel median/p95 {100 * e['texel_median']:.1f}/"
+            f"{100 * e['texel_p95']:.1f}%  ({stats['elements']} elements)")
         save()
     save(partial=False)
     return out
@@ -301,101 +480,200 @@ def _cpu_name():
 
 # ---------------------------------------------------------------- the report
 
-def _interp_log(xs, ys, x):
-    """log-log interpolation of y at x along a curve (xs increasing); None outside its range."""
-    xs, ys = np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float))
-    lx = math.log(x)
-    if lx < xs.min() or lx > xs.max():
-        return None
-    order = np.argsort(xs)
-    return float(math.exp(np.interp(lx, xs[order], ys[order])))
+class Curve:
+    """One Cycles baker's error against seconds (raw or + OIDN), from its sweep points.
+
+    The curve is the lower envelope (a user takes fewer samples when they are as good), read
+    by log-log interpolation between measured points; beyond them, a power-law fit: towards
+    lower error through the last (up to) 3 envelope points whose error is at least 3x the
+    reference's own, towards less time through all such points. A fit flatter than error ~
+    seconds^-0.05 does not extrapolate (the error is taken as not reachable).
+    """
+
+    def __init__(self, rows, floor):
+        rows = sorted((r for r in rows if r["seconds"] > 0 and r["error_median"] > 0), key=lambda r: r["seconds"])
+        self.s = np.array([r["seconds"] for r in rows])
+        self.e = np.minimum.accumulate(np.array([r["error_median"] for r in rows])) if rows else np.zeros(0)
+        ok = self.e >= floor
+        self.tail = self._fit(self.s[ok][-3:], self.e[ok][-3:])
+        self.head = self._fit(self.s[ok], self.e[ok])
+
+    @staticmethod
+    def _fit(s, e):
+        if len(s) < 2:
+            return None
+        slope, icpt = np.polyfit(np.log(s), np.log(e), 1)
+        return (float(slope), float(icpt)) if slope < -0.05 else None
+
+    def seconds_for(self, err):
+        """(seconds to reach ``err``, extrapolated?); (inf, True) when not reachable."""
+        s, e = self.s, self.e
+        if not len(s):
+            return float("inf"), True
+        if err >= e[0]:
+            if self.head is None or err == e[0]:
+                return float(s[0]), err != e[0]
+            slope, icpt = self.head
+            return min(float(s[0]), math.exp((math.log(err) - icpt) / slope)), True
+        if err >= e[-1]:
+            i = int(np.argmax(e <= err))
+            x0, x1, y0, y1 = np.log(s[i - 1]), np.log(s[i]), np.log(e[i - 1]), np.log(e[i])
+            f = 0.0 if y1 == y0 else (math.log(err) - y0) / (y1 - y0)
+            return float(math.exp(x0 + f * (x1 - x0))), False
+        if self.tail is None:
+            return float("inf"), True
+        slope, icpt = self.tail
+        return max(float(s[-1]), math.exp((math.log(err) - icpt) / slope)), True
+
+    def error_at(self, sec):
+        """(error in ``sec`` seconds, extrapolated?)."""
+        s, e = self.s, self.e
+        if not len(s):
+            return float("inf"), True
+        if sec < s[0]:
+            if self.head is None:
+                return float(e[0]), True
+            slope, icpt = self.head
+            return max(float(e[0]), math.exp(icpt + slope * math.log(sec))), True
+        if sec <= s[-1]:
+            return float(math.exp(np.interp(math.log(sec), np.log(s), np.log(e)))), False
+        if self.tail is None:
+            return float(e[-1]), True
+        slope, icpt = self.tail
+        return min(float(e[-1]), math.exp(icpt + slope * math.log(sec))), True
 
 
 def headline(res, target=0.05):
-    """Speed-up at equal error and error ratio at equal time, against a fit of Cycles' sweep.
+    """Speed-up at equal error and error ratio at equal time, against the better of raw Cycles
+    and Cycles + OIDN (each a ``Curve``) at each of our points.
 
-    Cycles' error falls like a power of its seconds (1/sqrt(spp) for Monte Carlo); the fit uses
-    its sweep points whose error is at least 3x the reference's own (closer ones measure the
-    reference). For each of our points: Cycles' seconds to reach our error / our seconds, and
-    Cycles' error at our seconds / our error. ``target``: the same at a fixed error (5%), using
-    our fastest point at or below it.
+    For each of our points: the seconds each Cycles curve needs for our error (the smaller is the
+    comparison) and each curve's error in our seconds (the smaller is the comparison).
+    ``target``: the same at a fixed error (5%), for our fastest point at or below it.
     """
-    cyc = sorted(res.get("cycles", []), key=lambda r: r["seconds"])
     ours = sorted(res.get("ours", []), key=lambda r: r["seconds"])
     floor = 3.0 * res.get("reference", {}).get("own_error_median", 0.0)
-    fit_pts = [r for r in cyc if r["error_median"] >= floor and r["seconds"] > 0]
-    if len(fit_pts) < 2 or not ours:
+    curves = {"Cycles": Curve(res.get("cycles", []), floor),
+              "Cycles + OIDN": Curve(res.get("cycles_oidn", []), floor)}
+    curves = {k: c for k, c in curves.items() if len(c.s)}
+    if not curves or not ours:
         return {}
-    cs = np.log([r["seconds"] for r in fit_pts])
-    ce = np.log([r["error_median"] for r in fit_pts])
-    slope, icpt = np.polyfit(cs, ce, 1)
 
-    def cycles_seconds(err):
-        return math.exp((math.log(err) - icpt) / slope)
+    def best_seconds(err):
+        got = {k: c.seconds_for(err) for k, c in curves.items()}
+        k = min(got, key=lambda k: got[k][0])
+        return k, got[k][0], got[k][1], {n: v[0] for n, v in got.items()}
 
-    def cycles_error(sec):
-        return math.exp(icpt + slope * math.log(sec))
+    def best_error(sec):
+        got = {k: c.error_at(sec) for k, c in curves.items()}
+        k = min(got, key=lambda k: got[k][0])
+        return k, got[k][0], got[k][1], {n: v[0] for n, v in got.items()}
 
-    out = dict(cycles_fit_slope=float(slope), cycles_fit_points=len(fit_pts))
-    s_lo, s_hi = math.exp(cs.min()), math.exp(cs.max())
-    e_lo, e_hi = math.exp(ce.min()), math.exp(ce.max())
+    out = {}
     ok = [r for r in ours if r["error_median"] <= target]
     if ok:
         best = min(ok, key=lambda r: r["seconds"])
-        out.update(target=target, ours_quality_at_target=best["quality"],
-                   ours_seconds_at_target=best["seconds"], cycles_seconds_at_target=cycles_seconds(target),
-                   speedup_at_target=cycles_seconds(target) / best["seconds"])
-    out["points"] = [
-        dict(quality=r["quality"], seconds=r["seconds"], ours=r["error_median"],
-             cycles_seconds_same_error=cycles_seconds(r["error_median"]),
-             speedup=cycles_seconds(r["error_median"]) / r["seconds"],
-             cycles_error_same_time=cycles_error(r["seconds"]),
-             error_ratio=cycles_error(r["seconds"]) / r["error_median"],
-             extrapolated_seconds=not (e_lo <= r["error_median"] <= e_hi),
-             extrapolated_error=not (s_lo <= r["seconds"] <= s_hi),
-             below_reference=cycles_error(r["seconds"]) < floor)
-        for r in ours if r["error_median"] > 0]
+        k, cs, xs, each = best_seconds(target)
+        out.update(target=target, ours_quality_at_target=best["quality"], ours_seconds_at_target=best["seconds"],
+                   cycles_at_target=k, cycles_seconds_at_target=cs, extrapolated_at_target=xs,
+                   each_at_target=each, speedup_at_target=cs / best["seconds"])
+    out["points"] = []
+    for r in ours:
+        if not r["error_median"] > 0:
+            continue
+        ks, cs, xs, each_s = best_seconds(r["error_median"])
+        ke, ce, xe, each_e = best_error(r["seconds"])
+        out["points"].append(dict(
+            quality=r["quality"], seconds=r["seconds"], ours=r["error_median"],
+            cycles_same_error=ks, cycles_seconds_same_error=cs, extrapolated_seconds=xs, each_seconds=each_s,
+            speedup=cs / r["seconds"],
+            cycles_same_time=ke, cycles_error_same_time=ce, extrapolated_error=xe, each_error=each_e,
+            error_ratio=ce / r["error_median"], below_reference=ce < floor))
     return out
 
 
-def write_report(results):
-    """docs/benchmarks.md and docs/speed_vs_error.png from the results dicts."""
+SCENE_COLOURS = dict(cornell_box="C0", sun_room="C1", computer_room="C2", office_2="C3")
+
+
+def _plot(results, path):
+    """docs/speed_vs_error.png: one panel per scene, ours and both Cycles curves, log-log."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
-    DOCS.mkdir(exist_ok=True)
-    fig, ax = plt.subplots(figsize=(7, 5), dpi=120)
-    colours = dict(cornell_box="C0", sun_room="C1", computer_room="C2")
-    for res in results:
-        c = colours.get(res["scene"], None)
-        if res.get("cycles"):
-            cyc = sorted(res["cycles"], key=lambda r: r["seconds"])
-            ax.loglog([r["seconds"] for r in cyc], [100 * r["error_median"] for r in cyc], "s--",
-                      color=c, label=f"Cycles, {res['scene']}")
-        if res.get("ours"):
-            ours = sorted(res["ours"], key=lambda r: r["seconds"])
+    n = max(len(results), 1)
+    cols = 2 if n > 1 else 1
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.9 * rows), dpi=100, squeeze=False)
+    for ax, res in zip(axes.flat, results):
+        c = SCENE_COLOURS.get(res["scene"], "C4")
+        for key, style, label in (("cycles", "s--", "Cycles"), ("cycles_oidn", "^-.", "Cycles + OIDN")):
+            pts = sorted(res.get(key, []), key=lambda r: r["seconds"])
+            if pts:
+                ax.loglog([r["seconds"] for r in pts], [100 * r["error_median"] for r in pts], style,
+                          color="0.35" if key == "cycles" else "C1", label=label, ms=4)
+                for r in pts:
+                    ax.annotate(str(r["spp"]), (r["seconds"], 100 * r["error_median"]), fontsize=6,
+                                xytext=(2, -8), textcoords="offset points", color="0.4")
+        ours = sorted(res.get("ours", []), key=lambda r: r["seconds"])
+        if ours:
             ax.loglog([r["seconds"] for r in ours], [100 * r["error_median"] for r in ours], "o-",
-                      color=c, label=f"ours, {res['scene']}")
+                      color=c if c != "C1" else "C0", label="ours", lw=2)
             for r in ours:
                 ax.annotate(r["quality"].lower(), (r["seconds"], 100 * r["error_median"]),
                             fontsize=7, xytext=(3, 3), textcoords="offset points")
         ref = res.get("reference", {})
         if ref:
-            ax.axhline(100 * ref["own_error_median"], color=c, lw=0.6, ls=":")
-    ax.axhline(5.0, color="grey", lw=0.8)
-    from matplotlib.ticker import FuncFormatter
-    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-    ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "1235" else ""))
-    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-    ax.set_xlabel("seconds (2 cores)")
-    ax.set_ylabel("error: median over objects of RMSE / mean (%)")
-    ax.set_title("Lightmap error against time, ours and Cycles' bake, same layout")
-    ax.grid(True, which="both", lw=0.3)
-    ax.legend(fontsize=7)
+            ax.axhline(100 * ref["own_error_median"], color="k", lw=0.6, ls=":",
+                       label="reference's own error")
+        ax.axhline(5.0, color="grey", lw=0.6)
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "1235" else ""))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
+        ax.tick_params(labelsize=7, which="both")
+        ax.set_title(res["scene"], fontsize=9)
+        ax.set_xlabel("seconds (2 cores)", fontsize=8)
+        ax.set_ylabel("median over objects of RMSE / mean (%)", fontsize=7)
+        ax.grid(True, which="both", lw=0.3)
+        ax.legend(fontsize=6)
+    for ax in list(axes.flat)[len(results):]:
+        ax.set_visible(False)
+    fig.suptitle("Lightmap error against time, same layout: ours, Cycles, Cycles + OIDN", fontsize=9)
     fig.tight_layout()
-    fig.savefig(DOCS / "speed_vs_error.png")
+    fig.savefig(path)
     plt.close(fig)
+
+
+def _poss(name):
+    return "'" if name.endswith("s") else "'s"
+
+
+def _secs(v):
+    return f"{v:.1f} s" if math.isfinite(v) else "not reached"
+
+
+def _regions_text(regions):
+    """One line's worth of ``regions`` output."""
+    parts = []
+    for g in regions:
+        where = ""
+        if "centre" in g:
+            c = ", ".join(f"{v:.2f}" for v in g["centre"])
+            ext = max(g["extent"])
+            where = (f", at ({c}) m" if g["half_texels"] == 1 else f", around ({c}) m, spread over {ext:.2f} m")
+            if g.get("near"):
+                where += f", {g['near_distance']:.2f} m from {g['near']}"
+        parts.append(f"{g['object']} {100 * g['share']:.0f}% (half of it in {100 * g['half_fraction']:.1f}% "
+                     f"of its {g['texels']} texels{where})")
+    return "; ".join(parts)
+
+
+def write_report(results):
+    """docs/benchmarks.md and docs/speed_vs_error.png from the results dicts."""
+    DOCS.mkdir(exist_ok=True)
+    _plot(results, DOCS / "speed_vs_error.png")
     diagnostics = {}
     for res in results:
         if res.get("ours"):
@@ -404,7 +682,7 @@ def write_report(results):
             if path is not None:
                 diagnostics[res["scene"]] = path.name
 
-    lines = ["# Benchmarks: our lightmap bake against Cycles' bake", "",
+    lines = ["# Benchmarks: our lightmap bake against Cycles' bake and Cycles + OIDN", "",
              "Generated by `bench/bench_vs_cycles.py` (run it with the bpy venv; see its docstring). "
              "Do not edit by hand.", ""]
     if results:
@@ -415,19 +693,37 @@ def write_report(results):
         "Method. Each scene is exported (radiosity_addon.export) and unwrapped once by core.lightmap "
         "(one atlas per object); that layout is written into the objects as a UV map, so both bakers "
         "fill the same texels. Cycles: DIFFUSE bake, Direct + Indirect (light only, no Color), CPU, "
-        f"2 threads, clamping off, adaptive sampling off, {BOUNCES} bounces, seconds = the bake "
-        "calls only. Ours: `core.solve` with `Settings.from_quality(...)` + "
+        f"2 threads, clamping off, adaptive sampling off, {BOUNCES} bounces, every object in one "
+        "`bpy.ops.object.bake` call (as a user with every object selected bakes; a material several "
+        "objects share is copied per object for the bake so each writes its own image), seconds = "
+        "that call. Cycles + OIDN: the same bake, then each object's image denoised whole by Open "
+        "Image Denoise 2 (pyoidn, `RTLightmap` filter, quality high, HDR) after filling every "
+        "uncovered texel outward from the covered ones (as a bake margin / Bakery's dilation), masked "
+        "back; seconds = bake + fill + denoise. Ours: `core.solve` with `Settings.from_quality(...)` + "
         "`core.lightmap.bake_lightmaps` (LIGHT), 2 threads (core.Settings' default), seconds = "
         "solve + lightmap bake (the shared unwrap is listed apart). A point whose first run takes "
-        f"under {REPEAT_BELOW:g} s is run {REPEATS} times and its median time listed (either baker). "
-        "Error (bench/metrics.py): per object, RMSE over the texels both bakes "
-        "cover divided by the reference's mean there; median and area-weighted mean over objects.",
+        f"under {REPEAT_BELOW:g} s is run {REPEATS} times and its median time listed (either baker; "
+        "the denoise is timed 3 times). Error (bench/metrics.py): per object, RMSE over the texels "
+        "both bakes cover divided by the reference's mean there; median and area-weighted mean over "
+        "objects. Robust figure: the per-texel relative error |ours - ref| / ref of the RGB mean "
+        "(denominator at least 1% of the object's mean), pooled over every compared texel of the "
+        "scene: its median and 95th percentile. Where the squared error sits: each texel's "
+        "(ours - ref)^2 over its object's reference mean^2 summed over the scene; the objects holding "
+        "most of it, and for each the fewest texels holding half of its own.",
+        "",
+        "Headlines (speed at equal error, error at equal time) are against the better of raw Cycles "
+        "and Cycles + OIDN at each of our points, each read off its measured curve (lower envelope, "
+        "log-log interpolation between sweep points) and beyond the sweep from a power-law fit of "
+        "its last 3 points whose error is at least 3x the reference's own (marked extrapolated).",
         "",
         "Reference check: the reference is baked at N samples (seed 0) and again at N/4 (seed 2). "
         "Their noise is independent, so err(N/4 vs N)^2 = 5 e_N^2 and the reference's own error is "
         "e_N = err / sqrt(5); it is listed per scene and drawn as a dotted line. Errors near it are "
         "limited by the reference, not by the method.", ""]
     lines += ["![speed vs error](speed_vs_error.png)", ""]
+    if (DOCS / "lightmap_crops.png").exists():
+        lines += ["The same lightmap crops from each baker (`--pictures`; tonemapped alike, nearest-"
+                  "neighbour texels):", "", "![lightmap crops](lightmap_crops.png)", ""]
     for res in results:
         ref = res["reference"]
         lines += [f"## {res['scene']}", "",
@@ -440,32 +736,65 @@ def write_report(results):
                   f"Reference: {ref['spp']} spp, {ref['seconds']:.0f} s. Check bake {ref['check_spp']} spp: "
                   f"{100 * ref['check_error_median']:.2f}% from the reference, so the reference's own "
                   f"error is about {100 * ref['own_error_median']:.2f}% (median; area-weighted "
-                  f"{100 * ref['own_error_area']:.2f}%).", "",
-                  "| baker | setting | seconds | error median | error area-weighted |",
-                  "|---|---|---:|---:|---:|"]
+                  f"{100 * ref['own_error_area']:.2f}%; per texel about {100 * ref.get('own_texel_median', float('nan')):.1f}% "
+                  f"median, {100 * ref.get('own_texel_p95', float('nan')):.1f}% at the 95th percentile).", ""]
+        su = res.get("cycles_setup")
+        if su:
+            lines += [f"Cycles' set-up per bake call, estimated as a 1-spp bake of every object: "
+                      f"{su['one_call']:.2f} s in one call (median of {len(su['one_call_runs'])}, after a "
+                      f"warm-up call of {su['first_call']:.2f} s, the process's first bake); as one call "
+                      f"per object ({su['calls']} calls) {su['per_object_calls']:.2f} s. Every Cycles "
+                      "time below includes one call's set-up.", ""]
+        lines += ["| baker | setting | seconds | error median | error area-weighted | texel median | texel p95 |",
+                  "|---|---|---:|---:|---:|---:|---:|"]
+
+        def row(baker, setting, r):
+            return (f"| {baker} | {setting} | {r['seconds']:.2f} | {100 * r['error_median']:.2f}% "
+                    f"| {100 * r['error_area']:.2f}% | {100 * r.get('texel_median', float('nan')):.1f}% "
+                    f"| {100 * r.get('texel_p95', float('nan')):.1f}% |")
         for r in res.get("cycles", []):
-            lines.append(f"| Cycles | {r['spp']} spp | {r['seconds']:.2f} | {100 * r['error_median']:.2f}% "
-                         f"| {100 * r['error_area']:.2f}% |")
+            lines.append(row("Cycles", f"{r['spp']} spp", r))
+        for r in res.get("cycles_oidn", []):
+            lines.append(row("Cycles + OIDN", f"{r['spp']} spp (denoise {r['denoise_seconds']:.2f} s)", r))
         for r in res.get("ours", []):
-            lines.append(f"| ours | {r['quality']} ({r['elements']} elements) | {r['seconds']:.2f} "
-                         f"| {100 * r['error_median']:.2f}% | {100 * r['error_area']:.2f}% |")
+            lines.append(row("ours", f"{r['quality']} ({r['elements']} elements)", r))
         h = headline(res)
         lines.append("")
         if h.get("speedup_at_target"):
+            xs = " (extrapolated)" if h["extrapolated_at_target"] else ""
             lines.append(f"At {100 * h['target']:.0f}% error: ours ({h['ours_quality_at_target']}) "
-                         f"{h['ours_seconds_at_target']:.2f} s, Cycles about {h['cycles_seconds_at_target']:.1f} s "
-                         f"(power-law fit of {h['cycles_fit_points']} sweep points, slope "
-                         f"{h['cycles_fit_slope']:.2f}): **{h['speedup_at_target']:.0f}x faster**.")
+                         f"{h['ours_seconds_at_target']:.2f} s; the better Cycles there is {h['cycles_at_target']}, "
+                         f"about {h['cycles_seconds_at_target']:.1f} s{xs}: **{h['speedup_at_target']:.1f}x faster**.")
         elif h:
             lines.append(f"None of our presets reached {100 * 0.05:.0f}% error on this scene.")
         for q in h.get("points", []):
             xs = " (extrapolated)" if q["extrapolated_seconds"] else ""
             xe = " (extrapolated" + (", below 3x the reference's own error: not measurable here)"
                                      if q["below_reference"] else ")") if q["extrapolated_error"] else ""
-            lines.append(f"- {q['quality']}: {100 * q['ours']:.2f}% in {q['seconds']:.2f} s. Cycles needs about "
-                         f"{q['cycles_seconds_same_error']:.1f} s{xs} for that error: ours is {q['speedup']:.2f}x "
-                         f"as fast. In the same time Cycles has about {100 * q['cycles_error_same_time']:.1f}%{xe}: "
-                         f"{q['error_ratio']:.2f}x our error.")
+            each_s = ", ".join(f"{k} {_secs(v)}" for k, v in q["each_seconds"].items())
+            each_e = ", ".join(f"{k} {100 * v:.1f}%" for k, v in q["each_error"].items())
+            if math.isfinite(q["speedup"]):
+                verdict = "faster" if q["speedup"] >= 1 else "slower"
+                speed = (f"{q['cycles_same_error']} (the better) needs about {q['cycles_seconds_same_error']:.1f} s{xs} "
+                         f"({each_s}): ours is **{q['speedup']:.2f}x** as fast ({verdict})")
+            else:
+                speed = "neither Cycles curve reaches it (their sweeps level off above it, near the reference's own error)"
+            lines.append(f"- {q['quality']}: {100 * q['ours']:.2f}% in {q['seconds']:.2f} s. For that error "
+                         f"{speed}. In the same time "
+                         f"{q['cycles_same_time']} has about {100 * q['cycles_error_same_time']:.1f}%{xe} ({each_e}): "
+                         f"**{q['error_ratio']:.2f}x** our error.")
+        for r in res.get("ours", []):
+            if r.get("regions"):
+                lines.append(f"- Where ours' squared error sits ({r['quality']}): {_regions_text(r['regions'])}.")
+        if h.get("points"):
+            q0 = h["points"][0]
+            for key, label in (("cycles", "Cycles"), ("cycles_oidn", "Cycles + OIDN")):
+                pts = res.get(key, [])
+                if pts:
+                    near = min(pts, key=lambda r: abs(math.log(r["seconds"] / q0["seconds"])))
+                    if near.get("regions"):
+                        lines.append(f"- Where {label + _poss(label)} squared error sits ({near['spp']} spp, the point "
+                                     f"nearest in time to {q0['quality']}): {_regions_text(near['regions'])}.")
         worst = sorted((res.get("ours") or [{}])[-1].get("per_object", {}).items(), key=lambda kv: -kv[1])[:3]
         if worst:
             lines.append("- Worst objects for our best preset: "
@@ -495,7 +824,7 @@ def write_diagnostic(name, quality):
     if not (res_path.exists() and ours_path.exists()):
         return None
     res = json.loads(res_path.read_text())
-    refs = sorted(CACHE.glob(f"cycles_{name}_tpm{res['texels_per_meter']:g}_spp{res['reference']['spp']}_seed0_*.npz"))
+    refs = _reference_files(res)
     if not refs:
         return None
     r, o = np.load(refs[-1]), np.load(ours_path)
@@ -528,6 +857,88 @@ def write_diagnostic(name, quality):
     return path
 
 
+def _reference_files(res):
+    """The cached reference bake(s) of a results dict (the newest last)."""
+    return sorted(CACHE.glob(f"cycles_{res['scene']}_tpm{res['texels_per_meter']:g}_spp{res['reference']['spp']}"
+                             f"_seed0_*{res.get('source_hash', '')}.npz"))
+
+
+def _load_images(path):
+    """{name: (image, mask)} from a bench .npz (names, img_i, mask_i)."""
+    d = np.load(path)
+    return {str(n): (d[f"img_{i}"], d[f"mask_{i}"]) for i, n in enumerate(d["names"])}
+
+
+def write_pictures(path=None):
+    """docs/lightmap_crops.png: per PICTURE row, the same crop of one object's lightmap from ours,
+    Cycles raw, Cycles + OIDN and the reference, tonemapped alike (core.lightmap.tonemap with the
+    reference crop's exposure), texels shown as squares. Cycles is the sweep point nearest to
+    ours in time. Reads bench/cache only; returns the path, or None if something is missing."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from bench.denoise import denoise_lightmap
+    from core.lightmap import tonemap
+
+    path = path or DOCS / "lightmap_crops.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for spec in PICTURE:
+        rp = CACHE / f"results_{spec['scene']}.json"
+        if not rp.exists():
+            log(f"pictures: no results for {spec['scene']}")
+            return None
+        res = json.loads(rp.read_text())
+        ours_r = next((r for r in res.get("ours", []) if r["quality"] == spec["quality"]), None)
+        refs = _reference_files(res)
+        ours_path = CACHE / f"ours_{spec['scene']}_{spec['quality']}.npz"
+        if ours_r is None or not refs or not ours_path.exists() or not res.get("cycles"):
+            log(f"pictures: {spec['scene']} {spec['quality']} or its reference is missing")
+            return None
+        cyc = min(res["cycles"], key=lambda r: abs(math.log(r["seconds"] / ours_r["seconds"])))
+        dn = next(r for r in res["cycles_oidn"] if r["spp"] == cyc["spp"])
+        sweep = CACHE / f"sweep_{spec['scene']}_spp{cyc['spp']}_{res.get('source_hash', '')}.npz"
+        if not sweep.exists():
+            log(f"pictures: {sweep.name} missing")
+            return None
+        name = spec["object"]
+        ref_i, ref_m = _load_images(refs[-1])[name]
+        our_i, our_m = _load_images(ours_path)[name]
+        cyc_i, cyc_m = _load_images(sweep)[name]
+        dn_i, _ = denoise_lightmap(cyc_i, cyc_m)
+        panels = [(f"ours {spec['quality'].lower()}, {ours_r['seconds']:.1f} s\n"
+                   f"object error {100 * ours_r['per_object'][name]:.1f}%", our_i, our_m),
+                  (f"Cycles {cyc['spp']} spp, {cyc['seconds']:.1f} s\n"
+                   f"object error {100 * cyc['per_object'][name]:.1f}%", cyc_i, cyc_m),
+                  (f"Cycles {cyc['spp']} spp + OIDN, {dn['seconds']:.1f} s\n"
+                   f"object error {100 * dn['per_object'][name]:.1f}%", dn_i, cyc_m),
+                  (f"reference {res['reference']['spp']} spp", ref_i, ref_m)]
+        r0, r1, c0, c1 = spec["crop"] or (0, ref_i.shape[0], 0, ref_i.shape[1])
+        lum = ref_i[r0:r1, c0:c1].mean(axis=2)[ref_m[r0:r1, c0:c1]]
+        exposure = 0.8 * 4.0 / max(float(np.percentile(lum, 99)) if lum.size else 1.0, 1e-12)
+        rows.append((spec, panels, (r0, r1, c0, c1), exposure))
+
+    fig, axes = plt.subplots(len(rows), 4, figsize=(10, 2.6 * len(rows)), dpi=80, squeeze=False)
+    for k, (spec, panels, (r0, r1, c0, c1), exposure) in enumerate(rows):
+        ref_mask = panels[-1][2]
+        for j, (title, img, mask) in enumerate(panels):
+            rgb = tonemap(img[r0:r1, c0:c1], exposure=exposure)
+            rgb[~(mask & ref_mask)[r0:r1, c0:c1]] = (40, 40, 48)
+            ax = axes[k, j]
+            ax.imshow(rgb, origin="lower", interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(title, fontsize=7)
+        axes[k, 0].set_ylabel(f"{spec['scene']}\n{spec['object']}", fontsize=8)
+    fig.suptitle("The same lightmap texels from each baker (LIGHT, tonemapped alike; grey: texels the reference bake does not cover)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    log(f"wrote {path} ({path.stat().st_size // 1024} kB)")
+    return path
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("scenes", nargs="*", help=f"scenes to run (default: all of {list(SCENES)})")
@@ -535,6 +946,9 @@ def main(argv=None):
     ap.add_argument("--reference-only", action="store_true", help="only bake (cache) the references")
     ap.add_argument("--report", action="store_true", help="only write the report from cached results")
     ap.add_argument("--resume", action="store_true", help="keep points of earlier results, run the rest")
+    ap.add_argument("--pictures", action="store_true",
+                    help="also write docs/lightmap_crops.png (ours, Cycles, Cycles + OIDN, reference)")
+    ap.add_argument("--no-report", action="store_true", help="run the scenes, do not write docs/")
     args = ap.parse_args(argv)
     names = args.scenes or [n for n in SCENES if (ROOT / SCENES[n]["blend"]).exists()]
     unknown = [n for n in names if n not in SCENES]
@@ -544,10 +958,13 @@ def main(argv=None):
     if not args.report:
         for name in names:
             run_scene(name, quick=args.quick, reference_only=args.reference_only, resume=args.resume)
-    if args.reference_only:
+    if args.reference_only or args.no_report:
         return 0
+    if args.pictures:
+        write_pictures()
     results = [json.loads((CACHE / f"results_{n}.json").read_text())
                for n in SCENES if (CACHE / f"results_{n}.json").exists()]
+    results = [r for r in results if "reference" in r]
     write_report(results)
     return 0
 
