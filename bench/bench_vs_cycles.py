@@ -1,6 +1,6 @@
 """Speed against error: our lightmap bake, Cycles' bake and Cycles + OIDN on the same layout (bpy module).
 
-For each scene: open its .blend (the office is generated first by sample_blends/make_office.py),
+For each scene: open its .blend (the office's is written by sample_blends/make_office.py if missing),
 export it to a core.Scene (radiosity_addon.export), unwrap it once with core.lightmap (one atlas
 per object), write that layout into every object as the UV map "BenchLightmap", then
   * bake a Cycles reference (DIFFUSE, Direct + Indirect, clamping and adaptive sampling off,
@@ -76,10 +76,10 @@ SCENES = {
     "computer_room": dict(blend="sample_blends/computer_room.blend", texels_per_meter=4.0,
                           ref_spp=4096, cycles_spp=[16, 64, 256],
                           ours=["PREVIEW", "MEDIUM"]),
-    # The furnished office at N = 2 (2 x 2 desk clusters), generated into the cache on first use.
-    "office_2": dict(blend="bench/cache/office_2.blend", texels_per_meter=8.0,
+    # The furnished office at N = 2 (2 x 2 desk clusters; sample_blends/make_office.py writes it,
+    # and writes it again here if it is missing).
+    "office_2": dict(blend="sample_blends/office_2x2.blend", texels_per_meter=8.0,
                      generate=["sample_blends/make_office.py", "--n", "2", "--out"],
-                     source="sample_blends/make_office.py",
                      ref_spp=8192, cycles_spp=[16, 64, 256, 1024],
                      ours=["PREVIEW", "MEDIUM"]),
 }
