@@ -45,6 +45,7 @@ import os
 import platform
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -186,7 +187,9 @@ def texel_positions(p):
     for oid, name in p.objects.items():
         ai = p.layout.object_atlas[oid]
         W, H = p.resolution[name]
-        smp = lm.rasterize(p.scene, p.layout, ai, supersample=2, footprint=0.5, centre_triangle=True)
+        with warnings.catch_warnings():          # rasterize's nanmin over slivers with no sample
+            warnings.simplefilter("ignore", RuntimeWarning)
+            smp = lm.rasterize(p.scene, p.layout, ai, supersample=2, footprint=0.5, centre_triangle=True)
         n = np.bincount(smp.texel, minlength=W * H).astype(float)
         pos = np.stack([np.bincount(smp.texel, smp.position[:, k], minlength=W * H) for k in range(3)], axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -345,12 +348,36 @@ def cycles_setup(p):
 
 # ---------------------------------------------------------------- the run
 
-def run_scene(name, quick=False, reference_only=False, resume=False):
+def _save_images(path, images, masks):
+    np.savez_compressed(path, names=np.array(list(images)),
+                        **{f"img_{i}": images[n] for i, n in enumerate(images)},
+                        **{f"mask_{i}": masks[n] for i, n in enumerate(images)})
+
+
+def _images_of(path):
+    d = _load_images(path)
+    return {n: v[0] for n, v in d.items()}, {n: v[1] for n, v in d.items()}
+
+
+def reference_cached(p):
+    """True if both the reference and its check bake are in bench/cache."""
+    import bpy
+    cfg = SCENES[p.name]
+    ver = bpy.app.version_string.replace(" ", "")
+    return all((CACHE / f"cycles_{p.name}_tpm{cfg['texels_per_meter']:g}_spp{spp}_seed{seed}_b{BOUNCES}_"
+                        f"{ver}_{p.source_hash}.npz").exists()
+               for spp, seed in ((cfg["ref_spp"], 0), (cfg["ref_spp"] // 4, 2)))
+
+
+def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first=False):
     """Run one scene's reference, Cycles sweep (raw and denoised) and our presets; save results
     after every point.
 
     resume : keep the points of an earlier (partial) results file of this scene and run only the
-    missing ones (the machine is shared and some points take minutes).
+    missing ones (the machine is shared and some points take minutes); kept points that were
+    timed before their reference existed are scored now from their saved images.
+    sweep_first : time the sweep and our presets now and save their images, without the
+    reference (it may be baking in another process); a later run with ``resume`` scores them.
     """
     from bench.denoise import denoise_all
 
@@ -361,35 +388,59 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
     out = dict(scene=name, blend=cfg["blend"], texels_per_meter=cfg["texels_per_meter"],
                objects=list(p.objects.values()), skipped=p.skipped, areas=p.areas,
                texels=int(sum(w * h for w, h in p.resolution.values())),
-               triangles=int(p.scene.T), unwrap_seconds=p.unwrap_seconds, machine=machine(),
-               source_hash=p.source_hash)
+               triangles=int(p.scene.T), unwrap_seconds=p.unwrap_seconds,
+               machine=earlier.get("machine") or machine(), source_hash=p.source_hash)
     if earlier.get("source_hash") not in (None, p.source_hash):
         log(f"{name}: the scene changed since the earlier results; running every point again")
         earlier = {}
-
-    # The reference and its own error, from an independent bake at a quarter of its samples.
-    N = cfg["ref_spp"]
-    log(f"{name}: Cycles reference {N} spp")
-    ref_img, ref_mask, ref_s = cycles_bake(p, N, seed=0)
-    log(f"{name}: reference check {N // 4} spp")
-    chk_img, chk_mask, chk_s = cycles_bake(p, N // 4, seed=2)
-    chk = measure(p, chk_img, chk_mask, ref_img, ref_mask)
-    s5 = math.sqrt(5)
-    out["reference"] = dict(spp=N, seconds=ref_s, check_spp=N // 4, check_seconds=chk_s,
-                            check_error_median=chk["error_median"], check_error_area=chk["error_area"],
-                            own_error_median=chk["error_median"] / s5,
-                            own_error_area=chk["error_area"] / s5,
-                            own_texel_median=chk["texel_median"] / s5, own_texel_p95=chk["texel_p95"] / s5,
-                            check_per_object=chk["per_object"])
-    log(f"{name}: reference {ref_s:.1f} s; its own error ~{100 * chk['error_median'] / s5:.2f}% (median)")
-    if reference_only:
-        return out
+    if "sweep_started" in earlier:
+        out["sweep_started"] = earlier["sweep_started"]
 
     def save(partial=True):
         CACHE.mkdir(parents=True, exist_ok=True)
         out["partial"] = partial
         path.write_text(json.dumps(out, indent=1) + "\n")
 
+    # The reference and its own error, from an independent bake at a quarter of its samples.
+    ref_img = ref_mask = None
+    if not (sweep_first and not reference_cached(p)):
+        N = cfg["ref_spp"]
+        log(f"{name}: Cycles reference {N} spp")
+        ref_img, ref_mask, ref_s = cycles_bake(p, N, seed=0)
+        log(f"{name}: reference check {N // 4} spp")
+        chk_img, chk_mask, chk_s = cycles_bake(p, N // 4, seed=2)
+        chk = measure(p, chk_img, chk_mask, ref_img, ref_mask)
+        s5 = math.sqrt(5)
+        out["reference"] = dict(spp=N, seconds=ref_s, check_spp=N // 4, check_seconds=chk_s,
+                                check_error_median=chk["error_median"], check_error_area=chk["error_area"],
+                                own_error_median=chk["error_median"] / s5,
+                                own_error_area=chk["error_area"] / s5,
+                                own_texel_median=chk["texel_median"] / s5, own_texel_p95=chk["texel_p95"] / s5,
+                                check_per_object=chk["per_object"])
+        log(f"{name}: reference {ref_s:.1f} s; its own error ~{100 * chk['error_median'] / s5:.2f}% (median)")
+        if reference_only:
+            return out
+    else:
+        log(f"{name}: reference not cached yet: timing the sweep now, scoring later (--resume)")
+
+    def scored(entry, images_file):
+        """``entry`` with the figures against the reference, when there is one."""
+        if ref_img is not None and "error_median" not in entry:
+            img, mask = _images_of(CACHE / images_file)
+            entry.update(measure(p, img, mask, ref_img, ref_mask))
+        return entry
+
+    def say(label, r):
+        if "error_median" in r:
+            log(f"{name}: {label} {r['seconds']:8.2f} s  error median {100 * r['error_median']:6.2f}%  "
+                f"area {100 * r['error_area']:6.2f}%  texel median/p95 {100 * r['texel_median']:.1f}/"
+                f"{100 * r['texel_p95']:.1f}%")
+        else:
+            log(f"{name}: {label} {r['seconds']:8.2f} s (not scored yet)")
+
+    if "sweep_started" not in out:
+        out["sweep_started"] = dict(time=time.strftime("%H:%M"), load=os.getloadavg()[0],
+                                    commit=machine()["commit"])
     # Cycles' per-call set-up (also warms the process up before the timed sweep).
     if "cycles_setup" in earlier:
         out["cycles_setup"] = earlier["cycles_setup"]
@@ -405,53 +456,47 @@ def run_scene(name, quick=False, reference_only=False, resume=False):
     done = {r["spp"]: r for r in earlier.get("cycles", [])}
     done_dn = {r["spp"]: r for r in earlier.get("cycles_oidn", [])}
     for spp in (cfg["cycles_spp"][:3] if quick else cfg["cycles_spp"]):
-        if spp in done and spp in done_dn:
-            out["cycles"].append(done[spp])
-            out["cycles_oidn"].append(done_dn[spp])
+        raw_file = f"sweep_{name}_spp{spp}_{p.source_hash}.npz"
+        dn_file = f"sweep_{name}_spp{spp}_oidn_{p.source_hash}.npz"
+        if spp in done and spp in done_dn and (CACHE / raw_file).exists() and (CACHE / dn_file).exists():
+            out["cycles"].append(scored(done[spp], raw_file))
+            out["cycles_oidn"].append(scored(done_dn[spp], dn_file))
+            save()
             continue
         img, mask, secs = cycles_bake(p, spp, seed=1, cache=False)    # timed afresh every run
         secs, runs = _repeated(secs, lambda: cycles_bake(p, spp, seed=1, cache=False)[2])
-        # Kept for --pictures (bench/cache, not committed).
-        np.savez_compressed(CACHE / f"sweep_{name}_spp{spp}_{p.source_hash}.npz", names=np.array(list(img)),
-                            **{f"img_{i}": img[n] for i, n in enumerate(img)},
-                            **{f"mask_{i}": mask[n] for i, n in enumerate(img)})
-        e = measure(p, img, mask, ref_img, ref_mask)
-        out["cycles"].append(dict(spp=spp, seconds=secs, runs=runs, load=os.getloadavg()[0], **e))
-        log(f"{name}: Cycles {spp:6d} spp {secs:8.2f} s  error median {100 * e['error_median']:6.2f}%  "
-            f"area {100 * e['error_area']:6.2f}%  texel median/p95 {100 * e['texel_median']:.1f}/"
-            f"{100 * e['texel_p95']:.1f}%")
+        _save_images(CACHE / raw_file, img, mask)
+        r = scored(dict(spp=spp, seconds=secs, runs=runs, load=os.getloadavg()[0]), raw_file)
+        out["cycles"].append(r)
+        say(f"Cycles {spp:6d} spp", r)
         dn, dn_s = denoise_all(img, mask)
         dn_runs = [dn_s] + [denoise_all(img, mask)[1] for _ in range(REPEATS - 1)]
         dn_s = float(np.median(dn_runs))
-        e = measure(p, dn, mask, ref_img, ref_mask)
-        out["cycles_oidn"].append(dict(spp=spp, seconds=secs + dn_s, bake_seconds=secs, denoise_seconds=dn_s,
-                                       denoise_runs=dn_runs, load=os.getloadavg()[0], **e))
-        log(f"{name}: Cycles {spp:6d} spp + OIDN {secs + dn_s:8.2f} s (denoise {dn_s:.2f} s)  error median "
-            f"{100 * e['error_median']:6.2f}%  area {100 * e['error_area']:6.2f}%  texel median/p95 "
-            f"{100 * e['texel_median']:.1f}/{100 * e['texel_p95']:.1f}%")
+        _save_images(CACHE / dn_file, dn, mask)
+        r = scored(dict(spp=spp, seconds=secs + dn_s, bake_seconds=secs, denoise_seconds=dn_s,
+                        denoise_runs=dn_runs, load=os.getloadavg()[0]), dn_file)
+        out["cycles_oidn"].append(r)
+        say(f"Cycles {spp:6d} spp + OIDN (denoise {dn_s:.2f} s)", r)
         save()
 
     # Our presets on the same layout.
     out["ours"] = []
     done = {r["quality"]: r for r in earlier.get("ours", [])}
     for quality in (cfg["ours"][:2] if quick else cfg["ours"]):
-        if quality in done:
-            out["ours"].append(done[quality])
+        ours_file = f"ours_{name}_{quality}.npz"
+        if quality in done and (CACHE / ours_file).exists():
+            out["ours"].append(scored(done[quality], ours_file))
+            save()
             continue
         img, mask, secs, stats = ours_bake(p, quality)
         secs, runs = _repeated(secs, lambda: ours_bake(p, quality)[2])
-        e = measure(p, img, mask, ref_img, ref_mask)
-        # Keep our images beside the reference's for diagnosis (bench/cache, not committed).
-        np.savez_compressed(CACHE / f"ours_{name}_{quality}.npz", names=np.array(list(img)),
-                            **{f"img_{i}": img[n] for i, n in enumerate(img)},
-                            **{f"mask_{i}": mask[n] for i, n in enumerate(img)})
-        out["ours"].append(dict(quality=quality, seconds=secs, runs=runs, load=os.getloadavg()[0],
-                                **e, **stats))
-        log(f"{name}: ours {quality:10s} {secs:8.2f} s  error median {100 * e['error_median']:6.2f}%  "
-            f"area {100 * e['error_area']:6.2f}%  texel median/p95 {100 * e['texel_median']:.1f}/"
-            f"{100 * e['texel_p95']:.1f}%  ({stats['elements']} elements)")
+        # Kept for scoring, diagnosis and --pictures (bench/cache, not committed).
+        _save_images(CACHE / ours_file, img, mask)
+        r = scored(dict(quality=quality, seconds=secs, runs=runs, load=os.getloadavg()[0], **stats), ours_file)
+        out["ours"].append(r)
+        say(f"ours {quality:10s} ({stats['elements']} elements)", r)
         save()
-    save(partial=False)
+    save(partial=ref_img is None)
     return out
 
 
@@ -877,7 +922,6 @@ def write_pictures(path=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from bench.denoise import denoise_lightmap
     from core.lightmap import tonemap
 
     path = path or DOCS / "lightmap_crops.png"
@@ -905,7 +949,7 @@ def write_pictures(path=None):
         ref_i, ref_m = _load_images(refs[-1])[name]
         our_i, our_m = _load_images(ours_path)[name]
         cyc_i, cyc_m = _load_images(sweep)[name]
-        dn_i, _ = denoise_lightmap(cyc_i, cyc_m)
+        dn_i, _ = _load_images(CACHE / f"sweep_{spec['scene']}_spp{cyc['spp']}_oidn_{res['source_hash']}.npz")[name]
         panels = [(f"ours {spec['quality'].lower()}, {ours_r['seconds']:.1f} s\n"
                    f"object error {100 * ours_r['per_object'][name]:.1f}%", our_i, our_m),
                   (f"Cycles {cyc['spp']} spp, {cyc['seconds']:.1f} s\n"
@@ -949,6 +993,8 @@ def main(argv=None):
     ap.add_argument("--pictures", action="store_true",
                     help="also write docs/lightmap_crops.png (ours, Cycles, Cycles + OIDN, reference)")
     ap.add_argument("--no-report", action="store_true", help="run the scenes, do not write docs/")
+    ap.add_argument("--sweep-first", action="store_true",
+                    help="if the reference is not cached yet, time the sweep now and score it later (--resume)")
     args = ap.parse_args(argv)
     names = args.scenes or [n for n in SCENES if (ROOT / SCENES[n]["blend"]).exists()]
     unknown = [n for n in names if n not in SCENES]
@@ -957,7 +1003,8 @@ def main(argv=None):
         return 2
     if not args.report:
         for name in names:
-            run_scene(name, quick=args.quick, reference_only=args.reference_only, resume=args.resume)
+            run_scene(name, quick=args.quick, reference_only=args.reference_only, resume=args.resume,
+                      sweep_first=args.sweep_first)
     if args.reference_only or args.no_report:
         return 0
     if args.pictures:
@@ -965,6 +1012,9 @@ def main(argv=None):
     results = [json.loads((CACHE / f"results_{n}.json").read_text())
                for n in SCENES if (CACHE / f"results_{n}.json").exists()]
     results = [r for r in results if "reference" in r]
+    for r in results:        # points timed before their reference existed and not scored yet
+        for key in ("cycles", "cycles_oidn", "ours"):
+            r[key] = [e for e in r.get(key, []) if "error_median" in e]
     write_report(results)
     return 0
 
