@@ -86,10 +86,18 @@ SCENES = {
 }
 
 # The picture (--pictures): per row, a scene, an object and a crop of its lightmap (row and column
-# ranges in texels, row 0 at the bottom; None = the whole image) showing a contact shadow and a
-# chart seam; ours at ``quality``, Cycles at the sweep point nearest to ours in time.
-PICTURE = [dict(scene="cornell_box", object="Floor", crop=None, quality="PREVIEW"),
-           dict(scene="cornell_box", object="TallBox", crop=None, quality="PREVIEW")]
+# ranges in texels, row 0 at the bottom; None = the whole image) showing a contact shadow and chart
+# seams; ours at ``quality``, Cycles at the sweep point nearest to ours in time. The first set whose
+# bakes are all in bench/cache is drawn.
+PICTURES = [
+    # The office floor's top face around a desk cluster (desk legs, chair, the chart's edge along the
+    # west wall) and one desk's atlas (its top, legs and panel as separate charts).
+    [dict(scene="office_2", object="Floor", crop=(0, 34, 58, 96), quality="PREVIEW"),
+     dict(scene="office_2", object="Desk.0.0", crop=(0, 50, 0, 56), quality="PREVIEW")],
+    # The Cornell floor (both boxes' contact shadows) and the tall box's atlas (five charts).
+    [dict(scene="cornell_box", object="Floor", crop=None, quality="PREVIEW"),
+     dict(scene="cornell_box", object="TallBox", crop=None, quality="PREVIEW")],
+]
 
 
 def log(msg):
@@ -926,8 +934,37 @@ def write_pictures(path=None):
 
     path = path or DOCS / "lightmap_crops.png"
     path.parent.mkdir(parents=True, exist_ok=True)
+    for specs in PICTURES:
+        rows = _picture_rows(specs)
+        if rows:
+            break
+    else:
+        return None
+    fig, axes = plt.subplots(len(rows), 4, figsize=(10, 2.6 * len(rows)), dpi=80, squeeze=False)
+    for k, (spec, panels, (r0, r1, c0, c1), exposure) in enumerate(rows):
+        ref_mask = panels[-1][2]
+        for j, (title, img, mask) in enumerate(panels):
+            rgb = tonemap(img[r0:r1, c0:c1], exposure=exposure)
+            rgb[~(mask & ref_mask)[r0:r1, c0:c1]] = (40, 40, 48)
+            ax = axes[k, j]
+            ax.imshow(rgb, origin="lower", interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(title, fontsize=7)
+        axes[k, 0].set_ylabel(f"{spec['scene']}\n{spec['object']}", fontsize=8)
+    fig.suptitle("The same lightmap texels from each baker (LIGHT, tonemapped alike; grey: texels the reference bake does not cover)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    log(f"wrote {path} ({path.stat().st_size // 1024} kB)")
+    return path
+
+
+def _picture_rows(specs):
+    """The panels of one PICTURES set, or None if any bake it needs is not cached."""
     rows = []
-    for spec in PICTURE:
+    for spec in specs:
         rp = CACHE / f"results_{spec['scene']}.json"
         if not rp.exists():
             log(f"pictures: no results for {spec['scene']}")
@@ -936,10 +973,11 @@ def write_pictures(path=None):
         ours_r = next((r for r in res.get("ours", []) if r["quality"] == spec["quality"]), None)
         refs = _reference_files(res)
         ours_path = CACHE / f"ours_{spec['scene']}_{spec['quality']}.npz"
-        if ours_r is None or not refs or not ours_path.exists() or not res.get("cycles"):
+        scored = [r for r in res.get("cycles", []) if "per_object" in r]
+        if ours_r is None or "per_object" not in ours_r or not refs or not ours_path.exists() or not scored:
             log(f"pictures: {spec['scene']} {spec['quality']} or its reference is missing")
             return None
-        cyc = min(res["cycles"], key=lambda r: abs(math.log(r["seconds"] / ours_r["seconds"])))
+        cyc = min(scored, key=lambda r: abs(math.log(r["seconds"] / ours_r["seconds"])))
         dn = next(r for r in res["cycles_oidn"] if r["spp"] == cyc["spp"])
         sweep = CACHE / f"sweep_{spec['scene']}_spp{cyc['spp']}_{res.get('source_hash', '')}.npz"
         if not sweep.exists():
@@ -961,26 +999,7 @@ def write_pictures(path=None):
         lum = ref_i[r0:r1, c0:c1].mean(axis=2)[ref_m[r0:r1, c0:c1]]
         exposure = 0.8 * 4.0 / max(float(np.percentile(lum, 99)) if lum.size else 1.0, 1e-12)
         rows.append((spec, panels, (r0, r1, c0, c1), exposure))
-
-    fig, axes = plt.subplots(len(rows), 4, figsize=(10, 2.6 * len(rows)), dpi=80, squeeze=False)
-    for k, (spec, panels, (r0, r1, c0, c1), exposure) in enumerate(rows):
-        ref_mask = panels[-1][2]
-        for j, (title, img, mask) in enumerate(panels):
-            rgb = tonemap(img[r0:r1, c0:c1], exposure=exposure)
-            rgb[~(mask & ref_mask)[r0:r1, c0:c1]] = (40, 40, 48)
-            ax = axes[k, j]
-            ax.imshow(rgb, origin="lower", interpolation="nearest")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            ax.set_title(title, fontsize=7)
-        axes[k, 0].set_ylabel(f"{spec['scene']}\n{spec['object']}", fontsize=8)
-    fig.suptitle("The same lightmap texels from each baker (LIGHT, tonemapped alike; grey: texels the reference bake does not cover)",
-                 fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    log(f"wrote {path} ({path.stat().st_size // 1024} kB)")
-    return path
+    return rows
 
 
 def main(argv=None):
