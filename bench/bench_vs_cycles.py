@@ -952,7 +952,7 @@ def write_pictures(path=None):
             ax.set_yticks([])
             ax.set_title(title, fontsize=7)
         axes[k, 0].set_ylabel(f"{spec['scene']}\n{spec['object']}", fontsize=8)
-    fig.suptitle("The same lightmap texels from each baker (LIGHT, tonemapped alike; grey: texels the reference bake does not cover)",
+    fig.suptitle("The same lightmap texels from each baker (LIGHT, tonemapped alike; grey: texels that baker or the reference does not cover)",
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
@@ -970,6 +970,9 @@ def _picture_rows(specs):
             log(f"pictures: no results for {spec['scene']}")
             return None
         res = json.loads(rp.read_text())
+        if "reference" not in res:
+            log(f"pictures: {spec['scene']} has no reference yet")
+            return None
         ours_r = next((r for r in res.get("ours", []) if r["quality"] == spec["quality"]), None)
         refs = _reference_files(res)
         ours_path = CACHE / f"ours_{spec['scene']}_{spec['quality']}.npz"
