@@ -540,7 +540,9 @@ class Curve:
     by log-log interpolation between measured points; beyond them, a power-law fit: towards
     lower error through the last (up to) 3 envelope points whose error is at least 3x the
     reference's own, towards less time through all such points. A fit flatter than error ~
-    seconds^-0.05 does not extrapolate (the error is taken as not reachable).
+    seconds^-0.05 does not extrapolate (the error is taken as not reachable). Each reading
+    returns (value, how): how is False (measured), True (extrapolated) or "bound" (beyond the
+    sweep where the fit would promise better than its last point: that point, a bound).
     """
 
     def __init__(self, rows, floor):
@@ -576,7 +578,10 @@ class Curve:
         if self.tail is None:
             return float("inf"), True
         slope, icpt = self.tail
-        return max(float(s[-1]), math.exp((math.log(err) - icpt) / slope)), True
+        fit = math.exp((math.log(err) - icpt) / slope)
+        # The fit can run under the last measured point (it leaves out the points near the
+        # reference's own error): then the last point's seconds is a lower bound, marked "bound".
+        return (fit, True) if fit > s[-1] else (float(s[-1]), "bound")
 
     def error_at(self, sec):
         """(error in ``sec`` seconds, extrapolated?)."""
@@ -591,9 +596,10 @@ class Curve:
         if sec <= s[-1]:
             return float(math.exp(np.interp(math.log(sec), np.log(s), np.log(e)))), False
         if self.tail is None:
-            return float(e[-1]), True
+            return float(e[-1]), "bound"
         slope, icpt = self.tail
-        return min(float(e[-1]), math.exp(icpt + slope * math.log(sec))), True
+        fit = math.exp(icpt + slope * math.log(sec))
+        return (fit, True) if fit < e[-1] else (float(e[-1]), "bound")
 
 
 def headline(res, target=0.05):
@@ -697,6 +703,11 @@ def _plot(results, path):
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _how_seconds(how):
+    return {False: "", True: " (extrapolated)",
+            "bound": " (at least: its last sweep point, which has more error)"}[how]
 
 
 def _poss(name):
@@ -814,16 +825,17 @@ def write_report(results):
         h = headline(res)
         lines.append("")
         if h.get("speedup_at_target"):
-            xs = " (extrapolated)" if h["extrapolated_at_target"] else ""
+            xs = _how_seconds(h["extrapolated_at_target"])
             lines.append(f"At {100 * h['target']:.0f}% error: ours ({h['ours_quality_at_target']}) "
                          f"{h['ours_seconds_at_target']:.2f} s; the better Cycles there is {h['cycles_at_target']}, "
                          f"about {h['cycles_seconds_at_target']:.1f} s{xs}: **{h['speedup_at_target']:.1f}x faster**.")
         elif h:
             lines.append(f"None of our presets reached {100 * 0.05:.0f}% error on this scene.")
         for q in h.get("points", []):
-            xs = " (extrapolated)" if q["extrapolated_seconds"] else ""
-            xe = " (extrapolated" + (", below 3x the reference's own error: not measurable here)"
-                                     if q["below_reference"] else ")") if q["extrapolated_error"] else ""
+            xs = _how_seconds(q["extrapolated_seconds"])
+            xe = {False: "", True: " (extrapolated)", "bound": " (at most: its last sweep point)"}[q["extrapolated_error"]]
+            if q["below_reference"]:
+                xe += " (below 3x the reference's own error: not measurable here)"
             each_s = ", ".join(f"{k} {_secs(v)}" for k, v in q["each_seconds"].items())
             each_e = ", ".join(f"{k} {100 * v:.1f}%" for k, v in q["each_error"].items())
             if math.isfinite(q["speedup"]):

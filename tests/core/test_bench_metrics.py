@@ -58,9 +58,15 @@ def test_curve_interpolates_measured_points_and_extrapolates_the_power_law():
     rows = [dict(seconds=s, error_median=s ** -0.5) for s in (1.0, 4.0, 16.0, 64.0)]
     c = Curve(rows, floor=0.0)
     assert math.isclose(c.seconds_for(0.25)[0], 16.0) and c.seconds_for(0.25)[1] is False
+    # Points near the reference's own error are left out of the fit, which may then promise less
+    # than the last measured point: that point is returned as a bound.
+    near = Curve(rows + [dict(seconds=256.0, error_median=0.1)], floor=0.11)
+    assert near.seconds_for(0.08) == (256.0, "bound")          # the fit says 156 s
+    good = Curve(rows + [dict(seconds=256.0, error_median=0.04)], floor=0.11)
+    assert good.error_at(300.0) == (0.04, "bound")             # the fit says 0.058
     assert math.isclose(c.seconds_for(1 / 3)[0], 9.0, rel_tol=1e-9)
     s, extrapolated = c.seconds_for(1 / 16)
-    assert extrapolated and math.isclose(s, 256.0, rel_tol=1e-9)
+    assert extrapolated is True and math.isclose(s, 256.0, rel_tol=1e-9)
     assert math.isclose(c.error_at(256.0)[0], 1 / 16, rel_tol=1e-9)
     # A curve that levels off (a denoiser's bias) does not extrapolate to lower error.
     flat = Curve([dict(seconds=s, error_median=0.1) for s in (1.0, 4.0, 16.0)], floor=0.0)
