@@ -377,7 +377,7 @@ def reference_cached(p):
                for spp, seed in ((cfg["ref_spp"], 0), (cfg["ref_spp"] // 4, 2)))
 
 
-def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first=False):
+def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first=False, score_only=False):
     """Run one scene's reference, Cycles sweep (raw and denoised) and our presets; save results
     after every point.
 
@@ -386,6 +386,8 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
     timed before their reference existed are scored now from their saved images.
     sweep_first : time the sweep and our presets now and save their images, without the
     reference (it may be baking in another process); a later run with ``resume`` scores them.
+    score_only : with ``resume``, score the points already timed and run no new ones (another
+    process may still be timing them).
     """
     from bench.denoise import denoise_all
 
@@ -452,7 +454,7 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
     # Cycles' per-call set-up (also warms the process up before the timed sweep).
     if "cycles_setup" in earlier:
         out["cycles_setup"] = earlier["cycles_setup"]
-    else:
+    elif not score_only:
         out["cycles_setup"] = cycles_setup(p)
         log(f"{name}: Cycles set-up (1-spp bake): one call {out['cycles_setup']['one_call']:.2f} s, "
             f"{len(p.objects)} calls {out['cycles_setup']['per_object_calls']:.2f} s")
@@ -470,6 +472,8 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
             out["cycles"].append(scored(done[spp], raw_file))
             out["cycles_oidn"].append(scored(done_dn[spp], dn_file))
             save()
+            continue
+        if score_only:
             continue
         img, mask, secs = cycles_bake(p, spp, seed=1, cache=False)    # timed afresh every run
         secs, runs = _repeated(secs, lambda: cycles_bake(p, spp, seed=1, cache=False)[2])
@@ -495,6 +499,8 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
         if quality in done and (CACHE / ours_file).exists():
             out["ours"].append(scored(done[quality], ours_file))
             save()
+            continue
+        if score_only:
             continue
         img, mask, secs, stats = ours_bake(p, quality)
         secs, runs = _repeated(secs, lambda: ours_bake(p, quality)[2])
@@ -1027,6 +1033,8 @@ def main(argv=None):
     ap.add_argument("--pictures", action="store_true",
                     help="also write docs/lightmap_crops.png (ours, Cycles, Cycles + OIDN, reference)")
     ap.add_argument("--no-report", action="store_true", help="run the scenes, do not write docs/")
+    ap.add_argument("--score-only", action="store_true",
+                    help="with --resume: score the points already timed, time no new ones")
     ap.add_argument("--sweep-first", action="store_true",
                     help="if the reference is not cached yet, time the sweep now and score it later (--resume)")
     args = ap.parse_args(argv)
@@ -1038,7 +1046,7 @@ def main(argv=None):
     if not args.report:
         for name in names:
             run_scene(name, quick=args.quick, reference_only=args.reference_only, resume=args.resume,
-                      sweep_first=args.sweep_first)
+                      sweep_first=args.sweep_first, score_only=args.score_only)
     if args.reference_only or args.no_report:
         return 0
     if args.pictures:
