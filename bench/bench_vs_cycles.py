@@ -548,7 +548,8 @@ class Curve:
     reference's own, towards less time through all such points. A fit flatter than error ~
     seconds^-0.05 does not extrapolate (the error is taken as not reachable). Each reading
     returns (value, how): how is False (measured), True (extrapolated) or "bound" (beyond the
-    sweep where the fit would promise better than its last point: that point, a bound).
+    sweep where the fit would promise better than its last point, or where that point is itself
+    within 3x the reference's own error: that point, a bound).
     """
 
     def __init__(self, rows, floor):
@@ -556,6 +557,9 @@ class Curve:
         self.s = np.array([r["seconds"] for r in rows])
         self.e = np.minimum.accumulate(np.array([r["error_median"] for r in rows])) if rows else np.zeros(0)
         ok = self.e >= floor
+        # Beyond a last point that is itself within 3x the reference's own error, the curve is
+        # not extrapolated: that point is a bound.
+        self.last_in_fit = bool(len(ok) and ok[-1])
         self.tail = self._fit(self.s[ok][-3:], self.e[ok][-3:])
         self.head = self._fit(self.s[ok], self.e[ok])
 
@@ -581,6 +585,8 @@ class Curve:
             x0, x1, y0, y1 = np.log(s[i - 1]), np.log(s[i]), np.log(e[i - 1]), np.log(e[i])
             f = 0.0 if y1 == y0 else (math.log(err) - y0) / (y1 - y0)
             return float(math.exp(x0 + f * (x1 - x0))), False
+        if not self.last_in_fit:
+            return float(s[-1]), "bound"
         if self.tail is None:
             return float("inf"), True
         slope, icpt = self.tail
@@ -601,7 +607,7 @@ class Curve:
             return max(float(e[0]), math.exp(icpt + slope * math.log(sec))), True
         if sec <= s[-1]:
             return float(math.exp(np.interp(math.log(sec), np.log(s), np.log(e)))), False
-        if self.tail is None:
+        if self.tail is None or not self.last_in_fit:
             return float(e[-1]), "bound"
         slope, icpt = self.tail
         fit = math.exp(icpt + slope * math.log(sec))
