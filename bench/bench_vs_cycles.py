@@ -699,6 +699,9 @@ def _plot(results, path):
             ax.axhline(100 * ref["own_error_median"], color="k", lw=0.6, ls=":",
                        label="reference's own error")
         ax.axhline(5.0, color="grey", lw=0.6)
+        if ref:
+            lo, hi = ax.get_ylim()
+            ax.set_ylim(min(lo, 80 * ref["own_error_median"]), hi)
         ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "1235" else ""))
         ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
