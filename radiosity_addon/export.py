@@ -97,19 +97,49 @@ def _srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def _image_mean(image):
-    """Mean linear RGB of an image's pixels (None if it has no pixels)."""
+# Colour spaces whose pixel values are linear already (Blender's OCIO names, 4.5 and 5.0).
+_LINEAR_SPACES = ("Linear Rec.709", "Linear", "Working Space", "Linear DCI-P3 D65", "Linear CIE-XYZ E",
+                  "Linear CIE-XYZ D65", "Non-Color", "Raw", "Generic Data", "Linear Rec.2020",
+                  "Linear FilmLight E-Gamut", "ACEScg", "ACES2065-1")
+_SRGB_SPACES = ("sRGB", "sRGB - Texture", "Rec.1886", "Gamma 2.2 Rec.709", "Display P3")
+
+
+def image_linear(image, warn=None):
+    """(H, W, 4) float32 linear RGBA of an image's pixels, row 0 at v = 0 (None if it has no pixels).
+
+    Byte images hold display-encoded values in ``image.pixels``: each pixel is converted to linear
+    on its own (as Cycles does before it filters or averages), by the image's colour space: sRGB
+    (and the other display spaces, approximated by sRGB: ``warn`` gets a line) or linear / Non-Color
+    (as they are). Float images are linear already (Blender converts them when it loads them).
+    """
     w, h = image.size[:2]
     channels = image.channels
-    if w == 0 or h == 0 or channels < 3:
+    if w == 0 or h == 0 or channels < 1:
         return None
     buf = np.empty(w * h * channels, np.float32)
     image.pixels.foreach_get(buf)
-    rgb = buf.reshape(-1, channels)[:, :3].astype(np.float64).mean(axis=0)
-    # Byte images hold display-encoded values in image.pixels; float images are linear already.
-    if not image.is_float and image.colorspace_settings.name in ("sRGB", "sRGB - Texture"):
-        rgb = _srgb_to_linear(rgb)
-    return rgb
+    px = buf.reshape(h, w, channels)
+    if channels == 1:
+        px = np.repeat(px, 3, axis=2)
+    if px.shape[2] == 3:
+        px = np.concatenate([px, np.ones((h, w, 1), np.float32)], axis=2)
+    px = np.ascontiguousarray(px[:, :, :4], np.float32)
+    space = image.colorspace_settings.name
+    if not image.is_float and space not in _LINEAR_SPACES:
+        if space not in _SRGB_SPACES and warn is not None:
+            warn(f"the image '{image.name}' is in the colour space '{space}', which the bake reads as sRGB")
+        px[:, :, :3] = _srgb_to_linear(px[:, :, :3]).astype(np.float32)
+    return px
+
+
+def _image_mean(image):
+    """Mean linear RGB of an image's pixels (None if it has no pixels): every pixel converted to
+    linear first, then averaged (a 0.15 / 0.8 sRGB checker: 0.311, not the 0.19 of converting the
+    mean)."""
+    px = image_linear(image)
+    if px is None:
+        return None
+    return px[:, :, :3].astype(np.float64).mean(axis=(0, 1))
 
 
 def _upstream(socket):
