@@ -115,6 +115,8 @@ class LightmapSettings:
     seam_angle : largest angle between the two faces' normals for a cut to count as a seam over a
         smooth surface, degrees, typical 30.
     memory_budget : bytes the bake may use; the estimate refuses above it (typical 2 GiB).
+    textures : COMBINED bakes evaluate the scene's textures (``Scene.textures``) per sample:
+        emission(sample) + albedo(sample) x H(sample); False uses each triangle's mean colour.
     objects : object ids to bake (None: every object with a valid light-receiving triangle).
     """
 
@@ -143,6 +145,7 @@ class LightmapSettings:
     seam_fix: bool = True
     seam_angle: float = 30.0
     memory_budget: int = 2 * 1024 ** 3
+    textures: bool = True
     objects: tuple | None = None
     seed: int = 0
 
@@ -1575,7 +1578,13 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
             values[s:s + chunk] = out
         if settings.bake_type == "COMBINED":
             tri = smp.triangle[idx]
-            values = scene.emission[tri] + scene.reflectance[tri] * values
+            if scene.textures is not None and settings.textures:
+                # Albedo and emission per sample from the materials' textures (the solve used
+                # each triangle's mean of the same evaluation for the indirect light).
+                albedo, emit = scene.textures.surface(tri, smp.bary[idx], scene.reflectance, scene.emission)
+                values = emit + albedo * values
+            else:
+                values = scene.emission[tri] + scene.reflectance[tri] * values
         timings["evaluate"] += time.perf_counter() - t0
 
         # Average per texel.

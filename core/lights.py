@@ -301,6 +301,23 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             target = light.position + (_disk_jitter(to_light[rep], light.radius, len(rep), rng) if soft else 0.0)
             dirs = target - org[rep]
             dist = np.linalg.norm(dirs, axis=1) - offset
+        if getattr(caster, "transparency", None) is not None:
+            # Cut-outs and glass on the way: each ray keeps a colour (no noise from drawing).
+            thr = caster.transmittance(org[rep], dirs, dist).reshape(len(lit), n_rays, 3)
+            if soft and not isinstance(light, SunLight) and light.soft_falloff:
+                to_pt = target - x[rep]
+                t2 = np.maximum(np.einsum("ij,ij->i", to_pt, to_pt), 1e-300)
+                w = (np.maximum(np.einsum("ij,ij->i", to_pt, nx[rep]), 0.0)
+                     * np.abs(np.einsum("ij,ij->i", to_pt, to_light[rep])) / (t2 * t2)).reshape(len(lit), n_rays)
+                wsum = np.maximum(w.sum(axis=1), 1e-300)
+                vis3 = np.where((w.sum(axis=1) > 0)[:, None], (thr * w[:, :, None]).sum(axis=1) / wsum[:, None],
+                                thr.mean(axis=1))
+            else:
+                vis3 = thr.mean(axis=1)
+            full = np.ones((N, 3))
+            full[lit] = vis3
+            H += value * full
+            continue
         occ = caster.occluded(org[rep], dirs, dist).reshape(len(lit), n_rays)
         vis = np.ones(N)
         if soft and not isinstance(light, SunLight) and light.soft_falloff:
@@ -319,6 +336,10 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
     if scene.sky is not None and scene.sky.radiance.max() > 0:
         rep = np.repeat(np.arange(N), sky_samples)
         dirs = _cosine_dirs(np.repeat(nx, sky_samples, axis=0), rng)
-        occ = caster.occluded(org[rep], dirs, np.full(len(rep), far)).reshape(N, sky_samples)
-        H += (1.0 - occ.mean(axis=1))[:, None] * scene.sky.radiance
+        if getattr(caster, "transparency", None) is not None:
+            thr = caster.transmittance(org[rep], dirs, np.full(len(rep), far)).reshape(N, sky_samples, 3)
+            H += thr.mean(axis=1) * scene.sky.radiance
+        else:
+            occ = caster.occluded(org[rep], dirs, np.full(len(rep), far)).reshape(N, sky_samples)
+            H += (1.0 - occ.mean(axis=1))[:, None] * scene.sky.radiance
     return H

@@ -86,7 +86,11 @@ def _regions(scene: Scene, tol: float):
     c = scene.corners
     offset = np.einsum("ij,ij->i", n, c.mean(axis=1))
     # Attribute and plane keys (normals to 1e-6, plane offsets to tol).
-    attrs = np.c_[scene.object_id, scene.smooth_group, scene.two_sided, scene.casts_shadows, scene.receives_light]
+    # See-through triangles (cut-outs, glass) stay as they are: rays look their texture up by
+    # the triangle's own barycentrics.
+    see = np.where(scene.see_through, np.arange(T), -1)
+    attrs = np.c_[scene.object_id, scene.smooth_group, scene.two_sided, scene.casts_shadows, scene.receives_light,
+                  see]
     mats = np.c_[scene.reflectance, scene.emission]
     plane = np.c_[np.round(n * 1e6), np.round(offset / tol)]
     key = np.c_[attrs, np.round(mats * 1e9), plane].astype(np.int64)
@@ -312,6 +316,18 @@ def _triangulate_region(scene, rows, vid, tol):
     return P3[tris]
 
 
+def _textures_of(scene, src, merged):
+    """The scene's SurfaceTextures for the merged copy: unmerged triangles keep their materials
+    (their corners are the input's), merged ones take none (they are opaque: see-through
+    triangles are never merged, and per-point albedo is looked up on the input triangles)."""
+    if scene.textures is None:
+        return None
+    tex = scene.textures.take(src)
+    new_is_merged = merged[src]
+    tex.material[new_is_merged] = -1
+    return tex
+
+
 def merge_coplanar(scene: Scene, min_triangles: int = 3) -> tuple[Scene, CoarseMap]:
     """A scene whose flat regions of ``min_triangles`` or more triangles are triangulated afresh
     with as few triangles as their outline needs, and the map from input triangles to it.
@@ -359,7 +375,8 @@ def merge_coplanar(scene: Scene, min_triangles: int = 3) -> tuple[Scene, CoarseM
                    reflectance=scene.reflectance[src], emission=scene.emission[src],
                    object_id=scene.object_id[src], two_sided=scene.two_sided[src],
                    casts_shadows=scene.casts_shadows[src], receives_light=scene.receives_light[src],
-                   smooth_group=scene.smooth_group[src], lights=scene.lights, sky=scene.sky)
+                   smooth_group=scene.smooth_group[src], lights=scene.lights, sky=scene.sky,
+                   textures=_textures_of(scene, src, merged))
     region_start = np.r_[0, np.cumsum(counts)].astype(np.int64)
     cmap = CoarseMap(region=region, region_start=region_start,
                      rep=src.astype(np.int64), merged=merged)

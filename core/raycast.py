@@ -4,6 +4,19 @@ Embree works in float32 and has no near limit on rays. So the scene is shifted t
 scaled to unit size before it reaches Embree (a 1 km scene is as precise as a 1 m one), every
 origin is offset off its surface by ``offset`` (relative to the scene's size) by the caller, and
 every batch is split across threads (embreex releases the GIL).
+
+Cut-outs and thin glass (opt-in per triangle, ``transparency=``): Embree here has no alpha
+callback, so the triangles a ray may pass live in a second Embree scene of their own. An
+occlusion query first asks the opaque scene (one OCCLUDED call, as before); only the rays it
+leaves free are traced through the see-through scene, nearest hit after nearest hit, at most
+``max_layers`` times, each hit multiplying the ray's throughput by what the material lets through
+there (``core.textures.SurfaceTextures.transmittance``: 1 - alpha of the texture at the hit's
+UV, alpha-clip 0 / 1, glass colour x (1 - Fresnel) at the hit's angle). A ray still meeting
+see-through triangles after ``max_layers`` counts as blocked. Boolean queries (``occluded``,
+``occluded_segments``, ``occluded_unit``: form-factor visibility) draw a ray as blocked with
+probability 1 - throughput (mean over RGB), so their averages over rays carry the attenuation;
+``transmittance`` returns the (R, 3) throughput itself (shadow rays to lights, no noise). A
+scene without see-through triangles builds nothing extra and runs exactly the old code.
 """
 
 from __future__ import annotations
@@ -50,9 +63,15 @@ class RayCaster:
     ids : (T,) int, what ``intersect`` reports for a hit on each triangle (default arange).
     centre, scale : the similarity that maps metres to Embree's unit box (default: from corners).
     threads : worker threads per query (core.Settings.threads).
+    transparency : None, or an object with ``transparent_triangles() -> (T',) bool`` and
+        ``transmittance(tri, bary, cos) -> (n, 3)`` indexed by ``ids`` (a
+        ``core.textures.SurfaceTextures``): the triangles it marks let rays through (see above).
+    max_layers : see-through hits followed per ray, at most (typical 16: a plant's leaf cards).
+    seed : of the stream that draws boolean visibility through partly transparent hits.
     """
 
-    def __init__(self, corners, ids=None, centre=None, scale=None, threads=1):
+    def __init__(self, corners, ids=None, centre=None, scale=None, threads=1, transparency=None,
+                 max_layers=16, seed=0):
         corners = np.asarray(corners, dtype=np.float64)
         if centre is None:
             lo, hi = corners.reshape(-1, 3).min(0), corners.reshape(-1, 3).max(0)
@@ -64,6 +83,8 @@ class RayCaster:
         self.threads = max(1, int(threads or os.cpu_count() or 1))
         self.rays_cast = 0
         self.empty = len(corners) == 0
+        self.transparency = None
+        self.layer_hits = 0                 # see-through hits traced (for the cost figures)
         if self.empty:
             return
         rtcore_scene, TriangleMesh = _import_embree()
@@ -73,6 +94,96 @@ class RayCaster:
         TriangleMesh(self._scene, soup)
         # Freeze the scene now (Embree commits at the first query) from one thread.
         self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
+        self.max_layers = int(max(1, max_layers))
+        see = None if transparency is None else np.asarray(transparency.transparent_triangles(), bool)
+        if see is not None and see[self.ids].any():
+            # Opaque triangles in one scene, see-through ones in another (the re-cast runs there).
+            see = see[self.ids]
+            self.transparency = transparency
+            self._rng = np.random.default_rng(seed)
+            self._opaque = self._build(soup[~see]) if (~see).any() else None
+            self._see = self._build(soup[see])
+            self._see_ids = self.ids[see]
+            c = corners[see]
+            self._see_normal = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+            self._see_normal /= np.maximum(np.linalg.norm(self._see_normal, axis=1, keepdims=True), 1e-300)
+
+    def _build(self, soup):
+        rtcore_scene, TriangleMesh = _import_embree()
+        with contextlib.redirect_stdout(io.StringIO()):
+            sc = rtcore_scene.EmbreeScene()
+        TriangleMesh(sc, np.ascontiguousarray(soup, np.float32))
+        sc.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
+        return sc
+
+    def _through(self, o, d, far):
+        """(R, 3) throughput of unit-space rays o + t d, t < far (float32 arrays), past the
+        see-through triangles only: nearest hit after nearest hit, at most ``max_layers``."""
+        R = len(o)
+        thr = np.ones((R, 3))
+        todo = np.arange(R)
+        o, d, far = o.astype(np.float64), d.astype(np.float64), far.astype(np.float64).copy()
+        dlen = np.maximum(np.linalg.norm(d, axis=1), 1e-30)
+        for _ in range(self.max_layers):
+            if todo.size == 0:
+                return thr
+            res = self._see.run(np.ascontiguousarray(o[todo], np.float32), np.ascontiguousarray(d[todo], np.float32),
+                                dists=np.ascontiguousarray(far[todo], np.float32), output=1)
+            prim = np.asarray(res["primID"], np.int64)
+            hit = prim >= 0
+            todo, prim = todo[hit], prim[hit]
+            if todo.size == 0:
+                return thr
+            self.layer_hits += todo.size
+            t = np.asarray(res["tfar"], np.float64)[hit]
+            u, v = np.asarray(res["u"], np.float64)[hit], np.asarray(res["v"], np.float64)[hit]
+            cos = np.abs(np.einsum("ij,ij->i", self._see_normal[prim], d[todo])) / dlen[todo]
+            thr[todo] *= self.transparency.transmittance(self._see_ids[prim], np.c_[1.0 - u - v, u, v], cos)
+            # Step just past the hit and go on with the rays that still carry light.
+            step = t + 1e-6 / dlen[todo]
+            o[todo] += step[:, None] * d[todo]
+            far[todo] -= step
+            go = (thr[todo].max(axis=1) > 0) & (far[todo] > 0)
+            todo = todo[go]
+        thr[todo] = 0.0                     # more see-through layers than allowed: blocked
+        return thr
+
+    def _unit_transmittance(self, o, d, far, threads=None):
+        """(R, 3) throughput of unit-space rays (opaque scene first, see-through ones after)."""
+        R = len(o)
+        thr = np.zeros((R, 3))
+        if self._opaque is not None:
+            def run(lo, hi):
+                return self._opaque.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED") != 0
+            free = np.concatenate(self._map(run, R, threads))
+        else:
+            free = np.ones(R, bool)
+        idx = np.flatnonzero(free)
+        if idx.size:
+            thr[idx] = self._through(o[idx], d[idx], far[idx])
+        return thr
+
+    def _unit_occluded(self, o, d, far, threads=None):
+        """(R,) bool for the boolean queries when see-through triangles exist: blocked with
+        probability 1 - throughput (exactly for opaque hits and alpha-clip cut-outs)."""
+        thr = self._unit_transmittance(o, d, far, threads).mean(axis=1)
+        return self._rng.random(len(o)) >= thr
+
+    def transmittance(self, origins, dirs, dist, threads=None):
+        """(R, 3) float in [0, 1]: the fraction of light that arrives along each ray before
+        ``dist`` (R,) metres (0 where an opaque surface blocks it, 1 where nothing is in the way).
+
+        As ``occluded`` otherwise; without see-through triangles it is 1 - occluded.
+        """
+        if self.transparency is None:
+            return np.repeat((~self.occluded(origins, dirs, dist, threads))[:, None].astype(np.float64), 3, axis=1)
+        R = len(origins)
+        self.rays_cast += R
+        if R == 0:
+            return np.zeros((0, 3))
+        o, d = self._to_unit(origins, dirs)
+        far = np.ascontiguousarray(np.maximum(np.asarray(dist, np.float64) / self.scale, 0.0).astype(np.float32))
+        return self._unit_transmittance(o, d, far, threads)
 
     def _to_unit(self, origins, dirs):
         o = ((np.asarray(origins, np.float64) - self.centre) / self.scale).astype(np.float32)
@@ -99,6 +210,8 @@ class RayCaster:
             return np.zeros(R, bool)
         o, d = self._to_unit(origins, dirs)
         far = np.ascontiguousarray(np.maximum(np.asarray(dist, np.float64) / self.scale, 0.0).astype(np.float32))
+        if self.transparency is not None:
+            return self._unit_occluded(o, d, far, threads)
 
         def run(lo, hi):
             return self._scene.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED") == 0
@@ -119,6 +232,8 @@ class RayCaster:
         o = np.ascontiguousarray(((np.asarray(origins) - self.centre) / self.scale).astype(np.float32))
         d = np.ascontiguousarray((np.asarray(vectors) / self.scale).astype(np.float32))
         far = np.ascontiguousarray(np.asarray(stop, np.float32))
+        if self.transparency is not None:
+            return self._unit_occluded(o, d, far, threads)
 
         def run(lo, hi):
             return self._scene.run(o[lo:hi], d[lo:hi], dists=far[lo:hi].copy(), query="OCCLUDED") == 0
@@ -132,6 +247,9 @@ class RayCaster:
         self.rays_cast += R
         if R == 0 or self.empty:
             return np.zeros(R, bool)
+        if self.transparency is not None:
+            return self._unit_occluded(np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
+                                       np.ascontiguousarray(stop, np.float32), threads=1)
         return self._scene.run(np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
                                dists=np.ascontiguousarray(stop, np.float32), query="OCCLUDED") == 0
 

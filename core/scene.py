@@ -61,6 +61,10 @@ class Scene:
         triangles share a group and a vertex (default: the object id).
     lights : sequence of ``core.lights.Light`` (point, spot, sun): singular, direct light only.
     sky : ``core.lights.Sky`` or None, a uniform background radiance.
+    textures : ``core.textures.SurfaceTextures`` or None: materials evaluated per point (per-texel
+        albedo and emission for COMBINED lightmaps; cut-outs and thin glass that shadow and
+        visibility rays pass). ``reflectance`` / ``emission`` stay the per-triangle values the
+        solve uses (the add-on sets them to each triangle's mean of the same evaluation).
 
     Degenerate triangles (zero area or repeated vertices) are legal: they are masked out
     (``valid`` is False for them) and counted in ``n_degenerate``.
@@ -77,6 +81,7 @@ class Scene:
     smooth_group: np.ndarray | None = None
     lights: tuple = field(default_factory=tuple)
     sky: Sky | None = None
+    textures: object | None = None
 
     def __post_init__(self):
         # Check shapes and dtypes of the geometry first; everything else is per triangle.
@@ -124,6 +129,11 @@ class Scene:
                 raise InputError(f"lights[{i}]: expected a core.lights light, got {type(light).__name__}")
         if self.sky is not None and not isinstance(self.sky, Sky):
             raise InputError(f"sky: expected core.lights.Sky or None, got {type(self.sky).__name__}")
+        if self.textures is not None:
+            n = getattr(self.textures, "T", None)
+            if n != T or not hasattr(self.textures, "transmittance") or not hasattr(self.textures, "surface"):
+                raise InputError(f"textures: expected core.textures.SurfaceTextures for {T} triangles, got "
+                                 f"{type(self.textures).__name__}" + (f" for {n}" if n is not None else ""))
 
         # Mask degenerate triangles: zero area relative to the scene, or repeated indices.
         corners = self.positions[self.triangles]
@@ -142,6 +152,13 @@ class Scene:
         self.areas = 0.5 * double_area * self.valid
         has_light = (self.emission.max() > 0) or bool(self.lights) or (self.sky is not None and self.sky.radiance.max() > 0)
         self.has_light = bool(has_light)
+
+    @property
+    def see_through(self) -> np.ndarray:
+        """(T,) bool: triangles that shadow and visibility rays may pass (cut-outs, glass)."""
+        if self.textures is None:
+            return np.zeros(self.T, bool)
+        return self.textures.transparent_triangles()
 
     @property
     def T(self) -> int:

@@ -996,7 +996,8 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     lo, hi = scene.bounds
     centre, scale = 0.5 * (lo + hi), max(scene.diagonal, 1e-30)
     occ_tris = np.flatnonzero(scene.valid & scene.casts_shadows)
-    caster = RayCaster(scene.corners[occ_tris], occ_tris, centre, scale, s.threads)
+    caster = RayCaster(scene.corners[occ_tris], occ_tris, centre, scale, s.threads,
+                       transparency=scene.textures, seed=s.seed)   # cut-outs and glass pass rays
     caster_all = RayCaster(scene.corners[seen_tris], seen_tris, centre, scale, s.threads)
 
     # Mesh: active sides (back sides only where light can reach them), patches and elements.

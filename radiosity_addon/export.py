@@ -153,114 +153,419 @@ def _upstream(socket):
     return None, None
 
 
+def _textures_module():
+    import importlib
+    return importlib.import_module(get_core().__name__ + ".textures")
+
+
+class _Unfollowable(Exception):
+    """A node the per-point evaluation cannot follow: (node label, what it feeds)."""
+
+
+_MIX_BLENDS = ("MIX", "MULTIPLY", "ADD", "SUBTRACT", "SCREEN", "DARKEN", "LIGHTEN", "DIFFERENCE")
+
+
 class _MaterialReader:
-    """Reflectance (3,) and emission (3,) of each material, read once and cached."""
+    """Each material as a ``core.textures.Material`` (expressions evaluated per point) and its
+    one-value fallback (reflectance (3,), emission (3,)), read once and cached.
+
+    What is followed per point: Image Texture nodes (by UV Map, Texture Coordinate UV /
+    Generated / Object, Mapping of Point, Texture or Vector type), RGB and Value nodes, Mix
+    (colour) and MixRGB nodes of the blends in ``core.textures.Mix``, Math nodes of
+    ``core.textures.Math`` on factors; shaders: Principled BSDF (Base Color, Metallic,
+    Transmission Weight, Alpha, Emission Color x Strength, IOR), Diffuse, Emission, Transparent,
+    Glass and Refraction BSDFs, Mix and Add shaders (a connected Mix factor too). Anything else
+    gives one report line per material naming the node, and the value it falls back to.
+    """
 
     def __init__(self, info):
         self.info = info
         self.cache = {}
-        self.image_means = {}
+        self.images = {}
+        self.tx = _textures_module()
+        self.problems = {}          # material name -> [what could not be followed]
 
     def __call__(self, mat):
+        """(reflectance (3,), emission (3,)) of a material: its fallback values."""
         if mat is None:
             return np.array(DEFAULT_REFLECTANCE), np.zeros(3)
+        m = self.material(mat)
+        albedo, emit, _ = m.fallback()
+        return albedo, emit
+
+    def material(self, mat):
+        """The ``core.textures.Material`` of a bpy material (cached by name)."""
         key = mat.name_full
         if key not in self.cache:
+            self.problems[mat.name] = []
             self.cache[key] = self._read(mat)
+            if self.problems[mat.name]:
+                self.info.note(f"Material '{mat.name}': " + "; ".join(dict.fromkeys(self.problems[mat.name])))
         return self.cache[key]
 
+    def _problem(self, mat, text):
+        self.problems.setdefault(mat.name, []).append(text)
+
     def _read(self, mat):
+        tx = self.tx
         uses_nodes = mat.node_tree is not None and (bpy.app.version >= (5, 0, 0) or mat.use_nodes)
         if not uses_nodes:
-            return np.clip(np.array(mat.diffuse_color[:3], float), 0, 1), np.zeros(3)
+            return tx.Material(mat.name, albedo=tx.Const(np.clip(np.array(mat.diffuse_color[:3], float), 0, 1)))
         outputs = [n for n in mat.node_tree.nodes if n.type == 'OUTPUT_MATERIAL']
         active = [n for n in outputs if n.is_active_output and n.target in ('ALL', 'CYCLES')]
         out = (active or [n for n in outputs if n.is_active_output] or outputs or [None])[0]
         if out is None:
-            self.info.note(f"Material '{mat.name}' has no Material Output: using the default grey")
-            return np.array(DEFAULT_REFLECTANCE), np.zeros(3)
+            self._problem(mat, "no Material Output, so the default grey")
+            return tx.Material(mat.name, albedo=tx.Const(DEFAULT_REFLECTANCE))
         node, _ = _upstream(out.inputs['Surface'])
         if node is None:
-            return np.zeros(3), np.zeros(3)  # nothing connected renders black in Cycles
-        refl, emit = self._shader(mat, node, depth=0)
-        return np.clip(refl, 0.0, 1.0), np.maximum(emit, 0.0)
+            return tx.Material(mat.name)    # nothing connected renders black in Cycles
+        albedo, emit, transmit = self._shader(mat, node, depth=0)
+        return tx.Material(mat.name, albedo=albedo, emission=emit, transmit=transmit)
+
+    # Expressions -------------------------------------------------------------------------
+
+    def _const(self, value):
+        return self.tx.Const(np.asarray(value, np.float64))
+
+    def _one_minus(self, e):
+        tx = self.tx
+        return tx.Mix(e, tx.Const(np.ones(3)), tx.Const(np.zeros(3)), clamp_factor=False)
+
+    def _times(self, a, b):
+        if a is None or b is None:
+            return None
+        ca, cb = a.constant, b.constant
+        if ca is not None and cb is not None:
+            return self.tx.Const(ca * cb)
+        if (ca is not None and not np.any(ca)) or (cb is not None and not np.any(cb)):
+            return self.tx.Const(np.zeros(max(a.k, b.k)))
+        return self.tx.Multiply(a, b)
+
+    def _plus(self, a, b):
+        if a is None:
+            return b
+        if b is None:
+            return a
+        tx = self.tx
+        return tx.Mix(tx.Const(1.0), a, b, "ADD", clamp_factor=False)
+
+    def _lerp(self, f, a, b):
+        tx = self.tx
+        zero = tx.Const(np.zeros(3))
+        if a is None and b is None:
+            return None
+        return tx.Mix(f, a or zero, b or zero, "MIX")
+
+    def _image(self, mat, node, channel, what):
+        """An Image Texture node's Color or Alpha output as an expression; its mean where its
+        coordinates cannot be followed."""
+        tx = self.tx
+        img = node.image
+        if img is None:
+            self._problem(mat, f"the Image Texture '{node.name}' of {what} has no image (Cycles shows magenta): "
+                               f"using black")
+            return tx.Const(np.zeros(3 if channel == "color" else 1))
+        if img.name_full not in self.images:
+            warn = []
+            px = image_linear(img, warn=warn.append)
+            for w in warn:
+                self._problem(mat, w)
+            self.images[img.name_full] = px
+        px = self.images[img.name_full]
+        if px is None:
+            self._problem(mat, f"the image '{img.name}' of {what} has no pixels: using black")
+            return tx.Const(np.zeros(3 if channel == "color" else 1))
+        if channel == "alpha" and getattr(img, "alpha_mode", "STRAIGHT") == 'NONE':
+            return tx.Const(1.0)
+        interpolation = node.interpolation if node.interpolation in ('Closest', 'Linear') else 'Linear'
+        extension = node.extension if node.extension in ('REPEAT', 'EXTEND', 'CLIP', 'MIRROR') else 'REPEAT'
+        try:
+            if img.source == 'TILED':
+                raise _Unfollowable("UDIM tiles")
+            if node.projection != 'FLAT':
+                raise _Unfollowable(f"its {node.projection.lower()} projection")
+            vector = self._vector(mat, node.inputs['Vector'])
+        except _Unfollowable as why:
+            mean = px.reshape(-1, 4).astype(np.float64).mean(axis=0)
+            self._problem(mat, f"{what}: the Image Texture '{node.name}' ('{img.name}') through {why} cannot be "
+                               f"evaluated per texel: using the image's mean "
+                               + (f"colour ({mean[0]:.3f}, {mean[1]:.3f}, {mean[2]:.3f})" if channel == "color"
+                                  else f"alpha {mean[3]:.3f}"))
+            return tx.Const(mean[:3] if channel == "color" else mean[3:4])
+        return tx.ImageTexture(px, vector, interpolation, extension, channel)
+
+    def _vector(self, mat, socket):
+        """Texture coordinates feeding an Image Texture's Vector input."""
+        tx = self.tx
+        if not socket.is_linked:
+            return tx.Attribute("uv:")
+        node, out = _upstream(socket)
+        if node is None:
+            return tx.Attribute("uv:")
+        if node.type == 'UVMAP':
+            return tx.Attribute("uv:" + node.uv_map)
+        if node.type == 'TEX_COORD':
+            if out.name == 'UV':
+                return tx.Attribute("uv:")
+            if out.name == 'Generated':
+                return tx.Attribute("generated")
+            if out.name == 'Object' and node.object is None:
+                return tx.Attribute("object")
+            raise _Unfollowable(f"the Texture Coordinate output '{out.name}'"
+                                + (" of another object" if out.name == 'Object' else ""))
+        if node.type == 'MAPPING':
+            if node.vector_type == 'NORMAL':
+                raise _Unfollowable(f"the Mapping node '{node.name}' of type Normal")
+            for key in ('Location', 'Rotation', 'Scale'):
+                if key in node.inputs and node.inputs[key].is_linked:
+                    raise _Unfollowable(f"the Mapping node '{node.name}' whose {key} is connected")
+            inner = self._vector(mat, node.inputs['Vector'])
+            import mathutils
+            loc = node.inputs['Location'].default_value if 'Location' in node.inputs else (0, 0, 0)
+            rot = mathutils.Euler(node.inputs['Rotation'].default_value, 'XYZ').to_matrix().to_4x4()
+            scl = mathutils.Matrix.Diagonal((*node.inputs['Scale'].default_value, 1.0))
+            M = np.array(mathutils.Matrix.Translation(loc) @ rot @ scl, np.float64)
+            if node.vector_type == 'TEXTURE':
+                M = np.linalg.inv(M)
+            return tx.Affine(inner, M, translate=node.vector_type in ('POINT', 'TEXTURE'))
+        raise _Unfollowable(f"the '{node.bl_label}' node '{node.name}'")
 
     def _colour(self, mat, socket, what):
-        """Linear RGB of a colour input: its value, an image's mean colour, or an RGB node."""
+        """A colour input as an expression (k = 3)."""
+        tx = self.tx
         if not socket.is_linked:
-            return np.array(socket.default_value[:3], float)
-        node, out_socket = _upstream(socket)
-        if node is not None and node.type == 'TEX_IMAGE' and node.image is not None:
-            img = node.image
-            if img.name_full not in self.image_means:
-                self.image_means[img.name_full] = _image_mean(img)
-            mean = self.image_means[img.name_full]
-            if mean is not None:
-                self.info.note(f"Material '{mat.name}': {what} is the image '{img.name}'; using its mean "
-                               f"colour ({mean[0]:.3f}, {mean[1]:.3f}, {mean[2]:.3f})")
-                return mean
-            self.info.note(f"Material '{mat.name}': the image '{img.name}' of {what} has no pixels; using "
-                           f"the socket's own colour")
-            return np.array(socket.default_value[:3], float)
-        if node is not None and node.type == 'RGB':
-            return np.array(out_socket.default_value[:3], float)
-        kind = node.bl_label if node is not None else "?"
-        self.info.note(f"Material '{mat.name}': {what} comes from a '{kind}' node, which the bake cannot "
-                       f"evaluate; using the socket's own colour")
-        return np.array(socket.default_value[:3], float)
+            return tx.Const(np.array(socket.default_value[:3], float))
+        node, out = _upstream(socket)
+        if node is None:
+            return tx.Const(np.array(socket.default_value[:3], float))
+        if node.type == 'TEX_IMAGE':
+            if out.name == 'Alpha':
+                a = self._image(mat, node, "alpha", what)
+                return tx.Multiply(a, tx.Const(np.ones(3)))
+            return self._image(mat, node, "color", what)
+        if node.type == 'RGB':
+            return tx.Const(np.array(out.default_value[:3], float))
+        if node.type == 'VALUE':
+            return tx.Const(np.full(3, float(out.default_value)))
+        if node.type == 'MIX' and getattr(node, "data_type", "") == 'RGBA' and node.blend_type in _MIX_BLENDS:
+            ins = {s.identifier: s for s in node.inputs}
+            f = self._value(mat, ins['Factor_Float'], what)
+            a = self._colour(mat, ins['A_Color'], what)
+            b = self._colour(mat, ins['B_Color'], what)
+            return tx.Mix(f, a, b, node.blend_type, clamp=node.clamp_result, clamp_factor=node.clamp_factor)
+        if node.type == 'MIX_RGB' and node.blend_type in _MIX_BLENDS:
+            f = self._value(mat, node.inputs['Fac'], what)
+            a = self._colour(mat, node.inputs['Color1'], what)
+            b = self._colour(mat, node.inputs['Color2'], what)
+            return tx.Mix(f, a, b, node.blend_type, clamp=node.use_clamp)
+        if node.type == 'VECT_MATH' and node.operation == 'MULTIPLY':
+            return tx.Multiply(self._colour(mat, node.inputs[0], what), self._colour(mat, node.inputs[1], what))
+        self._problem(mat, f"{what} comes from the '{node.bl_label}' node '{node.name}', which the bake cannot "
+                           f"evaluate: using the socket's own colour")
+        return tx.Const(np.array(socket.default_value[:3], float))
 
     def _value(self, mat, socket, what):
-        if socket.is_linked:
-            self.info.note(f"Material '{mat.name}': {what} is connected to a node; using its own value")
-        return float(socket.default_value)
+        """A factor input as an expression (k = 1)."""
+        tx = self.tx
+        if not socket.is_linked:
+            return tx.Const(float(socket.default_value))
+        node, out = _upstream(socket)
+        if node is None:
+            return tx.Const(float(socket.default_value))
+        if node.type == 'TEX_IMAGE':
+            if out.name == 'Alpha':
+                return self._image(mat, node, "alpha", what)
+            # A colour into a factor: Blender takes its luminance (Rec.709 weights).
+            c = self._image(mat, node, "color", what)
+            return _Luma(c) if c.k == 3 else c
+        if node.type == 'VALUE':
+            return tx.Const(float(out.default_value))
+        if node.type == 'MATH' and node.operation in tx.Math.OPS:
+            a = self._value(mat, node.inputs[0], what)
+            b = self._value(mat, node.inputs[1], what)
+            return tx.Math(node.operation, a, b, clamp=node.use_clamp)
+        self._problem(mat, f"{what} comes from the '{node.bl_label}' node '{node.name}', which the bake cannot "
+                           f"evaluate: using its own value {float(socket.default_value):g}")
+        return tx.Const(float(socket.default_value))
 
     def _shader(self, mat, node, depth):
-        """(reflectance, emission) of a shader node, recursing through Mix and Add shaders."""
+        """(albedo, emission, transmit) expressions (None: zero) of a shader node, recursing
+        through Mix and Add shaders."""
+        tx = self.tx
         if depth > 16:
-            return np.zeros(3), np.zeros(3)
+            return None, None, None
         t = node.type
-        zero = np.zeros(3)
         if t == 'BSDF_PRINCIPLED':
-            base = self._colour(mat, node.inputs['Base Color'], "Base Color")
-            # Metal and transmission take their share away from the diffuse lobe.
-            diffuse = (1.0 - self._value(mat, node.inputs['Metallic'], "Metallic"))
-            diffuse *= 1.0 - self._value(mat, node.inputs['Transmission Weight'], "Transmission Weight") \
-                if 'Transmission Weight' in node.inputs else 1.0
-            emit = self._colour(mat, node.inputs['Emission Color'], "Emission Color") \
-                * self._value(mat, node.inputs['Emission Strength'], "Emission Strength")
-            return base * np.clip(diffuse, 0, 1), emit
+            ins = node.inputs
+            base = self._colour(mat, ins['Base Color'], "Base Color")
+            metal = self._value(mat, ins['Metallic'], "Metallic")
+            trans = self._value(mat, ins['Transmission Weight'], "Transmission Weight") \
+                if 'Transmission Weight' in ins else tx.Const(0.0)
+            alpha = self._value(mat, ins['Alpha'], "Alpha") if 'Alpha' in ins else tx.Const(1.0)
+            ior = float(ins['IOR'].default_value) if 'IOR' in ins else 1.5
+            if 'IOR' in ins and ins['IOR'].is_linked:
+                self._problem(mat, f"IOR is connected: using {ior:g}")
+            dielectric = self._one_minus(metal)
+            # Metal and transmission take their share away from the diffuse lobe; alpha from all.
+            albedo = self._times(self._times(self._times(base, dielectric), self._one_minus(trans)), alpha)
+            emit = self._times(self._times(self._colour(mat, ins['Emission Color'], "Emission Color"),
+                                           self._value(mat, ins['Emission Strength'], "Emission Strength")), alpha)
+            glass = self._times(self._times(base, dielectric), trans)
+            if glass.constant is not None and not np.any(glass.constant):
+                glass = None                                  # no transmission: opaque
+            else:
+                glass = self._times(self._times(glass, tx.Fresnel(ior)), alpha)
+            cut = None if (alpha.constant is not None and float(alpha.constant[0]) >= 1.0) else self._one_minus(alpha)
+            return albedo, emit, self._plus(cut, glass)
         if t == 'EMISSION':
-            return zero, self._colour(mat, node.inputs['Color'], "Emission Color") \
-                * self._value(mat, node.inputs['Strength'], "Emission Strength")
+            return None, self._times(self._colour(mat, node.inputs['Color'], "Emission Color"),
+                                     self._value(mat, node.inputs['Strength'], "Emission Strength")), None
         if t == 'BSDF_DIFFUSE':
-            return self._colour(mat, node.inputs['Color'], "Diffuse Color"), zero
+            return self._colour(mat, node.inputs['Color'], "Diffuse Color"), None, None
+        if t == 'BSDF_TRANSPARENT':
+            return None, None, self._colour(mat, node.inputs['Color'], "Transparent Color")
+        if t in ('BSDF_GLASS', 'BSDF_REFRACTION'):
+            ior = float(node.inputs['IOR'].default_value) if 'IOR' in node.inputs else 1.5
+            colour = self._colour(mat, node.inputs['Color'], f"{node.bl_label} Color")
+            return None, None, self._times(colour, tx.Fresnel(ior))
         if t in ('MIX_SHADER', 'ADD_SHADER'):
             shaders = [s for s in node.inputs if s.type == 'SHADER']
             parts = []
             for s in shaders[:2]:
                 up, _ = _upstream(s)
-                parts.append(self._shader(mat, up, depth + 1) if up is not None else (zero, zero))
+                parts.append(self._shader(mat, up, depth + 1) if up is not None else (None, None, None))
             while len(parts) < 2:
-                parts.append((zero, zero))
+                parts.append((None, None, None))
+            (a0, e0, t0), (a1, e1, t1) = parts
             if t == 'ADD_SHADER':
-                return parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
-            fac = node.inputs[0]
-            f = 0.5 if fac.is_linked else float(fac.default_value)
-            if fac.is_linked:
-                self.info.note(f"Material '{mat.name}': a Mix Shader's factor is connected; using 0.5")
-            f = min(max(f, 0.0), 1.0)
-            return ((1 - f) * parts[0][0] + f * parts[1][0], (1 - f) * parts[0][1] + f * parts[1][1])
-        if t in ('BSDF_TRANSPARENT', 'HOLDOUT', 'BSDF_GLOSSY', 'BSDF_ANISOTROPIC', 'BSDF_GLASS',
-                 'BSDF_REFRACTION', 'BSDF_TRANSLUCENT'):
-            self.info.note(f"Material '{mat.name}': '{node.bl_label}' has no diffuse part; it reflects "
-                           f"nothing in the bake")
-            return zero, zero
+                return self._plus(a0, a1), self._plus(e0, e1), self._plus(t0, t1)
+            f = self._value(mat, node.inputs[0], "Mix Shader factor")
+            f = tx.Math("MINIMUM", tx.Math("MAXIMUM", f, tx.Const(0.0)), tx.Const(1.0))
+            return self._lerp(f, a0, a1), self._lerp(f, e0, e1), self._lerp(f, t0, t1)
+        if t in ('HOLDOUT', 'BSDF_GLOSSY', 'BSDF_ANISOTROPIC', 'BSDF_TRANSLUCENT'):
+            self._problem(mat, f"'{node.bl_label}' has no diffuse part: it reflects nothing in the bake")
+            return None, None, None
         colour = node.inputs.get('Color') or node.inputs.get('Base Color')
-        self.info.note(f"Material '{mat.name}': the '{node.bl_label}' shader is not supported; "
-                       f"{'using its Color input' if colour else 'using the default grey'}")
+        self._problem(mat, f"the '{node.bl_label}' shader is not supported: "
+                           f"{'using its Color input' if colour else 'using the default grey'}")
         if colour is not None and colour.type == 'RGBA':
-            return self._colour(mat, colour, "Color"), zero
-        return np.array(DEFAULT_REFLECTANCE), zero
+            return self._colour(mat, colour, "Color"), None, None
+        return tx.Const(DEFAULT_REFLECTANCE), None, None
+
+
+class _Luma:
+    """Rec.709 luminance of a colour expression, as Blender converts a colour into a factor."""
+
+    k = 1
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def __call__(self, pts):
+        return self.inner(pts) @ np.array([[0.2126], [0.7152], [0.0722]])
+
+    @property
+    def constant(self):
+        c = self.inner.constant
+        return None if c is None else np.array([c @ np.array([0.2126, 0.7152, 0.0722])])
+
+
+def _object_textures(context, scene, info, materials):
+    """``scene`` again with ``core.textures.SurfaceTextures`` (per-point materials) and each
+    textured triangle's reflectance / emission the mean of its texture over the triangle.
+
+    Reads each exported object's own mesh (UV maps, material indices) by the export's loop and
+    polygon indices; an object whose evaluated mesh has other loops than its own (modifiers that
+    change topology, curves, text) keeps its materials' one-value fallback, with a report line.
+    """
+    tx = materials.tx
+    T = scene.T
+    mat_list, mat_index = [], {}
+    material = np.full(T, -1, np.int64)
+    needed = {}
+    per_object = []
+    for eo in info.objects:
+        if eo.is_light:
+            continue
+        ob = bpy.data.objects.get(eo.name)
+        if ob is None or ob.type != 'MESH':
+            continue
+        slots = [s.material for s in ob.material_slots]
+        mats = [materials.material(m) if m is not None else None for m in slots]
+        live = [m is not None and (m.textured or m.transparent) for m in mats]
+        if not any(live):
+            continue
+        mesh = ob.data
+        n = eo.tri_end - eo.tri_start
+        if len(mesh.loops) != eo.n_loops or (n and int(np.max(eo.loop_indices)) >= len(mesh.loops)):
+            info.note(f"'{eo.name}': its evaluated mesh differs from its own (modifiers), so its textures are read "
+                      f"as one colour each and cut-outs as solid")
+            continue
+        mi = np.zeros(len(mesh.polygons), np.int32)
+        mesh.polygons.foreach_get("material_index", mi)
+        slot = np.clip(mi[np.asarray(eo.polygon_index)], 0, max(len(slots) - 1, 0))
+        rows = np.arange(eo.tri_start, eo.tri_end)
+        for k, m in enumerate(mats):
+            if not live[k]:
+                continue
+            if m.name not in mat_index:
+                mat_index[m.name] = len(mat_list)
+                mat_list.append(m)
+            material[rows[slot == k]] = mat_index[m.name]
+        per_object.append((eo, ob, rows))
+    if not mat_list:
+        return scene
+
+    # Coordinates the expressions read, per triangle corner.
+    def keys(e, out):
+        if e is None:
+            return out
+        if isinstance(e, tx.Attribute):
+            out.add(e.name)
+        for attr in ("inner", "vector", "a", "b", "factor"):
+            sub = getattr(e, attr, None)
+            if sub is not None and not isinstance(sub, np.ndarray):
+                keys(sub, out)
+        return out
+    for m in mat_list:
+        for e in (m.albedo, m.emission, m.transmit):
+            keys(e, needed.setdefault("all", set()))
+    coords = {k: np.zeros((T, 3, 2 if k.startswith("uv:") else 3)) for k in needed.get("all", ())}
+    for eo, ob, rows in per_object:
+        mesh = ob.data
+        loops = np.asarray(eo.loop_indices)
+        for key in coords:
+            if key.startswith("uv:"):
+                name = key[3:]
+                layer = mesh.uv_layers.get(name) if name else \
+                    next((u for u in mesh.uv_layers if u.active_render), None) or mesh.uv_layers.active
+                if layer is None:
+                    uses = [i for i, m in enumerate(mat_list) if key in keys(m.albedo, set()) | keys(m.emission, set())
+                            | keys(m.transmit, set())]
+                    names = sorted({mat_list[i].name for i in np.unique(material[rows]) if i in uses})
+                    info.note(f"'{eo.name}': has no UV map '{name or '(active render)'}', which the textures of "
+                              f"{', '.join(repr(n) for n in names)} read: each is its mean colour there")
+                    material[rows[np.isin(material[rows], uses)]] = -1
+                    continue
+                uv = np.empty(len(mesh.loops) * 2, np.float32)
+                layer.data.foreach_get("uv", uv)
+                coords[key][rows] = uv.reshape(-1, 2)[loops]
+            else:
+                M = np.asarray(eo.matrix_world, np.float64)
+                inv = np.linalg.inv(M)
+                local = scene.corners[rows] @ inv[:3, :3].T + inv[:3, 3]
+                if key == "generated":
+                    loc = np.array(mesh.texspace_location, np.float64)
+                    size = np.maximum(np.abs(np.array(mesh.texspace_size, np.float64)), 1e-12)
+                    local = (local - (loc - size)) / (2.0 * size)
+                coords[key][rows] = local
+    textures = tx.SurfaceTextures(material, mat_list, coords)
+    refl, emit, _ = textures.triangle_means(scene)
+    return get_core().Scene(scene.positions, scene.triangles, np.clip(refl, 0, 1), np.maximum(emit, 0),
+                            object_id=scene.object_id, two_sided=scene.two_sided, casts_shadows=scene.casts_shadows,
+                            receives_light=scene.receives_light, lights=scene.lights, sky=scene.sky,
+                            textures=textures)
 
 
 # --- Geometry --------------------------------------------------------------------------------
@@ -481,6 +786,7 @@ def export_scene(context, depsgraph=None, progress=None):
         object_id=np.concatenate(oid), two_sided=np.concatenate(two_sided),
         casts_shadows=np.concatenate(shadows), receives_light=np.concatenate(receives),
         lights=lights, sky=sky)
+    scene = _object_textures(context, scene, info, materials)      # per-point materials
     info.n_triangles = scene.T
     if info.n_nonfinite:
         info.note(f"{info.n_nonfinite} triangles with NaN or infinite vertex coordinates were skipped")

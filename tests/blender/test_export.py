@@ -195,7 +195,8 @@ def test_materials(addon):
     assert np.allclose(scene.reflectance[get["Emitter"]], 0.0)
     assert np.allclose(scene.emission[get["Emitter"]], (1.5, 3.0, 0.0), atol=1e-6)
     assert np.allclose(scene.reflectance[get["TexturedQuad"]], (0.5, 0.5, 0.5), atol=1e-6)
-    assert any("Checker" in n and "mean" in n for n in info.notes)
+    # The quad has no UV map: its texture is read as the image's mean, and the report says so.
+    assert any("TexturedQuad" in n and "'Textured'" in n and "mean" in n for n in info.notes), info.notes
 
 
 def test_nothing_to_export_says_so(addon):

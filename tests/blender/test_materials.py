@@ -66,3 +66,62 @@ def test_8bit_checker_mean_is_the_linear_mean_as_cycles_bakes_it(addon):
                        threads=2, filter_width=1.0)
     cycles_mean = res.images["Plane"][res.masks["Plane"]].mean()
     assert abs(cycles_mean - linear_mean) < 0.01 * linear_mean, (cycles_mean, linear_mean)
+
+
+def uv_plane(name, mat, size=1.0):
+    ob = make_mesh(name, [(0, 0, 0), (size, 0, 0), (size, size, 0), (0, size, 0)], [(0, 1, 2, 3)], mat=mat)
+    ob.data.uv_layers.new(name="UVMap")
+    uv = np.array([(0, 0), (1, 0), (1, 1), (0, 1)], np.float32)
+    ob.data.uv_layers["UVMap"].data.foreach_set("uv", uv.ravel())
+    return ob
+
+
+def test_texture_through_mapping_and_mix_is_evaluated_per_point(addon):
+    """Base Color = Mix(Multiply, 1, checker(Mapping x 2 of UV), RGB 0.5): per point the
+    checker's linear value x 0.5, four cells per side; a Color Ramp in the path is reported by
+    material and node name, and that material falls back to one value."""
+    new_scene()
+    img, stored = checker_image(size=8, cells=2)            # 2 x 2 cells, 4 pixels each
+    mat, bsdf, tex = textured_material("Mapped", img)
+    nt = mat.node_tree
+    tex.interpolation = 'Closest'
+    coord = nt.nodes.new('ShaderNodeTexCoord')
+    mapping = nt.nodes.new('ShaderNodeMapping')
+    mapping.inputs['Scale'].default_value = (2.0, 2.0, 1.0)
+    nt.links.new(coord.outputs['UV'], mapping.inputs['Vector'])
+    nt.links.new(mapping.outputs['Vector'], tex.inputs['Vector'])
+    mix = nt.nodes.new('ShaderNodeMix')
+    mix.data_type = 'RGBA'
+    mix.blend_type = 'MULTIPLY'
+    mix.inputs['Factor'].default_value = 1.0
+    ins = {s.identifier: s for s in mix.inputs}
+    ins['B_Color'].default_value = (0.5, 0.5, 0.5, 1.0)
+    nt.links.new(tex.outputs['Color'], ins['A_Color'])
+    nt.links.new(mix.outputs['Result'], bsdf.inputs['Base Color'])
+    uv_plane("Floor", mat, size=2.0)
+
+    ramped, rbsdf, rtex = textured_material("Ramped", img)
+    ramp = ramped.node_tree.nodes.new('ShaderNodeValToRGB')
+    ramp.name = "MyRamp"
+    ramped.node_tree.links.new(rtex.outputs['Color'], ramp.inputs['Fac'])
+    ramped.node_tree.links.new(ramp.outputs['Color'], rbsdf.inputs['Base Color'])
+    uv_plane("Other", ramped).location.z = 1.0
+
+    scene, info = export()
+    rows = [o for o in info.objects if o.name == "Floor"][0]
+    tri = np.arange(rows.tri_start, rows.tri_end)
+    assert scene.textures is not None
+    # Points of the first triangle (corners (0,0), (2,0), (2,2) in metres = UV (0,0), (1,0), (1,1)).
+    uv = np.array([(0.1, 0.05), (0.35, 0.05), (0.6, 0.3), (0.9, 0.8)])
+    bary = np.c_[1 - uv[:, 0], uv[:, 0] - uv[:, 1], uv[:, 1]]
+    albedo, _ = scene.textures.surface(np.full(4, tri[0]), bary, scene.reflectance, scene.emission)
+    lin = srgb_to_linear(stored[:, :, 0])
+    # Mapping x 2: texture coordinate 2 uv, repeated; cell (i, j) of 4 px; Closest lookup.
+    expect = [0.5 * lin[int((2 * v % 1) * 8), int((2 * u % 1) * 8)] for u, v in uv]
+    assert np.allclose(albedo[:, 0], expect, atol=1e-6), (albedo[:, 0], expect)
+    assert len(set(np.round(expect, 4))) == 2                  # the points see both colours
+    # The solve's per-triangle value is the mean of the same evaluation: 0.5 x the linear mean.
+    assert np.allclose(scene.reflectance[tri, 0], 0.5 * lin.mean(), atol=0.01)
+    line = [n for n in info.notes if "Ramped" in n]
+    assert len(line) == 1 and "MyRamp" in line[0] and "Color Ramp" in line[0], info.notes
+    assert not any("Mapped" in n for n in info.notes), info.notes

@@ -1,0 +1,437 @@
+"""Materials evaluated per surface point: image textures, mixes, cut-out alpha and thin glass.
+
+Pure NumPy (never imports bpy). The add-on translates each material's node tree into a small
+expression tree of the classes below (``Const``, ``Attribute``, ``Affine``, ``ImageTexture``,
+``Mix``, ``Multiply``, ``Fresnel``), and a ``SurfaceTextures`` holds one ``Material`` per
+material and the per-corner coordinates (UV maps, Generated, Object) of every scene triangle.
+Every expression maps a batch of N surface points (a ``Points`` context: input triangle rows and
+barycentrics) to an (N, k) array, k = 3 for colours and 1 for factors.
+
+What uses it:
+* ``core.lightmap.bake_lightmaps`` (COMBINED): emission(texel) + albedo(texel) x H(texel).
+* ``triangle_means``: the per-triangle mean albedo and emission the solve uses (indirect light
+  is per element, so a texture's detail inside a triangle only reaches the room as its mean).
+* ``core.raycast.RayCaster(transparency=...)``: what a shadow or visibility ray keeps when it
+  passes a cut-out leaf (alpha under the clip threshold, or 1 - alpha for blended alpha and
+  Transparent BSDF mixes) or a thin glass pane (transmission colour x (1 - Fresnel)).
+Colours are linear RGB; the add-on converts image pixels to linear before they get here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .scene import InputError
+
+
+@dataclass
+class Points:
+    """A batch of N surface points: ``tri`` (N,) input triangle rows, ``bary`` (N, 3) their
+    barycentrics (point = sum_k bary_k corner_k), ``cos`` (N,) |cosine| between a ray and the
+    triangle's normal where a ray passes (transparency only; 1 elsewhere)."""
+
+    tri: np.ndarray
+    bary: np.ndarray
+    coords: dict
+    cos: np.ndarray | None = None
+    approx: bool = False          # images read as their mean colour (the export's fallback value)
+
+    def attribute(self, name):
+        arr = self.coords.get(name)
+        if arr is None:
+            raise InputError(f"texture coordinates '{name}': not among the exported ones {sorted(self.coords)}")
+        return np.einsum("nk,nkd->nd", self.bary, arr[self.tri])
+
+
+class Expr:
+    """A value per point: ``expr(points) -> (N, k)``; ``k`` is 3 (colour) or 1 (factor)."""
+
+    k = 3
+
+    def __call__(self, pts: Points) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    @property
+    def constant(self):
+        """The value (k,) when the expression is the same everywhere, else None."""
+        return None
+
+
+class Const(Expr):
+    def __init__(self, value):
+        self.value = np.atleast_1d(np.asarray(value, np.float64))
+        self.k = self.value.size
+
+    def __call__(self, pts):
+        return np.broadcast_to(self.value, (len(pts.tri), self.k))
+
+    @property
+    def constant(self):
+        return self.value
+
+
+class Attribute(Expr):
+    """Per-corner coordinates interpolated over the triangle: a UV map ('uv:<name>', k = 3 with
+    z = 0), 'generated' (object bounds mapped to [0, 1]^3) or 'object' (object space)."""
+
+    def __init__(self, name):
+        self.name = name
+
+    def __call__(self, pts):
+        v = pts.attribute(self.name)
+        if v.shape[1] == 2:
+            v = np.c_[v, np.zeros(len(v))]
+        return v
+
+
+class Affine(Expr):
+    """``matrix`` (4, 4) applied to a vector expression (Blender's Mapping node: Point or
+    Texture type become one affine matrix; Vector drops the translation)."""
+
+    def __init__(self, inner, matrix, translate=True):
+        self.inner, self.matrix, self.translate = inner, np.asarray(matrix, np.float64), bool(translate)
+
+    def __call__(self, pts):
+        v = self.inner(pts)
+        out = v @ self.matrix[:3, :3].T
+        return out + self.matrix[:3, 3] if self.translate else out
+
+
+class ImageTexture(Expr):
+    """An image looked up at ``vector`` (u, v = its x, y) as Cycles' Image Texture node does.
+
+    pixels : (H, W, 4) float linear RGBA, row 0 at v = 0. interpolation : 'Closest' or 'Linear'
+    ('Cubic' and 'Smart' are read as 'Linear'). extension : 'REPEAT', 'EXTEND', 'CLIP' or
+    'MIRROR'. channel : 'color' (k = 3) or 'alpha' (k = 1).
+    """
+
+    def __init__(self, pixels, vector, interpolation="Linear", extension="REPEAT", channel="color"):
+        px = np.ascontiguousarray(pixels, np.float32)
+        if px.ndim != 3 or px.shape[2] != 4 or px.shape[0] < 1 or px.shape[1] < 1:
+            raise InputError(f"ImageTexture.pixels: expected (H, W, 4) RGBA, got {px.shape}")
+        self.pixels, self.vector = px, vector
+        self.interpolation = interpolation
+        self.extension = extension
+        self.channel = channel
+        self.k = 3 if channel == "color" else 1
+        self.mean = px.reshape(-1, 4).astype(np.float64).mean(axis=0)
+
+    def _index(self, i, n):
+        """Integer texel indices (any shape) wrapped / clamped by the extension; and a mask of
+        indices inside the image (for CLIP)."""
+        inside = (i >= 0) & (i < n)
+        if self.extension == "REPEAT":
+            return np.mod(i, n), np.ones_like(inside)
+        if self.extension == "MIRROR":
+            m = np.mod(i, 2 * n)
+            return np.where(m < n, m, 2 * n - 1 - m), np.ones_like(inside)
+        return np.clip(i, 0, n - 1), (inside if self.extension == "CLIP" else np.ones_like(inside))
+
+    def sample(self, uv):
+        """(N, 4) RGBA at (N, 2) texture coordinates."""
+        H, W = self.pixels.shape[:2]
+        x = uv[:, 0] * W - 0.5
+        y = uv[:, 1] * H - 0.5
+        if self.interpolation == "Closest":
+            ix, mx = self._index(np.floor(x + 0.5).astype(np.int64), W)
+            iy, my = self._index(np.floor(y + 0.5).astype(np.int64), H)
+            return self.pixels[iy, ix].astype(np.float64) * (mx & my)[:, None]
+        x0, y0 = np.floor(x), np.floor(y)
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+        out = np.zeros((len(uv), 4))
+        for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+            ix, mx = self._index(x0 + dx, W)
+            iy, my = self._index(y0 + dy, H)
+            out += w * self.pixels[iy, ix] * (mx & my)[:, None]
+        return out
+
+    def __call__(self, pts):
+        if pts.approx:
+            rgba = np.broadcast_to(self.mean, (len(pts.tri), 4))
+        else:
+            rgba = self.sample(self.vector(pts)[:, :2])
+        return rgba[:, :3] if self.channel == "color" else rgba[:, 3:4]
+
+
+def _clip01(x):
+    return np.clip(x, 0.0, 1.0)
+
+
+class Mix(Expr):
+    """Blender's Mix (colour) node: ``blend`` of ``b`` over ``a`` by ``factor`` (Cycles' svm_mix):
+    MIX, MULTIPLY, ADD, SUBTRACT, SCREEN, DARKEN, LIGHTEN, DIFFERENCE. Also the Mix Shader's
+    blend of two shaders' albedos (MIX). clamp : clamp the result to [0, 1]."""
+
+    BLENDS = ("MIX", "MULTIPLY", "ADD", "SUBTRACT", "SCREEN", "DARKEN", "LIGHTEN", "DIFFERENCE")
+
+    def __init__(self, factor, a, b, blend="MIX", clamp=False, clamp_factor=True):
+        if blend not in self.BLENDS:
+            raise InputError(f"Mix.blend: expected one of {self.BLENDS}, got {blend!r}")
+        self.factor, self.a, self.b = factor, a, b
+        self.blend, self.clamp, self.clamp_factor = blend, bool(clamp), bool(clamp_factor)
+        self.k = max(a.k, b.k)
+
+    def __call__(self, pts):
+        f = self.factor(pts)
+        f = _clip01(f) if self.clamp_factor else f
+        a, b = self.a(pts), self.b(pts)
+        g = 1.0 - f
+        if self.blend == "MIX":
+            out = g * a + f * b
+        elif self.blend == "MULTIPLY":
+            out = a * (g + f * b)
+        elif self.blend == "ADD":
+            out = a + f * b
+        elif self.blend == "SUBTRACT":
+            out = a - f * b
+        elif self.blend == "SCREEN":
+            out = 1.0 - (g + f * (1.0 - b)) * (1.0 - a)
+        elif self.blend == "DARKEN":
+            out = g * a + f * np.minimum(a, b)
+        elif self.blend == "LIGHTEN":
+            out = g * a + f * np.maximum(a, b)
+        else:
+            out = g * a + f * np.abs(a - b)
+        return _clip01(out) if self.clamp else out
+
+    @property
+    def constant(self):
+        parts = [self.factor.constant, self.a.constant, self.b.constant]
+        if any(p is None for p in parts):
+            return None
+        pts = Points(np.zeros(1, np.int64), np.ones((1, 3)) / 3, {})
+        return self(pts)[0]
+
+
+class Multiply(Expr):
+    """The product of two expressions (a colour times a strength, a Vector Math Multiply)."""
+
+    def __init__(self, a, b):
+        self.a, self.b = a, b
+        self.k = max(a.k, b.k)
+
+    def __call__(self, pts):
+        return self.a(pts) * self.b(pts)
+
+    @property
+    def constant(self):
+        a, b = self.a.constant, self.b.constant
+        return None if a is None or b is None else a * b
+
+
+class Math(Expr):
+    """Blender's Math node on factors (k = 1): MULTIPLY, ADD, SUBTRACT, MINIMUM, MAXIMUM,
+    GREATER_THAN, LESS_THAN (1 or 0: an alpha-clip threshold built from nodes), ROUND."""
+
+    OPS = ("MULTIPLY", "ADD", "SUBTRACT", "MINIMUM", "MAXIMUM", "GREATER_THAN", "LESS_THAN", "ROUND")
+    k = 1
+
+    def __init__(self, op, a, b, clamp=False):
+        if op not in self.OPS:
+            raise InputError(f"Math.op: expected one of {self.OPS}, got {op!r}")
+        self.op, self.a, self.b, self.clamp = op, a, b, bool(clamp)
+
+    def __call__(self, pts):
+        a, b = self.a(pts), self.b(pts)
+        out = {"MULTIPLY": lambda: a * b, "ADD": lambda: a + b, "SUBTRACT": lambda: a - b,
+               "MINIMUM": lambda: np.minimum(a, b), "MAXIMUM": lambda: np.maximum(a, b),
+               "GREATER_THAN": lambda: (a > b).astype(np.float64), "LESS_THAN": lambda: (a < b).astype(np.float64),
+               "ROUND": lambda: np.floor(a + 0.5)}[self.op]()
+        return _clip01(out) if self.clamp else out
+
+    @property
+    def constant(self):
+        a, b = self.a.constant, self.b.constant
+        if a is None or b is None:
+            return None
+        return self(Points(np.zeros(1, np.int64), np.ones((1, 3)) / 3, {}))[0]
+
+
+class Fresnel(Expr):
+    """What a thin dielectric pane of index ``ior`` lets through at one interface, per point:
+    1 - F(cos), F the unpolarised Fresnel reflectance (exact dielectric formula), for the cosine
+    the passing ray makes with the surface (``Points.cos``; 1 when none is given). k = 1."""
+
+    k = 1
+
+    def __init__(self, ior):
+        self.ior = float(ior)
+
+    def __call__(self, pts):
+        cos = np.ones(len(pts.tri)) if pts.cos is None else np.clip(np.abs(pts.cos), 0.0, 1.0)
+        return (1.0 - dielectric_fresnel(cos, self.ior))[:, None]
+
+
+def dielectric_fresnel(cos, ior):
+    """(N,) unpolarised Fresnel reflectance of light arriving at ``cos`` (N,) from the outside of
+    a dielectric of relative index ``ior`` (the same formula as Cycles' fresnel_dielectric_cos)."""
+    c = np.abs(np.asarray(cos, np.float64))
+    g2 = ior * ior - 1.0 + c * c
+    g = np.sqrt(np.maximum(g2, 0.0))
+    a = (g - c) / np.maximum(g + c, 1e-300)
+    b = (c * (g + c) - 1.0) / np.maximum(c * (g - c) + 1.0, 1e-300)
+    f = 0.5 * a * a * (1.0 + b * b)
+    return np.where(g2 > 0, f, 1.0)
+
+
+@dataclass
+class Material:
+    """One material's surface, each part an ``Expr`` (None: zero).
+
+    albedo : (k=3) diffuse reflectance. emission : (k=3) emitted radiance. transmit : (k=3) the
+    fraction of light a shadow or visibility ray keeps when it passes the surface (0: opaque;
+    cut-out alpha, Transparent BSDF mixes, thin glass). alpha_clip : None, or the threshold: a
+    point lets rays through wholly where its alpha (1 - transmit) is under it, else not at all
+    (Blender's Alpha Clip). name : for messages.
+    """
+
+    name: str
+    albedo: Expr | None = None
+    emission: Expr | None = None
+    transmit: Expr | None = None
+    alpha_clip: float | None = None
+
+    @property
+    def transparent(self) -> bool:
+        if self.transmit is None:
+            return False
+        c = self.transmit.constant
+        return c is None or float(np.max(c)) > 0.0
+
+    @property
+    def textured(self) -> bool:
+        return any(e is not None and e.constant is None for e in (self.albedo, self.emission))
+
+    def fallback(self):
+        """(albedo (3,), emission (3,), transmit (3,)) with every image read as its mean colour
+        (and glass at normal incidence): the material's one value where per-point evaluation
+        is not possible."""
+        pts = Points(np.zeros(1, np.int64), np.ones((1, 3)) / 3, {}, np.ones(1), approx=True)
+        def val(e):
+            return np.zeros(3) if e is None else np.broadcast_to(np.asarray(e(pts), np.float64)[0], (3,)).copy()
+        return np.clip(val(self.albedo), 0, 1), np.maximum(val(self.emission), 0), np.clip(val(self.transmit), 0, 1)
+
+
+def _zeros(n):
+    return np.zeros((n, 3))
+
+
+@dataclass
+class SurfaceTextures:
+    """Materials of a scene's triangles, evaluated per point.
+
+    material : (T,) int, the index into ``materials`` of each triangle (-1: none, i.e. the
+    scene's per-triangle reflectance and emission hold everywhere and nothing is transparent).
+    materials : list of ``Material``. coords : {name: (T, 3, d) float} per-corner coordinates the
+    expressions read ('uv:<map>', 'generated', 'object').
+    """
+
+    material: np.ndarray
+    materials: list
+    coords: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.material = np.ascontiguousarray(self.material, np.int64)
+        T = len(self.material)
+        if self.material.ndim != 1 or (T and self.material.max() >= len(self.materials)):
+            raise InputError(f"SurfaceTextures.material: expected (T,) indices below {len(self.materials)}, "
+                             f"got shape {self.material.shape} and max {self.material.max() if T else None}")
+        for name, arr in self.coords.items():
+            a = np.asarray(arr)
+            if a.ndim != 3 or a.shape[:2] != (T, 3):
+                raise InputError(f"SurfaceTextures.coords['{name}']: expected ({T}, 3, d), got {a.shape}")
+        self.transparent_materials = np.array([m.transparent for m in self.materials], bool)
+
+    @property
+    def T(self):
+        return len(self.material)
+
+    def _groups(self, tri):
+        mat = self.material[tri]
+        for m in np.unique(mat):
+            if m >= 0:
+                yield int(m), np.flatnonzero(mat == m)
+
+    def surface(self, tri, bary, reflectance, emission):
+        """(albedo (N, 3), emission (N, 3)) at points ``tri`` (N,), ``bary`` (N, 3); triangles
+        without a material (or parts a material leaves constant) take ``reflectance`` /
+        ``emission`` (T, 3), the scene's own per-triangle values."""
+        tri = np.asarray(tri, np.int64)
+        albedo = np.array(reflectance[tri], np.float64)
+        emit = np.array(emission[tri], np.float64)
+        for m, sel in self._groups(tri):
+            mat = self.materials[m]
+            pts = Points(tri[sel], np.asarray(bary)[sel], self.coords)
+            if mat.albedo is not None and mat.albedo.constant is None:
+                albedo[sel] = np.clip(mat.albedo(pts), 0.0, 1.0)
+            if mat.emission is not None and mat.emission.constant is None:
+                emit[sel] = np.maximum(mat.emission(pts), 0.0)
+        return albedo, emit
+
+    def transmittance(self, tri, bary, cos):
+        """(N, 3) fraction of light a ray keeps passing points ``tri``, ``bary`` at |cosine|
+        ``cos`` (N,) to the surface: 0 for opaque materials; Alpha Clip gives 0 or 1."""
+        tri = np.asarray(tri, np.int64)
+        out = np.zeros((len(tri), 3))
+        for m, sel in self._groups(tri):
+            mat = self.materials[m]
+            if not mat.transparent:
+                continue
+            pts = Points(tri[sel], np.asarray(bary)[sel], self.coords, np.asarray(cos)[sel])
+            t = np.clip(np.broadcast_to(mat.transmit(pts), (sel.size, 3)), 0.0, 1.0)
+            if mat.alpha_clip is not None:
+                # Alpha Clip: alpha = 1 - transmit; under the threshold the point is not there.
+                t = np.where((1.0 - t.mean(axis=1, keepdims=True)) < mat.alpha_clip, 1.0, 0.0) * np.ones(3)
+            out[sel] = t
+        return out
+
+    def transparent_triangles(self):
+        """(T,) bool: triangles whose material can let a ray through."""
+        ok = self.material >= 0
+        out = np.zeros(self.T, bool)
+        out[ok] = self.transparent_materials[self.material[ok]]
+        return out
+
+    def triangle_means(self, scene, level=8, rows=None):
+        """(reflectance (T, 3), emission (T, 3), transmit (T, 3)): each triangle's mean over a
+        regular grid of level (level + 1) / 2 points inside it (the solve's per-triangle values).
+
+        Only triangles whose material has a textured part are evaluated; the rest keep the scene's
+        values (transmit 0 for opaque ones). rows : restrict to these triangles.
+        """
+        T = self.T
+        refl, emit = np.array(scene.reflectance, np.float64), np.array(scene.emission, np.float64)
+        trans = np.zeros((T, 3))
+        # Barycentric grid of cell centres: level^2 small triangles, their centroids.
+        i, j = np.meshgrid(np.arange(level), np.arange(level), indexing="ij")
+        keep = i + j < level
+        up = np.stack([(i[keep] + 1 / 3), (j[keep] + 1 / 3)], 1) / level
+        keep2 = i + j < level - 1
+        down = np.stack([(i[keep2] + 2 / 3), (j[keep2] + 2 / 3)], 1) / level
+        uv = np.concatenate([up, down])
+        bary = np.c_[1.0 - uv.sum(axis=1), uv]
+        S = len(bary)
+        todo = np.arange(T) if rows is None else np.asarray(rows, np.int64)
+        has = self.material[todo] >= 0
+        todo = todo[has]
+        textured = np.array([m.textured or m.transparent for m in self.materials], bool)
+        todo = todo[textured[self.material[todo]]] if todo.size else todo
+        for lo in range(0, todo.size, max(1, 200_000 // S)):
+            rows_k = todo[lo:lo + max(1, 200_000 // S)]
+            tri = np.repeat(rows_k, S)
+            b = np.tile(bary, (rows_k.size, 1))
+            a, e = self.surface(tri, b, scene.reflectance, scene.emission)
+            t = self.transmittance(tri, b, np.ones(tri.size))
+            refl[rows_k] = a.reshape(-1, S, 3).mean(axis=1)
+            emit[rows_k] = e.reshape(-1, S, 3).mean(axis=1)
+            trans[rows_k] = t.reshape(-1, S, 3).mean(axis=1)
+        return refl, emit, trans
+
+    def take(self, rows):
+        """The same materials for a scene whose triangle i is this one's ``rows[i]`` (a merged
+        copy: its unmerged triangles keep their corners, so barycentrics carry over)."""
+        rows = np.asarray(rows, np.int64)
+        return SurfaceTextures(self.material[rows], self.materials, {k: np.asarray(v)[rows] for k, v in self.coords.items()})
