@@ -389,6 +389,15 @@ class _MaterialReader:
                            f"evaluate: using its own value {float(socket.default_value):g}")
         return tx.Const(float(socket.default_value))
 
+    def _normal(self, mat, socket):
+        """Normal and bump maps are not followed: say so (the bake shades with the mesh's normal)."""
+        if socket is None or not socket.is_linked:
+            return
+        node, _ = _upstream(socket)
+        if node is not None:
+            self._problem(mat, f"the '{node.bl_label}' node '{node.name}' on Normal is not used: the bake shades "
+                               f"with the mesh's own normals")
+
     def _shader(self, mat, node, depth):
         """(albedo, emission, transmit) expressions (None: zero) of a shader node, recursing
         through Mix and Add shaders."""
@@ -406,6 +415,7 @@ class _MaterialReader:
             ior = float(ins['IOR'].default_value) if 'IOR' in ins else 1.5
             if 'IOR' in ins and ins['IOR'].is_linked:
                 self._problem(mat, f"IOR is connected: using {ior:g}")
+            self._normal(mat, ins.get('Normal'))
             dielectric = self._one_minus(metal)
             # Metal and transmission take their share away from the diffuse lobe; alpha from all.
             albedo = self._times(self._times(self._times(base, dielectric), self._one_minus(trans)), alpha)
@@ -422,6 +432,7 @@ class _MaterialReader:
             return None, self._times(self._colour(mat, node.inputs['Color'], "Emission Color"),
                                      self._value(mat, node.inputs['Strength'], "Emission Strength")), None
         if t == 'BSDF_DIFFUSE':
+            self._normal(mat, node.inputs.get('Normal'))
             return self._colour(mat, node.inputs['Color'], "Diffuse Color"), None, None
         if t == 'BSDF_TRANSPARENT':
             return None, None, self._colour(mat, node.inputs['Color'], "Transparent Color")

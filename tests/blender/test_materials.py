@@ -125,3 +125,84 @@ def test_texture_through_mapping_and_mix_is_evaluated_per_point(addon):
     line = [n for n in info.notes if "Ramped" in n]
     assert len(line) == 1 and "MyRamp" in line[0] and "Color Ramp" in line[0], info.notes
     assert not any("Mapped" in n for n in info.notes), info.notes
+
+
+def test_cut_out_and_glass_materials_let_rays_through(addon):
+    """Principled Alpha from an image's alpha and a Glass BSDF export as see-through triangles
+    (transmittance 1 - alpha; colour x (1 - Fresnel)); an opaque textured material does not."""
+    new_scene()
+    px = np.ones((2, 2, 4), np.float32)
+    px[:, 0, 3] = 0.0                                        # left column transparent
+    img = bpy.data.images.new("HalfAlpha", 2, 2, alpha=True)
+    img.pixels.foreach_set(px.ravel())
+    leaf, bsdf, tex = textured_material("Leaf", img)
+    tex.interpolation = 'Closest'
+    leaf.node_tree.links.new(tex.outputs['Alpha'], bsdf.inputs['Alpha'])
+    uv_plane("Card", leaf)
+    glass = bpy.data.materials.new("Glass")
+    if bpy.app.version < (5, 0, 0):
+        glass.use_nodes = True
+    nt = glass.node_tree
+    g = nt.nodes.new('ShaderNodeBsdfGlass')
+    g.inputs['Color'].default_value = (0.9, 0.8, 0.7, 1.0)
+    g.inputs['IOR'].default_value = 1.5
+    nt.links.new(g.outputs['BSDF'], next(n for n in nt.nodes if n.type == 'OUTPUT_MATERIAL').inputs['Surface'])
+    uv_plane("Pane", glass).location.z = 1.0
+    opaque, _, _ = textured_material("Opaque", img)
+    uv_plane("Wall", opaque).location.z = 2.0
+
+    scene, info = export()
+    see = scene.see_through
+    by = {o.name: np.arange(o.tri_start, o.tri_end) for o in info.objects}
+    assert see[by["Card"]].all() and see[by["Pane"]].all() and not see[by["Wall"]].any()
+    # Triangle 0 of each quad covers UV (u >= v): points at u = 0.3 (alpha 0) and 0.8 (alpha 1).
+    bary = np.array([[0.7, 0.2, 0.1], [0.2, 0.7, 0.1]])
+    t = scene.textures.transmittance(np.full(2, by["Card"][0]), bary, np.ones(2))
+    assert np.allclose(t, [[1, 1, 1], [0, 0, 0]]), t
+    t = scene.textures.transmittance(np.full(2, by["Pane"][0]), bary, np.ones(2))
+    assert np.allclose(t, np.array([0.9, 0.8, 0.7]) * 0.96), t
+
+
+def test_cut_out_shadow_matches_cycles(addon):
+    """A sun straight down on a floor under a 1 m leaf card whose left half is cut away: the
+    floor's light under each half against a Cycles bake (transparent shadows), within 3 %
+    (before cut-outs the whole card cast a solid shadow: 0 under the cut-away half)."""
+    new_scene()
+    px = np.ones((2, 2, 4), np.float32)
+    px[:, 0, 3] = 0.0
+    img = bpy.data.images.new("HalfAlpha", 2, 2, alpha=True)
+    img.pixels.foreach_set(px.ravel())
+    leaf, bsdf, tex = textured_material("Leaf", img)
+    tex.interpolation = 'Closest'
+    leaf.node_tree.links.new(tex.outputs['Alpha'], bsdf.inputs['Alpha'])
+    bsdf.inputs['Base Color'].default_value = (0.0, 0.0, 0.0, 1.0)
+    leaf.node_tree.links.remove(bsdf.inputs['Base Color'].links[0])
+    card = uv_plane("Card", leaf)
+    card.location = (-0.5, -0.5, 0.5)
+    floor_mat, fb = principled("FloorMat", base=(0.5, 0.5, 0.5))       # (Cycles bakes no light on black)
+    fb.inputs["Specular IOR Level"].default_value = 0.0
+    floor = uv_plane("Floor", floor_mat, size=2.0)
+    floor.location = (-1.0, -1.0, 0.0)
+    sun = bpy.data.lights.new("Sun", 'SUN')
+    sun.energy = 2.0
+    sun.angle = 0.0
+    sob = bpy.data.objects.new("Sun", sun)
+    bpy.context.scene.collection.objects.link(sob)
+
+    import core
+    scene, info = export()
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    # Texel centres of a 16 x 16 bake of the floor (2 m): rows / columns at (i + 0.5) / 8 m.
+    c = (np.arange(16) + 0.5) / 8.0 - 1.0
+    X, Y = np.meshgrid(c, c)
+    pts = np.c_[X.ravel(), Y.ravel(), np.zeros(X.size)]
+    ours = core.incoming_at(sol, pts, np.tile([0.0, 0.0, 1.0], (len(pts), 1)))[:, 0].reshape(16, 16)
+
+    from bench.cycles_bake import bake_diffuse
+    res = bake_diffuse([floor], uv_map="UVMap", resolution=16, samples=16, threads=2, filter_width=0.01)
+    ref = res.images["Floor"][:, :, 0]
+    cut = (X > -0.45) & (X < -0.05) & (np.abs(Y) < 0.45)     # under the cut-away half
+    solid = (X > 0.05) & (X < 0.45) & (np.abs(Y) < 0.45)     # under the opaque half
+    assert ref[cut].mean() > 0.5 and ref[solid].mean() < 0.01 * ref[cut].mean()
+    assert abs(ours[cut].mean() / ref[cut].mean() - 1) < 0.03, (ours[cut].mean(), ref[cut].mean())
+    assert ours[solid].max() < 1e-6
