@@ -117,6 +117,8 @@ class LightmapSettings:
     memory_budget : bytes the bake may use; the estimate refuses above it (typical 2 GiB).
     textures : COMBINED bakes evaluate the scene's textures (``Scene.textures``) per sample:
         emission(sample) + albedo(sample) x H(sample); False uses each triangle's mean colour.
+    normal_maps : samples on a material with a (tangent-space) normal map take their light on
+        the mapped normal (``Scene.textures.shading_normals``), both bake types, as Cycles' bake.
     objects : object ids to bake (None: every object with a valid light-receiving triangle).
     """
 
@@ -146,6 +148,7 @@ class LightmapSettings:
     seam_angle: float = 30.0
     memory_budget: int = 2 * 1024 ** 3
     textures: bool = True
+    normal_maps: bool = True
     objects: tuple | None = None
     seed: int = 0
 
@@ -1574,7 +1577,11 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
                 if takes_triangles:
                     # Tell the evaluator which triangle each sample lies on (no probe ray needed).
                     kwargs.update(triangles=smp.triangle[sub], uv=bary[:, 1:])
-                out[part_mask] = incoming(solution, pos, smp.normal[sub], **kwargs)
+                normals = smp.normal[sub]
+                if settings.normal_maps and scene.textures is not None and scene.textures.has_normal_maps:
+                    # Normal maps: the light per sample falls on the mapped normal (as Cycles' bake).
+                    normals = scene.textures.shading_normals(smp.triangle[sub], smp.bary[sub], normals)
+                out[part_mask] = incoming(solution, pos, normals, **kwargs)
             values[s:s + chunk] = out
         if settings.bake_type == "COMBINED":
             tri = smp.triangle[idx]

@@ -265,6 +265,37 @@ class Fresnel(Expr):
         return (1.0 - dielectric_fresnel(cos, self.ior))[:, None]
 
 
+class NormalMap(Expr):
+    """A tangent-space normal map (Blender's Normal Map node, Tangent space) as world normals.
+
+    colour : the map's colour expression (a Non-Color image: n = 2 c - 1). strength : float
+    (Blender mixes the geometric and the mapped normal by it). uv : the UV map key whose
+    tangents the map uses; the per-corner coordinates 'tangent:<map>' (T, 3, 4: world tangent
+    and the bitangent sign, Blender's MikkTSpace) and 'normal' (T, 3, 3: world corner normals)
+    must be exported. Returns unit normals (N, 3).
+    """
+
+    def __init__(self, colour, strength=1.0, uv="uv:"):
+        self.colour, self.strength, self.uv = colour, float(strength), uv
+        self.k = 3
+
+    def __call__(self, pts):
+        tn = 2.0 * np.asarray(self.colour(pts), np.float64) - 1.0
+        tan = pts.attribute("tangent:" + self.uv[3:])
+        T, sign = tan[:, :3], np.where(tan[:, 3] < 0, -1.0, 1.0)
+        N = pts.attribute("normal")
+        N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+        T = T - np.einsum("ij,ij->i", T, N)[:, None] * N
+        T /= np.maximum(np.linalg.norm(T, axis=1, keepdims=True), 1e-300)
+        B = sign[:, None] * np.cross(N, T)
+        n = tn[:, :1] * T + tn[:, 1:2] * B + tn[:, 2:3] * N
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        if self.strength != 1.0:
+            n = N + self.strength * (n - N)
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return n
+
+
 def dielectric_fresnel(cos, ior):
     """(N,) unpolarised Fresnel reflectance of light arriving at ``cos`` (N,) from the outside of
     a dielectric of relative index ``ior`` (the same formula as Cycles' fresnel_dielectric_cos)."""
@@ -293,6 +324,7 @@ class Material:
     emission: Expr | None = None
     transmit: Expr | None = None
     alpha_clip: float | None = None
+    normal: Expr | None = None          # a NormalMap: shading normals for the direct light per texel
 
     @property
     def transparent(self) -> bool:
@@ -370,6 +402,26 @@ class SurfaceTextures:
             if mat.emission is not None and mat.emission.constant is None:
                 emit[sel] = np.maximum(mat.emission(pts), 0.0)
         return albedo, emit
+
+    def shading_normals(self, tri, bary, normals):
+        """(N, 3) unit normals at points: a material's normal map where it has one, else
+        ``normals`` (N, 3), the geometric ones. A mapped normal is kept on the geometric side."""
+        tri = np.asarray(tri, np.int64)
+        out = np.array(normals, np.float64)
+        for m, sel in self._groups(tri):
+            mat = self.materials[m]
+            if mat.normal is None:
+                continue
+            n = mat.normal(Points(tri[sel], np.asarray(bary)[sel], self.coords))
+            # Flip back to the side the geometric normal is on (a back-side sample, a mirror).
+            flip = np.einsum("ij,ij->i", n, out[sel]) < 0
+            n[flip] = n[flip] - 2 * np.einsum("ij,ij->i", n[flip], out[sel][flip])[:, None] * out[sel][flip]
+            out[sel] = n
+        return out
+
+    @property
+    def has_normal_maps(self) -> bool:
+        return any(m.normal is not None for m in self.materials)
 
     def transmittance(self, tri, bary, cos):
         """(N, 3) fraction of light a ray keeps passing points ``tri``, ``bary`` at |cosine|

@@ -184,6 +184,7 @@ class _MaterialReader:
         self.images = {}
         self.tx = _textures_module()
         self.problems = {}          # material name -> [what could not be followed]
+        self.normals = {}           # material name -> core.textures.NormalMap
 
     def __call__(self, mat):
         """(reflectance (3,), emission (3,)) of a material: its fallback values."""
@@ -221,7 +222,8 @@ class _MaterialReader:
         if node is None:
             return tx.Material(mat.name)    # nothing connected renders black in Cycles
         albedo, emit, transmit = self._shader(mat, node, depth=0)
-        return tx.Material(mat.name, albedo=albedo, emission=emit, transmit=transmit)
+        return tx.Material(mat.name, albedo=albedo, emission=emit, transmit=transmit,
+                           normal=self.normals.get(mat.name))
 
     # Expressions -------------------------------------------------------------------------
 
@@ -390,13 +392,29 @@ class _MaterialReader:
         return tx.Const(float(socket.default_value))
 
     def _normal(self, mat, socket):
-        """Normal and bump maps are not followed: say so (the bake shades with the mesh's normal)."""
+        """A tangent-space Normal Map node on a shader's Normal input becomes the material's
+        ``normal`` (``core.textures.NormalMap``); anything else there (bump, object-space maps)
+        is reported and the bake shades with the mesh's own normals."""
         if socket is None or not socket.is_linked:
             return
         node, _ = _upstream(socket)
-        if node is not None:
-            self._problem(mat, f"the '{node.bl_label}' node '{node.name}' on Normal is not used: the bake shades "
-                               f"with the mesh's own normals")
+        if node is None:
+            return
+        why = None
+        if node.type != 'NORMAL_MAP':
+            why = f"the '{node.bl_label}' node '{node.name}' on Normal"
+        elif node.space != 'TANGENT':
+            why = f"the Normal Map '{node.name}' in {node.space.lower()} space"
+        elif node.inputs['Strength'].is_linked:
+            why = f"the Normal Map '{node.name}' whose Strength is connected"
+        else:
+            colour = self._colour(mat, node.inputs['Color'], f"the Normal Map '{node.name}'")
+            if colour.constant is not None:
+                return
+            self.normals.setdefault(mat.name, self.tx.NormalMap(colour, node.inputs['Strength'].default_value,
+                                                                "uv:" + node.uv_map))
+            return
+        self._problem(mat, f"{why} is not used: the bake shades with the mesh's own normals")
 
     def _shader(self, mat, node, depth):
         """(albedo, emission, transmit) expressions (None: zero) of a shader node, recursing
@@ -482,6 +500,45 @@ class _Luma:
         return None if c is None else np.array([c @ np.array([0.2126, 0.7152, 0.0722])])
 
 
+def _tangent_frames(eo, ob, rows, coords, info):
+    """Fill coords 'tangent:<map>' (world tangent + bitangent sign, Blender's MikkTSpace) and
+    'normal' (world corner normals) for one object's rows, where normal maps need them."""
+    keys = [k for k in coords if k.startswith("tangent:")]
+    if not keys and "normal" not in coords:
+        return
+    mesh = ob.data
+    loops = np.asarray(eo.loop_indices)
+    M = np.asarray(eo.matrix_world, np.float64)[:3, :3]
+    Mn = np.linalg.inv(M).T
+    n_loops = len(mesh.loops)
+    for key in keys or [None]:
+        name = key[8:] if key else ""
+        layer = mesh.uv_layers.get(name) if name else \
+            (next((u for u in mesh.uv_layers if u.active_render), None) or mesh.uv_layers.active)
+        try:
+            if layer is None:
+                raise RuntimeError(f"no UV map '{name or '(active render)'}'")
+            mesh.calc_tangents(uvmap=layer.name)
+        except RuntimeError as exc:
+            info.note(f"'{eo.name}': its normal map needs tangents ({exc}): shaded with its own normals")
+            continue
+        try:
+            t = np.empty(n_loops * 3, np.float32)
+            mesh.loops.foreach_get("tangent", t)
+            sign = np.empty(n_loops, np.float32)
+            mesh.loops.foreach_get("bitangent_sign", sign)
+            nrm = np.empty(n_loops * 3, np.float32)
+            mesh.loops.foreach_get("normal", nrm)
+        finally:
+            mesh.free_tangents()
+        if key:
+            tw = t.reshape(-1, 3).astype(np.float64) @ M.T
+            coords[key][rows] = np.c_[tw, sign][loops]
+        if "normal" in coords:
+            nw = nrm.reshape(-1, 3).astype(np.float64) @ Mn.T
+            coords["normal"][rows] = nw[loops]
+
+
 def _object_textures(context, scene, info, materials):
     """``scene`` again with ``core.textures.SurfaceTextures`` (per-point materials) and each
     textured triangle's reflectance / emission the mean of its texture over the triangle.
@@ -504,7 +561,7 @@ def _object_textures(context, scene, info, materials):
             continue
         slots = [s.material for s in ob.material_slots]
         mats = [materials.material(m) if m is not None else None for m in slots]
-        live = [m is not None and (m.textured or m.transparent) for m in mats]
+        live = [m is not None and (m.textured or m.transparent or m.normal is not None) for m in mats]
         if not any(live):
             continue
         mesh = ob.data
@@ -534,15 +591,18 @@ def _object_textures(context, scene, info, materials):
             return out
         if isinstance(e, tx.Attribute):
             out.add(e.name)
-        for attr in ("inner", "vector", "a", "b", "factor"):
+        if isinstance(e, tx.NormalMap):
+            out.update({"tangent:" + e.uv[3:], "normal"})
+        for attr in ("inner", "vector", "a", "b", "factor", "colour"):
             sub = getattr(e, attr, None)
             if sub is not None and not isinstance(sub, np.ndarray):
                 keys(sub, out)
         return out
     for m in mat_list:
-        for e in (m.albedo, m.emission, m.transmit):
+        for e in (m.albedo, m.emission, m.transmit, m.normal):
             keys(e, needed.setdefault("all", set()))
-    coords = {k: np.zeros((T, 3, 2 if k.startswith("uv:") else 3)) for k in needed.get("all", ())}
+    dims = {"uv": 2, "tangent": 4}
+    coords = {k: np.zeros((T, 3, dims.get(k.split(":")[0], 3))) for k in needed.get("all", ())}
     for eo, ob, rows in per_object:
         mesh = ob.data
         loops = np.asarray(eo.loop_indices)
@@ -562,6 +622,8 @@ def _object_textures(context, scene, info, materials):
                 uv = np.empty(len(mesh.loops) * 2, np.float32)
                 layer.data.foreach_get("uv", uv)
                 coords[key][rows] = uv.reshape(-1, 2)[loops]
+            elif key.startswith("tangent:") or key == "normal":
+                continue                                   # below, with the mesh's tangents
             else:
                 M = np.asarray(eo.matrix_world, np.float64)
                 inv = np.linalg.inv(M)
@@ -571,6 +633,7 @@ def _object_textures(context, scene, info, materials):
                     size = np.maximum(np.abs(np.array(mesh.texspace_size, np.float64)), 1e-12)
                     local = (local - (loc - size)) / (2.0 * size)
                 coords[key][rows] = local
+        _tangent_frames(eo, ob, rows, coords, info)
     textures = tx.SurfaceTextures(material, mat_list, coords)
     refl, emit, _ = textures.triangle_means(scene)
     return get_core().Scene(scene.positions, scene.triangles, np.clip(refl, 0, 1), np.maximum(emit, 0),

@@ -172,10 +172,11 @@ def build_scene():
     brick[:, :, :3] = np.where(mortar[:, :, None], [0.75, 0.75, 0.72], [0.55, 0.25, 0.18])
     brick_img = _image("BrickColour", brick)
     # Tangent-space normals: bevelled brick edges tilt towards the mortar over 6 pixels.
-    dx = np.clip((xx - 4) / 6.0, 0, 1) - np.clip((64 - xx) / 6.0, 0, 1)
-    dy = np.clip((yy - 4) / 6.0, 0, 1) - np.clip((32 - yy) / 6.0, 0, 1)
-    tx_ = np.where(mortar, 0.0, np.where(np.abs(dx) < 1, -(1 - np.abs(dx)) * np.sign(dx + 1e-9) * 0.6, 0.0))
-    ty_ = np.where(mortar, 0.0, np.where(np.abs(dy) < 1, -(1 - np.abs(dy)) * np.sign(dy + 1e-9) * 0.6, 0.0))
+    def bevel(lo, hi):
+        # Towards -1 within 6 px of the low edge, +1 within 6 px of the high edge, else 0.
+        return -np.clip(1 - lo / 6.0, 0, 1) + np.clip(1 - hi / 6.0, 0, 1)
+    tx_ = np.where(mortar, 0.0, 0.6 * bevel(xx - 4.0, 63.0 - xx))
+    ty_ = np.where(mortar, 0.0, 0.6 * bevel(yy - 4.0, 31.0 - yy))
     nz = np.sqrt(np.maximum(1 - tx_ ** 2 - ty_ ** 2, 0.0))
     nrm = np.ones((bh, bw, 4))
     nrm[:, :, 0], nrm[:, :, 1], nrm[:, :, 2] = 0.5 + 0.5 * tx_, 0.5 + 0.5 * ty_, 0.5 + 0.5 * nz

@@ -206,3 +206,34 @@ def test_cut_out_shadow_matches_cycles(addon):
     assert ref[cut].mean() > 0.5 and ref[solid].mean() < 0.01 * ref[cut].mean()
     assert abs(ours[cut].mean() / ref[cut].mean() - 1) < 0.03, (ours[cut].mean(), ref[cut].mean())
     assert ours[solid].max() < 1e-6
+
+
+def test_tangent_normal_map_gives_shading_normals(addon):
+    """A Normal Map node (tangent space) on Principled Normal: a plane whose UV u runs along +x,
+    a map tilting every normal 30 degrees towards +u: shading normals tilt towards +x; a Bump node
+    instead is reported by name."""
+    new_scene()
+    s30, c30 = np.sin(np.pi / 6), np.cos(np.pi / 6)
+    img = bpy.data.images.new("Tilt", 4, 4, float_buffer=True)
+    img.colorspace_settings.name = 'Non-Color'
+    img.pixels.foreach_set(np.tile([0.5 + 0.5 * s30, 0.5, 0.5 + 0.5 * c30, 1.0], 16).astype(np.float32))
+    mat, bsdf, tex = textured_material("Bumpy", img)
+    nt = mat.node_tree
+    nt.links.remove(bsdf.inputs['Base Color'].links[0])
+    nmap = nt.nodes.new('ShaderNodeNormalMap')
+    nt.links.new(tex.outputs['Color'], nmap.inputs['Color'])
+    nt.links.new(nmap.outputs['Normal'], bsdf.inputs['Normal'])
+    uv_plane("Plane", mat)
+    other, obsdf = principled("Bumped")
+    bump = other.node_tree.nodes.new('ShaderNodeBump')
+    bump.name = "MyBump"
+    other.node_tree.links.new(bump.outputs['Normal'], obsdf.inputs['Normal'])
+    uv_plane("Other", other).location.z = 1.0
+
+    scene, info = export()
+    rows = [o for o in info.objects if o.name == "Plane"][0]
+    tri = np.full(3, rows.tri_start)
+    bary = np.array([[0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]])
+    n = scene.textures.shading_normals(tri, bary, scene.normals[tri])
+    assert np.allclose(n, [s30, 0, c30], atol=1e-3), n
+    assert any("Bumped" in line and "MyBump" in line and "not used" in line for line in info.notes), info.notes

@@ -182,3 +182,34 @@ def test_textures_must_fit_the_scene():
     tex = tx.SurfaceTextures(np.zeros(4, np.int64), [tx.Material("M")])
     with pytest.raises(core.InputError, match="SurfaceTextures for 2 triangles, got SurfaceTextures for 4"):
         core.Scene(sc.positions, sc.triangles, sc.reflectance, sc.emission, textures=tex)
+
+
+def test_normal_map_tilts_the_direct_light_per_texel():
+    # A floor whose normal map tilts every normal 30 degrees towards +x (tangent +x, UV u along
+    # x), under a sun coming from 30 degrees off vertical on the +x side: the mapped normal
+    # faces the sun, so H = 1 (the geometric normal would give cos 30 = 0.866); the other
+    # half of the map tilts towards -x: cos 60 = 0.5.
+    s30, c30 = np.sin(np.pi / 6), np.cos(np.pi / 6)
+    left = (0.5 + 0.5 * s30, 0.5, 0.5 + 0.5 * c30, 1.0)
+    right = (0.5 - 0.5 * s30, 0.5, 0.5 + 0.5 * c30, 1.0)
+    sc = quads_scene([rect_z(-2, 2, -2, 2, 0.0)], [0.5], [0.0])
+    uv = quad_uv(1)
+    img = tx.ImageTexture(halves(left, right), tx.Attribute("uv:"), "Closest")
+    normal = tx.NormalMap(img, 1.0, "uv:")
+    coords = {"uv:": uv, "tangent:": np.tile([1.0, 0, 0, 1.0], (2, 3, 1)), "normal": np.tile([0, 0, 1.0], (2, 3, 1))}
+    tex = tx.SurfaceTextures(np.zeros(2, np.int64), [tx.Material("Bumps", albedo=tx.Const([0.5] * 3), normal=normal)],
+                             coords)
+    sun = core.SunLight(direction=(-s30, 0, -c30), irradiance=(1, 1, 1))
+    scene = core.Scene(sc.positions, sc.triangles, sc.reflectance, sc.emission, lights=[sun], textures=tex)
+    bary = np.array([[0.8, 0.15, 0.05], [0.1, 0.8, 0.1]])     # u = 0.2 (left), u = 0.9 (right)
+    n = tex.shading_normals(np.zeros(2, np.int64), bary, np.tile([0, 0, 1.0], (2, 1)))
+    assert np.allclose(n, [[s30, 0, c30], [-s30, 0, c30]], atol=1e-6), n
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW"))
+    res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=4, bake_type="LIGHT"), ["Floor"])
+    m = res.lightmaps[0]
+    vals = m.image[m.kind == lm.KIND_COVERED][:, 0]
+    assert np.isclose(vals, 1.0, atol=1e-3).sum() > 0.3 * vals.size
+    assert np.isclose(vals, 0.5, atol=1e-3).sum() > 0.3 * vals.size
+    flat = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=4, bake_type="LIGHT", normal_maps=False),
+                             ["Floor"]).lightmaps[0]
+    assert np.allclose(flat.image[m.kind == lm.KIND_COVERED][:, 0], c30, atol=1e-3)
