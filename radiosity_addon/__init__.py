@@ -40,7 +40,7 @@ def optional_module(name):
         return None
 
 
-_modules = ("properties", "operators", "panels", "cli")
+_modules = ("properties", "operators", "panels", "material_report", "cli")
 
 
 def register():

@@ -153,6 +153,39 @@ def _upstream(socket):
     return None, None
 
 
+# The material lines of each scene's last export ({scene name: [str]}), for the Materials panel.
+LAST_MATERIAL_REPORT: dict = {}
+
+
+def _material_report_lines(info):
+    """The report lines about materials and their textures (one per material; per object where
+    an object cannot take its materials' textures)."""
+    return [n for n in info.notes if n.startswith("Material '") or "textures" in n or "normal map" in n]
+
+
+def check_materials(context):
+    """Read the materials of every included, visible object as the export does (no bake);
+    returns the report lines and keeps them for the Materials panel."""
+    info = ExportInfo()
+    reader = _MaterialReader(info)
+    depsgraph = context.evaluated_depsgraph_get()
+    seen = set()
+    for inst in depsgraph.object_instances:
+        ob = inst.object.original
+        if ob.type not in GEOMETRY_TYPES or not _visible(ob, depsgraph.view_layer):
+            continue
+        rs = getattr(ob, "radiosity", None)
+        if rs is not None and not rs.include:
+            continue
+        for slot in ob.material_slots:
+            if slot.material is not None and slot.material.name_full not in seen:
+                seen.add(slot.material.name_full)
+                reader.material(slot.material)
+    lines = _material_report_lines(info)
+    LAST_MATERIAL_REPORT[context.scene.name_full] = lines
+    return lines
+
+
 def _textures_module():
     import importlib
     return importlib.import_module(get_core().__name__ + ".textures")
@@ -861,6 +894,7 @@ def export_scene(context, depsgraph=None, progress=None):
         casts_shadows=np.concatenate(shadows), receives_light=np.concatenate(receives),
         lights=lights, sky=sky)
     scene = _object_textures(context, scene, info, materials)      # per-point materials
+    LAST_MATERIAL_REPORT[context.scene.name_full] = _material_report_lines(info)
     info.n_triangles = scene.T
     if info.n_nonfinite:
         info.note(f"{info.n_nonfinite} triangles with NaN or infinite vertex coordinates were skipped")

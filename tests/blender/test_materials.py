@@ -237,3 +237,33 @@ def test_tangent_normal_map_gives_shading_normals(addon):
     n = scene.textures.shading_normals(tri, bary, scene.normals[tri])
     assert np.allclose(n, [s30, 0, c30], atol=1e-3), n
     assert any("Bumped" in line and "MyBump" in line and "not used" in line for line in info.notes), info.notes
+
+
+def test_unfollowable_material_is_one_line_in_panel_report_and_batch_log(addon, tmp_path, capfd):
+    """A material whose Base Color comes through a Color Ramp: one line naming it and the node
+    in the Materials panel's list (Check Materials and after a bake) and in the batch log."""
+    new_scene()
+    img, _ = checker_image(size=8, cells=2)
+    mat, bsdf, tex = textured_material("Ramped", img)
+    ramp = mat.node_tree.nodes.new('ShaderNodeValToRGB')
+    ramp.name = "MyRamp"
+    mat.node_tree.links.new(tex.outputs['Color'], ramp.inputs['Fac'])
+    mat.node_tree.links.new(ramp.outputs['Color'], bsdf.inputs['Base Color'])
+    uv_plane("Floor", mat, size=2.0)
+    lamp, _ = principled("Lamp", emission=(1, 1, 1), strength=5.0)
+    uv_plane("Lamp", lamp).location.z = 1.0
+    assert hasattr(bpy.types, "RADIOSITY_PT_bake_materials")
+
+    from radiosity_addon import material_report
+    assert bpy.ops.radiosity.check_materials() == {'FINISHED'}
+    lines = material_report.material_lines(bpy.context.scene)
+    assert len(lines) == 1 and "'Ramped'" in lines[0] and "MyRamp" in lines[0], lines
+
+    src = tmp_path / "ramp.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(src))
+    from radiosity_addon import cli
+    code = cli.cli_command(["bake", str(src), "--output", str(tmp_path / "out.blend"), "--target", "VERTEX_COLORS",
+                            "--quality", "PREVIEW"])
+    assert code == 0
+    log = [line for line in capfd.readouterr().err.splitlines() if "MyRamp" in line]
+    assert len(log) == 1 and "Material 'Ramped'" in log[0], log
