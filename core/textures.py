@@ -15,6 +15,24 @@ What uses it:
   passes a cut-out leaf (alpha under the clip threshold, or 1 - alpha for blended alpha and
   Transparent BSDF mixes) or a thin glass pane (transmission colour x (1 - Fresnel)).
 Colours are linear RGB; the add-on converts image pixels to linear before they get here.
+
+Thin glass, the model and how it differs from Cycles. A window pane is a thin slab: light that
+crosses it leaves parallel to how it came (displaced by a fraction of the pane's thickness), so
+the physically right shadow-ray model is "pass straight through, keep the transmitted part".
+Each glass interface a ray crosses keeps colour x (1 - F(cos)), F the exact unpolarised
+dielectric Fresnel at the ray's angle (``Fresnel``): a pane modelled as a box (two interfaces)
+keeps colour^2 (1 - F)^2, 0.92 colour^2 at normal incidence for IOR 1.5, as Cycles' two
+refractions do (Cycles applies the colour at each); the light reflected inside the pane
+(another (F^2) ~ 0.2 %) is left out. What differs from Cycles: Cycles' shadow rays stop at
+glass, so its light through a window comes only from paths that refract at the pane and then
+happen to hit the sun's disk (a caustic: noisy, and absent for a sun of angle 0, which no
+sampled path can hit); ours is the expected value of those paths, noise-free, for any sun.
+A pane modelled as a single plane (no thickness) refracts once in Cycles and the light goes on
+bent inside an unbounded "glass"; here it is one interface: colour x (1 - F). Glass reflects
+nothing diffusely (albedo 0); its specular reflection is not part of a diffuse bake.
+Cut-outs follow Cycles too: Cycles ignores the material's blend mode and always treats
+Principled Alpha as a mix with a Transparent BSDF, so transmit = 1 - alpha (``alpha_clip`` is
+there for node trees that threshold alpha themselves; the export builds those from Math nodes).
 """
 
 from __future__ import annotations
