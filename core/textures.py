@@ -31,8 +31,10 @@ A pane modelled as a single plane (no thickness) refracts once in Cycles and the
 bent inside an unbounded "glass"; here it is one interface: colour x (1 - F). Glass reflects
 nothing diffusely (albedo 0); its specular reflection is not part of a diffuse bake.
 Cut-outs follow Cycles too: Cycles ignores the material's blend mode and always treats
-Principled Alpha as a mix with a Transparent BSDF, so transmit = 1 - alpha (``alpha_clip`` is
-there for node trees that threshold alpha themselves; the export builds those from Math nodes).
+Principled Alpha as a mix with a Transparent BSDF, so the export gives transmit = 1 - alpha
+whatever the blend mode (an alpha thresholded in the node tree, Math Greater Than / Round, is
+followed as such); ``Material.alpha_clip`` is the core's own threshold for callers that want
+EEVEE's Alpha Clip instead.
 """
 
 from __future__ import annotations
