@@ -15,7 +15,7 @@ Run: ``.venv/bin/python tools/material_room.py [--quality MEDIUM] [--tpm 8] [--s
 [--save out.blend] [--no-cycles]``. It exports the scene, unwraps it once (core.lightmap, one
 atlas per object), writes that layout as the UV map "MatLightmap", bakes ours (COMBINED, textures
 per texel) and Cycles' (Diffuse Direct + Indirect + Color, plus an Emit bake for the screen,
-64 bounces, clamping and adaptive sampling off, 2 threads) on it and prints:
+64 bounces, clamping, adaptive sampling and Filter Glossy off, 2 threads) on it and prints:
   * per-object COMBINED texel error (bench.metrics: relative RMSE over the object's texels) and
     mean ratio, median and area-weighted;
   * the plant's shadow on the floor: mean over the floor texels whose ray to the sun meets a
@@ -208,8 +208,17 @@ def build_scene():
     nt.links.new(_tex_node(mat, screen_img).outputs['Color'], emit.inputs['Color'])
     out = next(nd for nd in nt.nodes if nd.type == 'OUTPUT_MATERIAL')
     nt.links.new(emit.outputs['Emission'], out.inputs['Surface'])
-    _quads_mesh("Screen", [[(0.01, 2.6, 1.0), (0.01, 2.6, 1.7), (0.01, 1.4, 1.7), (0.01, 1.4, 1.0)]], mat,
+    # On a 4 cm dark body 1 cm off the wall (an emitter 1 cm from a wall would light it through
+    # the gap, a different hard case: README's "emitter 1 cm under a ceiling").
+    _quads_mesh("Screen", [[(0.051, 2.6, 1.0), (0.051, 2.6, 1.7), (0.051, 1.4, 1.7), (0.051, 1.4, 1.0)]], mat,
                 ((1, 2), (2.6, 1.0), (1.4, 1.7)))
+    body, _ = _principled("BodyMat", (0.05, 0.05, 0.05))
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.03, 2.0, 1.35))
+    tv = bpy.context.active_object
+    tv.name = "ScreenBody"
+    tv.scale = (0.04, 1.3, 0.8)
+    bpy.ops.object.transform_apply(scale=True)
+    tv.data.materials.append(body)
 
     # Glazed window: a 6 mm pane of Glass BSDF filling the second opening.
     glass = bpy.data.materials.new("GlassMat")
@@ -354,6 +363,10 @@ def cycles(objects, resolution, spp, seed):
     import bpy
     from bench.cycles_bake import bake_diffuse, configure_cycles
     names = list(objects.values())
+    # Filter Glossy (on by default) roughens the pane for paths after a diffuse bounce, which is
+    # all the light through it: 0.47 instead of 0.81 of the sun through this pane. Off for a
+    # reference, as clamping is.
+    bpy.context.scene.cycles.blur_glossy = 0.0
     res = bake_diffuse(names, uv_map=UV_NAME, resolution=resolution, samples=spp, seed=seed, with_color=True,
                        max_bounces=64, diffuse_bounces=64, threads=2, filter_width=1.0)
     images, masks, seconds = dict(res.images), dict(res.masks), res.seconds
@@ -492,7 +505,22 @@ def main(argv=None):
         a, b = f_ours[r].mean(), f_ref[r].mean()
         half = 0.5 * np.abs(refs[0][0]["Floor"][r] - refs[1][0]["Floor"][r]).mean() / np.sqrt(r.sum())
         print(f"  {label}: {r.sum()} texels, ours {a:.4f}, Cycles {b:.4f} (+-{half:.4f}): ratio {a / b:.3f}")
-    # What the leaf cards would do if they were solid: the same region in a bake without cut-outs.
+    # The floor's error away from the checker's cell edges (texels whose centre is more than a
+    # texel from an edge): the lighting alone, without the two bakers' different texel sampling
+    # of an edge that crosses a texel.
+    from bench.metrics import relative_rmse
+    from core import lightmap as lm
+    oid = next(k for k, n in objects.items() if n == "Floor")
+    smp = lm.rasterize(scene, layout, layout.object_atlas[oid], 1, 0.5, True)
+    d = np.minimum(np.abs(smp.position[:, 0] - np.round(smp.position[:, 0])),
+                   np.abs(smp.position[:, 1] - np.round(smp.position[:, 1])))
+    away = np.zeros(smp.height * smp.width, bool)
+    away[smp.texel[d > 1.0 / args.tpm]] = True
+    away = away.reshape(smp.height, smp.width) & fm
+    print(f"  floor away from cell edges ({away.sum()} of {fm.sum()} texels): ours {100 * relative_rmse(f_ours, f_ref, away):.2f}%, "
+          f"Cycles noise {100 * relative_rmse(refs[0][0]['Floor'], refs[1][0]['Floor'], away) / 2:.2f}%")
+    rest = [n for n in ref if n not in ("Floor", "EastWall", "Plant", "Screen") and np.isfinite(rep.per_object[n])]
+    print(f"  untextured objects ({', '.join(rest)}): median {100 * np.median([rep.per_object[n] for n in rest]):.2f}%")
     return 0
 
 
