@@ -242,6 +242,25 @@ class Multiply(Expr):
         return None if a is None or b is None else a * b
 
 
+class Luminance(Expr):
+    """A colour expression as a factor (k = 1): its Rec.709 luminance, as Blender converts a
+    colour plugged into a float socket."""
+
+    k = 1
+    WEIGHTS = np.array([0.2126, 0.7152, 0.0722])
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def __call__(self, pts):
+        return (np.asarray(self.inner(pts)) @ self.WEIGHTS)[:, None]
+
+    @property
+    def constant(self):
+        c = self.inner.constant
+        return None if c is None else np.array([c @ self.WEIGHTS])
+
+
 class Math(Expr):
     """Blender's Math node on factors (k = 1): MULTIPLY, ADD, SUBTRACT, MINIMUM, MAXIMUM,
     GREATER_THAN, LESS_THAN (1 or 0: an alpha-clip threshold built from nodes), ROUND."""

@@ -413,7 +413,7 @@ class _MaterialReader:
                 return self._image(mat, node, "alpha", what)
             # A colour into a factor: Blender takes its luminance (Rec.709 weights).
             c = self._image(mat, node, "color", what)
-            return _Luma(c) if c.k == 3 else c
+            return tx.Luminance(c) if c.k == 3 else c
         if node.type == 'VALUE':
             return tx.Const(float(out.default_value))
         if node.type == 'MATH' and node.operation in tx.Math.OPS:
@@ -514,23 +514,6 @@ class _MaterialReader:
         if colour is not None and colour.type == 'RGBA':
             return self._colour(mat, colour, "Color"), None, None
         return tx.Const(DEFAULT_REFLECTANCE), None, None
-
-
-class _Luma:
-    """Rec.709 luminance of a colour expression, as Blender converts a colour into a factor."""
-
-    k = 1
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    def __call__(self, pts):
-        return self.inner(pts) @ np.array([[0.2126], [0.7152], [0.0722]])
-
-    @property
-    def constant(self):
-        c = self.inner.constant
-        return None if c is None else np.array([c @ np.array([0.2126, 0.7152, 0.0722])])
 
 
 def _tangent_frames(eo, ob, rows, coords, info):
