@@ -212,13 +212,15 @@ def build_scene():
     # the gap, a different hard case: README's "emitter 1 cm under a ceiling").
     _quads_mesh("Screen", [[(0.051, 2.6, 1.0), (0.051, 2.6, 1.7), (0.051, 1.4, 1.7), (0.051, 1.4, 1.0)]], mat,
                 ((1, 2), (2.6, 1.0), (1.4, 1.7)))
+    # The body is open at the front, where the screen closes it (no gap behind the screen).
     body, _ = _principled("BodyMat", (0.05, 0.05, 0.05))
-    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.03, 2.0, 1.35))
-    tv = bpy.context.active_object
-    tv.name = "ScreenBody"
-    tv.scale = (0.04, 1.3, 0.8)
-    bpy.ops.object.transform_apply(scale=True)
-    tv.data.materials.append(body)
+    x0, x1, y0, y1, z0, z1 = 0.011, 0.051, 1.4, 2.6, 1.0, 1.7
+    _quads_mesh("ScreenBody", [
+        [(x0, y0, z0), (x0, y0, z1), (x0, y1, z1), (x0, y1, z0)],          # back (faces -x, the wall)
+        [(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)],          # top
+        [(x0, y0, z0), (x0, y1, z0), (x1, y1, z0), (x1, y0, z0)],          # bottom
+        [(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)],          # sides
+        [(x0, y1, z0), (x0, y1, z1), (x1, y1, z1), (x1, y1, z0)]], body)
 
     # Glazed window: a 6 mm pane of Glass BSDF filling the second opening.
     glass = bpy.data.materials.new("GlassMat")
@@ -340,15 +342,17 @@ def prepare(tpm):
     return scene, info, settings, layout, objects, resolution, areas
 
 
-def ours(scene, settings, layout, objects, quality, textures=True):
+def ours(scene, settings, layout, objects, quality, textures=True, normal_maps=True, sol=None):
+    """Our COMBINED bake: ({name: image}, {name: mask}, timings, solution); ``sol`` reuses a solve."""
     import dataclasses
 
     import core
     from core import lightmap as lm
     t0 = time.perf_counter()
-    sol = core.solve(scene, core.Settings.from_quality(quality, diagonal=scene.diagonal))
+    sol = sol or core.solve(scene, core.Settings.from_quality(quality, diagonal=scene.diagonal))
     t1 = time.perf_counter()
-    res = lm.bake_lightmaps(sol, scene, dataclasses.replace(settings, textures=textures), layout=layout)
+    res = lm.bake_lightmaps(sol, scene, dataclasses.replace(settings, textures=textures, normal_maps=normal_maps),
+                            layout=layout)
     t2 = time.perf_counter()
     images, masks = {}, {}
     for oid, name in objects.items():
@@ -458,7 +462,8 @@ def main(argv=None):
           f"{sum(w * h for w, h in resolution.values())} texels at {args.tpm:g} texels/m")
     img, msk, t, sol = ours(scene, settings, layout, objects, args.quality)
     print(f"ours {args.quality}: solve {t['solve']:.1f} s, lightmaps {t['lightmaps']:.1f} s, {t['elements']} elements")
-    flat, _, _, _ = ours(scene, settings, layout, objects, args.quality, textures=False)
+    flat, _, _, _ = ours(scene, settings, layout, objects, args.quality, textures=False, sol=sol)
+    unmapped, _, _, _ = ours(scene, settings, layout, objects, args.quality, normal_maps=False, sol=sol)
     if args.no_cycles:
         return 0
     cache = Path(args.cache)
@@ -487,13 +492,15 @@ def main(argv=None):
     masks = {n: refs[0][1][n] & refs[1][1][n] & msk[n] for n in objects.values()}
     rep = object_errors(img, ref, masks, areas)
     rep_flat = object_errors(flat, ref, masks, areas)
+    rep_unmapped = object_errors(unmapped, ref, masks, areas)
     noise = object_errors({n: refs[0][0][n] for n in ref}, {n: refs[1][0][n] for n in ref}, masks, areas)
     print(f"\nCOMBINED per-object texel error against Cycles ({args.spp} spp x 2), {args.quality}, {args.tpm:g} texels/m:")
-    print(f"  {'object':<10} {'ours':>7} {'ratio':>6}   {'flat':>7} {'ratio':>6}   {'Cycles noise':>12}")
+    print("  (flat: textures as each triangle's mean colour; no nmap: normal maps not used)")
+    print(f"  {'object':<10} {'ours':>7} {'ratio':>6}   {'flat':>7} {'ratio':>6}   {'no nmap':>7}   {'Cycles noise':>12}")
     for n in ref:
         print(f"  {n:<10} {100 * rep.per_object[n]:6.2f}% {rep.mean_ratio[n]:6.3f}   "
               f"{100 * rep_flat.per_object[n]:6.2f}% {rep_flat.mean_ratio[n]:6.3f}   "
-              f"{100 * noise.per_object[n] / 2:11.2f}%")
+              f"{100 * rep_unmapped.per_object[n]:6.2f}%   {100 * noise.per_object[n] / 2:11.2f}%")
     print(f"  median {100 * rep.median:.2f}% (textures as triangle means: {100 * rep_flat.median:.2f}%), "
           f"area-weighted {100 * rep.area_weighted:.2f}% ({100 * rep_flat.area_weighted:.2f}%)")
     leaf, glazed, open_patch = sun_regions(scene, info, layout, objects, args.tpm)
@@ -520,6 +527,8 @@ def main(argv=None):
     print(f"  floor away from cell edges ({away.sum()} of {fm.sum()} texels): ours {100 * relative_rmse(f_ours, f_ref, away):.2f}%, "
           f"Cycles noise {100 * relative_rmse(refs[0][0]['Floor'], refs[1][0]['Floor'], away) / 2:.2f}%")
     rest = [n for n in ref if n not in ("Floor", "EastWall", "Plant", "Screen") and np.isfinite(rep.per_object[n])]
+    tex = [n for n in ("Floor", "EastWall", "Plant", "Screen") if n in rep.per_object]
+    print(f"  textured objects ({', '.join(tex)}): median {100 * np.median([rep.per_object[n] for n in tex]):.2f}%")
     print(f"  untextured objects ({', '.join(rest)}): median {100 * np.median([rep.per_object[n] for n in rest]):.2f}%")
     return 0
 
