@@ -117,6 +117,8 @@ class LightmapSettings:
     memory_budget : bytes the bake may use; the estimate refuses above it (typical 2 GiB).
     textures : COMBINED bakes evaluate the scene's textures (``Scene.textures``) per sample:
         emission(sample) + albedo(sample) x H(sample); False uses each triangle's mean colour.
+    texture_samples : per side, texture lookups averaged over each sample's cell of the
+        footprint (1..8; typical 4): textures vary faster than light inside a texel.
     normal_maps : samples on a material with a (tangent-space) normal map take their light on
         the mapped normal (``Scene.textures.shading_normals``), both bake types, as Cycles' bake.
     objects : object ids to bake (None: every object with a valid light-receiving triangle).
@@ -148,6 +150,7 @@ class LightmapSettings:
     seam_angle: float = 30.0
     memory_budget: int = 2 * 1024 ** 3
     textures: bool = True
+    texture_samples: int = 4
     normal_maps: bool = True
     objects: tuple | None = None
     seed: int = 0
@@ -169,6 +172,8 @@ class LightmapSettings:
             raise InputError(f"valid_fraction: expected [0, 1], got {self.valid_fraction!r}")
         if not (0 < float(self.backface_fraction) <= 1):
             raise InputError(f"backface_fraction: expected (0, 1], got {self.backface_fraction!r}")
+        if not (1 <= int(self.texture_samples) <= 8):
+            raise InputError(f"texture_samples: expected 1..8 per side, got {self.texture_samples!r}")
         if not (0 <= int(self.corner_detail) <= 3):
             raise InputError(f"corner_detail: expected 0..3 levels, got {self.corner_detail!r}")
         for oid, tpm in dict(self.object_texels_per_meter).items():
@@ -1464,6 +1469,48 @@ class LightmapResult:
 KIND_EMPTY, KIND_COVERED, KIND_TOUCHED, KIND_CARRIED, KIND_INSIDE, KIND_PADDING = range(6)
 
 
+def _texture_footprint(scene: Scene, layout: Unwrap, atlas_index: int, smp: TexelSamples, idx, settings):
+    """(albedo (n, 3), emission (n, 3)) of samples ``idx``: each the mean of the textures over a
+    ``texture_samples`` x ``texture_samples`` grid covering that sample's cell of the texel's
+    footprint (footprint / supersample texels wide), in its triangle (points past the
+    triangle's edges are clamped onto it).
+
+    The light varies slowly inside a texel, the texture may not (a checker's edge, a leaf's
+    outline): so the texture is averaged finely while the light keeps its supersample^2 points
+    (COMBINED = mean(albedo) x H per cell). With one texture sample this is the point itself.
+    """
+    tri = smp.triangle[idx]
+    k = int(settings.texture_samples)
+    if k <= 1:
+        return scene.textures.surface(tri, smp.bary[idx], scene.reflectance, scene.emission)
+    atlas = layout.atlases[atlas_index]
+    uv = layout.triangle_uv[tri] * [atlas.width, atlas.height]           # (n, 3, 2) texel units
+    # d(bary 1, 2) / d(xy): the inverse of the triangle's edge matrix in texel units.
+    E = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], axis=2)    # (n, 2, 2): columns b - a, c - a
+    det = E[:, 0, 0] * E[:, 1, 1] - E[:, 0, 1] * E[:, 1, 0]
+    ok = np.abs(det) > 1e-12
+    inv = np.zeros_like(E)
+    inv[ok, 0, 0], inv[ok, 1, 1] = E[ok, 1, 1] / det[ok], E[ok, 0, 0] / det[ok]
+    inv[ok, 0, 1], inv[ok, 1, 0] = -E[ok, 0, 1] / det[ok], -E[ok, 1, 0] / det[ok]
+    cell = settings.footprint / settings.supersample
+    g = ((np.arange(k) + 0.5) / k - 0.5) * cell
+    offs = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)                 # (k^2, 2)
+    n = len(idx)
+    albedo = np.zeros((n, 3))
+    emit = np.zeros((n, 3))
+    base = smp.bary[idx]
+    for off in offs:
+        d12 = np.einsum("nij,j->ni", inv, off)
+        b = base + np.c_[-d12.sum(axis=1), d12]
+        b = np.where(smp.clamped[idx, None] | ~ok[:, None], base, b)
+        b = np.clip(b, 0.0, None)
+        b /= np.maximum(b.sum(axis=1, keepdims=True), 1e-300)
+        a_k, e_k = scene.textures.surface(tri, b, scene.reflectance, scene.emission)
+        albedo += a_k
+        emit += e_k
+    return albedo / len(offs), emit / len(offs)
+
+
 def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = None, names=None,
                    layout: Unwrap | None = None, progress=None, cancel=None, incoming=None) -> LightmapResult:
     """Bake one lightmap per atlas from a radiosity ``solution`` of ``scene``.
@@ -1590,8 +1637,9 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
             tri = smp.triangle[idx]
             if scene.textures is not None and settings.textures:
                 # Albedo and emission per sample from the materials' textures (the solve used
-                # each triangle's mean of the same evaluation for the indirect light).
-                albedo, emit = scene.textures.surface(tri, smp.bary[idx], scene.reflectance, scene.emission)
+                # each triangle's mean of the same evaluation for the indirect light), averaged
+                # over the sample's own share of the texel's footprint.
+                albedo, emit = _texture_footprint(scene, layout, a, smp, idx, settings)
                 values = emit + albedo * values
             else:
                 values = scene.emission[tri] + scene.reflectance[tri] * values

@@ -213,3 +213,27 @@ def test_normal_map_tilts_the_direct_light_per_texel():
     flat = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=4, bake_type="LIGHT", normal_maps=False),
                              ["Floor"]).lightmaps[0]
     assert np.allclose(flat.image[m.kind == lm.KIND_COVERED][:, 0], c30, atol=1e-3)
+
+
+def test_texture_is_averaged_over_each_samples_cell():
+    # One triangle filling the lower-left half of a 4 x 4 texel atlas, its UV = its lightmap
+    # UV; texture: left half 0.2, right half 0.7 (Closest). A sample whose cell (footprint 0.5,
+    # supersample 2: 0.25 texel wide) is centred on the edge u = 0.5 reads the mean, 0.45, with
+    # 4 x 4 texture points; one point reads one side.
+    from types import SimpleNamespace
+    from core.lightmap import _texture_footprint
+    sc = core.Scene([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [(0, 1, 2)], [(0.5,) * 3], [(0.0,) * 3])
+    uv = np.array([[(0, 0), (1, 0), (0, 1)]], float)
+    img = tx.ImageTexture(halves((0.2, 0.2, 0.2, 1), (0.7, 0.7, 0.7, 1)), tx.Attribute("uv:"), "Closest")
+    tex = tx.SurfaceTextures(np.zeros(1, np.int64), [tx.Material("M", albedo=img)], {"uv:": uv})
+    scene = core.Scene(sc.positions, sc.triangles, sc.reflectance, sc.emission, textures=tex)
+    layout = SimpleNamespace(atlases=[SimpleNamespace(width=4, height=4)], triangle_uv=uv)
+    u = np.array([0.5, 0.5 + 0.125 / 4 + 1e-3])              # on the edge; just past it by half a cell
+    bary = np.c_[1 - u - 0.25, u, np.full(2, 0.25)]
+    smp = SimpleNamespace(triangle=np.zeros(2, np.int64), bary=bary, clamped=np.zeros(2, bool))
+    for k, expect in ((4, [0.45, 0.7]), (1, [0.7, 0.7])):
+        st = lm.LightmapSettings(texture_samples=k)
+        albedo, _ = _texture_footprint(scene, layout, 0, smp, np.arange(2), st)
+        assert np.allclose(albedo[:, 0], expect, atol=1e-9), (k, albedo[:, 0])
+    with pytest.raises(core.InputError, match="texture_samples: expected 1..8 per side, got 0"):
+        lm.LightmapSettings(texture_samples=0)
