@@ -486,9 +486,10 @@ class SurfaceTextures:
         out[ok] = self.transparent_materials[self.material[ok]]
         return out
 
-    def triangle_means(self, scene, level=8, rows=None):
-        """(reflectance (T, 3), emission (T, 3), transmit (T, 3)): each triangle's mean over a
-        regular grid of level (level + 1) / 2 points inside it (the solve's per-triangle values).
+    def triangle_means(self, scene, level=16, rows=None, seed=0):
+        """(reflectance (T, 3), emission (T, 3), transmit (T, 3)): each triangle's mean over
+        level^2 points, one at a random place in each cell of a level x level subdivision of it
+        (stratified: a regular grid aliases with regular textures, bricks read 27 % dark).
 
         Only triangles whose material has a textured part are evaluated; the rest keep the scene's
         values (transmit 0 for opaque ones). rows : restrict to these triangles.
@@ -496,26 +497,32 @@ class SurfaceTextures:
         T = self.T
         refl, emit = np.array(scene.reflectance, np.float64), np.array(scene.emission, np.float64)
         trans = np.zeros((T, 3))
-        # Barycentric grid of cell centres: level^2 small triangles, their centroids.
+        # The level^2 cells of the subdivision, as barycentric corners (C, 3 corners, 2: u, v).
         i, j = np.meshgrid(np.arange(level), np.arange(level), indexing="ij")
-        keep = i + j < level
-        up = np.stack([(i[keep] + 1 / 3), (j[keep] + 1 / 3)], 1) / level
-        keep2 = i + j < level - 1
-        down = np.stack([(i[keep2] + 2 / 3), (j[keep2] + 2 / 3)], 1) / level
-        uv = np.concatenate([up, down])
-        bary = np.c_[1.0 - uv.sum(axis=1), uv]
-        S = len(bary)
+        up = i + j < level
+        cu = np.stack([np.c_[i[up], j[up]], np.c_[i[up] + 1, j[up]], np.c_[i[up], j[up] + 1]], 1)
+        dn = i + j < level - 1
+        cd = np.stack([np.c_[i[dn] + 1, j[dn]], np.c_[i[dn] + 1, j[dn] + 1], np.c_[i[dn], j[dn] + 1]], 1)
+        cells = np.concatenate([cu, cd]).astype(np.float64) / level
+        S = len(cells)
+        rng = np.random.default_rng(seed)
         todo = np.arange(T) if rows is None else np.asarray(rows, np.int64)
         has = self.material[todo] >= 0
         todo = todo[has]
         textured = np.array([m.textured or m.transparent for m in self.materials], bool)
         todo = todo[textured[self.material[todo]]] if todo.size else todo
-        for lo in range(0, todo.size, max(1, 200_000 // S)):
-            rows_k = todo[lo:lo + max(1, 200_000 // S)]
+        per = max(1, 200_000 // S)
+        for lo in range(0, todo.size, per):
+            rows_k = todo[lo:lo + per]
+            n = rows_k.size * S
+            # A uniform random point in each cell (Turk's square-root mapping).
+            r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+            c = np.tile(cells, (rows_k.size, 1, 1))
+            uv = (1 - r1)[:, None] * c[:, 0] + (r1 * (1 - r2))[:, None] * c[:, 1] + (r1 * r2)[:, None] * c[:, 2]
+            b = np.c_[1.0 - uv.sum(axis=1), uv]
             tri = np.repeat(rows_k, S)
-            b = np.tile(bary, (rows_k.size, 1))
             a, e = self.surface(tri, b, scene.reflectance, scene.emission)
-            t = self.transmittance(tri, b, np.ones(tri.size))
+            t = self.transmittance(tri, b, np.ones(n))
             refl[rows_k] = a.reshape(-1, S, 3).mean(axis=1)
             emit[rows_k] = e.reshape(-1, S, 3).mean(axis=1)
             trans[rows_k] = t.reshape(-1, S, 3).mean(axis=1)
