@@ -58,7 +58,9 @@ def test_8bit_checker_mean_is_the_linear_mean_as_cycles_bakes_it(addon):
     assert abs(linear_mean - 0.311) < 0.003 and abs(wrong_mean - 0.19) < 0.01   # the issue's figures
 
     scene, info = export()
-    assert np.allclose(scene.reflectance, linear_mean, atol=1e-4), scene.reflectance[0]
+    # Each triangle's mean is a 256-point stratified estimate over it: within 1 % here.
+    assert np.allclose(scene.reflectance, linear_mean, rtol=0.01), scene.reflectance[0]
+    assert np.allclose(scene.reflectance.mean(), linear_mean, rtol=0.01)
 
     # Cycles' Diffuse bake with Color only: the albedo per texel, averaged.
     from bench.cycles_bake import bake_diffuse
