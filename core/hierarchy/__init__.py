@@ -77,6 +77,15 @@ def _resize(a, n):
     return np.concatenate([a, np.zeros((n - len(a),) + a.shape[1:], a.dtype)])
 
 
+def _first_bounce_power(scene, h, H_l):
+    """Power / pi (luminance radiance x m^2) the leaves emit plus what they reflect of the singular
+    lights and the sky H_l (N, 3): the scale of the oracle's tolerance."""
+    lv = h.leaves()
+    E = scene.side_emission(h.tri[lv], h.side[lv])
+    B = E + scene.reflectance[h.tri[lv]] * H_l[lv]
+    return max(float(np.sum(h.area[lv] * (B @ linkm.LUMA))), 1e-300)
+
+
 def _emitting(h, E):
     """(N,) bool: the node emits or has an emitting side below it."""
     em = E.max(axis=1) > 0
@@ -117,27 +126,19 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     # shadow edge, a sun patch's outline) while what they would reflect differently is over eps.
     H_l = np.zeros((len(h), 3))
     lit = np.zeros(len(h), bool)
-    E, rho = _node_materials(scene, h)
-    leaves = h.leaves()
-    em_power = float(np.sum(h.area[leaves] * (E[leaves] @ linkm.LUMA)))
-    todo = leaves
-    area_total = max(float(h.area[leaves].sum()), 1e-300)
-    eps = s.link_tolerance * max(em_power, 1e-300)
+    todo = h.leaves()
+    eps = s.link_tolerance * _first_bounce_power(scene, h, H_l)
     for _ in range(16 if has_lights else 0):
         if todo.size == 0:
             break
         H_l, lit = _resize(H_l, len(h)), _resize(lit, len(h))
         H_l[todo], spread = _lights_at(scene, h, todo, caster, offset, rng, s)
         lit[todo] = True
-        lv = h.leaves()
-        lit_power = float(np.sum(h.area[lv] * ((scene.reflectance[h.tri[lv]] * H_l[lv]) @ linkm.LUMA)))
-        eps = s.link_tolerance * max(em_power + lit_power, 1e-300)
+        eps = s.link_tolerance * _first_bounce_power(scene, h, H_l)
         rho_lum = scene.reflectance[h.tri[todo]] @ linkm.LUMA
         todo = h.split(scene, todo[(rho_lum * spread * h.area[todo] > eps) & (h.edge[todo] > min_edge)])
     pg.stage("direct lights")
-    lv = h.leaves()
-    ref_power = max(em_power + float(np.sum(h.area[lv] * ((scene.reflectance[h.tri[lv]] * H_l[lv]) @ linkm.LUMA))),
-                    1e-300)
+    ref_power = _first_bounce_power(scene, h, _resize(H_l, len(h)))
     budget_links = max(int((s.memory_budget - 4 * len(h) * NODE_BYTES) // LINK_BYTES), 1000)
 
     def oracle_for(B_nodes):
