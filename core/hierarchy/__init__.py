@@ -86,17 +86,6 @@ def _first_bounce_power(scene, h, H_l):
     return max(float(np.sum(h.area[lv] * (B @ linkm.LUMA))), 1e-300)
 
 
-def _emitting(h, E):
-    """(N,) bool: the node emits or has an emitting side below it."""
-    em = E.max(axis=1) > 0
-    for nodes in reversed(h.by_depth()):
-        ch = h.children[nodes]
-        has = ch[:, 0] >= 0
-        if has.any():
-            em[nodes[has]] |= ((ch[has] >= 0) & em[np.maximum(ch[has], 0)]).any(axis=1)
-    return em
-
-
 def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     """(n,) bool: every one of ``rays`` cosine-distributed probe rays from points of each surface
     node hits a surface (the node is inside a closed room)."""
@@ -146,7 +135,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         return linkm.Oracle(eps=eps, min_edge=min_edge, near=s.near_ratio,
                             rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
                             M_lum=linkm.luminance_moments(h, B_nodes), B_max=linkm.brightest(h, B_nodes),
-                            emits=_emitting(h, E_now),
+                            emits=linkm.brightest(h, E_now) > 0,
                             max_links=budget_links)
 
     # Links from the root's link to itself, the oracle fed with the first bounce's radiance plus
@@ -244,7 +233,7 @@ def _revisit(h, links, caster, offset, s, E):
     current samples (``Hierarchy.resample``; the kernel is proportional to it). A link that now
     finds no ray through keeps k = 0 (a later visit may open it again): dropping those, and
     never links found closed, would lose light on average."""
-    em = _emitting(h, E)
+    em = linkm.brightest(h, E) > 0
     inner = np.flatnonzero(h.children[links.src, 0] >= 0)
     rays = np.where(em[links.src[inner]], int(s.emitter_rays), int(s.rays_per_ff))
     V_new = linkm.visibility(h, caster, offset, links.rcv[inner], links.src[inner], rays)
