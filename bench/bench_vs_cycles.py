@@ -81,7 +81,7 @@ SCENES = {
     # and writes it again here if it is missing).
     "office_2": dict(blend="sample_blends/office_2x2.blend", texels_per_meter=8.0,
                      generate=["sample_blends/make_office.py", "--n", "2", "--out"],
-                     ref_spp=4096, cycles_spp=[16, 64, 256, 1024],
+                     ref_spp=8192, cycles_spp=[16, 64, 256, 1024],
                      ours=["PREVIEW", "MEDIUM"]),
 }
 
