@@ -74,6 +74,7 @@ def main(argv=None):
     ap.add_argument("--final-gather", action="store_true")
     ap.add_argument("--ref", default=str(REF), help="reference .npz (default: the cached one)")
     ap.add_argument("--quality", default=None, help="core.Settings.from_quality preset (default: core.Settings())")
+    ap.add_argument("--method", default=None, help="core.Settings method (default: the preset's)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     import core
@@ -81,7 +82,8 @@ def main(argv=None):
 
     ref, meta = load_reference(args.ref)
     scene, names = samples.cornell_box_scene()
-    settings = core.Settings.from_quality(args.quality) if args.quality else None
+    extra_s = {} if args.method is None else dict(method=args.method)
+    settings = core.Settings.from_quality(args.quality or "MEDIUM", **extra_s) if (args.quality or args.method) else None
     t0 = time.perf_counter()
     sol = core.solve(scene, settings)
     t1 = time.perf_counter()
@@ -98,7 +100,7 @@ def main(argv=None):
         errors = cornell_errors(res, names, ref, visible_only=visible)
         print("\nall covered texels" if not visible else "\nvisible texels only (under-box texels left out)")
         for n, e in errors.items():
-            print(f"  {n:10s} texels {e['texels']:5d}  mean {100 * np.abs(e['mean_rel']).max():5.1f}%  "
+            print(f"  {n:10s} texels {e['texels']:5d}  mean {100 * np.mean(e['mean_rel']):+5.1f}%  "
                   f"texel error {100 * e['texel_error']:5.1f}%  (reference noise {100 * e['noise']:4.1f}%)")
         s = summary(errors, areas)
         print(f"  median {100 * s['median']:.1f}%  area-weighted {100 * s['area_mean']:.1f}%  | without the "

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..lights import direct_from_lights
 from . import links as linkm
+from .solution import point_values
 from .solver import PushPull
 from .tree import SURFACE, Hierarchy
 
@@ -130,13 +131,13 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     ref_power = _first_bounce_power(scene, h, _resize(H_l, len(h)))
     budget_links = max(int((s.memory_budget - 4 * len(h) * NODE_BYTES) // LINK_BYTES), 1000)
 
-    def oracle_for(B_nodes):
+    def oracle_for(B_nodes, src_weight=None):
         E_now, _ = _node_materials(scene, h)
         return linkm.Oracle(eps=eps, min_edge=min_edge, near=s.near_ratio,
                             rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
                             M_lum=linkm.luminance_moments(h, B_nodes), B_max=linkm.brightest(h, B_nodes),
                             emits=linkm.brightest(h, E_now) > 0,
-                            max_links=budget_links)
+                            max_links=budget_links, src_weight=src_weight)
 
     # Links from the root's link to itself, the oracle fed with the first bounce's radiance plus
     # an ambient estimate (the emitted and lit power spread over every side, times the bounce
@@ -179,11 +180,12 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         pg.stage("solve")
         if rnd == int(s.relink_rounds):
             break
-        # Visibility samples where the light leaves from, and every link's visibility again.
-        h.resample(h.area * (B @ linkm.LUMA), rng)
-        links = _revisit(h, links, caster, offset, s, E)
+        # What receivers see of each source: the radiance at every node's samples (over the
+        # node's mean), and every partly visible link's visibility cast again with it.
+        weights = _sample_weights(scene, h, B)
+        links = _revisit(h, links, caster, offset, s, E, weights)
         # Re-examine every link with the solved radiance; refine those now over the tolerance.
-        orc = oracle_for(B)
+        orc = oracle_for(B, weights)
         _, _, err, _, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum, orc.B_max)
         can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
         redo = (err > eps) & can
@@ -228,27 +230,25 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     return h, links, H_leaf, H_direct, B
 
 
-def _revisit(h, links, caster, offset, s, E):
-    """``links`` whose source has children, with their visibility cast again to the source's
-    current samples (``Hierarchy.resample``; the kernel is proportional to it). A link that now
-    finds no ray through keeps k = 0 (a later visit may open it again): dropping those, and
-    never links found closed, would lose light on average."""
+def _sample_weights(scene, h, B):
+    """(N, K) luminance radiance B (N, 3) reconstructed at every node's samples, over their
+    mean (``links.sample_weights``)."""
+    lv = h.leaves()
+    at = point_values(scene, h, lv, (B[lv] @ linkm.LUMA)[:, None])
+    return linkm.sample_weights(h, lambda roots, uv: at(roots, uv)[:, 0])
+
+
+def _revisit(h, links, caster, offset, s, E, weights):
+    """``links`` with the visibility of every partly visible one cast again, each ray counting by
+    the radiance ``weights`` (N, K) at its source point (``links.visibility``). Wholly visible
+    links keep V = 1 (their source's mean is what the receiver sees); hidden ones stay dropped."""
     em = linkm.brightest(h, E) > 0
-    inner = np.flatnonzero(h.children[links.src, 0] >= 0)
-    rays = np.where(em[links.src[inner]], int(s.emitter_rays), int(s.rays_per_ff))
-    V_new = linkm.visibility(h, caster, offset, links.rcv[inner], links.src[inner], rays)
+    part = np.flatnonzero((links.V > 0) & (links.V != 1.0))
+    rays = np.where(em[links.src[part]], int(s.emitter_rays), int(s.rays_per_ff))
+    V_new = linkm.visibility(h, caster, offset, links.rcv[part], links.src[part], rays, weights)
     k, V = links.k.copy(), links.V.copy()
-    base = np.where(links.V[inner] > 0, links.k[inner] / np.maximum(links.V[inner], 1e-300), np.nan)
-    # Links at k = 0 have lost their unoccluded kernel: recover it from geometry.
-    lost = np.isnan(base)
-    if lost.any():
-        idx = inner[lost]
-        d = h.centre[links.src[idx]] - h.centre[links.rcv[idx]]
-        dist = np.linalg.norm(d, axis=1)
-        near = dist < s.near_ratio * (h.radius[links.rcv[idx]] + h.radius[links.src[idx]])
-        base[lost] = linkm.kernel(h, links.rcv[idx], links.src[idx], links.w[idx], dist, np.ones(idx.size), near)
-    k[inner] = base * V_new
-    V[inner] = V_new
+    k[part] = links.k[part] / links.V[part] * V_new
+    V[part] = V_new
     return linkm.Links(links.rcv, links.src, k, links.w, V)
 
 

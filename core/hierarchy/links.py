@@ -69,7 +69,8 @@ class Oracle:
     """What refinement needs besides the tree: eps (power / pi, in radiance x m^2),
     min_edge (m), near (ratio), rays (visibility rays per link; emitter_rays where the source
     emits), M_lum (N, 18) luminance radiance moments per node, B_max (N,) the largest luminance
-    radiance of a side under each node, emits (N,) bool, max_links."""
+    radiance of a side under each node, emits (N,) bool, max_links, src_weight None or (N, K)
+    (``visibility``)."""
 
     eps: float
     min_edge: float
@@ -80,15 +81,16 @@ class Oracle:
     B_max: np.ndarray
     emits: np.ndarray
     max_links: int
+    src_weight: np.ndarray | None = None
 
 
-def splittable(h, nodes, min_edge, err=None, eps=None):
+def splittable(h, nodes, min_edge, err=None, eps=None, factor=FINE_FACTOR, levels=FINE_LEVELS):
     """(n,) bool: clusters, and surfaces with an edge over ``min_edge``; with ``err`` (n,), also
-    surfaces down to min_edge / FINE_LEVELS^2 for links carrying over FINE_FACTOR x ``eps`` (the
+    surfaces down to min_edge / 2^FINE_LEVELS for links carrying over ``factor`` x ``eps`` (the
     rim of a light 1 cm under a ceiling: there a link's source straddles light and shadow)."""
     ok = (h.kind[nodes] == CLUSTER) | (h.edge[nodes] > min_edge)
     if err is not None:
-        ok |= (h.edge[nodes] > min_edge / 2 ** FINE_LEVELS) & (err > FINE_FACTOR * eps)
+        ok |= (h.edge[nodes] > min_edge / 2 ** levels) & (err > factor * eps)
     return ok
 
 
@@ -161,8 +163,17 @@ def _height_above(h, a, b):
     return top
 
 
-def visibility(h, caster, offset, r, s, rays):
-    """(n,) visible fraction of links r <- s: ``rays`` (n,) segments between stored samples."""
+def visibility(h, caster, offset, r, s, rays, src_weight=None):
+    """(n,) visible fraction of links r <- s: ``rays`` (n,) segments between stored samples.
+
+    Each ray counts by how much its pair exchanges, cos at both ends: a cluster's sample on a
+    side facing away carries nothing (the kernel's projected areas already leave it out, and
+    counting its blocked ray would darken every cluster link by its back-facing share).
+    src_weight : None or (N, K) the radiance at each node's samples over their mean (see
+    ``sample_weights``): a ray then also counts by the light leaving its source point, so a
+    link to a node whose bright part is hidden (the ceiling over a light 1 cm under it) carries
+    what its visible part sends, not its mean radiance times its visible area.
+    """
     n = len(r)
     V = np.ones(n)
     if n == 0 or caster.empty:
@@ -176,15 +187,35 @@ def visibility(h, caster, offset, r, s, rays):
     use = t[None, :] < rays[:, None]
     li = np.repeat(np.arange(n), R)[use.reshape(-1)]
     pi_, pj = (pair // K)[use], (pair % K)[use]
-    p, q = h.samples[r[li], pi_], h.src_samples[s[li], pj]
-    npn, nq = h.sample_normal[r[li], pi_], h.src_sample_normal[s[li], pj]
+    p, q = h.samples[r[li], pi_], h.samples[s[li], pj]
+    npn, nq = h.sample_normal[r[li], pi_], h.sample_normal[s[li], pj]
     v = q - p
     # Step both ends off their surfaces, towards each other.
     p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
     q = q - offset * np.sign(np.einsum("ij,ij->i", nq, v))[:, None] * nq
     blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=caster.threads)
-    free = np.bincount(li, ~blocked, minlength=n)
-    return free / np.maximum(rays, 1)
+    u = v / np.maximum(np.linalg.norm(v, axis=1), 1e-300)[:, None]
+    wt = np.maximum(np.einsum("ij,ij->i", npn, u), 0.0) * np.maximum(-np.einsum("ij,ij->i", nq, u), 0.0)
+    w_sum = np.bincount(li, wt, minlength=n)
+    lit = ~blocked if src_weight is None else ~blocked * src_weight[s[li], pj]
+    free_w = np.bincount(li, wt * lit, minlength=n)
+    free = np.bincount(li, lit, minlength=n)
+    # Where no sampled pair faces each other, the plain fraction of free rays; where every ray
+    # is free, 1 (the source's mean radiance is then what the receiver sees).
+    V = np.where(w_sum > 0, free_w / np.maximum(w_sum, 1e-300), free / np.maximum(rays, 1))
+    # (A partly visible source whose bright part is the visible one gives more than V = 1 would,
+    # up to twice: beyond that the few samples are not trusted.)
+    return np.where(np.bincount(li, blocked, minlength=n) == 0, 1.0, np.minimum(V, 2.0))
+
+
+def sample_weights(h, B_lum_at):
+    """(N, K) luminance radiance at every node's samples over its mean over them (1 where they
+    are all dark): B_lum_at(roots (m,), uv (m, 2)) -> (m,) gives the radiance at points of the
+    sides. Normalised over the node's own samples, a weight is at most K."""
+    N = len(h)
+    Bq = np.maximum(B_lum_at(h.sample_root.reshape(-1), h.sample_uv.reshape(-1, 2)).reshape(N, K_SAMPLES), 0.0)
+    mean = Bq.mean(axis=1, keepdims=True)
+    return np.where(mean > 0, Bq / np.maximum(mean, 1e-300), 1.0)
 
 
 def kernel(h, r, s, w, dist, V, near):
@@ -209,18 +240,38 @@ def kernel(h, r, s, w, dist, V, near):
     P_s = np.where(ss, 1.0, np.maximum(evaluate(h.moments[s], -w), 1e-300))
     k = np.minimum(k, 1.0 / P_s)
     # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
-    exact = np.flatnonzero(both & (near | (dist < 3.0 * (h.radius[s] + h.radius[r]))))
+    exact = np.flatnonzero(both & (near | close_pair(h, r, s, dist)))
     if exact.size:
-        P = RECEIVER_POINTS
-        pts = h.samples[r[exact]][:, :P]                                    # (m, P, 3)
-        rel = h.vertices[s[exact]][:, None, :, :] - pts[:, :, None, :]      # (m, P, 3, 3)
-        nrm = np.repeat(h.normal[r[exact]], P, axis=0)
-        F = ffm.lambert_clipped(rel.reshape(-1, 3, 3), nrm).reshape(-1, P)
-        # Lambert's formula ignores the source's orientation: a side radiates only to its front.
-        front = np.einsum("mpd,md->mp", pts - h.vertices[s[exact]][:, None, 0, :], h.normal[s[exact]]) > 0
-        F = np.where(front, F, 0.0).mean(axis=1)
-        k[exact] = V[exact] * F
+        k[exact] = V[exact] * point_factors(h, r[exact], s[exact]).mean(axis=1)
     return k
+
+
+def close_pair(h, r, s, dist):
+    """(n,) bool: links whose nodes are within three times their radii's sum (form factors from
+    the receiver's centre no longer hold)."""
+    return dist < 3.0 * (h.radius[s] + h.radius[r])
+
+
+# Barycentric weights of the points where a close pair's light is compared across the receiver:
+# the centre, the edge midpoints and the corners (a little inside), where it is most unlike.
+_SPREAD_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5],
+                         [0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.05, 0.05, 0.9]])
+
+
+def point_factors(h, r, s, pts=None):
+    """(n, P) Lambert's exact form factor from P points of surface receivers r (n,) to surface
+    sources s (n,), unoccluded; zero at points behind the source (a side radiates only to its
+    front). The points pts (n, P, 3) are by default the first RECEIVER_POINTS stored samples."""
+    if pts is None:
+        pts = h.samples[r][:, :RECEIVER_POINTS]                        # (n, P, 3)
+    P = pts.shape[1]
+    rel = h.vertices[s][:, None, :, :] - pts[:, :, None, :]             # (n, P, 3, 3)
+    nrm = np.repeat(h.normal[r], P, axis=0)
+    F = ffm.lambert_clipped(rel.reshape(-1, 3, 3), nrm).reshape(-1, P)
+    front = np.einsum("npd,nd->np", pts - h.vertices[s][:, None, 0, :], h.normal[s]) > 0
+    return np.where(front, F, 0.0)
+
+
 
 
 def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=None, max_rounds=400):
@@ -258,7 +309,7 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
         # ceiling over a light, hidden from the room by it, never splits the room).
         rays = np.where(oracle.emits[s], oracle.emitter_rays, oracle.rays)
-        V = visibility(h, caster, offset, r, s, rays)
+        V = visibility(h, caster, offset, r, s, rays, oracle.src_weight)
         st["rays"] += int(rays.sum())
         # (A few rays can all miss a partly visible pair: one that would split is never dropped.)
         seen = (V > 0) | (err > oracle.eps)
@@ -275,6 +326,11 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         partial = V < 1
         can_r |= partial & splittable(h, r, oracle.min_edge, est, oracle.eps)
         can_s |= partial & splittable(h, s, oracle.min_edge, est, oracle.eps)
+        # Where the light a close source gives varies across the receiver by over eps (the
+        # ceiling round a light 1 cm under it), the receiver may split below min_edge too.
+        steep = _gradient_power(h, r, s, dist, oracle.B_max) * V
+        can_r |= splittable(h, r, oracle.min_edge, steep, oracle.eps, factor=1.0)
+        err = np.maximum(err, steep)
         split = (can_r | can_s) & (err > oracle.eps) & go
         done = np.flatnonzero(~split)
         if done.size:
@@ -293,6 +349,8 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
             oracle.M_lum = np.concatenate([oracle.M_lum, oracle.M_lum[par] * (h.area[new] / h.area[par])[:, None]])
             oracle.emits = np.concatenate([oracle.emits, oracle.emits[par]])
             oracle.B_max = np.concatenate([oracle.B_max, oracle.B_max[par]])
+            if oracle.src_weight is not None:
+                oracle.src_weight = np.concatenate([oracle.src_weight, np.ones((len(new), K_SAMPLES))])
         ch = h.children[end]                                          # (m, 4)
         ok = ch >= 0
         other = np.where(at_r, s[sp], r[sp])
@@ -308,6 +366,18 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
     if r.size:
         st["capped"] = True
     return Links.concat(final), st
+
+
+def _gradient_power(h, r, s, dist, B_max):
+    """(n,) the power / pi by which the light of surface source s would differ across surface
+    receiver r: (F_max - F_min) over r's sample points x the source's brightest radiance x r's
+    area, for close surface pairs (zero for the rest, whose centre-to-centre kernel holds)."""
+    out = np.zeros(len(r))
+    i = np.flatnonzero((h.kind[r] == SURFACE) & (h.kind[s] == SURFACE) & close_pair(h, r, s, dist))
+    if i.size:
+        F = point_factors(h, r[i], s[i], np.einsum("pk,nkd->npd", _SPREAD_BARY, h.vertices[r[i]]))
+        out[i] = (F.max(axis=1) - F.min(axis=1)) * B_max[s[i]] * h.area[r[i]]
+    return out
 
 
 def radiance_moments(h, B_surface):

@@ -12,7 +12,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ..reconstruct import weld_corners
+from ..reconstruct import corner_values, weld_corners
 from ..solution import Solution
 from .tree import SURFACE
 
@@ -89,6 +89,22 @@ class HierarchicalSolution(Solution):
         cv = self.element_corner_values(quantity)[self._leaf_pos[leaf]]
         out[ok] = np.einsum("nk,nkc->nc", w, cv)
         return out
+
+
+def point_values(scene, h, leaves, values):
+    """A function (roots (m,), uv (m, 2)) -> (m, C): ``values`` (L, C) of the ``leaves`` (L,)
+    reconstructed at points of the sides (side root node, barycentrics on its triangle), as
+    ``HierarchicalSolution.sample`` reconstructs them (welded corners, linear in each leaf)."""
+    cells = SimpleNamespace(vertices=h.vertices[leaves], tri=h.tri[leaves], normal=h.normal[leaves],
+                            area=h.area[leaves])
+    cv = corner_values(weld_corners(scene, cells, np.arange(len(leaves))), values)
+    pos = np.full(len(h), -1, np.int64)
+    pos[leaves] = np.arange(len(leaves))
+
+    def at(roots, uv):
+        leaf, w = locate_leaf(h, roots, uv[:, 0], uv[:, 1])
+        return np.einsum("nk,nkc->nc", w, cv[pos[leaf]])
+    return at
 
 
 def locate_leaf(h, node, u, v):

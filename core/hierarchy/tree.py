@@ -13,7 +13,9 @@ surfaces 4). Surface nodes also have tri (N,) input triangle, side (N,) +1 / -1,
 (N, 3, 3) m, normal (N, 3) (the side's, unit), uv (N, 3, 2) barycentrics of the corners on their
 triangle. Every node has ``moments`` (N, 18) of its sides' projected area (``basis``) and
 ``samples`` (N, K, 3) points on its surfaces with their normals ``sample_normal`` (N, K, 3), for
-visibility rays.
+visibility rays, and where each lies: ``sample_root`` (N, K) the root node of its side and
+``sample_uv`` (N, K, 2) its barycentrics on that triangle (to look up the radiance there).
+Surface nodes keep ``side_root`` (N,), the root of their side.
 """
 
 from __future__ import annotations
@@ -90,9 +92,8 @@ class Hierarchy:
                    vertices=((3, 3), np.float64, 0.0), normal=((3,), np.float64, 0.0),
                    uv=((3, 2), np.float64, 0.0), moments=((N_MOMENTS,), np.float64, 0.0),
                    samples=((K_SAMPLES, 3), np.float64, 0.0), sample_normal=((K_SAMPLES, 3), np.float64, 0.0),
-                   src_samples=((K_SAMPLES, 3), np.float64, 0.0),
-                   src_sample_normal=((K_SAMPLES, 3), np.float64, 0.0),
-                   edge=((), np.float64, 0.0))
+                   sample_root=((K_SAMPLES,), np.int64, -1), sample_uv=((K_SAMPLES, 2), np.float64, 0.0),
+                   side_root=((), np.int64, -1), edge=((), np.float64, 0.0))
 
     def _grow(self, n_new: int) -> np.ndarray:
         """Reserve ``n_new`` nodes; returns their indices."""
@@ -131,14 +132,15 @@ class Hierarchy:
             raise ValueError("hierarchy: expected at least one triangle side, got none")
         roots = h._grow(S)
         uv = np.broadcast_to(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), (S, 3, 2))
-        h._set_surfaces(scene, roots, tris, signs, uv, depth=np.zeros(S, np.int64), rng=rng)
+        h._set_surfaces(scene, roots, tris, signs, uv, depth=np.zeros(S, np.int64), side_root=roots)
         h.n_roots = S
         h._build_clusters(roots, rng)
         h._set_depths()
         return h
 
-    def _set_surfaces(self, scene, idx, tris, signs, uv, depth, rng):
-        """Fill surface nodes ``idx`` from their triangle, side and corner barycentrics uv (n, 3, 2)."""
+    def _set_surfaces(self, scene, idx, tris, signs, uv, depth, side_root):
+        """Fill surface nodes ``idx`` from their triangle, side, corner barycentrics uv (n, 3, 2)
+        and the root node of their side (n,)."""
         corners = scene.corners[tris]                                    # (n, 3, 3)
         w = np.concatenate([1.0 - uv.sum(axis=2, keepdims=True), uv], axis=2)   # (n, 3 corners, 3 weights)
         verts = np.einsum("nkj,njd->nkd", w, corners)
@@ -161,8 +163,9 @@ class Hierarchy:
         bary = _SAMPLE_BARY                                              # (K, 3)
         self._samples[idx] = np.einsum("kj,njd->nkd", bary, verts)
         self._sample_normal[idx] = n[:, None, :]
-        self._src_samples[idx] = self._samples[idx]
-        self._src_sample_normal[idx] = n[:, None, :]
+        self._side_root[idx] = side_root
+        self._sample_root[idx] = np.asarray(side_root)[:, None]
+        self._sample_uv[idx] = np.einsum("kj,njd->nkd", bary, uv)
 
     def _build_clusters(self, roots, rng) -> int:
         """Binary tree over ``roots``: median splits along each group's longest axis, level by level.
@@ -247,9 +250,9 @@ class Hierarchy:
             self._moments[cl] = np.einsum("nk,nkm->nm", ok.astype(np.float64), self.moments[chs])
             self._draw_samples(cl, a, rng)
 
-    def _draw_samples(self, nodes, weight, rng, kind="samples"):
-        """Give ``nodes`` K samples (``kind``: 'samples' or 'src_samples', with their normals)
-        drawn from their children's with probability ``weight`` (n, 4)."""
+    def _draw_samples(self, nodes, weight, rng):
+        """Give ``nodes`` K samples (points, normals, and where they lie: side root and
+        barycentrics) drawn from their children's with probability ``weight`` (n, 4)."""
         ch = self.children[nodes]
         chs = np.where(ch >= 0, ch, 0)
         p = np.where(ch >= 0, weight, 0.0)
@@ -257,39 +260,12 @@ class Hierarchy:
         pick = _draw(p, K_SAMPLES, rng)                            # (n, K) child slot
         which = rng.integers(0, K_SAMPLES, size=pick.shape)
         src = chs[np.arange(len(nodes))[:, None], pick]
-        pts, nrm = getattr(self, kind), getattr(self, kind.replace("samples", "sample_normal"))
-        getattr(self, "_" + kind)[nodes] = pts[src, which]
-        getattr(self, "_" + kind.replace("samples", "sample_normal"))[nodes] = nrm[src, which]
-        if kind == "samples":
-            self._src_samples[nodes] = self._samples[nodes]
-            self._src_sample_normal[nodes] = self._sample_normal[nodes]
-
-    def resample(self, power, rng, floor=0.05):
-        """Draw every inner node's source samples (``src_samples``: where visibility rays to it
-        end when it sends light) from its children's in proportion to their ``power`` (N,)
-        (luminance radiance x area), plus ``floor`` of the area share, bottom up.
-
-        A visibility ray to a source then tests where its light leaves from: a ceiling piece
-        round a light 1 cm under it is bright only over the light, where the room cannot see it,
-        and samples spread by area would find it visible. Receiving keeps the area samples.
-        """
-        pw = np.asarray(power, np.float64).copy()
-        for nodes in reversed(self.by_depth()):
-            inner = nodes[self.children[nodes, 0] >= 0]
-            if inner.size == 0:
-                continue
-            ch = self.children[inner]
-            chs = np.where(ch >= 0, ch, 0)
-            a = np.where(ch >= 0, self.area[chs], 0.0)
-            p = np.where(ch >= 0, pw[chs], 0.0)
-            w = p / np.maximum(p.sum(axis=1, keepdims=True), 1e-300) + \
-                floor * a / np.maximum(a.sum(axis=1, keepdims=True), 1e-300)
-            self._draw_samples(inner, w, rng, kind="src_samples")
-            pw[inner] = p.sum(axis=1)
+        for name in ("samples", "sample_normal", "sample_root", "sample_uv"):
+            getattr(self, "_" + name)[nodes] = getattr(self, name)[src, which]
 
     # -- subdivision -------------------------------------------------------------------------
 
-    def split(self, scene, nodes, rng=None) -> np.ndarray:
+    def split(self, scene, nodes) -> np.ndarray:
         """Split surface nodes ``nodes`` (W,) without children into four midpoint children each.
 
         Returns the new node indices (4W,), children of nodes[i] at 4i..4i+3.
@@ -301,7 +277,7 @@ class Hierarchy:
         new = self._grow(4 * len(nodes))
         child_uv = meshm.children(self.uv[nodes])                     # (4W, 3, 2)
         self._set_surfaces(scene, new, np.repeat(self.tri[nodes], 4), np.repeat(self.side[nodes], 4), child_uv,
-                           depth=np.repeat(self.depth[nodes] + 1, 4), rng=rng)
+                           depth=np.repeat(self.depth[nodes] + 1, 4), side_root=np.repeat(self.side_root[nodes], 4))
         self._parent[new] = np.repeat(nodes, 4)
         self._children[nodes] = new.reshape(-1, 4)
         return new
