@@ -93,6 +93,9 @@ class Settings:
     gives, not the patch's mean (0 = off; 2 typical).
     link_tolerance : (hierarchical) a link is refined while the power it would carry exceeds this
     fraction of the scene's emitted plus directly lit power (1e-3 typical; smaller is finer).
+    link_relative : (hierarchical) also refine a link at its source while it carries more than
+    this fraction of what its receiver gathers (0 = off; 0.05-0.2 resolves small objects, a
+    plant's leaves, as well as walls, for 6-8x the links on the furnished office).
     min_element_ratio : (hierarchical) surfaces are not split below element_size x this (0.5).
     near_ratio : (hierarchical) links whose nodes' bounding spheres come within this many times
     the sum of their radii are refined (or, between unsplittable surfaces, take the exact kernel).
@@ -135,6 +138,7 @@ class Settings:
     contact_levels: int = 0
     gap_elements: float = 0.0
     link_tolerance: float = 1e-3
+    link_relative: float = 0.0
     min_element_ratio: float = 0.5
     near_ratio: float = 1.5
     relink_rounds: int = 3

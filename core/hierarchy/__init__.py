@@ -131,13 +131,14 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     ref_power = _first_bounce_power(scene, h, _resize(H_l, len(h)))
     budget_links = max(int((s.memory_budget - 4 * len(h) * NODE_BYTES) // LINK_BYTES), 1000)
 
-    def oracle_for(B_nodes, src_weight=None):
+    def oracle_for(B_nodes, H_nodes, src_weight=None):
         E_now, _ = _node_materials(scene, h)
         return linkm.Oracle(eps=eps, min_edge=min_edge, near=s.near_ratio,
                             rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
                             M_lum=linkm.luminance_moments(h, B_nodes), B_max=linkm.brightest(h, B_nodes),
-                            emits=linkm.brightest(h, E_now) > 0,
-                            max_links=budget_links, src_weight=src_weight)
+                            emits=linkm.brightest(h, E_now) > 0, max_links=budget_links,
+                            H_rcv=_area_mean(h, H_nodes @ linkm.LUMA), relative=float(s.link_relative),
+                            src_weight=src_weight)
 
     # Links from the root's link to itself, the oracle fed with the first bounce's radiance plus
     # an ambient estimate (the emitted and lit power spread over every side, times the bounce
@@ -148,7 +149,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     rho_mean = float(np.average(rho[lv] @ linkm.LUMA, weights=h.area[lv]))
     H_amb = ref_power / max(float(h.area[lv].sum()), 1e-300) / max(1.0 - rho_mean, 0.05)
     B = pp.pull(E[lv] + rho[lv] * (H_l[lv] + H_amb))
-    links, lst = linkm.refine(h, scene, caster, offset, oracle_for(B), [h.root], [h.root],
+    links, lst = linkm.refine(h, scene, caster, offset, oracle_for(B, pp.pull(H_l[lv] + H_amb)), [h.root], [h.root],
                               progress=lambda lvl, n: pg.report(0.1, f"linking: level {lvl}, {n:,} links"))
     pg.stage("links")
 
@@ -185,7 +186,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         weights = _sample_weights(scene, h, B)
         links = _revisit(h, links, caster, offset, s, E, weights)
         # Re-examine every link with the solved radiance; refine those now over the tolerance.
-        orc = oracle_for(B, weights)
+        orc = oracle_for(B, pp.pull(H_leaf), weights)
         _, _, err, _, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum, orc.B_max)
         can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
         redo = (err > eps) & can
@@ -228,6 +229,19 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         stats.warnings.append(f"link refinement stopped at the memory budget ({len(links):,} links): "
                               "raise memory_budget or link_tolerance")
     return h, links, H_leaf, H_direct, B
+
+
+def _area_mean(h, v):
+    """(N,) ``v`` (N,) of the surface nodes, with every cluster's the area-weighted mean of its
+    children's (bottom up)."""
+    out = np.asarray(v, np.float64).copy()
+    for nodes in reversed(h.by_depth()):
+        cl = nodes[h.kind[nodes] != SURFACE]
+        if cl.size:
+            ch = h.children[cl]
+            a = np.where(ch >= 0, h.area[np.maximum(ch, 0)], 0.0)
+            out[cl] = np.einsum("nk,nk->n", a, out[np.maximum(ch, 0)]) / np.maximum(a.sum(axis=1), 1e-300)
+    return out
 
 
 def _sample_weights(scene, h, B):

@@ -34,6 +34,7 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 FINE_LEVELS = 4        # levels below min_edge that links carrying much more than eps may split
 FINE_FACTOR = 16.0
 RECEIVER_POINTS = 4    # receiver points over which close surface pairs' form factors are averaged
+UNKNOWN_FACTOR = 0.1   # links of unknown visibility are split while they carry over this x eps
 
 
 @dataclass
@@ -69,8 +70,9 @@ class Oracle:
     """What refinement needs besides the tree: eps (power / pi, in radiance x m^2),
     min_edge (m), near (ratio), rays (visibility rays per link; emitter_rays where the source
     emits), M_lum (N, 18) luminance radiance moments per node, B_max (N,) the largest luminance
-    radiance of a side under each node, emits (N,) bool, max_links, src_weight None or (N, K)
-    (``visibility``)."""
+    radiance of a side under each node, emits (N,) bool, max_links, H_rcv (N,) luminance H each
+    node is expected to receive, relative (a fraction of it, ``tolerance``), src_weight None or
+    (N, K) (``visibility``)."""
 
     eps: float
     min_edge: float
@@ -81,7 +83,18 @@ class Oracle:
     B_max: np.ndarray
     emits: np.ndarray
     max_links: int
+    H_rcv: np.ndarray
+    relative: float
     src_weight: np.ndarray | None = None
+
+    def tolerance(self, h, r):
+        """(n,) the power / pi a link to receivers r (n,) may carry unrefined: eps, or
+        ``relative`` of the receiver's own light (area x H_rcv) where that is less, so that a small
+        object's light is as well resolved as a wall's (down to eps / 1000)."""
+        if self.relative <= 0:
+            return np.full(len(r), self.eps)
+        own = self.relative * h.area[r] * self.H_rcv[r]
+        return np.clip(own, 1e-3 * self.eps, self.eps)
 
 
 def splittable(h, nodes, min_edge, err=None, eps=None, factor=FINE_FACTOR, levels=FINE_LEVELS):
@@ -163,7 +176,7 @@ def _height_above(h, a, b):
     return top
 
 
-def visibility(h, caster, offset, r, s, rays, src_weight=None):
+def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=False):
     """(n,) visible fraction of links r <- s: ``rays`` (n,) segments between stored samples.
 
     Each ray counts by how much its pair exchanges, cos at both ends: a cluster's sample on a
@@ -173,20 +186,36 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None):
     ``sample_weights``): a ray then also counts by the light leaving its source point, so a
     link to a node whose bright part is hidden (the ceiling over a light 1 cm under it) carries
     what its visible part sends, not its mean radiance times its visible area.
+    return_unknown : also return (n,) bool, links whose cluster end has no sample facing the
+    other (its V says nothing; refinement splits them).
     """
     n = len(r)
     V = np.ones(n)
+    unknown = np.zeros(n, bool)
     if n == 0 or caster.empty:
-        return V
+        return (V, unknown) if return_unknown else V
     R = int(rays.max())
-    # Sample pairs (i, j) of a link: a fixed scramble of the K x K grid, rotated per link.
     K = K_SAMPLES
-    t = np.arange(R)
-    rot = (r * 7919 + s * 104729) % (K * K)
-    pair = (rot[:, None] + t[None, :] * 37) % (K * K)                 # (n, R)
-    use = t[None, :] < rays[:, None]
+    # A cluster's rays start (end) at its samples on sides facing the other end, so that its
+    # back never decides; a cluster with no such sample among its K leaves V unknown.
+    d = h.centre[s] - h.centre[r]
+    fr = _facing(h, r, d)
+    fs = _facing(h, s, -d)
+    unknown = ~fr.any(axis=1) | ~fs.any(axis=1)
+    fr[unknown] = True
+    fs[unknown] = True
+    order_r = np.argsort(~fr, axis=1, kind="stable")
+    order_s = np.argsort(~fs, axis=1, kind="stable")
+    cr, cs = fr.sum(axis=1)[:, None], fs.sum(axis=1)[:, None]
+    # Sample pairs of a link: rotated per link through its facing samples at both ends.
+    t = np.arange(R)[None, :]
+    rot = ((r * 7919 + s * 104729) % (K * K))[:, None]
+    i_rank = (rot + t) % cr
+    j_rank = (rot // K + 3 * t + t // cr) % cs
+    use = t < rays[:, None]
     li = np.repeat(np.arange(n), R)[use.reshape(-1)]
-    pi_, pj = (pair // K)[use], (pair % K)[use]
+    pi_ = np.take_along_axis(order_r, i_rank, axis=1)[use]
+    pj = np.take_along_axis(order_s, j_rank, axis=1)[use]
     p, q = h.samples[r[li], pi_], h.samples[s[li], pj]
     npn, nq = h.sample_normal[r[li], pi_], h.sample_normal[s[li], pj]
     v = q - p
@@ -205,7 +234,16 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None):
     V = np.where(w_sum > 0, free_w / np.maximum(w_sum, 1e-300), free / np.maximum(rays, 1))
     # (A partly visible source whose bright part is the visible one gives more than V = 1 would,
     # up to twice: beyond that the few samples are not trusted.)
-    return np.where(np.bincount(li, blocked, minlength=n) == 0, 1.0, np.minimum(V, 2.0))
+    V = np.where(np.bincount(li, blocked, minlength=n) == 0, 1.0, np.minimum(V, 2.0))
+    return (V, unknown) if return_unknown else V
+
+
+def _facing(h, nodes, d):
+    """(n, K) bool: samples of ``nodes`` whose side faces direction d (n, 3); every sample of a
+    surface node (one plane: the per-ray weights sort out a source partly behind it)."""
+    f = np.einsum("nkd,nd->nk", h.sample_normal[nodes], d) > 0
+    f[h.kind[nodes] == SURFACE] = True
+    return f
 
 
 def sample_weights(h, B_lum_at):
@@ -306,15 +344,26 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         st["dropped_behind"] += int(np.count_nonzero(behind))
         keep = ~behind
         r, s, w, dist, err, est = r[keep], s[keep], w[keep], dist[keep], err[keep], est[keep]
+        tol = oracle.tolerance(h, r)
         # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
         # ceiling over a light, hidden from the room by it, never splits the room).
         rays = np.where(oracle.emits[s], oracle.emitter_rays, oracle.rays)
-        V = visibility(h, caster, offset, r, s, rays, oracle.src_weight)
+        V, unknown = visibility(h, caster, offset, r, s, rays, oracle.src_weight, return_unknown=True)
         st["rays"] += int(rays.sum())
+        # A link whose cluster end had no sample facing the other is split, unless it carries
+        # little (a tenth of eps): its rays say nothing.
+        # A cluster is one source or receiver only from afar: near another node (their spheres
+        # within half their distance) its members see that node each in their own way (a desk's
+        # panel sees the floor its top hides), so the link is opened unless it carries next to
+        # nothing.
+        clu = (h.kind[r] == CLUSTER) | (h.kind[s] == CLUSTER)
+        near_cluster = clu & (dist - h.radius[r] - h.radius[s] < 0.5 * dist)
+        force = (unknown | near_cluster) & (err > UNKNOWN_FACTOR * tol)
+        err = np.where(force, np.maximum(err, 1.01 * tol), err)
         # (A few rays can all miss a partly visible pair: one that would split is never dropped.)
-        seen = (V > 0) | (err > oracle.eps)
+        seen = (V > 0) | (err > tol)
         st["dropped_occluded"] += int(np.count_nonzero(~seen))
-        r, s, w, dist, err, est, V = r[seen], s[seen], w[seen], dist[seen], err[seen], est[seen], V[seen]
+        r, s, w, dist, err, est, V, tol, force = (a[seen] for a in (r, s, w, dist, err, est, V, tol, force))
         near = dist < oracle.near * (h.radius[r] + h.radius[s])
         capped = bool(n_final + r.size > oracle.max_links)
         go = not capped
@@ -324,14 +373,21 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         # a light 1 cm under a ceiling).
         can_r, can_s = splittable(h, r, oracle.min_edge), splittable(h, s, oracle.min_edge)
         partial = V < 1
-        can_r |= partial & splittable(h, r, oracle.min_edge, est, oracle.eps)
-        can_s |= partial & splittable(h, s, oracle.min_edge, est, oracle.eps)
+        can_r |= partial & splittable(h, r, oracle.min_edge, est, tol)
+        can_s |= partial & splittable(h, s, oracle.min_edge, est, tol)
         # Where the light a close source gives varies across the receiver by over eps (the
         # ceiling round a light 1 cm under it), the receiver may split below min_edge too.
-        steep = _gradient_power(h, r, s, dist, oracle.B_max) * V
-        can_r |= splittable(h, r, oracle.min_edge, steep, oracle.eps, factor=1.0)
+        # (Only links that would otherwise stop: over eps but at min_edge at both ends.)
+        ask = (err > tol) & ~(can_r | can_s)
+        steep = np.zeros(len(r))
+        steep[ask] = _gradient_power(h, r[ask], s[ask], dist[ask], oracle.B_max) * V[ask]
+        can_r |= splittable(h, r, oracle.min_edge, steep, tol, factor=1.0)
         err = np.maximum(err, steep)
-        split = (can_r | can_s) & (err > oracle.eps) & go
+        # A link over its receiver's relative share but under eps is resolved at the source
+        # only: the receiver's own elements are as fine as eps asks.
+        relative_only = (err <= oracle.eps) & ~force
+        can_r &= ~relative_only
+        split = (can_r | can_s) & (err > tol) & go
         done = np.flatnonzero(~split)
         if done.size:
             k = kernel(h, r[done], s[done], w[done], dist[done], V[done], near[done])
@@ -349,6 +405,7 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
             oracle.M_lum = np.concatenate([oracle.M_lum, oracle.M_lum[par] * (h.area[new] / h.area[par])[:, None]])
             oracle.emits = np.concatenate([oracle.emits, oracle.emits[par]])
             oracle.B_max = np.concatenate([oracle.B_max, oracle.B_max[par]])
+            oracle.H_rcv = np.concatenate([oracle.H_rcv, oracle.H_rcv[par]])
             if oracle.src_weight is not None:
                 oracle.src_weight = np.concatenate([oracle.src_weight, np.ones((len(new), K_SAMPLES))])
         ch = h.children[end]                                          # (m, 4)
