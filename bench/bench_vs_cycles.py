@@ -240,12 +240,21 @@ def cycles_bake(p, spp, seed, cache=True, together=True):
 
 # ---------------------------------------------------------------- ours
 
-def ours_bake(p, quality):
-    """Our solve + lightmap bake: ({name: image}, {name: covered mask}, seconds, stats dict)."""
+def split_point(point):
+    """(quality, method or None) of one of our points, written 'PRESET' or 'PRESET:method'."""
+    quality, _, method = point.partition(":")
+    return quality, (method or None)
+
+
+def ours_bake(p, point):
+    """Our solve + lightmap bake at ``point`` ('PRESET' or 'PRESET:method', e.g.
+    'PREVIEW:hierarchical'): ({name: image}, {name: covered mask}, seconds, stats dict)."""
     import core
     from core import lightmap as lm
 
-    settings = core.Settings.from_quality(quality, diagonal=p.scene.diagonal)
+    quality, method = split_point(point)
+    extra = {} if method is None else dict(method=method)
+    settings = core.Settings.from_quality(quality, diagonal=p.scene.diagonal, **extra)
     t0 = time.perf_counter()
     sol = core.solve(p.scene, settings)
     t1 = time.perf_counter()
@@ -377,7 +386,8 @@ def reference_cached(p):
                for spp, seed in ((cfg["ref_spp"], 0), (cfg["ref_spp"] // 4, 2)))
 
 
-def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first=False, score_only=False):
+def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first=False, score_only=False,
+              ours=None):
     """Run one scene's reference, Cycles sweep (raw and denoised) and our presets; save results
     after every point.
 
@@ -388,6 +398,8 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
     reference (it may be baking in another process); a later run with ``resume`` scores them.
     score_only : with ``resume``, score the points already timed and run no new ones (another
     process may still be timing them).
+    ours : our points to run instead of the scene's presets ('PRESET' or 'PRESET:method'); with
+    ``resume`` the earlier results' other points are kept.
     """
     from bench.denoise import denoise_all
 
@@ -494,8 +506,9 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
     # Our presets on the same layout.
     out["ours"] = []
     done = {r["quality"]: r for r in earlier.get("ours", [])}
-    for quality in (cfg["ours"][:2] if quick else cfg["ours"]):
-        ours_file = f"ours_{name}_{quality}.npz"
+    points = list(ours) if ours else (cfg["ours"][:2] if quick else cfg["ours"])
+    for quality in points:
+        ours_file = f"ours_{name}_{quality.replace(':', '_')}.npz"
         if quality in done and (CACHE / ours_file).exists():
             out["ours"].append(scored(done[quality], ours_file))
             save()
@@ -510,6 +523,10 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
         out["ours"].append(r)
         say(f"ours {quality:10s} ({stats['elements']} elements)", r)
         save()
+    for quality, r in done.items():
+        ours_file = f"ours_{name}_{quality.replace(':', '_')}.npz"
+        if quality not in points and (CACHE / ours_file).exists():
+            out["ours"].append(scored(r, ours_file))
     save(partial=ref_img is None)
     return out
 
@@ -687,12 +704,16 @@ def _plot(results, path):
                 for r in pts:
                     ax.annotate(str(r["spp"]), (r["seconds"], 100 * r["error_median"]), fontsize=6,
                                 xytext=(2, -8), textcoords="offset points", color="0.4")
-        ours = sorted(res.get("ours", []), key=lambda r: r["seconds"])
-        if ours:
-            ax.loglog([r["seconds"] for r in ours], [100 * r["error_median"] for r in ours], "o-",
-                      color=c if c != "C1" else "C0", label="ours", lw=2)
+        by_method = {}
+        for r in res.get("ours", []):
+            by_method.setdefault(split_point(r["quality"])[1], []).append(r)
+        for m, (method, ours) in enumerate(sorted(by_method.items(), key=lambda kv: kv[0] or "")):
+            ours = sorted(ours, key=lambda r: r["seconds"])
+            ax.loglog([r["seconds"] for r in ours], [100 * r["error_median"] for r in ours], "o-" if m == 0 else "D-",
+                      color=(c if c != "C1" else "C0") if m == 0 else "C5",
+                      label="ours" if method is None else f"ours ({method})", lw=2)
             for r in ours:
-                ax.annotate(r["quality"].lower(), (r["seconds"], 100 * r["error_median"]),
+                ax.annotate(split_point(r["quality"])[0].lower(), (r["seconds"], 100 * r["error_median"]),
                             fontsize=7, xytext=(3, 3), textcoords="offset points")
         ref = res.get("reference", {})
         if ref:
@@ -756,7 +777,8 @@ def write_report(results):
     diagnostics = {}
     for res in results:
         if res.get("ours"):
-            q = res["ours"][-1]["quality"]
+            default = [r for r in res["ours"] if split_point(r["quality"])[1] is None] or res["ours"]
+            q = default[-1]["quality"]
             path = write_diagnostic(res["scene"], q)
             if path is not None:
                 diagnostics[res["scene"]] = path.name
@@ -900,7 +922,7 @@ def write_diagnostic(name, quality):
     import matplotlib.pyplot as plt
 
     res_path = CACHE / f"results_{name}.json"
-    ours_path = CACHE / f"ours_{name}_{quality}.npz"
+    ours_path = CACHE / f"ours_{name}_{quality.replace(':', '_')}.npz"
     if not (res_path.exists() and ours_path.exists()):
         return None
     res = json.loads(res_path.read_text())
@@ -931,7 +953,7 @@ def write_diagnostic(name, quality):
         axes[row, 0].set_ylabel(label, fontsize=7)
     fig.suptitle(f"{name}: H per object (mean of RGB), texels both bakes cover", fontsize=9)
     fig.tight_layout()
-    path = DOCS / f"bench_{name}_{quality.lower()}.png"
+    path = DOCS / f"bench_{name}_{quality.lower().replace(':', '_')}.png"
     fig.savefig(path)
     plt.close(fig)
     return path
@@ -1044,6 +1066,8 @@ def main(argv=None):
     ap.add_argument("--no-report", action="store_true", help="run the scenes, do not write docs/")
     ap.add_argument("--score-only", action="store_true",
                     help="with --resume: score the points already timed, time no new ones")
+    ap.add_argument("--ours", default=None,
+                    help="comma-separated points of ours instead of the presets, e.g. PREVIEW:hierarchical")
     ap.add_argument("--sweep-first", action="store_true",
                     help="if the reference is not cached yet, time the sweep now and score it later (--resume)")
     args = ap.parse_args(argv)
@@ -1055,7 +1079,8 @@ def main(argv=None):
     if not args.report:
         for name in names:
             run_scene(name, quick=args.quick, reference_only=args.reference_only, resume=args.resume,
-                      sweep_first=args.sweep_first, score_only=args.score_only)
+                      sweep_first=args.sweep_first, score_only=args.score_only,
+                      ours=args.ours.split(",") if args.ours else None)
     if args.reference_only or args.no_report:
         return 0
     if args.pictures:
