@@ -422,24 +422,9 @@ def along_surface(caster, points, normals, offset, accept, directions=8, turn=No
     return hit
 
 
-def tangents(n):
-    """(t, b) (N, 3) each: unit vectors completing unit normals n (N, 3) to a right-handed
-    orthonormal frame (t, b, n), with no branches or cross products (Duff et al. 2017,
-    "Building an Orthonormal Basis, Revisited")."""
-    x, y, z = n[:, 0], n[:, 1], n[:, 2]
-    sign = np.where(z >= 0, 1.0, -1.0)
-    a = -1.0 / (sign + z)
-    b = x * y * a
-    t = np.stack([1.0 + sign * x * x * a, sign * b, -sign * x], axis=1)
-    bt = np.stack([b, sign + y * y * a, -y], axis=1)
-    return t, bt
-
-
 def random_frames(normals, rng):
-    """(N, 3, 3) orthonormal frames with z = unit ``normals``, randomly rotated about it
-    (anti-aliasing)."""
-    n = np.asarray(normals, np.float64)
-    t, b = tangents(n)
+    """(N, 3, 3) orthonormal frames with z = normal, randomly rotated about it (anti-aliasing)."""
+    t, b, n = np.moveaxis(fixed_frames(normals), 1, 0)
     phi = rng.random(len(n)) * 2 * np.pi
     cs, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
     t, b = cs * t + sn * b, -sn * t + cs * b

@@ -239,14 +239,13 @@ def _falloff(light, cos, d2):
 
 
 def _cosine_dirs(normals, rng):
-    """(N, 3) cosine-weighted random directions about unit ``normals`` (N, 3) (the azimuth is
-    random, so one fixed tangent frame per normal serves)."""
-    from .formfactors import tangents
-    n = np.asarray(normals, np.float64)
-    t, b = tangents(n)
-    u, v = rng.random(len(n)), rng.random(len(n))
-    r, phi = np.sqrt(u), 2 * np.pi * v
-    return (r * np.cos(phi))[:, None] * t + (r * np.sin(phi))[:, None] * b + np.sqrt(np.maximum(1 - u, 0))[:, None] * n
+    """(N, 3) cosine-weighted random directions about unit ``normals`` (N, 3)."""
+    from .formfactors import random_frames
+    frame = random_frames(normals, rng)
+    a, b = rng.random(len(normals)), rng.random(len(normals))
+    local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b),
+                      np.sqrt(np.maximum(1 - a, 0))], 1)
+    return np.einsum("nk,nkd->nd", local, frame)
 
 
 def _disk_jitter(axis, radius, n, rng):
