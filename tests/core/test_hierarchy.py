@@ -140,3 +140,52 @@ def test_lightmaps_from_the_hierarchy_match_the_two_level_ones():
         a, b = hier.image[covered] @ LUMA, two.image[covered] @ LUMA
         assert np.all(np.isfinite(a)) and a.min() >= 0
         assert a.mean() == pytest.approx(b.mean(), rel=0.06), names[two.objects[0]]
+
+
+def _links_and_rays(sol, B_leaf, rays_per_leaf, rng):
+    """(H over the links, H ray-traced) (Lv,) luminance at every leaf, both from the same
+    piecewise-constant leaf radiance B_leaf (Lv, 3): what the links deliver against what the
+    scene's geometry delivers (cosine-distributed rays from random points of each leaf)."""
+    from core.hierarchy import _node_materials
+    from core.hierarchy.solution import locate_leaf
+    from core.hierarchy.solver import PushPull
+    from core.lights import _cosine_dirs
+    h = sol.hierarchy
+    lv = h.leaves()
+    pp = PushPull(h, sol.links, *_node_materials(sol._mscene, h))
+    H_links = pp.push(*pp.gather(pp.pull(B_leaf)))[lv] @ LUMA
+    n, M = len(lv), rays_per_leaf
+    r1, r2 = rng.random((2, n * M))
+    s1 = np.sqrt(r1)
+    bary = np.stack([1 - s1, s1 * (1 - r2), s1 * r2], axis=1)
+    x = np.einsum("nk,nkd->nd", bary, np.repeat(h.vertices[lv], M, axis=0))
+    nx = np.repeat(h.normal[lv], M, axis=0)
+    hit, _, u, v, back = sol._caster_all.intersect(x + sol._offset * nx, _cosine_dirs(nx, rng), barycentrics=True)
+    node = np.full(len(hit), -1)
+    ok = hit >= 0
+    node[ok] = sol._root_of[2 * hit[ok] + back[ok]]
+    good = np.flatnonzero(node >= 0)
+    leaf, _ = locate_leaf(h, node[good], u[good], v[good])
+    val = np.zeros(len(hit))
+    val[good] = B_leaf[sol._leaf_pos[leaf]] @ LUMA
+    return H_links, val.reshape(n, M).mean(axis=1)
+
+
+def test_links_carry_what_rays_see_among_furniture():
+    # The computer room (desks, monitors, lights 1 cm under the ceiling): the light the links
+    # carry from the solved radiance, against rays from the same radiance, per group of objects.
+    # Coarse cluster links once gave monitors 0.6 of it and the room 0.86-0.94 (the visibility
+    # of a cluster taken at samples on its back, power-weighted source samples).
+    scene, names = scene_from_objects(core.samples.computer_room())
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical"))
+    B = sol.element_radiance - sol.element_emission
+    H_links, H_rays = _links_and_rays(sol, B, 64, np.random.default_rng(5))
+    oid = scene.object_id[sol.element_triangle]
+    A = sol.element_area
+    groups = {"room": ("Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "FrontWall"),
+              "furniture": tuple(n for n in names if n.startswith(("Desk", "Monitor")))}
+    ratio = {}
+    for g, members in groups.items():
+        m = np.isin(oid, [names.index(n) for n in members])
+        ratio[g] = float(np.sum(A[m] * H_links[m]) / np.sum(A[m] * H_rays[m]))
+    assert abs(ratio["room"] - 1) < 0.05 and abs(ratio["furniture"] - 1) < 0.12, ratio   # measured 0.995, 0.94
