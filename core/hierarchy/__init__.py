@@ -20,15 +20,19 @@ from ..lights import direct_from_lights
 from . import links as linkm
 from .solution import point_values
 from .solver import PushPull
-from .tree import SURFACE, Hierarchy
+from .tree import N_MOMENTS, SURFACE, Hierarchy
 
-# Bytes per final link (arrays of links, the solver's basis) and per node (tree arrays).
+# Bytes per final link (arrays of links, the solver's basis) and per node (the tree's arrays, and
+# the solver's per node: E, rho, B, H (3 each), the binned incoming light and radiance moments
+# (N_MOMENTS x 3 each)).
 LINK_BYTES = 8 + 8 + 8 + 24 + 8 + 80 + 48
-NODE_BYTES = 8 * (3 + 1 + 1 + 1 + 1 + 4 + 1 + 1 + 9 + 3 + 6 + 10 + 48 + 1) + 10 * 3 * 8 + 3 * 8 * 6
+NODE_BYTES = sum(np.dtype(dt).itemsize * int(np.prod(shape)) for shape, dt, _ in Hierarchy._FIELDS.values()) + \
+    8 * (4 * 3 + 2 * N_MOMENTS * 3)
 LIGHT_POINTS = 4
 K_PROBE_POINTS = 4
-SOURCE_FACTOR = 8.0
-MAX_SWEEPS = 1000      # Jacobi sweeps per solve at most (albedo 0.99 needs about 700 for 1e-3)    # a source of uneven radiance is split when its links carry this many eps
+SOURCE_FACTOR = 8.0     # a source of uneven radiance is split when its links carry this many eps
+ROUND_TOLERANCE = 1e-2  # Jacobi residual of the rounds before the last (they only steer the relinking)
+MAX_SWEEPS = 1000       # Jacobi sweeps per solve at most (albedo 0.99 needs about 700 for 1e-3)
 
 
 def estimate(scene, s, n_sides: int) -> dict:
@@ -154,7 +158,9 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     pg.stage("links")
 
     enc, probed = np.zeros(len(h), bool), np.zeros(len(h), bool)
-    for rnd in range(1 + int(s.relink_rounds)):
+    rounds = int(s.relink_rounds)
+    final = rounds == 0
+    for rnd in range(2 + rounds):
         # The singular lights at leaves made by the refinement, then Jacobi sweeps on the links
         # (after the first round, from the last round's radiance: new leaves take their parent's).
         H_l, lit = _resize(H_l, len(h)), _resize(lit, len(h))
@@ -173,13 +179,15 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         probed[probe] = True
         F_sum = pp.normalise(enc[lv])
         B0 = None if rnd == 0 else pp.pull(_inherit(h, pp, B)[lv])
+        # Rounds whose radiance only feeds the relinking stop at a looser residual.
+        tol = s.tolerance if final else max(float(s.tolerance), ROUND_TOLERANCE)
         H_leaf, B, sweeps, residual, converged = pp.solve(
-            H_l[lv], tolerance=s.tolerance, max_sweeps=min(int(s.max_iterations), MAX_SWEEPS), B0=B0,
+            H_l[lv], tolerance=tol, max_sweeps=min(int(s.max_iterations), MAX_SWEEPS), B0=B0,
             progress=lambda i, r: pg.report(0.5, f"solving: sweep {i}, residual {r:.2e}"))
         stats.iterations += sweeps
         stats.residual, stats.converged = residual, converged
         pg.stage("solve")
-        if rnd == int(s.relink_rounds):
+        if final:
             break
         # What receivers see of each source: the radiance at every node's samples (over the
         # node's mean), and every partly visible link's visibility cast again with it.
@@ -197,8 +205,9 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         uneven = (orc.B_max > 1.5 * np.maximum(B_lum, 1e-300)) & (total > SOURCE_FACTOR * eps) & \
             (h.children[:, 0] >= 0)
         by_src = uneven[links.src] & ~redo
+        final = rnd + 1 >= rounds or not (redo.any() or by_src.any())
         if not (redo.any() or by_src.any()):
-            break
+            continue
         keep = links.take(~(redo | by_src))
         ch = h.children[links.src[by_src]]
         ok = ch >= 0
