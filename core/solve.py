@@ -386,22 +386,30 @@ def _gap_points(scene, caster_all, s, pts, nrm, rng, rays=16):
     """Which points (N,) lie in a gap: all ``rays`` cosine rays from each meet a surface closer
     than a quarter of the patch size (in a 1 cm gap nearly every ray does; at a room's 3-way
     corner at most 3 in 4 can, so all 16 at once happen about 1 % of the time).
-    Returns (in_gap (N,), hit, close): the triangle each of the N x rays probe rays met and
-    whether it was that close."""
+    Returns (in_gap (N,), hit, close, back): the triangle each of the N x rays probe rays met,
+    whether it was that close, and whether it met that triangle's back side."""
     from .lights import _cosine_dirs
     p = np.repeat(pts, rays, axis=0)
     n = np.repeat(nrm, rays, axis=0)
     off = 1e-5 * scene.diagonal
-    hit, dist = caster_all.intersect(p + off * n, _cosine_dirs(n, rng))
+    hit, dist, _, _, back = caster_all.intersect(p + off * n, _cosine_dirs(n, rng), barycentrics=True)
     close = (hit >= 0) & (dist < 0.25 * s.patch_size)
-    return close.reshape(-1, rays).all(axis=1), hit, close
+    return close.reshape(-1, rays).all(axis=1), hit, close, back
 
 
 def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_probe=16, rays=16):
     """Gaps in front of the regular tiles: (gap (n,) bool per tile, pairs (m, 2) of (side index,
-    triangle) where a gap point's close rays met that triangle).
+    triangle) where a gap point's close rays met that triangle, and where a gap point's close
+    rays came from that triangle to the side they met).
 
-    Probe points on every tile cast ``rays`` cosine rays each (``_gap_points``).
+    Probe points on every tile cast ``rays`` cosine rays each (``_gap_points``). A gap is mutual:
+    the side a close ray met faces the ray's triangle across the same gap, so it gets that pair
+    too. Without that, a side whose own probes all missed the gap kept no pair: on a ceiling whose
+    diagonal runs under a light 5 cm below it, the triangle holding the smaller part of the light's
+    footprint went uncut in 1 bake in 20-40 (16 probe points per 1.7 m tile, each needing all 16
+    rays close), and its straddling patches shot the gap's trapped light into the room: +2 to
+    +12 % on every wall and the floor of a furnished office. The light's back, whose points all
+    lie in the gap, finds both ceiling triangles every time.
     """
     n = len(tile_side)
     if s.patch_size <= s.element_size * 1.0001 or n == 0:
@@ -414,9 +422,18 @@ def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_pr
     tri = tris[tile_side[reps]]
     pts = meshm.bary_to_points(scene.corners[tri], uv[:, None, :])[:, 0]
     nrm = scene.normals[tri] * signs[tile_side[reps], None]
-    gap_point, hit, close = _gap_points(scene, caster_all, s, pts, nrm, rng, rays)
+    gap_point, hit, close, back = _gap_points(scene, caster_all, s, pts, nrm, rng, rays)
     close &= np.repeat(gap_point, rays)
-    pairs = np.unique(np.stack([np.repeat(tile_side[reps], rays)[close], hit[close]], 1), axis=0)
+    origin_side = np.repeat(tile_side[reps], rays)[close]
+    # Each close ray pairs its own side with the triangle it met, and the side it met (when that
+    # side is active) with the triangle it came from.
+    side_of = np.full(2 * scene.T, -1, np.int64)
+    side_of[2 * tris + (signs < 0)] = np.arange(len(tris))
+    met = side_of[2 * hit[close] + back[close]]
+    mutual = met >= 0
+    pairs = np.concatenate([np.stack([origin_side, hit[close]], 1),
+                            np.stack([met[mutual], tris[origin_side[mutual]]], 1)])
+    pairs = np.unique(pairs.reshape(-1, 2), axis=0)
     return gap_point.reshape(n, n_probe).any(axis=1), pairs
 
 
