@@ -128,15 +128,109 @@ def _baked_objects(info, scene):
 class InstanceSets:
     """Collection instances that get lightmap regions (``core.regions`` instance sets).
 
-    sets : [[[object id or -1 per member] per instancer] per collection]. instancers / members :
-    the bpy object names in the same order. eligible : the object ids in them. why_not : {object
-    id: reason} for collection instances that get none."""
+    sets : [[[object id or -1 per member] per instancer] per collection], then one set per
+    geometry-nodes instancer (``nodes``): [[object id] per instance]. instancers / members : the
+    bpy object names in the same order (for a geometry-nodes set: '<instancer> #<instance index>'
+    and the instancer's name). eligible : the object ids in them. why_not : {object id: reason}
+    for instances that get none. nodes : [NodeInstances or None] per set (None: a collection)."""
 
     sets: list
     instancers: list
     members: list
     eligible: set
     why_not: dict
+    nodes: list = None
+
+    def collection_sets(self):
+        """The indices of the collection-instance sets."""
+        return [k for k, n in enumerate(self.nodes or [None] * len(self.sets)) if n is None]
+
+
+@dataclass
+class NodeInstances:
+    """The geometry-node instances of one instancer that get lightmap regions.
+
+    instancer : the object whose Geometry Nodes make them. oids : (n,) exported object ids, and
+    index : (n,) the top-level instance index of each in the instancer's evaluated geometry (its
+    instance domain has ``n_instances``). n_loops : face corners of the one mesh they all
+    instance. materials : names of the materials that mesh shows. attributes : the names of that
+    mesh's attributes (a lightmap UV map never takes one of them)."""
+
+    instancer: str
+    oids: list
+    index: list
+    n_instances: int
+    n_loops: int
+    materials: list
+    attributes: list
+
+
+def _node_instances(info, candidates, why_not):
+    """``NodeInstances`` per instancer of geometry-node instances: {instancer name: NodeInstances},
+    reasons into ``why_not``. ``candidates`` : {instancer name: [object ids]}.
+
+    An instancer's instances get regions when it is a local object with a Geometry Nodes
+    modifier, every top-level instance of its evaluated geometry instances one and the same
+    mesh geometry (not an object or a collection, and no nested instances; the bake stores the
+    lightmap UVs on that geometry and the regions on the instance domain), and every exported
+    instance is one of them (matched by its transform)."""
+    out = {}
+    if not candidates:
+        return out
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    for name, oids in candidates.items():
+        owner = bpy.data.objects.get(name)
+
+        def refuse(reason, oids=oids):
+            for o in oids:
+                why_not[o] = reason
+        if owner is None or owner.library is not None or not any(m.type == 'NODES' for m in owner.modifiers):
+            refuse("not made by a local object's Geometry Nodes")
+            continue
+        geometry = owner.evaluated_get(depsgraph).evaluated_geometry()
+        points = geometry.instances_pointcloud()
+        refs = list(geometry.instance_references())
+        if points is None or len(points.points) == 0 or len(refs) != 1:
+            refuse("its instances are of several different geometries" if refs else "no instances found")
+            continue
+        ref = refs[0]
+        if isinstance(ref, bpy.types.ID) or getattr(ref, "mesh", None) is None:
+            refuse("its instances are of an object or collection, not of geometry made by the node tree "
+                   "(use a collection instance, or realise them)")
+            continue
+        nested = ref.instances_pointcloud()
+        if nested is not None and len(nested.points) > 0:
+            refuse("nested instances")
+            continue
+        n = len(points.points)
+        m = np.empty(n * 16, np.float32)
+        points.attributes["instance_transform"].data.foreach_get("value", m)
+        world = np.asarray(owner.matrix_world, np.float64) @ m.reshape(n, 4, 4).transpose(0, 2, 1)
+        index, ok = [], True
+        for o in oids:
+            diff = np.abs(world - np.asarray(info.objects[o].matrix_world, np.float64)).reshape(n, -1).max(axis=1)
+            k = int(np.argmin(diff))
+            ok &= bool(diff[k] <= 1e-5 * (1.0 + np.abs(world[k]).max())) and k not in index
+            index.append(k)
+        loops = {int(info.objects[o].n_loops) for o in oids}
+        first = np.asarray(info.objects[oids[0]].loop_indices)
+        same = all(np.array_equal(np.asarray(info.objects[o].loop_indices), first) for o in oids)
+        if not ok or len(loops) != 1 or not same:
+            refuse("its exported instances do not match its evaluated instances one to one")
+            continue
+        # Attributes an earlier bake's instance modifier stored are ours to replace.
+        ours = {node.inputs["Name"].default_value for mod in _carry_modifiers(owner) if owner.type == 'MESH'
+                for node in mod.node_group.nodes if node.bl_idname == "GeometryNodeStoreNamedAttribute"}
+        # The materials the mesh itself has (Set Material): without one Cycles and EEVEE show the
+        # default surface, not the owner's material.
+        mats = list(dict.fromkeys(mat.name for mat in ref.mesh.materials if mat is not None))
+        if not mats:
+            refuse("the mesh they instance has no material (a Set Material node gives it one), so nothing "
+                   "would show their lightmap")
+            continue
+        out[name] = NodeInstances(name, list(oids), index, n, loops.pop(), mats,
+                                  [a.name for a in ref.mesh.attributes if a.name not in ours])
+    return out
 
 
 def instance_sets(info):
@@ -153,7 +247,7 @@ def instance_sets(info):
     for exp in info.objects:
         if not exp.is_instance and exp.data_name:
             real_meshes.add(exp.data_name)
-    by_coll, why_not, seen = {}, {}, {}
+    by_coll, why_not, seen, by_nodes = {}, {}, {}, {}
     for oid, exp in enumerate(info.objects):
         if not exp.is_instance or getattr(exp, "is_light", False):
             continue
@@ -161,7 +255,13 @@ def instance_sets(info):
         ob = bpy.data.objects.get(exp.name)
         coll = getattr(owner, "instance_collection", None)
         reason = ""
-        if owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
+        if owner is not None and owner.type != 'EMPTY' and exp.name == owner.name:
+            by_nodes.setdefault(owner.name, []).append(oid)     # geometry made by its node tree
+            continue
+        if owner is not None and owner.type != 'EMPTY' and any(m.type == 'NODES' for m in owner.modifiers):
+            reason = ("an object its Geometry Nodes instance (only a mesh the node tree makes itself gets a region "
+                      "per instance)")
+        elif owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
             reason = "not a collection instance"
         elif ob is None or ob.type != 'MESH' or ob.library is not None or ob.data.library is not None:
             reason = "not a local mesh"
@@ -189,7 +289,7 @@ def instance_sets(info):
         for (_owner, name), oid in pairs.items():
             if len(mesh_of[bpy.data.objects[name].data.name_full]) > 1:
                 why_not[oid] = "its mesh is shared by other instanced objects"
-    sets, instancers, members, eligible = [], [], [], set()
+    sets, instancers, members, eligible, nodes = [], [], [], set(), []
     for coll, pairs in by_coll.items():
         pairs = {k: o for k, o in pairs.items() if o not in why_not}
         if not pairs:
@@ -199,21 +299,54 @@ def instance_sets(info):
         sets.append([[pairs.get((i, m), -1) for m in obs] for i in owners])
         instancers.append(owners)
         members.append(obs)
+        nodes.append(None)
         eligible.update(pairs.values())
-    result = InstanceSets(sets, instancers, members, eligible, why_not)
+    # Geometry-node instances: each instance one tile of its instancer's set (one member: the mesh).
+    for name, gn in _node_instances(info, by_nodes, why_not).items():
+        order = np.argsort(gn.index, kind="stable")
+        gn.oids = [gn.oids[i] for i in order]
+        gn.index = [gn.index[i] for i in order]
+        sets.append([[o] for o in gn.oids])
+        instancers.append([f"{name} #{k}" for k in gn.index])
+        members.append([name])
+        nodes.append(gn)
+        eligible.update(gn.oids)
+    result = InstanceSets(sets, instancers, members, eligible, why_not, nodes)
     info._lightmap_instance_sets = result
     return result
 
 
 def instancer_objects(info):
-    """The instancer objects of the collection instances that get regions (``instance_sets``)."""
+    """The instancer objects of the instances that get regions (``instance_sets``): collection
+    instancers, and the objects whose Geometry Nodes make instances."""
     sets = instance_sets(info)
-    return [bpy.data.objects[n] for names in sets.instancers for n in names if bpy.data.objects.get(n) is not None]
+    out = [bpy.data.objects[n] for k in sets.collection_sets() for n in sets.instancers[k]
+           if bpy.data.objects.get(n) is not None]
+    return out + [bpy.data.objects[gn.instancer] for gn in sets.nodes or () if gn is not None]
 
 
-def _material_groups(pairs):
+def node_instance_oids(info):
+    """{object id: NodeInstances} of the geometry-node instances that get regions."""
+    return {o: gn for gn in instance_sets(info).nodes or () if gn is not None for o in gn.oids}
+
+
+def _materials_of(pairs, info):
+    """{object id: [material]} of ``pairs``: an object's slots, a geometry-node instance's the
+    materials of the mesh it instances."""
+    nodes = node_instance_oids(info) if info is not None else {}
+    out = {}
+    for oid, ob in pairs:
+        if oid in nodes:
+            out[oid] = [bpy.data.materials.get(m) for m in nodes[oid].materials]
+        else:
+            out[oid] = [slot.material for slot in ob.material_slots]
+    return out
+
+
+def _material_groups(pairs, info=None):
     """Groups of object ids whose objects share a material (union-find over materials)."""
     parent = {oid: oid for oid, _ in pairs}
+    materials = _materials_of(pairs, info)
 
     def find(a):
         while parent[a] != a:
@@ -223,8 +356,7 @@ def _material_groups(pairs):
 
     owner = {}
     for oid, ob in pairs:
-        for slot in ob.material_slots:
-            mat = slot.material
+        for mat in materials[oid]:
             if mat is None:
                 continue
             if mat.name_full in owner:
@@ -253,7 +385,7 @@ def lightmap_settings(context, info, props, scene=None):
         max_resolution=int(getattr(props, "max_resolution", 2048) or 2048),
         padding=int(getattr(props, "lightmap_padding", 2) or 2),
         shared_atlas=shared,
-        atlas_groups=None if shared else _material_groups(pairs),
+        atlas_groups=None if shared else _material_groups(pairs, info),
         object_texels_per_meter=overrides,
         supersample=int(getattr(props, "lightmap_supersample", 2) or 2),
         bake_type=str(getattr(props, "bake_type", "LIGHT")),
@@ -268,7 +400,10 @@ def lightmap_settings(context, info, props, scene=None):
 def existing_uvs(info, scene, pairs):
     """{object id: (n, 3, 2) UVs} from each object's own ``Lightmap`` UV map (for reuse)."""
     out = {}
+    nodes = node_instance_oids(info)
     for oid, ob in pairs:
+        if oid in nodes:             # their UVs live in the node tree's geometry, not in a mesh
+            continue
         layer = ob.data.uv_layers.get(UV_NAME)
         exp = info.objects[oid]
         if layer is None or getattr(exp, "modified", False):   # the mesh's UVs are not the evaluated mesh's
@@ -794,9 +929,9 @@ def _settle_carry_names(objects):
     for ob in objects:
         if ob.type != 'MESH':
             continue
-        want = f"{CARRY_NAME} {ob.name}"
         for mod in _carry_modifiers(ob):
             ng = mod.node_group
+            want = f"{NODES_NAME if NODES_KEY in ng.keys() else CARRY_NAME} {ob.name}"
             info = next((n for n in ng.nodes if n.bl_idname == "GeometryNodeObjectInfo"), None)
             helper = info.inputs["Object"].default_value if info is not None else None
             for block, coll in ((ng, bpy.data.node_groups), (helper, bpy.data.objects),
@@ -812,6 +947,94 @@ def _drop_unused_carry_data():
         bpy.data.objects.remove(helper)
     for mesh in [m for m in bpy.data.meshes if TAG in m.keys() and m.users == 0]:
         bpy.data.meshes.remove(mesh)
+
+
+# --- Geometry-node instances: the regions through the instance domain -----------------------------
+
+NODES_NAME = "Radiosity Lightmap Instances"   # the modifier, its node group and its helper object
+NODES_KEY = "radiosity_lightmap_materials"    # node-group property: the materials its instances show
+
+
+def store_instance_regions(owner, gn, uv, uv_name, tiles):
+    """Give the geometry-node instances of ``owner`` their lightmap UVs and regions, the user's
+    modifiers and data untouched: a Geometry Nodes modifier added at the end of the stack stores,
+    on the Instances component only (Separate Components; the owner's own mesh passes as it was),
+
+    - the UV map ``uv_name`` (2D vector on the face corners) of the one mesh they instance, by
+      corner index: ``uv`` (n_loops, 2), what the hook's Object attributes (the owner's region)
+      take to the mesh's place in its tile;
+    - ``INST_SCALE_KEY`` = (su, sv, 1) and ``INST_OFFSET_KEY`` = (ou, ov, 0) on the Instance
+      domain, by instance index: ``tiles`` (n_instances, 4) (scale u, v, offset u, v), each
+      instance's tile of the atlas, which the hook reads with Attribute nodes of type Instancer.
+
+    The values come from a hidden helper mesh of points (Object Info -> Sample Index -> Store
+    Named Attribute). Returns the modifier."""
+    n = max(int(gn.n_loops), int(gn.n_instances))
+    mesh = bpy.data.meshes.new(f"{NODES_NAME} {owner.name}")
+    mesh[TAG] = 1
+    mesh.vertices.add(n)
+    values = {"uv": np.zeros((n, 3)), "scale": np.zeros((n, 3)), "offset": np.zeros((n, 3))}
+    values["uv"][:gn.n_loops, :2] = uv
+    values["scale"][:gn.n_instances, :2] = tiles[:, :2]
+    values["scale"][:gn.n_instances, 2] = 1.0
+    values["offset"][:gn.n_instances, :2] = tiles[:, 2:]
+    for key, v in values.items():
+        mesh.attributes.new(key, 'FLOAT_VECTOR', 'POINT').data.foreach_set(
+            "vector", np.ascontiguousarray(v, np.float32).ravel())
+    helper = bpy.data.objects.new(f"{NODES_NAME} {owner.name}", mesh)
+    helper[TAG] = 1
+    ng = bpy.data.node_groups.new(f"{NODES_NAME} {owner.name}", 'GeometryNodeTree')
+    ng[TAG] = 1
+    ng[NODES_KEY] = "\n".join(gn.materials)
+    ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
+    ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
+    nodes, links = ng.nodes, ng.links
+    gin, gout = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
+    split = nodes.new("GeometryNodeSeparateComponents")
+    join = nodes.new("GeometryNodeJoinGeometry")
+    info = nodes.new("GeometryNodeObjectInfo")
+    info.inputs["Object"].default_value = helper
+    index = nodes.new("GeometryNodeInputIndex")
+    links.new(gin.outputs[0], split.inputs[0])
+    geometry = split.outputs["Instances"]
+    for k, (key, name, data_type, domain) in enumerate((("uv", uv_name, 'FLOAT2', 'CORNER'),
+                                                       ("scale", INST_SCALE_KEY, 'FLOAT_VECTOR', 'INSTANCE'),
+                                                       ("offset", INST_OFFSET_KEY, 'FLOAT_VECTOR', 'INSTANCE'))):
+        attr = nodes.new("GeometryNodeInputNamedAttribute")
+        attr.data_type = 'FLOAT_VECTOR'
+        attr.inputs["Name"].default_value = key
+        sample = nodes.new("GeometryNodeSampleIndex")
+        sample.data_type, sample.domain = 'FLOAT_VECTOR', 'POINT'
+        store = nodes.new("GeometryNodeStoreNamedAttribute")
+        store.data_type, store.domain = data_type, domain
+        store.inputs["Name"].default_value = name
+        links.new(info.outputs["Geometry"], sample.inputs["Geometry"])
+        links.new(attr.outputs["Attribute"], sample.inputs["Value"])
+        links.new(index.outputs["Index"], sample.inputs["Index"])
+        links.new(geometry, store.inputs["Geometry"])
+        links.new(sample.outputs[0], store.inputs["Value"])
+        geometry = store.outputs["Geometry"]
+        for j, node in enumerate((attr, sample, store)):
+            node.location = (400 + 200 * j, -250 * k)
+    # Everything but the instances passes as it was; the instances join it again.
+    for socket in split.outputs:
+        if socket.name != "Instances":
+            links.new(socket, join.inputs[0])
+    links.new(geometry, join.inputs[0])
+    links.new(join.outputs[0], gout.inputs[0])
+    for node, x in ((gin, 0), (split, 200), (info, 200), (index, 200), (join, 1100), (gout, 1300)):
+        node.location = (x, node.location.y)
+    mod = owner.modifiers.new(NODES_NAME, 'NODES')
+    mod.node_group = ng
+    return mod
+
+
+def _instance_hook_materials(ob):
+    """The materials the geometry-node instances of ``ob`` show, as its instance modifiers record."""
+    names = []
+    for mod in _carry_modifiers(ob):
+        names += [n for n in str(mod.node_group.get(NODES_KEY, "")).split("\n") if n]
+    return [bpy.data.materials[n] for n in names if bpy.data.materials.get(n) is not None]
 
 
 def _load_image(name, path, packed_as=None):
@@ -1013,6 +1236,10 @@ def clear_lightmaps(objects):
                 del ob[key]
         if ob.type != 'MESH' or ob.data is None:
             continue
+        for mat in _instance_hook_materials(ob):
+            if mat.name_full not in done_mats:
+                done_mats.add(mat.name_full)
+                remove_material_hook(mat)
         remove_carry(ob)
         mesh = ob.data
         if mesh.name_full not in done_meshes:
@@ -1047,7 +1274,7 @@ class _PreviousLightmaps:
 
     def __init__(self):
         self.pointers, self.uvs, self.hooks, self.images, self.regions = {}, {}, {}, {}, {}
-        self.carries = {}    # object name: [node group names of its lightmap UV modifiers]
+        self.carries = {}    # object name: [(node group, its fake user, modifier name)] of its lightmap modifiers
 
     @classmethod
     def take(cls, objects):
@@ -1056,7 +1283,11 @@ class _PreviousLightmaps:
             if TAG in img.keys():
                 prev.images[img.name] = (img.filepath, img.use_fake_user)
                 img.use_fake_user = True
+        seen = set()
         for ob in objects:
+            if ob.name_full in seen:        # an instancer is also a baked object: recorded once
+                continue
+            seen.add(ob.name_full)
             settings = getattr(ob, "radiosity", None)
             if settings is not None and getattr(settings, "lightmap", None) is not None:
                 prev.pointers[ob.name] = settings.lightmap.name
@@ -1064,11 +1295,11 @@ class _PreviousLightmaps:
             if keys:
                 prev.regions[ob.name] = keys
             if ob.type == 'MESH':
-                groups = [m.node_group for m in _carry_modifiers(ob)]
-                if groups:
-                    prev.carries[ob.name] = [(g.name, g.use_fake_user) for g in groups]
-                    for g in groups:
-                        g.use_fake_user = True      # kept (with its helper) while the new bake writes
+                mods = _carry_modifiers(ob)
+                if mods:
+                    prev.carries[ob.name] = [(m.node_group.name, m.node_group.use_fake_user, m.name) for m in mods]
+                    for m in mods:
+                        m.node_group.use_fake_user = True   # kept (with its helper) while the new bake writes
             if ob.type != 'MESH' or ob.data is None:
                 continue
             mesh = ob.data
@@ -1079,8 +1310,7 @@ class _PreviousLightmaps:
                 active = mesh.uv_layers.active
                 render = next((lay.name for lay in mesh.uv_layers if lay.active_render), None)
                 prev.uvs[mesh.name_full] = (layer.name, buf, active.name if active else None, render)
-            for slot in ob.material_slots:
-                mat = slot.material
+            for mat in [slot.material for slot in ob.material_slots] + _instance_hook_materials(ob):
                 if mat is None or mat.node_tree is None or mat.name_full in prev.hooks:
                     continue
                 ours = [n for n in mat.node_tree.nodes if TAG in n.keys()]
@@ -1101,7 +1331,7 @@ class _PreviousLightmaps:
             if img is not None:
                 img.use_fake_user = fake
         for groups in self.carries.values():
-            for name, fake in groups:
+            for name, fake, _mod in groups:
                 ng = bpy.data.node_groups.get(name)
                 if ng is not None:
                     ng.use_fake_user = fake
@@ -1135,10 +1365,10 @@ class _PreviousLightmaps:
                     ob[key] = value
         for ob_name, groups in self.carries.items():
             ob = bpy.data.objects.get(ob_name)
-            for name, _fake in groups:
+            for name, _fake, mod_name in groups:
                 ng = bpy.data.node_groups.get(name)
                 if ob is not None and ng is not None:
-                    ob.modifiers.new(CARRY_NAME, 'NODES').node_group = ng
+                    ob.modifiers.new(mod_name, 'NODES').node_group = ng
         for ob_name, image in self.pointers.items():
             ob, img = bpy.data.objects.get(ob_name), bpy.data.images.get(image)
             if ob is not None and img is not None:
@@ -1262,8 +1492,14 @@ def object_summary(info, scene, pairs, regions):
              "shadow only": []}
     baked = {oid for oid, _ in pairs}
     instances = {}
+    by_nodes = node_instance_oids(info)
     for oid, exp in enumerate(info.objects):
         if getattr(exp, "is_light", False):
+            continue
+        if oid in baked and oid in by_nodes:
+            gn = by_nodes[oid]
+            if oid == gn.oids[0]:
+                kinds["instance region"].append(f"{gn.instancer} (its {len(gn.oids)} geometry-node instances)")
             continue
         if oid in baked and exp.is_instance:
             kinds["instance region"].append(f"{exp.name} ({exp.instancer})")
@@ -1294,16 +1530,15 @@ def _not_baked_notes(info, scene, baked=()):
         if not (scene.receives_light[rows] & scene.valid[rows]).any():
             continue
         why = exp.why_not_writable or f"'{exp.name}' has no mesh of its own"
-        if oid in why_not and "geometry-node" not in why:
+        if oid in why_not:
             why = f"{why}, {why_not[oid]}"
         reasons[why] = reasons.get(why, 0) + 1
     notes = []
     for why, count in reasons.items():
         times = f" ({count} instances)" if count > 1 else ""
         if "geometry-node instances" in why:
-            fix = ("the bake gives geometry-node instances no regions of their own (that needs a per-instance "
-                   "attribute stored by the node tree, which it does not add); to bake them, realise them (a "
-                   "Realize Instances node, or Object > Convert > Mesh)")
+            fix = ("to bake them, realise them (a Realize Instances node, or Object > Convert > Mesh), or let the "
+                   "node tree instance one mesh it makes itself (then each instance gets its own region)")
         elif "instance" in why:
             fix = "to bake it, make it real first (Object > Apply > Make Instances Real)"
         elif "modifiers" in why:
@@ -1334,15 +1569,18 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
     region_images = {layout.object_atlas[o] for o in regions if o in layout.object_atlas}
     member_regions = getattr(result, "member_regions", None) or {}
     tile_regions = getattr(result, "tile_regions", None) or {}
-    placed = {oid: (k, i, j) for k, tiles in enumerate(sets.sets) for i, row in enumerate(tiles)
+    placed = {oid: (k, i, j) for k in sets.collection_sets() for i, row in enumerate(sets.sets[k])
               for j, oid in enumerate(row) if oid >= 0 and (k, i) in tile_regions}
-    instance_images = {layout.object_atlas[o] for o in placed if o in layout.object_atlas}
+    by_nodes = node_instance_oids(export_info)
+    instance_images = {layout.object_atlas[o] for o in list(placed) + list(by_nodes) if o in layout.object_atlas}
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
     for oid, ob in pairs:
         if oid not in layout.object_atlas:
             notes.append(f"{ob.name}: not in the lightmap layout; skipped")
             continue
+        if oid in by_nodes:
+            continue                    # written below, through their instancer's node tree
         exp = export_info.objects[oid]
         mesh_name = ob.data.name_full
         region = regions.get(oid)
@@ -1408,8 +1646,60 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
                     notes.append(f"{mat.name}: shared by objects with different lightmaps; it shows the one of "
                                  f"{hooked[mat.name_full][1]} (bake them into one image: Shared Atlas)")
                 continue
-            hooked[mat.name_full] = (image.name, ob.name)
+            hooked[mat.name_full] = (image.name, ob.name, uv_name)
             if not hook_material(mat, image, uv_name, bake_type, layout.object_atlas[oid] in region_images,
                                  layout.object_atlas[oid] in instance_images):
                 notes.append(f"{mat.name}: not a node material; lightmap not shown")
+    for k, gn in enumerate(sets.nodes or ()):
+        if gn is not None:
+            notes += _write_node_instances(k, gn, export_info, layout, regions, member_regions, tile_regions,
+                                           images, names, hooked, bake_type)
     return notes, images
+
+
+def _write_node_instances(k, gn, info, layout, regions, member_regions, tile_regions, images, names, hooked,
+                          bake_type):
+    """The write-back of instance set ``k``, the geometry-node instances ``gn``: their UVs and
+    regions through ``store_instance_regions``, and the hooks of their materials. Returns report
+    lines."""
+    owner = bpy.data.objects[gn.instancer]
+    first = gn.oids[0]
+    count = f"{len(gn.oids)} geometry-node instance{'s' if len(gn.oids) > 1 else ''}"
+    if first not in layout.object_atlas or first not in regions or (k, 0) not in member_regions \
+            or any((k, i) not in tile_regions for i in range(len(gn.oids))):
+        return [f"{owner.name}: its {count} are not in the lightmap layout (Reuse Lightmap UVs lays out no "
+                f"instances); skipped"]
+    image = images[layout.object_atlas[first]]
+    # The UV map name the material's hook reads, unless the instanced mesh has an attribute of it.
+    uv_name = next((hooked[m][2] for m in gn.materials if m in hooked), None) or UV_NAME
+    if uv_name in gn.attributes:
+        return [f"{owner.name}: the mesh its {count} instance already has an attribute '{uv_name}'; they get no "
+                f"lightmap (rename it)"]
+    # Where the hook's Object attributes (the owner's own region; identity when it has none) take
+    # the stored UVs: to the mesh's place in its tile. The tile of each instance is its own.
+    if SCALE_KEY not in owner.keys():
+        owner[SCALE_KEY], owner[OFFSET_KEY] = (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)
+    own_scale, own_offset = np.asarray(owner[SCALE_KEY][:2]), np.asarray(owner[OFFSET_KEY][:2])
+    unit, _ = loop_uvs(info.objects[first], layout, gn.n_loops, regions[first])
+    m = np.asarray(member_regions[(k, 0)], np.float64)
+    uv = (unit * m[:2] + m[2:] - own_offset) / own_scale
+    tiles = np.zeros((gn.n_instances, 4))
+    tiles[np.asarray(gn.index)] = [tile_regions[(k, i)] for i in range(len(gn.oids))]
+    store_instance_regions(owner, gn, uv, uv_name, tiles)
+    notes = []
+    for name in gn.materials:
+        mat = bpy.data.materials.get(name)
+        if mat is None:
+            continue
+        if name in hooked:
+            if hooked[name][0] != image.name:
+                notes.append(f"{name}: shared by objects with different lightmaps; it shows the one of "
+                             f"{hooked[name][1]}, not that of the instances of {owner.name}")
+            continue
+        hooked[name] = (image.name, owner.name, uv_name)
+        if not hook_material(mat, image, uv_name, bake_type, True, True):
+            notes.append(f"{name}: not a node material; lightmap not shown")
+    notes.append(f"{owner.name}: {count} of one mesh, laid out once; each instance its own region of "
+                 f"'{names[layout.object_atlas[first]]}' (through the instance attributes {INST_SCALE_KEY} / "
+                 f"{INST_OFFSET_KEY}, stored by the '{NODES_NAME}' Geometry Nodes modifier at the end of its stack)")
+    return notes

@@ -91,6 +91,34 @@ def _changes_topology(ob, depsgraph=None):
     return mods
 
 
+def node_instances(ob, depsgraph):
+    """(count, reason): the geometry-node instances the evaluated ``ob`` holds, and why they get no
+    regions ('' when they do: one mesh its node tree makes, instanced without nesting; see
+    ``lightmap_apply._node_instances``, which also matches them to the export)."""
+    if depsgraph is None or not any(m.type == 'NODES' for m in ob.modifiers):
+        return 0, ""
+    try:
+        geometry = ob.evaluated_get(depsgraph).evaluated_geometry()
+    except (RuntimeError, ReferenceError, AttributeError):
+        return 0, ""
+    points = geometry.instances_pointcloud()
+    n = 0 if points is None else len(points.points)
+    if n == 0:
+        return 0, ""
+    refs = list(geometry.instance_references())
+    if len(refs) != 1:
+        return n, "instances of several different geometries"
+    ref = refs[0]
+    if isinstance(ref, bpy.types.ID) or getattr(ref, "mesh", None) is None:
+        return n, "instances of an object or collection, not of a mesh its node tree makes"
+    nested = ref.instances_pointcloud()
+    if nested is not None and len(nested.points) > 0:
+        return n, "nested instances"
+    if not any(m is not None for m in ref.mesh.materials):
+        return n, "the mesh they instance has no material: a Set Material node gives it one"
+    return n, ""
+
+
 def bake_plan(context):
     """[PlanItem] for the visible, included geometry and collection-instancing objects of the view
     layer, in name order."""
@@ -149,7 +177,6 @@ def bake_plan(context):
             items.append(PlanItem(ob.name, SHADOW_ONLY, "linked from a library: make it local to bake it"))
             continue
         mods = _changes_topology(ob, depsgraph)
-        gn = [m for m in mods if m.type == 'NODES']
         if not images:
             if props.vertex_mode == 'ELEMENT_MESH':
                 items.append(PlanItem(ob.name, ELEMENT_MESH, "a new object at element resolution; the original "
@@ -166,8 +193,12 @@ def bake_plan(context):
             else:
                 items.append(PlanItem(ob.name, COLOR_ATTRIBUTE, "a colour attribute on its own mesh"))
             continue
+        # Instances its Geometry Nodes make: each its own region, or shadow only (and why).
+        count, why = node_instances(ob, depsgraph)
+        extra = "" if not count else (
+            f"; its {count} geometry-node instances get no lightmap ({why})" if why else
+            f"; its {count} geometry-node instances each get their own region (Instancer attributes)")
         if mods:
-            extra = "; instances its Geometry Nodes make get no lightmap" if gn else ""
             items.append(PlanItem(ob.name, MODIFIED, f"its modifiers ({', '.join(m.name for m in mods)}) change its "
                                                      f"topology: baked as shown, the UVs through a modifier at the end "
                                                      f"of its stack (its mesh is untouched){extra}"))
@@ -177,5 +208,5 @@ def bake_plan(context):
                                                           f"{', '.join(others[:3])}{' ...' if len(others) > 3 else ''}): "
                                                           f"its own region of one layout"))
         else:
-            items.append(PlanItem(ob.name, LIGHTMAP, "its own mesh"))
+            items.append(PlanItem(ob.name, LIGHTMAP, f"its own mesh{extra}"))
     return items

@@ -81,6 +81,11 @@ def test_panel_plan_and_report_say_what_each_object_gets(addon, tmp_path):
     assert "ChairB" in items["ChairA"].reason and "Props" in items["Shelf"].reason
     assert "Vase each get their own region per instance" in items["Shelf"].reason
     assert "Receives Light" in items["Blocker"].reason
+    # The scattered cubes have no material of their own (Cycles shows them the default surface):
+    # nothing would show their light, so they get no regions (tests/blender/test_node_instances.py
+    # has cubes with a material).
+    assert re.search(r"its \d+ geometry-node instances get no lightmap \(the mesh they instance has no material",
+                     items["Patch"].reason), items["Patch"].reason
 
     notes, _ = operators.bake(bpy.context)
     line = next(n for n in notes if n.startswith("Objects: "))
@@ -96,8 +101,8 @@ def test_panel_plan_and_report_say_what_each_object_gets(addon, tmp_path):
     # The other report lines name each instance and what to do.
     text = "\n".join(notes)
     assert re.search(r"Vase \(instance from 'Shelf'\).*its own region", text), text
-    assert re.search(r"the geometry-node instances of 'Patch' \(\d+ instances\).*no lightmap.*Realize Instances",
-                     text), text
+    assert re.search(r"the geometry-node instances of 'Patch', the mesh they instance has no material.*"
+                     r"\(\d+ instances\).*no lightmap.*Realize Instances", text), text
     # Switching the target to Color Attributes changes the plan accordingly.
     bpy.context.scene.radiosity.target = 'VERTEX_COLORS'
     kinds = {i.name: i.kind for i in plan.bake_plan(bpy.context)}
