@@ -19,11 +19,14 @@ A bake of lightmaps is four steps, split so the slow one needs no bpy:
    material hook. If that fails, what it added is removed and the previous files and the previous
    bake's UVs, images and hooks are put back.
 
-Lightmaps go to mesh objects of their own only. Instances (collection, particle and geometry-node
-instances), linked data, curves and text, and objects whose modifiers change the topology cast
-shadows and reflect light in the bake like everything else, but get no lightmap, since their face
-corners are not theirs to give UVs; the report names each of them and says what to do. Objects
-that share one mesh share its one lightmap UV map (the report says whose).
+Lightmaps go to mesh objects, and to the instances whose mesh the bake can give UVs: linked
+duplicates, the objects of instanced collections and the geometry-node instances of one mesh a
+node tree makes each get their own region of one layout of the shared mesh (``core.regions``;
+Object and Instancer attributes in the hook), and objects whose modifiers change the topology get
+their UVs through a Geometry Nodes modifier at the end of the stack. Other instances (particles,
+geometry-node instances of objects, nested ones), linked data, curves and text cast shadows and
+reflect light in the bake like everything else, but get no lightmap; the report names each of
+them and says why and what to do.
 
 The material hook adds nodes only: UV Map -> Image Texture (Linear, Extend) [-> x Base Color for
 ``LIGHT``] -> Emission -> a Material Output whose target is EEVEE. Blender prefers an output with

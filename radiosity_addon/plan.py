@@ -12,6 +12,8 @@ draws) and returns one ``PlanItem`` per object the bake sees, saying what it wil
   not in the scene themselves: each instance gets its own region (the object's region of the
   collection's tile, the instancer's tile of the image);
 - ``INSTANCES``: any other collection instancer (its instances are in the solve, get no lightmap);
+- an object whose Geometry Nodes make instances says in its reason whether they get regions of
+  their own (``node_instances``: instances of one mesh the tree makes, with a material) or why not;
 - ``COLOR_ATTRIBUTE`` / ``ELEMENT_MESH``: the Color Attributes target's two ways;
 - ``SHADOW_ONLY``: in the solve (casts shadows, reflects light) but gets no result.
 
