@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .mesh import inset_bary
+from .mesh import flush_contact, inset_bary
 from .scene import InputError, Scene
 
 BAKE_TYPES = ("LIGHT", "COMBINED")
@@ -1031,6 +1031,8 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     3. Coherence: each texel's anchor is its kept sample nearest the texel centre; another sample of
        the texel is kept only if the segment between the two, lifted half a texel off the surface,
        is free (a thin wall standing on a floor cuts its texels in two; only the anchor's side counts).
+    Before 3, samples lying flat against another surface (``mesh.flush_contact``: a box's bottom
+    on a floor, whose rays, lifted off it, start under the floor) are dropped too.
     """
     S = len(samples.texel)
     keep = np.ones(S, bool)
@@ -1065,6 +1067,8 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         if closed is not None:
             buried += _buried(scene, closed, origin, d)
     keep = (back < settings.backface_fraction * K) & (buried < settings.backface_fraction * K)
+    # Flat against another surface (a box's bottom on a floor): the rays start beyond it.
+    keep &= ~flush_contact(scene, samples.triangle, samples.position, n, rays.eps)
     if settings.valid_fraction > 0:
         # A texel whose samples lie mostly inside geometry is left to the fill, as one whose
         # samples all do: a sliver of visible floor at a cabinet's foot would set it alone.

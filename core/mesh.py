@@ -447,9 +447,71 @@ def locate(mesh: TwoLevelMesh, side_idx, u, v):
     return element, patch, w
 
 
-def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None):
+def flush_contact(scene, tri, points, normals, eps):
+    """(N,) bool: points (N, 3) m on triangles ``tri`` (N,) whose side facing ``normals`` (N, 3)
+    lies flat against another triangle: one in the same plane (within ``eps`` m) whose front faces
+    that side (its normal opposite to it), that casts shadows, and that covers the point. A box's
+    bottom resting on a floor, and the floor under it: no light reaches either (Cycles' rays from
+    there meet the other surface at once), but a ray lifted off by the ray offset starts beyond
+    the other surface and sees what lies behind it (the world under the floor: the bottoms of the
+    furniture of issue 15's office read the grey world's 0.05 through the floor, +3 to +5 % on
+    those objects' lightmap means). The floor's underside and the box's inside are not in contact
+    (front against front only).
+    """
+    tri = np.asarray(tri, np.int64)
+    x = np.asarray(points, np.float64).reshape(-1, 3)
+    m = np.asarray(normals, np.float64).reshape(-1, 3)
+    out = np.zeros(len(x), bool)
+    cand = np.flatnonzero(scene.valid & scene.casts_shadows & ~scene.see_through)
+    if len(x) == 0 or cand.size == 0:
+        return out
+    # Planes keyed by (normal on a 1e-3 grid, offset on an eps grid); a point looks up the plane
+    # with the opposite normal through itself, under both neighbouring offset keys.
+    n_c = scene.normals[cand]
+    d_c = np.einsum("td,td->t", n_c, scene.corners[cand, 0])
+    key_c = np.c_[np.round(n_c * 1e3), np.round(d_c / eps)].astype(np.int64)
+    planes, inverse = np.unique(key_c, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    lookup = {tuple(k): cand[inverse == i] for i, k in enumerate(planes)}
+    want_n = np.round(-m * 1e3).astype(np.int64)
+    want_d = np.einsum("nd,nd->n", -m, x) / eps
+    for k_d in (np.floor(want_d), np.ceil(want_d)):
+        keys = np.c_[want_n, k_d.astype(np.int64)]
+        uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        for i, k in enumerate(uniq):
+            others = lookup.get(tuple(k))
+            if others is None:
+                continue
+            rows = np.flatnonzero((inv == i) & ~out)
+            if rows.size == 0:
+                continue
+            # Inside an other triangle that is not part of the point's own surface (a neighbour of
+            # its triangle in the same object, facing the same way, meets it along an edge only).
+            C = scene.corners[others]                                        # (q, 3, 3)
+            e1, e2 = C[:, 1] - C[:, 0], C[:, 2] - C[:, 0]
+            w = x[rows][:, None, :] - C[None, :, 0]                          # (r, q, 3)
+            g11, g12, g22 = (np.einsum("qd,qd->q", e1, e1), np.einsum("qd,qd->q", e1, e2),
+                             np.einsum("qd,qd->q", e2, e2))
+            det = np.maximum(g11 * g22 - g12 * g12, 1e-300)
+            a, b = np.einsum("rqd,qd->rq", w, e1), np.einsum("rqd,qd->rq", w, e2)
+            u, v = (g22 * a - g12 * b) / det, (g11 * b - g12 * a) / det
+            tol = 1e-9
+            own = tri[rows]
+            same_surface = (scene.object_id[others][None, :] == scene.object_id[own][:, None]) \
+                & (scene.normals[own] @ scene.normals[others].T > 0)
+            inside = (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & ~same_surface \
+                & (others[None, :] != own[:, None])
+            out[rows] = inside.any(axis=1)
+    return out
+
+
+def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, scene=None):
     """Mark elements buried inside closed volumes and shrink patch areas to their live part;
     returns how many of ``leaves`` (default: every leaf) were buried.
+
+    With ``scene`` (the mesh's scene), an element whose centre lies flat against another surface
+    (``flush_contact``: a box's bottom on a floor) is buried too.
 
     An element is buried when every probe ray from its centre meets the back of a side that has
     no elements (the inside of a closed box, the floor under it). Without this, a floor patch
@@ -465,6 +527,10 @@ def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None):
     hit, _, _, _, back = caster_all.intersect(el.centroid[reps] + offset * el.normal[reps], dirs, barycentrics=True)
     dead_ray = (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
     buried = dead_ray.reshape(len(idx), n_probe).all(axis=1)
+    # Flat against another surface (a box's bottom on a floor): no probe ray can tell, its origin
+    # is lifted beyond that surface.
+    if scene is not None:
+        buried |= flush_contact(scene, el.tri[idx], el.centroid[idx], el.normal[idx], offset)
     mesh.element_live[idx] = ~buried
     every = mesh.leaves
     live_area = np.bincount(mesh.element_patch[every], mesh.weight(every), minlength=len(mesh.patches))

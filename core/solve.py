@@ -1067,7 +1067,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             lit_gap[p0:p0 + int(mesh.tile_q[t]) ** 2] = True
     in_gap |= lit_gap
     mesh.patch_gap = in_gap
-    stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
+    stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, scene=scene)
     stats.n_gap_split = _refine_gaps(scene, mesh, lit_gap, gap_heights, s.gap_elements, warnings=stats.warnings)
     n_before = len(mesh.elements)
     stats.n_contact_split = _refine_contacts(scene, mesh, caster_all, s.contact_levels, 2e-5 * scene.diagonal,
@@ -1076,7 +1076,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # reach out from under the box).
     new_leaves = mesh.leaves[mesh.leaves >= n_before]
     if new_leaves.size:
-        meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves)
+        meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves, scene=scene)
         stats.n_buried = int(np.count_nonzero(~mesh.element_live[mesh.leaves]))
 
     pg.stage("meshing")
