@@ -465,45 +465,58 @@ def flush_contact(scene, tri, points, normals, eps):
     cand = np.flatnonzero(scene.valid & scene.casts_shadows & ~scene.see_through)
     if len(x) == 0 or cand.size == 0:
         return out
-    # Planes keyed by (normal on a 1e-3 grid, offset on an eps grid); a point looks up the plane
-    # with the opposite normal through itself, under both neighbouring offset keys.
+    # Planes keyed by (normal on a 1e-3 grid, offset on an eps grid), packed into one int64; a
+    # point looks up the plane with the opposite normal through itself, under both neighbouring
+    # offset keys.
+    def pack(nrm, d):
+        q = np.round(nrm * 1e3).astype(np.int64) + 1000                      # 0 .. 2000
+        return ((q[:, 0] * 2001 + q[:, 1]) * 2001 + q[:, 2]) * (1 << 24) + (d.astype(np.int64) & ((1 << 24) - 1))
+
     n_c = scene.normals[cand]
-    d_c = np.einsum("td,td->t", n_c, scene.corners[cand, 0])
-    key_c = np.c_[np.round(n_c * 1e3), np.round(d_c / eps)].astype(np.int64)
-    planes, inverse = np.unique(key_c, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    lookup = {tuple(k): cand[inverse == i] for i, k in enumerate(planes)}
-    want_n = np.round(-m * 1e3).astype(np.int64)
+    key_c = pack(n_c, np.round(np.einsum("td,td->t", n_c, scene.corners[cand, 0]) / eps))
+    order_c = np.argsort(key_c, kind="stable")
+    sorted_c = key_c[order_c]
     want_d = np.einsum("nd,nd->n", -m, x) / eps
     for k_d in (np.floor(want_d), np.ceil(want_d)):
-        keys = np.c_[want_n, k_d.astype(np.int64)]
-        uniq, inv = np.unique(keys, axis=0, return_inverse=True)
-        inv = inv.reshape(-1)
-        for i, k in enumerate(uniq):
-            others = lookup.get(tuple(k))
-            if others is None:
-                continue
-            rows = np.flatnonzero((inv == i) & ~out)
-            if rows.size == 0:
-                continue
-            # Inside an other triangle that is not part of the point's own surface (a neighbour of
-            # its triangle in the same object, facing the same way, meets it along an edge only).
-            C = scene.corners[others]                                        # (q, 3, 3)
-            e1, e2 = C[:, 1] - C[:, 0], C[:, 2] - C[:, 0]
-            w = x[rows][:, None, :] - C[None, :, 0]                          # (r, q, 3)
-            g11, g12, g22 = (np.einsum("qd,qd->q", e1, e1), np.einsum("qd,qd->q", e1, e2),
-                             np.einsum("qd,qd->q", e2, e2))
-            det = np.maximum(g11 * g22 - g12 * g12, 1e-300)
-            a, b = np.einsum("rqd,qd->rq", w, e1), np.einsum("rqd,qd->rq", w, e2)
-            u, v = (g22 * a - g12 * b) / det, (g11 * b - g12 * a) / det
-            tol = 1e-9
-            own = tri[rows]
-            same_surface = (scene.object_id[others][None, :] == scene.object_id[own][:, None]) \
-                & (scene.normals[own] @ scene.normals[others].T > 0)
-            inside = (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & ~same_surface \
-                & (others[None, :] != own[:, None])
-            out[rows] = inside.any(axis=1)
+        key_x = pack(-m, k_d)
+        lo_x = np.searchsorted(sorted_c, key_x, side="left")
+        hi_x = np.searchsorted(sorted_c, key_x, side="right")
+        todo = np.flatnonzero(~out & (hi_x > lo_x))
+        if todo.size == 0:
+            continue
+        todo = todo[np.argsort(key_x[todo], kind="stable")]
+        bounds = np.flatnonzero(np.r_[True, key_x[todo][1:] != key_x[todo][:-1], True])
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            rows_all = todo[a:b]
+            others = cand[order_c[lo_x[rows_all[0]]:hi_x[rows_all[0]]]]
+            # In blocks of at most 2 M (point, triangle) pairs.
+            per = max(1, 2_000_000 // len(others))
+            for lo in range(0, len(rows_all), per):
+                rows = rows_all[lo:lo + per]
+                out[rows] = _covered(scene, tri[rows], x[rows], others, eps)
     return out
+
+
+def _covered(scene, own, x, others, eps):
+    """(r,) bool: points ``x`` (r, 3) lie within ``eps`` m of the plane of, and inside, one of
+    the triangles ``others`` (q,) that is not part of their own triangle's surface (``own`` (r,))."""
+    # Inside an other triangle that is not part of the point's own surface (a neighbour of
+    # its triangle in the same object, facing the same way, meets it along an edge only).
+    C = scene.corners[others]                                        # (q, 3, 3)
+    e1, e2 = C[:, 1] - C[:, 0], C[:, 2] - C[:, 0]
+    w = x[:, None, :] - C[None, :, 0]                                # (r, q, 3)
+    g11, g12, g22 = (np.einsum("qd,qd->q", e1, e1), np.einsum("qd,qd->q", e1, e2),
+                     np.einsum("qd,qd->q", e2, e2))
+    det = np.maximum(g11 * g22 - g12 * g12, 1e-300)
+    a, b = np.einsum("rqd,qd->rq", w, e1), np.einsum("rqd,qd->rq", w, e2)
+    u, v = (g22 * a - g12 * b) / det, (g11 * b - g12 * a) / det
+    tol = 1e-9
+    same_surface = (scene.object_id[others][None, :] == scene.object_id[own][:, None]) \
+        & (scene.normals[own] @ scene.normals[others].T > 0)
+    flat = np.abs(np.einsum("rqd,qd->rq", w, scene.normals[others])) <= eps
+    inside = (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & flat & ~same_surface \
+        & (others[None, :] != own[:, None])
+    return inside.any(axis=1)
 
 
 def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, scene=None):
