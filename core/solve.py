@@ -1214,7 +1214,10 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     escaped = float(np.sum(shot_pw * (1 - np.where(ffs.done, ffs.closure, 1.0))))
     B_now = E_p + aggregate(rho_l * Hl, leaves)
     unshot_pw = np.pi * float(np.sum(patches.area[:, None] * np.maximum(B_now - shot, 0)))
-    stats.energy_balance = (absorbed + escaped + unshot_pw) / max(total_power, 1e-300) - 1.0
+    # What came in: the emission, and all the lights and sky brought (``total_power`` holds only
+    # the part of it reflected, what the solver shoots; the absorbed part is in ``absorbed``).
+    came_in = total_power + np.pi * float(np.sum(A_l[:, None] * (1 - rho_l) * H_lights[leaves]))
+    stats.energy_balance = (absorbed + escaped + unshot_pw) / max(came_in, 1e-300) - 1.0
     stats.closure = float(np.sum(shot_pw * np.where(ffs.done, ffs.closure, 0.0)) / max(shot_pw.sum(), 1e-300))
     stats.form_factor_rays = int(ffs.rays)
     if not stats.converged:

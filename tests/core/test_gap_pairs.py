@@ -81,6 +81,10 @@ def test_small_boxes_along_a_wall_do_not_brighten_the_room():
     boxed_scene, names1 = _office(20)
     base = core.solve(base_scene, core.Settings.from_quality("MEDIUM"))
     boxed = core.solve(boxed_scene, core.Settings.from_quality("MEDIUM"))
+    # The books balance with a sky too: what the sky brings counts as coming in, absorbed or
+    # reflected (the absorbed part of it was left out: the grey world read +6 % here).
+    for sol in (base, boxed):
+        assert abs(sol.stats.energy_balance) < 5e-3, sol.stats.energy_balance
     for name in ("Floor", "Ceiling", "BackWall", "LeftWall", "RightWall", "FrontWall"):
         ratio = _inner_mean(boxed, boxed_scene, names1, name) / _inner_mean(base, base_scene, names0, name)
         assert ratio < 1.01, f"{name}: {100 * (ratio - 1):+.2f} % with the boxes"
