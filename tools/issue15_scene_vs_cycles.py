@@ -3,7 +3,9 @@ shelf, a geometry-nodes scattering of boxes, a bevelled and a subdivided box, ba
 (Image Textures, Light) and compared per object (and per instance) with Cycles' bake of a
 single-user, applied copy.
 
-The copy: the file as baked, with the shelves made real (each realised instance its own mesh with
+The copy: the file as baked, with the tray's geometry-node boxes made real objects (each with the
+UVs its instance shows: the mesh's UVs through the tray's region and the instance's tile), the
+shelves made real (each realised instance its own mesh with
 the UVs its instance shows: its object's region of its instancer's tile), the modifiers applied (the bake's own
 lightmap-UV modifier with them, so each applied mesh carries the UVs the viewport shows), the
 chairs' meshes made single-user and each chair's Lightmap UVs moved into its own region (scale and
@@ -89,7 +91,9 @@ def _object(name, mesh, collection=None, location=(0, 0, 0), rotation=0.0):
     return ob
 
 
-def _scatter(ob, density, size, seed=3):
+def _scatter(ob, density, size, seed=3, material=None):
+    """A Geometry Nodes modifier on ``ob``: its mesh plus ``size`` m cubes (of ``material``)
+    scattered over it, as instances."""
     ng = bpy.data.node_groups.new("Scatter", 'GeometryNodeTree')
     ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
     ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
@@ -109,7 +113,13 @@ def _scatter(ob, density, size, seed=3):
     lk.new(gin.outputs[0], dist.inputs["Mesh"])
     lk.new(dist.outputs["Points"], inst.inputs["Points"])
     lk.new(cube.outputs["Mesh"], shift.inputs["Geometry"])
-    lk.new(shift.outputs["Geometry"], inst.inputs["Instance"])
+    if material is not None:
+        setm = n.new("GeometryNodeSetMaterial")
+        setm.inputs["Material"].default_value = material
+        lk.new(shift.outputs["Geometry"], setm.inputs["Geometry"])
+        lk.new(setm.outputs["Geometry"], inst.inputs["Instance"])
+    else:
+        lk.new(shift.outputs["Geometry"], inst.inputs["Instance"])
     lk.new(gin.outputs[0], join.inputs[0])
     lk.new(inst.outputs["Instances"], join.inputs[0])
     lk.new(join.outputs[0], gout.inputs[0])
@@ -161,7 +171,7 @@ def build_office(scatter=True):
     tray = _object("Tray", _mesh("Tray", [_quad([(2.0, 1.8, 0.721), (2.8, 1.8, 0.721), (2.8, 2.2, 0.721),
                                                   (2.0, 2.2, 0.721)])], grey))
     if scatter:
-        _scatter(tray, density=60.0, size=0.08)
+        _scatter(tray, density=60.0, size=0.08, material=grey)
     roles["scattered"].append("Tray")
     # Modified objects: a bevelled and a subdivided box.
     bev = _object("Bevelled", _mesh("Bevelled", [_box((3.8, 0.6, 0.0), (4.4, 1.2, 0.6))], grey))
@@ -178,6 +188,62 @@ def build_office(scatter=True):
 
 # --- The reference: a single-user, applied copy baked by Cycles ---------------------------------------
 
+def realise_node_instances(compared):
+    """Each geometry-node instance that got a region becomes a real object '<instancer> #<index>'
+    (its mesh: the instanced mesh with the atlas UVs that instance shows, (UV x the instancer's
+    scale + offset) x the instance's tile), and the instancers lose their Geometry Nodes (the
+    user's and the bake's), so they are plain objects. compared : names, updated in place for the
+    keys '<instancer> #<index>'."""
+    from mathutils import Matrix
+    from radiosity_addon import lightmap_apply as la
+    for owner in [ob for ob in bpy.context.view_layer.objects
+                  if any(m.name == la.NODES_NAME for m in ob.modifiers)]:
+        dg = bpy.context.evaluated_depsgraph_get()
+        geometry = owner.evaluated_get(dg).evaluated_geometry()
+        points = geometry.instances_pointcloud()
+        refs = geometry.instance_references()        # kept: the mesh lives as long as they do
+        ref = refs[0].mesh
+        n = len(points.points)
+        values = {}
+        for key in (la.INST_SCALE_KEY, la.INST_OFFSET_KEY):
+            v = np.empty(n * 3, np.float32)
+            points.attributes[key].data.foreach_get("vector", v)
+            values[key] = v.reshape(n, 3)[:, :2].astype(np.float64)
+        m = np.empty(n * 16, np.float32)
+        points.attributes["instance_transform"].data.foreach_get("value", m)
+        transforms = m.reshape(n, 4, 4).transpose(0, 2, 1)
+        uv = np.empty(len(ref.loops) * 2, np.float32)
+        ref.attributes[la.UV_NAME].data.foreach_get("vector", uv)
+        uv = uv.reshape(-1, 2) * np.asarray(owner[la.SCALE_KEY][:2]) + np.asarray(owner[la.OFFSET_KEY][:2])
+        co = np.empty(len(ref.vertices) * 3, np.float32)
+        ref.vertices.foreach_get("co", co)
+        faces = [list(p.vertices) for p in ref.polygons]
+        slot_of = np.array([p.material_index for p in ref.polygons], np.int32)
+        mats = [mat for mat in ref.materials]
+        M = np.asarray(owner.matrix_world)
+        # Let go of the evaluated geometry before the scene changes (a later re-evaluation frees it).
+        del ref, refs, points, geometry
+        for k in range(n):
+            key = f"{owner.name} #{k}"
+            if key not in compared:
+                continue
+            me = bpy.data.meshes.new(key)
+            me.from_pydata([tuple(map(float, c)) for c in co.reshape(-1, 3)], [], faces)
+            for mat in mats:
+                me.materials.append(mat)
+            me.polygons.foreach_set("material_index", slot_of)
+            me.uv_layers.new(name="Lightmap", do_init=False)
+            atlas = uv * values[la.INST_SCALE_KEY][k] + values[la.INST_OFFSET_KEY][k]
+            me.attributes["Lightmap"].data.foreach_set("vector", atlas.astype(np.float32).ravel())
+            ob = bpy.data.objects.new(key, me)
+            bpy.context.scene.collection.objects.link(ob)
+            ob.matrix_world = Matrix([list(map(float, r)) for r in (M @ transforms[k])])
+            compared[compared.index(key)] = ob.name
+        for mod in [m for m in owner.modifiers if m.type == 'NODES']:
+            owner.modifiers.remove(mod)
+    bpy.context.view_layer.update()
+
+
 def realise_copy(compared, instances):
     """Turn the baked file into the reference scene (see the module docstring).
 
@@ -185,6 +251,7 @@ def realise_copy(compared, instances):
     ``'<member> (<instancer>)'`` gets the name of its realised copy). instances : those keys."""
     from radiosity_addon import lightmap_apply
     view_layer = bpy.context.view_layer
+    realise_node_instances(compared)
 
     def select(names):
         for ob in view_layer.objects:
@@ -286,8 +353,8 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="folder for the .blend files, lightmaps and figures")
     ap.add_argument("--skip-cycles", action="store_true", help="only compare with the add-on's own bake of the copy")
     ap.add_argument("--no-scatter", action="store_true",
-                    help="leave out the geometry-nodes boxes (their instances get no lightmap; the copy loses them: "
-                         "Convert to Mesh does not realise them)")
+                    help="leave out the geometry-nodes boxes on the tray (with them, each box is compared as "
+                         "'Tray #<instance index>': in the copy a real object with the UVs its instance shows)")
     args = ap.parse_args(argv)
     out = args.out or tempfile.mkdtemp(prefix="issue15-")
     os.makedirs(out, exist_ok=True)
@@ -321,10 +388,16 @@ def main(argv=None):
     layout = result.unwrap
     info = job.info
     compared = {}
+    from radiosity_addon import lightmap_apply
+    by_nodes = lightmap_apply.node_instance_oids(info)
     for oid, exp in enumerate(info.objects):
         emissive = job.scene.emission[exp.tri_start:exp.tri_end].max() > 0
         if oid in layout.object_atlas and not exp.is_light and not emissive:
-            compared[f"{exp.name} ({exp.instancer})" if exp.is_instance else exp.name] = oid
+            if oid in by_nodes:       # a geometry-node instance: '<instancer> #<instance index>'
+                gn = by_nodes[oid]
+                compared[f"{gn.instancer} #{gn.index[gn.oids.index(oid)]}"] = oid
+            else:
+                compared[f"{exp.name} ({exp.instancer})" if exp.is_instance else exp.name] = oid
     keys = list(compared)
     names_in_copy = list(keys)
     realise_copy(names_in_copy, {k for k in keys if k.endswith(")")})
@@ -353,6 +426,8 @@ def main(argv=None):
     for key in keys:
         if key.endswith(")"):
             kind_of[key] = "instances"
+        elif " #" in key:
+            kind_of[key] = "node instances"
     from core import lightmap as lm
     for name, oid in compared.items():
         copy = in_copy[name]
