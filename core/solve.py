@@ -390,22 +390,30 @@ def _gap_points(scene, caster_all, s, pts, nrm, rng, rays=16):
     """Which points (N,) lie in a gap: all ``rays`` cosine rays from each meet a surface closer
     than a quarter of the patch size (in a 1 cm gap nearly every ray does; at a room's 3-way
     corner at most 3 in 4 can, so all 16 at once happen about 1 % of the time).
-    Returns (in_gap (N,), hit, close): the triangle each of the N x rays probe rays met and
-    whether it was that close."""
+    Returns (in_gap (N,), hit, close, back): the triangle each of the N x rays probe rays met,
+    whether it was that close, and whether it met that triangle's back side."""
     from .lights import _cosine_dirs
     p = np.repeat(pts, rays, axis=0)
     n = np.repeat(nrm, rays, axis=0)
     off = 1e-5 * scene.diagonal
-    hit, dist = caster_all.intersect(p + off * n, _cosine_dirs(n, rng))
+    hit, dist, _, _, back = caster_all.intersect(p + off * n, _cosine_dirs(n, rng), barycentrics=True)
     close = (hit >= 0) & (dist < 0.25 * s.patch_size)
-    return close.reshape(-1, rays).all(axis=1), hit, close
+    return close.reshape(-1, rays).all(axis=1), hit, close, back
 
 
 def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_probe=16, rays=16):
     """Gaps in front of the regular tiles: (gap (n,) bool per tile, pairs (m, 2) of (side index,
-    triangle) where a gap point's close rays met that triangle).
+    triangle) where a gap point's close rays met that triangle, and where a gap point's close
+    rays came from that triangle to the side they met).
 
-    Probe points on every tile cast ``rays`` cosine rays each (``_gap_points``).
+    Probe points on every tile cast ``rays`` cosine rays each (``_gap_points``). A gap is mutual:
+    the side a close ray met faces the ray's triangle across the same gap, so it gets that pair
+    too. Without that, a side whose own probes all missed the gap kept no pair: on a ceiling whose
+    diagonal runs under a light 5 cm below it, the triangle holding the smaller part of the light's
+    footprint went uncut in 1 bake in 20-40 (16 probe points per 1.7 m tile, each needing all 16
+    rays close), and its straddling patches shot the gap's trapped light into the room: +2 to
+    +12 % on every wall and the floor of a furnished office. The light's back, whose points all
+    lie in the gap, finds both ceiling triangles every time.
     """
     n = len(tile_side)
     if s.patch_size <= s.element_size * 1.0001 or n == 0:
@@ -418,9 +426,18 @@ def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_pr
     tri = tris[tile_side[reps]]
     pts = meshm.bary_to_points(scene.corners[tri], uv[:, None, :])[:, 0]
     nrm = scene.normals[tri] * signs[tile_side[reps], None]
-    gap_point, hit, close = _gap_points(scene, caster_all, s, pts, nrm, rng, rays)
+    gap_point, hit, close, back = _gap_points(scene, caster_all, s, pts, nrm, rng, rays)
     close &= np.repeat(gap_point, rays)
-    pairs = np.unique(np.stack([np.repeat(tile_side[reps], rays)[close], hit[close]], 1), axis=0)
+    origin_side = np.repeat(tile_side[reps], rays)[close]
+    # Each close ray pairs its own side with the triangle it met, and the side it met (when that
+    # side is active) with the triangle it came from.
+    side_of = np.full(2 * scene.T, -1, np.int64)
+    side_of[2 * tris + (signs < 0)] = np.arange(len(tris))
+    met = side_of[2 * hit[close] + back[close]]
+    mutual = met >= 0
+    pairs = np.concatenate([np.stack([origin_side, hit[close]], 1),
+                            np.stack([met[mutual], tris[origin_side[mutual]]], 1)])
+    pairs = np.unique(pairs.reshape(-1, 2), axis=0)
     return gap_point.reshape(n, n_probe).any(axis=1), pairs
 
 
@@ -1054,7 +1071,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             lit_gap[p0:p0 + int(mesh.tile_q[t]) ** 2] = True
     in_gap |= lit_gap
     mesh.patch_gap = in_gap
-    stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal)
+    stats.n_buried = meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, scene=scene)
     stats.n_gap_split = _refine_gaps(scene, mesh, lit_gap, gap_heights, s.gap_elements, warnings=stats.warnings)
     n_before = len(mesh.elements)
     stats.n_contact_split = _refine_contacts(scene, mesh, caster_all, s.contact_levels, 2e-5 * scene.diagonal,
@@ -1063,7 +1080,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     # reach out from under the box).
     new_leaves = mesh.leaves[mesh.leaves >= n_before]
     if new_leaves.size:
-        meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves)
+        meshm.bury(mesh, caster_all, mesh_rng, 2e-5 * scene.diagonal, leaves=new_leaves, scene=scene)
         stats.n_buried = int(np.count_nonzero(~mesh.element_live[mesh.leaves]))
 
     pg.stage("meshing")
@@ -1201,7 +1218,10 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     escaped = float(np.sum(shot_pw * (1 - np.where(ffs.done, ffs.closure, 1.0))))
     B_now = E_p + aggregate(rho_l * Hl, leaves)
     unshot_pw = np.pi * float(np.sum(patches.area[:, None] * np.maximum(B_now - shot, 0)))
-    stats.energy_balance = (absorbed + escaped + unshot_pw) / max(total_power, 1e-300) - 1.0
+    # What came in: the emission, and all the lights and sky brought (``total_power`` holds only
+    # the part of it reflected, what the solver shoots; the absorbed part is in ``absorbed``).
+    came_in = total_power + np.pi * float(np.sum(A_l[:, None] * (1 - rho_l) * H_lights[leaves]))
+    stats.energy_balance = (absorbed + escaped + unshot_pw) / max(came_in, 1e-300) - 1.0
     stats.closure = float(np.sum(shot_pw * np.where(ffs.done, ffs.closure, 0.0)) / max(shot_pw.sum(), 1e-300))
     stats.form_factor_rays = int(ffs.rays)
     if not stats.converged:
