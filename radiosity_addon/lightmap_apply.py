@@ -895,26 +895,36 @@ def carry_uvs(ob, exp, layout, oid, depsgraph):
     gin, gout = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
     info = nodes.new("GeometryNodeObjectInfo")
     info.inputs["Object"].default_value = helper
-    attr = nodes.new("GeometryNodeInputNamedAttribute")
-    attr.data_type = 'FLOAT_VECTOR'
-    attr.inputs["Name"].default_value = name
-    sample = nodes.new("GeometryNodeSampleIndex")
-    sample.data_type, sample.domain = 'FLOAT_VECTOR', 'CORNER'
     index = nodes.new("GeometryNodeInputIndex")
-    store = nodes.new("GeometryNodeStoreNamedAttribute")
-    store.data_type, store.domain = 'FLOAT2', 'CORNER'
-    store.inputs["Name"].default_value = name
-    links.new(info.outputs["Geometry"], sample.inputs["Geometry"])
-    links.new(attr.outputs["Attribute"], sample.inputs["Value"])
-    links.new(index.outputs["Index"], sample.inputs["Index"])
-    links.new(gin.outputs[0], store.inputs["Geometry"])
-    links.new(sample.outputs[0], store.inputs["Value"])
+    attr, sample, store = _store_sampled(nodes, links, info, index, gin.outputs[0], name, name,
+                                         'CORNER', 'FLOAT2', 'CORNER')
     links.new(store.outputs["Geometry"], gout.inputs[0])
     for k, node in enumerate((gin, info, attr, index, sample, store, gout)):
         node.location = (200 * k, 0)
     mod = ob.modifiers.new(CARRY_NAME, 'NODES')
     mod.node_group = ng
     return name, conflicts
+
+
+def _store_sampled(nodes, links, info, index, geometry, key, name, sample_domain, data_type, domain):
+    """Nodes that store on ``geometry`` (an output socket) the attribute ``name`` (``data_type``
+    on ``domain``), each element taking the 3D vector attribute ``key`` of the Object Info
+    ``info``'s geometry at its own index (on ``sample_domain``). Returns the (Named Attribute,
+    Sample Index, Store Named Attribute) nodes."""
+    attr = nodes.new("GeometryNodeInputNamedAttribute")
+    attr.data_type = 'FLOAT_VECTOR'
+    attr.inputs["Name"].default_value = key
+    sample = nodes.new("GeometryNodeSampleIndex")
+    sample.data_type, sample.domain = 'FLOAT_VECTOR', sample_domain
+    store = nodes.new("GeometryNodeStoreNamedAttribute")
+    store.data_type, store.domain = data_type, domain
+    store.inputs["Name"].default_value = name
+    links.new(info.outputs["Geometry"], sample.inputs["Geometry"])
+    links.new(attr.outputs["Attribute"], sample.inputs["Value"])
+    links.new(index.outputs["Index"], sample.inputs["Index"])
+    links.new(geometry, store.inputs["Geometry"])
+    links.new(sample.outputs[0], store.inputs["Value"])
+    return attr, sample, store
 
 
 def remove_carry(ob):
@@ -1003,19 +1013,8 @@ def store_instance_regions(owner, gn, uv, uv_name, tiles):
     for k, (key, name, data_type, domain) in enumerate((("uv", uv_name, 'FLOAT2', 'CORNER'),
                                                        ("scale", INST_SCALE_KEY, 'FLOAT_VECTOR', 'INSTANCE'),
                                                        ("offset", INST_OFFSET_KEY, 'FLOAT_VECTOR', 'INSTANCE'))):
-        attr = nodes.new("GeometryNodeInputNamedAttribute")
-        attr.data_type = 'FLOAT_VECTOR'
-        attr.inputs["Name"].default_value = key
-        sample = nodes.new("GeometryNodeSampleIndex")
-        sample.data_type, sample.domain = 'FLOAT_VECTOR', 'POINT'
-        store = nodes.new("GeometryNodeStoreNamedAttribute")
-        store.data_type, store.domain = data_type, domain
-        store.inputs["Name"].default_value = name
-        links.new(info.outputs["Geometry"], sample.inputs["Geometry"])
-        links.new(attr.outputs["Attribute"], sample.inputs["Value"])
-        links.new(index.outputs["Index"], sample.inputs["Index"])
-        links.new(geometry, store.inputs["Geometry"])
-        links.new(sample.outputs[0], store.inputs["Value"])
+        attr, sample, store = _store_sampled(nodes, links, info, index, geometry, key, name,
+                                             'POINT', data_type, domain)
         geometry = store.outputs["Geometry"]
         for j, node in enumerate((attr, sample, store)):
             node.location = (400 + 200 * j, -250 * k)
