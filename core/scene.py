@@ -178,9 +178,13 @@ class Scene:
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned bounds (lo (3,), hi (3,)) of the valid triangles, metres."""
-        pts = self.corners[self.valid].reshape(-1, 3)
-        return pts.min(axis=0), pts.max(axis=0)
+        """Axis-aligned bounds (lo (3,), hi (3,)) of the valid triangles, metres (computed once:
+        the corners are read-only)."""
+        if getattr(self, "_bounds", None) is None:
+            pts = self.corners[self.valid].reshape(-1, 3)
+            self._bounds = (pts.min(axis=0), pts.max(axis=0))
+        lo, hi = self._bounds
+        return lo.copy(), hi.copy()
 
     @property
     def diagonal(self) -> float:
