@@ -422,9 +422,13 @@ def along_surface(caster, points, normals, offset, accept, directions=8, turn=No
     return hit
 
 
-def random_frames(normals, rng):
-    """(N, 3, 3) orthonormal frames with z = normal, randomly rotated about it (anti-aliasing)."""
-    t, b, n = np.moveaxis(fixed_frames(normals), 1, 0)
+def random_frames(normals, rng, repeat=1):
+    """(N x repeat, 3, 3) orthonormal frames with z = normal (each of ``normals`` (N, 3) repeated
+    ``repeat`` times in a row), randomly rotated about it (anti-aliasing)."""
+    frames = fixed_frames(normals)
+    if repeat != 1:
+        frames = np.repeat(frames, repeat, axis=0)
+    t, b, n = np.moveaxis(frames, 1, 0)
     phi = rng.random(len(n)) * 2 * np.pi
     cs, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
     t, b = cs * t + sn * b, -sn * t + cs * b

@@ -238,22 +238,24 @@ def _falloff(light, cos, d2):
     return np.where(outside, _cone_cosine(cos, np.minimum(R2 / d2, 1.0)) / np.maximum(d2, R2), 1.0 / R2)
 
 
-def _cosine_dirs(normals, rng):
-    """(N, 3) cosine-weighted random directions about unit ``normals`` (N, 3)."""
+def _cosine_dirs(normals, rng, repeat=1):
+    """(N x repeat, 3) cosine-weighted random directions about unit ``normals`` (N, 3), each
+    normal's ``repeat`` directions in a row (its frame is built once)."""
     from .formfactors import random_frames
-    frame = random_frames(normals, rng)
-    a, b = rng.random(len(normals)), rng.random(len(normals))
+    frame = random_frames(normals, rng, repeat)
+    a, b = rng.random(len(frame)), rng.random(len(frame))
     local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b),
                       np.sqrt(np.maximum(1 - a, 0))], 1)
     return np.einsum("nk,nkd->nd", local, frame)
 
 
-def _disk_jitter(axis, radius, n, rng):
-    """(n, 3) offsets uniformly on a disk of ``radius`` perpendicular to unit ``axis`` (n, 3)."""
+def _disk_jitter(axis, radius, n, rng, repeat=1):
+    """(n, 3) offsets uniformly on a disk of ``radius`` perpendicular to unit ``axis`` (n / repeat,
+    3), each axis's ``repeat`` offsets in a row (its frame is built once)."""
     from .formfactors import random_frames
-    frame = random_frames(axis, rng)
-    r = radius * np.sqrt(rng.random(len(axis)))
-    phi = 2 * np.pi * rng.random(len(axis))
+    frame = random_frames(axis, rng, repeat)
+    r = radius * np.sqrt(rng.random(len(frame)))
+    phi = 2 * np.pi * rng.random(len(frame))
     return r[:, None] * (np.cos(phi)[:, None] * frame[:, 0] + np.sin(phi)[:, None] * frame[:, 1])
 
 
@@ -295,10 +297,10 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
         if isinstance(light, SunLight):
             dirs = to_light[rep]
             if soft:
-                dirs = dirs + _disk_jitter(dirs, np.tan(0.5 * light.angle), len(rep), rng)
+                dirs = dirs + _disk_jitter(to_light[lit], np.tan(0.5 * light.angle), len(rep), rng, n_rays)
             dist = np.full(len(rep), far)
         else:
-            target = light.position + (_disk_jitter(to_light[rep], light.radius, len(rep), rng) if soft else 0.0)
+            target = light.position + (_disk_jitter(to_light[lit], light.radius, len(rep), rng, n_rays) if soft else 0.0)
             dirs = target - org[rep]
             dist = np.linalg.norm(dirs, axis=1) - offset
         if getattr(caster, "transparency", None) is not None:
@@ -335,7 +337,7 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
         H += value * vis[:, None]
     if scene.sky is not None and scene.sky.radiance.max() > 0:
         rep = np.repeat(np.arange(N), sky_samples)
-        dirs = _cosine_dirs(np.repeat(nx, sky_samples, axis=0), rng)
+        dirs = _cosine_dirs(nx, rng, repeat=sky_samples)
         if getattr(caster, "transparency", None) is not None:
             thr = caster.transmittance(org[rep], dirs, np.full(len(rep), far)).reshape(N, sky_samples, 3)
             H += thr.mean(axis=1) * scene.sky.radiance
