@@ -1091,6 +1091,26 @@ def _principled(tree):
     return None
 
 
+
+def _scale_offset(nodes, links, vector, attribute_type, scale_key, offset_key, labels, at, math_at):
+    """A Vector Math node giving ``vector`` (a socket) x scale + offset, the two read by Attribute
+    nodes of ``attribute_type`` ('OBJECT' or 'INSTANCER') named scale_key / offset_key; labels
+    (scale, offset, math); the attributes at ``at`` and 200 below it, the math at ``math_at``.
+    Returns (the scale Attribute node, the Vector Math node)."""
+    scale = _tag(nodes.new("ShaderNodeAttribute"), labels[0])
+    offset = _tag(nodes.new("ShaderNodeAttribute"), labels[1])
+    for node, key, dy in ((scale, scale_key, 0), (offset, offset_key, -200)):
+        node.attribute_type = attribute_type
+        node.attribute_name = key
+        node.location = (at[0], at[1] + dy)
+    fit = _tag(nodes.new("ShaderNodeVectorMath"), labels[2])
+    fit.operation = 'MULTIPLY_ADD'
+    fit.location = math_at
+    links.new(vector, fit.inputs[0])
+    links.new(scale.outputs["Vector"], fit.inputs[1])
+    links.new(offset.outputs["Vector"], fit.inputs[2])
+    return scale, fit
+
 def hook_material(mat, image, uv_name, bake_type, regions=False, instances=False):
     """Add the lightmap display nodes to ``mat`` (added nodes only, all tagged).
 
@@ -1117,35 +1137,12 @@ def hook_material(mat, image, uv_name, bake_type, regions=False, instances=False
     tex.extension = 'EXTEND'
     tex.location = (x0 + 200, y0)
     if regions:
-        scale = _tag(nodes.new("ShaderNodeAttribute"), "Region Scale")
-        scale.attribute_type = 'OBJECT'
-        scale.attribute_name = SCALE_KEY
-        scale.location = (x0, y0 - 200)
-        offset = _tag(nodes.new("ShaderNodeAttribute"), "Region Offset")
-        offset.attribute_type = 'OBJECT'
-        offset.attribute_name = OFFSET_KEY
-        offset.location = (x0, y0 - 400)
-        fit = _tag(nodes.new("ShaderNodeVectorMath"), "Region")
-        fit.operation = 'MULTIPLY_ADD'
-        fit.location = (x0 + 100, y0 - 100)
-        links.new(uvn.outputs["UV"], fit.inputs[0])
-        links.new(scale.outputs["Vector"], fit.inputs[1])
-        links.new(offset.outputs["Vector"], fit.inputs[2])
+        _, fit = _scale_offset(nodes, links, uvn.outputs["UV"], 'OBJECT', SCALE_KEY, OFFSET_KEY,
+                               ("Region Scale", "Region Offset", "Region"), (x0, y0 - 200), (x0 + 100, y0 - 100))
         if instances:
-            iscale = _tag(nodes.new("ShaderNodeAttribute"), "Instance Scale")
-            iscale.attribute_type = 'INSTANCER'
-            iscale.attribute_name = INST_SCALE_KEY
-            iscale.location = (x0 + 100, y0 - 400)
-            ioffset = _tag(nodes.new("ShaderNodeAttribute"), "Instance Offset")
-            ioffset.attribute_type = 'INSTANCER'
-            ioffset.attribute_name = INST_OFFSET_KEY
-            ioffset.location = (x0 + 100, y0 - 600)
-            tile = _tag(nodes.new("ShaderNodeVectorMath"), "Tile")
-            tile.operation = 'MULTIPLY_ADD'
-            tile.location = (x0 + 250, y0 - 300)
-            links.new(fit.outputs["Vector"], tile.inputs[0])
-            links.new(iscale.outputs["Vector"], tile.inputs[1])
-            links.new(ioffset.outputs["Vector"], tile.inputs[2])
+            iscale, tile = _scale_offset(nodes, links, fit.outputs["Vector"], 'INSTANCER', INST_SCALE_KEY,
+                                         INST_OFFSET_KEY, ("Instance Scale", "Instance Offset", "Tile"),
+                                         (x0 + 100, y0 - 400), (x0 + 250, y0 - 300))
             present = _tag(nodes.new("ShaderNodeSeparateXYZ"), "Has Instancer")
             present.location = (x0 + 250, y0 - 500)
             links.new(iscale.outputs["Vector"], present.inputs[0])

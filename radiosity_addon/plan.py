@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import bpy
 
+from .export import _visible
+
 GEOMETRY_TYPES = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}
 # Modifiers that (can) change the face corners of a mesh; the others keep the topology.
 TOPOLOGY_MODIFIERS = {'ARRAY', 'BEVEL', 'BOOLEAN', 'BUILD', 'DECIMATE', 'EDGE_SPLIT', 'MASK', 'MIRROR',
@@ -57,14 +59,6 @@ class PlanItem:
     @property
     def label(self):
         return LABELS[self.kind]
-
-
-def _visible(ob, view_layer):
-    try:
-        shown = ob.visible_get(view_layer=view_layer)
-    except (RuntimeError, TypeError):
-        shown = not ob.hide_get()
-    return shown and not ob.hide_render
 
 
 def _included(ob):
