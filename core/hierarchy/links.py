@@ -34,7 +34,8 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 FINE_LEVELS = 4        # levels below min_edge that links carrying much more than eps may split
 FINE_FACTOR = 16.0
 RECEIVER_POINTS = 4    # receiver points over which close surface pairs' form factors are averaged
-UNKNOWN_FACTOR = 0.1   # links of unknown visibility are split while they carry over this x eps
+UNKNOWN_FACTOR = 0.1   # links of unknown visibility, and cluster links near their other end, are split
+                       # while they carry over this x eps
 
 
 @dataclass
@@ -97,13 +98,13 @@ class Oracle:
         return np.clip(own, 1e-3 * self.eps, self.eps)
 
 
-def splittable(h, nodes, min_edge, err=None, eps=None, factor=FINE_FACTOR, levels=FINE_LEVELS):
+def splittable(h, nodes, min_edge, err=None, eps=None, factor=FINE_FACTOR):
     """(n,) bool: clusters, and surfaces with an edge over ``min_edge``; with ``err`` (n,), also
     surfaces down to min_edge / 2^FINE_LEVELS for links carrying over ``factor`` x ``eps`` (the
     rim of a light 1 cm under a ceiling: there a link's source straddles light and shadow)."""
     ok = (h.kind[nodes] == CLUSTER) | (h.edge[nodes] > min_edge)
     if err is not None:
-        ok |= (h.edge[nodes] > min_edge / 2 ** levels) & (err > factor * eps)
+        ok |= (h.edge[nodes] > min_edge / 2 ** FINE_LEVELS) & (err > factor * eps)
     return ok
 
 
