@@ -205,9 +205,8 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     unknown = ~fr.any(axis=1) | ~fs.any(axis=1)
     fr[unknown] = True
     fs[unknown] = True
-    order_r = np.argsort(~fr, axis=1, kind="stable")
-    order_s = np.argsort(~fs, axis=1, kind="stable")
-    cr, cs = fr.sum(axis=1)[:, None], fs.sum(axis=1)[:, None]
+    order_r, cr = _facing_first(fr)
+    order_s, cs = _facing_first(fs)
     # Sample pairs of a link: rotated per link through its facing samples at both ends.
     t = np.arange(R)[None, :]
     rot = ((r * 7919 + s * 104729) % (K * K))[:, None]
@@ -215,10 +214,12 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     j_rank = (rot // K + 3 * t + t // cr) % cs
     use = t < rays[:, None]
     li = np.repeat(np.arange(n), R)[use.reshape(-1)]
-    pi_ = np.take_along_axis(order_r, i_rank, axis=1)[use]
-    pj = np.take_along_axis(order_s, j_rank, axis=1)[use]
-    p, q = h.samples[r[li], pi_], h.samples[s[li], pj]
-    npn, nq = h.sample_normal[r[li], pi_], h.sample_normal[s[li], pj]
+    # Rows of the flattened (N K, 3) sample arrays.
+    ip = r[li] * K + np.take_along_axis(order_r, i_rank, axis=1)[use]
+    jq = s[li] * K + np.take_along_axis(order_s, j_rank, axis=1)[use]
+    pts, nrms = h.samples.reshape(-1, 3), h.sample_normal.reshape(-1, 3)
+    p, q = pts[ip], pts[jq]
+    npn, nq = nrms[ip], nrms[jq]
     v = q - p
     # Step both ends off their surfaces, towards each other.
     p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
@@ -227,7 +228,7 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     u = v / np.maximum(np.linalg.norm(v, axis=1), 1e-300)[:, None]
     wt = np.maximum(np.einsum("ij,ij->i", npn, u), 0.0) * np.maximum(-np.einsum("ij,ij->i", nq, u), 0.0)
     w_sum = np.bincount(li, wt, minlength=n)
-    lit = ~blocked if src_weight is None else ~blocked * src_weight[s[li], pj]
+    lit = ~blocked if src_weight is None else ~blocked * src_weight.reshape(-1)[jq]
     free_w = np.bincount(li, wt * lit, minlength=n)
     free = np.bincount(li, lit, minlength=n)
     # Where no sampled pair faces each other, the plain fraction of free rays; where every ray
@@ -242,9 +243,21 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
 def _facing(h, nodes, d):
     """(n, K) bool: samples of ``nodes`` whose side faces direction d (n, 3); every sample of a
     surface node (one plane: the per-ray weights sort out a source partly behind it)."""
-    f = np.einsum("nkd,nd->nk", h.sample_normal[nodes], d) > 0
-    f[h.kind[nodes] == SURFACE] = True
+    f = np.ones((len(nodes), K_SAMPLES), bool)
+    cl = np.flatnonzero(h.kind[nodes] != SURFACE)
+    if cl.size:
+        f[cl] = np.einsum("nkd,nd->nk", h.sample_normal[nodes[cl]], d[cl]) > 0
     return f
+
+
+def _facing_first(f):
+    """(order (n, K), count (n, 1)): each row's sample indices with the facing ones (f (n, K)
+    bool) first, in their order, and how many face."""
+    order = np.broadcast_to(np.arange(K_SAMPLES), f.shape).copy()
+    some = np.flatnonzero(~f.all(axis=1))
+    if some.size:
+        order[some] = np.argsort(~f[some], axis=1, kind="stable")
+    return order, f.sum(axis=1)[:, None]
 
 
 def sample_weights(h, B_lum_at):

@@ -2,7 +2,9 @@
 
 A sweep, given every surface node's radiance B (N, C):
   * source terms X (L, C): B_s for a surface source; for a cluster source its radiant intensity
-    towards the receiver, I_s(-w) = M_s . basis(-w) (``links.radiance_moments``), clamped at 0;
+    towards the receiver, I_s(-w): the sum of its radiance moments M_s (``links.radiance_moments``)
+    dotted with -w over the orientation bins whose vector area faces -w (fixed per link by the
+    geometry, so the sweep is one product per link), clamped at 0;
   * gather: a surface receiver adds k X to its H (H = irradiance / pi); a cluster receiver adds
     k X basis(w) to its binned form Q (N, 18, C) of incoming light (``tree.basis``);
   * push, top down: a cluster's Q goes to its children; a surface under a cluster takes Q at its
@@ -17,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .links import radiance_moments
-from .tree import CLUSTER, N_MOMENTS, SURFACE, bin_of, evaluate
+from .tree import CLUSTER, N_BINS, N_MOMENTS, SURFACE, bin_of, evaluate
 
 
 class PushPull:
@@ -42,7 +44,14 @@ class PushPull:
         self.leaves = h.leaves()
         self.is_leaf = np.zeros(self.N, bool)
         self.is_leaf[self.leaves] = True
-        self.any_cluster_src = bool(np.any(~self.surf_src))
+        # Cluster sources: I_s(-w) = D . M_s, D (l, 18) holding -w in each bin whose vector area
+        # faces it (``tree.evaluate`` with the bins' signs taken from the geometry).
+        cs = np.flatnonzero(~self.surf_src)
+        self._cs = cs
+        wn = -links.w[cs]
+        faces = np.einsum("nbd,nd->nb", h.moments[src[cs]].reshape(-1, N_BINS, 3), wn) > 0
+        self._cs_dir = (faces[:, :, None] * wn[:, None, :]).reshape(-1, N_MOMENTS)
+        self.any_cluster_src = bool(cs.size)
         # Per-leaf factor on the gathered light (``normalise``); 1 until set.
         self.leaf_scale = np.ones(len(self.leaves))
 
@@ -69,9 +78,9 @@ class PushPull:
         C = B.shape[1]
         X = B[L.src].copy()
         if self.any_cluster_src:
-            cs = np.flatnonzero(~self.surf_src)
+            cs = self._cs
             M = radiance_moments(h, B)
-            X[cs] = np.maximum(evaluate(M[L.src[cs]], -L.w[cs]), 0.0)
+            X[cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, M[L.src[cs]]), 0.0)
         KX = X * L.k[:, None]
         H_own = np.zeros((self.N, C))
         sr, cr = self._sr, self._cr
