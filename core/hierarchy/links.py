@@ -33,7 +33,6 @@ from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magni
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 FINE_LEVELS = 4        # levels below min_edge that links carrying much more than eps may split
 FINE_FACTOR = 16.0
-RECEIVER_POINTS = 4    # receiver points over which close surface pairs' form factors are averaged
 UNKNOWN_FACTOR = 0.1   # links of unknown visibility, and cluster links near their other end, are split
                        # while they carry over this x eps
 
@@ -294,7 +293,8 @@ def kernel(h, r, s, w, dist, V, near):
     # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
     exact = np.flatnonzero(both & (near | close_pair(h, r, s, dist)))
     if exact.size:
-        k[exact] = V[exact] * point_factors(h, r[exact], s[exact]).mean(axis=1)
+        pts = np.einsum("pk,nkd->npd", _RULE_BARY, h.vertices[r[exact]])
+        k[exact] = V[exact] * (point_factors(h, r[exact], s[exact], pts) @ _RULE_WEIGHTS)
     return k
 
 
@@ -304,18 +304,25 @@ def close_pair(h, r, s, dist):
     return dist < 3.0 * (h.radius[s] + h.radius[r])
 
 
+# The symmetric 6-point rule of degree 4 over a triangle (Dunavant 1985), positive weights: close
+# pairs' form factors are averaged over the receiver with it. (Points skewed towards one corner
+# gave the sun room's close pairs 2.4 % less than 16 random points per receiver; this rule 0.5 %.)
+_RULE_A, _RULE_B = 0.445948490915965, 0.091576213509771
+_RULE_BARY = np.array([[1 - 2 * _RULE_A, _RULE_A, _RULE_A], [_RULE_A, 1 - 2 * _RULE_A, _RULE_A],
+                       [_RULE_A, _RULE_A, 1 - 2 * _RULE_A], [1 - 2 * _RULE_B, _RULE_B, _RULE_B],
+                       [_RULE_B, 1 - 2 * _RULE_B, _RULE_B], [_RULE_B, _RULE_B, 1 - 2 * _RULE_B]])
+_RULE_WEIGHTS = np.array([0.223381589678011] * 3 + [0.109951743655322] * 3)
+
 # Barycentric weights of the points where a close pair's light is compared across the receiver:
 # the centre, the edge midpoints and the corners (a little inside), where it is most unlike.
 _SPREAD_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5],
                          [0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.05, 0.05, 0.9]])
 
 
-def point_factors(h, r, s, pts=None):
-    """(n, P) Lambert's exact form factor from P points of surface receivers r (n,) to surface
-    sources s (n,), unoccluded; zero at points behind the source (a side radiates only to its
-    front). The points pts (n, P, 3) are by default the first RECEIVER_POINTS stored samples."""
-    if pts is None:
-        pts = h.samples[r][:, :RECEIVER_POINTS]                        # (n, P, 3)
+def point_factors(h, r, s, pts):
+    """(n, P) Lambert's exact form factor from points pts (n, P, 3) of surface receivers r (n,)
+    to surface sources s (n,), unoccluded; zero at points behind the source (a side radiates
+    only to its front)."""
     P = pts.shape[1]
     rel = h.vertices[s][:, None, :, :] - pts[:, :, None, :]             # (n, P, 3, 3)
     nrm = np.repeat(h.normal[r], P, axis=0)

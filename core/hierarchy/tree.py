@@ -303,10 +303,23 @@ def _draw(p, K, rng):
 
 
 def _sample_pattern(K):
-    """(K, 3) barycentric weights of K stratified, fixed points inside a triangle."""
+    """(K, 3) barycentric weights of K stratified, fixed points inside a triangle, ordered so
+    that the first K / 2 are spread over it with their mean near the centroid (a node's direct
+    light and probe rays use the first few: in stratum order they leaned towards one corner)."""
+    from itertools import combinations
+
     from ..formfactors import square_to_triangle, stratified_pattern
     uv = square_to_triangle(stratified_pattern(K))
-    return np.concatenate([1.0 - uv.sum(axis=1, keepdims=True), uv], axis=1)
+    bary = np.concatenate([1.0 - uv.sum(axis=1, keepdims=True), uv], axis=1)
+
+    def lean(c):
+        # Distance of the subset's mean from the centroid, less a fifth of its closest pair's distance.
+        pts = bary[list(c)]
+        close = min(np.linalg.norm(pts[i] - pts[j]) for i, j in combinations(range(len(c)), 2))
+        return np.abs(pts.mean(axis=0) - 1.0 / 3.0).sum() - 0.2 * close
+
+    first = list(min(combinations(range(K), K // 2), key=lean))
+    return bary[first + [i for i in range(K) if i not in first]]
 
 
 _SAMPLE_BARY = _sample_pattern(K_SAMPLES)
