@@ -25,7 +25,13 @@ from .reconstruct import corner_values, weld_corners
 from .scene import InputError, Scene
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
-METHODS = ("shooting", "gauss_seidel", "jacobi", "direct", "hierarchical")
+METHODS = ("auto", "shooting", "gauss_seidel", "jacobi", "direct", "hierarchical")
+# method='auto' takes the hierarchical solver where the two-level mesh would hold more element x
+# patch pairs than this (or not fit the memory budget), else shooting. Measured on the bench
+# (docs/benchmarks.md, docs/scale_hierarchical.md): the computer room (21-53 M pairs) is more
+# accurate and as fast two-level; the 2 x 2 office (305 M at PREVIEW) bakes twice as fast
+# hierarchically at about the same error against Cycles, and from 4 x 4 the two-level mesh is refused.
+AUTO_PAIRS = 150e6
 # Coplanar merging traces outlines in Python; beyond this many triangles it is skipped.
 _MERGE_MAX_TRIANGLES = 200_000
 
@@ -39,7 +45,9 @@ class Settings:
     """Everything a solve can be asked to do. Lengths in metres; None means "derive from the scene".
 
     method : 'shooting' (default) | 'gauss_seidel' | 'jacobi' | 'direct' | 'hierarchical'
-    (hierarchical radiosity with clustering, ``core.hierarchy``: links instead of a matrix).
+    (hierarchical radiosity with clustering, ``core.hierarchy``: links instead of a matrix) |
+    'auto' (hierarchical where the two-level mesh would be large, ``AUTO_PAIRS``, else shooting;
+    ``validated`` resolves it and ``Stats.method`` says which ran).
     element_size : target element edge, m (None: scene diagonal / 25).
     patch_size : target shooting-patch edge, m (None: 4 x element_size).
     tolerance : stop when unshot (or residual) power <= tolerance x emitted power (1e-3 typical).
@@ -188,13 +196,19 @@ class Settings:
         for name in ("rays_per_ff", "emitter_rays", "max_iterations", "hemicube_resolution"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: expected an integer >= 1, got {getattr(self, name)!r}")
-        return replace(self, element_size=float(es), patch_size=float(ps))
+        out = replace(self, element_size=float(es), patch_size=float(ps))
+        if out.method == "auto":
+            two = estimate(scene, replace(out, method="shooting"))
+            large = two["elements"] * two["patches"] > AUTO_PAIRS or two["bytes"] > out.memory_budget
+            out = replace(out, method="hierarchical" if large else "shooting")
+        return out
 
 
 @dataclass
 class Stats:
     """What a solve did: counts, convergence, seconds per stage, rays, energy bookkeeping."""
 
+    method: str = ""
     iterations: int = 0
     converged: bool = False
     residual: float = 0.0
@@ -227,7 +241,8 @@ class Stats:
 
     def summary(self) -> str:
         """One paragraph a user can read."""
-        s = (f"{self.n_elements} elements, {self.n_patches} patches, {self.iterations} iterations, "
+        s = (f"{self.method + ': ' if self.method else ''}"
+             f"{self.n_elements} elements, {self.n_patches} patches, {self.iterations} iterations, "
              f"{'converged' if self.converged else 'NOT converged'} (residual {self.residual:.2e}), "
              f"{self.rays_cast / 1e6:.2f} M rays, "
              + ", ".join(f"{k} {v:.2f} s" for k, v in self.seconds.items()))
@@ -1009,7 +1024,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     s = (settings or Settings()).validated(scene)
     pg = _Progress(progress, cancel)
     t_start = time.perf_counter()
-    stats = Stats(n_degenerate=scene.n_degenerate)
+    stats = Stats(method=s.method, n_degenerate=scene.n_degenerate)
     if scene.n_degenerate:
         stats.warnings.append(f"{scene.n_degenerate} degenerate (zero-area) triangles were skipped")
     if not scene.has_light:

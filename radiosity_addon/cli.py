@@ -45,7 +45,7 @@ import traceback
 
 import bpy
 
-from .properties import BAKE_TYPE_ITEMS, QUALITY_ITEMS, TARGET_ITEMS, VERTEX_MODE_ITEMS
+from .properties import BAKE_TYPE_ITEMS, QUALITY_ITEMS, SOLVER_ITEMS, TARGET_ITEMS, VERTEX_MODE_ITEMS
 
 _handle = None
 
@@ -66,6 +66,8 @@ def build_parser():
                                              "(default: overwrite each input)")
     bake.add_argument("--target", choices=_names(TARGET_ITEMS))
     bake.add_argument("--quality", choices=_names(QUALITY_ITEMS))
+    bake.add_argument("--solver", choices=_names(SOLVER_ITEMS),
+                      help="AUTO (default: by the scene's size), TWO_LEVEL or HIERARCHICAL")
     bake.add_argument("--bake-type", choices=_names(BAKE_TYPE_ITEMS))
     bake.add_argument("--vertex-mode", choices=_names(VERTEX_MODE_ITEMS))
     bake.add_argument("--element-size", type=float, help="largest element edge in metres (0: automatic)")
@@ -146,7 +148,7 @@ def _output_paths(files, output):
 
 def _apply_options(scene, args):
     props = scene.radiosity
-    for name in ("target", "quality", "bake_type", "vertex_mode", "element_size", "output_dir",
+    for name in ("target", "quality", "solver", "bake_type", "vertex_mode", "element_size", "output_dir",
                  "texels_per_meter"):
         value = getattr(args, name)
         if value is not None:

@@ -186,6 +186,14 @@ def _too_large(core, scene, settings, resolved, est):
     """The refusal of a solve over the memory budget, saying what to change: the element size that
     would fit, or, when not even one element and one patch per triangle side fits, the triangles."""
     budget = settings.memory_budget
+    if resolved.method == "hierarchical":
+        rows = scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0))
+        return (f"Too many links for the hierarchical solver: about {est.get('nodes', 0):,} nodes and "
+                f"{est.get('links', 0):,} links would need {est['bytes'] / 2 ** 30:,.1f} GB (limit "
+                f"{budget / 2 ** 30:.1f} GB). The scene has {int(np.count_nonzero(rows)):,} triangles that receive "
+                f"or emit light; reduce them (a Decimate modifier, simpler stand-ins for detailed objects) or "
+                f"turn off 'Receives Light' on detailed objects (they still cast shadows)")
+    switch = " or set Solver to Automatic or Hierarchical (memory grows with the scene, not its square)"
 
     def estimate_at(size):
         trial = dataclasses.replace(settings, element_size=size,
@@ -204,8 +212,8 @@ def _too_large(core, scene, settings, resolved, est):
                 f"({sides:,} sides), and every side needs at least one element and one patch, so no Element "
                 f"Size fits: even the coarsest would need {floor / 2 ** 30:,.0f} GB; about {fits:,} sides fit. "
                 f"Reduce the triangle count (a Decimate modifier, simpler stand-ins for detailed objects), turn "
-                f"off 'Receives Light' on detailed objects (they still cast shadows), or turn off 'Two-Sided' "
-                f"where only one side is seen")
+                f"off 'Receives Light' on detailed objects (they still cast shadows), turn off 'Two-Sided' "
+                f"where only one side is seen,{switch}")
     # Bisect (in log size) for the smallest element size that fits; estimates are cheap here
     # (scenes this small in triangles).
     lo, hi = resolved.element_size, coarsest
@@ -216,8 +224,8 @@ def _too_large(core, scene, settings, resolved, est):
         lo, hi = (lo, mid) if estimate_at(mid) <= budget else (mid, hi)
     digits = 10 ** (math.floor(math.log10(hi)) - 1)
     fit = math.ceil(hi / digits) * digits               # two significant digits, rounded up
-    return (f"{head} Raise Element Size to about {fit:.2g} m (now {resolved.element_size:.3g} m) or choose a "
-            f"lower Quality")
+    return (f"{head} Raise Element Size to about {fit:.2g} m (now {resolved.element_size:.3g} m), choose a "
+            f"lower Quality,{switch}")
 
 
 def run_solve(job, progress=None, cancel=None):

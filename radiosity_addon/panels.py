@@ -29,6 +29,7 @@ class RADIOSITY_PT_bake(bpy.types.Panel):
         col.prop(props, "bake_type")
         col.separator()
         col.prop(props, "quality")
+        col.prop(props, "solver")
         col.prop(props, "element_size")
         col.prop(props, "tolerance")
 

@@ -19,6 +19,18 @@ QUALITY_ITEMS = (
     ('PRODUCTION', "Production", "Elements of diagonal / 40, the most rays, for final lightmaps; slowest"),
 )
 
+SOLVER_ITEMS = (
+    ('AUTO', "Automatic", "Two-level radiosity on rooms, hierarchical radiosity where the two-level mesh would "
+                          "be large (over about 150 M element x patch pairs, or over the memory budget): what "
+                          "bakes fastest at the preset's accuracy"),
+    ('TWO_LEVEL', "Two-Level", "Patches shoot to elements (progressive refinement): the most accurate on rooms "
+                               "of up to a few thousand triangles; memory grows as elements x patches"),
+    ('HIERARCHICAL', "Hierarchical", "Hierarchical radiosity with clustering: links between groups of objects "
+                                     "and pieces of surfaces, memory and time grow with the scene, not its "
+                                     "square; for large scenes (tens of thousands of triangles and more)"),
+)
+SOLVER_METHODS = {'AUTO': "auto", 'TWO_LEVEL': "shooting", 'HIERARCHICAL': "hierarchical"}
+
 TARGET_ITEMS = (
     ('IMAGE_TEXTURES', "Image Textures", "Bake into lightmap images (one EXR per object or a shared atlas) "
                                          "shown through a \"Lightmap\" UV map"),
@@ -58,6 +70,10 @@ class RadiositySceneSettings(bpy.types.PropertyGroup):
         name="Tolerance", default=0.0, min=0.0, max=0.5, precision=4, step=0.01,
         description="Stop when the unshot or residual light falls below this fraction of the emitted light "
                     "(unitless); 0 uses the quality preset's value. Range 0 to 0.5; typical 0.001")
+    solver: EnumProperty(
+        name="Solver", items=SOLVER_ITEMS, default='AUTO',
+        description="How the light exchange is solved; Automatic picks by the scene's size (the bake report "
+                    "says which ran)")
     target: EnumProperty(
         name="Target", items=TARGET_ITEMS, default='IMAGE_TEXTURES',
         description="Where the result goes, in Cycles' bake vocabulary: lightmap images or color attributes "
@@ -160,7 +176,7 @@ def solver_settings(props, core):
 
     ``core`` is the core package (passed in so this module stays importable without it).
     """
-    settings = core.Settings.from_quality(props.quality)
+    settings = core.Settings.from_quality(props.quality, method=SOLVER_METHODS[props.solver])
     # Set the overrides on the preset's instance (not dataclasses.replace) so that the preset's
     # derived fields survive.
     if props.element_size > 0.0:

@@ -75,6 +75,8 @@ def main(argv=None):
     ap.add_argument("--ref", default=str(REF), help="reference .npz (default: the cached one)")
     ap.add_argument("--quality", default=None, help="core.Settings.from_quality preset (default: core.Settings())")
     ap.add_argument("--method", default=None, help="core.Settings method (default: the preset's)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a core.Settings field on top of the preset (repeatable), e.g. link_tolerance=3e-4")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     import core
@@ -83,7 +85,12 @@ def main(argv=None):
     ref, meta = load_reference(args.ref)
     scene, names = samples.cornell_box_scene()
     extra_s = {} if args.method is None else dict(method=args.method)
-    settings = core.Settings.from_quality(args.quality or "MEDIUM", **extra_s) if (args.quality or args.method) else None
+    for kv in args.set:
+        key, _, value = kv.partition("=")
+        if not hasattr(core.Settings(), key):
+            raise SystemExit(f"--set {kv}: core.Settings has no field {key!r}")
+        extra_s[key] = type(getattr(core.Settings(), key))(value)
+    settings = core.Settings.from_quality(args.quality or "MEDIUM", **extra_s) if (args.quality or extra_s) else None
     t0 = time.perf_counter()
     sol = core.solve(scene, settings)
     t1 = time.perf_counter()

@@ -206,8 +206,32 @@ def test_refuses_without_light(sample):
 
 
 def test_refuses_huge_element_count_with_estimate(sample):
-    sample("cornell_box", element_size=0.002)
+    sample("cornell_box", element_size=0.002, solver='TWO_LEVEL')
     refused(r"Too many elements: about [\d,]+ elements .* GB")
+
+
+def test_auto_solver_takes_the_hierarchy_where_the_two_level_mesh_is_large(sample):
+    """Solver Automatic (the default): the Cornell box as it is solves two-level; at 2 mm elements
+    (far over the two-level budget) the hierarchical solver takes it instead of a refusal, and the
+    report says which; over the hierarchy's own budget the refusal says so."""
+    import dataclasses
+
+    import core
+    from radiosity_addon import operators
+    sample("cornell_box")
+    assert bpy.context.scene.radiosity.solver == 'AUTO'
+    report = {}
+    job = operators.prepare(bpy.context, report=report)
+    assert report["settings"]["method"] == "shooting" and job.estimate["patches"] > 0
+    bpy.context.scene.radiosity.element_size = 0.002
+    report = {}
+    job = operators.prepare(bpy.context, report=report)
+    assert report["settings"]["method"] == "hierarchical"
+    two = core.estimate(job.scene, dataclasses.replace(job.settings, method="shooting"))
+    assert two["bytes"] > job.settings.memory_budget      # the two-level mesh would be refused
+    assert job.estimate["bytes"] <= job.settings.memory_budget
+    with pytest.raises(operators.BakeError, match=r"Too many links for the hierarchical solver: .* GB"):
+        operators.prepare(bpy.context, overrides=dict(memory_budget=1000))
 
 
 def test_unsaved_file_with_relative_output_folder_is_not_refused_for_it(addon):

@@ -138,7 +138,7 @@ def test_cli_set_reaches_the_solver_and_stats_line(addon, cornell_copy, tmp_path
 def test_cli_refusal_is_a_stats_record(addon, cornell_copy, tmp_path, capfd):
     from radiosity_addon import cli
     code = cli.cli_command(["bake", str(cornell_copy), "--output", str(tmp_path / "o.blend"), *FAST,
-                            "--set", "memory_budget=1000"])
+                            "--solver", "TWO_LEVEL", "--set", "memory_budget=1000"])
     assert code == 1
     (rec,) = stats_lines(capfd.readouterr().out)
     assert not rec["ok"] and rec["message"].startswith("Too many elements")

@@ -225,7 +225,10 @@ def big_scene_worker(folder):
     base = _maxrss_mib()
     for target in ("VERTEX_COLORS", "IMAGE_TEXTURES"):
         props = bpy.context.scene.radiosity
+        # The two-level solver: no element size fits it (the automatic choice would take the
+        # hierarchical one, whose own refusal test_auto_solver_takes_the_hierarchy_for_large_scenes checks).
         props.target, props.element_size, props.output_dir = target, 0.001, str(folder / "maps")
+        props.solver = 'TWO_LEVEL'
         before = full_state(folder / "maps")
         t0 = time.perf_counter()
         try:
@@ -238,7 +241,7 @@ def big_scene_worker(folder):
     blend_hash = hashlib.sha256(blend.read_bytes()).hexdigest()
     t0 = time.perf_counter()
     code = cli.cli_command(["bake", str(blend), "--output", str(folder / "out.blend"), "--element-size", "0.001",
-                            "--target", "VERTEX_COLORS"])
+                            "--target", "VERTEX_COLORS", "--solver", "TWO_LEVEL"])
     out["cli"] = dict(code=code, seconds=time.perf_counter() - t0, growth_mib=_maxrss_mib() - base,
                       saved=(folder / "out.blend").exists(),
                       input_unchanged=hashlib.sha256(blend.read_bytes()).hexdigest() == blend_hash)
@@ -288,6 +291,7 @@ def test_too_fine_elements_suggest_an_element_size_that_fits(addon):
     _lamp((0, 0), 0.5, 2.0)
     props = bpy.context.scene.radiosity
     props.target, props.quality, props.element_size = 'VERTEX_COLORS', 'PREVIEW', 0.001
+    props.solver = 'TWO_LEVEL'
     before = full_state()
     with pytest.raises(operators.BakeError, match=r"Too many elements: about [\d,]+ elements .* GB") as info:
         operators.bake(bpy.context)

@@ -150,3 +150,22 @@ def test_input_error_is_a_value_error_and_settings_are_checked():
         core.solve(scene, core.Settings(method="magic"))
     with pytest.raises(core.InputError, match="element_size"):
         core.solve(scene, core.Settings(element_size=-1.0))
+
+
+def test_auto_method_picks_by_the_two_level_mesh_size():
+    # method='auto': two-level shooting where its element x patch pairs are few, the hierarchy
+    # where they would exceed AUTO_PAIRS (or the budget); Stats.method says which ran.
+    from core.solve import AUTO_PAIRS
+    scene, _ = core.samples.cornell_box_scene()
+    small = core.Settings.from_quality("PREVIEW", method="auto")
+    assert small.validated(scene).method == "shooting"
+    two = core.estimate(scene, core.Settings.from_quality("PREVIEW"))
+    assert two["elements"] * two["patches"] < AUTO_PAIRS
+    fine = core.Settings.from_quality("PREVIEW", method="auto", element_size=0.01)
+    two_fine = core.estimate(scene, core.Settings.from_quality("PREVIEW", element_size=0.01))
+    assert two_fine["elements"] * two_fine["patches"] > AUTO_PAIRS
+    assert fine.validated(scene).method == "hierarchical"
+    assert core.estimate(scene, fine) == core.estimate(scene, core.Settings.from_quality(
+        "PREVIEW", method="hierarchical", element_size=0.01))
+    sol = core.solve(scene, small)
+    assert sol.stats.method == "shooting" and sol.stats.summary().startswith("shooting: ")
