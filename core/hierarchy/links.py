@@ -293,8 +293,7 @@ def kernel(h, r, s, w, dist, V, near):
     # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
     exact = np.flatnonzero(both & (near | close_pair(h, r, s, dist)))
     if exact.size:
-        pts = np.einsum("pk,nkd->npd", _RULE_BARY, h.vertices[r[exact]])
-        k[exact] = V[exact] * (point_factors(h, r[exact], s[exact], pts) @ _RULE_WEIGHTS)
+        k[exact] = V[exact] * close_factor(h, r[exact], s[exact])
     return k
 
 
@@ -312,6 +311,38 @@ _RULE_BARY = np.array([[1 - 2 * _RULE_A, _RULE_A, _RULE_A], [_RULE_A, 1 - 2 * _R
                        [_RULE_A, _RULE_A, 1 - 2 * _RULE_A], [1 - 2 * _RULE_B, _RULE_B, _RULE_B],
                        [_RULE_B, 1 - 2 * _RULE_B, _RULE_B], [_RULE_B, _RULE_B, 1 - 2 * _RULE_B]])
 _RULE_WEIGHTS = np.array([0.223381589678011] * 3 + [0.109951743655322] * 3)
+
+STEEP_FACTOR = 0.1     # a close pair's form factor differing by this much across the receiver's rule
+                       # points is integrated over FINE_POINTS sub-triangles instead
+
+
+def _sub_centroids(levels):
+    """(4^levels, 3) barycentrics of the centroids of a triangle's midpoint subdivision."""
+    tris = np.eye(3)[None]
+    for _ in range(levels):
+        a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        tris = np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    return tris.mean(axis=1)
+
+
+_FINE_BARY = _sub_centroids(3)      # 64 points: the midpoint rule over equal sub-triangles
+
+
+def close_factor(h, r, s):
+    """(n,) form factor from surface receivers r (n,) to surface sources s (n,), unoccluded,
+    averaged over the receiver: the 6-point rule, or where the point form factor changes much
+    across the receiver (a source 1 cm away whose edge crosses it: nearly a step) the mean over
+    64 equal sub-triangles (a 0.16 m ceiling piece half over the back of a light 1 cm below it
+    got 0.15 or 1.2 from the rule, against 0.5)."""
+    F = point_factors(h, r, s, np.einsum("pk,nkd->npd", _RULE_BARY, h.vertices[r]))
+    k = F @ _RULE_WEIGHTS
+    steep = np.flatnonzero(F.max(axis=1) - F.min(axis=1) > STEEP_FACTOR)
+    if steep.size:
+        pts = np.einsum("pk,nkd->npd", _FINE_BARY, h.vertices[r[steep]])
+        k[steep] = point_factors(h, r[steep], s[steep], pts).mean(axis=1)
+    return k
+
 
 # Barycentric weights of the points where a close pair's light is compared across the receiver:
 # the centre, the edge midpoints and the corners (a little inside), where it is most unlike.
