@@ -3,7 +3,8 @@
 In a real Blender with the extension enabled (``bpy.utils.register_cli_command``)::
 
     blender -c radiosity bake a.blend b.blend [--output OUT] [--target VERTEX_COLORS]
-                              [--quality PREVIEW] [--bake-type LIGHT] [--vertex-mode ELEMENT_MESH]
+                              [--quality PREVIEW] [--solver AUTO] [--bake-type LIGHT]
+                              [--vertex-mode ELEMENT_MESH]
                               [--element-size 0.25] [--output-dir DIR] [--texels-per-meter 32]
                               [--scene NAME] [--set KEY=VALUE ...]
 
@@ -26,7 +27,7 @@ rays_per_ff=8``); an unknown field is a command-line error that lists the valid 
 For each file, one machine-readable line goes to stdout, also for a refusal or a failure:
 ``RADIOSITY_STATS {json}`` with file, ok, message, seconds (total, and per stage: export, the
 core's stages as ``core.Stats.seconds`` names them, core, lightmaps, write, save), triangles,
-objects, estimate (what ``core.estimate`` predicted), settings (resolved element and patch size),
+objects, estimate (what ``core.estimate`` predicted), settings (the method that ran, resolved element and patch size),
 stats (every count of ``core.Stats``) and lightmaps (texels, images, pixels). Keys a stage did
 not reach are absent.
 

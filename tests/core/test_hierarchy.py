@@ -189,3 +189,45 @@ def test_links_carry_what_rays_see_among_furniture():
         m = np.isin(oid, [names.index(n) for n in members])
         ratio[g] = float(np.sum(A[m] * H_links[m]) / np.sum(A[m] * H_rays[m]))
     assert abs(ratio["room"] - 1) < 0.05 and abs(ratio["furniture"] - 1) < 0.12, ratio   # measured 0.995, 0.94
+
+
+def test_point_gather_gives_what_rays_see_at_points_near_a_box():
+    # The lightmap's final gather (gather.PointGather): at points of the Cornell floor and walls,
+    # many of them near the boxes, the light gathered from the links of the leaf under each point
+    # against rays from the same points into the same solved leaf radiance. The leaf's
+    # interpolated value is the mean over its area; the gather answers at the point.
+    from core.hierarchy.solution import locate_leaf
+    from core.lights import _cosine_dirs
+    scene, names = core.samples.cornell_box_scene()
+    sol = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical"))
+    h = sol.hierarchy
+    B_refl = (sol.element_radiance - sol.element_emission) @ LUMA
+    rng = np.random.default_rng(2)
+    rows = np.flatnonzero(np.isin(scene.object_id, [names.index(n) for n in ("Floor", "BackWall", "LeftWall")]))
+    pick = rows[rng.integers(0, len(rows), 400)]
+    r1, r2 = rng.random((2, len(pick)))
+    s1 = np.sqrt(r1)
+    uv = np.stack([s1 * (1 - r2), s1 * r2], axis=1)
+    x = np.einsum("nk,nkd->nd", np.concatenate([1 - uv.sum(1, keepdims=True), uv], axis=1), scene.corners[pick])
+    nx = scene.normals[pick]
+    gathered = sol.gathered_indirect(x, nx) @ LUMA
+    R = 512
+    xs, ns = np.repeat(x, R, axis=0), np.repeat(nx, R, axis=0)
+    hit, _, u, v, back = sol._caster_all.intersect(xs + sol._offset * ns, _cosine_dirs(ns, rng), barycentrics=True)
+    node = np.full(len(hit), -1)
+    ok = hit >= 0
+    node[ok] = sol._root_of[2 * hit[ok] + back[ok]]
+    good = np.flatnonzero(node >= 0)
+    leaf, _ = locate_leaf(h, node[good], u[good], v[good])
+    val = np.zeros(len(hit))
+    val[good] = B_refl[sol._leaf_pos[leaf]]
+    rays = val.reshape(-1, R).mean(axis=1)
+    # Per point within the rays' own noise and the links' error; on average within 3 %.
+    assert abs(gathered.sum() / rays.sum() - 1) < 0.03, (gathered.sum(), rays.sum())
+    rel = np.abs(gathered - rays) / np.maximum(rays, 1e-9)
+    interp = core.incoming_at(sol, x, nx, part="indirect", triangles=pick, uv=uv) @ LUMA
+    rel_interp = np.abs(interp - rays) / np.maximum(rays, 1e-9)
+    # Measured: median 8.5 % (interpolated 11.3 %), 90th percentile 28 % (38 %); the rays' own
+    # noise is a few per cent.
+    assert np.median(rel) < 0.1 and np.median(rel) < 0.9 * np.median(rel_interp), (np.median(rel), np.median(rel_interp))
+    assert np.percentile(rel, 90) < 0.9 * np.percentile(rel_interp, 90)
