@@ -331,16 +331,27 @@ _FINE_BARY = _sub_centroids(3)      # 64 points: the midpoint rule over equal su
 
 def close_factor(h, r, s):
     """(n,) form factor from surface receivers r (n,) to surface sources s (n,), unoccluded,
-    averaged over the receiver: the 6-point rule, or where the point form factor changes much
-    across the receiver (a source 1 cm away whose edge crosses it: nearly a step) the mean over
-    64 equal sub-triangles (a 0.16 m ceiling piece half over the back of a light 1 cm below it
-    got 0.15 or 1.2 from the rule, against 0.5)."""
-    F = point_factors(h, r, s, np.einsum("pk,nkd->npd", _RULE_BARY, h.vertices[r]))
+    averaged over the receiver. Integrated over the smaller of the two (reciprocity:
+    A_r F_rs = A_s F_sr): a small source 1 cm from a large receiver lights a patch of it that
+    the receiver's rule points can all miss (a 0.16 m ceiling piece over a 0.34 m piece of a
+    light's back got 0.008 against 0.09)."""
+    k = np.empty(len(r))
+    rev = h.area[s] < h.area[r]
+    k[~rev] = _mean_factor(h, r[~rev], s[~rev])
+    k[rev] = _mean_factor(h, s[rev], r[rev]) * h.area[s[rev]] / np.maximum(h.area[r[rev]], 1e-300)
+    return k
+
+
+def _mean_factor(h, a, b):
+    """(n,) Lambert's form factor from surface nodes a (n,) to surface nodes b (n,) averaged over
+    a: the 6-point rule, or where the point form factor changes much across a (b 1 cm away with
+    an edge crossing a: nearly a step) the mean over 64 equal sub-triangles."""
+    F = point_factors(h, a, b, np.einsum("pk,nkd->npd", _RULE_BARY, h.vertices[a]))
     k = F @ _RULE_WEIGHTS
     steep = np.flatnonzero(F.max(axis=1) - F.min(axis=1) > STEEP_FACTOR)
     if steep.size:
-        pts = np.einsum("pk,nkd->npd", _FINE_BARY, h.vertices[r[steep]])
-        k[steep] = point_factors(h, r[steep], s[steep], pts).mean(axis=1)
+        pts = np.einsum("pk,nkd->npd", _FINE_BARY, h.vertices[a[steep]])
+        k[steep] = point_factors(h, a[steep], b[steep], pts).mean(axis=1)
     return k
 
 
