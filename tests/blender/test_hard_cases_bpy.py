@@ -379,15 +379,15 @@ def _raise_on_call(monkeypatch, owner, name, text, after=0, once=False):
 def _fail_points():
     import importlib
     from radiosity_addon import apply, export, lightmap_apply
-    # (``core.solve`` is the function; the module is reached by its full name.)
-    mod = {name: importlib.import_module(f"core.{name}") for name in ("formfactors", "lightmap", "mesh", "solve")}
+    # (``core.solve`` is the function; the package's modules are reached by their full names.)
+    mod = {name: importlib.import_module(f"core.{name}") for name in ("formfactors", "lightmap", "mesh", "solve.driver")}
     # stage: (where, function, calls that succeed first, a word the message must hold, targets)
     both = ("VERTEX_COLORS", "IMAGE_TEXTURES")
     return {
         "export": (export, "_mesh_arrays", 2, "export", both),
         "meshing": (mod["mesh"], "build_two_level", 0, "meshing", both),
         "form factors": (mod["formfactors"], "form_factor_block", 1, "form factors", both),
-        "solve": (mod["solve"], "_run_method", 0, "solve", both),
+        "solve": (mod["solve.driver"], "_run_method", 0, "solve", both),
         "lightmap texels": (mod["lightmap"], "rasterize", 1, "lightmap", ("IMAGE_TEXTURES",)),
         # Write-back: the second object's attribute, the second image file, the second material.
         "write-back": (apply, "_make_active", 1, "writing the results", ("VERTEX_COLORS",)),

@@ -84,7 +84,7 @@ def test_zip_contents(extension_zip):
     import zipfile
     names = zipfile.ZipFile(extension_zip).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names
-    assert "radiosity_addon/operators.py" in names and "core/solve.py" in names
+    assert "radiosity_addon/operators.py" in names and "core/solve/driver.py" in names
     assert any(n.startswith("wheels/embreex-") for n in names)
     assert any(n.startswith("wheels/xatlas-") for n in names)
     # Tests, tools, samples, benchmarks and OpenImageIO stay out.

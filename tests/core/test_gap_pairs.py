@@ -5,8 +5,6 @@ footprint went uncut in 1 bake in 20-40, and its straddling patches shot the gap
 into the room (a furnished office's walls and floor +2 to +12 % in the bake of issue 15, each
 time with eight 8 cm boxes on a tray, whose only part was to change the probes' random stream)."""
 
-import sys
-
 import numpy as np
 
 import core
@@ -14,8 +12,8 @@ from core import mesh as meshm
 from core import samples
 from core.lights import Sky
 from core.raycast import RayCaster
+from core.solve import gaps, sides
 
-solve_module = sys.modules["core.solve"]
 ROOM = (5.0, 4.0, 2.6)
 
 
@@ -41,13 +39,13 @@ def _ceiling_sides_paired_with_the_light(scene, names, seeds):
     seen = np.flatnonzero(scene.valid)
     lo, hi = scene.bounds
     caster = RayCaster(scene.corners[seen], seen, 0.5 * (lo + hi), scene.diagonal, 1)
-    tris, signs, _, _ = solve_module._active_sides(scene, caster, caster, np.random.default_rng(0x5EED))
+    tris, signs, _, _ = sides._active_sides(scene, caster, caster, np.random.default_rng(0x5EED))
     _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
     ceiling = [i for i in range(len(tris)) if scene.object_id[tris[i]] == names.index("Ceiling") and signs[i] > 0]
     assert len(ceiling) == 2
     out = []
     for seed in seeds:
-        _, pairs = solve_module._probe_gaps(scene, caster, s, tris, signs, tile_side, tile_uv,
+        _, pairs = gaps._probe_gaps(scene, caster, s, tris, signs, tile_side, tile_uv,
                                             np.random.default_rng(seed))
         light = scene.object_id[pairs[:, 1]] == names.index("Light")
         out.append([bool(np.any((pairs[:, 0] == side) & light)) for side in ceiling])
