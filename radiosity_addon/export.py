@@ -27,6 +27,7 @@ from . import get_core, optional_module
 GEOMETRY_TYPES = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}
 DEFAULT_REFLECTANCE = (0.8, 0.8, 0.8)  # Blender's default surface (no material)
 RESULT_KEY = "radiosity_result"  # custom property on datablocks a bake created (see apply.py)
+_NO_ID = 2 ** 31 - 1             # an unused entry of DepsgraphObjectInstance.persistent_id
 
 
 @dataclass
@@ -52,6 +53,10 @@ class ExportedObject:
     modified : a local mesh object whose modifiers change its topology: its triangles are the
         evaluated mesh's (what the user sees), ``loop_indices`` its loops; results reach it through
         the end of its modifier stack (``lightmap_apply``), never through the original mesh.
+    persistent_id : an instance's ``DepsgraphObjectInstance.persistent_id`` without its unused
+        entries (int32 max): its index at each level of instancing, the innermost first, so the
+        last is its top-level instance index in the instancer (for geometry-node instances, the
+        index on the instancer's instance domain; () for objects that are not instances).
     """
 
     name: str
@@ -68,6 +73,7 @@ class ExportedObject:
     is_light: bool = False
     data_name: str = ""
     modified: bool = False
+    persistent_id: tuple = ()
 
 
 @dataclass
@@ -754,7 +760,7 @@ def export_scene(context, depsgraph=None, progress=None):
     cache = {}
 
     def add(arrays, M, name, ob_settings, slot_materials, writable, why, is_instance, instancer, data_name="",
-            modified=False):
+            modified=False, persistent_id=()):
         nonlocal offset
         co, tv, tl, tp, tm = arrays["co"], arrays["tv"], arrays["tl"], arrays["tp"], arrays["tm"]
         if len(tv) == 0:
@@ -793,7 +799,7 @@ def export_scene(context, depsgraph=None, progress=None):
             name=name, tri_start=start, tri_end=start + n, loop_indices=tl.astype(np.int64),
             polygon_index=tp.astype(np.int64), writable=writable, is_instance=is_instance,
             instancer=instancer, matrix_world=M, n_loops=arrays["n_loops"], why_not_writable=why,
-            data_name=data_name, modified=modified))
+            data_name=data_name, modified=modified, persistent_id=tuple(persistent_id)))
 
     def settings_of(ob):
         rs = getattr(ob, "radiosity", None)
@@ -855,7 +861,8 @@ def export_scene(context, depsgraph=None, progress=None):
                         and orig.data.library is None)
         add(arrays, M, orig.name, settings_of(orig), arrays["materials"], writable, why,
             bool(inst.is_instance), owner.name if inst.is_instance else None,
-            orig.data.name_full if orig.data is not None else "", modified)
+            orig.data.name_full if orig.data is not None else "", modified,
+            tuple(int(p) for p in inst.persistent_id if int(p) != _NO_ID) if inst.is_instance else ())
 
     # Lights that the converter turned into emissive triangles (area lights) join as geometry.
     for name, item in extra:

@@ -131,11 +131,16 @@ def _baked_objects(info, scene):
 class InstanceSets:
     """Collection instances that get lightmap regions (``core.regions`` instance sets).
 
-    sets : [[[object id or -1 per member] per instancer] per collection], then one set per
-    geometry-nodes instancer (``nodes``): [[object id] per instance]. instancers / members : the
-    bpy object names in the same order (for a geometry-nodes set: '<instancer> #<instance index>'
-    and the instancer's name). eligible : the object ids in them. why_not : {object id: reason}
-    for instances that get none. nodes : [NodeInstances or None] per set (None: a collection)."""
+    sets : [[[object id or -1 per member] per placement] per set of instanced objects], then one set
+    per geometry-nodes instancer of a mesh its tree makes (``nodes``): [[object id] per instance].
+    instancers / members : the names in the same order (a placement: its instancer's name, or
+    '<instancer> #<instance index>' for a geometry-node instance; for a ``nodes`` set the member is
+    the instancer). eligible : the object ids in them. why_not : {object id: reason} for instances
+    that get none. nodes : [NodeInstances or None] per set (None: instanced objects).
+    placements : per set, per row, (instancer name, top-level instance index, or None for an
+    empty's collection instance): where the shader's per-instance value of that row lives.
+    node_counts : {instancer name: instances on its instance domain} for the geometry-nodes
+    instancers of objects and collections (their tiles are stored there)."""
 
     sets: list
     instancers: list
@@ -143,9 +148,11 @@ class InstanceSets:
     eligible: set
     why_not: dict
     nodes: list = None
+    placements: list = None
+    node_counts: dict = None
 
     def collection_sets(self):
-        """The indices of the collection-instance sets."""
+        """The indices of the sets of instanced objects (not ``nodes`` sets)."""
         return [k for k, n in enumerate(self.nodes or [None] * len(self.sets)) if n is None]
 
 
@@ -236,12 +243,176 @@ def _node_instances(info, candidates, why_not):
     return out
 
 
+MAX_NESTING = 8     # Blender's MAX_DUPLI_RECUR: instancing deeper than this shows nothing
+
+
+def collection_leaves(coll, depth=0):
+    """{object name: how many times one instance of ``coll`` places it}: its objects and, through
+    the collection instancers among them (nested instances), theirs. Objects whose own Geometry
+    Nodes or particles make instances inside it are counted as themselves only (what they make is
+    not known without evaluating them)."""
+    out = {}
+    if coll is None or depth >= MAX_NESTING:
+        return out
+    for ob in coll.all_objects:
+        if ob.instance_type == 'COLLECTION' and ob.instance_collection is not None:
+            for name, n in collection_leaves(ob.instance_collection, depth + 1).items():
+                out[name] = out.get(name, 0) + n
+        elif ob.type in ('MESH', 'CURVE', 'SURFACE', 'FONT', 'META'):
+            out[ob.name] = out.get(ob.name, 0) + 1
+    return out
+
+
+def reference_leaves(ref, depth=0):
+    """What one geometry-node instance of ``ref`` (an item of ``GeometrySet.instance_references()``:
+    an Object, a Collection, or a GeometrySet) places: ({object name: count}, problem). ``problem``
+    is '' or, in words, why its copies cannot have regions: geometry the node tree makes itself
+    (a mesh, curves, points) beside the instanced objects, or nesting deeper than Blender shows."""
+    if depth >= MAX_NESTING:
+        return {}, "instances nested deeper than Blender shows"
+    if isinstance(ref, bpy.types.Collection):
+        return collection_leaves(ref, depth + 1), ""
+    if isinstance(ref, bpy.types.Object):
+        if ref.instance_type == 'COLLECTION' and ref.instance_collection is not None:
+            return collection_leaves(ref.instance_collection, depth + 1), ""
+        return {ref.name: 1}, ""
+    for kind in ("mesh", "curves", "pointcloud"):
+        if getattr(ref, kind, None) is not None:
+            return {}, "geometry its node tree makes itself beside instanced objects"
+    points = ref.instances_pointcloud()
+    if points is None or len(points.points) == 0:
+        return {}, ""
+    refs = list(ref.instance_references())
+    index = _reference_index(points)
+    out = {}
+    for j in index:
+        leaves, problem = reference_leaves(refs[j], depth + 1)
+        if problem:
+            return {}, problem
+        for name, n in leaves.items():
+            out[name] = out.get(name, 0) + n
+    return out, ""
+
+
+def _reference_index(points):
+    """(n,) int: which of its geometry's ``instance_references()`` each instance of ``points``
+    (``GeometrySet.instances_pointcloud()``) places."""
+    n = len(points.points)
+    attr = points.attributes.get(".reference_index")
+    if attr is None:
+        return np.zeros(n, np.int64)
+    out = np.empty(n, np.int32)
+    attr.data.foreach_get("value", out)
+    return out.astype(np.int64)
+
+
+def _instance_transforms(points):
+    """(n, 4, 4) float64: each instance's transform in its instancer's space (column vectors)."""
+    n = len(points.points)
+    m = np.empty(n * 16, np.float32)
+    points.attributes["instance_transform"].data.foreach_get("value", m)
+    return m.reshape(n, 4, 4).transpose(0, 2, 1).astype(np.float64)
+
+
+def _member_reason(exp, ob, real_objects, real_meshes):
+    """Why an instanced object cannot be a member of an instance set ('' if it can)."""
+    if ob is None or ob.type != 'MESH' or ob.library is not None or ob.data.library is not None:
+        return "not a local mesh"
+    if exp.n_loops != len(ob.data.loops):
+        return f"the modifiers of '{ob.name}' change its topology"
+    if ob.name in real_objects or ob.data.name_full in real_meshes:
+        return (f"'{ob.name}' (or its mesh) is also in the scene itself (hide it, or keep it in a collection "
+                f"excluded from the view layer, and its instances get regions)")
+    return ""
+
+
+def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, placements):
+    """The geometry-node instances of objects and collections (Object Info / Collection Info ->
+    Instance on Points): each exported instance matched to its top-level instance index (the
+    last entry of its persistent id), checked against the instancer's evaluated geometry, and
+    added to ``placements`` {(instancer name, instance index): {member name: object id}}.
+    Returns {instancer name: number of top-level instances}; reasons into ``why_not``.
+
+    Every copy of an object placed through one top-level instance reads the same instance
+    attribute (the shader's Instancer type finds the top-level instance's attribute first), so a
+    member placed twice by one instance (through nesting) gets no region; nor do instances of
+    geometry the node tree makes beside objects."""
+    out = {}
+    if not candidates:
+        return out
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    for name, oids in candidates.items():
+        owner = bpy.data.objects.get(name)
+
+        def refuse(reason, some=None, oids=oids):
+            for o in (oids if some is None else some):
+                why_not[o] = reason
+        if owner is None or owner.library is not None or owner.type != 'MESH':
+            refuse("an object the Geometry Nodes of a linked or non-mesh object instance")
+            continue
+        geometry = owner.evaluated_get(depsgraph).evaluated_geometry()
+        points = geometry.instances_pointcloud()
+        if points is None or len(points.points) == 0:
+            refuse("no instances found in its instancer's evaluated geometry")
+            continue
+        refs = list(geometry.instance_references())
+        index = _reference_index(points)
+        world = np.asarray(owner.matrix_world, np.float64) @ _instance_transforms(points)
+        n = len(points.points)
+        leaves_of = {}
+        # Which exported instance is which top-level instance, and where it sits inside it.
+        rel, ok = {}, []
+        for o in oids:
+            exp = info.objects[o]
+            ob = bpy.data.objects.get(exp.name)
+            k = exp.persistent_id[-1] if exp.persistent_id else -1
+            if not 0 <= k < n:
+                refuse("its instance index is not in its instancer's evaluated geometry", [o])
+                continue
+            j = int(index[k])
+            if j not in leaves_of:
+                leaves_of[j] = reference_leaves(refs[j])
+            leaves, problem = leaves_of[j]
+            reason = problem or ("" if exp.name in leaves else
+                                 "made by Geometry Nodes or particles inside what its instancer's node tree instances")
+            if not reason and leaves[exp.name] > 1:
+                reason = (f"'{exp.name}' is placed {leaves[exp.name]} times by each instance of '{name}' (nested "
+                          f"instances): a shader reads one value per top-level instance, so those copies cannot "
+                          f"each have a region")
+            reason = reason or _member_reason(exp, ob, real_objects, real_meshes)
+            if reason:
+                refuse(reason, [o])
+                continue
+            inside = np.linalg.solve(world[k], np.asarray(exp.matrix_world, np.float64))
+            rel.setdefault((j, exp.name), []).append(inside)
+            ok.append((o, k))
+        # The same reference places each member at the same place inside every instance of it.
+        for o, k in ok:
+            exp = info.objects[o]
+            first = rel[(int(index[k]), exp.name)][0]
+            inside = np.linalg.solve(world[k], np.asarray(exp.matrix_world, np.float64))
+            key = (name, int(k))
+            if np.abs(inside - first).max() > 1e-4 * (1.0 + np.abs(first).max()) or \
+                    exp.name in placements.get(key, {}):
+                refuse("its exported instances do not match its instancer's evaluated instances one to one", [o])
+                continue
+            placements.setdefault(key, {})[exp.name] = o
+        out[name] = n
+    return out
+
+
 def instance_sets(info):
     """The ``InstanceSets`` of an export (computed once, reading bpy: call it first on the main
-    thread). A collection instance gets a region when its instancer is an empty instancing a
-    collection, the instanced object is a local mesh whose modifiers keep its topology, no
-    non-instance object of the bake uses that object or its mesh, and each instancer places each
-    object once (not through nested instancing)."""
+    thread).
+
+    Instances of objects (collection instancers, and Geometry Nodes instancing objects or
+    collections) get regions as *placements*: a placement is one top-level instance (an empty's
+    collection instance, or one instance of a node tree's instance domain), the shader's one
+    per-instance value (Instancer attribute: the empty's custom property, the instance domain's
+    attribute). Its members are the local mesh objects it places, each once (nested collection
+    instances included), whose modifiers keep their topology and that no non-instance object of
+    the bake uses (nor their mesh). Placements that share a member form one instance set (the
+    members' regions of its tile are Object attributes, one value per object)."""
     cached = getattr(info, "_lightmap_instance_sets", None)
     if cached is not None:
         return cached
@@ -250,7 +421,9 @@ def instance_sets(info):
     for exp in info.objects:
         if not exp.is_instance and exp.data_name:
             real_meshes.add(exp.data_name)
-    by_coll, why_not, seen, by_nodes = {}, {}, {}, {}
+    why_not, by_nodes, by_node_ids = {}, {}, {}
+    placements = {}          # (instancer name, instance index or None): {member name: object id}
+    leaves_of = {}
     for oid, exp in enumerate(info.objects):
         if not exp.is_instance or getattr(exp, "is_light", False):
             continue
@@ -262,59 +435,81 @@ def instance_sets(info):
             by_nodes.setdefault(owner.name, []).append(oid)     # geometry made by its node tree
             continue
         if owner is not None and owner.type != 'EMPTY' and any(m.type == 'NODES' for m in owner.modifiers):
-            reason = ("an object its Geometry Nodes instance (only a mesh the node tree makes itself gets a region "
-                      "per instance)")
-        elif owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
+            by_node_ids.setdefault(owner.name, []).append(oid)  # objects its node tree instances
+            continue
+        if owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
             reason = "not a collection instance"
-        elif ob is None or ob.type != 'MESH' or ob.library is not None or ob.data.library is not None:
-            reason = "not a local mesh"
-        elif exp.n_loops != len(ob.data.loops):
-            reason = f"the modifiers of '{ob.name}' change its topology"
-        elif ob.name in real_objects or ob.data.name_full in real_meshes:
-            reason = f"'{ob.name}' (or its mesh) is also in the scene itself"
-        elif ob.name not in coll.all_objects:
+        else:
+            if coll.name_full not in leaves_of:
+                leaves_of[coll.name_full] = collection_leaves(coll)
+            leaves = leaves_of[coll.name_full]
+            if exp.name not in leaves:
+                reason = (f"made by Geometry Nodes or particles inside the instanced collection '{coll.name}' "
+                          f"(a shader reads their instance attributes there, one value for every copy of the "
+                          f"collection)")
+            elif leaves[exp.name] > 1:
+                reason = (f"'{exp.name}' is placed {leaves[exp.name]} times by each instance of '{coll.name}' "
+                          f"(nested instances): a shader reads one value per top-level instance (the "
+                          f"instancer's custom property), so those copies cannot each have a region")
+        reason = reason or _member_reason(exp, ob, real_objects, real_meshes)
+        key = (owner.name if owner is not None else "", None)
+        if not reason and exp.name in placements.get(key, {}):
             reason = "a nested instance"
+            why_not[placements[key].pop(exp.name)] = reason
         if reason:
             why_not[oid] = reason
             continue
-        key = (owner.name, ob.name)
-        if key in seen:
-            why_not[oid] = why_not[seen[key]] = "a nested instance"
-            continue
-        seen[key] = oid
-        by_coll.setdefault(coll.name_full, {})[key] = oid
+        placements.setdefault(key, {})[exp.name] = oid
+    node_counts = _node_id_instances(info, by_node_ids, why_not, real_objects, real_meshes, placements)
     # A mesh has one UV map: instanced objects that share a mesh (with each other) get no region.
     mesh_of = {}
-    for pairs in by_coll.values():
-        for (_owner, name), _oid in pairs.items():
+    for members in placements.values():
+        for name in members:
             mesh_of.setdefault(bpy.data.objects[name].data.name_full, set()).add(name)
-    for pairs in by_coll.values():
-        for (_owner, name), oid in pairs.items():
+    for members in placements.values():
+        for name, oid in list(members.items()):
             if len(mesh_of[bpy.data.objects[name].data.name_full]) > 1:
                 why_not[oid] = "its mesh is shared by other instanced objects"
-    sets, instancers, members, eligible, nodes = [], [], [], set(), []
-    for coll, pairs in by_coll.items():
-        pairs = {k: o for k, o in pairs.items() if o not in why_not}
-        if not pairs:
-            continue
-        owners = sorted({k[0] for k in pairs})
-        obs = sorted({k[1] for k in pairs})
-        sets.append([[pairs.get((i, m), -1) for m in obs] for i in owners])
-        instancers.append(owners)
-        members.append(obs)
+                del members[name]
+    # Placements that share a member are one set (union-find over members).
+    parent = {}
+
+    def find(a):
+        while parent.setdefault(a, a) != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+    for members in placements.values():
+        names = sorted(members)
+        for m in names[1:]:
+            parent[find(m)] = find(names[0])
+    groups = {}
+    for key in sorted(placements, key=lambda k: (k[0], -1 if k[1] is None else k[1])):
+        members = placements[key]
+        if members:
+            groups.setdefault(find(next(iter(members))), []).append(key)
+    sets, instancers, members_out, eligible, nodes, where = [], [], [], set(), [], []
+    for keys in groups.values():
+        obs = sorted({m for key in keys for m in placements[key]})
+        sets.append([[placements[key].get(m, -1) for m in obs] for key in keys])
+        instancers.append([name if k is None else f"{name} #{k}" for name, k in keys])
+        members_out.append(obs)
         nodes.append(None)
-        eligible.update(pairs.values())
-    # Geometry-node instances: each instance one tile of its instancer's set (one member: the mesh).
+        where.append(list(keys))
+        eligible.update(o for key in keys for o in placements[key].values())
+    # Geometry-node instances of a mesh the tree makes: each instance one tile of its instancer's
+    # set (one member: the mesh; its UVs and tiles stored by the node tree).
     for name, gn in _node_instances(info, by_nodes, why_not).items():
         order = np.argsort(gn.index, kind="stable")
         gn.oids = [gn.oids[i] for i in order]
         gn.index = [gn.index[i] for i in order]
         sets.append([[o] for o in gn.oids])
         instancers.append([f"{name} #{k}" for k in gn.index])
-        members.append([name])
+        members_out.append([name])
         nodes.append(gn)
+        where.append([(name, int(k)) for k in gn.index])
         eligible.update(gn.oids)
-    result = InstanceSets(sets, instancers, members, eligible, why_not, nodes)
+    result = InstanceSets(sets, instancers, members_out, eligible, why_not, nodes, where, node_counts)
     info._lightmap_instance_sets = result
     return result
 
@@ -323,9 +518,9 @@ def instancer_objects(info):
     """The instancer objects of the instances that get regions (``instance_sets``): collection
     instancers, and the objects whose Geometry Nodes make instances."""
     sets = instance_sets(info)
-    out = [bpy.data.objects[n] for k in sets.collection_sets() for n in sets.instancers[k]
-           if bpy.data.objects.get(n) is not None]
-    return out + [bpy.data.objects[gn.instancer] for gn in sets.nodes or () if gn is not None]
+    names = [name for k in sets.collection_sets() for name, _ in sets.placements[k]]
+    names += [gn.instancer for gn in sets.nodes or () if gn is not None]
+    return [bpy.data.objects[n] for n in dict.fromkeys(names) if bpy.data.objects.get(n) is not None]
 
 
 def node_instance_oids(info):
@@ -966,31 +1161,39 @@ def _drop_unused_carry_data():
 
 NODES_NAME = "Radiosity Lightmap Instances"   # the modifier, its node group and its helper object
 NODES_KEY = "radiosity_lightmap_materials"    # node-group property: the materials its instances show
+MEMBERS_KEY = "radiosity_lightmap_members"    # node-group property: the objects its instances place
 
 
-def store_instance_regions(owner, gn, uv, uv_name, tiles):
-    """Give the geometry-node instances of ``owner`` their lightmap UVs and regions, the user's
-    modifiers and data untouched: a Geometry Nodes modifier added at the end of the stack stores,
-    on the Instances component only (Separate Components; the owner's own mesh passes as it was),
+def store_instance_regions(owner, n_instances, tiles, n_loops=0, uv=None, uv_name=None, materials=(), members=()):
+    """Give the geometry-node instances of ``owner`` their lightmap regions, the user's modifiers
+    and data untouched: a Geometry Nodes modifier added at the end of the stack stores, on the
+    Instances component only (Separate Components; the owner's own mesh passes as it was),
 
-    - the UV map ``uv_name`` (2D vector on the face corners) of the one mesh they instance, by
-      corner index: ``uv`` (n_loops, 2), what the hook's Object attributes (the owner's region)
-      take to the mesh's place in its tile;
     - ``INST_SCALE_KEY`` = (su, sv, 1) and ``INST_OFFSET_KEY`` = (ou, ov, 0) on the Instance
       domain, by instance index: ``tiles`` (n_instances, 4) (scale u, v, offset u, v), each
-      instance's tile of the atlas, which the hook reads with Attribute nodes of type Instancer.
+      instance's tile of the atlas, which the hook reads with Attribute nodes of type Instancer
+      (a row of zeros: no tile, the third component 0);
+    - for instances of one mesh the tree makes (``uv`` given): the UV map ``uv_name`` (2D vector
+      on the face corners) of that mesh, by corner index: ``uv`` (n_loops, 2), what the hook's
+      Object attributes (the owner's region) take to the mesh's place in its tile. Instances of
+      objects need none: their own meshes carry the UVs.
 
-    The values come from a hidden helper mesh of points (Object Info -> Sample Index -> Store
-    Named Attribute). Returns the modifier."""
-    n = max(int(gn.n_loops), int(gn.n_instances))
+    ``materials`` : the names of the materials the instanced mesh shows, ``members`` : the names of
+    the instanced objects whose UVs and regions the bake wrote; both recorded on the node group
+    (``NODES_KEY``, ``MEMBERS_KEY``) for Clear and re-bakes. The values come from a hidden helper
+    mesh of points (Object Info -> Sample Index -> Store Named Attribute). Returns the modifier."""
+    tiles = np.asarray(tiles, np.float64).reshape(n_instances, 4)
+    n = max(int(n_loops), int(n_instances), 1)
     mesh = bpy.data.meshes.new(f"{NODES_NAME} {owner.name}")
     mesh[TAG] = 1
     mesh.vertices.add(n)
-    values = {"uv": np.zeros((n, 3)), "scale": np.zeros((n, 3)), "offset": np.zeros((n, 3))}
-    values["uv"][:gn.n_loops, :2] = uv
-    values["scale"][:gn.n_instances, :2] = tiles[:, :2]
-    values["scale"][:gn.n_instances, 2] = 1.0
-    values["offset"][:gn.n_instances, :2] = tiles[:, 2:]
+    values = {"scale": np.zeros((n, 3)), "offset": np.zeros((n, 3))}
+    if uv is not None:
+        values["uv"] = np.zeros((n, 3))
+        values["uv"][:n_loops, :2] = uv
+    values["scale"][:n_instances, :2] = tiles[:, :2]
+    values["scale"][:n_instances, 2] = np.any(tiles[:, :2] > 0, axis=1)
+    values["offset"][:n_instances, :2] = tiles[:, 2:]
     for key, v in values.items():
         mesh.attributes.new(key, 'FLOAT_VECTOR', 'POINT').data.foreach_set(
             "vector", np.ascontiguousarray(v, np.float32).ravel())
@@ -998,7 +1201,8 @@ def store_instance_regions(owner, gn, uv, uv_name, tiles):
     helper[TAG] = 1
     ng = bpy.data.node_groups.new(f"{NODES_NAME} {owner.name}", 'GeometryNodeTree')
     ng[TAG] = 1
-    ng[NODES_KEY] = "\n".join(gn.materials)
+    ng[NODES_KEY] = "\n".join(materials)
+    ng[MEMBERS_KEY] = "\n".join(members)
     ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
     ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
     nodes, links = ng.nodes, ng.links
@@ -1010,9 +1214,11 @@ def store_instance_regions(owner, gn, uv, uv_name, tiles):
     index = nodes.new("GeometryNodeInputIndex")
     links.new(gin.outputs[0], split.inputs[0])
     geometry = split.outputs["Instances"]
-    for k, (key, name, data_type, domain) in enumerate((("uv", uv_name, 'FLOAT2', 'CORNER'),
-                                                       ("scale", INST_SCALE_KEY, 'FLOAT_VECTOR', 'INSTANCE'),
-                                                       ("offset", INST_OFFSET_KEY, 'FLOAT_VECTOR', 'INSTANCE'))):
+    stores = [("scale", INST_SCALE_KEY, 'FLOAT_VECTOR', 'INSTANCE'),
+              ("offset", INST_OFFSET_KEY, 'FLOAT_VECTOR', 'INSTANCE')]
+    if uv is not None:
+        stores.insert(0, ("uv", uv_name, 'FLOAT2', 'CORNER'))
+    for k, (key, name, data_type, domain) in enumerate(stores):
         attr, sample, store = _store_sampled(nodes, links, info, index, geometry, key, name,
                                              'POINT', data_type, domain)
         geometry = store.outputs["Geometry"]
@@ -1037,6 +1243,127 @@ def _instance_hook_materials(ob):
     for mod in _carry_modifiers(ob):
         names += [n for n in str(mod.node_group.get(NODES_KEY, "")).split("\n") if n]
     return [bpy.data.materials[n] for n in names if bpy.data.materials.get(n) is not None]
+
+
+# --- Meshes without a material: the bake's own material shows their lightmap ----------------------
+
+DEFAULT_MAT_KEY = "radiosity_lightmap_default_material"   # mesh / object property: the slots a bake filled
+DEFAULT_GREY = 0.8                                        # Cycles' surface without a material
+
+
+def _default_material_name(mesh):
+    return f"{NODE_PREFIX} Default {mesh.name}"
+
+
+def default_material(ob):
+    """Give a mesh object without any material (no slots, or only empty ones) the bake's own
+    material, so that its lightmap can be shown: a Diffuse BSDF of grey ``DEFAULT_GREY`` on an
+    output for all engines (what Cycles renders where there is no material; the export reads the
+    same reflectance), tagged ``TAG``, one per mesh (named ``Radiosity Lightmap Default <mesh>``;
+    an existing one of a previous bake is reused). With no slots it is appended to the mesh's
+    materials; empty slots get it, each where its link points (the mesh, or the object). What was
+    filled is recorded in ``DEFAULT_MAT_KEY`` on the mesh and on the object ('append', or
+    'fill:<slot indices>') for ``remove_default_material``. Returns the material."""
+    mesh = ob.data
+    name = _default_material_name(mesh)
+    mat = bpy.data.materials.get(name)
+    if mat is None or TAG not in mat.keys():
+        mat = bpy.data.materials.new(name)
+        mat[TAG] = 1
+        if bpy.app.version < (5, 0, 0) or mat.node_tree is None:
+            mat.use_nodes = True
+        nodes = mat.node_tree.nodes
+        for node in list(nodes):
+            nodes.remove(node)
+        bsdf = nodes.new("ShaderNodeBsdfDiffuse")
+        bsdf.inputs["Color"].default_value = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
+        bsdf.inputs["Roughness"].default_value = 0.0
+        out = nodes.new("ShaderNodeOutputMaterial")
+        out.target = 'ALL'
+        out.location = (300, 0)
+        mat.node_tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+        mat.diffuse_color = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
+    if not ob.material_slots:
+        mesh.materials.append(mat)
+        mesh[DEFAULT_MAT_KEY] = "append"
+        return mat
+    filled = {"DATA": [], "OBJECT": []}
+    for i, slot in enumerate(ob.material_slots):
+        if slot.material is None:
+            filled[slot.link].append(i)
+            if slot.link == 'OBJECT':
+                slot.material = mat
+            else:
+                mesh.materials[i] = mat
+    for holder, kind in ((mesh, "DATA"), (ob, "OBJECT")):
+        if filled[kind]:
+            holder[DEFAULT_MAT_KEY] = "fill:" + ",".join(map(str, filled[kind]))
+    return mat
+
+
+def _default_spec(holder):
+    """(kind, slot indices) a bake recorded in ``DEFAULT_MAT_KEY`` (None if nothing)."""
+    spec = holder.get(DEFAULT_MAT_KEY)
+    if spec is None:
+        return None
+    kind, _, rest = str(spec).partition(":")
+    return kind, [int(i) for i in rest.split(",") if i]
+
+
+def remove_default_material(ob):
+    """Undo ``default_material`` on ``ob`` and its mesh (only slots that still hold the bake's
+    material). True if anything was recorded."""
+    found = False
+    mesh = ob.data
+    for holder in (mesh, ob):
+        spec = _default_spec(holder)
+        if spec is None:
+            continue
+        found = True
+        kind, slots = spec
+        if kind == "append":
+            n = len(mesh.materials)
+            if n == 1 and mesh.materials[0] is not None and TAG in mesh.materials[0].keys():
+                mesh.materials.clear()      # (pop leaves the objects an empty slot: clear empties theirs too)
+            elif n and mesh.materials[n - 1] is not None and TAG in mesh.materials[n - 1].keys():
+                mesh.materials.pop(index=n - 1)
+        else:
+            for i in slots:
+                if holder is mesh and i < len(mesh.materials):
+                    if mesh.materials[i] is not None and TAG in mesh.materials[i].keys():
+                        mesh.materials[i] = None
+                elif holder is ob and i < len(ob.material_slots):
+                    m = ob.material_slots[i].material
+                    if m is not None and TAG in m.keys():
+                        ob.material_slots[i].material = None
+        del holder[DEFAULT_MAT_KEY]
+    return found
+
+
+def _restore_default_material(ob, specs):
+    """Put back what ``default_material`` had filled (``specs``: {'mesh'|'object': (kind, slots,
+    material name)}), as ``_PreviousLightmaps.restore`` does after a failed re-bake."""
+    mesh = ob.data
+    for where, (kind, slots, name) in specs.items():
+        mat = bpy.data.materials.get(name)
+        if mat is None:
+            continue
+        holder = mesh if where == "mesh" else ob
+        if kind == "append":
+            mesh.materials.append(mat)
+            mesh[DEFAULT_MAT_KEY] = "append"
+            continue
+        for i in slots:
+            if where == "mesh" and i < len(mesh.materials) and mesh.materials[i] is None:
+                mesh.materials[i] = mat
+            elif where == "object" and i < len(ob.material_slots) and ob.material_slots[i].material is None:
+                ob.material_slots[i].material = mat
+        holder[DEFAULT_MAT_KEY] = "fill:" + ",".join(map(str, slots))
+
+
+def _drop_unused_default_materials():
+    for mat in [m for m in bpy.data.materials if TAG in m.keys() and m.users == 0]:
+        bpy.data.materials.remove(mat)
 
 
 def _load_image(name, path, packed_as=None):
@@ -1206,8 +1533,9 @@ def remove_material_hook(mat):
 
 
 def scene_targets(scene):
-    """The objects a lightmap bake of ``scene`` can have written on: its objects and the objects of
-    the collections they instance (their instances get regions)."""
+    """The objects a lightmap bake of ``scene`` can have written on: its objects, the objects of
+    the collections they instance (nested too) and the objects their geometry-node instances
+    place (recorded by the bake's instance modifier): their instances get regions."""
     out, seen = [], set()
     todo = list(scene.objects)
     while todo:
@@ -1219,6 +1547,10 @@ def scene_targets(scene):
         coll = ob.instance_collection if ob.instance_type == 'COLLECTION' else None
         if coll is not None:
             todo.extend(coll.all_objects)
+        if ob.type == 'MESH':           # the objects its geometry-node instances place, as recorded
+            for mod in _carry_modifiers(ob):
+                todo.extend(bpy.data.objects[n] for n in str(mod.node_group.get(MEMBERS_KEY, "")).split("\n")
+                            if n and bpy.data.objects.get(n) is not None)
     return out
 
 
@@ -1240,6 +1572,11 @@ def clear_lightmaps(objects):
                 done_mats.add(mat.name_full)
                 remove_material_hook(mat)
         remove_carry(ob)
+        for slot in ob.material_slots:      # the hook of the bake's own material goes with it
+            if slot.material is not None and TAG in slot.material.keys() and slot.material.name_full not in done_mats:
+                done_mats.add(slot.material.name_full)
+                remove_material_hook(slot.material)
+        remove_default_material(ob)
         mesh = ob.data
         if mesh.name_full not in done_meshes:
             done_meshes.add(mesh.name_full)
@@ -1258,6 +1595,7 @@ def clear_lightmaps(objects):
         if img.users == 0:
             bpy.data.images.remove(img)
     _drop_unused_carry_data()
+    _drop_unused_default_materials()
 
 
 class _PreviousLightmaps:
@@ -1274,6 +1612,8 @@ class _PreviousLightmaps:
     def __init__(self):
         self.pointers, self.uvs, self.hooks, self.images, self.regions = {}, {}, {}, {}, {}
         self.carries = {}    # object name: [(node group, its fake user, modifier name)] of its lightmap modifiers
+        self.defaults = {}   # object name: {'mesh'|'object': (kind, slots, material name)} (default_material)
+        self.default_fake = {}   # the bake's own materials: their fake user before
 
     @classmethod
     def take(cls, objects):
@@ -1282,6 +1622,10 @@ class _PreviousLightmaps:
             if TAG in img.keys():
                 prev.images[img.name] = (img.filepath, img.use_fake_user)
                 img.use_fake_user = True
+        for mat in bpy.data.materials:
+            if TAG in mat.keys():
+                prev.default_fake[mat.name] = mat.use_fake_user
+                mat.use_fake_user = True
         seen = set()
         for ob in objects:
             if ob.name_full in seen:        # an instancer is also a baked object: recorded once
@@ -1302,6 +1646,13 @@ class _PreviousLightmaps:
             if ob.type != 'MESH' or ob.data is None:
                 continue
             mesh = ob.data
+            specs = {}
+            for where, holder in (("mesh", mesh), ("object", ob)):
+                spec = _default_spec(holder)
+                if spec is not None:
+                    specs[where] = (*spec, _default_material_name(mesh))
+            if specs:
+                prev.defaults[ob.name] = specs
             layer = mesh.uv_layers.get(mesh.get(UV_TAG) or "")
             if layer is not None and mesh.name_full not in prev.uvs:
                 buf = np.empty(len(mesh.loops) * 2, np.float32)
@@ -1334,6 +1685,10 @@ class _PreviousLightmaps:
                 ng = bpy.data.node_groups.get(name)
                 if ng is not None:
                     ng.use_fake_user = fake
+        for name, fake in self.default_fake.items():
+            mat = bpy.data.materials.get(name)
+            if mat is not None:
+                mat.use_fake_user = fake
 
     def restore(self):
         """Put the set-aside bake back (the new one's UVs, hooks and images already removed)."""
@@ -1353,6 +1708,14 @@ class _PreviousLightmaps:
                 mesh.uv_layers.active = mesh.uv_layers[active]
             if render is not None and mesh.uv_layers.get(render) is not None:
                 mesh.uv_layers[render].active_render = True
+        done = set()
+        for ob_name, specs in self.defaults.items():
+            ob = bpy.data.objects.get(ob_name)
+            if ob is not None and ob.data is not None:
+                if ob.data.name_full in done:       # a mesh's slots are filled once
+                    specs = {k: v for k, v in specs.items() if k != "mesh"}
+                done.add(ob.data.name_full)
+                _restore_default_material(ob, specs)
         for mat_name, (image, uv_name, bake_type, regions, instances) in self.hooks.items():
             mat, img = bpy.data.materials.get(mat_name), bpy.data.images.get(image)
             if mat is not None and img is not None:
@@ -1381,6 +1744,7 @@ class _PreviousLightmaps:
             if img.users == 0:
                 bpy.data.images.remove(img)
         _drop_unused_carry_data()
+        _drop_unused_default_materials()
 
 
 def apply_lightmaps(context, export_info, solution, props, result=None, settings=None, paths=None,
@@ -1490,7 +1854,7 @@ def object_summary(info, scene, pairs, regions):
     kinds = {"lightmap": [], "shared region": [], "instance region": [], "lightmap (evaluated mesh)": [],
              "shadow only": []}
     baked = {oid for oid, _ in pairs}
-    instances = {}
+    instances, placed = {}, {}
     by_nodes = node_instance_oids(info)
     for oid, exp in enumerate(info.objects):
         if getattr(exp, "is_light", False):
@@ -1501,7 +1865,10 @@ def object_summary(info, scene, pairs, regions):
                 kinds["instance region"].append(f"{gn.instancer} (its {len(gn.oids)} geometry-node instances)")
             continue
         if oid in baked and exp.is_instance:
-            kinds["instance region"].append(f"{exp.name} ({exp.instancer})")
+            key = f"{exp.name} ({exp.instancer})"
+            placed[key] = placed.get(key, 0) + 1
+            if placed[key] == 1:
+                kinds["instance region"].append(key)
             continue
         if oid in baked:
             kind = ("shared region" if oid in regions else
@@ -1513,6 +1880,8 @@ def object_summary(info, scene, pairs, regions):
             kinds["shadow only"].append(exp.name)
     kinds["shadow only"] += [f"{who} (its geometry-node instances)" if set(names) == {who} else
                              f"{who} (instances of {', '.join(sorted(set(names)))})" for who, names in instances.items()]
+    kinds["instance region"] = [f"{k[:-1]}, {placed[k]} instances)" if placed.get(k, 1) > 1 else k
+                                for k in kinds["instance region"]]
     parts = [f"{kind}: {', '.join(names)}" for kind, names in kinds.items() if names]
     return "Objects: " + "; ".join(parts)
 
@@ -1574,6 +1943,7 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
     instance_images = {layout.object_atlas[o] for o in list(placed) + list(by_nodes) if o in layout.object_atlas}
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
+    node_tiles, node_members = {}, {}     # geometry-nodes instancer: {instance index: tile}, {member names}
     for oid, ob in pairs:
         if oid not in layout.object_atlas:
             notes.append(f"{ob.name}: not in the lightmap layout; skipped")
@@ -1623,19 +1993,27 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
             if oid in placed:
                 k, i, j = placed[oid]
                 r = member_regions[(k, j)]
-                owner = bpy.data.objects[sets.instancers[k][i]]
+                name, index = sets.placements[k][i]
                 t = tile_regions[(k, i)]
-                owner[INST_SCALE_KEY] = (float(t[0]), float(t[1]), 1.0)
-                owner[INST_OFFSET_KEY] = (float(t[2]), float(t[3]), 0.0)
-                if hasattr(owner, "radiosity"):
-                    owner.radiosity.lightmap = image
+                if index is None:           # an empty's collection instance: its custom properties
+                    owner = bpy.data.objects[name]
+                    owner[INST_SCALE_KEY] = (float(t[0]), float(t[1]), 1.0)
+                    owner[INST_OFFSET_KEY] = (float(t[2]), float(t[3]), 0.0)
+                    if hasattr(owner, "radiosity"):
+                        owner.radiosity.lightmap = image
+                else:                       # a geometry-node instance: its instance domain, below
+                    node_tiles.setdefault(name, {})[index] = t
+                    node_members.setdefault(name, set()).add(ob.name)
             ob[SCALE_KEY] = (float(r[0]), float(r[1]), 1.0)
             ob[OFFSET_KEY] = (float(r[2]), float(r[3]), 0.0)
         if hasattr(ob, "radiosity"):
             ob.radiosity.lightmap = image
         uv_name = uv_name or ob.data.get(UV_TAG) or UV_NAME
         if not ob.material_slots or all(s.material is None for s in ob.material_slots):
-            notes.append(f"{ob.name}: no material, so the lightmap is not shown in the viewport")
+            mat = default_material(ob)
+            notes.append(f"{ob.name}: no material: the bake gave its mesh the material '{mat.name}' (a grey "
+                         f"Diffuse BSDF of {DEFAULT_GREY}, what Cycles renders without one) to show its lightmap; "
+                         f"Clear removes it")
         for slot in ob.material_slots:
             mat = slot.material
             if mat is None:
@@ -1653,6 +2031,16 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
         if gn is not None:
             notes += _write_node_instances(k, gn, export_info, layout, regions, member_regions, tile_regions,
                                            images, names, hooked, bake_type)
+    for name, tiles_at in node_tiles.items():
+        owner = bpy.data.objects[name]
+        n = int(sets.node_counts[name])
+        tiles = np.zeros((n, 4))
+        tiles[np.fromiter(tiles_at, np.int64)] = list(tiles_at.values())
+        store_instance_regions(owner, n, tiles, members=sorted(node_members[name]))
+        notes.append(f"{name}: {len(tiles_at)} of its {n} geometry-node instances (of "
+                     f"{', '.join(sorted(node_members[name]))}) each get their own region (the instance attributes "
+                     f"{INST_SCALE_KEY} / {INST_OFFSET_KEY}, stored by the '{NODES_NAME}' Geometry Nodes modifier at "
+                     f"the end of its stack, read by the members' materials as Instancer attributes)")
     return notes, images
 
 
@@ -1684,7 +2072,7 @@ def _write_node_instances(k, gn, info, layout, regions, member_regions, tile_reg
     uv = (unit * m[:2] + m[2:] - own_offset) / own_scale
     tiles = np.zeros((gn.n_instances, 4))
     tiles[np.asarray(gn.index)] = [tile_regions[(k, i)] for i in range(len(gn.oids))]
-    store_instance_regions(owner, gn, uv, uv_name, tiles)
+    store_instance_regions(owner, gn.n_instances, tiles, gn.n_loops, uv, uv_name, gn.materials)
     notes = []
     for name in gn.materials:
         mat = bpy.data.materials.get(name)

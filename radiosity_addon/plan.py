@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import bpy
 
 from .export import _visible
+from .lightmap_apply import collection_leaves
 
 GEOMETRY_TYPES = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}
 # Modifiers that (can) change the face corners of a mesh; the others keep the topology.
@@ -87,32 +88,84 @@ def _changes_topology(ob, depsgraph=None):
     return mods
 
 
-def node_instances(ob, depsgraph):
-    """(count, reason): the geometry-node instances the evaluated ``ob`` holds, and why they get no
-    regions ('' when they do: one mesh its node tree makes, instanced without nesting; see
-    ``lightmap_apply._node_instances``, which also matches them to the export)."""
+def _members(leaves, real, depsgraph):
+    """Which instanced objects get a region per placement: ([names], [(name, why)]) for
+    ``leaves`` {object name: times one placement places it}; ``real`` : the names (and mesh
+    names) of the objects the bake sees in the scene itself. The rules of
+    ``lightmap_apply.instance_sets``."""
+    fits, left = [], []
+    meshes = {}
+    for name in leaves:
+        o = bpy.data.objects.get(name)
+        if o is not None and o.type == 'MESH' and o.data is not None:
+            meshes.setdefault(o.data.name_full, []).append(name)
+    for name, count in sorted(leaves.items()):
+        o = bpy.data.objects.get(name)
+        if o is None or o.type != 'MESH' or o.library is not None or o.data.library is not None:
+            why = "not a local mesh"
+        elif count > 1:
+            why = (f"placed {count} times by each instance (nested instances): a shader reads one value per "
+                   f"top-level instance")
+        elif _changes_topology(o, depsgraph):
+            why = "its modifiers change its topology"
+        elif name in real or o.data.name_full in real:
+            why = "it (or its mesh) is also in the scene itself"
+        elif len(meshes[o.data.name_full]) > 1:
+            why = "its mesh is shared by other instanced objects"
+        else:
+            fits.append(name)
+            continue
+        left.append((name, why))
+    return fits, left
+
+
+def _left_text(left):
+    return "; ".join(f"{name}: shadow only ({why})" for name, why in left)
+
+
+def node_instances(ob, depsgraph, real=frozenset()):
+    """(count, reason, members): the geometry-node instances the evaluated ``ob`` holds, why they
+    (or some of the objects they place) get no regions ('' when all do), and the names of the
+    objects that get a region per instance ([] for instances of a mesh the node tree makes,
+    which get them when ``reason`` is ''). ``real`` : the names of the objects and meshes the bake
+    sees in the scene itself. See ``lightmap_apply.instance_sets``, which also matches them to the
+    export."""
+    from .lightmap_apply import reference_leaves
     if depsgraph is None or not any(m.type == 'NODES' for m in ob.modifiers):
-        return 0, ""
+        return 0, "", []
     try:
         geometry = ob.evaluated_get(depsgraph).evaluated_geometry()
     except (RuntimeError, ReferenceError, AttributeError):
-        return 0, ""
+        return 0, "", []
     points = geometry.instances_pointcloud()
     n = 0 if points is None else len(points.points)
     if n == 0:
-        return 0, ""
+        return 0, "", []
     refs = list(geometry.instance_references())
+    made = [r for r in refs if not isinstance(r, bpy.types.ID) and getattr(r, "mesh", None) is not None]
+    if not made:
+        # Instances of objects and collections (Object Info / Collection Info): their objects'
+        # meshes carry the UVs, each instance its tile.
+        leaves = {}
+        for ref in refs:
+            found, problem = reference_leaves(ref)
+            if problem:
+                return n, problem, []
+            for name, count in found.items():
+                leaves[name] = max(leaves.get(name, 0), count)
+        fits, left = _members(leaves, real, depsgraph)
+        if not fits:
+            return n, _left_text(left) or "they place no mesh object", []
+        return n, _left_text(left), fits
     if len(refs) != 1:
-        return n, "instances of several different geometries"
+        return n, "instances of several different geometries (a mesh the node tree makes and others)", []
     ref = refs[0]
-    if isinstance(ref, bpy.types.ID) or getattr(ref, "mesh", None) is None:
-        return n, "instances of an object or collection, not of a mesh its node tree makes"
     nested = ref.instances_pointcloud()
     if nested is not None and len(nested.points) > 0:
-        return n, "nested instances"
+        return n, "nested instances inside the mesh its node tree makes", []
     if not any(m is not None for m in ref.mesh.materials):
-        return n, "the mesh they instance has no material: a Set Material node gives it one"
-    return n, ""
+        return n, "the mesh they instance has no material: a Set Material node gives it one", []
+    return n, "", []
 
 
 def bake_plan(context):
@@ -126,6 +179,9 @@ def bake_plan(context):
     obs = [ob for ob in view_layer.objects if _visible(ob, view_layer) and _included(ob)
            and "radiosity_result" not in ob.keys()
            and (ob.type in GEOMETRY_TYPES or (ob.instance_type == 'COLLECTION' and ob.instance_collection))]
+    # What the bake sees in the scene itself (instanced objects that are also there get no region).
+    real = {o.name for o in obs if o.type in GEOMETRY_TYPES}
+    real |= {o.data.name_full for o in obs if o.type == 'MESH' and o.data is not None}
     # Baked objects per mesh, to find linked duplicates.
     users = {}
     for ob in obs:
@@ -136,27 +192,23 @@ def bake_plan(context):
         if ob.instance_type == 'COLLECTION' and ob.instance_collection is not None and ob.type == 'EMPTY':
             coll = ob.instance_collection
             n = len(coll.all_objects)
-            meshes = [o for o in coll.all_objects if o.type == 'MESH']
-            in_scene = {o.name for o in view_layer.objects}
-            real_meshes = {o.data.name_full for o in obs if o.type == 'MESH' and o.data is not None}
-            fits = [o for o in meshes if o.library is None and o.data.library is None and o.name not in in_scene
-                    and o.data.name_full not in real_meshes and not _changes_topology(o, depsgraph)]
             if not images and props.vertex_mode == 'ELEMENT_MESH':
                 items.append(PlanItem(ob.name, ELEMENT_MESH, f"instances collection '{coll.name}': each instance a "
                                                              f"new object at element resolution"))
                 continue
+            fits, left = _members(collection_leaves(coll), real, depsgraph)
             if images and fits:
-                left = [o.name for o in meshes if o not in fits]
                 items.append(PlanItem(ob.name, INSTANCE_REGION, f"instances collection '{coll.name}': "
-                                      f"{', '.join(o.name for o in fits)} each get their own region per instance "
+                                      f"{', '.join(fits)} each get their own region per instance "
                                       f"(Object and Instancer attributes)"
-                                      + (f"; {', '.join(left)}: shadow only (in the scene too, modified or "
-                                         f"linked)" if left else "")))
+                                      + (f"; {_left_text(left)}" if left else "")))
                 continue
             items.append(PlanItem(ob.name, INSTANCES, f"instances collection '{coll.name}' ({n} object"
                                   f"{'s' if n != 1 else ''}): they cast shadows and receive light in the solve but "
-                                  f"get no lightmap or colour attribute (Blender gives a collection instance no "
-                                  f"face corners of its own); Object > Apply > Make Instances Real to bake them"))
+                                  f"get no lightmap or colour attribute"
+                                  + (f" ({_left_text(left)})" if images and left else
+                                     " (Blender gives a collection instance no face corners of its own)")
+                                  + "; Object > Apply > Make Instances Real to bake them"))
             continue
         if not _receives(ob):
             items.append(PlanItem(ob.name, SHADOW_ONLY, "Receives Light is off: it casts shadows only"))
@@ -190,10 +242,19 @@ def bake_plan(context):
                 items.append(PlanItem(ob.name, COLOR_ATTRIBUTE, "a colour attribute on its own mesh"))
             continue
         # Instances its Geometry Nodes make: each its own region, or shadow only (and why).
-        count, why = node_instances(ob, depsgraph)
-        extra = "" if not count else (
-            f"; its {count} geometry-node instances get no lightmap ({why})" if why else
-            f"; its {count} geometry-node instances each get their own region (Instancer attributes)")
+        count, why, placed = node_instances(ob, depsgraph, real)
+        if not count:
+            extra = ""
+        elif placed:
+            extra = (f"; its {count} geometry-node instances each get their own region (Instancer attributes): "
+                     f"{', '.join(placed)}" + (f"; {why}" if why else ""))
+        elif why:
+            extra = f"; its {count} geometry-node instances get no lightmap ({why})"
+        else:
+            extra = f"; its {count} geometry-node instances each get their own region (Instancer attributes)"
+        if all(s.material is None or "radiosity_lightmap" in s.material.keys() for s in ob.material_slots):
+            extra += (f"; no material: the bake gives it one (a grey Diffuse BSDF, what Cycles renders without "
+                      f"one) to show its lightmap; Clear removes it")
         if mods:
             items.append(PlanItem(ob.name, MODIFIED, f"its modifiers ({', '.join(m.name for m in mods)}) change its "
                                                      f"topology: baked as shown, the UVs through a modifier at the end "
@@ -202,7 +263,7 @@ def bake_plan(context):
             others = [n for n in users[ob.data.name_full] if n != ob.name]
             items.append(PlanItem(ob.name, SHARED_REGION, f"linked duplicate (mesh '{ob.data.name}' shared with "
                                                           f"{', '.join(others[:3])}{' ...' if len(others) > 3 else ''}): "
-                                                          f"its own region of one layout"))
+                                                          f"its own region of one layout{extra}"))
         else:
             items.append(PlanItem(ob.name, LIGHTMAP, f"its own mesh{extra}"))
     return items

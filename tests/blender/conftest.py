@@ -96,6 +96,8 @@ def snapshot():
     # on first read; 5.0 keeps them apart. Reading our own settings is not a change of user data.
     state["object_data"] = {ob.name_full: dict(keys=sorted(k for k in ob.keys() if k != "radiosity"),
                                                data=ob.data.name_full if ob.data else None,
+                                               slots=[(sl.link, sl.material.name_full if sl.material else None)
+                                                      for sl in ob.material_slots],
                                                collections=sorted(c.name_full for c in ob.users_collection))
                             for ob in bpy.data.objects}
     state["material_nodes"] = {m.name_full: sorted((n.bl_idname, n.name) for n in m.node_tree.nodes)
