@@ -164,7 +164,8 @@ class NodeInstances:
     index : (n,) the top-level instance index of each in the instancer's evaluated geometry (its
     instance domain has ``n_instances``). n_loops : face corners of the one mesh they all
     instance. materials : names of the materials that mesh shows. attributes : the names of that
-    mesh's attributes (a lightmap UV map never takes one of them)."""
+    mesh's attributes (a lightmap UV map never takes one of them). needs_material : the mesh has
+    no material: the bake's instance modifier gives it its own (``default_node_material``)."""
 
     instancer: str
     oids: list
@@ -173,6 +174,7 @@ class NodeInstances:
     n_loops: int
     materials: list
     attributes: list
+    needs_material: bool = False
 
 
 def _node_instances(info, candidates, why_not):
@@ -233,13 +235,11 @@ def _node_instances(info, candidates, why_not):
                 for node in mod.node_group.nodes if node.bl_idname == "GeometryNodeStoreNamedAttribute"}
         # The materials the mesh itself has (Set Material): without one Cycles and EEVEE show the
         # default surface, not the owner's material.
-        mats = list(dict.fromkeys(mat.name for mat in ref.mesh.materials if mat is not None))
-        if not mats:
-            refuse("the mesh they instance has no material (a Set Material node gives it one), so nothing "
-                   "would show their lightmap")
-            continue
+        # (A mesh without any gets the bake's own: ``default_node_material``.)
+        mats = list(dict.fromkeys(mat.name for mat in ref.mesh.materials
+                                  if mat is not None and TAG not in mat.keys()))
         out[name] = NodeInstances(name, list(oids), index, n, loops.pop(), mats,
-                                  [a.name for a in ref.mesh.attributes if a.name not in ours])
+                                  [a.name for a in ref.mesh.attributes if a.name not in ours], not mats)
     return out
 
 
@@ -1164,7 +1164,8 @@ NODES_KEY = "radiosity_lightmap_materials"    # node-group property: the materia
 MEMBERS_KEY = "radiosity_lightmap_members"    # node-group property: the objects its instances place
 
 
-def store_instance_regions(owner, n_instances, tiles, n_loops=0, uv=None, uv_name=None, materials=(), members=()):
+def store_instance_regions(owner, n_instances, tiles, n_loops=0, uv=None, uv_name=None, materials=(), members=(),
+                           set_material=None):
     """Give the geometry-node instances of ``owner`` their lightmap regions, the user's modifiers
     and data untouched: a Geometry Nodes modifier added at the end of the stack stores, on the
     Instances component only (Separate Components; the owner's own mesh passes as it was),
@@ -1178,7 +1179,8 @@ def store_instance_regions(owner, n_instances, tiles, n_loops=0, uv=None, uv_nam
       Object attributes (the owner's region) take to the mesh's place in its tile. Instances of
       objects need none: their own meshes carry the UVs.
 
-    ``materials`` : the names of the materials the instanced mesh shows, ``members`` : the names of
+    ``set_material`` : a material (the bake's own) that a Set Material node gives the instanced
+    mesh, which has none. ``materials`` : the names of the materials the instanced mesh shows, ``members`` : the names of
     the instanced objects whose UVs and regions the bake wrote; both recorded on the node group
     (``NODES_KEY``, ``MEMBERS_KEY``) for Clear and re-bakes. The values come from a hidden helper
     mesh of points (Object Info -> Sample Index -> Store Named Attribute). Returns the modifier."""
@@ -1224,6 +1226,12 @@ def store_instance_regions(owner, n_instances, tiles, n_loops=0, uv=None, uv_nam
         geometry = store.outputs["Geometry"]
         for j, node in enumerate((attr, sample, store)):
             node.location = (400 + 200 * j, -250 * k)
+    if set_material is not None:
+        setm = nodes.new("GeometryNodeSetMaterial")
+        setm.inputs["Material"].default_value = set_material
+        setm.location = (1000, 250)
+        links.new(geometry, setm.inputs["Geometry"])
+        geometry = setm.outputs["Geometry"]
     # Everything but the instances passes as it was; the instances join it again.
     for socket in split.outputs:
         if socket.name != "Instances":
@@ -1255,6 +1263,30 @@ def _default_material_name(mesh):
     return f"{NODE_PREFIX} Default {mesh.name}"
 
 
+def _default_material_named(name):
+    """The bake's own material ``name`` (made, or the existing one a previous bake made): a grey
+    Diffuse BSDF of ``DEFAULT_GREY`` on an output for all engines, tagged ``TAG``."""
+    mat = bpy.data.materials.get(name)
+    if mat is not None and TAG in mat.keys():
+        return mat
+    mat = bpy.data.materials.new(name)
+    mat[TAG] = 1
+    if bpy.app.version < (5, 0, 0) or mat.node_tree is None:
+        mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    for node in list(nodes):
+        nodes.remove(node)
+    bsdf = nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.0
+    out = nodes.new("ShaderNodeOutputMaterial")
+    out.target = 'ALL'
+    out.location = (300, 0)
+    mat.node_tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    mat.diffuse_color = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
+    return mat
+
+
 def default_material(ob):
     """Give a mesh object without any material (no slots, or only empty ones) the bake's own
     material, so that its lightmap can be shown: a Diffuse BSDF of grey ``DEFAULT_GREY`` on an
@@ -1265,24 +1297,7 @@ def default_material(ob):
     filled is recorded in ``DEFAULT_MAT_KEY`` on the mesh and on the object ('append', or
     'fill:<slot indices>') for ``remove_default_material``. Returns the material."""
     mesh = ob.data
-    name = _default_material_name(mesh)
-    mat = bpy.data.materials.get(name)
-    if mat is None or TAG not in mat.keys():
-        mat = bpy.data.materials.new(name)
-        mat[TAG] = 1
-        if bpy.app.version < (5, 0, 0) or mat.node_tree is None:
-            mat.use_nodes = True
-        nodes = mat.node_tree.nodes
-        for node in list(nodes):
-            nodes.remove(node)
-        bsdf = nodes.new("ShaderNodeBsdfDiffuse")
-        bsdf.inputs["Color"].default_value = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
-        bsdf.inputs["Roughness"].default_value = 0.0
-        out = nodes.new("ShaderNodeOutputMaterial")
-        out.target = 'ALL'
-        out.location = (300, 0)
-        mat.node_tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
-        mat.diffuse_color = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
+    mat = _default_material_named(_default_material_name(mesh))
     if not ob.material_slots:
         mesh.materials.append(mat)
         mesh[DEFAULT_MAT_KEY] = "append"
@@ -2072,8 +2087,16 @@ def _write_node_instances(k, gn, info, layout, regions, member_regions, tile_reg
     uv = (unit * m[:2] + m[2:] - own_offset) / own_scale
     tiles = np.zeros((gn.n_instances, 4))
     tiles[np.asarray(gn.index)] = [tile_regions[(k, i)] for i in range(len(gn.oids))]
-    store_instance_regions(owner, gn.n_instances, tiles, gn.n_loops, uv, uv_name, gn.materials)
     notes = []
+    set_material = None
+    if gn.needs_material:
+        set_material = _default_material_named(f"{NODE_PREFIX} Default {owner.name} Instances")
+        gn.materials = [set_material.name]
+        notes.append(f"{owner.name}: the mesh its {count} instance has no material: the bake's instance modifier "
+                     f"gives it '{set_material.name}' (a grey Diffuse BSDF of {DEFAULT_GREY}, what Cycles renders "
+                     f"without one) to show their lightmap; Clear removes it")
+    store_instance_regions(owner, gn.n_instances, tiles, gn.n_loops, uv, uv_name, gn.materials,
+                           set_material=set_material)
     for name in gn.materials:
         mat = bpy.data.materials.get(name)
         if mat is None:

@@ -124,23 +124,24 @@ def _left_text(left):
 
 
 def node_instances(ob, depsgraph, real=frozenset()):
-    """(count, reason, members): the geometry-node instances the evaluated ``ob`` holds, why they
+    """(count, reason, members, note): the geometry-node instances the evaluated ``ob`` holds, why they
     (or some of the objects they place) get no regions ('' when all do), and the names of the
     objects that get a region per instance ([] for instances of a mesh the node tree makes,
-    which get them when ``reason`` is ''). ``real`` : the names of the objects and meshes the bake
+    which get them when ``reason`` is ''), and a note on what the bake adds for them ('' or the
+    material it gives a mesh without one). ``real`` : the names of the objects and meshes the bake
     sees in the scene itself. See ``lightmap_apply.instance_sets``, which also matches them to the
     export."""
     from .lightmap_apply import reference_leaves
     if depsgraph is None or not any(m.type == 'NODES' for m in ob.modifiers):
-        return 0, "", []
+        return 0, "", [], ""
     try:
         geometry = ob.evaluated_get(depsgraph).evaluated_geometry()
     except (RuntimeError, ReferenceError, AttributeError):
-        return 0, "", []
+        return 0, "", [], ""
     points = geometry.instances_pointcloud()
     n = 0 if points is None else len(points.points)
     if n == 0:
-        return 0, "", []
+        return 0, "", [], ""
     refs = list(geometry.instance_references())
     made = [r for r in refs if not isinstance(r, bpy.types.ID) and getattr(r, "mesh", None) is not None]
     if not made:
@@ -150,22 +151,23 @@ def node_instances(ob, depsgraph, real=frozenset()):
         for ref in refs:
             found, problem = reference_leaves(ref)
             if problem:
-                return n, problem, []
+                return n, problem, [], ""
             for name, count in found.items():
                 leaves[name] = max(leaves.get(name, 0), count)
         fits, left = _members(leaves, real, depsgraph)
         if not fits:
-            return n, _left_text(left) or "they place no mesh object", []
-        return n, _left_text(left), fits
+            return n, _left_text(left) or "they place no mesh object", [], ""
+        return n, _left_text(left), fits, ""
     if len(refs) != 1:
-        return n, "instances of several different geometries (a mesh the node tree makes and others)", []
+        return n, "instances of several different geometries (a mesh the node tree makes and others)", [], ""
     ref = refs[0]
     nested = ref.instances_pointcloud()
     if nested is not None and len(nested.points) > 0:
-        return n, "nested instances inside the mesh its node tree makes", []
-    if not any(m is not None for m in ref.mesh.materials):
-        return n, "the mesh they instance has no material: a Set Material node gives it one", []
-    return n, "", []
+        return n, "nested instances inside the mesh its node tree makes", [], ""
+    if not any(m is not None and "radiosity_lightmap" not in m.keys() for m in ref.mesh.materials):
+        return n, "", [], ("the mesh they instance has no material: the bake's instance modifier gives it its own "
+                           "grey one (what Cycles renders without one); Clear removes it")
+    return n, "", [], ""
 
 
 def bake_plan(context):
@@ -242,7 +244,7 @@ def bake_plan(context):
                 items.append(PlanItem(ob.name, COLOR_ATTRIBUTE, "a colour attribute on its own mesh"))
             continue
         # Instances its Geometry Nodes make: each its own region, or shadow only (and why).
-        count, why, placed = node_instances(ob, depsgraph, real)
+        count, why, placed, note = node_instances(ob, depsgraph, real)
         if not count:
             extra = ""
         elif placed:
@@ -252,6 +254,8 @@ def bake_plan(context):
             extra = f"; its {count} geometry-node instances get no lightmap ({why})"
         else:
             extra = f"; its {count} geometry-node instances each get their own region (Instancer attributes)"
+            if note:
+                extra += f" ({note})"
         if all(s.material is None or "radiosity_lightmap" in s.material.keys() for s in ob.material_slots):
             extra += (f"; no material: the bake gives it one (a grey Diffuse BSDF, what Cycles renders without "
                       f"one) to show its lightmap; Clear removes it")

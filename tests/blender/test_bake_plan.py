@@ -82,9 +82,10 @@ def test_panel_plan_and_report_say_what_each_object_gets(addon, tmp_path):
     assert "Vase each get their own region per instance" in items["Shelf"].reason
     assert "Receives Light" in items["Blocker"].reason
     # The scattered cubes have no material of their own (Cycles shows them the default surface):
-    # nothing would show their light, so they get no regions (tests/blender/test_node_instances.py
-    # has cubes with a material).
-    assert re.search(r"its \d+ geometry-node instances get no lightmap \(the mesh they instance has no material",
+    # the bake's instance modifier gives them its own grey one, and each instance its region
+    # (tests/blender/test_instance_cases.py checks their light).
+    assert re.search(r"its \d+ geometry-node instances each get their own region \(Instancer attributes\) \(the "
+                     r"mesh they instance has no material: the bake's instance modifier gives it its own grey one",
                      items["Patch"].reason), items["Patch"].reason
 
     notes, _ = operators.bake(bpy.context)
@@ -96,13 +97,13 @@ def test_panel_plan_and_report_say_what_each_object_gets(addon, tmp_path):
     assert got["lightmap (evaluated mesh)"] == "Bevelled"
     shadow = got["shadow only"]
     assert "Rail" in shadow and "Shelf" not in shadow
-    assert got["instance region"] == "Vase (Shelf)"
-    assert "Patch (its geometry-node instances)" in shadow, shadow
+    assert re.fullmatch(r"Vase \(Shelf\), Patch \(its \d+ geometry-node instances\)", got["instance region"]), got
+    assert "Patch" not in shadow, shadow
     # The other report lines name each instance and what to do.
     text = "\n".join(notes)
     assert re.search(r"Vase \(instance from 'Shelf'\).*its own region", text), text
-    assert re.search(r"the geometry-node instances of 'Patch', the mesh they instance has no material.*"
-                     r"\(\d+ instances\).*no lightmap.*Realize Instances", text), text
+    assert re.search(r"Patch: the mesh its \d+ geometry-node instances instance has no material: the bake's "
+                     r"instance modifier gives it 'Radiosity Lightmap Default Patch Instances'", text), text
     # Switching the target to Color Attributes changes the plan accordingly.
     bpy.context.scene.radiosity.target = 'VERTEX_COLORS'
     kinds = {i.name: i.kind for i in plan.bake_plan(bpy.context)}

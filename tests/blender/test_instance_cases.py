@@ -457,3 +457,47 @@ def test_meshes_without_a_material_get_the_bakes_own_material(addon, tmp_path, m
     assert lightmap_at_loops(obs[2])[top].mean() > 0.01
     bake_twice_and_clear(job, output, monkeypatch, pristine)
     assert "Radiosity Lightmap Default Bare" not in bpy.data.materials
+
+
+def test_geometry_node_instances_of_a_mesh_without_a_material_get_the_bakes_own(addon, tmp_path, monkeypatch):
+    # The node tree of test_node_instances.py without its Set Material: the cubes it instances
+    # have no material. The bake's instance modifier gives them its own grey Diffuse (a Set
+    # Material node after its stores), whose hook shows each instance its own region; Clear
+    # removes the modifier and the material.
+    from radiosity_addon import lightmap_apply as la
+    from test_node_instances import X as ROW_X
+    from test_node_instances import _scene, instance_values
+    row, grey = _scene(tmp_path)
+    ng = row.modifiers["Row"].node_group
+    cube = next(nd for nd in ng.nodes if nd.bl_idname == "GeometryNodeMeshCube")
+    inst = next(nd for nd in ng.nodes if nd.bl_idname == "GeometryNodeInstanceOnPoints")
+    ng.links.new(cube.outputs["Mesh"], inst.inputs["Instance"])
+    ng.nodes.remove(next(nd for nd in ng.nodes if nd.bl_idname == "GeometryNodeSetMaterial"))
+    bpy.context.view_layer.update()
+    pristine = full_state()
+    item = plan_of("Row")
+    assert "its 3 geometry-node instances each get their own region (Instancer attributes) (the mesh they " \
+           "instance has no material: the bake's instance modifier gives it its own grey one" in item.reason, item.reason
+    job, output, text = _bake()
+    assert "Row: the mesh its 3 geometry-node instances instance has no material: the bake's instance modifier " \
+           "gives it 'Radiosity Lightmap Default Row Instances'" in text, text
+    assert "Row: 3 geometry-node instances of one mesh, laid out once" in text
+    mat = bpy.data.materials["Radiosity Lightmap Default Row Instances"]
+    assert la.TAG in mat.keys() and any(la.TAG in n.keys() for n in mat.node_tree.nodes)
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = row.evaluated_get(dg).evaluated_geometry()
+    ref = list(geometry.instance_references())[0]
+    assert [m.name for m in ref.mesh.materials if m is not None] == [mat.name]
+    scale, offset, pos, uv, top = instance_values(row)
+    assert np.allclose(pos[:, 0], ROW_X, atol=1e-6) and len({tuple(np.round(o[:2], 6)) for o in offset}) == 3
+    own = np.asarray(row[la.SCALE_KEY][:2]), np.asarray(row[la.OFFSET_KEY][:2])
+    # (The image the hook of the bake's material shows: the instances' own, as nothing else uses it.)
+    image = next(n.image for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeTexImage")
+    lights = [float(_bilinear(image, (uv[top] * own[0] + own[1]) * scale[k, :2] + offset[k, :2]).mean())
+              for k in range(3)]
+    print("instance tops", np.round(lights, 4))
+    assert lights[1] > 1.1 * max(lights[0], lights[2])      # the middle one under the lamp
+    assert abs(lights[0] / lights[2] - 1) < 0.05            # the outer two alike
+    bake_twice_and_clear(job, output, monkeypatch, pristine)
+    assert "Radiosity Lightmap Default Row Instances" not in bpy.data.materials
+    assert [m.name for m in row.modifiers] == ["Row"]

@@ -199,10 +199,12 @@ def test_geometry_node_instances_get_their_own_regions(addon, tmp_path, monkeypa
     assert full_state() == pristine and modifiers() == pristine_mods and user_tree() == pristine_tree
 
 
-def test_instances_of_an_object_get_no_regions_and_say_why(addon, tmp_path):
-    # The node tree instances an object (Object Info, As Instance): the instances are of an
-    # instance of the object, not of a mesh the tree makes; they stay shadow-only, the report and
-    # the panel say why, and nothing is added to the stack.
+def test_instances_of_an_object_also_in_the_scene_get_no_regions_and_say_why(addon, tmp_path):
+    # The node tree instances an object (Object Info, As Instance) that is also in the scene
+    # itself, where it is baked with a lightmap of its own on its mesh's one UV map: its instances
+    # stay shadow-only, the report and the panel say why (and what to do), and nothing is added to
+    # the stack. (Instances of an object that is not in the scene itself get regions:
+    # test_instance_cases.py.)
     from radiosity_addon import operators, plan
     row, grey = _scene(tmp_path)
     src = _object("Source", _mesh("Source", *_grid(-0.05, 0.05, -0.05, 0.05, 1, z=0.0), grey))
@@ -215,10 +217,13 @@ def test_instances_of_an_object_get_no_regions_and_say_why(addon, tmp_path):
     ng.links.new(info.outputs["Geometry"], inst.inputs["Instance"])
     bpy.context.view_layer.update()
     item = next(i for i in plan.bake_plan(bpy.context) if i.name == "Row")
-    assert "3 geometry-node instances get no lightmap" in item.reason, item.reason
+    assert "3 geometry-node instances get no lightmap (Source: shadow only (it (or its mesh) is also in the " \
+           "scene itself))" in item.reason, item.reason
     notes, _ = operators.bake(bpy.context)
     text = "\n".join(notes)
     print(text)
     assert [m.name for m in row.modifiers] == ["Row"]
     assert "Row: 3 geometry-node instances" not in text
-    assert "no lightmap" in text, text
+    assert "'Source' (or its mesh) is also in the scene itself (hide it, or keep it in a collection excluded from " \
+           "the view layer, and its instances get regions) (3 instances): it casts shadows and reflects light in " \
+           "the bake but gets no lightmap" in text, text
