@@ -1915,11 +1915,17 @@ def _not_baked_notes(info, scene, baked=()):
         why = exp.why_not_writable or f"'{exp.name}' has no mesh of its own"
         if oid in why_not:
             why = f"{why}, {why_not[oid]}"
-        reasons[why] = reasons.get(why, 0) + 1
+        owner = bpy.data.objects.get(exp.instancer or "") if exp.is_instance else None
+        by_nodes = owner is not None and owner.type != 'EMPTY'
+        count, _ = reasons.get(why, (0, by_nodes))
+        reasons[why] = (count + 1, by_nodes)
     notes = []
-    for why, count in reasons.items():
+    for why, (count, by_nodes) in reasons.items():
         times = f" ({count} instances)" if count > 1 else ""
-        if "geometry-node instances" in why:
+        if by_nodes and "geometry-node instances" not in why:       # objects a node tree instances
+            fix = ("to bake them as they are, realise them (a Realize Instances node, or Object > Convert > "
+                   "Mesh)")
+        elif "geometry-node instances" in why:
             fix = ("to bake them, realise them (a Realize Instances node, or Object > Convert > Mesh), or let the "
                    "node tree instance one mesh it makes itself (then each instance gets its own region)")
         elif "instance" in why:

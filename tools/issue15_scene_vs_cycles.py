@@ -1,16 +1,19 @@
 """Issue 15's "Done when": a furnished room with linked-duplicate chairs, a collection-instanced
-shelf, a geometry-nodes scattering of boxes, a bevelled and a subdivided box, baked by the add-on
-(Image Textures, Light) and compared per object (and per instance) with Cycles' bake of a
-single-user, applied copy.
+shelf (its books a collection instance nested in it), three geometry-nodes scatterings (boxes the
+tree makes on a tray; Object Info instances of a pebble on a rug; Collection Info instances of a
+crate kit, whose lid is a nested collection instance, on a mat), a bevelled and a subdivided box
+and a stool without a material, baked by the add-on (Image Textures, Light) and compared per
+object (and per instance) with Cycles' bake of a single-user, applied copy.
 
-The copy: the file as baked, with the tray's geometry-node boxes made real objects (each with the
-UVs its instance shows: the mesh's UVs through the tray's region and the instance's tile), the
-shelves made real (each realised instance its own mesh with
-the UVs its instance shows: its object's region of its instancer's tile), the modifiers applied (the bake's own
-lightmap-UV modifier with them, so each applied mesh carries the UVs the viewport shows), the
+The copy: the file as baked, with every instance that got a region made a real object with the
+UVs its instance shows (the tray's boxes: the mesh's UVs through the tray's region and the
+instance's tile; instances of objects, from empties or node trees, nested or not: a single-user
+copy of the object's mesh where the export placed it, its UVs through its object's region and its
+placement's tile), the modifiers applied (the bake's own lightmap-UV modifier with them, so each
+applied mesh carries the UVs the viewport shows), the
 chairs' meshes made single-user and each chair's Lightmap UVs moved into its own region (scale and
 offset from its custom properties), and each compared object given its own copy of its materials
-(without the lightmap hook). Cycles then bakes Diffuse Direct + Indirect (no Color: the add-on's
+(without the lightmap hook; the stool keeps the grey Diffuse the bake gave it). Cycles then bakes Diffuse Direct + Indirect (no Color: the add-on's
 Light) of every compared object into an image of its atlas's size on that UV map, so the texels
 line up one to one. Figures per object: mean (ours / Cycles - 1) and the project's texel error
 (bench/metrics.py: RMSE over the texels both cover / Cycles' mean), with Cycles' own noise (two
@@ -91,9 +94,10 @@ def _object(name, mesh, collection=None, location=(0, 0, 0), rotation=0.0):
     return ob
 
 
-def _scatter(ob, density, size, seed=3, material=None):
+def _scatter(ob, density, size, seed=3, material=None, source=None):
     """A Geometry Nodes modifier on ``ob``: its mesh plus ``size`` m cubes (of ``material``)
-    scattered over it, as instances."""
+    scattered over it, as instances; or, with ``source`` (an object or a collection), instances of
+    it (Object Info, As Instance / Collection Info -> Instance on Points, random rotation about z)."""
     ng = bpy.data.node_groups.new("Scatter", 'GeometryNodeTree')
     ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
     ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
@@ -113,7 +117,24 @@ def _scatter(ob, density, size, seed=3, material=None):
     lk.new(gin.outputs[0], dist.inputs["Mesh"])
     lk.new(dist.outputs["Points"], inst.inputs["Points"])
     lk.new(cube.outputs["Mesh"], shift.inputs["Geometry"])
-    if material is not None:
+    if source is not None:
+        if isinstance(source, bpy.types.Collection):
+            info = n.new("GeometryNodeCollectionInfo")
+            info.inputs["Collection"].default_value = source
+        else:
+            info = n.new("GeometryNodeObjectInfo")
+            info.inputs["Object"].default_value = source
+            info.inputs["As Instance"].default_value = True
+        turn = n.new("FunctionNodeRandomValue")
+        turn.data_type = 'FLOAT'
+        turn.inputs["Max"].default_value = 6.283
+        turn.inputs["Seed"].default_value = seed
+        euler = n.new("ShaderNodeCombineXYZ")
+        lk.new(turn.outputs[1], euler.inputs["Z"])
+        lk.new(euler.outputs[0], inst.inputs["Rotation"])
+        lk.new(info.outputs[-1] if isinstance(source, bpy.types.Collection) else info.outputs["Geometry"],
+               inst.inputs["Instance"])
+    elif material is not None:
         setm = n.new("GeometryNodeSetMaterial")
         setm.inputs["Material"].default_value = material
         lk.new(shift.outputs["Geometry"], setm.inputs["Geometry"])
@@ -136,7 +157,7 @@ def build_office(scatter=True):
     white, floor_m, wood, grey = (_material("Wall", (0.8,) * 3), _material("Floor", (0.5, 0.45, 0.4)),
                                   _material("Wood", (0.55, 0.4, 0.25)), _material("Grey", (0.6,) * 3))
     X, Y, Z = 5.0, 4.0, 2.6
-    roles = {"plain": [], "duplicates": [], "modified": [], "instances": [], "scattered": []}
+    roles = {"plain": [], "duplicates": [], "modified": [], "instances": [], "scattered": [], "no material": []}
     for name, corners, mat in (
             ("Floor", [(0, 0, 0), (X, 0, 0), (X, Y, 0), (0, Y, 0)], floor_m),
             ("Ceiling", [(0, 0, Z), (0, Y, Z), (X, Y, Z), (X, 0, Z)], white),
@@ -157,10 +178,15 @@ def build_office(scatter=True):
                            ("ChairC", (2.1, 2.75, 0), 0.0), ("ChairD", (4.2, 3.2, 0), 0.6)):
         _object(name, chair, location=loc, rotation=rot)
         roles["duplicates"].append(name)
-    # A collection-instanced shelf of props, twice along the west wall.
+    # A collection-instanced shelf of props, twice along the west wall; its books a collection
+    # instance nested in it.
     props = bpy.data.collections.new("ShelfProps")
+    books = bpy.data.collections.new("ShelfBooks")
     _object("Board", _mesh("Board", [_box((0.0, 0.0, 0.0), (0.3, 0.9, 1.2))], wood), props)
-    _object("Books", _mesh("Books", [_box((0.05, 0.1, 1.2), (0.25, 0.4, 1.45))], grey), props)
+    _object("Books", _mesh("Books", [_box((0.05, 0.1, 1.2), (0.25, 0.4, 1.45))], grey), books)
+    holder = bpy.data.objects.new("BooksHolder", None)
+    holder.instance_type, holder.instance_collection = 'COLLECTION', books
+    props.objects.link(holder)
     for name, y in (("ShelfA", 0.5), ("ShelfB", 2.4)):
         empty = bpy.data.objects.new(name, None)
         empty.instance_type, empty.instance_collection = 'COLLECTION', props
@@ -173,6 +199,35 @@ def build_office(scatter=True):
     if scatter:
         _scatter(tray, density=60.0, size=0.08, material=grey)
     roles["scattered"].append("Tray")
+    if scatter:
+        # Geometry-node instances of an object (Object Info) and of a collection holding a nested
+        # instance (Collection Info), on two rugs; their sources in a collection excluded from the
+        # view layer (they show through the instances only).
+        sources = bpy.data.collections.new("ScatterSources")
+        scene.collection.children.link(sources)
+        bpy.context.view_layer.layer_collection.children["ScatterSources"].exclude = True
+        _object("Pebble", _mesh("Pebble", [_box((-0.06, -0.06, 0.0), (0.06, 0.06, 0.12))], grey), sources)
+        kit = bpy.data.collections.new("CrateKit")
+        sources.children.link(kit)
+        _object("Crate", _mesh("Crate", [_box((-0.1, -0.1, 0.0), (0.1, 0.1, 0.2))], wood), kit)
+        lids = bpy.data.collections.new("CrateLids")
+        _object("Lid", _mesh("Lid", [_box((-0.07, -0.07, 0.2), (0.07, 0.07, 0.24))], grey), lids)
+        lid = bpy.data.objects.new("LidHolder", None)
+        lid.instance_type, lid.instance_collection = 'COLLECTION', lids
+        kit.objects.link(lid)
+        rug = _object("Rug", _mesh("Rug", [_quad([(0.6, 1.5, 0.002), (1.5, 1.5, 0.002), (1.5, 2.3, 0.002),
+                                                  (0.6, 2.3, 0.002)])], floor_m))
+        _scatter(rug, density=12.0, size=0.15, seed=5, source=bpy.data.objects["Pebble"])
+        mat = _object("Mat", _mesh("Mat", [_quad([(0.8, 2.6, 0.002), (1.7, 2.6, 0.002), (1.7, 3.6, 0.002),
+                                                  (0.8, 3.6, 0.002)])], floor_m))
+        _scatter(mat, density=8.0, size=0.25, seed=7, source=kit)
+        roles["scattered"] += ["Rug", "Mat"]
+    # A stool without a material (the bake gives it its own grey one).
+    stool = bpy.data.meshes.new("Stool")
+    v, f = _box((3.2, 3.3, 0.0), (3.6, 3.7, 0.45))
+    stool.from_pydata(v, [], f)
+    _object("Stool", stool)
+    roles["no material"].append("Stool")
     # Modified objects: a bevelled and a subdivided box.
     bev = _object("Bevelled", _mesh("Bevelled", [_box((3.8, 0.6, 0.0), (4.4, 1.2, 0.6))], grey))
     m = bev.modifiers.new("Bevel", 'BEVEL')
@@ -244,13 +299,79 @@ def realise_node_instances(compared):
     bpy.context.view_layer.update()
 
 
-def realise_copy(compared, instances):
+def realise_object_instances(compared, info):
+    """Each instance of an object that got a region (collection instances, nested ones, geometry-node
+    instances of objects and collections) becomes a real object named by its key
+    '<object> (<instancer>)' or '<object> (<instancer> #<instance index>)': a single-user copy of
+    its object's mesh placed where the export placed it, with the UVs the hook shows for that
+    instance ((UV x the object's region) x its placement's tile: the empty's custom properties, or
+    the instancer's instance attributes). Then the instancers stop instancing (the empties'
+    instance type, the Geometry Nodes of objects that instance objects). compared : names, updated
+    in place."""
+    from mathutils import Matrix
+    from radiosity_addon import lightmap_apply as la
+    dg = bpy.context.evaluated_depsgraph_get()
+    tiles, node_owners, empties = {}, set(), set()
+    made = []
+    for exp in info.objects:
+        owner = bpy.data.objects.get(exp.instancer or "")
+        if not exp.is_instance or owner is None or exp.name == owner.name:
+            continue
+        index = None if owner.type == 'EMPTY' else int(exp.persistent_id[-1])
+        key = f"{exp.name} ({owner.name})" if index is None else f"{exp.name} ({owner.name} #{index})"
+        if key not in compared:
+            continue
+        if (owner.name, index) not in tiles:
+            if index is None:
+                empties.add(owner.name)
+                tiles[(owner.name, None)] = (np.asarray(owner[la.INST_SCALE_KEY][:2]),
+                                             np.asarray(owner[la.INST_OFFSET_KEY][:2]))
+            else:
+                node_owners.add(owner.name)
+                geometry = owner.evaluated_get(dg).evaluated_geometry()
+                points = geometry.instances_pointcloud()
+                n = len(points.points)
+                v = {}
+                for name in (la.INST_SCALE_KEY, la.INST_OFFSET_KEY):
+                    buf = np.empty(n * 3, np.float32)
+                    points.attributes[name].data.foreach_get("vector", buf)
+                    v[name] = buf.reshape(n, 3)[:, :2].astype(np.float64)
+                for k in range(n):
+                    tiles[(owner.name, k)] = (v[la.INST_SCALE_KEY][k], v[la.INST_OFFSET_KEY][k])
+                del points, geometry
+        src = bpy.data.objects[exp.name]
+        layer = src.data.get(la.UV_TAG) or "Lightmap"
+        uv = np.empty(len(src.data.loops) * 2, np.float32)
+        src.data.uv_layers[layer].uv.foreach_get("vector", uv)
+        scale, offset = tiles[(owner.name, index)]
+        uv = (uv.reshape(-1, 2) * np.asarray(src[la.SCALE_KEY][:2]) + np.asarray(src[la.OFFSET_KEY][:2])) \
+            * scale + offset
+        made.append((key, src.data, layer, uv, np.asarray(exp.matrix_world, np.float64)))
+    for key, mesh, layer, uv, M in made:
+        me = mesh.copy()
+        me.attributes[layer].data.foreach_set("vector", uv.astype(np.float32).ravel())
+        ob = bpy.data.objects.new(key, me)
+        bpy.context.scene.collection.objects.link(ob)
+        ob.matrix_world = Matrix([list(map(float, r)) for r in M])
+        compared[compared.index(key)] = ob.name
+    for name in empties:
+        bpy.data.objects[name].instance_type = 'NONE'
+    for name in node_owners:
+        owner = bpy.data.objects[name]
+        for mod in [m for m in owner.modifiers if m.type == 'NODES']:
+            owner.modifiers.remove(mod)
+    bpy.context.view_layer.update()
+
+
+def realise_copy(compared, info):
     """Turn the baked file into the reference scene (see the module docstring).
 
     compared : names of the objects to compare (updated in place: an instance's key
-    ``'<member> (<instancer>)'`` gets the name of its realised copy). instances : those keys."""
+    ``'<member> (<instancer>)'`` or ``'<member> (<instancer> #<index>)'`` gets the name of its
+    realised copy). info : the bake's ExportInfo (where each instance was placed)."""
     from radiosity_addon import lightmap_apply
     view_layer = bpy.context.view_layer
+    realise_object_instances(compared, info)
     realise_node_instances(compared)
 
     def select(names):
@@ -258,31 +379,6 @@ def realise_copy(compared, instances):
             ob.select_set(ob.name in names)
         view_layer.objects.active = bpy.data.objects[names[0]] if names else None
 
-    instancers = [ob.name for ob in view_layer.objects if ob.instance_type == 'COLLECTION' and ob.instance_collection]
-    for name in instancers:
-        empty = bpy.data.objects[name]
-        tile = [empty.get(lightmap_apply.INST_SCALE_KEY), empty.get(lightmap_apply.INST_OFFSET_KEY)]
-        before = set(bpy.data.objects.keys())
-        select([name])
-        bpy.ops.object.duplicates_make_real()
-        for new in sorted(set(bpy.data.objects.keys()) - before):
-            ob = bpy.data.objects[new]
-            member = new.rsplit(".", 1)[0]          # a realised copy of 'Board' is 'Board.001
-            key = f"{member} ({name})"
-            if key not in instances or ob.type != 'MESH':
-                continue
-            # Its own mesh, with the UVs the hook shows for this instance.
-            ob.data = ob.data.copy()
-            layer = ob.data.uv_layers[ob.data.get(lightmap_apply.UV_TAG) or "Lightmap"]
-            uv = np.empty(len(ob.data.loops) * 2, np.float32)
-            layer.uv.foreach_get("vector", uv)
-            uv = uv.reshape(-1, 2) * np.asarray(ob[lightmap_apply.SCALE_KEY][:2]) \
-                + np.asarray(ob[lightmap_apply.OFFSET_KEY][:2])
-            uv = uv * np.asarray(tile[0][:2]) + np.asarray(tile[1][:2])
-            ob.data.attributes[layer.name].data.foreach_set("vector", uv.astype(np.float32).ravel())
-            for k in (lightmap_apply.SCALE_KEY, lightmap_apply.OFFSET_KEY):
-                del ob[k]
-            compared[compared.index(key)] = new
     modified = [ob.name for ob in view_layer.objects if ob.type == 'MESH' and len(ob.modifiers)]
     if modified:
         select(modified)
@@ -312,6 +408,8 @@ def realise_copy(compared, instances):
                 continue
             mat = slot.material.copy()
             lightmap_apply.remove_material_hook(mat)
+            if lightmap_apply.TAG in mat.keys():      # the bake's own (a mesh without a material): the user's now
+                del mat[lightmap_apply.TAG]
             slot.link = 'OBJECT'
             slot.material = mat
         layer = ob.data.uv_layers.get(ob.data.get(lightmap_apply.UV_TAG) or "Lightmap")
@@ -397,10 +495,14 @@ def main(argv=None):
                 gn = by_nodes[oid]
                 compared[f"{gn.instancer} #{gn.index[gn.oids.index(oid)]}"] = oid
             else:
-                compared[f"{exp.name} ({exp.instancer})" if exp.is_instance else exp.name] = oid
+                owner = bpy.data.objects.get(exp.instancer or "")
+                if exp.is_instance and owner is not None and owner.type != 'EMPTY':
+                    compared[f"{exp.name} ({exp.instancer} #{exp.persistent_id[-1]})"] = oid
+                else:
+                    compared[f"{exp.name} ({exp.instancer})" if exp.is_instance else exp.name] = oid
     keys = list(compared)
     names_in_copy = list(keys)
-    realise_copy(names_in_copy, {k for k in keys if k.endswith(")")})
+    realise_copy(names_in_copy, info)
     in_copy = dict(zip(keys, names_in_copy))
     bpy.ops.wm.save_as_mainfile(filepath=os.path.join(out, "office_reference.blend"))
     sizes = {in_copy[name]: (layout.atlases[layout.object_atlas[oid]].width,
@@ -425,7 +527,7 @@ def main(argv=None):
             kind_of[n] = role
     for key in keys:
         if key.endswith(")"):
-            kind_of[key] = "instances"
+            kind_of[key] = "node objects" if " #" in key else "instances"
         elif " #" in key:
             kind_of[key] = "node instances"
     from core import lightmap as lm

@@ -371,6 +371,10 @@ def test_geometry_node_instances_of_objects_get_their_own_regions(addon, tmp_pat
     state = full_state()
     check_render(job, top, z, tmp_path, base)
     assert full_state() == state
+    # A whole new bake of the baked file (its export sees the first bake's modifier): the same.
+    job, output, text = _bake()
+    assert f"{owner.name}: 3 of its 3 geometry-node instances" in text and "no lightmap" not in text
+    check_copies(job, output, members)
     bake_twice_and_clear(job, output, monkeypatch, pristine)
 
 
