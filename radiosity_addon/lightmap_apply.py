@@ -306,6 +306,22 @@ def _reference_index(points):
     return out.astype(np.int64)
 
 
+def instance_index_map(points):
+    """{top-level entry of a persistent id: instance index} of the instances ``points``
+    (``GeometrySet.instances_pointcloud()``): Blender names an instance by its ``id`` attribute
+    where it has one (Distribute Points on Faces makes one; Instance on Points passes it on), else
+    by its index. Ids that repeat are left out (those instances cannot be told apart)."""
+    n = len(points.points)
+    attr = points.attributes.get("id")
+    if attr is None or attr.data_type != 'INT':
+        return {k: k for k in range(n)}
+    ids = np.empty(n, np.int32)
+    attr.data.foreach_get("value", ids)
+    values, counts = np.unique(ids, return_counts=True)
+    unique = set(values[counts == 1].tolist())
+    return {int(i): k for k, i in enumerate(ids.tolist()) if i in unique}
+
+
 def _instance_transforms(points):
     """(n, 4, 4) float64: each instance's transform in its instancer's space (column vectors)."""
     n = len(points.points)
@@ -328,8 +344,8 @@ def _member_reason(exp, ob, real_objects, real_meshes):
 
 def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, placements):
     """The geometry-node instances of objects and collections (Object Info / Collection Info ->
-    Instance on Points): each exported instance matched to its top-level instance index (the
-    last entry of its persistent id), checked against the instancer's evaluated geometry, and
+    Instance on Points): each exported instance matched to its top-level instance index (by the
+    last entry of its persistent id: ``instance_index_map``), checked against the instancer's evaluated geometry, and
     added to ``placements`` {(instancer name, instance index): {member name: object id}}.
     Returns {instancer name: number of top-level instances}; reasons into ``why_not``.
 
@@ -359,15 +375,17 @@ def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, pla
         index = _reference_index(points)
         world = np.asarray(owner.matrix_world, np.float64) @ _instance_transforms(points)
         n = len(points.points)
+        by_id = instance_index_map(points)
         leaves_of = {}
         # Which exported instance is which top-level instance, and where it sits inside it.
         rel, ok = {}, []
         for o in oids:
             exp = info.objects[o]
             ob = bpy.data.objects.get(exp.name)
-            k = exp.persistent_id[-1] if exp.persistent_id else -1
+            k = by_id.get(exp.persistent_id[-1], -1) if exp.persistent_id else -1
             if not 0 <= k < n:
-                refuse("its instance index is not in its instancer's evaluated geometry", [o])
+                refuse("it is not one of its instancer's evaluated instances (or shares its id attribute with "
+                       "another)", [o])
                 continue
             j = int(index[k])
             if j not in leaves_of:

@@ -299,6 +299,15 @@ def realise_node_instances(compared):
     bpy.context.view_layer.update()
 
 
+def placement_of(info):
+    """{object id: (instancer name, top-level instance index or None)} of the exported instances of
+    objects that got a region: the empty, or the node tree's instance, whose tile they show."""
+    from radiosity_addon import lightmap_apply as la
+    sets = la.instance_sets(info)
+    return {oid: sets.placements[k][i] for k in sets.collection_sets() for i, row in enumerate(sets.sets[k])
+            for oid in row if oid >= 0}
+
+
 def realise_object_instances(compared, info):
     """Each instance of an object that got a region (collection instances, nested ones, geometry-node
     instances of objects and collections) becomes a real object named by its key
@@ -313,11 +322,8 @@ def realise_object_instances(compared, info):
     dg = bpy.context.evaluated_depsgraph_get()
     tiles, node_owners, empties = {}, set(), set()
     made = []
-    for exp in info.objects:
-        owner = bpy.data.objects.get(exp.instancer or "")
-        if not exp.is_instance or owner is None or exp.name == owner.name:
-            continue
-        index = None if owner.type == 'EMPTY' else int(exp.persistent_id[-1])
+    for oid, (name, index) in placement_of(info).items():
+        exp, owner = info.objects[oid], bpy.data.objects[name]
         key = f"{exp.name} ({owner.name})" if index is None else f"{exp.name} ({owner.name} #{index})"
         if key not in compared:
             continue
@@ -488,6 +494,7 @@ def main(argv=None):
     compared = {}
     from radiosity_addon import lightmap_apply
     by_nodes = lightmap_apply.node_instance_oids(info)
+    placed = placement_of(info)
     for oid, exp in enumerate(info.objects):
         emissive = job.scene.emission[exp.tri_start:exp.tri_end].max() > 0
         if oid in layout.object_atlas and not exp.is_light and not emissive:
@@ -495,9 +502,9 @@ def main(argv=None):
                 gn = by_nodes[oid]
                 compared[f"{gn.instancer} #{gn.index[gn.oids.index(oid)]}"] = oid
             else:
-                owner = bpy.data.objects.get(exp.instancer or "")
-                if exp.is_instance and owner is not None and owner.type != 'EMPTY':
-                    compared[f"{exp.name} ({exp.instancer} #{exp.persistent_id[-1]})"] = oid
+                index = placed.get(oid, (None, None))[1]
+                if index is not None:
+                    compared[f"{exp.name} ({exp.instancer} #{index})"] = oid
                 else:
                     compared[f"{exp.name} ({exp.instancer})" if exp.is_instance else exp.name] = oid
     keys = list(compared)

@@ -156,8 +156,9 @@ def scene_nested_collection(tmp_path):
 # --- What the shader computes ----------------------------------------------------------------------
 
 def _tile_values(job):
-    """{(instancer name, top-level index or None): (scale (2,), offset (2,), flag)} as the shader
-    reads them: an empty's custom properties; a geometry-node instance's instance attributes."""
+    """{(instancer name, top-level persistent id entry or None): (scale (2,), offset (2,), flag)}
+    as the shader reads them: an empty's custom properties; a geometry-node instance's instance
+    attributes (by the id its copies' persistent ids end with)."""
     from radiosity_addon import lightmap_apply as la
     out = {}
     dg = bpy.context.evaluated_depsgraph_get()
@@ -182,8 +183,8 @@ def _tile_values(job):
             attr.data.foreach_get("vector", v)
             vals.append(v.reshape(n, 3).astype(np.float64))
         if len(vals) == 2:
-            for k in range(n):
-                out[(owner.name, k)] = (vals[0][k, :2], vals[1][k, :2], vals[0][k, 2])
+            for pid, k in la.instance_index_map(points).items():
+                out[(owner.name, pid)] = (vals[0][k, :2], vals[1][k, :2], vals[0][k, 2])
     return out
 
 
