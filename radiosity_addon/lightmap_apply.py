@@ -20,13 +20,15 @@ A bake of lightmaps is four steps, split so the slow one needs no bpy:
    bake's UVs, images and hooks are put back.
 
 Lightmaps go to mesh objects, and to the instances whose mesh the bake can give UVs: linked
-duplicates, the objects of instanced collections and the geometry-node instances of one mesh a
+duplicates, the objects that collection instances and geometry-node instances place (Object Info
+/ Collection Info, nested collection instances too) and the geometry-node instances of one mesh a
 node tree makes each get their own region of one layout of the shared mesh (``core.regions``;
-Object and Instancer attributes in the hook), and objects whose modifiers change the topology get
-their UVs through a Geometry Nodes modifier at the end of the stack. Other instances (particles,
-geometry-node instances of objects, nested ones), linked data, curves and text cast shadows and
-reflect light in the bake like everything else, but get no lightmap; the report names each of
-them and says why and what to do.
+Object and Instancer attributes in the hook: ``instance_sets``), and objects whose modifiers
+change the topology get their UVs through a Geometry Nodes modifier at the end of the stack. A
+mesh without a material gets the bake's own grey one (``default_material``). Other instances
+(particles, an object placed twice by one top-level instance, instanced objects that are also in
+the scene itself), linked data, curves and text cast shadows and reflect light in the bake like
+everything else, but get no lightmap; the report names each of them and says why and what to do.
 
 The material hook adds nodes only: UV Map -> Image Texture (Linear, Extend) [-> x Base Color for
 ``LIGHT``] -> Emission -> a Material Output whose target is EEVEE. Blender prefers an output with
@@ -1198,8 +1200,9 @@ def store_instance_regions(owner, n_instances, tiles, n_loops=0, uv=None, uv_nam
       objects need none: their own meshes carry the UVs.
 
     ``set_material`` : a material (the bake's own) that a Set Material node gives the instanced
-    mesh, which has none. ``materials`` : the names of the materials the instanced mesh shows, ``members`` : the names of
-    the instanced objects whose UVs and regions the bake wrote; both recorded on the node group
+    mesh, which has none. ``materials`` : the names of the materials the instanced mesh shows,
+    ``members`` : the names of the instanced objects whose UVs and regions the bake wrote; both
+    recorded on the node group
     (``NODES_KEY``, ``MEMBERS_KEY``) for Clear and re-bakes. The values come from a hidden helper
     mesh of points (Object Info -> Sample Index -> Store Named Attribute). Returns the modifier."""
     tiles = np.asarray(tiles, np.float64).reshape(n_instances, 4)

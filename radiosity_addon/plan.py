@@ -8,12 +8,15 @@ draws) and returns one ``PlanItem`` per object the bake sees, saying what it wil
   laid out once and the object gets its own region of the image (per-object scale and offset);
 - ``MODIFIED``: its modifiers change its topology: baked on the evaluated mesh (what the viewport
   shows), the UVs reaching it through a Geometry Nodes modifier at the end of its stack;
-- ``INSTANCE_REGION``: a collection instancer whose instanced objects are local meshes that are
-  not in the scene themselves: each instance gets its own region (the object's region of the
-  collection's tile, the instancer's tile of the image);
+- ``INSTANCE_REGION``: a collection instancer whose instanced objects (nested instances
+  followed) are local meshes that are not in the scene themselves, each placed once per instance:
+  each instance gets its own region (the object's region of the collection's tile, the
+  instancer's tile of the image); the others it places are named with why not;
 - ``INSTANCES``: any other collection instancer (its instances are in the solve, get no lightmap);
 - an object whose Geometry Nodes make instances says in its reason whether they get regions of
-  their own (``node_instances``: instances of one mesh the tree makes, with a material) or why not;
+  their own (``node_instances``: instances of one mesh the tree makes, or of objects and
+  collections, by the same rules as collection instances) or why not;
+- a mesh without a material says the bake gives it its own grey one;
 - ``COLOR_ATTRIBUTE`` / ``ELEMENT_MESH``: the Color Attributes target's two ways;
 - ``SHADOW_ONLY``: in the solve (casts shadows, reflects light) but gets no result.
 

@@ -10,14 +10,14 @@ UVs its instance shows (the tray's boxes: the mesh's UVs through the tray's regi
 instance's tile; instances of objects, from empties or node trees, nested or not: a single-user
 copy of the object's mesh where the export placed it, its UVs through its object's region and its
 placement's tile), the modifiers applied (the bake's own lightmap-UV modifier with them, so each
-applied mesh carries the UVs the viewport shows), the
-chairs' meshes made single-user and each chair's Lightmap UVs moved into its own region (scale and
-offset from its custom properties), and each compared object given its own copy of its materials
-(without the lightmap hook; the stool keeps the grey Diffuse the bake gave it). Cycles then bakes Diffuse Direct + Indirect (no Color: the add-on's
-Light) of every compared object into an image of its atlas's size on that UV map, so the texels
-line up one to one. Figures per object: mean (ours / Cycles - 1) and the project's texel error
-(bench/metrics.py: RMSE over the texels both cover / Cycles' mean), with Cycles' own noise (two
-seeds at half the samples each) beside it.
+applied mesh carries the UVs the viewport shows), the chairs' meshes made single-user and each
+chair's Lightmap UVs moved into its own region (scale and offset from its custom properties), and
+each compared object given its own copy of its materials (without the lightmap hook; the stool
+keeps the grey Diffuse the bake gave it). Cycles then bakes Diffuse Direct + Indirect (no Color:
+the add-on's Light) of every compared object into an image of its atlas's size on that UV map, so
+the texels line up one to one. Figures per object: mean (ours / Cycles - 1) and the project's
+texel error (bench/metrics.py: RMSE over the texels both cover / Cycles' mean), with Cycles' own
+noise (two seeds at half the samples each) beside it.
 
     .venv/bin/python tools/issue15_scene_vs_cycles.py [--samples 1024] [--quality MEDIUM]
                                                        [--texels-per-meter 16] [--out DIR]
@@ -457,8 +457,9 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="folder for the .blend files, lightmaps and figures")
     ap.add_argument("--skip-cycles", action="store_true", help="only compare with the add-on's own bake of the copy")
     ap.add_argument("--no-scatter", action="store_true",
-                    help="leave out the geometry-nodes boxes on the tray (with them, each box is compared as "
-                         "'Tray #<instance index>': in the copy a real object with the UVs its instance shows)")
+                    help="leave out the geometry-nodes scatterings (with them, each box on the tray is compared "
+                         "as 'Tray #<instance index>', each pebble and crate as '<object> (<rug> #<instance "
+                         "index>)': in the copy a real object with the UVs its instance shows)")
     args = ap.parse_args(argv)
     out = args.out or tempfile.mkdtemp(prefix="issue15-")
     os.makedirs(out, exist_ok=True)

@@ -55,9 +55,11 @@ def _hidden_collection(name):
     return coll
 
 
-def _points_tree(name, instance_node):
+def _points_tree(name, instance_node, ids=False):
     """A node tree: the object's own mesh, plus ``instance_node(nodes)`` (a socket) instanced on
-    points at x in X, y = 0, z = 0.0 (Instance on Points)."""
+    points at x in X, y = 0, z = 0.0 (Instance on Points). ids : the points get an ``id``
+    attribute (1000 - 7 x index; as Distribute Points on Faces gives them ids), which Blender then
+    names the instances by (their persistent ids)."""
     ng = bpy.data.node_groups.new(name, 'GeometryNodeTree')
     ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
     ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
@@ -69,7 +71,19 @@ def _points_tree(name, instance_node):
     line.inputs["Offset"].default_value = (X[1] - X[0], 0.0, 0.0)
     inst = n.new("GeometryNodeInstanceOnPoints")
     join = n.new("GeometryNodeJoinGeometry")
-    lk.new(line.outputs[0], inst.inputs["Points"])
+    points = line.outputs[0]
+    if ids:
+        index, times = n.new("GeometryNodeInputIndex"), n.new("ShaderNodeMath")
+        times.operation, times.inputs[1].default_value = 'MULTIPLY_ADD', -7.0
+        times.inputs[2].default_value = 1000.0
+        store = n.new("GeometryNodeStoreNamedAttribute")
+        store.data_type, store.domain = 'INT', 'POINT'
+        store.inputs["Name"].default_value = "id"
+        lk.new(index.outputs[0], times.inputs[0])
+        lk.new(points, store.inputs["Geometry"])
+        lk.new(times.outputs[0], store.inputs["Value"])
+        points = store.outputs[0]
+    lk.new(points, inst.inputs["Points"])
     lk.new(instance_node(n), inst.inputs["Instance"])
     lk.new(gin.outputs[0], join.inputs[0])
     lk.new(inst.outputs["Instances"], join.inputs[0])
@@ -93,9 +107,9 @@ def _cube(name, coll, colour=0.6, size=0.1, z0=0.0):
     return ob
 
 
-def scene_object_info(tmp_path):
+def scene_object_info(tmp_path, ids=False):
     """Geometry Nodes: Object Info (As Instance) of 'Pebble' (in an excluded collection) -> Instance
-    on Points, three copies."""
+    on Points, three copies (``ids``: points with an id attribute)."""
     _room(tmp_path)
     pebble = _cube("Pebble", _hidden_collection("Sources"))
 
@@ -104,7 +118,7 @@ def scene_object_info(tmp_path):
         node.inputs["Object"].default_value = pebble
         node.inputs["As Instance"].default_value = True
         return node.outputs["Geometry"]
-    owner = _scatter_owner("Scatter", _points_tree("Scatter", info))
+    owner = _scatter_owner("Scatter", _points_tree("Scatter", info, ids))
     bpy.context.view_layer.update()
     return owner, ["Pebble"]
 
@@ -344,15 +358,22 @@ def _bake():
     return job, output, text
 
 
-@pytest.mark.parametrize("case", ["object_info", "collection_info"])
+@pytest.mark.parametrize("case", ["object_info", "object_info_ids", "collection_info"])
 def test_geometry_node_instances_of_objects_get_their_own_regions(addon, tmp_path, monkeypatch, case):
     from radiosity_addon import lightmap_apply as la
-    owner, members = (scene_object_info if case == "object_info" else scene_collection_info)(tmp_path)
+    if case == "collection_info":
+        owner, members = scene_collection_info(tmp_path)
+    else:
+        owner, members = scene_object_info(tmp_path, ids=case == "object_info_ids")
     pristine = full_state()
     item = plan_of(owner.name)
     assert "its 3 geometry-node instances each get their own region" in item.reason, item.reason
     for m in members:
         assert m in item.reason, item.reason
+    if case == "object_info_ids":        # Blender names these instances by their ids
+        dg = bpy.context.evaluated_depsgraph_get()
+        assert sorted([p for p in i.persistent_id if p != 2 ** 31 - 1][-1] for i in dg.object_instances
+                      if i.is_instance and i.object.name == "Pebble") == [986, 993, 1000]
     job, output, text = _bake()
     assert f"{owner.name}: 3 of its 3 geometry-node instances (of {', '.join(sorted(members))}) each get their " \
            f"own region" in text
@@ -365,10 +386,11 @@ def test_geometry_node_instances_of_objects_get_their_own_regions(addon, tmp_pat
     # The members' materials read their region (Object) and their instance's tile (Instancer).
     for m in members:
         mat = bpy.data.objects[m].material_slots[0].material
-        attrs = {(n.attribute_type, n.attribute_name) for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeAttribute"}
+        attrs = {(n.attribute_type, n.attribute_name) for n in mat.node_tree.nodes
+                 if n.bl_idname == "ShaderNodeAttribute"}
         assert ('INSTANCER', la.INST_SCALE_KEY) in attrs and ('OBJECT', la.SCALE_KEY) in attrs
     # Cycles, through the hook: each copy shows its own light.
-    top, z, base = ("Pebble", 0.1, 0.6) if case == "object_info" else ("LidTop", 0.18, 0.5)
+    top, z, base = ("LidTop", 0.18, 0.5) if case == "collection_info" else ("Pebble", 0.1, 0.6)
     state = full_state()
     check_render(job, top, z, tmp_path, base)
     assert full_state() == state
@@ -444,7 +466,8 @@ def test_meshes_without_a_material_get_the_bakes_own_material(addon, tmp_path, m
     assert len(bare.materials) == 1 and len(slot.materials) == 1
     # Cycles sees a grey Diffuse of 0.8 (as without a material); EEVEE the hook.
     mat = bare.materials[0]
-    cycles_out = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeOutputMaterial" and la.TAG not in n.keys())
+    cycles_out = next(n for n in mat.node_tree.nodes
+                      if n.bl_idname == "ShaderNodeOutputMaterial" and la.TAG not in n.keys())
     bsdf = cycles_out.inputs["Surface"].links[0].from_node
     assert bsdf.bl_idname == "ShaderNodeBsdfDiffuse" and np.allclose(bsdf.inputs["Color"].default_value[:3], 0.8)
     assert any(n.bl_idname == "ShaderNodeTexImage" and la.TAG in n.keys() for n in mat.node_tree.nodes)
@@ -482,7 +505,8 @@ def test_geometry_node_instances_of_a_mesh_without_a_material_get_the_bakes_own(
     pristine = full_state()
     item = plan_of("Row")
     assert "its 3 geometry-node instances each get their own region (Instancer attributes) (the mesh they " \
-           "instance has no material: the bake's instance modifier gives it its own grey one" in item.reason, item.reason
+           "instance has no material: the bake's instance modifier gives it its own grey one" in item.reason, \
+        item.reason
     job, output, text = _bake()
     assert "Row: the mesh its 3 geometry-node instances instance has no material: the bake's instance modifier " \
            "gives it 'Radiosity Lightmap Default Row Instances'" in text, text
