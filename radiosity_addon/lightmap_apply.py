@@ -142,7 +142,10 @@ class InstanceSets:
     placements : per set, per row, (instancer name, top-level instance index, or None for an
     empty's collection instance): where the shader's per-instance value of that row lives.
     node_counts : {instancer name: instances on its instance domain} for the geometry-nodes
-    instancers of objects and collections (their tiles are stored there)."""
+    instancers of objects and collections (their tiles are stored there). on_real : {object id:
+    (the id of the object it instances, (instancer name, index or None))} for instances of an
+    object that is in the scene itself too, each placed alone: linked duplicates of it
+    (``duplicate_groups``), their tiles mapping its region onto theirs."""
 
     sets: list
     instancers: list
@@ -152,6 +155,7 @@ class InstanceSets:
     nodes: list = None
     placements: list = None
     node_counts: dict = None
+    on_real: dict = None
 
     def collection_sets(self):
         """The indices of the sets of instanced objects (not ``nodes`` sets)."""
@@ -338,18 +342,41 @@ def _member_reason(exp, ob, real_objects, real_meshes):
         return "not a local mesh"
     if exp.n_loops != len(ob.data.loops):
         return f"the modifiers of '{ob.name}' change its topology"
-    if ob.name in real_objects or ob.data.name_full in real_meshes:
-        return (f"'{ob.name}' (or its mesh) is also in the scene itself (hide it, or keep it in a collection "
-                f"excluded from the view layer, and its instances get regions)")
+    if ob.name in real_objects:
+        return (f"'{ob.name}' is also in the scene itself, and its instances place other objects too (hide it, or "
+                f"keep it in a collection excluded from the view layer, and its instances get regions)")
+    if ob.data.name_full in real_meshes:
+        return (f"the mesh of '{ob.name}' is also in the scene itself, on another object (a linked duplicate; "
+                f"instance that object instead, or give this one its own mesh)")
     return ""
 
 
-def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, placements):
+def _on_real(exp, ob, alone, real_oids):
+    """The object id of the object ``exp`` instances when it is also in the scene itself with a
+    lightmap of its own (a local mesh receiving light, its modifiers keeping its topology) and the
+    instance places nothing else (``alone``), else None. Such an instance is a linked duplicate of
+    it: a region of the same layout, reached through its instance's tile, which maps the object's
+    own region onto the instance's (its Object attributes are the object's)."""
+    if not alone or not real_oids or ob is None or ob.name not in real_oids:
+        return None
+    if ob.type != 'MESH' or ob.library is not None or ob.data.library is not None or \
+            exp.n_loops != len(ob.data.loops):
+        return None
+    rs = getattr(ob, "radiosity", None)
+    if rs is not None and not rs.receives_light:
+        return None
+    return real_oids[ob.name]
+
+
+def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, placements, real_oids=None,
+                       on_real=None):
     """The geometry-node instances of objects and collections (Object Info / Collection Info ->
     Instance on Points): each exported instance matched to its top-level instance index (by the
     last entry of its persistent id: ``instance_index_map``), checked against the instancer's evaluated geometry, and
     added to ``placements`` {(instancer name, instance index): {member name: object id}}.
-    Returns {instancer name: number of top-level instances}; reasons into ``why_not``.
+    Returns {instancer name: number of top-level instances}; reasons into ``why_not``. An instance
+    that places only one object, which is in the scene itself too (``real_oids`` {name: object
+    id}), goes into ``on_real`` {object id: (that object's id, (instancer name, index))} instead.
 
     Every copy of an object placed through one top-level instance reads the same instance
     attribute (the shader's Instancer type finds the top-level instance's attribute first), so a
@@ -399,7 +426,8 @@ def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, pla
                 reason = (f"'{exp.name}' is placed {leaves[exp.name]} times by each instance of '{name}' (nested "
                           f"instances): a shader reads one value per top-level instance, so those copies cannot "
                           f"each have a region")
-            reason = reason or _member_reason(exp, ob, real_objects, real_meshes)
+            real = _on_real(exp, ob, leaves == {exp.name: 1}, real_oids) if not reason else None
+            reason = reason or ("" if real is not None else _member_reason(exp, ob, real_objects, real_meshes))
             if reason:
                 refuse(reason, [o])
                 continue
@@ -412,9 +440,13 @@ def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, pla
             first = rel[(int(index[k]), exp.name)][0]
             inside = np.linalg.solve(world[k], np.asarray(exp.matrix_world, np.float64))
             key = (name, int(k))
-            if np.abs(inside - first).max() > 1e-4 * (1.0 + np.abs(first).max()) or \
-                    exp.name in placements.get(key, {}):
+            taken = exp.name in placements.get(key, {}) or any(v[1] == key for v in (on_real or {}).values())
+            if np.abs(inside - first).max() > 1e-4 * (1.0 + np.abs(first).max()) or taken:
                 refuse("its exported instances do not match its instancer's evaluated instances one to one", [o])
+                continue
+            real = _on_real(exp, bpy.data.objects.get(exp.name), True, real_oids)
+            if real is not None and leaves_of[int(index[k])][0] == {exp.name: 1}:
+                on_real[o] = (real, key)
                 continue
             placements.setdefault(key, {})[exp.name] = o
         out[name] = n
@@ -441,8 +473,10 @@ def instance_sets(info):
     for exp in info.objects:
         if not exp.is_instance and exp.data_name:
             real_meshes.add(exp.data_name)
-    why_not, by_nodes, by_node_ids = {}, {}, {}
+    why_not, by_nodes, by_node_ids, on_real = {}, {}, {}, {}
     placements = {}          # (instancer name, instance index or None): {member name: object id}
+    real_oids = {exp.name: oid for oid, exp in enumerate(info.objects)
+                 if not exp.is_instance and exp.writable and not getattr(exp, "is_light", False)}
     leaves_of = {}
     for oid, exp in enumerate(info.objects):
         if not exp.is_instance or getattr(exp, "is_light", False):
@@ -471,8 +505,13 @@ def instance_sets(info):
                 reason = (f"'{exp.name}' is placed {leaves[exp.name]} times by each instance of '{coll.name}' "
                           f"(nested instances): a shader reads one value per top-level instance (the "
                           f"instancer's custom property), so those copies cannot each have a region")
-        reason = reason or _member_reason(exp, ob, real_objects, real_meshes)
         key = (owner.name if owner is not None else "", None)
+        real = None if reason else _on_real(exp, ob, leaves_of.get(getattr(coll, "name_full", None)) ==
+                                            {exp.name: 1}, real_oids)
+        if real is not None and not any(v[1] == key for v in on_real.values()):
+            on_real[oid] = (real, key)
+            continue
+        reason = reason or _member_reason(exp, ob, real_objects, real_meshes)
         if not reason and exp.name in placements.get(key, {}):
             reason = "a nested instance"
             why_not[placements[key].pop(exp.name)] = reason
@@ -480,7 +519,8 @@ def instance_sets(info):
             why_not[oid] = reason
             continue
         placements.setdefault(key, {})[exp.name] = oid
-    node_counts = _node_id_instances(info, by_node_ids, why_not, real_objects, real_meshes, placements)
+    node_counts = _node_id_instances(info, by_node_ids, why_not, real_objects, real_meshes, placements, real_oids,
+                                     on_real)
     # A mesh has one UV map: instanced objects that share a mesh (with each other) get no region.
     mesh_of = {}
     for members in placements.values():
@@ -529,7 +569,8 @@ def instance_sets(info):
         nodes.append(gn)
         where.append([(name, int(k)) for k in gn.index])
         eligible.update(gn.oids)
-    result = InstanceSets(sets, instancers, members_out, eligible, why_not, nodes, where, node_counts)
+    eligible.update(on_real)
+    result = InstanceSets(sets, instancers, members_out, eligible, why_not, nodes, where, node_counts, on_real)
     info._lightmap_instance_sets = result
     return result
 
@@ -540,6 +581,7 @@ def instancer_objects(info):
     sets = instance_sets(info)
     names = [name for k in sets.collection_sets() for name, _ in sets.placements[k]]
     names += [gn.instancer for gn in sets.nodes or () if gn is not None]
+    names += [name for _real, (name, _index) in (sets.on_real or {}).values()]
     return [bpy.data.objects[n] for n in dict.fromkeys(names) if bpy.data.objects.get(n) is not None]
 
 
@@ -619,8 +661,9 @@ def existing_uvs(info, scene, pairs):
     """{object id: (n, 3, 2) UVs} from each object's own ``Lightmap`` UV map (for reuse)."""
     out = {}
     nodes = node_instance_oids(info)
+    on_real = instance_sets(info).on_real or {}
     for oid, ob in pairs:
-        if oid in nodes:             # their UVs live in the node tree's geometry, not in a mesh
+        if oid in nodes or oid in on_real:  # their UVs: the node tree's geometry; the object's own
             continue
         layer = ob.data.uv_layers.get(UV_NAME)
         exp = info.objects[oid]
@@ -689,13 +732,20 @@ def _regions_module():
 
 def duplicate_groups(info, objects=None):
     """Linked duplicates among the exported objects ``objects`` (ids; None: all): lists of object ids
-    that share one mesh (``ExportedObject.data_name``) with the same triangles, in export order, and
-    the set of those whose transform mirrors (their triangle corners run the other way)."""
+    that share one mesh (``ExportedObject.data_name``) with the same triangles, in export order (the
+    instances of ``InstanceSets.on_real`` with the object they instance), and the set of those whose
+    transform mirrors (their triangle corners run the other way)."""
     by_mesh = {}
-    for oid in (range(len(info.objects)) if objects is None else objects):
+    wanted = range(len(info.objects)) if objects is None else objects
+    for oid in wanted:
         exp = info.objects[oid]
         if exp.writable and not exp.is_instance and not exp.is_light and exp.data_name:
             by_mesh.setdefault(exp.data_name, []).append(int(oid))
+    # Instances of an object that is in the scene itself too are duplicates of it.
+    on_real = getattr(getattr(info, "_lightmap_instance_sets", None), "on_real", None) or {}
+    for oid in wanted:
+        if int(oid) in on_real and info.objects[on_real[int(oid)][0]].data_name in by_mesh:
+            by_mesh[info.objects[on_real[int(oid)][0]].data_name].append(int(oid))
     groups, mirrored = [], set()
     for oids in by_mesh.values():
         first = np.sort(np.asarray(info.objects[oids[0]].loop_indices), axis=1)
@@ -1982,7 +2032,9 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
     placed = {oid: (k, i, j) for k in sets.collection_sets() for i, row in enumerate(sets.sets[k])
               for j, oid in enumerate(row) if oid >= 0 and (k, i) in tile_regions}
     by_nodes = node_instance_oids(export_info)
-    instance_images = {layout.object_atlas[o] for o in list(placed) + list(by_nodes) if o in layout.object_atlas}
+    on_real = sets.on_real or {}
+    instance_images = {layout.object_atlas[o] for o in list(placed) + list(by_nodes) + list(on_real)
+                       if o in layout.object_atlas}
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
     node_tiles, node_members = {}, {}     # geometry-nodes instancer: {instance index: tile}, {member names}
@@ -1992,6 +2044,8 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
             continue
         if oid in by_nodes:
             continue                    # written below, through their instancer's node tree
+        if oid in on_real:
+            continue                    # below: a tile mapping its object's region onto its own
         exp = export_info.objects[oid]
         mesh_name = ob.data.name_full
         region = regions.get(oid)
@@ -2073,6 +2127,27 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
         if gn is not None:
             notes += _write_node_instances(k, gn, export_info, layout, regions, member_regions, tile_regions,
                                            images, names, hooked, bake_type)
+    # Instances of an object that is in the scene itself: duplicates of it, each region reached
+    # from the object's own region (its Object attributes) through its instance's tile.
+    for oid, (real, (name, index)) in on_real.items():
+        exp = export_info.objects[oid]
+        if oid not in regions or real not in regions:
+            notes.append(f"{exp.name} (instance from '{name}'): not laid out as a region of '{exp.name}' (Reuse "
+                         f"Lightmap UVs lays out no instances); skipped")
+            continue
+        own, mine = np.asarray(regions[real], np.float64), np.asarray(regions[oid], np.float64)
+        scale = mine[:2] / own[:2]
+        tile = np.r_[scale, mine[2:] - own[2:] * scale]
+        where = name if index is None else f"{name} #{index}"
+        notes.append(f"{exp.name} (instance from '{where}'): a linked duplicate of '{exp.name}' itself, its own "
+                     f"region of '{names[layout.object_atlas[oid]]}' (through the tile of its instance)")
+        if index is None:
+            owner = bpy.data.objects[name]
+            owner[INST_SCALE_KEY] = (float(tile[0]), float(tile[1]), 1.0)
+            owner[INST_OFFSET_KEY] = (float(tile[2]), float(tile[3]), 0.0)
+        else:
+            node_tiles.setdefault(name, {})[index] = tile
+            node_members.setdefault(name, set()).add(exp.name)
     for name, tiles_at in node_tiles.items():
         owner = bpy.data.objects[name]
         n = int(sets.node_counts[name])

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import bpy
 
 from .export import _visible
-from .lightmap_apply import collection_leaves
+from .lightmap_apply import collection_leaves, reference_leaves
 
 GEOMETRY_TYPES = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}
 # Modifiers that (can) change the face corners of a mesh; the others keep the topology.
@@ -91,11 +91,12 @@ def _changes_topology(ob, depsgraph=None):
     return mods
 
 
-def _members(leaves, real, depsgraph):
+def _members(leaves, real, depsgraph, alone=False):
     """Which instanced objects get a region per placement: ([names], [(name, why)]) for
     ``leaves`` {object name: times one placement places it}; ``real`` : the names (and mesh
-    names) of the objects the bake sees in the scene itself. The rules of
-    ``lightmap_apply.instance_sets``."""
+    names) of the objects the bake sees in the scene itself; ``alone`` : every placement places
+    one object only (then one that is also in the scene itself gets regions as its linked
+    duplicates). The rules of ``lightmap_apply.instance_sets``."""
     fits, left = [], []
     meshes = {}
     for name in leaves:
@@ -111,8 +112,12 @@ def _members(leaves, real, depsgraph):
                    f"top-level instance")
         elif _changes_topology(o, depsgraph):
             why = "its modifiers change its topology"
+        elif alone and name in real and _receives(o):
+            fits.append(name)
+            continue
         elif name in real or o.data.name_full in real:
-            why = "it (or its mesh) is also in the scene itself"
+            why = ("it (or its mesh) is also in the scene itself, and its instances place other objects too"
+                   if name in real else "its mesh is also in the scene itself")
         elif len(meshes[o.data.name_full]) > 1:
             why = "its mesh is shared by other instanced objects"
         else:
@@ -127,14 +132,13 @@ def _left_text(left):
 
 
 def node_instances(ob, depsgraph, real=frozenset()):
-    """(count, reason, members, note): the geometry-node instances the evaluated ``ob`` holds, why they
-    (or some of the objects they place) get no regions ('' when all do), and the names of the
+    """(count, reason, members, note): the geometry-node instances the evaluated ``ob`` holds; why
+    they (or some of the objects they place) get no regions ('' when all do); the names of the
     objects that get a region per instance ([] for instances of a mesh the node tree makes,
-    which get them when ``reason`` is ''), and a note on what the bake adds for them ('' or the
-    material it gives a mesh without one). ``real`` : the names of the objects and meshes the bake
+    which get them when ``reason`` is ''); and what the bake adds for them ('' or the material it
+    gives a mesh without one). ``real`` : the names of the objects and meshes the bake
     sees in the scene itself. See ``lightmap_apply.instance_sets``, which also matches them to the
     export."""
-    from .lightmap_apply import reference_leaves
     if depsgraph is None or not any(m.type == 'NODES' for m in ob.modifiers):
         return 0, "", [], ""
     try:
@@ -150,14 +154,15 @@ def node_instances(ob, depsgraph, real=frozenset()):
     if not made:
         # Instances of objects and collections (Object Info / Collection Info): their objects'
         # meshes carry the UVs, each instance its tile.
-        leaves = {}
+        leaves, alone = {}, True
         for ref in refs:
             found, problem = reference_leaves(ref)
             if problem:
                 return n, problem, [], ""
+            alone &= len(found) == 1
             for name, count in found.items():
                 leaves[name] = max(leaves.get(name, 0), count)
-        fits, left = _members(leaves, real, depsgraph)
+        fits, left = _members(leaves, real, depsgraph, alone)
         if not fits:
             return n, _left_text(left) or "they place no mesh object", [], ""
         return n, _left_text(left), fits, ""
@@ -201,7 +206,8 @@ def bake_plan(context):
                 items.append(PlanItem(ob.name, ELEMENT_MESH, f"instances collection '{coll.name}': each instance a "
                                                              f"new object at element resolution"))
                 continue
-            fits, left = _members(collection_leaves(coll), real, depsgraph)
+            leaves = collection_leaves(coll)
+            fits, left = _members(leaves, real, depsgraph, len(leaves) == 1)
             if images and fits:
                 items.append(PlanItem(ob.name, INSTANCE_REGION, f"instances collection '{coll.name}': "
                                       f"{', '.join(fits)} each get their own region per instance "

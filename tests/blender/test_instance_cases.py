@@ -107,11 +107,21 @@ def _cube(name, coll, colour=0.6, size=0.1, z0=0.0):
     return ob
 
 
-def scene_object_info(tmp_path, ids=False):
+def scene_object_info(tmp_path, ids=False, visible=False):
     """Geometry Nodes: Object Info (As Instance) of 'Pebble' (in an excluded collection) -> Instance
-    on Points, three copies (``ids``: points with an id attribute)."""
+    on Points, three copies (``ids``: points with an id attribute). ``visible`` : 'Pebble' is in the
+    scene itself too, at (0, 0.5), and an empty 'Loose Pebble' instances its collection (the pebble
+    at (-0.5, -0.5)): both instance kinds of an object that has a lightmap of its own."""
     _room(tmp_path)
-    pebble = _cube("Pebble", _hidden_collection("Sources"))
+    sources = _hidden_collection("Sources")
+    pebble = _cube("Pebble", sources)
+    if visible:
+        bpy.context.scene.collection.objects.link(pebble)
+        pebble.location = (0.0, 0.5, 0.0)
+        loose = bpy.data.objects.new("Loose Pebble", None)
+        loose.instance_type, loose.instance_collection = 'COLLECTION', sources
+        loose.location = (-0.5, -1.0, 0.0)             # the instance: at (-0.5, -0.5)
+        bpy.context.scene.collection.objects.link(loose)
 
     def info(n):
         node = n.new("GeometryNodeObjectInfo")
@@ -204,13 +214,15 @@ def _tile_values(job):
 
 def shader_uvs(exp, ob, tiles):
     """(n_loops, 2): the atlas UV the hook computes for the exported copy ``exp`` of ``ob``: its
-    mesh's Lightmap UV x its Object region, then x its placement's tile (when it has one)."""
+    mesh's Lightmap UV x its Object region, then (an instance) x its placement's tile."""
     from radiosity_addon import lightmap_apply as la
     mesh = ob.data
     uv = np.empty(len(mesh.loops) * 2, np.float32)
     mesh.uv_layers[mesh.get(la.UV_TAG) or la.UV_NAME].uv.foreach_get("vector", uv)
     uv = uv.reshape(-1, 2).astype(np.float64)
     uv = uv * np.asarray(ob[la.SCALE_KEY])[:2] + np.asarray(ob[la.OFFSET_KEY])[:2]
+    if not exp.is_instance:
+        return uv                                   # the object itself, in the scene too
     owner = bpy.data.objects[exp.instancer]
     key = (owner.name, None if owner.type == 'EMPTY' else exp.persistent_id[-1])
     scale, offset, flag = tiles[key]
@@ -230,8 +242,9 @@ def _bilinear(img, uv):
 
 def check_copies(job, output, members):
     """Every exported copy of each member: its own region (the shader's UVs are the bake's, no
-    two copies' rectangles overlap) and its own light (the copy under the slab far darker).
-    Returns {member: [top light per copy, by x]}."""
+    two copies' rectangles overlap, nor the member's own where it is in the scene itself too) and
+    its own light (of the copies on the line y = 0, the one under the slab far darker). Returns
+    {member: [top light per copy on the line, by x]}."""
     from radiosity_addon import lightmap_apply as la
     layout = output.lightmaps.unwrap
     tiles = _tile_values(job)
@@ -239,22 +252,24 @@ def check_copies(job, output, members):
     rects = {}
     for name in members:
         ob = bpy.data.objects[name]
-        copies = sorted((o for o in job.info.objects if o.is_instance and o.name == name),
-                        key=lambda o: o.matrix_world[0][3])
-        assert len(copies) == len(X), f"{name}: {len(copies)} copies exported"
+        copies = sorted((o for o in job.info.objects if o.name == name),
+                        key=lambda o: (o.matrix_world[1][3], o.matrix_world[0][3]))
+        on_line = [o for o in copies if o.is_instance and abs(o.matrix_world[1][3]) < 1e-6]
+        assert len(on_line) == len(X), f"{name}: {len(on_line)} copies exported on the line"
         top = [i for p in ob.data.polygons if p.normal.z > 0.9 for i in p.loop_indices]
         light = []
         for exp in copies:
             oid = job.info.objects.index(exp)
-            assert oid in layout.object_atlas, f"{name} ({exp.instancer}): not in the layout"
+            where = f"{name} at ({exp.matrix_world[0][3]:.2f}, {exp.matrix_world[1][3]:.2f})"
+            assert oid in layout.object_atlas, f"{where}: not in the layout"
             want, _ = la.loop_uvs(exp, layout, exp.n_loops)
             got = shader_uvs(exp, ob, tiles)
-            assert np.abs(got - want).max() < 1e-5, f"{name} at x = {exp.matrix_world[0][3]:.2f}"
+            assert np.abs(got - want).max() < 1e-5, where
             rows = slice(exp.tri_start, exp.tri_end)
             uv = layout.triangle_uv[rows][layout.triangle_atlas[rows] >= 0].reshape(-1, 2)
-            rects.setdefault(layout.object_atlas[oid], []).append((f"{name} x={exp.matrix_world[0][3]:.2f}",
-                                                                    uv.min(axis=0), uv.max(axis=0)))
-            light.append(float(_bilinear(ob.radiosity.lightmap, got[top]).mean()))
+            rects.setdefault(layout.object_atlas[oid], []).append((where, uv.min(axis=0), uv.max(axis=0)))
+            if exp in on_line:
+                light.append(float(_bilinear(ob.radiosity.lightmap, got[top]).mean()))
         tops[name] = light
         print(name, "tops", np.round(light, 4))
         assert min(light[:2]) > 2.0 * light[2], f"{name}: the copy in shadow is not darker: {light}"
@@ -313,8 +328,8 @@ def check_render(job, member, z, folder, base):
     the lightmap there (x its Base Color ``base``): the shader reads each copy's own region."""
     ob = bpy.data.objects[member]
     tiles = _tile_values(job)
-    copies = sorted((o for o in job.info.objects if o.is_instance and o.name == member),
-                    key=lambda o: o.matrix_world[0][3])
+    copies = sorted((o for o in job.info.objects if o.is_instance and o.name == member
+                     and abs(o.matrix_world[1][3]) < 1e-6), key=lambda o: o.matrix_world[0][3])
     centre = [i for p in ob.data.polygons if p.normal.z > 0.9 for i in p.loop_indices]
     expected = []
     for exp in copies:
@@ -358,18 +373,23 @@ def _bake():
     return job, output, text
 
 
-@pytest.mark.parametrize("case", ["object_info", "object_info_ids", "collection_info"])
+@pytest.mark.parametrize("case", ["object_info", "object_info_ids", "object_info_visible", "collection_info"])
 def test_geometry_node_instances_of_objects_get_their_own_regions(addon, tmp_path, monkeypatch, case):
     from radiosity_addon import lightmap_apply as la
     if case == "collection_info":
         owner, members = scene_collection_info(tmp_path)
     else:
-        owner, members = scene_object_info(tmp_path, ids=case == "object_info_ids")
+        owner, members = scene_object_info(tmp_path, ids=case == "object_info_ids",
+                                           visible=case == "object_info_visible")
     pristine = full_state()
     item = plan_of(owner.name)
     assert "its 3 geometry-node instances each get their own region" in item.reason, item.reason
     for m in members:
         assert m in item.reason, item.reason
+    if case == "object_info_visible":
+        assert plan_of("Pebble").kind == "LIGHTMAP"
+        loose = plan_of("Loose Pebble")
+        assert loose.kind == "INSTANCE_REGION" and "Pebble each get their own region" in loose.reason, loose.reason
     if case == "object_info_ids":        # Blender names these instances by their ids
         dg = bpy.context.evaluated_depsgraph_get()
         assert sorted([p for p in i.persistent_id if p != 2 ** 31 - 1][-1] for i in dg.object_instances
@@ -378,10 +398,14 @@ def test_geometry_node_instances_of_objects_get_their_own_regions(addon, tmp_pat
     assert f"{owner.name}: 3 of its 3 geometry-node instances (of {', '.join(sorted(members))}) each get their " \
            f"own region" in text
     assert "no lightmap" not in text, text
+    if case == "object_info_visible":
+        assert "Pebble (instance from 'Loose Pebble'): a linked duplicate of 'Pebble' itself, its own region" in text
+        assert "Pebble (instance from 'Scatter #2'): a linked duplicate of 'Pebble' itself, its own region" in text
     assert [m.name for m in owner.modifiers] == [owner.name, la.NODES_NAME]
     for m in members:
         assert bpy.data.objects[m].data.uv_layers.keys() == ["Lightmap"]
         assert f"{m} ({owner.name}, 3 instances)" in text          # the summary: instance region
+        assert f"shadow only: {m}" not in text
     check_copies(job, output, members)
     # The members' materials read their region (Object) and their instance's tile (Instancer).
     for m in members:

@@ -199,12 +199,13 @@ def test_geometry_node_instances_get_their_own_regions(addon, tmp_path, monkeypa
     assert full_state() == pristine and modifiers() == pristine_mods and user_tree() == pristine_tree
 
 
-def test_instances_of_an_object_also_in_the_scene_get_no_regions_and_say_why(addon, tmp_path):
+def test_instances_of_an_object_also_in_the_scene_are_its_linked_duplicates(addon, tmp_path):
     # The node tree instances an object (Object Info, As Instance) that is also in the scene
-    # itself, where it is baked with a lightmap of its own on its mesh's one UV map: its instances
-    # stay shadow-only, the report and the panel say why (and what to do), and nothing is added to
-    # the stack. (Instances of an object that is not in the scene itself get regions:
-    # test_instance_cases.py.)
+    # itself, where it is baked with a lightmap of its own: its instances are its linked
+    # duplicates (regions of one layout of its mesh), each reached from the object's own region
+    # through its instance's tile; the panel and the report say so. (Objects that are only
+    # instanced, collections and nesting: test_instance_cases.py.)
+    from radiosity_addon import lightmap_apply as la
     from radiosity_addon import operators, plan
     row, grey = _scene(tmp_path)
     src = _object("Source", _mesh("Source", *_grid(-0.05, 0.05, -0.05, 0.05, 1, z=0.0), grey))
@@ -216,14 +217,30 @@ def test_instances_of_an_object_also_in_the_scene_get_no_regions_and_say_why(add
     inst = next(nd for nd in ng.nodes if nd.bl_idname == "GeometryNodeInstanceOnPoints")
     ng.links.new(info.outputs["Geometry"], inst.inputs["Instance"])
     bpy.context.view_layer.update()
+    pristine = full_state()
     item = next(i for i in plan.bake_plan(bpy.context) if i.name == "Row")
-    assert "3 geometry-node instances get no lightmap (Source: shadow only (it (or its mesh) is also in the " \
-           "scene itself))" in item.reason, item.reason
+    assert "its 3 geometry-node instances each get their own region (Instancer attributes): Source" in item.reason, \
+        item.reason
     notes, _ = operators.bake(bpy.context)
     text = "\n".join(notes)
     print(text)
-    assert [m.name for m in row.modifiers] == ["Row"]
-    assert "Row: 3 geometry-node instances" not in text
-    assert "'Source' (or its mesh) is also in the scene itself (hide it, or keep it in a collection excluded from " \
-           "the view layer, and its instances get regions) (3 instances): it casts shadows and reflects light in " \
-           "the bake but gets no lightmap" in text, text
+    assert [m.name for m in row.modifiers] == ["Row", la.NODES_NAME]
+    for k in range(3):
+        assert f"Source (instance from 'Row #{k}'): a linked duplicate of 'Source' itself, its own region" in text
+    assert "no lightmap" not in text, text
+    # The object's region and the three instances' (its region through their tiles): four, apart.
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = row.evaluated_get(dg).evaluated_geometry()
+    points = geometry.instances_pointcloud()
+    scale, offset = (np.empty((len(points.points), 3), np.float32) for _ in range(2))
+    points.attributes[la.INST_SCALE_KEY].data.foreach_get("vector", scale.ravel())
+    points.attributes[la.INST_OFFSET_KEY].data.foreach_get("vector", offset.ravel())
+    s0, o0 = np.asarray(src[la.SCALE_KEY][:2]), np.asarray(src[la.OFFSET_KEY][:2])
+    boxes = [(o0, o0 + s0)] + [(o0 * scale[k, :2] + offset[k, :2], (o0 + s0) * scale[k, :2] + offset[k, :2])
+                               for k in range(3)]
+    assert np.all(scale[:, 2] == 1.0)
+    for a in range(4):
+        for b in range(a + 1, 4):
+            assert np.any(boxes[a][1] <= boxes[b][0] + 1e-9) or np.any(boxes[b][1] <= boxes[a][0] + 1e-9), (a, b)
+    bpy.ops.radiosity.clear()
+    assert full_state() == pristine and [m.name for m in row.modifiers] == ["Row"]
