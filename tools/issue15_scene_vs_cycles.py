@@ -304,8 +304,10 @@ def placement_of(info):
     objects that got a region: the empty, or the node tree's instance, whose tile they show."""
     from radiosity_addon import lightmap_apply as la
     sets = la.instance_sets(info)
-    return {oid: sets.placements[k][i] for k in sets.collection_sets() for i, row in enumerate(sets.sets[k])
-            for oid in row if oid >= 0}
+    out = {oid: sets.placements[k][i] for k in sets.collection_sets() for i, row in enumerate(sets.sets[k])
+           for oid in row if oid >= 0}
+    out.update({oid: key for oid, (_real, key) in (sets.on_real or {}).items()})   # an object in the scene too
+    return out
 
 
 def realise_object_instances(compared, info):
