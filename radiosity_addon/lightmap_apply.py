@@ -20,13 +20,15 @@ A bake of lightmaps is four steps, split so the slow one needs no bpy:
    bake's UVs, images and hooks are put back.
 
 Lightmaps go to mesh objects, and to the instances whose mesh the bake can give UVs: linked
-duplicates, the objects of instanced collections and the geometry-node instances of one mesh a
+duplicates, the objects that collection instances and geometry-node instances place (Object Info
+/ Collection Info, nested collection instances too) and the geometry-node instances of one mesh a
 node tree makes each get their own region of one layout of the shared mesh (``core.regions``;
-Object and Instancer attributes in the hook), and objects whose modifiers change the topology get
-their UVs through a Geometry Nodes modifier at the end of the stack. Other instances (particles,
-geometry-node instances of objects, nested ones), linked data, curves and text cast shadows and
-reflect light in the bake like everything else, but get no lightmap; the report names each of
-them and says why and what to do.
+Object and Instancer attributes in the hook: ``instance_sets``), and objects whose modifiers
+change the topology get their UVs through a Geometry Nodes modifier at the end of the stack. A
+mesh without a material gets the bake's own grey one (``default_material``). Other instances
+(particles, an object placed twice by one top-level instance, instanced objects that are also in
+the scene itself), linked data, curves and text cast shadows and reflect light in the bake like
+everything else, but get no lightmap; the report names each of them and says why and what to do.
 
 The material hook adds nodes only: UV Map -> Image Texture (Linear, Extend) [-> x Base Color for
 ``LIGHT``] -> Emission -> a Material Output whose target is EEVEE. Blender prefers an output with
@@ -131,11 +133,19 @@ def _baked_objects(info, scene):
 class InstanceSets:
     """Collection instances that get lightmap regions (``core.regions`` instance sets).
 
-    sets : [[[object id or -1 per member] per instancer] per collection], then one set per
-    geometry-nodes instancer (``nodes``): [[object id] per instance]. instancers / members : the
-    bpy object names in the same order (for a geometry-nodes set: '<instancer> #<instance index>'
-    and the instancer's name). eligible : the object ids in them. why_not : {object id: reason}
-    for instances that get none. nodes : [NodeInstances or None] per set (None: a collection)."""
+    sets : [[[object id or -1 per member] per placement] per set of instanced objects], then one set
+    per geometry-nodes instancer of a mesh its tree makes (``nodes``): [[object id] per instance].
+    instancers / members : the names in the same order (a placement: its instancer's name, or
+    '<instancer> #<instance index>' for a geometry-node instance; for a ``nodes`` set the member is
+    the instancer). eligible : the object ids in them. why_not : {object id: reason} for instances
+    that get none. nodes : [NodeInstances or None] per set (None: instanced objects).
+    placements : per set, per row, (instancer name, top-level instance index, or None for an
+    empty's collection instance): where the shader's per-instance value of that row lives.
+    node_counts : {instancer name: instances on its instance domain} for the geometry-nodes
+    instancers of objects and collections (their tiles are stored there). on_real : {object id:
+    (the id of the object it instances, (instancer name, index or None))} for instances of an
+    object that is in the scene itself too, each placed alone: linked duplicates of it
+    (``duplicate_groups``), their tiles mapping its region onto theirs."""
 
     sets: list
     instancers: list
@@ -143,9 +153,12 @@ class InstanceSets:
     eligible: set
     why_not: dict
     nodes: list = None
+    placements: list = None
+    node_counts: dict = None
+    on_real: dict = None
 
     def collection_sets(self):
-        """The indices of the collection-instance sets."""
+        """The indices of the sets of instanced objects (not ``nodes`` sets)."""
         return [k for k, n in enumerate(self.nodes or [None] * len(self.sets)) if n is None]
 
 
@@ -157,7 +170,8 @@ class NodeInstances:
     index : (n,) the top-level instance index of each in the instancer's evaluated geometry (its
     instance domain has ``n_instances``). n_loops : face corners of the one mesh they all
     instance. materials : names of the materials that mesh shows. attributes : the names of that
-    mesh's attributes (a lightmap UV map never takes one of them)."""
+    mesh's attributes (a lightmap UV map never takes one of them). needs_material : the mesh has
+    no material: the bake's instance modifier gives it its own (``default_node_material``)."""
 
     instancer: str
     oids: list
@@ -166,6 +180,7 @@ class NodeInstances:
     n_loops: int
     materials: list
     attributes: list
+    needs_material: bool = False
 
 
 def _node_instances(info, candidates, why_not):
@@ -226,22 +241,230 @@ def _node_instances(info, candidates, why_not):
                 for node in mod.node_group.nodes if node.bl_idname == "GeometryNodeStoreNamedAttribute"}
         # The materials the mesh itself has (Set Material): without one Cycles and EEVEE show the
         # default surface, not the owner's material.
-        mats = list(dict.fromkeys(mat.name for mat in ref.mesh.materials if mat is not None))
-        if not mats:
-            refuse("the mesh they instance has no material (a Set Material node gives it one), so nothing "
-                   "would show their lightmap")
-            continue
+        # (A mesh without any gets the bake's own: ``default_node_material``.)
+        mats = list(dict.fromkeys(mat.name for mat in ref.mesh.materials
+                                  if mat is not None and TAG not in mat.keys()))
         out[name] = NodeInstances(name, list(oids), index, n, loops.pop(), mats,
-                                  [a.name for a in ref.mesh.attributes if a.name not in ours])
+                                  [a.name for a in ref.mesh.attributes if a.name not in ours], not mats)
+    return out
+
+
+MAX_NESTING = 8     # Blender's MAX_DUPLI_RECUR: instancing deeper than this shows nothing
+
+
+def collection_leaves(coll, depth=0):
+    """{object name: how many times one instance of ``coll`` places it}: its objects and, through
+    the collection instancers among them (nested instances), theirs. Objects whose own Geometry
+    Nodes or particles make instances inside it are counted as themselves only (what they make is
+    not known without evaluating them)."""
+    out = {}
+    if coll is None or depth >= MAX_NESTING:
+        return out
+    for ob in coll.all_objects:
+        if ob.instance_type == 'COLLECTION' and ob.instance_collection is not None:
+            for name, n in collection_leaves(ob.instance_collection, depth + 1).items():
+                out[name] = out.get(name, 0) + n
+        elif ob.type in ('MESH', 'CURVE', 'SURFACE', 'FONT', 'META'):
+            out[ob.name] = out.get(ob.name, 0) + 1
+    return out
+
+
+def reference_leaves(ref, depth=0):
+    """What one geometry-node instance of ``ref`` (an item of ``GeometrySet.instance_references()``:
+    an Object, a Collection, or a GeometrySet) places: ({object name: count}, problem). ``problem``
+    is '' or, in words, why its copies cannot have regions: geometry the node tree makes itself
+    (a mesh, curves, points) beside the instanced objects, or nesting deeper than Blender shows."""
+    if depth >= MAX_NESTING:
+        return {}, "instances nested deeper than Blender shows"
+    if isinstance(ref, bpy.types.Collection):
+        return collection_leaves(ref, depth + 1), ""
+    if isinstance(ref, bpy.types.Object):
+        if ref.instance_type == 'COLLECTION' and ref.instance_collection is not None:
+            return collection_leaves(ref.instance_collection, depth + 1), ""
+        return {ref.name: 1}, ""
+    for kind in ("mesh", "curves", "pointcloud"):
+        if getattr(ref, kind, None) is not None:
+            return {}, "geometry its node tree makes itself beside instanced objects"
+    points = ref.instances_pointcloud()
+    if points is None or len(points.points) == 0:
+        return {}, ""
+    refs = list(ref.instance_references())
+    index = _reference_index(points)
+    out = {}
+    for j in index:
+        leaves, problem = reference_leaves(refs[j], depth + 1)
+        if problem:
+            return {}, problem
+        for name, n in leaves.items():
+            out[name] = out.get(name, 0) + n
+    return out, ""
+
+
+def _reference_index(points):
+    """(n,) int: which of its geometry's ``instance_references()`` each instance of ``points``
+    (``GeometrySet.instances_pointcloud()``) places."""
+    n = len(points.points)
+    attr = points.attributes.get(".reference_index")
+    if attr is None:
+        return np.zeros(n, np.int64)
+    out = np.empty(n, np.int32)
+    attr.data.foreach_get("value", out)
+    return out.astype(np.int64)
+
+
+def instance_index_map(points):
+    """{top-level entry of a persistent id: instance index} of the instances ``points``
+    (``GeometrySet.instances_pointcloud()``): Blender names an instance by its ``id`` attribute
+    where it has one (Distribute Points on Faces makes one; Instance on Points passes it on), else
+    by its index. Ids that repeat are left out (those instances cannot be told apart)."""
+    n = len(points.points)
+    attr = points.attributes.get("id")
+    if attr is None or attr.data_type != 'INT':
+        return {k: k for k in range(n)}
+    ids = np.empty(n, np.int32)
+    attr.data.foreach_get("value", ids)
+    values, counts = np.unique(ids, return_counts=True)
+    unique = set(values[counts == 1].tolist())
+    return {int(i): k for k, i in enumerate(ids.tolist()) if i in unique}
+
+
+def _instance_transforms(points):
+    """(n, 4, 4) float64: each instance's transform in its instancer's space (column vectors)."""
+    n = len(points.points)
+    m = np.empty(n * 16, np.float32)
+    points.attributes["instance_transform"].data.foreach_get("value", m)
+    return m.reshape(n, 4, 4).transpose(0, 2, 1).astype(np.float64)
+
+
+def _member_reason(exp, ob, real_objects, real_meshes):
+    """Why an instanced object cannot be a member of an instance set ('' if it can)."""
+    if ob is None or ob.type != 'MESH' or ob.library is not None or ob.data.library is not None:
+        return "not a local mesh"
+    if exp.n_loops != len(ob.data.loops):
+        return f"the modifiers of '{ob.name}' change its topology"
+    if ob.name in real_objects:
+        return (f"'{ob.name}' is also in the scene itself, and its instances place other objects too (hide it, or "
+                f"keep it in a collection excluded from the view layer, and its instances get regions)")
+    if ob.data.name_full in real_meshes:
+        return (f"the mesh of '{ob.name}' is also in the scene itself, on another object (a linked duplicate; "
+                f"instance that object instead, or give this one its own mesh)")
+    return ""
+
+
+def _on_real(exp, ob, alone, real_oids):
+    """The object id of the object ``exp`` instances when it is also in the scene itself with a
+    lightmap of its own (a local mesh receiving light, its modifiers keeping its topology) and the
+    instance places nothing else (``alone``), else None. Such an instance is a linked duplicate of
+    it: a region of the same layout, reached through its instance's tile, which maps the object's
+    own region onto the instance's (its Object attributes are the object's)."""
+    if not alone or not real_oids or ob is None or ob.name not in real_oids:
+        return None
+    if ob.type != 'MESH' or ob.library is not None or ob.data.library is not None or \
+            exp.n_loops != len(ob.data.loops):
+        return None
+    rs = getattr(ob, "radiosity", None)
+    if rs is not None and not rs.receives_light:
+        return None
+    return real_oids[ob.name]
+
+
+def _node_id_instances(info, candidates, why_not, real_objects, real_meshes, placements, real_oids=None,
+                       on_real=None):
+    """The geometry-node instances of objects and collections (Object Info / Collection Info ->
+    Instance on Points): each exported instance matched to its top-level instance index (by the
+    last entry of its persistent id: ``instance_index_map``), checked against the instancer's evaluated geometry, and
+    added to ``placements`` {(instancer name, instance index): {member name: object id}}.
+    Returns {instancer name: number of top-level instances}; reasons into ``why_not``. An instance
+    that places only one object, which is in the scene itself too (``real_oids`` {name: object
+    id}), goes into ``on_real`` {object id: (that object's id, (instancer name, index))} instead.
+
+    Every copy of an object placed through one top-level instance reads the same instance
+    attribute (the shader's Instancer type finds the top-level instance's attribute first), so a
+    member placed twice by one instance (through nesting) gets no region; nor do instances of
+    geometry the node tree makes beside objects."""
+    out = {}
+    if not candidates:
+        return out
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    for name, oids in candidates.items():
+        owner = bpy.data.objects.get(name)
+
+        def refuse(reason, some=None, oids=oids):
+            for o in (oids if some is None else some):
+                why_not[o] = reason
+        if owner is None or owner.library is not None or owner.type != 'MESH':
+            refuse("an object the Geometry Nodes of a linked or non-mesh object instance")
+            continue
+        geometry = owner.evaluated_get(depsgraph).evaluated_geometry()
+        points = geometry.instances_pointcloud()
+        if points is None or len(points.points) == 0:
+            refuse("no instances found in its instancer's evaluated geometry")
+            continue
+        refs = list(geometry.instance_references())
+        index = _reference_index(points)
+        world = np.asarray(owner.matrix_world, np.float64) @ _instance_transforms(points)
+        n = len(points.points)
+        by_id = instance_index_map(points)
+        leaves_of = {}
+        # Which exported instance is which top-level instance, and where it sits inside it.
+        rel, ok = {}, []
+        for o in oids:
+            exp = info.objects[o]
+            ob = bpy.data.objects.get(exp.name)
+            k = by_id.get(exp.persistent_id[-1], -1) if exp.persistent_id else -1
+            if not 0 <= k < n:
+                refuse("it is not one of its instancer's evaluated instances (or shares its id attribute with "
+                       "another)", [o])
+                continue
+            j = int(index[k])
+            if j not in leaves_of:
+                leaves_of[j] = reference_leaves(refs[j])
+            leaves, problem = leaves_of[j]
+            reason = problem or ("" if exp.name in leaves else
+                                 "made by Geometry Nodes or particles inside what its instancer's node tree instances")
+            if not reason and leaves[exp.name] > 1:
+                reason = (f"'{exp.name}' is placed {leaves[exp.name]} times by each instance of '{name}' (nested "
+                          f"instances): a shader reads one value per top-level instance, so those copies cannot "
+                          f"each have a region")
+            real = _on_real(exp, ob, leaves == {exp.name: 1}, real_oids) if not reason else None
+            reason = reason or ("" if real is not None else _member_reason(exp, ob, real_objects, real_meshes))
+            if reason:
+                refuse(reason, [o])
+                continue
+            inside = np.linalg.solve(world[k], np.asarray(exp.matrix_world, np.float64))
+            rel.setdefault((j, exp.name), []).append(inside)
+            ok.append((o, k))
+        # The same reference places each member at the same place inside every instance of it.
+        for o, k in ok:
+            exp = info.objects[o]
+            first = rel[(int(index[k]), exp.name)][0]
+            inside = np.linalg.solve(world[k], np.asarray(exp.matrix_world, np.float64))
+            key = (name, int(k))
+            taken = exp.name in placements.get(key, {}) or any(v[1] == key for v in (on_real or {}).values())
+            if np.abs(inside - first).max() > 1e-4 * (1.0 + np.abs(first).max()) or taken:
+                refuse("its exported instances do not match its instancer's evaluated instances one to one", [o])
+                continue
+            real = _on_real(exp, bpy.data.objects.get(exp.name), True, real_oids)
+            if real is not None and leaves_of[int(index[k])][0] == {exp.name: 1}:
+                on_real[o] = (real, key)
+                continue
+            placements.setdefault(key, {})[exp.name] = o
+        out[name] = n
     return out
 
 
 def instance_sets(info):
     """The ``InstanceSets`` of an export (computed once, reading bpy: call it first on the main
-    thread). A collection instance gets a region when its instancer is an empty instancing a
-    collection, the instanced object is a local mesh whose modifiers keep its topology, no
-    non-instance object of the bake uses that object or its mesh, and each instancer places each
-    object once (not through nested instancing)."""
+    thread).
+
+    Instances of objects (collection instancers, and Geometry Nodes instancing objects or
+    collections) get regions as *placements*: a placement is one top-level instance (an empty's
+    collection instance, or one instance of a node tree's instance domain), the shader's one
+    per-instance value (Instancer attribute: the empty's custom property, the instance domain's
+    attribute). Its members are the local mesh objects it places, each once (nested collection
+    instances included), whose modifiers keep their topology and that no non-instance object of
+    the bake uses (nor their mesh). Placements that share a member form one instance set (the
+    members' regions of its tile are Object attributes, one value per object)."""
     cached = getattr(info, "_lightmap_instance_sets", None)
     if cached is not None:
         return cached
@@ -250,7 +473,11 @@ def instance_sets(info):
     for exp in info.objects:
         if not exp.is_instance and exp.data_name:
             real_meshes.add(exp.data_name)
-    by_coll, why_not, seen, by_nodes = {}, {}, {}, {}
+    why_not, by_nodes, by_node_ids, on_real = {}, {}, {}, {}
+    placements = {}          # (instancer name, instance index or None): {member name: object id}
+    real_oids = {exp.name: oid for oid, exp in enumerate(info.objects)
+                 if not exp.is_instance and exp.writable and not getattr(exp, "is_light", False)}
+    leaves_of = {}
     for oid, exp in enumerate(info.objects):
         if not exp.is_instance or getattr(exp, "is_light", False):
             continue
@@ -262,59 +489,88 @@ def instance_sets(info):
             by_nodes.setdefault(owner.name, []).append(oid)     # geometry made by its node tree
             continue
         if owner is not None and owner.type != 'EMPTY' and any(m.type == 'NODES' for m in owner.modifiers):
-            reason = ("an object its Geometry Nodes instance (only a mesh the node tree makes itself gets a region "
-                      "per instance)")
-        elif owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
+            by_node_ids.setdefault(owner.name, []).append(oid)  # objects its node tree instances
+            continue
+        if owner is None or owner.type != 'EMPTY' or owner.instance_type != 'COLLECTION' or coll is None:
             reason = "not a collection instance"
-        elif ob is None or ob.type != 'MESH' or ob.library is not None or ob.data.library is not None:
-            reason = "not a local mesh"
-        elif exp.n_loops != len(ob.data.loops):
-            reason = f"the modifiers of '{ob.name}' change its topology"
-        elif ob.name in real_objects or ob.data.name_full in real_meshes:
-            reason = f"'{ob.name}' (or its mesh) is also in the scene itself"
-        elif ob.name not in coll.all_objects:
+        else:
+            if coll.name_full not in leaves_of:
+                leaves_of[coll.name_full] = collection_leaves(coll)
+            leaves = leaves_of[coll.name_full]
+            if exp.name not in leaves:
+                reason = (f"made by Geometry Nodes or particles inside the instanced collection '{coll.name}' "
+                          f"(a shader reads their instance attributes there, one value for every copy of the "
+                          f"collection)")
+            elif leaves[exp.name] > 1:
+                reason = (f"'{exp.name}' is placed {leaves[exp.name]} times by each instance of '{coll.name}' "
+                          f"(nested instances): a shader reads one value per top-level instance (the "
+                          f"instancer's custom property), so those copies cannot each have a region")
+        key = (owner.name if owner is not None else "", None)
+        real = None if reason else _on_real(exp, ob, leaves_of.get(getattr(coll, "name_full", None)) ==
+                                            {exp.name: 1}, real_oids)
+        if real is not None and not any(v[1] == key for v in on_real.values()):
+            on_real[oid] = (real, key)
+            continue
+        reason = reason or _member_reason(exp, ob, real_objects, real_meshes)
+        if not reason and exp.name in placements.get(key, {}):
             reason = "a nested instance"
+            why_not[placements[key].pop(exp.name)] = reason
         if reason:
             why_not[oid] = reason
             continue
-        key = (owner.name, ob.name)
-        if key in seen:
-            why_not[oid] = why_not[seen[key]] = "a nested instance"
-            continue
-        seen[key] = oid
-        by_coll.setdefault(coll.name_full, {})[key] = oid
+        placements.setdefault(key, {})[exp.name] = oid
+    node_counts = _node_id_instances(info, by_node_ids, why_not, real_objects, real_meshes, placements, real_oids,
+                                     on_real)
     # A mesh has one UV map: instanced objects that share a mesh (with each other) get no region.
     mesh_of = {}
-    for pairs in by_coll.values():
-        for (_owner, name), _oid in pairs.items():
+    for members in placements.values():
+        for name in members:
             mesh_of.setdefault(bpy.data.objects[name].data.name_full, set()).add(name)
-    for pairs in by_coll.values():
-        for (_owner, name), oid in pairs.items():
+    for members in placements.values():
+        for name, oid in list(members.items()):
             if len(mesh_of[bpy.data.objects[name].data.name_full]) > 1:
                 why_not[oid] = "its mesh is shared by other instanced objects"
-    sets, instancers, members, eligible, nodes = [], [], [], set(), []
-    for coll, pairs in by_coll.items():
-        pairs = {k: o for k, o in pairs.items() if o not in why_not}
-        if not pairs:
-            continue
-        owners = sorted({k[0] for k in pairs})
-        obs = sorted({k[1] for k in pairs})
-        sets.append([[pairs.get((i, m), -1) for m in obs] for i in owners])
-        instancers.append(owners)
-        members.append(obs)
+                del members[name]
+    # Placements that share a member are one set (union-find over members).
+    parent = {}
+
+    def find(a):
+        while parent.setdefault(a, a) != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+    for members in placements.values():
+        names = sorted(members)
+        for m in names[1:]:
+            parent[find(m)] = find(names[0])
+    groups = {}
+    for key in sorted(placements, key=lambda k: (k[0], -1 if k[1] is None else k[1])):
+        members = placements[key]
+        if members:
+            groups.setdefault(find(next(iter(members))), []).append(key)
+    sets, instancers, members_out, eligible, nodes, where = [], [], [], set(), [], []
+    for keys in groups.values():
+        obs = sorted({m for key in keys for m in placements[key]})
+        sets.append([[placements[key].get(m, -1) for m in obs] for key in keys])
+        instancers.append([name if k is None else f"{name} #{k}" for name, k in keys])
+        members_out.append(obs)
         nodes.append(None)
-        eligible.update(pairs.values())
-    # Geometry-node instances: each instance one tile of its instancer's set (one member: the mesh).
+        where.append(list(keys))
+        eligible.update(o for key in keys for o in placements[key].values())
+    # Geometry-node instances of a mesh the tree makes: each instance one tile of its instancer's
+    # set (one member: the mesh; its UVs and tiles stored by the node tree).
     for name, gn in _node_instances(info, by_nodes, why_not).items():
         order = np.argsort(gn.index, kind="stable")
         gn.oids = [gn.oids[i] for i in order]
         gn.index = [gn.index[i] for i in order]
         sets.append([[o] for o in gn.oids])
         instancers.append([f"{name} #{k}" for k in gn.index])
-        members.append([name])
+        members_out.append([name])
         nodes.append(gn)
+        where.append([(name, int(k)) for k in gn.index])
         eligible.update(gn.oids)
-    result = InstanceSets(sets, instancers, members, eligible, why_not, nodes)
+    eligible.update(on_real)
+    result = InstanceSets(sets, instancers, members_out, eligible, why_not, nodes, where, node_counts, on_real)
     info._lightmap_instance_sets = result
     return result
 
@@ -323,9 +579,10 @@ def instancer_objects(info):
     """The instancer objects of the instances that get regions (``instance_sets``): collection
     instancers, and the objects whose Geometry Nodes make instances."""
     sets = instance_sets(info)
-    out = [bpy.data.objects[n] for k in sets.collection_sets() for n in sets.instancers[k]
-           if bpy.data.objects.get(n) is not None]
-    return out + [bpy.data.objects[gn.instancer] for gn in sets.nodes or () if gn is not None]
+    names = [name for k in sets.collection_sets() for name, _ in sets.placements[k]]
+    names += [gn.instancer for gn in sets.nodes or () if gn is not None]
+    names += [name for _real, (name, _index) in (sets.on_real or {}).values()]
+    return [bpy.data.objects[n] for n in dict.fromkeys(names) if bpy.data.objects.get(n) is not None]
 
 
 def node_instance_oids(info):
@@ -404,8 +661,9 @@ def existing_uvs(info, scene, pairs):
     """{object id: (n, 3, 2) UVs} from each object's own ``Lightmap`` UV map (for reuse)."""
     out = {}
     nodes = node_instance_oids(info)
+    on_real = instance_sets(info).on_real or {}
     for oid, ob in pairs:
-        if oid in nodes:             # their UVs live in the node tree's geometry, not in a mesh
+        if oid in nodes or oid in on_real:  # their UVs: the node tree's geometry; the object's own
             continue
         layer = ob.data.uv_layers.get(UV_NAME)
         exp = info.objects[oid]
@@ -474,13 +732,20 @@ def _regions_module():
 
 def duplicate_groups(info, objects=None):
     """Linked duplicates among the exported objects ``objects`` (ids; None: all): lists of object ids
-    that share one mesh (``ExportedObject.data_name``) with the same triangles, in export order, and
-    the set of those whose transform mirrors (their triangle corners run the other way)."""
+    that share one mesh (``ExportedObject.data_name``) with the same triangles, in export order (the
+    instances of ``InstanceSets.on_real`` with the object they instance), and the set of those whose
+    transform mirrors (their triangle corners run the other way)."""
     by_mesh = {}
-    for oid in (range(len(info.objects)) if objects is None else objects):
+    wanted = range(len(info.objects)) if objects is None else objects
+    for oid in wanted:
         exp = info.objects[oid]
         if exp.writable and not exp.is_instance and not exp.is_light and exp.data_name:
             by_mesh.setdefault(exp.data_name, []).append(int(oid))
+    # Instances of an object that is in the scene itself too are duplicates of it.
+    on_real = getattr(getattr(info, "_lightmap_instance_sets", None), "on_real", None) or {}
+    for oid in wanted:
+        if int(oid) in on_real and info.objects[on_real[int(oid)][0]].data_name in by_mesh:
+            by_mesh[info.objects[on_real[int(oid)][0]].data_name].append(int(oid))
     groups, mirrored = [], set()
     for oids in by_mesh.values():
         first = np.sort(np.asarray(info.objects[oids[0]].loop_indices), axis=1)
@@ -966,31 +1231,42 @@ def _drop_unused_carry_data():
 
 NODES_NAME = "Radiosity Lightmap Instances"   # the modifier, its node group and its helper object
 NODES_KEY = "radiosity_lightmap_materials"    # node-group property: the materials its instances show
+MEMBERS_KEY = "radiosity_lightmap_members"    # node-group property: the objects its instances place
 
 
-def store_instance_regions(owner, gn, uv, uv_name, tiles):
-    """Give the geometry-node instances of ``owner`` their lightmap UVs and regions, the user's
-    modifiers and data untouched: a Geometry Nodes modifier added at the end of the stack stores,
-    on the Instances component only (Separate Components; the owner's own mesh passes as it was),
+def store_instance_regions(owner, n_instances, tiles, n_loops=0, uv=None, uv_name=None, materials=(), members=(),
+                           set_material=None):
+    """Give the geometry-node instances of ``owner`` their lightmap regions, the user's modifiers
+    and data untouched: a Geometry Nodes modifier added at the end of the stack stores, on the
+    Instances component only (Separate Components; the owner's own mesh passes as it was),
 
-    - the UV map ``uv_name`` (2D vector on the face corners) of the one mesh they instance, by
-      corner index: ``uv`` (n_loops, 2), what the hook's Object attributes (the owner's region)
-      take to the mesh's place in its tile;
     - ``INST_SCALE_KEY`` = (su, sv, 1) and ``INST_OFFSET_KEY`` = (ou, ov, 0) on the Instance
       domain, by instance index: ``tiles`` (n_instances, 4) (scale u, v, offset u, v), each
-      instance's tile of the atlas, which the hook reads with Attribute nodes of type Instancer.
+      instance's tile of the atlas, which the hook reads with Attribute nodes of type Instancer
+      (a row of zeros: no tile, the third component 0);
+    - for instances of one mesh the tree makes (``uv`` given): the UV map ``uv_name`` (2D vector
+      on the face corners) of that mesh, by corner index: ``uv`` (n_loops, 2), what the hook's
+      Object attributes (the owner's region) take to the mesh's place in its tile. Instances of
+      objects need none: their own meshes carry the UVs.
 
-    The values come from a hidden helper mesh of points (Object Info -> Sample Index -> Store
-    Named Attribute). Returns the modifier."""
-    n = max(int(gn.n_loops), int(gn.n_instances))
+    ``set_material`` : a material (the bake's own) that a Set Material node gives the instanced
+    mesh, which has none. ``materials`` : the names of the materials the instanced mesh shows,
+    ``members`` : the names of the instanced objects whose UVs and regions the bake wrote; both
+    recorded on the node group
+    (``NODES_KEY``, ``MEMBERS_KEY``) for Clear and re-bakes. The values come from a hidden helper
+    mesh of points (Object Info -> Sample Index -> Store Named Attribute). Returns the modifier."""
+    tiles = np.asarray(tiles, np.float64).reshape(n_instances, 4)
+    n = max(int(n_loops), int(n_instances), 1)
     mesh = bpy.data.meshes.new(f"{NODES_NAME} {owner.name}")
     mesh[TAG] = 1
     mesh.vertices.add(n)
-    values = {"uv": np.zeros((n, 3)), "scale": np.zeros((n, 3)), "offset": np.zeros((n, 3))}
-    values["uv"][:gn.n_loops, :2] = uv
-    values["scale"][:gn.n_instances, :2] = tiles[:, :2]
-    values["scale"][:gn.n_instances, 2] = 1.0
-    values["offset"][:gn.n_instances, :2] = tiles[:, 2:]
+    values = {"scale": np.zeros((n, 3)), "offset": np.zeros((n, 3))}
+    if uv is not None:
+        values["uv"] = np.zeros((n, 3))
+        values["uv"][:n_loops, :2] = uv
+    values["scale"][:n_instances, :2] = tiles[:, :2]
+    values["scale"][:n_instances, 2] = np.any(tiles[:, :2] > 0, axis=1)
+    values["offset"][:n_instances, :2] = tiles[:, 2:]
     for key, v in values.items():
         mesh.attributes.new(key, 'FLOAT_VECTOR', 'POINT').data.foreach_set(
             "vector", np.ascontiguousarray(v, np.float32).ravel())
@@ -998,7 +1274,8 @@ def store_instance_regions(owner, gn, uv, uv_name, tiles):
     helper[TAG] = 1
     ng = bpy.data.node_groups.new(f"{NODES_NAME} {owner.name}", 'GeometryNodeTree')
     ng[TAG] = 1
-    ng[NODES_KEY] = "\n".join(gn.materials)
+    ng[NODES_KEY] = "\n".join(materials)
+    ng[MEMBERS_KEY] = "\n".join(members)
     ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
     ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
     nodes, links = ng.nodes, ng.links
@@ -1010,14 +1287,22 @@ def store_instance_regions(owner, gn, uv, uv_name, tiles):
     index = nodes.new("GeometryNodeInputIndex")
     links.new(gin.outputs[0], split.inputs[0])
     geometry = split.outputs["Instances"]
-    for k, (key, name, data_type, domain) in enumerate((("uv", uv_name, 'FLOAT2', 'CORNER'),
-                                                       ("scale", INST_SCALE_KEY, 'FLOAT_VECTOR', 'INSTANCE'),
-                                                       ("offset", INST_OFFSET_KEY, 'FLOAT_VECTOR', 'INSTANCE'))):
+    stores = [("scale", INST_SCALE_KEY, 'FLOAT_VECTOR', 'INSTANCE'),
+              ("offset", INST_OFFSET_KEY, 'FLOAT_VECTOR', 'INSTANCE')]
+    if uv is not None:
+        stores.insert(0, ("uv", uv_name, 'FLOAT2', 'CORNER'))
+    for k, (key, name, data_type, domain) in enumerate(stores):
         attr, sample, store = _store_sampled(nodes, links, info, index, geometry, key, name,
                                              'POINT', data_type, domain)
         geometry = store.outputs["Geometry"]
         for j, node in enumerate((attr, sample, store)):
             node.location = (400 + 200 * j, -250 * k)
+    if set_material is not None:
+        setm = nodes.new("GeometryNodeSetMaterial")
+        setm.inputs["Material"].default_value = set_material
+        setm.location = (1000, 250)
+        links.new(geometry, setm.inputs["Geometry"])
+        geometry = setm.outputs["Geometry"]
     # Everything but the instances passes as it was; the instances join it again.
     for socket in split.outputs:
         if socket.name != "Instances":
@@ -1037,6 +1322,134 @@ def _instance_hook_materials(ob):
     for mod in _carry_modifiers(ob):
         names += [n for n in str(mod.node_group.get(NODES_KEY, "")).split("\n") if n]
     return [bpy.data.materials[n] for n in names if bpy.data.materials.get(n) is not None]
+
+
+# --- Meshes without a material: the bake's own material shows their lightmap ----------------------
+
+DEFAULT_MAT_KEY = "radiosity_lightmap_default_material"   # mesh / object property: the slots a bake filled
+DEFAULT_GREY = 0.8                                        # Cycles' surface without a material
+
+
+def _default_material_name(mesh):
+    return f"{NODE_PREFIX} Default {mesh.name}"
+
+
+def _default_material_named(name):
+    """The bake's own material ``name`` (made, or the existing one a previous bake made): a grey
+    Diffuse BSDF of ``DEFAULT_GREY`` on an output for all engines, tagged ``TAG``."""
+    mat = bpy.data.materials.get(name)
+    if mat is not None and TAG in mat.keys():
+        return mat
+    mat = bpy.data.materials.new(name)
+    mat[TAG] = 1
+    if bpy.app.version < (5, 0, 0) or mat.node_tree is None:
+        mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    for node in list(nodes):
+        nodes.remove(node)
+    bsdf = nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.0
+    out = nodes.new("ShaderNodeOutputMaterial")
+    out.target = 'ALL'
+    out.location = (300, 0)
+    mat.node_tree.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    mat.diffuse_color = (DEFAULT_GREY, DEFAULT_GREY, DEFAULT_GREY, 1.0)
+    return mat
+
+
+def default_material(ob):
+    """Give a mesh object without any material (no slots, or only empty ones) the bake's own
+    material, so that its lightmap can be shown: a Diffuse BSDF of grey ``DEFAULT_GREY`` on an
+    output for all engines (what Cycles renders where there is no material; the export reads the
+    same reflectance), tagged ``TAG``, one per mesh (named ``Radiosity Lightmap Default <mesh>``;
+    an existing one of a previous bake is reused). With no slots it is appended to the mesh's
+    materials; empty slots get it, each where its link points (the mesh, or the object). What was
+    filled is recorded in ``DEFAULT_MAT_KEY`` on the mesh and on the object ('append', or
+    'fill:<slot indices>') for ``remove_default_material``. Returns the material."""
+    mesh = ob.data
+    mat = _default_material_named(_default_material_name(mesh))
+    if not ob.material_slots:
+        mesh.materials.append(mat)
+        mesh[DEFAULT_MAT_KEY] = "append"
+        return mat
+    filled = {"DATA": [], "OBJECT": []}
+    for i, slot in enumerate(ob.material_slots):
+        if slot.material is None:
+            filled[slot.link].append(i)
+            if slot.link == 'OBJECT':
+                slot.material = mat
+            else:
+                mesh.materials[i] = mat
+    for holder, kind in ((mesh, "DATA"), (ob, "OBJECT")):
+        if filled[kind]:
+            holder[DEFAULT_MAT_KEY] = "fill:" + ",".join(map(str, filled[kind]))
+    return mat
+
+
+def _default_spec(holder):
+    """(kind, slot indices) a bake recorded in ``DEFAULT_MAT_KEY`` (None if nothing)."""
+    spec = holder.get(DEFAULT_MAT_KEY)
+    if spec is None:
+        return None
+    kind, _, rest = str(spec).partition(":")
+    return kind, [int(i) for i in rest.split(",") if i]
+
+
+def remove_default_material(ob):
+    """Undo ``default_material`` on ``ob`` and its mesh (only slots that still hold the bake's
+    material). True if anything was recorded."""
+    found = False
+    mesh = ob.data
+    for holder in (mesh, ob):
+        spec = _default_spec(holder)
+        if spec is None:
+            continue
+        found = True
+        kind, slots = spec
+        if kind == "append":
+            n = len(mesh.materials)
+            if n == 1 and mesh.materials[0] is not None and TAG in mesh.materials[0].keys():
+                mesh.materials.clear()      # (pop leaves the objects an empty slot: clear empties theirs too)
+            elif n and mesh.materials[n - 1] is not None and TAG in mesh.materials[n - 1].keys():
+                mesh.materials.pop(index=n - 1)
+        else:
+            for i in slots:
+                if holder is mesh and i < len(mesh.materials):
+                    if mesh.materials[i] is not None and TAG in mesh.materials[i].keys():
+                        mesh.materials[i] = None
+                elif holder is ob and i < len(ob.material_slots):
+                    m = ob.material_slots[i].material
+                    if m is not None and TAG in m.keys():
+                        ob.material_slots[i].material = None
+        del holder[DEFAULT_MAT_KEY]
+    return found
+
+
+def _restore_default_material(ob, specs):
+    """Put back what ``default_material`` had filled (``specs``: {'mesh'|'object': (kind, slots,
+    material name)}), as ``_PreviousLightmaps.restore`` does after a failed re-bake."""
+    mesh = ob.data
+    for where, (kind, slots, name) in specs.items():
+        mat = bpy.data.materials.get(name)
+        if mat is None:
+            continue
+        holder = mesh if where == "mesh" else ob
+        if kind == "append":
+            mesh.materials.append(mat)
+            mesh[DEFAULT_MAT_KEY] = "append"
+            continue
+        for i in slots:
+            if where == "mesh" and i < len(mesh.materials) and mesh.materials[i] is None:
+                mesh.materials[i] = mat
+            elif where == "object" and i < len(ob.material_slots) and ob.material_slots[i].material is None:
+                ob.material_slots[i].material = mat
+        holder[DEFAULT_MAT_KEY] = "fill:" + ",".join(map(str, slots))
+
+
+def _drop_unused_default_materials():
+    for mat in [m for m in bpy.data.materials if TAG in m.keys() and m.users == 0]:
+        bpy.data.materials.remove(mat)
 
 
 def _load_image(name, path, packed_as=None):
@@ -1206,8 +1619,9 @@ def remove_material_hook(mat):
 
 
 def scene_targets(scene):
-    """The objects a lightmap bake of ``scene`` can have written on: its objects and the objects of
-    the collections they instance (their instances get regions)."""
+    """The objects a lightmap bake of ``scene`` can have written on: its objects, the objects of
+    the collections they instance (nested too) and the objects their geometry-node instances
+    place (recorded by the bake's instance modifier): their instances get regions."""
     out, seen = [], set()
     todo = list(scene.objects)
     while todo:
@@ -1219,6 +1633,10 @@ def scene_targets(scene):
         coll = ob.instance_collection if ob.instance_type == 'COLLECTION' else None
         if coll is not None:
             todo.extend(coll.all_objects)
+        if ob.type == 'MESH':           # the objects its geometry-node instances place, as recorded
+            for mod in _carry_modifiers(ob):
+                todo.extend(bpy.data.objects[n] for n in str(mod.node_group.get(MEMBERS_KEY, "")).split("\n")
+                            if n and bpy.data.objects.get(n) is not None)
     return out
 
 
@@ -1240,6 +1658,11 @@ def clear_lightmaps(objects):
                 done_mats.add(mat.name_full)
                 remove_material_hook(mat)
         remove_carry(ob)
+        for slot in ob.material_slots:      # the hook of the bake's own material goes with it
+            if slot.material is not None and TAG in slot.material.keys() and slot.material.name_full not in done_mats:
+                done_mats.add(slot.material.name_full)
+                remove_material_hook(slot.material)
+        remove_default_material(ob)
         mesh = ob.data
         if mesh.name_full not in done_meshes:
             done_meshes.add(mesh.name_full)
@@ -1258,6 +1681,7 @@ def clear_lightmaps(objects):
         if img.users == 0:
             bpy.data.images.remove(img)
     _drop_unused_carry_data()
+    _drop_unused_default_materials()
 
 
 class _PreviousLightmaps:
@@ -1274,6 +1698,8 @@ class _PreviousLightmaps:
     def __init__(self):
         self.pointers, self.uvs, self.hooks, self.images, self.regions = {}, {}, {}, {}, {}
         self.carries = {}    # object name: [(node group, its fake user, modifier name)] of its lightmap modifiers
+        self.defaults = {}   # object name: {'mesh'|'object': (kind, slots, material name)} (default_material)
+        self.default_fake = {}   # the bake's own materials: their fake user before
 
     @classmethod
     def take(cls, objects):
@@ -1282,6 +1708,10 @@ class _PreviousLightmaps:
             if TAG in img.keys():
                 prev.images[img.name] = (img.filepath, img.use_fake_user)
                 img.use_fake_user = True
+        for mat in bpy.data.materials:
+            if TAG in mat.keys():
+                prev.default_fake[mat.name] = mat.use_fake_user
+                mat.use_fake_user = True
         seen = set()
         for ob in objects:
             if ob.name_full in seen:        # an instancer is also a baked object: recorded once
@@ -1302,6 +1732,13 @@ class _PreviousLightmaps:
             if ob.type != 'MESH' or ob.data is None:
                 continue
             mesh = ob.data
+            specs = {}
+            for where, holder in (("mesh", mesh), ("object", ob)):
+                spec = _default_spec(holder)
+                if spec is not None:
+                    specs[where] = (*spec, _default_material_name(mesh))
+            if specs:
+                prev.defaults[ob.name] = specs
             layer = mesh.uv_layers.get(mesh.get(UV_TAG) or "")
             if layer is not None and mesh.name_full not in prev.uvs:
                 buf = np.empty(len(mesh.loops) * 2, np.float32)
@@ -1334,6 +1771,10 @@ class _PreviousLightmaps:
                 ng = bpy.data.node_groups.get(name)
                 if ng is not None:
                     ng.use_fake_user = fake
+        for name, fake in self.default_fake.items():
+            mat = bpy.data.materials.get(name)
+            if mat is not None:
+                mat.use_fake_user = fake
 
     def restore(self):
         """Put the set-aside bake back (the new one's UVs, hooks and images already removed)."""
@@ -1353,6 +1794,14 @@ class _PreviousLightmaps:
                 mesh.uv_layers.active = mesh.uv_layers[active]
             if render is not None and mesh.uv_layers.get(render) is not None:
                 mesh.uv_layers[render].active_render = True
+        done = set()
+        for ob_name, specs in self.defaults.items():
+            ob = bpy.data.objects.get(ob_name)
+            if ob is not None and ob.data is not None:
+                if ob.data.name_full in done:       # a mesh's slots are filled once
+                    specs = {k: v for k, v in specs.items() if k != "mesh"}
+                done.add(ob.data.name_full)
+                _restore_default_material(ob, specs)
         for mat_name, (image, uv_name, bake_type, regions, instances) in self.hooks.items():
             mat, img = bpy.data.materials.get(mat_name), bpy.data.images.get(image)
             if mat is not None and img is not None:
@@ -1381,6 +1830,7 @@ class _PreviousLightmaps:
             if img.users == 0:
                 bpy.data.images.remove(img)
         _drop_unused_carry_data()
+        _drop_unused_default_materials()
 
 
 def apply_lightmaps(context, export_info, solution, props, result=None, settings=None, paths=None,
@@ -1490,7 +1940,7 @@ def object_summary(info, scene, pairs, regions):
     kinds = {"lightmap": [], "shared region": [], "instance region": [], "lightmap (evaluated mesh)": [],
              "shadow only": []}
     baked = {oid for oid, _ in pairs}
-    instances = {}
+    instances, placed = {}, {}
     by_nodes = node_instance_oids(info)
     for oid, exp in enumerate(info.objects):
         if getattr(exp, "is_light", False):
@@ -1501,7 +1951,10 @@ def object_summary(info, scene, pairs, regions):
                 kinds["instance region"].append(f"{gn.instancer} (its {len(gn.oids)} geometry-node instances)")
             continue
         if oid in baked and exp.is_instance:
-            kinds["instance region"].append(f"{exp.name} ({exp.instancer})")
+            key = f"{exp.name} ({exp.instancer})"
+            placed[key] = placed.get(key, 0) + 1
+            if placed[key] == 1:
+                kinds["instance region"].append(key)
             continue
         if oid in baked:
             kind = ("shared region" if oid in regions else
@@ -1513,6 +1966,8 @@ def object_summary(info, scene, pairs, regions):
             kinds["shadow only"].append(exp.name)
     kinds["shadow only"] += [f"{who} (its geometry-node instances)" if set(names) == {who} else
                              f"{who} (instances of {', '.join(sorted(set(names)))})" for who, names in instances.items()]
+    kinds["instance region"] = [f"{k[:-1]}, {placed[k]} instances)" if placed.get(k, 1) > 1 else k
+                                for k in kinds["instance region"]]
     parts = [f"{kind}: {', '.join(names)}" for kind, names in kinds.items() if names]
     return "Objects: " + "; ".join(parts)
 
@@ -1531,11 +1986,17 @@ def _not_baked_notes(info, scene, baked=()):
         why = exp.why_not_writable or f"'{exp.name}' has no mesh of its own"
         if oid in why_not:
             why = f"{why}, {why_not[oid]}"
-        reasons[why] = reasons.get(why, 0) + 1
+        owner = bpy.data.objects.get(exp.instancer or "") if exp.is_instance else None
+        by_nodes = owner is not None and owner.type != 'EMPTY'
+        count, _ = reasons.get(why, (0, by_nodes))
+        reasons[why] = (count + 1, by_nodes)
     notes = []
-    for why, count in reasons.items():
+    for why, (count, by_nodes) in reasons.items():
         times = f" ({count} instances)" if count > 1 else ""
-        if "geometry-node instances" in why:
+        if by_nodes and "geometry-node instances" not in why:       # objects a node tree instances
+            fix = ("to bake them as they are, realise them (a Realize Instances node, or Object > Convert > "
+                   "Mesh)")
+        elif "geometry-node instances" in why:
             fix = ("to bake them, realise them (a Realize Instances node, or Object > Convert > Mesh), or let the "
                    "node tree instance one mesh it makes itself (then each instance gets its own region)")
         elif "instance" in why:
@@ -1571,15 +2032,20 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
     placed = {oid: (k, i, j) for k in sets.collection_sets() for i, row in enumerate(sets.sets[k])
               for j, oid in enumerate(row) if oid >= 0 and (k, i) in tile_regions}
     by_nodes = node_instance_oids(export_info)
-    instance_images = {layout.object_atlas[o] for o in list(placed) + list(by_nodes) if o in layout.object_atlas}
+    on_real = sets.on_real or {}
+    instance_images = {layout.object_atlas[o] for o in list(placed) + list(by_nodes) + list(on_real)
+                       if o in layout.object_atlas}
     bake_type = settings.bake_type
     hooked, written_meshes = {}, {}
+    node_tiles, node_members = {}, {}     # geometry-nodes instancer: {instance index: tile}, {member names}
     for oid, ob in pairs:
         if oid not in layout.object_atlas:
             notes.append(f"{ob.name}: not in the lightmap layout; skipped")
             continue
         if oid in by_nodes:
             continue                    # written below, through their instancer's node tree
+        if oid in on_real:
+            continue                    # below: a tile mapping its object's region onto its own
         exp = export_info.objects[oid]
         mesh_name = ob.data.name_full
         region = regions.get(oid)
@@ -1623,19 +2089,27 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
             if oid in placed:
                 k, i, j = placed[oid]
                 r = member_regions[(k, j)]
-                owner = bpy.data.objects[sets.instancers[k][i]]
+                name, index = sets.placements[k][i]
                 t = tile_regions[(k, i)]
-                owner[INST_SCALE_KEY] = (float(t[0]), float(t[1]), 1.0)
-                owner[INST_OFFSET_KEY] = (float(t[2]), float(t[3]), 0.0)
-                if hasattr(owner, "radiosity"):
-                    owner.radiosity.lightmap = image
+                if index is None:           # an empty's collection instance: its custom properties
+                    owner = bpy.data.objects[name]
+                    owner[INST_SCALE_KEY] = (float(t[0]), float(t[1]), 1.0)
+                    owner[INST_OFFSET_KEY] = (float(t[2]), float(t[3]), 0.0)
+                    if hasattr(owner, "radiosity"):
+                        owner.radiosity.lightmap = image
+                else:                       # a geometry-node instance: its instance domain, below
+                    node_tiles.setdefault(name, {})[index] = t
+                    node_members.setdefault(name, set()).add(ob.name)
             ob[SCALE_KEY] = (float(r[0]), float(r[1]), 1.0)
             ob[OFFSET_KEY] = (float(r[2]), float(r[3]), 0.0)
         if hasattr(ob, "radiosity"):
             ob.radiosity.lightmap = image
         uv_name = uv_name or ob.data.get(UV_TAG) or UV_NAME
         if not ob.material_slots or all(s.material is None for s in ob.material_slots):
-            notes.append(f"{ob.name}: no material, so the lightmap is not shown in the viewport")
+            mat = default_material(ob)
+            notes.append(f"{ob.name}: no material: the bake gave its mesh the material '{mat.name}' (a grey "
+                         f"Diffuse BSDF of {DEFAULT_GREY}, what Cycles renders without one) to show its lightmap; "
+                         f"Clear removes it")
         for slot in ob.material_slots:
             mat = slot.material
             if mat is None:
@@ -1653,6 +2127,37 @@ def _write_back(export_info, result, settings, pairs, paths, reuse, packed_as=No
         if gn is not None:
             notes += _write_node_instances(k, gn, export_info, layout, regions, member_regions, tile_regions,
                                            images, names, hooked, bake_type)
+    # Instances of an object that is in the scene itself: duplicates of it, each region reached
+    # from the object's own region (its Object attributes) through its instance's tile.
+    for oid, (real, (name, index)) in on_real.items():
+        exp = export_info.objects[oid]
+        if oid not in regions or real not in regions:
+            notes.append(f"{exp.name} (instance from '{name}'): not laid out as a region of '{exp.name}' (Reuse "
+                         f"Lightmap UVs lays out no instances); skipped")
+            continue
+        own, mine = np.asarray(regions[real], np.float64), np.asarray(regions[oid], np.float64)
+        scale = mine[:2] / own[:2]
+        tile = np.r_[scale, mine[2:] - own[2:] * scale]
+        where = name if index is None else f"{name} #{index}"
+        notes.append(f"{exp.name} (instance from '{where}'): a linked duplicate of '{exp.name}' itself, its own "
+                     f"region of '{names[layout.object_atlas[oid]]}' (through the tile of its instance)")
+        if index is None:
+            owner = bpy.data.objects[name]
+            owner[INST_SCALE_KEY] = (float(tile[0]), float(tile[1]), 1.0)
+            owner[INST_OFFSET_KEY] = (float(tile[2]), float(tile[3]), 0.0)
+        else:
+            node_tiles.setdefault(name, {})[index] = tile
+            node_members.setdefault(name, set()).add(exp.name)
+    for name, tiles_at in node_tiles.items():
+        owner = bpy.data.objects[name]
+        n = int(sets.node_counts[name])
+        tiles = np.zeros((n, 4))
+        tiles[np.fromiter(tiles_at, np.int64)] = list(tiles_at.values())
+        store_instance_regions(owner, n, tiles, members=sorted(node_members[name]))
+        notes.append(f"{name}: {len(tiles_at)} of its {n} geometry-node instances (of "
+                     f"{', '.join(sorted(node_members[name]))}) each get their own region (the instance attributes "
+                     f"{INST_SCALE_KEY} / {INST_OFFSET_KEY}, stored by the '{NODES_NAME}' Geometry Nodes modifier at "
+                     f"the end of its stack, read by the members' materials as Instancer attributes)")
     return notes, images
 
 
@@ -1684,8 +2189,16 @@ def _write_node_instances(k, gn, info, layout, regions, member_regions, tile_reg
     uv = (unit * m[:2] + m[2:] - own_offset) / own_scale
     tiles = np.zeros((gn.n_instances, 4))
     tiles[np.asarray(gn.index)] = [tile_regions[(k, i)] for i in range(len(gn.oids))]
-    store_instance_regions(owner, gn, uv, uv_name, tiles)
     notes = []
+    set_material = None
+    if gn.needs_material:
+        set_material = _default_material_named(f"{NODE_PREFIX} Default {owner.name} Instances")
+        gn.materials = [set_material.name]
+        notes.append(f"{owner.name}: the mesh its {count} instance has no material: the bake's instance modifier "
+                     f"gives it '{set_material.name}' (a grey Diffuse BSDF of {DEFAULT_GREY}, what Cycles renders "
+                     f"without one) to show their lightmap; Clear removes it")
+    store_instance_regions(owner, gn.n_instances, tiles, gn.n_loops, uv, uv_name, gn.materials,
+                           set_material=set_material)
     for name in gn.materials:
         mat = bpy.data.materials.get(name)
         if mat is None:
