@@ -73,7 +73,7 @@ class RadiositySceneSettings(bpy.types.PropertyGroup):
     solver: EnumProperty(
         name="Solver", items=SOLVER_ITEMS, default='AUTO',
         description="How the light exchange is solved; Automatic picks by the scene's size (the bake report "
-                    "says which ran)")
+                    "says which ran). Typical: Automatic")
     target: EnumProperty(
         name="Target", items=TARGET_ITEMS, default='IMAGE_TEXTURES',
         description="Where the result goes, in Cycles' bake vocabulary: lightmap images or color attributes "
