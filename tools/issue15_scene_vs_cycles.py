@@ -20,6 +20,7 @@ texel error (bench/metrics.py: RMSE over the texels both cover / Cycles' mean), 
 noise (two seeds at half the samples each) beside it.
 
     .venv/bin/python tools/issue15_scene_vs_cycles.py [--samples 1024] [--quality MEDIUM]
+                                                       [--solver AUTO|TWO_LEVEL|HIERARCHICAL]
                                                        [--texels-per-meter 16] [--out DIR]
 
 Runs in either venv (bpy 5.0.1 or 4.5.15). Prints one line per object and a summary; writes
@@ -455,6 +456,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=1024, help="Cycles samples per texel (two seeds at half each)")
     ap.add_argument("--quality", default="MEDIUM")
+    ap.add_argument("--solver", default="AUTO", choices=["AUTO", "TWO_LEVEL", "HIERARCHICAL"])
     ap.add_argument("--texels-per-meter", type=float, default=16.0)
     ap.add_argument("--out", default=None, help="folder for the .blend files, lightmaps and figures")
     ap.add_argument("--skip-cycles", action="store_true", help="only compare with the add-on's own bake of the copy")
@@ -477,6 +479,7 @@ def main(argv=None):
     bpy.ops.wm.save_as_mainfile(filepath=blend)
     props = bpy.context.scene.radiosity
     props.target, props.bake_type, props.quality = 'IMAGE_TEXTURES', 'LIGHT', args.quality
+    props.solver = args.solver
     props.texels_per_meter = args.texels_per_meter
     t0 = time.perf_counter()
     job = operators.prepare(bpy.context)
@@ -586,7 +589,8 @@ def main(argv=None):
                    special_worst_vs_plain_copy=max(abs(f["ours_vs_plain_copy"] - 1) for n, f in special.items()
                                                    if f["role"] != "scattered"),
                    ours_seconds=ours_seconds, cycles_seconds=cycles_seconds, samples=2 * half,
-                   quality=args.quality, texels_per_meter=args.texels_per_meter, bpy=bpy.app.version_string)
+                   quality=args.quality, solver=args.solver, texels_per_meter=args.texels_per_meter,
+                   bpy=bpy.app.version_string)
     print(json.dumps(summary, indent=1))
     with open(os.path.join(out, "issue15_figures.json"), "w") as fh:
         json.dump(dict(objects=figures, summary=summary), fh, indent=1)
