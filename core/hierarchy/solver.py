@@ -2,7 +2,7 @@
 
 A sweep, given every surface node's radiance B (N, C):
   * source terms X (L, C): B_s for a surface source; for a cluster source its radiant intensity
-    towards the receiver, I_s(-w): the sum of its radiance moments M_s (``links.radiance_moments``)
+    towards the receiver, I_s(-w): the sum of its radiance moments M_s (``cluster_moments``)
     dotted with -w over the orientation bins whose vector area faces -w (fixed per link by the
     geometry, so the sweep is one product per link), clamped at 0;
   * gather: a surface receiver adds k X to its H (H = irradiance / pi); a cluster receiver adds
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .links import radiance_moments
 from .tree import CLUSTER, N_BINS, N_MOMENTS, SURFACE, bin_of, evaluate
 
 
@@ -41,6 +40,9 @@ class PushPull:
         self._q_weight = links.w[cr].reshape(-1)
         self._sr = np.flatnonzero(self.surf_rcv)
         self.levels = h.by_depth()
+        # The clusters of each level, deepest last (their moments are summed bottom up).
+        self._cluster_levels = [lvl[h.kind[lvl] == CLUSTER] for lvl in self.levels]
+        self._M = None
         self.leaves = h.leaves()
         self.is_leaf = np.zeros(self.N, bool)
         self.is_leaf[self.leaves] = True
@@ -74,12 +76,12 @@ class PushPull:
 
     def gather(self, B):
         """(H_own (N, C), Q_own (N, 18, C)): what each node receives directly over its links."""
-        h, L = self.h, self.links
+        L = self.links
         C = B.shape[1]
         X = B[L.src].copy()
         if self.any_cluster_src:
             cs = self._cs
-            M = radiance_moments(h, B)
+            M = self.cluster_moments(B)
             X[cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, M[L.src[cs]]), 0.0)
         KX = X * L.k[:, None]
         H_own = np.zeros((self.N, C))
@@ -92,6 +94,22 @@ class PushPull:
                 Q_own[:, :, c] = np.bincount(self._q_index, self._q_weight * np.repeat(KX[cr, c], 3),
                                              minlength=self.N * N_MOMENTS).reshape(self.N, N_MOMENTS)
         return H_own, Q_own
+
+    def cluster_moments(self, B):
+        """(N, 18, C) radiance moments (``links.radiance_moments``) of every cluster and side root;
+        the rows of other surface nodes are not kept (a cluster source's intensity needs only
+        its own). One buffer, reused by every sweep."""
+        h = self.h
+        C = B.shape[1]
+        if self._M is None or self._M.shape[2] != C:
+            self._M = np.zeros((self.N, N_MOMENTS, C))
+        M = self._M
+        r = np.arange(h.n_roots)
+        M[r] = h.moments[r][:, :, None] * B[r][:, None, :]
+        for cl in reversed(self._cluster_levels):
+            if cl.size:
+                M[cl] = M[h.children[cl, 0]] + M[h.children[cl, 1]]
+        return M
 
     def push(self, H_own, Q_own):
         """(N, C) H accumulated down to every surface node (its own links plus its ancestors')."""
