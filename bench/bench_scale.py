@@ -248,8 +248,9 @@ def write_report(data, md_path, png_path):
         "during it are booked under 'form factors').",
         "",
     ]
-    head = ["size", "triangles", "objects", "result", "wall s", "CPU s"] + [f"{s} s" for s in stages] + \
-        ["peak RSS GB", "RSS peaked in", "elements", "patches", "texels", "estimate: elements x patches, GB", "load"]
+    head = ["size", "triangles", "objects", "result", "solver", "wall s", "CPU s"] + [f"{s} s" for s in stages] + \
+        ["peak RSS GB", "RSS peaked in", "elements", "patches", "texels", "estimate: elements x patches (or links), GB",
+         "load"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         rep = r.get("report") or {}
@@ -258,14 +259,15 @@ def write_report(data, md_path, png_path):
         est = rep.get("estimate") or {}
         lm = rep.get("lightmaps") or {}
         cells = [f"{r['size']} (N={r['n']}, plants {r['plant_triangles']:,})", f"{r['triangles']:,}", str(r["objects"]),
-                 _result_word(r), f"{r['wall']:.1f}",
+                 _result_word(r), (rep.get("settings") or {}).get("method") or "-", f"{r['wall']:.1f}",
                  f"{r['cpu_seconds']:.1f}" if r.get("cpu_seconds") is not None else "-"]
         cells += [f"{sec[s]:.1f}" if s in sec else "-" for s in stages]
         cells += [_gb(r.get("rss_bytes")), r.get("peak_stage") or "-",
                   f"{st['n_elements']:,}" if "n_elements" in st else "-",
                   f"{st['n_patches']:,}" if "n_patches" in st else "-",
                   f"{lm['texels']:,}" if "texels" in lm else "-",
-                  (f"{est['elements']:,} x {est['patches']:,}, {est['bytes'] / 2 ** 30:.1f}" if est else "-"),
+                  (f"{est['elements']:,} x {est['patches']:,}, {est['bytes'] / 2 ** 30:.1f}" if est.get("patches")
+                   else f"{est.get('links', 0):,} links, {est['bytes'] / 2 ** 30:.1f}" if est else "-"),
                   f"{r['load_before'][0]:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
