@@ -238,25 +238,62 @@ def _falloff(light, cos, d2):
     return np.where(outside, _cone_cosine(cos, np.minimum(R2 / d2, 1.0)) / np.maximum(d2, R2), 1.0 / R2)
 
 
+# Rays per slice of the frame kernels below: their temporaries stay in cache.
+_FRAME_BLOCK = 1 << 15
+
+
+def _turned_frames(normals, phi, repeat):
+    """Per block of rays: (rays slice, t, b, n) with t, b (k, repeat, 3) the tangents of each of
+    ``normals`` (N, 3) turned about it by its rays' angles ``phi`` (N x repeat,) radians, and n
+    (k, 1, 3) the normal; the frame before turning is ``formfactors.fixed_frames``.
+
+    The same arithmetic as ``formfactors.random_frames`` (bit for bit), without repeating the
+    (N x repeat, 3, 3) frames or stacking them.
+    """
+    from .formfactors import fixed_frames
+    f = fixed_frames(normals)
+    per = max(1, _FRAME_BLOCK // max(int(repeat), 1))
+    for lo in range(0, len(f), per):
+        hi = min(len(f), lo + per)
+        p = phi[lo * repeat:hi * repeat].reshape(hi - lo, repeat, 1)
+        cs, sn = np.cos(p), np.sin(p)
+        t, b = f[lo:hi, None, 0], f[lo:hi, None, 1]
+        yield slice(lo * repeat, hi * repeat), cs * t + sn * b, -sn * t + cs * b, f[lo:hi, None, 2]
+
+
 def _cosine_dirs(normals, rng, repeat=1):
     """(N x repeat, 3) cosine-weighted random directions about unit ``normals`` (N, 3), each
-    normal's ``repeat`` directions in a row (its frame is built once)."""
-    from .formfactors import random_frames
-    frame = random_frames(normals, rng, repeat)
-    a, b = rng.random(len(frame)), rng.random(len(frame))
-    local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b),
-                      np.sqrt(np.maximum(1 - a, 0))], 1)
-    return np.einsum("nk,nkd->nd", local, frame)
+    normal's ``repeat`` directions in a row, in a frame randomly turned per direction.
+
+    Draws the turn angles, then a and b of every direction from ``rng``; the directions are
+    sqrt(a) (cos 2 pi b, sin 2 pi b) in the turned tangent plane plus sqrt(1 - a) along the normal.
+    """
+    M = len(normals) * repeat
+    phi = rng.random(M) * 2 * np.pi
+    a, b = rng.random(M), rng.random(M)
+    out = np.empty((M, 3))
+    for s, t, bt, n in _turned_frames(normals, phi, repeat):
+        a_s, b_s = a[s].reshape(t.shape[0], repeat, 1), b[s].reshape(t.shape[0], repeat, 1)
+        sa, ang = np.sqrt(a_s), 2 * np.pi * b_s
+        d = (sa * np.cos(ang)) * t
+        d += (sa * np.sin(ang)) * bt
+        d += np.sqrt(np.maximum(1 - a_s, 0)) * n
+        out[s] = d.reshape(-1, 3)
+    return out
 
 
 def _disk_jitter(axis, radius, n, rng, repeat=1):
     """(n, 3) offsets uniformly on a disk of ``radius`` perpendicular to unit ``axis`` (n / repeat,
-    3), each axis's ``repeat`` offsets in a row (its frame is built once)."""
-    from .formfactors import random_frames
-    frame = random_frames(axis, rng, repeat)
-    r = radius * np.sqrt(rng.random(len(frame)))
-    phi = 2 * np.pi * rng.random(len(frame))
-    return r[:, None] * (np.cos(phi)[:, None] * frame[:, 0] + np.sin(phi)[:, None] * frame[:, 1])
+    3), each axis's ``repeat`` offsets in a row, in a frame randomly turned per offset."""
+    phi_frame = rng.random(n) * 2 * np.pi
+    r = radius * np.sqrt(rng.random(n))
+    phi = 2 * np.pi * rng.random(n)
+    out = np.empty((n, 3))
+    for s, t, b, _ in _turned_frames(axis, phi_frame, repeat):
+        k = t.shape[0]
+        p = phi[s].reshape(k, repeat, 1)
+        out[s] = (r[s].reshape(k, repeat, 1) * (np.cos(p) * t + np.sin(p) * b)).reshape(-1, 3)
+    return out
 
 
 def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_samples=64):
