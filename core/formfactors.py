@@ -109,6 +109,105 @@ def element_weights(x, nx, centres, normals, areas):
     return np.where(tot > 0, w / np.where(tot > 0, tot, 1.0), 0.0)
 
 
+def far_form_factors(x, nx, src_vertices, src_normal, ratio, floor=0.0):
+    """Pairs of receiver points and source triangles far apart, and their unoccluded form factors.
+
+    x : (R, 3) points, metres; nx : (R, 3) their unit normals. src_vertices : (C, 3, 3) triangle
+    corners; src_normal : (C, 3) unit normal of each emitting side. ratio : a pair is far when
+    the point lies beyond ``ratio`` triangle radii (the largest corner distance from the
+    centroid) of the centroid, with every corner above the point's plane and the point more
+    than ``floor`` metres in front of the triangle's plane. Returns (front (R, C) bool:
+    the point more than ``floor`` in front; far (R, C) bool; F (R, C), 0 where not far).
+
+    F is the point form factor A_k cos_r cos_s / (pi d^2) summed over the triangle's four midpoint
+    sub-triangles, all by matrix products (no per-pair set-up). Against Lambert's formula over
+    random far pairs of a 1.2 x 0.6 m panel's half: beyond 3 radii the mean error is under
+    0.1 %, 0.6 % RMS, 3 % at most (one disk formula at the centroid reads 1.2 % low on average
+    at 3-4 radii, 0.5 % at 5-6).
+    """
+    a, b, c = src_vertices[:, 0], src_vertices[:, 1], src_vertices[:, 2]
+    centroid = (a + b + c) / 3.0
+    rad2 = np.max(np.sum((src_vertices - centroid[:, None, :]) ** 2, axis=2), axis=1)          # (C,)
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    xn = _dot(x, nx)[:, None]                                                                   # (R, 1)
+    xx = _dot(x, x)[:, None]
+    # Height of the point over the source's plane (the same for every point of the triangle).
+    ahead = x @ src_normal.T - _dot(centroid, src_normal)[None, :]
+    front = ahead > floor
+    d2 = xx - 2.0 * x @ centroid.T + _dot(centroid, centroid)[None, :]
+    far = front & (d2 > (ratio * ratio) * rad2[None, :])
+    for v in (a, b, c):
+        far &= nx @ v.T > xn
+    # The four sub-triangles' centroids: one per corner, (4 v_i + v_j + v_k) / 6, and the middle.
+    F = np.zeros(far.shape)
+    for p in ((4 * a + b + c) / 6.0, (a + 4 * b + c) / 6.0, (a + b + 4 * c) / 6.0, centroid):
+        h = nx @ p.T - xn
+        q = xx - 2.0 * x @ p.T + _dot(p, p)[None, :]
+        F += h / (q * q)
+    F *= ahead * (area / (4.0 * np.pi))[None, :]
+    return front, far, np.where(far, F, 0.0)
+
+
+def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
+    """sum_j F_ij V_ij E_j (R, 3): the light points get from many sources through one pool of
+    visibility rays each, spent on the sources by their share of the point's light.
+
+    x : (R, 3) points, metres; nx : (R, 3) unit normals. src_vertices : (C, 3, 3) source
+    triangles; F : (R, C) their unoccluded form factors from each point (0: not in the pool);
+    E : (C, 3) their emitted radiance. rays : visibility rays per point. caster : RayCaster of
+    the occluders; offset : ray origin offset, metres.
+
+    Each point's ``rays`` rays are stratified over the cumulative distribution of its sources'
+    light s_j = F_ij sum(E_j) (ray k goes to the source where the distribution passes
+    (k + xi) / rays, xi one uniform shift per point), each to a uniform point of that triangle
+    (kept a few offsets inside its outline, as ``_inset_uv``). The estimate
+    sum_j s_j x mean_k(V_k E_jk / sum(E_jk)) is unbiased for sum_j F_ij V_ij E_j, where V_ij is
+    the visible fraction of triangle j. Rays to points below the point's plane (a source
+    crossing the horizon, whose F counts only the part above) are left out of the mean; a point
+    with none left keeps its unoccluded light.
+    """
+    R, C = F.shape
+    out = np.zeros((R, 3))
+    s = F * E.sum(axis=1)[None, :]
+    total = s.sum(axis=1)
+    rows = np.flatnonzero(total > 0)
+    if rows.size == 0:
+        return out
+    if caster.empty or rays <= 0:
+        out[rows] = F[rows] @ E
+        return out
+    n = rows.size
+    # Stratified picks from each row's cumulative distribution, all rows in one sorted array.
+    cum = np.cumsum(s[rows], axis=1) / total[rows, None] + np.arange(n)[:, None]
+    last = C - 1 - np.argmax(s[rows][:, ::-1] > 0, axis=1)                                    # (n,)
+    u = (np.arange(rays)[None, :] + rng.random((n, 1))) / rays + np.arange(n)[:, None]          # (n, K)
+    col = np.searchsorted(cum.reshape(-1), u.reshape(-1)).reshape(n, rays) - (np.arange(n) * C)[:, None]
+    col = np.minimum(np.maximum(col, 0), last[:, None])
+    # A uniform point on each picked triangle, as a segment from the lifted origin to it.
+    pick = col.reshape(-1)
+    V = src_vertices[pick]                                                                     # (nK, 3, 3)
+    lam = _inset_fraction(src_vertices, 4.0 * offset)[pick, None]
+    uv = (1.0 - lam) * square_to_triangle(rng.random((n * rays, 2))) + lam / 3.0
+    inv = 1.0 / caster.scale
+    off_u = offset * inv
+    xr = np.repeat(x[rows], rays, axis=0)
+    nr = np.repeat(nx[rows], rays, axis=0)
+    target = V[:, 0] + uv[:, 0:1] * (V[:, 1] - V[:, 0]) + uv[:, 1:2] * (V[:, 2] - V[:, 0])
+    vec = (target - xr) * inv - off_u * nr
+    above = _dot(vec, nr) > -off_u
+    d2 = _dot(vec, vec)
+    stop = 1.0 - off_u / np.sqrt(np.maximum(d2, 4 * off_u * off_u))
+    org = (xr - caster.centre) * inv + off_u * nr
+    occ = caster.occluded_unit(org.astype(np.float32), vec.astype(np.float32), stop.astype(np.float32))
+    # Each ray carries its source's colour (E / sum(E)); the row's light times the visible mean.
+    Ec = E[pick]
+    w = (Ec / np.maximum(Ec.sum(axis=1, keepdims=True), 1e-300)) * (above & ~occ)[:, None]
+    n_above = above.reshape(n, rays).sum(axis=1)
+    lit = w.reshape(n, rays, 3).sum(axis=1) * (total[rows] / np.maximum(n_above, 1))[:, None]
+    out[rows] = np.where((n_above > 0)[:, None], lit, F[rows] @ E)
+    return out
+
+
 def near_pairs(x, nx, vertices, centroid, far_ratio):
     """(n, C) bool: point/patch pairs close enough that the patch's radiance varies across what
     the point sees of it: within ``far_ratio`` patch radii, or the patch not wholly above the
@@ -326,12 +425,18 @@ def _inset_uv(uv, corners, dist):
     zero-thickness wall stands on it (the ground outside a room) would let the ray stop before
     the wall and count as unoccluded.
     """
+    lam = _inset_fraction(corners, dist)[:, None, None]
+    return (1.0 - lam) * uv + lam / 3.0
+
+
+def _inset_fraction(corners, dist):
+    """(n,) how far ``_inset_uv`` moves points of triangles ``corners`` (n, 3, 3) towards their
+    centroid: ``dist`` metres over the inradius, at most a quarter."""
     e = corners - np.roll(corners, 1, axis=1)
     perim = np.linalg.norm(e, axis=2).sum(axis=1)
     area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
     r_in = area2 / np.maximum(perim, 1e-300)                   # inradius of each triangle
-    lam = np.minimum(0.25, dist / np.maximum(r_in, 1e-300))[:, None, None]
-    return (1.0 - lam) * uv + lam / 3.0
+    return np.minimum(0.25, dist / np.maximum(r_in, 1e-300))
 
 
 def _patch_points(src_vertices, col_ids, seed, offset=0.0):

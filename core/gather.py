@@ -19,6 +19,74 @@ from .scene import InputError
 PARTS = ("all", "direct", "indirect")
 
 
+# Direct light from emitting patches: a pair's share of the point's unoccluded light above which
+# it takes its own stratified visibility rays (the rest share one pool of rays per point), the
+# pool's rays per point as a multiple of ``samples``, and the distance in triangle radii beyond
+# which the unoccluded form factor is the four-point far-field one (``far_form_factors``).
+_OWN_SHARE = 0.1
+_POOL_RAYS = 2
+_FAR_RADII = 3.0
+
+
+def _direct_from_patches(sol, x, nx, cols, samples, rng):
+    """H (N, 3) at points x (N, 3) with unit normals nx from the emitting patches ``cols``.
+
+    Per block of points: (1) the unoccluded form factor of every (point, patch) pair, by the
+    far-field kernel beyond ``_FAR_RADII`` radii (``formfactors.far_form_factors``, matrix
+    products) and by Lambert's formula (clipped to the horizon) nearer; (2) pairs holding more
+    than ``_OWN_SHARE`` of the point's unoccluded light (the lights overhead, whose shadows must
+    stay sharp) take Lambert's form factor with ``samples`` stratified visibility rays of their
+    own; (3) all other pairs share ``_POOL_RAYS`` x ``samples`` rays per point, spent by their
+    share of the light (``formfactors.pooled_light``). Cost per point: a few matrix-product
+    terms per patch, and rays in proportion to ``samples``, not to the number of patches.
+    """
+    pa = sol._patches
+    N = len(x)
+    out = np.zeros((N, 3))
+    if N == 0 or len(cols) == 0:
+        return out
+    verts, nrm, E = pa.vertices[cols], pa.normal[cols], sol.patch_emission[cols]
+    C = len(cols)
+    per = max(64, 250_000 // C)
+    blocks = [slice(lo, min(N, lo + per)) for lo in range(0, N, per)]
+    caster, off = sol._caster, sol._offset
+
+    centre_h = np.einsum("cd,cd->c", verts.mean(axis=1), nrm)
+
+    def block(args):
+        rows, r = args
+        xr, nr = x[rows], nx[rows]
+        # The patches some point of the block lies in front of (a floor's block: the downward sides).
+        live = np.flatnonzero(((xr @ nrm.T) > centre_h[None, :] + off * 1e-3).any(axis=0))
+        H = np.zeros((len(xr), 3))
+        if live.size == 0:
+            return H
+        V, n_c, E_c = verts[live], nrm[live], E[live]
+        front, far, F = ffm.far_form_factors(xr, nr, V, n_c, _FAR_RADII, off * 1e-3)
+        near = front & ~far
+        if near.any():
+            F += ffm.form_factor_block(xr, nr, V, n_c, 0, None, caster, off, r, 1, mask=near)[0]
+        s = F * E_c.sum(axis=1)[None, :]
+        own = (s > _OWN_SHARE * s.sum(axis=1, keepdims=True)) & (F > 0)
+        if own.any():
+            # Only the rows and columns with such pairs: the block's set-up is rows x columns.
+            r_sel, c_sel = np.flatnonzero(own.any(axis=1)), np.flatnonzero(own.any(axis=0))
+            sub = own[np.ix_(r_sel, c_sel)]
+            Fo, _ = ffm.form_factor_block(xr[r_sel], nr[r_sel], V[c_sel], n_c[c_sel], samples, None, caster,
+                                          off, r, 1, mask=sub)
+            H[r_sel] += Fo @ E_c[c_sel]
+        H += ffm.pooled_light(xr, nr, V, np.where(own, 0.0, F), E_c, _POOL_RAYS * samples, caster, off, r)
+        return H
+
+    from .raycast import thread_pool
+    jobs = list(zip(blocks, rng.spawn(len(blocks))))
+    threads = max(1, int(sol.settings.threads))
+    res = map(block, jobs) if threads == 1 or len(jobs) == 1 else thread_pool(threads).map(block, jobs)
+    for rows, H in zip(blocks, res):
+        out[rows] = H
+    return out
+
+
 def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, far=False, detail=None):
     """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter.
 
@@ -205,7 +273,7 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
     H = np.zeros((len(x), 3))
     emitters = np.flatnonzero(sol.patch_emission.max(axis=1) > 0)
     if part in ("all", "direct"):
-        H += _pairs_from_patches(sol, x, nx, emitters, S, sol.patch_emission, rng)
+        H += _direct_from_patches(sol, x, nx, emitters, S, rng)
         H += direct_from_lights(sol.scene, sol._caster, x, nx, sol._offset, rng,
                                 sol.settings.light_samples, sol.settings.sky_samples)
     if part in ("all", "indirect"):

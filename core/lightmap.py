@@ -1022,7 +1022,10 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     its samples left loses them all and goes to the fill):
     1. Inside: ``leak_rays`` stratified cosine rays over the sample's front hemisphere; if at least
        ``backface_fraction`` of them hit back faces of non-emissive triangles, the sample lies inside
-       geometry (under a box standing on it, inside a wall crossing it) and is dropped.
+       geometry (under a box standing on it, inside a wall crossing it) and is dropped. The rays
+       of the grid's diagonal cells go first (4 of 16): a sample none of which meets a back face
+       (nor leaves a closed solid, test 2) is outside and casts no more (most samples: the test's
+       rays drop to about a quarter).
     2. Inside a closed object: the same rays, counted against the closed objects alone (see
        ``_closed_rows``); a sample is dropped when at least ``backface_fraction`` of them leave
        some closed object's solid (an odd number of crossings, the first from its back). This
@@ -1042,33 +1045,51 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     rng = np.random.default_rng(settings.seed)
     K = settings.leak_rays
 
-    # Inside test: stratified cosine directions, randomly rotated per sample.
+    # Inside test: stratified cosine directions (a g x g grid of radius and turn cells),
+    # jittered per sample and direction.
     g = int(np.ceil(np.sqrt(K)))
     jj, ii = np.divmod(np.arange(K), g)
+    jitter = rng.random((K, 2, S))
     n = samples.normal
     t, b = _frame(n)
     emissive = scene.emission.max(axis=1) > 0
-    back = np.zeros(S, np.int64)
     origin = samples.position + rays.eps * n
     closed = rays.closed_objects(scene)
-    buried = np.zeros(S, np.int64)
-    for k in range(K):
-        u1 = (ii[k] + rng.random(S)) / g
-        u2 = (jj[k] + rng.random(S)) / int(np.ceil(K / g))
+
+    def probe(k, rows):
+        """(back (r,) bool, buried (r,) bool) of direction k from the samples ``rows``."""
+        u1 = (ii[k] + jitter[k, 0, rows]) / g
+        u2 = (jj[k] + jitter[k, 1, rows]) / int(np.ceil(K / g))
         r, phi = np.sqrt(u1), 2 * np.pi * u2
-        d = (r * np.cos(phi))[:, None] * t + (r * np.sin(phi))[:, None] * b \
-            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * n
-        tri, _ = rays.first_hit(origin, d)
+        d = (r * np.cos(phi))[:, None] * t[rows] + (r * np.sin(phi))[:, None] * b[rows] \
+            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * n[rows]
+        tri, _ = rays.first_hit(origin[rows], d)
         hit = tri >= 0
-        facing = np.einsum("sd,sd->s", d[hit], rays.normals[tri[hit]])
-        is_back = np.zeros(S, bool)
-        is_back[hit] = (facing > 0) & ~emissive[tri[hit]]
-        back += is_back
-        if closed is not None:
-            buried += _buried(scene, closed, origin, d)
+        is_back = np.zeros(len(rows), bool)
+        is_back[hit] = (np.einsum("sd,sd->s", d[hit], rays.normals[tri[hit]]) > 0) & ~emissive[tri[hit]]
+        buried = _buried(scene, closed, origin[rows], d) if closed is not None else np.zeros(len(rows), bool)
+        return is_back, buried
+
+    # The diagonal cells first (one per ring of radius and per turn): a sample none of whose
+    # rays there meets a back face or leaves a closed solid is outside and casts no more.
+    first = np.flatnonzero(ii == jj)
+    back = np.zeros(S, np.int64)
+    buried = np.zeros(S, np.int64)
+    every = np.arange(S)
+    for k in first:
+        bk, bu = probe(k, every)
+        back += bk
+        buried += bu
+    doubt = np.flatnonzero((back > 0) | (buried > 0))
+    for k in np.flatnonzero(ii != jj):
+        if doubt.size:
+            bk, bu = probe(k, doubt)
+            back[doubt] += bk
+            buried[doubt] += bu
     keep = (back < settings.backface_fraction * K) & (buried < settings.backface_fraction * K)
     # Flat against another surface (a box's bottom on a floor): the rays start beyond it.
-    keep &= ~flush_contact(scene, samples.triangle, samples.position, n, rays.eps)
+    idx = np.flatnonzero(keep)
+    keep[idx] = ~flush_contact(scene, samples.triangle[idx], samples.position[idx], n[idx], rays.eps)
     if settings.valid_fraction > 0:
         # A texel whose samples lie mostly inside geometry is left to the fill, as one whose
         # samples all do: a sliver of visible floor at a cabinet's foot would set it alone.

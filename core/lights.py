@@ -252,13 +252,22 @@ def _turned_frames(normals, phi, repeat):
     """
     from .formfactors import fixed_frames
     f = fixed_frames(normals)
+    for lo, hi in _blocks(len(f), repeat):
+        yield _turned_block(f, phi, lo, hi, repeat)
+
+
+def _blocks(N, repeat):
+    """[(lo, hi)] ranges of points whose ``repeat`` rays each make about ``_FRAME_BLOCK`` rays."""
     per = max(1, _FRAME_BLOCK // max(int(repeat), 1))
-    for lo in range(0, len(f), per):
-        hi = min(len(f), lo + per)
-        p = phi[lo * repeat:hi * repeat].reshape(hi - lo, repeat, 1)
-        cs, sn = np.cos(p), np.sin(p)
-        t, b = f[lo:hi, None, 0], f[lo:hi, None, 1]
-        yield slice(lo * repeat, hi * repeat), cs * t + sn * b, -sn * t + cs * b, f[lo:hi, None, 2]
+    return [(lo, min(N, lo + per)) for lo in range(0, N, per)]
+
+
+def _turned_block(f, phi, lo, hi, repeat):
+    """``_turned_frames``' block of points lo:hi from their fixed frames f (N, 3, 3)."""
+    p = phi[lo * repeat:hi * repeat].reshape(hi - lo, repeat, 1)
+    cs, sn = np.cos(p), np.sin(p)
+    t, b = f[lo:hi, None, 0], f[lo:hi, None, 1]
+    return slice(lo * repeat, hi * repeat), cs * t + sn * b, -sn * t + cs * b, f[lo:hi, None, 2]
 
 
 def _cosine_dirs(normals, rng, repeat=1):
@@ -273,13 +282,20 @@ def _cosine_dirs(normals, rng, repeat=1):
     a, b = rng.random(M), rng.random(M)
     out = np.empty((M, 3))
     for s, t, bt, n in _turned_frames(normals, phi, repeat):
-        a_s, b_s = a[s].reshape(t.shape[0], repeat, 1), b[s].reshape(t.shape[0], repeat, 1)
-        sa, ang = np.sqrt(a_s), 2 * np.pi * b_s
-        d = (sa * np.cos(ang)) * t
-        d += (sa * np.sin(ang)) * bt
-        d += np.sqrt(np.maximum(1 - a_s, 0)) * n
-        out[s] = d.reshape(-1, 3)
+        out[s] = _cosine_block(t, bt, n, a[s], b[s])
     return out
+
+
+def _cosine_block(t, bt, n, a, b):
+    """(k x repeat, 3) the directions of ``_cosine_dirs`` from one block of ``_turned_frames``
+    (t, bt (k, repeat, 3), n (k, 1, 3)) and its random numbers a, b (k x repeat,)."""
+    k, repeat = t.shape[:2]
+    a, b = a.reshape(k, repeat, 1), b.reshape(k, repeat, 1)
+    sa, ang = np.sqrt(a), 2 * np.pi * b
+    d = (sa * np.cos(ang)) * t
+    d += (sa * np.sin(ang)) * bt
+    d += np.sqrt(np.maximum(1 - a, 0)) * n
+    return d.reshape(-1, 3)
 
 
 def _disk_jitter(axis, radius, n, rng, repeat=1):
@@ -373,12 +389,31 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             vis[lit] = 1.0 - occ.mean(axis=1)
         H += value * vis[:, None]
     if scene.sky is not None and scene.sky.radiance.max() > 0:
-        rep = np.repeat(np.arange(N), sky_samples)
-        dirs = _cosine_dirs(nx, rng, repeat=sky_samples)
-        if getattr(caster, "transparency", None) is not None:
-            thr = caster.transmittance(org[rep], dirs, np.full(len(rep), far)).reshape(N, sky_samples, 3)
-            H += thr.mean(axis=1) * scene.sky.radiance
-        else:
-            occ = caster.occluded(org[rep], dirs, np.full(len(rep), far)).reshape(N, sky_samples)
-            H += (1.0 - occ.mean(axis=1))[:, None] * scene.sky.radiance
+        # sky_samples cosine-weighted rays per point (``_cosine_dirs``: its random numbers, drawn
+        # in its order), a block of points at a time on the thread pool: each block's rays and
+        # temporaries stay in cache.
+        M = N * sky_samples
+        phi = rng.random(M) * 2 * np.pi
+        a, b = rng.random(M), rng.random(M)
+        see_through = getattr(caster, "transparency", None) is not None
+
+        from .formfactors import fixed_frames
+        frames = fixed_frames(nx)
+
+        def open_sky(block):
+            s, t, bt, n = _turned_block(frames, phi, block[0], block[1], sky_samples)
+            k = t.shape[0]
+            dirs = _cosine_block(t, bt, n, a[s], b[s])
+            o = np.repeat(org[s.start // sky_samples:s.stop // sky_samples], sky_samples, axis=0)
+            dist = np.full(len(o), far)
+            if see_through:
+                return caster.transmittance(o, dirs, dist, threads=1).reshape(k, sky_samples, 3).mean(axis=1)
+            occ = caster.occluded(o, dirs, dist, threads=1).reshape(k, sky_samples)
+            return (1.0 - occ.mean(axis=1))[:, None]
+
+        from .raycast import thread_pool
+        blocks = _blocks(N, sky_samples)
+        threads = int(getattr(caster, "threads", 1))
+        parts = map(open_sky, blocks) if threads == 1 else thread_pool(threads).map(open_sky, blocks)
+        H += np.concatenate(list(parts)) * scene.sky.radiance
     return H

@@ -499,24 +499,61 @@ def flush_contact(scene, tri, points, normals, eps):
 
 def _covered(scene, own, x, others, eps):
     """(r,) bool: points ``x`` (r, 3) lie within ``eps`` m of the plane of, and inside, one of
-    the triangles ``others`` (q,) that is not part of their own triangle's surface (``own`` (r,))."""
-    # Inside an other triangle that is not part of the point's own surface (a neighbour of
-    # its triangle in the same object, facing the same way, meets it along an edge only).
+    the triangles ``others`` (q,) that is not part of their own triangle's surface (``own`` (r,)).
+
+    Only (point, triangle) pairs whose extents overlap are tested: a sweep along the axis the
+    points spread most on pairs each point with the triangles whose extent there, widened by
+    ``eps``, holds it (a floor's points against the feet of the furniture standing on it were
+    every point against every foot).
+    """
     C = scene.corners[others]                                        # (q, 3, 3)
+    r, q = len(x), len(others)
+    pad = eps + 1e-6 * max(scene.diagonal, 1e-30)
+    ax = int(np.argmax(np.ptp(x, axis=0))) if r > 1 else 0
+    lo, hi = C[:, :, ax].min(axis=1) - pad, C[:, :, ax].max(axis=1) + pad
+    ext = hi - lo
+    # Triangles far longer than most (a wall's top under a whole ceiling) pair with every point.
+    big = ext > 4.0 * np.median(ext)
+    pi_big = np.repeat(np.arange(r), int(big.sum()))
+    qi_big = np.tile(np.flatnonzero(big), r)
+    small = np.flatnonzero(~big)
+    order = small[np.argsort(lo[small], kind="stable")]
+    lo_s = lo[order]
+    reach = float(ext[small].max()) if small.size else 0.0
+    xa = x[:, ax]
+    start = np.searchsorted(lo_s, xa - reach, side="left")
+    stop = np.searchsorted(lo_s, xa, side="right")
+    count = stop - start
+    pi = np.repeat(np.arange(r), count)
+    qi = order[start[pi] + np.arange(pi.size) - np.repeat(np.cumsum(count) - count, count)]
+    pi, qi = np.concatenate([pi, pi_big]), np.concatenate([qi, qi_big])
+    # The other two axes' extents as well, then the exact test on the pairs left.
+    for k in range(3):
+        ok = (C[qi, :, k].min(axis=1) - pad <= x[pi, k]) & (x[pi, k] <= C[qi, :, k].max(axis=1) + pad)
+        pi, qi = pi[ok], qi[ok]
+    out = np.zeros(r, bool)
+    if pi.size:
+        out[pi[_covers(scene, own[pi], x[pi], others[qi], C[qi], eps)]] = True
+    return out
+
+
+def _covers(scene, own, x, other, C, eps):
+    """(n,) bool per pair: point x (n, 3) lies within ``eps`` m of the plane of triangle ``other``
+    (n,) with corners C (n, 3, 3) and inside it, and that triangle is not part of the surface of
+    the point's own triangle ``own`` (n,) (a neighbour of its triangle in the same object, facing
+    the same way, meets it along an edge only)."""
     e1, e2 = C[:, 1] - C[:, 0], C[:, 2] - C[:, 0]
-    w = x[:, None, :] - C[None, :, 0]                                # (r, q, 3)
-    g11, g12, g22 = (np.einsum("qd,qd->q", e1, e1), np.einsum("qd,qd->q", e1, e2),
-                     np.einsum("qd,qd->q", e2, e2))
+    w = x - C[:, 0]
+    g11, g12, g22 = (np.einsum("nd,nd->n", e1, e1), np.einsum("nd,nd->n", e1, e2),
+                     np.einsum("nd,nd->n", e2, e2))
     det = np.maximum(g11 * g22 - g12 * g12, 1e-300)
-    a, b = np.einsum("rqd,qd->rq", w, e1), np.einsum("rqd,qd->rq", w, e2)
+    a, b = np.einsum("nd,nd->n", w, e1), np.einsum("nd,nd->n", w, e2)
     u, v = (g22 * a - g12 * b) / det, (g11 * b - g12 * a) / det
     tol = 1e-9
-    same_surface = (scene.object_id[others][None, :] == scene.object_id[own][:, None]) \
-        & (scene.normals[own] @ scene.normals[others].T > 0)
-    flat = np.abs(np.einsum("rqd,qd->rq", w, scene.normals[others])) <= eps
-    inside = (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & flat & ~same_surface \
-        & (others[None, :] != own[:, None])
-    return inside.any(axis=1)
+    same_surface = (scene.object_id[other] == scene.object_id[own]) \
+        & (np.einsum("nd,nd->n", scene.normals[own], scene.normals[other]) > 0)
+    flat = np.abs(np.einsum("nd,nd->n", w, scene.normals[other])) <= eps
+    return (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & flat & ~same_surface & (other != own)
 
 
 def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, scene=None):
