@@ -275,7 +275,7 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
     if part in ("all", "direct"):
         H += _direct_from_patches(sol, x, nx, emitters, S, rng)
         H += direct_from_lights(sol.scene, sol._caster, x, nx, sol._offset, rng,
-                                sol.settings.light_samples, sol.settings.sky_samples)
+                                sol.settings.light_samples, sol.settings.sky_samples, stratified_sky=True)
     if part in ("all", "indirect"):
         if final_gather:
             detail = _corner_detail(sol, int(corner_detail), rng) \

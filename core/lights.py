@@ -312,11 +312,36 @@ def _disk_jitter(axis, radius, n, rng, repeat=1):
     return out
 
 
-def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_samples=64):
+def _stratified_cosine_block(frames, xi, lo, hi, S):
+    """(k x S, 3) cosine-weighted directions about the normals lo:hi (k of them) of ``frames``
+    (N, 3, 3) (``formfactors.fixed_frames``), S per normal in a row: the S cells of
+    ``formfactors.stratified_pattern`` shifted per normal by xi (N, 2) uniforms (a
+    Cranley-Patterson rotation), (u1, u2) -> sqrt(u1) (cos, sin)(2 pi u2) on the disk, lifted by
+    sqrt(1 - u1) along the normal. The turn 2 pi xi_2 is added to the pattern's angles by the
+    sum formulas: one sine and cosine per normal, none per direction.
+    """
+    from .formfactors import stratified_pattern
+    p = stratified_pattern(S)
+    ang = 2 * np.pi * p[:, 1]
+    ca, sa = np.cos(ang)[None, :], np.sin(ang)[None, :]                  # (1, S)
+    turn = 2 * np.pi * xi[lo:hi, 1:2]
+    ct, st = np.cos(turn), np.sin(turn)                                   # (k, 1)
+    u1 = (p[None, :, 0] + xi[lo:hi, 0:1]) % 1.0                           # (k, S)
+    r = np.sqrt(u1)
+    f = frames[lo:hi]
+    d = ((r * (ca * ct - sa * st))[..., None] * f[:, None, 0] + (r * (sa * ct + ca * st))[..., None] * f[:, None, 1]
+         + np.sqrt(1.0 - u1)[..., None] * f[:, None, 2])
+    return d.reshape(-1, 3)
+
+
+def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_samples=64, stratified_sky=False):
     """H (N, 3) at points ``x`` (N, 3) with unit normals ``nx`` from the scene's lights and sky.
 
     Shadow rays per receiver: one for a hard light, ``samples`` over the light's disk for a soft
-    one (radius or angle > 0), ``sky_samples`` cosine-weighted rays for the sky.
+    one (radius or angle > 0), ``sky_samples`` cosine-weighted rays for the sky: independent
+    directions (``_cosine_dirs``, the solvers' element light), or with ``stratified_sky`` one
+    stratified pattern shifted per point (``_stratified_cosine_block``; texels: less noise for
+    the rays, and no frame per ray).
     """
     N = len(x)
     H = np.zeros((N, 3))
@@ -389,22 +414,28 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             vis[lit] = 1.0 - occ.mean(axis=1)
         H += value * vis[:, None]
     if scene.sky is not None and scene.sky.radiance.max() > 0:
-        # sky_samples cosine-weighted rays per point (``_cosine_dirs``: its random numbers, drawn
-        # in its order), a block of points at a time on the thread pool: each block's rays and
-        # temporaries stay in cache.
-        M = N * sky_samples
-        phi = rng.random(M) * 2 * np.pi
-        a, b = rng.random(M), rng.random(M)
-        see_through = getattr(caster, "transparency", None) is not None
-
+        # sky_samples cosine-weighted rays per point (independent: ``_cosine_dirs``' random
+        # numbers, drawn in its order; or one stratified pattern per point), a block of points
+        # at a time on the thread pool: each block's rays and temporaries stay in cache.
         from .formfactors import fixed_frames
         frames = fixed_frames(nx)
+        see_through = getattr(caster, "transparency", None) is not None
+        if stratified_sky:
+            xi = rng.random((N, 2))
+        else:
+            M = N * sky_samples
+            phi = rng.random(M) * 2 * np.pi
+            a, b = rng.random(M), rng.random(M)
 
         def open_sky(block):
-            s, t, bt, n = _turned_block(frames, phi, block[0], block[1], sky_samples)
-            k = t.shape[0]
-            dirs = _cosine_block(t, bt, n, a[s], b[s])
-            o = np.repeat(org[s.start // sky_samples:s.stop // sky_samples], sky_samples, axis=0)
+            lo, hi = block
+            k = hi - lo
+            if stratified_sky:
+                dirs = _stratified_cosine_block(frames, xi, lo, hi, sky_samples)
+            else:
+                s, t, bt, n = _turned_block(frames, phi, lo, hi, sky_samples)
+                dirs = _cosine_block(t, bt, n, a[s], b[s])
+            o = np.repeat(org[lo:hi], sky_samples, axis=0)
             dist = np.full(len(o), far)
             if see_through:
                 return caster.transmittance(o, dirs, dist, threads=1).reshape(k, sky_samples, 3).mean(axis=1)

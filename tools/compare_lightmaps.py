@@ -50,6 +50,28 @@ def load_base(rev, folder):
     return mod
 
 
+def reseeded(gather, seed):
+    """``gather.incoming_at`` with its random stream seeded by ``seed`` (the signature
+    ``bake_lightmaps`` inspects for the triangles and corner detail it can pass)."""
+    def incoming(sol, points, normals, part="all", final_gather=False, direct_samples=None, triangles=None,
+                 uv=None, corner_detail=0):
+        return gather.incoming_at(sol, points, normals, part=part, final_gather=final_gather,
+                                  direct_samples=direct_samples, triangles=triangles, uv=uv, seed=seed,
+                                  corner_detail=corner_detail)
+    return incoming
+
+
+def summarise(rows, title):
+    """Print the worst object and the texel-weighted figures of ``compare``'s rows."""
+    n = np.array([r[1] for r in rows], float)
+    dm = np.array([np.abs(r[2]).max() for r in rows])
+    rms = np.array([r[3] for r in rows])
+    print(f"{title}: worst object: mean change {dm.max() * 100:.2f} % ({rows[int(dm.argmax())][0]}), "
+          f"texel RMS {rms.max() * 100:.2f} % ({rows[int(rms.argmax())][0]}); "
+          f"texel-weighted: |mean change| {np.sum(n * dm) / n.sum() * 100:.2f} %, "
+          f"texel RMS {np.sqrt(np.sum(n * rms ** 2) / n.sum()) * 100:.2f} %")
+
+
 def compare(base, new, names):
     """[(object name, texels, mean change (3,), texel RMS difference)] over the texels both
     bakes evaluated, relative to the base's mean; base, new : LightmapResult."""
@@ -82,6 +104,9 @@ def main(argv=None):
     ap.add_argument("--png", default=None, help="folder for PNGs of both bakes")
     ap.add_argument("--png-objects", nargs="*", default=[], help="name prefixes of the objects written")
     ap.add_argument("--png-scale", type=int, default=2)
+    ap.add_argument("--noise", action="store_true",
+                    help="also bake each side with another seed of its light evaluation: the texel RMS "
+                         "between a bake and its reseeded self is that side's noise")
     args = ap.parse_args(argv)
 
     import bpy
@@ -98,7 +123,7 @@ def main(argv=None):
     print(f"solve {time.perf_counter() - t0:.1f} s", flush=True)
     settings = lm.LightmapSettings(texels_per_meter=args.texels_per_meter)
     layout = lm.unwrap(scene, settings, names)
-    results = {}
+    results, noise = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         mods = {"new": lm}
         if args.only != "new":
@@ -114,6 +139,11 @@ def main(argv=None):
             results[label] = res
             print(f"{label}: lightmaps {sec:.1f} s, {res.stats['texels']:,} texels, {res.stats['samples']:,} samples: "
                   + ", ".join(f"{k} {v:.1f} s" for k, v in res.stats["seconds"].items()), flush=True)
+            if args.noise:
+                gather = sys.modules[mod.__name__.rsplit(".", 1)[0] + ".gather"]
+                again = mod.bake_lightmaps(sol, scene, mod.LightmapSettings(texels_per_meter=args.texels_per_meter),
+                                           names, layout=layout, incoming=reseeded(gather, 12345))
+                noise[label] = compare(res, again, names)
     if args.png:
         out = Path(args.png)
         out.mkdir(parents=True, exist_ok=True)
@@ -123,18 +153,17 @@ def main(argv=None):
                 if any(name.startswith(p) for p in args.png_objects):
                     lm.write_png(out / f"{name}_{label}.png", lmap.image, scale=args.png_scale)
     if len(results) < 2:
+        for label, nrows in noise.items():
+            summarise(nrows, f"{label} vs {label} reseeded (noise)")
         return 0
     rows = compare(results["base"], results["new"], names)
     print(f"{'object':40s} {'texels':>8s} {'mean change %':>22s} {'texel RMS %':>11s}")
     for name, n, dm, rms in rows:
         print(f"{name[:40]:40s} {n:8d} {' '.join(f'{v * 100:+6.2f}' for v in dm):>22s} {rms * 100:11.2f}")
-    n = np.array([r[1] for r in rows], float)
-    dm = np.array([np.abs(r[2]).max() for r in rows])
-    rms = np.array([r[3] for r in rows])
-    print(f"worst object: mean change {dm.max() * 100:.2f} % ({rows[int(dm.argmax())][0]}), "
-          f"texel RMS {rms.max() * 100:.2f} % ({rows[int(rms.argmax())][0]})")
-    print(f"texel-weighted: |mean change| {np.sum(n * dm) / n.sum() * 100:.2f} %, "
-          f"texel RMS {np.sqrt(np.sum(n * rms ** 2) / n.sum()) * 100:.2f} %")
+    summarise(rows, "new vs base")
+    for label, nrows in noise.items():
+        print(f"{label} reseeded, per object: " + ", ".join(f"{r[0]} {r[3] * 100:.2f}" for r in nrows))
+        summarise(nrows, f"{label} vs {label} reseeded (noise)")
     return 0
 
 
