@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .mesh import flush_contact, inset_bary
+from .raycast import thread_pool
 from .scene import InputError, Scene
 
 BAKE_TYPES = ("LIGHT", "COMBINED")
@@ -1015,6 +1016,10 @@ def _buried(scene: Scene, closed: _Rays, origin, dirs, max_hits=64):
     return out
 
 
+# Threads of the leak tests' probes.
+_LEAK_THREADS = 2
+
+
 def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, rays: _Rays | None = None):
     """(S,) bool keep-mask: False for samples inside or behind geometry, or cut off from their texel.
 
@@ -1070,22 +1075,29 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         buried = _buried(scene, closed, origin[rows], d) if closed is not None else np.zeros(len(rows), bool)
         return is_back, buried
 
+    def count(rows, ks):
+        """(back (r,), buried (r,)) int: how many of directions ``ks`` from ``rows`` meet a back
+        face / leave a closed solid; the rows split over the thread pool (Embree and numpy
+        release the GIL)."""
+        def part(r):
+            bk, bu = np.zeros(len(r), np.int64), np.zeros(len(r), np.int64)
+            for k in ks:
+                a, b_ = probe(k, r)
+                bk += a
+                bu += b_
+            return bk, bu
+        parts = [rows] if len(rows) < 2048 else np.array_split(rows, 2 * _LEAK_THREADS)
+        res = list(thread_pool(_LEAK_THREADS).map(part, parts)) if len(parts) > 1 else [part(rows)]
+        return np.concatenate([r[0] for r in res]), np.concatenate([r[1] for r in res])
+
     # The diagonal cells first (one per ring of radius and per turn): a sample none of whose
     # rays there meets a back face or leaves a closed solid is outside and casts no more.
-    first = np.flatnonzero(ii == jj)
-    back = np.zeros(S, np.int64)
-    buried = np.zeros(S, np.int64)
-    every = np.arange(S)
-    for k in first:
-        bk, bu = probe(k, every)
-        back += bk
-        buried += bu
+    back, buried = count(np.arange(S), np.flatnonzero(ii == jj))
     doubt = np.flatnonzero((back > 0) | (buried > 0))
-    for k in np.flatnonzero(ii != jj):
-        if doubt.size:
-            bk, bu = probe(k, doubt)
-            back[doubt] += bk
-            buried[doubt] += bu
+    if doubt.size:
+        more_back, more_buried = count(doubt, np.flatnonzero(ii != jj))
+        back[doubt] += more_back
+        buried[doubt] += more_buried
     keep = (back < settings.backface_fraction * K) & (buried < settings.backface_fraction * K)
     # Flat against another surface (a box's bottom on a floor): the rays start beyond it.
     idx = np.flatnonzero(keep)

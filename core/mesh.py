@@ -472,10 +472,14 @@ def flush_contact(scene, tri, points, normals, eps):
         q = np.round(nrm * 1e3).astype(np.int64) + 1000                      # 0 .. 2000
         return ((q[:, 0] * 2001 + q[:, 1]) * 2001 + q[:, 2]) * (1 << 24) + (d.astype(np.int64) & ((1 << 24) - 1))
 
-    n_c = scene.normals[cand]
-    key_c = pack(n_c, np.round(np.einsum("td,td->t", n_c, scene.corners[cand, 0]) / eps))
-    order_c = np.argsort(key_c, kind="stable")
-    sorted_c = key_c[order_c]
+    # The triangles' keys, sorted, are kept on the scene per eps (a lightmap bake asks once per image).
+    planes = scene.__dict__.setdefault("_flush_planes", {})
+    if eps not in planes:
+        n_c = scene.normals[cand]
+        key_c = pack(n_c, np.round(np.einsum("td,td->t", n_c, scene.corners[cand, 0]) / eps))
+        order_c = np.argsort(key_c, kind="stable")
+        planes[eps] = order_c, key_c[order_c]
+    order_c, sorted_c = planes[eps]
     want_d = np.einsum("nd,nd->n", -m, x) / eps
     for k_d in (np.floor(want_d), np.ceil(want_d)):
         key_x = pack(-m, k_d)
