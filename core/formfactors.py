@@ -116,8 +116,9 @@ def far_form_factors(x, nx, src_vertices, src_normal, ratio, floor=0.0):
     corners; src_normal : (C, 3) unit normal of each emitting side. ratio : a pair is far when
     the point lies beyond ``ratio`` triangle radii (the largest corner distance from the
     centroid) of the centroid, with every corner above the point's plane and the point more
-    than ``floor`` metres in front of the triangle's plane. Returns (front (R, C) bool:
-    the point more than ``floor`` in front; far (R, C) bool; F (R, C), 0 where not far).
+    than ``floor`` metres in front of the triangle's plane. Returns (seen (R, C) bool: the
+    point more than ``floor`` in front and some corner above its plane, the pairs whose form
+    factor may be above 0; far (R, C) bool; F (R, C), 0 where not far).
 
     F is the point form factor A_k cos_r cos_s / (pi d^2) summed over the triangle's four midpoint
     sub-triangles, all by matrix products (no per-pair set-up). Against Lambert's formula over
@@ -125,27 +126,33 @@ def far_form_factors(x, nx, src_vertices, src_normal, ratio, floor=0.0):
     0.1 %, 0.6 % RMS, 3 % at most (one disk formula at the centroid reads 1.2 % low on average
     at 3-4 radii, 0.5 % at 5-6).
     """
+    C = len(src_vertices)
     a, b, c = src_vertices[:, 0], src_vertices[:, 1], src_vertices[:, 2]
     centroid = (a + b + c) / 3.0
     rad2 = np.max(np.sum((src_vertices - centroid[:, None, :]) ** 2, axis=2), axis=1)          # (C,)
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    xn = _dot(x, nx)[:, None]                                                                   # (R, 1)
-    xx = _dot(x, x)[:, None]
-    # Height of the point over the source's plane (the same for every point of the triangle).
+    # Every point the kernel needs (the centroid, the four sub-triangles' other centroids: one
+    # per corner, (4 v_i + v_j + v_k) / 6 (the middle one is the centroid), then the corners),
+    # relative to the block's mean point, in float32: two matrix products give the dot products.
+    o = x.mean(axis=0)
+    pts = np.concatenate([centroid, (4 * a + b + c) / 6.0, (a + 4 * b + c) / 6.0, (a + b + 4 * c) / 6.0,
+                          a, b, c]) - o                                                        # (7C, 3)
+    x32, n32, p32 = (x - o).astype(np.float32), nx.astype(np.float32), pts.astype(np.float32)
+    h = n32 @ p32.T                                          # (R, 7C): heights over the receiver's
+    h -= np.einsum("ij,ij->i", x32, n32)[:, None]            # plane
+    q = x32 @ p32[:4 * C].T                                  # (R, 4C): squared distances
+    q *= -2.0
+    q += np.einsum("ij,ij->i", x32, x32)[:, None]
+    q += np.einsum("ij,ij->i", p32[:4 * C], p32[:4 * C])[None, :]
+    # Height of the receiver over the source's plane (the same for every point of the triangle).
     ahead = x @ src_normal.T - _dot(centroid, src_normal)[None, :]
-    front = ahead > floor
-    d2 = xx - 2.0 * x @ centroid.T + _dot(centroid, centroid)[None, :]
-    far = front & (d2 > (ratio * ratio) * rad2[None, :])
-    for v in (a, b, c):
-        far &= nx @ v.T > xn
-    # The four sub-triangles' centroids: one per corner, (4 v_i + v_j + v_k) / 6, and the middle.
-    F = np.zeros(far.shape)
-    for p in ((4 * a + b + c) / 6.0, (a + 4 * b + c) / 6.0, (a + b + 4 * c) / 6.0, centroid):
-        h = nx @ p.T - xn
-        q = xx - 2.0 * x @ p.T + _dot(p, p)[None, :]
-        F += h / (q * q)
-    F *= ahead * (area / (4.0 * np.pi))[None, :]
-    return front, far, np.where(far, F, 0.0)
+    above = h[:, 4 * C:] > 0                                                    # (R, 3C): corners
+    seen = (ahead > floor) & (above[:, :C] | above[:, C:2 * C] | above[:, 2 * C:])
+    far = seen & (q[:, :C] > (ratio * ratio) * rad2[None, :]) & above[:, :C] & above[:, C:2 * C] & above[:, 2 * C:]
+    q *= q
+    np.divide(h[:, :4 * C], q, out=q)
+    F = q.reshape(len(x), 4, C).sum(axis=1) * ahead * (area / (4.0 * np.pi))[None, :]
+    return seen, far, np.where(far, F, 0.0)
 
 
 def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):

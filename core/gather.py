@@ -62,8 +62,8 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
         if live.size == 0:
             return H
         V, n_c, E_c = verts[live], nrm[live], E[live]
-        front, far, F = ffm.far_form_factors(xr, nr, V, n_c, _FAR_RADII, off * 1e-3)
-        near = front & ~far
+        seen, far, F = ffm.far_form_factors(xr, nr, V, n_c, _FAR_RADII, off * 1e-3)
+        near = seen & ~far
         if near.any():
             F += ffm.form_factor_block(xr, nr, V, n_c, 0, None, caster, off, r, 1, mask=near)[0]
         s = F * E_c.sum(axis=1)[None, :]
