@@ -161,44 +161,44 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
 
     x : (R, 3) points, metres; nx : (R, 3) unit normals. src_vertices : (C, 3, 3) source
     triangles; F : (R, C) their unoccluded form factors from each point (0: not in the pool);
-    E : (C, 3) their emitted radiance. rays : visibility rays per point. caster : RayCaster of
-    the occluders; offset : ray origin offset, metres.
+    E : (C, 3) their emitted radiance. rays : (R,) int or one int, visibility rays per point.
+    caster : RayCaster of the occluders; offset : ray origin offset, metres.
 
-    Each point's ``rays`` rays are stratified over the cumulative distribution of its sources'
-    light s_j = F_ij sum(E_j) (ray k goes to the source where the distribution passes
-    (k + xi) / rays, xi one uniform shift per point), each to a uniform point of that triangle
-    (kept a few offsets inside its outline, as ``_inset_uv``). The estimate
-    sum_j s_j x mean_k(V_k E_jk / sum(E_jk)) is unbiased for sum_j F_ij V_ij E_j, where V_ij is
-    the visible fraction of triangle j. Rays to points below the point's plane (a source
-    crossing the horizon, whose F counts only the part above) are left out of the mean; a point
-    with none left keeps its unoccluded light.
+    A point's K rays are stratified over the cumulative distribution of its sources' light
+    s_j = F_ij sum(E_j) (ray k goes to the source where the distribution passes (k + xi) / K, xi
+    one uniform shift per point), each to a uniform point of that triangle (kept a few offsets
+    inside its outline, as ``_inset_uv``). The estimate sum_j s_j x mean_k(V_k E_jk / sum(E_jk))
+    is unbiased for sum_j F_ij V_ij E_j, where V_ij is the visible fraction of triangle j. Rays
+    to points below the point's plane (a source crossing the horizon, whose F counts only the
+    part above) are left out of the mean; a point with none left keeps its unoccluded light.
     """
     R, C = F.shape
     out = np.zeros((R, 3))
     s = F * E.sum(axis=1)[None, :]
     total = s.sum(axis=1)
-    rows = np.flatnonzero(total > 0)
-    if rows.size == 0:
-        return out
-    if caster.empty or rays <= 0:
+    K_all = np.broadcast_to(np.asarray(rays, np.int64), (R,))
+    rows = np.flatnonzero((total > 0) & (K_all > 0))
+    if caster.empty:
         out[rows] = F[rows] @ E
         return out
-    n = rows.size
+    if rows.size == 0:
+        return out
+    n, K = rows.size, K_all[rows]
     # Stratified picks from each row's cumulative distribution, all rows in one sorted array.
     cum = np.cumsum(s[rows], axis=1) / total[rows, None] + np.arange(n)[:, None]
     last = C - 1 - np.argmax(s[rows][:, ::-1] > 0, axis=1)                                    # (n,)
-    u = (np.arange(rays)[None, :] + rng.random((n, 1))) / rays + np.arange(n)[:, None]          # (n, K)
-    col = np.searchsorted(cum.reshape(-1), u.reshape(-1)).reshape(n, rays) - (np.arange(n) * C)[:, None]
-    col = np.minimum(np.maximum(col, 0), last[:, None])
+    row = np.repeat(np.arange(n), K)                                                           # (m,) rays
+    k = np.arange(row.size) - np.repeat(np.cumsum(K) - K, K)
+    u = (k + rng.random(n)[row]) / K[row] + row
+    col = np.searchsorted(cum.reshape(-1), u) - row * C
+    pick = np.minimum(np.maximum(col, 0), last[row])
     # A uniform point on each picked triangle, as a segment from the lifted origin to it.
-    pick = col.reshape(-1)
-    V = src_vertices[pick]                                                                     # (nK, 3, 3)
+    V = src_vertices[pick]                                                                     # (m, 3, 3)
     lam = _inset_fraction(src_vertices, 4.0 * offset)[pick, None]
-    uv = (1.0 - lam) * square_to_triangle(rng.random((n * rays, 2))) + lam / 3.0
+    uv = (1.0 - lam) * square_to_triangle(rng.random((row.size, 2))) + lam / 3.0
     inv = 1.0 / caster.scale
     off_u = offset * inv
-    xr = np.repeat(x[rows], rays, axis=0)
-    nr = np.repeat(nx[rows], rays, axis=0)
+    xr, nr = x[rows][row], nx[rows][row]
     target = V[:, 0] + uv[:, 0:1] * (V[:, 1] - V[:, 0]) + uv[:, 1:2] * (V[:, 2] - V[:, 0])
     vec = (target - xr) * inv - off_u * nr
     above = _dot(vec, nr) > -off_u
@@ -209,8 +209,9 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     # Each ray carries its source's colour (E / sum(E)); the row's light times the visible mean.
     Ec = E[pick]
     w = (Ec / np.maximum(Ec.sum(axis=1, keepdims=True), 1e-300)) * (above & ~occ)[:, None]
-    n_above = above.reshape(n, rays).sum(axis=1)
-    lit = w.reshape(n, rays, 3).sum(axis=1) * (total[rows] / np.maximum(n_above, 1))[:, None]
+    n_above = np.bincount(row, above, minlength=n)
+    lit = np.stack([np.bincount(row, w[:, c], minlength=n) for c in range(3)], axis=1)
+    lit *= (total[rows] / np.maximum(n_above, 1))[:, None]
     out[rows] = np.where((n_above > 0)[:, None], lit, F[rows] @ E)
     return out
 

@@ -20,11 +20,12 @@ PARTS = ("all", "direct", "indirect")
 
 
 # Direct light from emitting patches: a pair's share of the point's unoccluded light above which
-# it takes its own stratified visibility rays (the rest share one pool of rays per point), the
-# pool's rays per point as a multiple of ``samples``, and the distance in triangle radii beyond
-# which the unoccluded form factor is the four-point far-field one (``far_form_factors``).
+# it takes its own stratified visibility rays (the rest share one pool of rays per point); the
+# pool's rays per point: two per pooled patch by the patches' effective number (how many equal
+# ones would hold their light), within 2 and 16 x ``samples``; the distance in triangle radii
+# beyond which the unoccluded form factor is the four-point far-field one (``far_form_factors``).
 _OWN_SHARE = 0.1
-_POOL_RAYS = 2
+_POOL_RAYS = (2, 16)
 _FAR_RADII = 3.0
 
 
@@ -36,9 +37,11 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
     products) and by Lambert's formula (clipped to the horizon) nearer; (2) pairs holding more
     than ``_OWN_SHARE`` of the point's unoccluded light (the lights overhead, whose shadows must
     stay sharp) take Lambert's form factor with ``samples`` stratified visibility rays of their
-    own; (3) all other pairs share ``_POOL_RAYS`` x ``samples`` rays per point, spent by their
-    share of the light (``formfactors.pooled_light``). Cost per point: a few matrix-product
-    terms per patch, and rays in proportion to ``samples``, not to the number of patches.
+    own; (3) all other pairs share one pool of rays per point, spent by their share of the
+    light (``formfactors.pooled_light``): two per pooled patch by their effective number
+    (sum s)^2 / sum s^2, within ``_POOL_RAYS`` x ``samples`` (equal shares then have the noise
+    of two rays per pair, as each pair had before). Cost per point: a few matrix-product terms
+    per patch and at most 16 ``samples`` pooled rays, not rays per patch.
     """
     pa = sol._patches
     N = len(x)
@@ -75,7 +78,11 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
             Fo, _ = ffm.form_factor_block(xr[r_sel], nr[r_sel], V[c_sel], n_c[c_sel], samples, None, caster,
                                           off, r, 1, mask=sub)
             H[r_sel] += Fo @ E_c[c_sel]
-        H += ffm.pooled_light(xr, nr, V, np.where(own, 0.0, F), E_c, _POOL_RAYS * samples, caster, off, r)
+        pool = np.where(own, 0.0, s)
+        total = pool.sum(axis=1)
+        n_eff = total ** 2 / np.maximum(np.einsum("ij,ij->i", pool, pool), 1e-300)
+        rays = np.clip(np.ceil(2.0 * n_eff), _POOL_RAYS[0] * samples, _POOL_RAYS[1] * samples).astype(np.int64)
+        H += ffm.pooled_light(xr, nr, V, np.where(own, 0.0, F), E_c, rays, caster, off, r)
         return H
 
     from .raycast import thread_pool
