@@ -1,10 +1,13 @@
 """Light at arbitrary surface points (texels): direct per point with shadow rays, indirect smooth.
 
-``incoming_at`` is what lightmaps are made of. Direct light is evaluated exactly at every point:
-Lambert's formula to each emitting patch times stratified visibility rays (more rays where a
-patch matters more), plus the singular lights and the sky. Indirect light is either interpolated
-from the element solution (the reconstruction at element corners) or, with ``final_gather``,
-gathered per point from every patch's reflected radiance.
+``incoming_at`` is what lightmaps are made of. Direct light is evaluated at every point: from
+each emitting patch its unoccluded form factor (Lambert's formula near, a four-point far-field
+kernel far), times visibility from stratified rays of its own for the few patches that hold a
+large share of the point's light and from one pool of rays, spent by share, for all the others
+(``_direct_from_patches``: rays grow with the points, not with points x patches); plus the
+singular lights and the sky. Indirect light is either interpolated from the element solution
+(the reconstruction at element corners) or, with ``final_gather``, gathered per point from every
+patch's reflected radiance.
 """
 
 from __future__ import annotations
@@ -94,13 +97,14 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
     return out
 
 
-def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, far=False, detail=None):
-    """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter.
+def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
+    """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3): the final gather of reflected
+    light (``values`` (P, 3) per patch), rays spent where they matter.
 
     A pair's ray budget follows its share of the point's unoccluded light: ``samples`` above
-    10 %, a quarter of them above 1 %, two rays below. far : pairs beyond the solve's far_ratio
-    patch radii take the far-field kernel (for the indirect gather; direct light stays exact).
-    detail : ``_corner_detail`` or None, for the near-field detail (``_near_detail``).
+    10 %, a quarter of them above 1 %, two rays below; pairs beyond the solve's far_ratio patch
+    radii take the far-field kernel. detail : ``_corner_detail`` or None, for the near-field
+    detail (``_near_detail``). (Direct light from emitting patches: ``_direct_from_patches``.)
     """
     pa = sol._patches
     N = len(x)
@@ -112,12 +116,8 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
     th = sol.settings.threads
     for lo in range(0, N, per):
         rows = slice(lo, min(N, lo + per))
-        kw = dict(far_ratio=sol.settings.far_ratio, far_rays=0) if far else {}
+        kw = dict(far_ratio=sol.settings.far_ratio, far_rays=0)
         F0, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, 0, None, sol._caster, sol._offset, rng, th, **kw)
-        if not adaptive:
-            F, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, samples, None, sol._caster, sol._offset, rng, th)
-            out[rows] = F @ val
-            continue
         contrib = F0 * val.sum(axis=1)[None, :]
         share = contrib / np.maximum(contrib.sum(axis=1, keepdims=True), 1e-300)
         budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4)),
@@ -127,8 +127,7 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
         for mask, S in budgets:
             mask &= F0 > 0
             if mask.any():
-                if far:
-                    kw["far_rays"] = S
+                kw["far_rays"] = S
                 # Only the rows and columns the budget touches: the block's dense set-up is
                 # R x C, and the larger budgets hold a few patches per point.
                 r_sel = np.flatnonzero(mask.any(axis=1))
@@ -139,7 +138,7 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
                 ri, ci = np.nonzero(sub)
                 F[r_sel[ri], c_sel[ci]] = Fs[ri, ci]
         out[rows] = F @ val
-        if far and getattr(sol.settings, "near_detail", 0) > 0:
+        if getattr(sol.settings, "near_detail", 0) > 0:
             out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F, detail), 0.0)
     return out
 
@@ -240,8 +239,7 @@ def _gathered(sol, x, nx, rng, detail=None):
         return sol.gathered_indirect(x, nx)
     reflected = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
     cols = np.flatnonzero(reflected.max(axis=1) > 0)
-    return _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, far=True,
-                               detail=detail)
+    return _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, detail=detail)
 
 
 def _locate(sol, x, nx):
@@ -260,7 +258,8 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
     points : (N, 3) m, on surfaces of the solved scene; normals : (N, 3) unit, the lit side.
     part : 'all' | 'direct' | 'indirect'. final_gather : gather indirect per point from the
     patches instead of interpolating the elements. direct_samples : visibility rays per
-    (point, emitting patch) (default: max(settings.emitter_rays, 64)). triangles (N,) and uv
+    (point, emitting patch) holding over a tenth of the point's light, the pool of the others
+    2-16 times as many per point (``_direct_from_patches``; default: max(settings.emitter_rays, 64)). triangles (N,) and uv
     (N, 2) : where the caller knows the triangle under each point (else found by a short ray).
     corner_detail : with final_gather, elements near a concave corner take part in the near field
     as sub-triangles this many levels deep with their own gathered light (``_corner_detail``;

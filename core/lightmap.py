@@ -75,9 +75,10 @@ class LightmapSettings:
     bake_type : 'LIGHT' (H, incoming light only) or 'COMBINED' (emission + reflectance x H).
     final_gather : gather indirect light per sample from the element solution (slower, sharper)
         instead of interpolating it from the elements.
-    direct_samples : shadow rays per sample and emitting patch (None: core.incoming_at's default);
-        typical 16: with supersample 2 that is 64 per texel, and on the Cornell box it gives the
-        error of 64 per sample in half the time.
+    direct_samples : shadow rays per sample and emitting patch that holds over a tenth of the
+        sample's light; the other patches share a pool of 2-16 times as many rays per sample
+        (None: core.incoming_at's default); typical 16: with supersample 2 that is 64 per texel,
+        and on the Cornell box it gives the error of 64 per sample in half the time.
     leak_fix : drop samples inside or behind geometry and keep, per texel, only samples that see the
         texel's anchor sample.
     pierce_gather : where another surface passes through the baked one (a box sunk into a floor
