@@ -24,10 +24,12 @@ PARTS = ("all", "direct", "indirect")
 
 # Direct light from emitting patches: a pair's share of the point's unoccluded light above which
 # it takes its own stratified visibility rays (the rest share one pool of rays per point); the
-# pool's rays per point: two per pooled patch by the patches' effective number (how many equal
-# ones would hold their light), within 2 and 16 x ``samples``; the distance in triangle radii
-# beyond which the unoccluded form factor is the four-point far-field one (``far_form_factors``).
+# pool's rays per point: _POOL_PER_PATCH per pooled patch by the patches' effective number (how
+# many equal ones would hold their light; 4 as a patch of 1-10 % had before), within 2 and 16 x
+# ``samples``; the distance in triangle radii beyond which the unoccluded form factor is the
+# four-point far-field one (``far_form_factors``).
 _OWN_SHARE = 0.1
+_POOL_PER_PATCH = 4
 _POOL_RAYS = (2, 16)
 _FAR_RADII = 3.0
 
@@ -41,9 +43,9 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
     than ``_OWN_SHARE`` of the point's unoccluded light (the lights overhead, whose shadows must
     stay sharp) take Lambert's form factor with ``samples`` stratified visibility rays of their
     own; (3) all other pairs share one pool of rays per point, spent by their share of the
-    light (``formfactors.pooled_light``): two per pooled patch by their effective number
-    (sum s)^2 / sum s^2, within ``_POOL_RAYS`` x ``samples`` (equal shares then have the noise
-    of two rays per pair, as each pair had before). Cost per point: a few matrix-product terms
+    light (``formfactors.pooled_light``): ``_POOL_PER_PATCH`` per pooled patch by their
+    effective number (sum s)^2 / sum s^2, within ``_POOL_RAYS`` x ``samples`` (equal shares of
+    1-10 % then have the rays they had as pairs of their own). Cost per point: a few matrix-product terms
     per patch and at most 16 ``samples`` pooled rays, not rays per patch.
     """
     pa = sol._patches
@@ -84,7 +86,7 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
         pool = np.where(own, 0.0, s)
         total = pool.sum(axis=1)
         n_eff = total ** 2 / np.maximum(np.einsum("ij,ij->i", pool, pool), 1e-300)
-        rays = np.clip(np.ceil(2.0 * n_eff), _POOL_RAYS[0] * samples, _POOL_RAYS[1] * samples).astype(np.int64)
+        rays = np.clip(np.ceil(_POOL_PER_PATCH * n_eff), _POOL_RAYS[0] * samples, _POOL_RAYS[1] * samples).astype(np.int64)
         H += ffm.pooled_light(xr, nr, V, np.where(own, 0.0, F), E_c, rays, caster, off, r)
         return H
 
