@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .mesh import flush_contact, inset_bary
-from .raycast import thread_pool
 from .scene import InputError, Scene
 
 BAKE_TYPES = ("LIGHT", "COMBINED")
@@ -1017,10 +1016,6 @@ def _buried(scene: Scene, closed: _Rays, origin, dirs, max_hits=64):
     return out
 
 
-# Threads of the leak tests' probes.
-_LEAK_THREADS = 2
-
-
 def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, rays: _Rays | None = None):
     """(S,) bool keep-mask: False for samples inside or behind geometry, or cut off from their texel.
 
@@ -1078,18 +1073,13 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
 
     def count(rows, ks):
         """(back (r,), buried (r,)) int: how many of directions ``ks`` from ``rows`` meet a back
-        face / leave a closed solid; the rows split over the thread pool (Embree and numpy
-        release the GIL)."""
-        def part(r):
-            bk, bu = np.zeros(len(r), np.int64), np.zeros(len(r), np.int64)
-            for k in ks:
-                a, b_ = probe(k, r)
-                bk += a
-                bu += b_
-            return bk, bu
-        parts = [rows] if len(rows) < 2048 else np.array_split(rows, 2 * _LEAK_THREADS)
-        res = list(thread_pool(_LEAK_THREADS).map(part, parts)) if len(parts) > 1 else [part(rows)]
-        return np.concatenate([r[0] for r in res]), np.concatenate([r[1] for r in res])
+        face / leave a closed solid."""
+        bk, bu = np.zeros(len(rows), np.int64), np.zeros(len(rows), np.int64)
+        for k in ks:
+            a, b_ = probe(k, rows)
+            bk += a
+            bu += b_
+        return bk, bu
 
     # The diagonal cells first (one per ring of radius and per turn): a sample none of whose
     # rays there meets a back face or leaves a closed solid is outside and casts no more.
