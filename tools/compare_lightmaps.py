@@ -1,14 +1,17 @@
 """Old vs new lightmaps from one solution: the same solve baked by the core of a git revision
 (the base) and by the working tree's, in one process, with the seconds of each.
 
-    .venv/bin/python tools/compare_lightmaps.py sample_blends/office_2x2.blend --base main
+    .venv/bin/python tools/compare_lightmaps.py sample_blends/office_2x2.blend --base main --noise
     .venv/bin/python tools/compare_lightmaps.py build/scale/office_4.blend --base main --method hierarchical \
         --png build/compare --png-objects Floor Ceiling
 
 The base's ``core`` (``git archive REV core``) is imported as the package ``core_base``; its
 light classes are the working tree's (the scene holds those), everything else is the revision's
 own code, so the base bake is what that revision would bake from this solution. ``--only new``
-skips the base (a speed run of the new code alone).
+skips the base (a speed run of the new code alone); ``--noise`` bakes each side again with
+another seed of its light evaluation (the texel RMS between them is that side's noise). Seconds
+are wall clock and the process's CPU time (both threads; less sensitive to other jobs on a
+shared machine).
 
 Per object (over the texels both bakes evaluated, kinds covered and touched), per channel then
 averaged: the mean change (new - base) / base mean, and the texel RMS difference over the base
@@ -132,12 +135,13 @@ def main(argv=None):
             if label not in mods or args.only not in ("both", label):
                 continue
             mod = mods[label]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = mod.bake_lightmaps(sol, scene, mod.LightmapSettings(texels_per_meter=args.texels_per_meter),
                                      names, layout=layout)
-            sec = time.perf_counter() - t0
+            sec, cpu = time.perf_counter() - t0, time.process_time() - c0
             results[label] = res
-            print(f"{label}: lightmaps {sec:.1f} s, {res.stats['texels']:,} texels, {res.stats['samples']:,} samples: "
+            print(f"{label}: lightmaps {sec:.1f} s ({cpu:.1f} s of CPU), {res.stats['texels']:,} texels, "
+                  f"{res.stats['samples']:,} samples: "
                   + ", ".join(f"{k} {v:.1f} s" for k, v in res.stats["seconds"].items()), flush=True)
             if args.noise:
                 gather = sys.modules[mod.__name__.rsplit(".", 1)[0] + ".gather"]
