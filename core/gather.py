@@ -1,10 +1,13 @@
 """Light at arbitrary surface points (texels): direct per point with shadow rays, indirect smooth.
 
-``incoming_at`` is what lightmaps are made of. Direct light is evaluated exactly at every point:
-Lambert's formula to each emitting patch times stratified visibility rays (more rays where a
-patch matters more), plus the singular lights and the sky. Indirect light is either interpolated
-from the element solution (the reconstruction at element corners) or, with ``final_gather``,
-gathered per point from every patch's reflected radiance.
+``incoming_at`` is what lightmaps are made of. Direct light is evaluated at every point: from
+each emitting patch its unoccluded form factor (Lambert's formula near, a four-point far-field
+kernel far), times visibility from stratified rays of its own for the few patches that hold a
+large share of the point's light and from one pool of rays, spent by share, for all the others
+(``_direct_from_patches``: rays grow with the points, not with points x patches); plus the
+singular lights and the sky. Indirect light is either interpolated from the element solution
+(the reconstruction at element corners) or, with ``final_gather``, gathered per point from every
+patch's reflected radiance.
 """
 
 from __future__ import annotations
@@ -19,13 +22,91 @@ from .scene import InputError
 PARTS = ("all", "direct", "indirect")
 
 
-def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, far=False, detail=None):
-    """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3), rays spent where they matter.
+# Direct light from emitting patches: a pair's share of the point's unoccluded light above which
+# it takes its own stratified visibility rays (the rest share one pool of rays per point); the
+# pool's rays per point: _POOL_PER_PATCH per pooled patch by the patches' effective number (how
+# many equal ones would hold their light; 4 as a patch of 1-10 % had before), within 2 and 16 x
+# ``samples``; the distance in triangle radii beyond which the unoccluded form factor is the
+# four-point far-field one (``far_form_factors``).
+_OWN_SHARE = 0.1
+_POOL_PER_PATCH = 4
+_POOL_RAYS = (2, 16)
+_FAR_RADII = 3.0
+
+
+def _direct_from_patches(sol, x, nx, cols, samples, rng):
+    """H (N, 3) at points x (N, 3) with unit normals nx from the emitting patches ``cols``.
+
+    Per block of points: (1) the unoccluded form factor of every (point, patch) pair, by the
+    far-field kernel beyond ``_FAR_RADII`` radii (``formfactors.far_form_factors``, matrix
+    products) and by Lambert's formula (clipped to the horizon) nearer; (2) pairs holding more
+    than ``_OWN_SHARE`` of the point's unoccluded light (the lights overhead, whose shadows must
+    stay sharp) take Lambert's form factor with ``samples`` stratified visibility rays of their
+    own; (3) all other pairs share one pool of rays per point, spent by their share of the
+    light (``formfactors.pooled_light``): ``_POOL_PER_PATCH`` per pooled patch by their
+    effective number (sum s)^2 / sum s^2, within ``_POOL_RAYS`` x ``samples`` (equal shares of
+    1-10 % then have the rays they had as pairs of their own). Cost per point: a few matrix-product terms
+    per patch and at most 16 ``samples`` pooled rays, not rays per patch.
+    """
+    pa = sol._patches
+    N = len(x)
+    out = np.zeros((N, 3))
+    if N == 0 or len(cols) == 0:
+        return out
+    verts, nrm, E = pa.vertices[cols], pa.normal[cols], sol.patch_emission[cols]
+    C = len(cols)
+    per = max(64, 250_000 // C)
+    blocks = [slice(lo, min(N, lo + per)) for lo in range(0, N, per)]
+    caster, off = sol._caster, sol._offset
+
+    centre_h = np.einsum("cd,cd->c", verts.mean(axis=1), nrm)
+
+    def block(args):
+        rows, r = args
+        xr, nr = x[rows], nx[rows]
+        # The patches some point of the block lies in front of (a floor's block: the downward sides).
+        live = np.flatnonzero(((xr @ nrm.T) > centre_h[None, :] + off * 1e-3).any(axis=0))
+        H = np.zeros((len(xr), 3))
+        if live.size == 0:
+            return H
+        V, n_c, E_c = verts[live], nrm[live], E[live]
+        seen, far, F = ffm.far_form_factors(xr, nr, V, n_c, _FAR_RADII, off * 1e-3)
+        near = seen & ~far
+        if near.any():
+            F += ffm.form_factor_block(xr, nr, V, n_c, 0, None, caster, off, r, 1, mask=near)[0]
+        s = F * E_c.sum(axis=1)[None, :]
+        own = (s > _OWN_SHARE * s.sum(axis=1, keepdims=True)) & (F > 0)
+        if own.any():
+            # Only the rows and columns with such pairs: the block's set-up is rows x columns.
+            r_sel, c_sel = np.flatnonzero(own.any(axis=1)), np.flatnonzero(own.any(axis=0))
+            sub = own[np.ix_(r_sel, c_sel)]
+            Fo, _ = ffm.form_factor_block(xr[r_sel], nr[r_sel], V[c_sel], n_c[c_sel], samples, None, caster,
+                                          off, r, 1, mask=sub)
+            H[r_sel] += Fo @ E_c[c_sel]
+        pool = np.where(own, 0.0, s)
+        total = pool.sum(axis=1)
+        n_eff = total ** 2 / np.maximum(np.einsum("ij,ij->i", pool, pool), 1e-300)
+        rays = np.clip(np.ceil(_POOL_PER_PATCH * n_eff), _POOL_RAYS[0] * samples, _POOL_RAYS[1] * samples).astype(np.int64)
+        H += ffm.pooled_light(xr, nr, V, np.where(own, 0.0, F), E_c, rays, caster, off, r)
+        return H
+
+    from .raycast import thread_pool
+    jobs = list(zip(blocks, rng.spawn(len(blocks))))
+    threads = max(1, int(sol.settings.threads))
+    res = map(block, jobs) if threads == 1 or len(jobs) == 1 else thread_pool(threads).map(block, jobs)
+    for rows, H in zip(blocks, res):
+        out[rows] = H
+    return out
+
+
+def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
+    """sum_p F(x, p) values_p over patches ``cols`` -> (N, 3): the final gather of reflected
+    light (``values`` (P, 3) per patch), rays spent where they matter.
 
     A pair's ray budget follows its share of the point's unoccluded light: ``samples`` above
-    10 %, a quarter of them above 1 %, two rays below. far : pairs beyond the solve's far_ratio
-    patch radii take the far-field kernel (for the indirect gather; direct light stays exact).
-    detail : ``_corner_detail`` or None, for the near-field detail (``_near_detail``).
+    10 %, a quarter of them above 1 %, two rays below; pairs beyond the solve's far_ratio patch
+    radii take the far-field kernel. detail : ``_corner_detail`` or None, for the near-field
+    detail (``_near_detail``). (Direct light from emitting patches: ``_direct_from_patches``.)
     """
     pa = sol._patches
     N = len(x)
@@ -37,12 +118,8 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
     th = sol.settings.threads
     for lo in range(0, N, per):
         rows = slice(lo, min(N, lo + per))
-        kw = dict(far_ratio=sol.settings.far_ratio, far_rays=0) if far else {}
+        kw = dict(far_ratio=sol.settings.far_ratio, far_rays=0)
         F0, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, 0, None, sol._caster, sol._offset, rng, th, **kw)
-        if not adaptive:
-            F, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, samples, None, sol._caster, sol._offset, rng, th)
-            out[rows] = F @ val
-            continue
         contrib = F0 * val.sum(axis=1)[None, :]
         share = contrib / np.maximum(contrib.sum(axis=1, keepdims=True), 1e-300)
         budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4)),
@@ -52,8 +129,7 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
         for mask, S in budgets:
             mask &= F0 > 0
             if mask.any():
-                if far:
-                    kw["far_rays"] = S
+                kw["far_rays"] = S
                 # Only the rows and columns the budget touches: the block's dense set-up is
                 # R x C, and the larger budgets hold a few patches per point.
                 r_sel = np.flatnonzero(mask.any(axis=1))
@@ -64,7 +140,7 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, adaptive=True, f
                 ri, ci = np.nonzero(sub)
                 F[r_sel[ri], c_sel[ci]] = Fs[ri, ci]
         out[rows] = F @ val
-        if far and getattr(sol.settings, "near_detail", 0) > 0:
+        if getattr(sol.settings, "near_detail", 0) > 0:
             out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F, detail), 0.0)
     return out
 
@@ -165,8 +241,7 @@ def _gathered(sol, x, nx, rng, detail=None):
         return sol.gathered_indirect(x, nx)
     reflected = np.maximum(sol.patch_radiance - sol.patch_emission, 0.0)
     cols = np.flatnonzero(reflected.max(axis=1) > 0)
-    return _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, far=True,
-                               detail=detail)
+    return _pairs_from_patches(sol, x, nx, cols, sol.settings.rays_per_ff * 4, reflected, rng, detail=detail)
 
 
 def _locate(sol, x, nx):
@@ -185,7 +260,8 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
     points : (N, 3) m, on surfaces of the solved scene; normals : (N, 3) unit, the lit side.
     part : 'all' | 'direct' | 'indirect'. final_gather : gather indirect per point from the
     patches instead of interpolating the elements. direct_samples : visibility rays per
-    (point, emitting patch) (default: max(settings.emitter_rays, 64)). triangles (N,) and uv
+    (point, emitting patch) holding over a tenth of the point's light, the pool of the others
+    2-16 times as many per point (``_direct_from_patches``; default: max(settings.emitter_rays, 64)). triangles (N,) and uv
     (N, 2) : where the caller knows the triangle under each point (else found by a short ray).
     corner_detail : with final_gather, elements near a concave corner take part in the near field
     as sub-triangles this many levels deep with their own gathered light (``_corner_detail``;
@@ -205,9 +281,9 @@ def incoming_at(sol, points, normals, part: str = "all", final_gather: bool = Fa
     H = np.zeros((len(x), 3))
     emitters = np.flatnonzero(sol.patch_emission.max(axis=1) > 0)
     if part in ("all", "direct"):
-        H += _pairs_from_patches(sol, x, nx, emitters, S, sol.patch_emission, rng)
+        H += _direct_from_patches(sol, x, nx, emitters, S, rng)
         H += direct_from_lights(sol.scene, sol._caster, x, nx, sol._offset, rng,
-                                sol.settings.light_samples, sol.settings.sky_samples)
+                                sol.settings.light_samples, sol.settings.sky_samples, stratified_sky=True)
     if part in ("all", "indirect"):
         if final_gather:
             detail = _corner_detail(sol, int(corner_detail), rng) \
