@@ -2,12 +2,9 @@
 
 Elements are the leaf surface nodes. Direct light at texels (``core.incoming_at``) integrates the
 emitting sides exactly, as with the two-level mesh; their sides are this solution's patches.
-Indirect light at a point is interpolated from the leaf under it (corner reconstruction), except on
-leaves whose welded corners differ from the leaf's own value by over half (a light's rim, a
-contact: the interpolation does not hold there) and where the lightmap asks for a final gather
-(near corners and intersection lines): there it is gathered at the point from the links of its
-leaf (``gather.PointGather``). (Computer room, PREVIEW: area-weighted error against Cycles 19.5 ->
-18.1 %, for 6 % of the leaves' area gathered.)
+Indirect light at a point is interpolated from the leaf under it (corner reconstruction); where
+the lightmap asks for a final gather (near corners and intersection lines) it is gathered at the
+point from the links of its leaf (``gather.PointGather``).
 """
 
 from __future__ import annotations
@@ -19,9 +16,6 @@ import numpy as np
 from ..reconstruct import corner_values, weld_corners
 from ..solution import Solution
 from .tree import SURFACE
-
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
-STEEP_CORNERS = 0.5     # a leaf whose corner differs from it by this share is gathered per point
 
 
 class HierarchicalSolution(Solution):
@@ -39,7 +33,6 @@ class HierarchicalSolution(Solution):
         self._B = B
         self._leaf_scale = np.ones(len(h)) if leaf_scale is None else leaf_scale
         self._point_gather = None
-        self._steep = None
         leaves = h.leaves()
         self._leaves = leaves
         self._element_ctri = h.tri[leaves]
@@ -102,18 +95,6 @@ class HierarchicalSolution(Solution):
         leaf, w = locate_leaf(self.hierarchy, node[ok], np.asarray(u, np.float64)[ok], np.asarray(v, np.float64)[ok])
         cv = self.element_corner_values(quantity)[self._leaf_pos[leaf]]
         out[ok] = np.einsum("nk,nkc->nc", w, cv)
-        if quantity == "indirect":
-            # Where a leaf's corners disagree with it (a light's rim, a contact), the light at the
-            # point is gathered from the leaf's links instead of interpolated.
-            far = np.flatnonzero(self._steep_leaves()[self._leaf_pos[leaf]])
-            if far.size:
-                rows = ok[far]
-                t = triangles[rows]
-                uu, vv = np.asarray(u, np.float64)[rows], np.asarray(v, np.float64)[rows]
-                c = self._mscene.corners[t]
-                x = c[:, 0] * (1 - uu - vv)[:, None] + c[:, 1] * uu[:, None] + c[:, 2] * vv[:, None]
-                nx = self._mscene.normals[t] * np.where(side[rows] < 0, -1.0, 1.0)[:, None]
-                out[rows] = self._gather()(leaf[far], x, nx)
         return out
 
     def _gather(self):
@@ -125,16 +106,6 @@ class HierarchicalSolution(Solution):
             self._point_gather = PointGather(self.hierarchy, self.links, self._B, E, self._leaf_scale,
                                              self._caster, self._offset)
         return self._point_gather
-
-    def _steep_leaves(self):
-        """(Lv,) bool: leaves whose indirect light differs from one of their welded corners' by over
-        STEEP_CORNERS of the larger (the interpolation does not hold there)."""
-        if self._steep is None:
-            cv = self.element_corner_values("indirect") @ _LUMA
-            own = (self.element_incoming - self.element_direct) @ _LUMA
-            dev = np.abs(cv - own[:, None]).max(axis=1)
-            self._steep = dev > STEEP_CORNERS * np.maximum(np.maximum(cv.max(axis=1), own), 1e-300)
-        return self._steep
 
 
 def point_values(scene, h, leaves, values):

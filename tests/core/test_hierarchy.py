@@ -126,9 +126,7 @@ def test_link_refinement_stops_at_the_memory_budget_and_says_so():
 
 def test_lightmaps_from_the_hierarchy_match_the_two_level_ones():
     # The Cornell box at 8 texels/m: every object's mean texel within 6 % of the two-level bake
-    # (direct light per texel is the same computation; the indirect part comes from the leaves),
-    # the ceiling within 8 %: round the light 1 cm under it the hierarchy's leaves straddle the
-    # light's outline (measured 6.2 % below the two-level bake, which is 1 % below Cycles there).
+    # (direct light per texel is the same computation; the indirect part comes from the leaves).
     from core.lightmap import LightmapSettings, bake_lightmaps, unwrap
     scene, names = core.samples.cornell_box_scene()
     ls = LightmapSettings(texels_per_meter=8)
@@ -141,8 +139,7 @@ def test_lightmaps_from_the_hierarchy_match_the_two_level_ones():
         covered = two.kind == 1
         a, b = hier.image[covered] @ LUMA, two.image[covered] @ LUMA
         assert np.all(np.isfinite(a)) and a.min() >= 0
-        name = names[two.objects[0]]
-        assert a.mean() == pytest.approx(b.mean(), rel=0.08 if name == "Ceiling" else 0.06), name
+        assert a.mean() == pytest.approx(b.mean(), rel=0.06), names[two.objects[0]]
 
 
 def _links_and_rays(sol, B_leaf, rays_per_leaf, rng):
@@ -228,7 +225,6 @@ def test_point_gather_gives_what_rays_see_at_points_near_a_box():
     # Per point within the rays' own noise and the links' error; on average within 3 %.
     assert abs(gathered.sum() / rays.sum() - 1) < 0.03, (gathered.sum(), rays.sum())
     rel = np.abs(gathered - rays) / np.maximum(rays, 1e-9)
-    sol._steep = np.zeros(len(sol.element_area), bool)     # the leaves' interpolation alone
     interp = core.incoming_at(sol, x, nx, part="indirect", triangles=pick, uv=uv) @ LUMA
     rel_interp = np.abs(interp - rays) / np.maximum(rays, 1e-9)
     # Measured: median 8.5 % (interpolated 11.3 %), 90th percentile 28 % (38 %); the rays' own
