@@ -109,8 +109,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     """Hierarchical solve of ``scene`` (the mesh scene) over sides (tris, signs).
 
     Returns (h, links, H_leaf (Lv, 3) incoming, H_direct (Lv, 3) its first-bounce part, B (N, 3)
-    radiance of every surface node, leaf_scale (N,) the factor on each leaf's gathered light
-    (``PushPull.normalise``; 1 elsewhere)) and fills ``stats``.
+    radiance of every surface node) and fills ``stats``.
     """
     h = Hierarchy.build(scene, tris, signs, rng)
     pg.report(0.05, f"hierarchy: {len(tris)} sides, {len(h) - len(tris)} clusters")
@@ -238,9 +237,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     if lst["capped"]:
         stats.warnings.append(f"link refinement stopped at the memory budget ({len(links):,} links): "
                               "raise memory_budget or link_tolerance")
-    leaf_scale = np.ones(len(h))
-    leaf_scale[lv] = pp.leaf_scale
-    return h, links, H_leaf, H_direct, B, leaf_scale
+    return h, links, H_leaf, H_direct, B
 
 
 def _area_mean(h, v):

@@ -2,9 +2,8 @@
 
 Elements are the leaf surface nodes. Direct light at texels (``core.incoming_at``) integrates the
 emitting sides exactly, as with the two-level mesh; their sides are this solution's patches.
-Indirect light at a point is interpolated from the leaf under it (corner reconstruction); where
-the lightmap asks for a final gather (near corners and intersection lines) it is gathered at the
-point from the links of its leaf (``gather.PointGather``).
+Indirect light at a point is interpolated from the leaf under it (corner reconstruction), also
+where the lightmap asks for a final gather (near corners, contacts and gaps).
 """
 
 from __future__ import annotations
@@ -23,16 +22,13 @@ class HierarchicalSolution(Solution):
     docstring); ``links`` are the final links, ``hierarchy`` the tree."""
 
     def __init__(self, scene, settings, h, links, H_leaf, H_direct, B, stats, caster, caster_all, offset,
-                 mesh_scene=None, cmap=None, leaf_scale=None):
+                 mesh_scene=None, cmap=None):
         self.scene, self.settings, self.stats = scene, settings, stats
         self._mscene = scene if mesh_scene is None else mesh_scene
         self._cmap = cmap
         self._mesh = None
         self._caster, self._caster_all, self._offset = caster, caster_all, offset
         self.hierarchy, self.links = h, links
-        self._B = B
-        self._leaf_scale = np.ones(len(h)) if leaf_scale is None else leaf_scale
-        self._point_gather = None
         leaves = h.leaves()
         self._leaves = leaves
         self._element_ctri = h.tri[leaves]
@@ -69,18 +65,15 @@ class HierarchicalSolution(Solution):
         raise NotImplementedError("the hierarchical solution has no patches of elements")
 
     def gathered_indirect(self, x, nx) -> np.ndarray:
-        """(N, 3) indirect H at points x (N, 3) with normals nx (N, 3), for the final-gather
-        queries of ``core.incoming_at``: gathered at each point from the links of the leaf under
-        it (found by a short ray back along the normal; ``gather.PointGather``)."""
+        """(N, 3) indirect H at points x (N, 3) with normals nx, for the final-gather queries of
+        ``core.incoming_at``: interpolated from the leaf under each point (found by a short ray
+        back along the normal). The links are not evaluated per point: a texel's gather is its
+        leaf's value."""
         from ..gather import _locate
         out = np.zeros((len(x), 3))
-        # (The probe ray hits the mesh scene's triangles: the solve's own.)
         tri, u, v, side = _locate(self, x, nx)
-        node = np.where(tri >= 0, self._root_of[2 * np.maximum(tri, 0) + (side < 0)], -1)
-        ok = np.flatnonzero(node >= 0)
-        if ok.size:
-            leaf, _ = locate_leaf(self.hierarchy, node[ok], u[ok], v[ok])
-            out[ok] = self._gather()(leaf, x[ok], nx[ok])
+        ok = tri >= 0
+        out[ok] = self._sample_mesh(tri[ok], u[ok], v[ok], side[ok], "indirect")
         return out
 
     def _sample_mesh(self, triangles, u, v, side, quantity: str = "incoming") -> np.ndarray:
@@ -96,16 +89,6 @@ class HierarchicalSolution(Solution):
         cv = self.element_corner_values(quantity)[self._leaf_pos[leaf]]
         out[ok] = np.einsum("nk,nkc->nc", w, cv)
         return out
-
-    def _gather(self):
-        """The ``gather.PointGather`` of this solution (made on first use)."""
-        if self._point_gather is None:
-            from . import _node_materials
-            from .gather import PointGather
-            E, _ = _node_materials(self._mscene, self.hierarchy)
-            self._point_gather = PointGather(self.hierarchy, self.links, self._B, E, self._leaf_scale,
-                                             self._caster, self._offset)
-        return self._point_gather
 
 
 def point_values(scene, h, leaves, values):
