@@ -15,7 +15,7 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 METHODS = ("auto", "shooting", "gauss_seidel", "jacobi", "direct", "hierarchical")
 # method='auto' takes the hierarchical solver where the two-level mesh would hold more element x
 # patch pairs than this (or not fit the memory budget), else shooting. Measured on the bench
-# (docs/benchmarks.md, docs/scale_hierarchical.md): the computer room (21-53 M pairs) is more
+# (docs/benchmarks.md, docs/scale.md): the computer room (21-53 M pairs) is more
 # accurate and as fast two-level; the 2 x 2 office (305 M at PREVIEW) bakes twice as fast
 # hierarchically at about the same error against Cycles, and from 4 x 4 the two-level mesh is refused.
 AUTO_PAIRS = 150e6
