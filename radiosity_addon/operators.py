@@ -187,12 +187,21 @@ def _too_large(core, scene, settings, resolved, est):
     would fit, or, when not even one element and one patch per triangle side fits, the triangles."""
     budget = settings.memory_budget
     if resolved.method == "hierarchical":
+        import importlib
+        hier_estimate = importlib.import_module(core.__name__ + ".hierarchy").estimate
         rows = scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0))
+        sides = int(np.sum(1 + scene.two_sided[rows]))
+        # The most triangle sides whose estimate fits the budget (the estimate grows with them).
+        lo, hi = 1, max(sides, 2)
+        while hi - lo > max(1, lo // 100):
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if hier_estimate(scene, resolved, mid)["bytes"] <= budget else (lo, mid)
         return (f"Too many links for the hierarchical solver: about {est.get('nodes', 0):,} nodes and "
                 f"{est.get('links', 0):,} links would need {est['bytes'] / 2 ** 30:,.1f} GB (limit "
                 f"{budget / 2 ** 30:.1f} GB). The scene has {int(np.count_nonzero(rows)):,} triangles that receive "
-                f"or emit light; reduce them (a Decimate modifier, simpler stand-ins for detailed objects) or "
-                f"turn off 'Receives Light' on detailed objects (they still cast shadows)")
+                f"or emit light ({sides:,} sides); about {lo:,} sides fit. Reduce them (a Decimate modifier, "
+                f"simpler stand-ins for detailed objects) or turn off 'Receives Light' on detailed objects (they "
+                f"still cast shadows)")
     switch = " or set Solver to Automatic or Hierarchical (memory grows with the scene, not its square)"
 
     def estimate_at(size):

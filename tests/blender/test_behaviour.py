@@ -3,6 +3,8 @@ nothing left after Clear. Plus the checks a user sees before a bake starts."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -230,8 +232,10 @@ def test_auto_solver_takes_the_hierarchy_where_the_two_level_mesh_is_large(sampl
     two = core.estimate(job.scene, dataclasses.replace(job.settings, method="shooting"))
     assert two["bytes"] > job.settings.memory_budget      # the two-level mesh would be refused
     assert job.estimate["bytes"] <= job.settings.memory_budget
-    with pytest.raises(operators.BakeError, match=r"Too many links for the hierarchical solver: .* GB"):
+    with pytest.raises(operators.BakeError, match=r"Too many links for the hierarchical solver: .* GB") as info:
         operators.prepare(bpy.context, overrides=dict(memory_budget=1000))
+    # It says how many triangle sides would fit (none at a 1000-byte budget: about 1).
+    assert re.search(r"about [\d,]+ sides fit", str(info.value)), str(info.value)
 
 
 def test_unsaved_file_with_relative_output_folder_is_not_refused_for_it(addon):
