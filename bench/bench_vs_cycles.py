@@ -247,13 +247,14 @@ def split_point(point):
 
 
 def ours_bake(p, point):
-    """Our solve + lightmap bake at ``point`` ('PRESET' or 'PRESET:method', e.g.
-    'PREVIEW:hierarchical'): ({name: image}, {name: covered mask}, seconds, stats dict)."""
+    """Our solve + lightmap bake at ``point`` ('PRESET', with the add-on's default Solver:
+    Automatic, or 'PRESET:method', e.g. 'PREVIEW:hierarchical'): ({name: image}, {name: covered mask}, seconds, stats dict)."""
     import core
     from core import lightmap as lm
 
     quality, method = split_point(point)
-    extra = {} if method is None else dict(method=method)
+    # A plain preset runs what the add-on runs by default: the automatic choice of solver.
+    extra = dict(method=method or "auto")
     settings = core.Settings.from_quality(quality, diagonal=p.scene.diagonal, **extra)
     t0 = time.perf_counter()
     sol = core.solve(p.scene, settings)
@@ -266,7 +267,7 @@ def ours_bake(p, point):
         images[name] = m.image
         masks[name] = np.isin(m.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED))
     stats = dict(solve_seconds=t1 - t0, lightmap_seconds=t2 - t1,
-                 elements=int(sol.stats.n_elements), patches=int(sol.stats.n_patches),
+                 method=sol.stats.method, elements=int(sol.stats.n_elements), patches=int(sol.stats.n_patches),
                  iterations=int(sol.stats.iterations), rays=int(sol.stats.rays_cast))
     return images, masks, t2 - t0, stats
 
@@ -800,7 +801,8 @@ def write_report(results):
         "that call. Cycles + OIDN: the same bake, then each object's image denoised whole by Open "
         "Image Denoise 2 (pyoidn, `RTLightmap` filter, quality high, HDR) after filling every "
         "uncovered texel outward from the covered ones (as a bake margin / Bakery's dilation), masked "
-        "back; seconds = bake + fill + denoise. Ours: `core.solve` with `Settings.from_quality(...)` + "
+        "back; seconds = bake + fill + denoise. Ours: `core.solve` with `Settings.from_quality(...)` "
+        "(the solver as *Solver: Automatic* picks it, unless a point names one) + "
         "`core.lightmap.bake_lightmaps` (LIGHT), 2 threads (core.Settings' default), seconds = "
         "solve + lightmap bake (the shared unwrap is listed apart). A point whose first run takes "
         f"under {REPEAT_BELOW:g} s is run {REPEATS} times and its median time listed (either baker; "
