@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import formfactors as ffm
+from .. import mesh as meshm
 from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magnitude
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -320,9 +321,7 @@ def _sub_centroids(levels):
     """(4^levels, 3) barycentrics of the centroids of a triangle's midpoint subdivision."""
     tris = np.eye(3)[None]
     for _ in range(levels):
-        a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
-        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
-        tris = np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+        tris = meshm.children(tris)
     return tris.mean(axis=1)
 
 
