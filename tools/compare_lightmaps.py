@@ -112,18 +112,11 @@ def main(argv=None):
                          "between a bake and its reseeded self is that side's noise")
     args = ap.parse_args(argv)
 
-    import bpy
-    import core
     from core import lightmap as lm
-    from radiosity_addon import export
+    from profile_lightmaps import open_and_solve
 
-    bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
-    scene, info = export.export_scene(bpy.context)
-    names = [ob.name for ob in info.objects]
-    extra = {} if args.method is None else dict(method=args.method)
-    t0 = time.perf_counter()
-    sol = core.solve(scene, core.Settings.from_quality(args.quality, **extra))
-    print(f"solve {time.perf_counter() - t0:.1f} s", flush=True)
+    scene, names, sol, seconds = open_and_solve(args.blend, args.quality, args.method)
+    print(f"solve {seconds:.1f} s", flush=True)
     settings = lm.LightmapSettings(texels_per_meter=args.texels_per_meter)
     layout = lm.unwrap(scene, settings, names)
     results, noise = {}, {}

@@ -21,6 +21,23 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
+def open_and_solve(blend, quality, method=None):
+    """(core.Scene, object names by id, Solution, the solve's seconds): ``blend`` opened and
+    exported as a bake would (radiosity_addon.export), then solved at preset ``quality``
+    (``method``: a core.Settings method, None for the preset's)."""
+    import bpy
+    import core
+    from radiosity_addon import export
+
+    bpy.ops.wm.open_mainfile(filepath=str(Path(blend).resolve()))
+    scene, info = export.export_scene(bpy.context)
+    names = [ob.name for ob in info.objects]
+    extra = {} if method is None else dict(method=method)
+    t0 = time.perf_counter()
+    sol = core.solve(scene, core.Settings.from_quality(quality, **extra))
+    return scene, names, sol, time.perf_counter() - t0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("blend")
@@ -30,19 +47,11 @@ def main(argv=None):
     ap.add_argument("--top", type=int, default=30, help="functions listed")
     args = ap.parse_args(argv)
 
-    import bpy
-    import core
     from core import lightmap as lm
-    from radiosity_addon import export
 
-    bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
-    scene, info = export.export_scene(bpy.context)
-    names = [ob.name for ob in info.objects]
-    extra = {} if args.method is None else dict(method=args.method)
-    t0 = time.perf_counter()
-    sol = core.solve(scene, core.Settings.from_quality(args.quality, **extra))
+    scene, names, sol, seconds = open_and_solve(args.blend, args.quality, args.method)
     t1 = time.perf_counter()
-    print(f"solve {t1 - t0:.1f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in sol.stats.seconds.items()))
+    print(f"solve {seconds:.1f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in sol.stats.seconds.items()))
     profile = cProfile.Profile()
     profile.enable()
     res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=args.texels_per_meter), names)
