@@ -12,13 +12,11 @@ its delta form factor, the cube randomly rotated per receiver against aliasing.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 
 from .mesh import bary_to_points
-
-
+from .raycast import thread_pool
+from .sampling import fixed_frames, hash_uniform, square_to_triangle, stratified_pattern
 
 # Live pairs per numpy slice: temporaries of a few MB stay in cache.
 _SLICE = 16384
@@ -226,57 +224,6 @@ def near_pairs(x, nx, vertices, centroid, far_ratio):
     return (d2 <= far_ratio ** 2 * rad2[None]) | (hc * hc <= rad2[None]) | (hc <= 0)
 
 
-def hash_uniform(keys: np.ndarray) -> np.ndarray:
-    """Uniform floats in [0, 1) from integer keys (any shape): splitmix64, order-independent.
-
-    Form factors draw their jitter from (seed, receiver, source, sample) keys instead of a
-    stream, so a column is the same whichever order, batch or thread computes it.
-    """
-    z = np.asarray(keys).astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
-    with np.errstate(over="ignore"):
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        z = z ^ (z >> np.uint64(31))
-    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
-
-
-@lru_cache(maxsize=32)
-def stratified_pattern(S: int) -> np.ndarray:
-    """(S, 2) points of a jittered-free stratified pattern in the unit square (cell centres)."""
-    gx = int(np.ceil(np.sqrt(S)))
-    gy = int(np.ceil(S / gx))
-    cells = np.stack(np.meshgrid(np.arange(gx), np.arange(gy), indexing="ij"), -1).reshape(-1, 2)[:S]
-    p = (cells + 0.5) / np.array([gx, gy])
-    p.setflags(write=False)
-    return p
-
-
-def square_to_triangle(ab: np.ndarray) -> np.ndarray:
-    """Area-preserving map of unit-square points (..., 2) to barycentrics (u, v) (..., 2)."""
-    sa = np.sqrt(ab[..., 0])
-    return np.stack([1.0 - sa, ab[..., 1] * sa], axis=-1)
-
-
-def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
-    """(N, S, 2) barycentrics (u, v) of S stratified samples per triangle, jittered per row.
-
-    The unit square is cut into a sqrt(S)-ish grid, jittered, and mapped to the triangle with the
-    area-preserving u = 1 - sqrt(a), v = b sqrt(a). ``keys`` (N,) uint64, if given, make the
-    jitter a pure function of each row's key (see ``hash_uniform``) instead of ``rng``.
-    """
-    gx = int(np.ceil(np.sqrt(S)))
-    gy = int(np.ceil(S / gx))
-    cells = stratified_pattern(S) * np.array([gx, gy]) - 0.5        # integer cell corners (S, 2)
-    if keys is None:
-        jitter = rng.random((N, S, 2))
-    else:
-        sub = np.arange(2 * S, dtype=np.uint64).reshape(1, S, 2)
-        jitter = hash_uniform(np.asarray(keys, np.uint64).reshape(-1, 1, 1) * np.uint64(4096) + sub)
-    ab = (cells[None] + jitter) / np.array([gx, gy])
-    sa = np.sqrt(ab[..., 0])
-    return np.stack([1.0 - sa, ab[..., 1] * sa], axis=-1)
-
-
 def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, offset, rng, threads=1,
                       row_ids=None, col_ids=None, seed=0, far_ratio=0.0, far_rays=1, mask=None):
     """Form factors F (R, C) from R receiver points to C source patches, with visibility.
@@ -299,7 +246,6 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     """
     R = len(x)
     if threads > 1 and R >= 256 and R * len(src_vertices) * max(int(samples), 1) >= _SPLIT_WORK:
-        from .raycast import thread_pool
         parts = np.array_split(np.arange(R), threads)
         rngs = rng.spawn(threads)
         res = list(thread_pool(threads).map(lambda a: form_factor_block(
@@ -506,15 +452,6 @@ def hemicube_directions(res: int):
     return dirs, w / w.sum()
 
 
-def fixed_frames(normals):
-    """(N, 3, 3) orthonormal frames with z = unit ``normals`` (N, 3), tangent from a fixed axis."""
-    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
-    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t = np.cross(n, helper)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    return np.stack([t, np.cross(n, t), n], axis=1)
-
-
 def along_surface(caster, points, normals, offset, accept, directions=8, turn=None):
     """(N,) bool: does one of ``directions`` rays from each of ``points`` (N, 3) along its surface
     (unit ``normals`` (N, 3); lifted 4 ``offset`` off it; evenly spread, turned by ``turn`` (N,)
@@ -535,14 +472,3 @@ def along_surface(caster, points, normals, offset, accept, directions=8, turn=No
     return hit
 
 
-def random_frames(normals, rng, repeat=1):
-    """(N x repeat, 3, 3) orthonormal frames with z = normal (each of ``normals`` (N, 3) repeated
-    ``repeat`` times in a row), randomly rotated about it (anti-aliasing)."""
-    frames = fixed_frames(normals)
-    if repeat != 1:
-        frames = np.repeat(frames, repeat, axis=0)
-    t, b, n = np.moveaxis(frames, 1, 0)
-    phi = rng.random(len(n)) * 2 * np.pi
-    cs, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
-    t, b = cs * t + sn * b, -sn * t + cs * b
-    return np.stack([t, b, n], axis=1)

@@ -14,11 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import InputError
+from .raycast import thread_pool
+from .sampling import _blocks, _cosine_block, _disk_jitter, _stratified_cosine_block, _turned_block, fixed_frames
+
 
 def _vec3(name, value):
     arr = np.asarray(value, dtype=np.float64).reshape(-1)
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        from .scene import InputError
         raise InputError(f"{name}: expected 3 finite numbers, got {value!r}")
     return arr
 
@@ -27,7 +30,6 @@ def _unit(name, value):
     v = _vec3(name, value)
     n = np.linalg.norm(v)
     if n == 0:
-        from .scene import InputError
         raise InputError(f"{name}: expected a non-zero direction, got {value!r}")
     return v / n
 
@@ -35,7 +37,6 @@ def _unit(name, value):
 def _colour(name, value):
     c = _vec3(name, value)
     if c.min() < 0:
-        from .scene import InputError
         raise InputError(f"{name}: expected non-negative RGB, got {value!r}")
     return c
 
@@ -52,7 +53,6 @@ def _radius(name, value):
     except (TypeError, ValueError):
         r = float("nan")
     if not np.isfinite(r):
-        from .scene import InputError
         raise InputError(f"{name}: expected a finite number of metres, got {value!r}")
     return max(0.0, r)
 
@@ -61,7 +61,6 @@ def _flag(name, value):
     # Only real booleans: bool("False") is True, so a string or a stray number is refused.
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
-    from .scene import InputError
     raise InputError(f"{name}: expected True or False, got {value!r}")
 
 
@@ -238,109 +237,13 @@ def _falloff(light, cos, d2):
     return np.where(outside, _cone_cosine(cos, np.minimum(R2 / d2, 1.0)) / np.maximum(d2, R2), 1.0 / R2)
 
 
-# Rays per slice of the frame kernels below: their temporaries stay in cache.
-_FRAME_BLOCK = 1 << 15
-
-
-def _turned_frames(normals, phi, repeat):
-    """Per block of rays: (rays slice, t, b, n) with t, b (k, repeat, 3) the tangents of each of
-    ``normals`` (N, 3) turned about it by its rays' angles ``phi`` (N x repeat,) radians, and n
-    (k, 1, 3) the normal; the frame before turning is ``formfactors.fixed_frames``.
-
-    The same arithmetic as ``formfactors.random_frames`` (bit for bit), without repeating the
-    (N x repeat, 3, 3) frames or stacking them.
-    """
-    from .formfactors import fixed_frames
-    f = fixed_frames(normals)
-    for lo, hi in _blocks(len(f), repeat):
-        yield _turned_block(f, phi, lo, hi, repeat)
-
-
-def _blocks(N, repeat):
-    """[(lo, hi)] ranges of points whose ``repeat`` rays each make about ``_FRAME_BLOCK`` rays."""
-    per = max(1, _FRAME_BLOCK // max(int(repeat), 1))
-    return [(lo, min(N, lo + per)) for lo in range(0, N, per)]
-
-
-def _turned_block(f, phi, lo, hi, repeat):
-    """``_turned_frames``' block of points lo:hi from their fixed frames f (N, 3, 3)."""
-    p = phi[lo * repeat:hi * repeat].reshape(hi - lo, repeat, 1)
-    cs, sn = np.cos(p), np.sin(p)
-    t, b = f[lo:hi, None, 0], f[lo:hi, None, 1]
-    return slice(lo * repeat, hi * repeat), cs * t + sn * b, -sn * t + cs * b, f[lo:hi, None, 2]
-
-
-def _cosine_dirs(normals, rng, repeat=1):
-    """(N x repeat, 3) cosine-weighted random directions about unit ``normals`` (N, 3), each
-    normal's ``repeat`` directions in a row, in a frame randomly turned per direction.
-
-    Draws the turn angles, then a and b of every direction from ``rng``; the directions are
-    sqrt(a) (cos 2 pi b, sin 2 pi b) in the turned tangent plane plus sqrt(1 - a) along the normal.
-    """
-    M = len(normals) * repeat
-    phi = rng.random(M) * 2 * np.pi
-    a, b = rng.random(M), rng.random(M)
-    out = np.empty((M, 3))
-    for s, t, bt, n in _turned_frames(normals, phi, repeat):
-        out[s] = _cosine_block(t, bt, n, a[s], b[s])
-    return out
-
-
-def _cosine_block(t, bt, n, a, b):
-    """(k x repeat, 3) the directions of ``_cosine_dirs`` from one block of ``_turned_frames``
-    (t, bt (k, repeat, 3), n (k, 1, 3)) and its random numbers a, b (k x repeat,)."""
-    k, repeat = t.shape[:2]
-    a, b = a.reshape(k, repeat, 1), b.reshape(k, repeat, 1)
-    sa, ang = np.sqrt(a), 2 * np.pi * b
-    d = (sa * np.cos(ang)) * t
-    d += (sa * np.sin(ang)) * bt
-    d += np.sqrt(np.maximum(1 - a, 0)) * n
-    return d.reshape(-1, 3)
-
-
-def _disk_jitter(axis, radius, n, rng, repeat=1):
-    """(n, 3) offsets uniformly on a disk of ``radius`` perpendicular to unit ``axis`` (n / repeat,
-    3), each axis's ``repeat`` offsets in a row, in a frame randomly turned per offset."""
-    phi_frame = rng.random(n) * 2 * np.pi
-    r = radius * np.sqrt(rng.random(n))
-    phi = 2 * np.pi * rng.random(n)
-    out = np.empty((n, 3))
-    for s, t, b, _ in _turned_frames(axis, phi_frame, repeat):
-        k = t.shape[0]
-        p = phi[s].reshape(k, repeat, 1)
-        out[s] = (r[s].reshape(k, repeat, 1) * (np.cos(p) * t + np.sin(p) * b)).reshape(-1, 3)
-    return out
-
-
-def _stratified_cosine_block(frames, xi, lo, hi, S):
-    """(k x S, 3) cosine-weighted directions about the normals lo:hi (k of them) of ``frames``
-    (N, 3, 3) (``formfactors.fixed_frames``), S per normal in a row: the S cells of
-    ``formfactors.stratified_pattern`` shifted per normal by xi (N, 2) uniforms (a
-    Cranley-Patterson rotation), (u1, u2) -> sqrt(u1) (cos, sin)(2 pi u2) on the disk, lifted by
-    sqrt(1 - u1) along the normal. The turn 2 pi xi_2 is added to the pattern's angles by the
-    sum formulas: one sine and cosine per normal, none per direction.
-    """
-    from .formfactors import stratified_pattern
-    p = stratified_pattern(S)
-    ang = 2 * np.pi * p[:, 1]
-    ca, sa = np.cos(ang)[None, :], np.sin(ang)[None, :]                  # (1, S)
-    turn = 2 * np.pi * xi[lo:hi, 1:2]
-    ct, st = np.cos(turn), np.sin(turn)                                   # (k, 1)
-    u1 = (p[None, :, 0] + xi[lo:hi, 0:1]) % 1.0                           # (k, S)
-    r = np.sqrt(u1)
-    f = frames[lo:hi]
-    d = ((r * (ca * ct - sa * st))[..., None] * f[:, None, 0] + (r * (sa * ct + ca * st))[..., None] * f[:, None, 1]
-         + np.sqrt(1.0 - u1)[..., None] * f[:, None, 2])
-    return d.reshape(-1, 3)
-
-
 def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_samples=64, stratified_sky=False):
     """H (N, 3) at points ``x`` (N, 3) with unit normals ``nx`` from the scene's lights and sky.
 
     Shadow rays per receiver: one for a hard light, ``samples`` over the light's disk for a soft
     one (radius or angle > 0), ``sky_samples`` cosine-weighted rays for the sky: independent
-    directions (``_cosine_dirs``, the solvers' element light), or with ``stratified_sky`` one
-    stratified pattern shifted per point (``_stratified_cosine_block``; texels: less noise for
+    directions (``sampling._cosine_dirs``, the solvers' element light), or with ``stratified_sky`` one
+    stratified pattern shifted per point (``sampling._stratified_cosine_block``; texels: less noise for
     the rays, and no frame per ray).
     """
     N = len(x)
@@ -414,10 +317,9 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             vis[lit] = 1.0 - occ.mean(axis=1)
         H += value * vis[:, None]
     if scene.sky is not None and scene.sky.radiance.max() > 0:
-        # sky_samples cosine-weighted rays per point (independent: ``_cosine_dirs``' random
+        # sky_samples cosine-weighted rays per point (independent: ``sampling._cosine_dirs``' random
         # numbers, drawn in its order; or one stratified pattern per point), a block of points
         # at a time on the thread pool: each block's rays and temporaries stay in cache.
-        from .formfactors import fixed_frames
         frames = fixed_frames(nx)
         see_through = getattr(caster, "transparency", None) is not None
         if stratified_sky:
@@ -442,7 +344,6 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             occ = caster.occluded(o, dirs, dist, threads=1).reshape(k, sky_samples)
             return (1.0 - occ.mean(axis=1))[:, None]
 
-        from .raycast import thread_pool
         blocks = _blocks(N, sky_samples)
         threads = int(getattr(caster, "threads", 1))
         parts = map(open_sky, blocks) if threads == 1 else thread_pool(threads).map(open_sky, blocks)

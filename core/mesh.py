@@ -15,6 +15,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from .sampling import _cosine_dirs
+
 
 @lru_cache(maxsize=64)
 def grid_cells(n: int) -> np.ndarray:
@@ -573,7 +575,6 @@ def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, sc
     An element whose centre is under a small box but which reaches out from under it is split by
     contact refinement, and its children are tested again (``leaves``).
     """
-    from .lights import _cosine_dirs
     el = mesh.elements
     idx = mesh.leaves if leaves is None else np.asarray(leaves, np.int64)
     reps = np.repeat(idx, n_probe)

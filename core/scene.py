@@ -12,11 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import InputError
 from .lights import Light, Sky
-
-
-class InputError(ValueError):
-    """Malformed input to the core: the message says what arrived and what was expected."""
 
 
 def _as_array(name, value, dtype, shape_tail, length=None):

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .scene import InputError
+from .errors import InputError
 
 
 @dataclass

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..lights import direct_from_lights
+from ..sampling import _cosine_dirs
 from . import links as linkm
 from .solution import point_values
 from .solver import PushPull
@@ -94,7 +95,6 @@ def _first_bounce_power(scene, h, H_l):
 def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     """(n,) bool: every one of ``rays`` cosine-distributed probe rays from points of each surface
     node hits a surface (the node is inside a closed room)."""
-    from ..lights import _cosine_dirs
     n = len(nodes)
     if n == 0:
         return np.zeros(0, bool)

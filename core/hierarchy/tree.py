@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import mesh as meshm
+from ..sampling import square_to_triangle, stratified_pattern
 
 CLUSTER, SURFACE = 0, 1
 K_SAMPLES = 8          # stored sample points per node (visibility rays pick among them)
@@ -308,7 +309,6 @@ def _sample_pattern(K):
     light and probe rays use the first few: in stratum order they leaned towards one corner)."""
     from itertools import combinations
 
-    from ..formfactors import square_to_triangle, stratified_pattern
     uv = square_to_triangle(stratified_pattern(K))
     bary = np.concatenate([1.0 - uv.sum(axis=1, keepdims=True), uv], axis=1)
 

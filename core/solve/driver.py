@@ -7,8 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from .. import formfactors as ffm
 from .. import mesh as meshm
+from .. import sampling
 from ..lights import direct_from_lights
 from ..merge import merge_coplanar
 from ..raycast import RayCaster
@@ -159,7 +159,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         if k == 1 or not scene.lights:
             return direct_from_lights(scene, caster, el.centroid[idx], el.normal[idx], ffs.offset, rng,
                                       s.light_samples, s.sky_samples)
-        uv = ffm.stratified_uv(k, len(idx), rng)
+        uv = sampling.stratified_uv(k, len(idx), rng)
         pts = meshm.bary_to_points(mesh.elements.vertices[idx], uv).reshape(-1, 3)
         Hk = direct_from_lights(scene, caster, pts, np.repeat(mesh.elements.normal[idx], k, axis=0), ffs.offset,
                                 rng, max(1, -(-s.light_samples // k)), max(1, -(-s.sky_samples // k)))

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import formfactors as ffm
 from .. import mesh as meshm
+from ..sampling import _cosine_dirs, stratified_uv
 from .settings import _CONTACT_FRACTION, _CONTACT_MIN
 from .sides import _emits
 
@@ -21,7 +21,6 @@ def _gap_points(scene, caster_all, s, pts, nrm, rng, rays=16):
     corner at most 3 in 4 can, so all 16 at once happen about 1 % of the time).
     Returns (in_gap (N,), hit, close, back): the triangle each of the N x rays probe rays met,
     whether it was that close, and whether it met that triangle's back side."""
-    from ..lights import _cosine_dirs
     p = np.repeat(pts, rays, axis=0)
     n = np.repeat(nrm, rays, axis=0)
     off = 1e-5 * scene.diagonal
@@ -47,7 +46,7 @@ def _probe_gaps(scene, caster_all, s, tris, signs, tile_side, tile_uv, rng, n_pr
     n = len(tile_side)
     if s.patch_size <= s.element_size * 1.0001 or n == 0:
         return np.zeros(n, bool), np.zeros((0, 2), np.int64)
-    local = ffm.stratified_uv(n_probe, n, rng)                                    # (n, probes, 2)
+    local = stratified_uv(n_probe, n, rng)                                        # (n, probes, 2)
     c = tile_uv[:, None]                                                           # (n, 1, 3, 2)
     uv = (c[..., 0, :] + local[..., 0:1] * (c[..., 1, :] - c[..., 0, :])
           + local[..., 1:2] * (c[..., 2, :] - c[..., 0, :])).reshape(-1, 2)
@@ -78,7 +77,7 @@ def _gap_patches(scene, caster_all, s, mesh, sides, rng, n_probe=4):
     cand = np.flatnonzero(np.isin(sidx, sides))
     if cand.size == 0:
         return out
-    uv = ffm.stratified_uv(n_probe, len(cand), rng)
+    uv = stratified_uv(n_probe, len(cand), rng)
     pts = meshm.bary_to_points(pa.vertices[cand], uv).reshape(-1, 3)
     g = _gap_points(scene, caster_all, s, pts, np.repeat(pa.normal[cand], n_probe, axis=0), rng)[0]
     out[cand[g.reshape(-1, n_probe).any(axis=1)]] = True

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import formfactors as ffm
 from .. import mesh as meshm
 from ..lights import SunLight
+from ..sampling import _cosine_dirs, stratified_uv
 
 
 def _emits(scene):
@@ -28,7 +28,7 @@ def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
     if em.size:
         w = scene.areas[em] * scene.emission[em].sum(axis=1)
         pick = em[rng.choice(em.size, size=(N, n_samples), p=w / w.sum())].reshape(-1)
-        uv = ffm.stratified_uv(1, len(pick), rng)
+        uv = stratified_uv(1, len(pick), rng)
         y = meshm.bary_to_points(scene.corners[pick], uv)[:, 0]
         xr = np.repeat(x, n_samples, axis=0)
         d = y - xr
@@ -49,7 +49,6 @@ def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
         faces = np.einsum("ij,ij->i", d, nx) > 0
         lit |= faces & ~caster.occluded(x, d, dist)
     if scene.sky is not None and scene.sky.radiance.max() > 0:
-        from ..lights import _cosine_dirs
         lit |= ~caster.occluded(x, _cosine_dirs(nx, rng), np.full(N, far))
     return lit
 
@@ -67,10 +66,9 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     tri = side_ids // 2
     sign = np.where(side_ids % 2 == 0, 1.0, -1.0)
     reps = np.repeat(np.arange(len(side_ids)), n_probe)
-    uv = ffm.stratified_uv(n_probe, len(side_ids), rng).reshape(-1, 2)
+    uv = stratified_uv(n_probe, len(side_ids), rng).reshape(-1, 2)
     pts = meshm.bary_to_points(scene.corners[tri[reps]], uv[:, None, :])[:, 0]
     nrm = scene.normals[tri[reps]] * sign[reps, None]
-    from ..lights import _cosine_dirs
     dirs = _cosine_dirs(nrm, rng)
     off = 1e-5 * scene.diagonal
     hit, _, u_hit, v_hit, back = caster_all.intersect(pts + off * nrm, dirs, barycentrics=True)

@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import formfactors as ffm
 from .. import mesh as meshm
+from .. import sampling
 from .sides import _emits
 
 
@@ -104,7 +105,7 @@ class _FormFactors:
         if k == 1:
             x, nx, ids = el.centroid[rows], el.normal[rows], rows
         else:
-            uv = ffm.stratified_uv(k, len(rows), None, keys=rows.astype(np.uint64) + np.uint64(self.s.seed << 32))
+            uv = sampling.stratified_uv(k, len(rows), None, keys=rows.astype(np.uint64) + np.uint64(self.s.seed << 32))
             x = meshm.bary_to_points(el.vertices[rows], uv).reshape(-1, 3)
             nx = np.repeat(el.normal[rows], k, axis=0)
             ids = (rows[:, None] * k + np.arange(k)[None, :]).ravel() + (1 << 40)
@@ -150,12 +151,12 @@ class _FormFactors:
         reps = np.repeat(cols, n_probe)
         key = ((np.uint64(self.s.seed) * np.uint64(7_368_787) + reps.astype(np.uint64)) * np.uint64(1024)
                + np.tile(np.arange(n_probe, dtype=np.uint64), len(cols))) * np.uint64(8)
-        r = [ffm.hash_uniform(key + np.uint64(k)) for k in range(5)]
+        r = [sampling.hash_uniform(key + np.uint64(k)) for k in range(5)]
         pick = leaves[np.repeat(start, n_probe) + np.minimum((r[0] * np.repeat(count, n_probe)).astype(np.int64),
                                                            np.repeat(count, n_probe) - 1)]
-        uv = ffm.square_to_triangle(np.stack([r[1], r[2]], 1))[:, None, :]
+        uv = sampling.square_to_triangle(np.stack([r[1], r[2]], 1))[:, None, :]
         pts = meshm.bary_to_points(mesh.elements.vertices[pick], uv)[:, 0]
-        frame = ffm.fixed_frames(pa.normal[reps])
+        frame = sampling.fixed_frames(pa.normal[reps])
         local = np.stack([np.sqrt(r[3]) * np.cos(2 * np.pi * r[4]), np.sqrt(r[3]) * np.sin(2 * np.pi * r[4]),
                           np.sqrt(1 - r[3])], 1)
         dirs = np.einsum("rk,rkd->rd", local, frame)
@@ -266,7 +267,7 @@ class _FormFactors:
         for lo in range(0, len(leaves), per):
             self.progress.check()
             rows = leaves[lo:lo + per]
-            frames = ffm.random_frames(el.normal[rows], self.rng)
+            frames = sampling.random_frames(el.normal[rows], self.rng)
             world = np.einsum("ck,rkd->rcd", dirs, frames).reshape(-1, 3)
             org = np.repeat(el.centroid[rows] + self.offset * el.normal[rows], len(dirs), axis=0)
             hit, _, u, v, back = self.caster_all.intersect(org, world, barycentrics=True)

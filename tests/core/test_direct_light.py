@@ -1,7 +1,7 @@
 """Direct light at texels from many emitters and from the sky: the kernels whose cost grows with
 the points, not with points x emitters (``formfactors.far_form_factors``, ``formfactors.pooled_light``,
 ``gather._direct_from_patches``, the stratified sky of ``lights.direct_from_lights``), and the
-faster paths that must keep the solvers' figures bit for bit (``lights._cosine_dirs``,
+faster paths that must keep the solvers' figures bit for bit (``sampling._cosine_dirs``,
 ``mesh._covered``)."""
 
 import numpy as np
@@ -12,6 +12,7 @@ from core import formfactors as ffm
 from core import gather
 from core import lights as L
 from core import mesh as meshm
+from core import sampling
 from core.raycast import RayCaster
 from scenes import point_to_rect, quads_scene, rect_z
 
@@ -142,7 +143,7 @@ def test_stratified_sky_directions_are_cosine_distributed():
     rng = np.random.default_rng(0)
     n = rng.normal(size=(500, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    d = L._stratified_cosine_block(ffm.fixed_frames(n), rng.random((500, 2)), 0, 500, 64).reshape(500, 64, 3)
+    d = sampling._stratified_cosine_block(sampling.fixed_frames(n), rng.random((500, 2)), 0, 500, 64).reshape(500, 64, 3)
     c = np.einsum("nsd,nd->ns", d, n)
     assert np.allclose(np.linalg.norm(d, axis=2), 1.0)
     assert c.min() >= 0
@@ -152,22 +153,22 @@ def test_stratified_sky_directions_are_cosine_distributed():
 @pytest.mark.parametrize("N, repeat", [(1, 1), (7, 3), (5000, 16), (3000, 64)])
 def test_cosine_dirs_and_disk_jitter_are_bit_for_bit_the_repeated_frames(N, repeat):
     # The solvers' element light takes these directions: the blocked kernels must reproduce the
-    # repeated, stacked frames of formfactors.random_frames exactly.
+    # repeated, stacked frames of sampling.random_frames exactly.
     rng = np.random.default_rng(N)
     nrm = rng.normal(size=(N, 3))
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     r1 = np.random.default_rng(5)
-    frame = ffm.random_frames(nrm, r1, repeat)
+    frame = sampling.random_frames(nrm, r1, repeat)
     a, b = r1.random(len(frame)), r1.random(len(frame))
     local = np.stack([np.sqrt(a) * np.cos(2 * np.pi * b), np.sqrt(a) * np.sin(2 * np.pi * b),
                       np.sqrt(np.maximum(1 - a, 0))], 1)
-    assert np.array_equal(L._cosine_dirs(nrm, np.random.default_rng(5), repeat), np.einsum("nk,nkd->nd", local, frame))
+    assert np.array_equal(sampling._cosine_dirs(nrm, np.random.default_rng(5), repeat), np.einsum("nk,nkd->nd", local, frame))
     r2 = np.random.default_rng(6)
-    frame = ffm.random_frames(nrm, r2, repeat)
+    frame = sampling.random_frames(nrm, r2, repeat)
     rad = 0.3 * np.sqrt(r2.random(len(frame)))
     phi = 2 * np.pi * r2.random(len(frame))
     want = rad[:, None] * (np.cos(phi)[:, None] * frame[:, 0] + np.sin(phi)[:, None] * frame[:, 1])
-    assert np.array_equal(L._disk_jitter(nrm, 0.3, N * repeat, np.random.default_rng(6), repeat), want)
+    assert np.array_equal(sampling._disk_jitter(nrm, 0.3, N * repeat, np.random.default_rng(6), repeat), want)
 
 
 def test_covered_sweep_is_the_dense_test():

@@ -149,7 +149,7 @@ def _links_and_rays(sol, B_leaf, rays_per_leaf, rng):
     from core.hierarchy import _node_materials
     from core.hierarchy.solution import locate_leaf
     from core.hierarchy.solver import PushPull
-    from core.lights import _cosine_dirs
+    from core.sampling import _cosine_dirs
     h = sol.hierarchy
     lv = h.leaves()
     pp = PushPull(h, sol.links, *_node_materials(sol._mscene, h))
