@@ -17,6 +17,7 @@ import numpy as np
 from . import formfactors as ffm
 from . import mesh as meshm
 from .lights import direct_from_lights
+from .raycast import thread_pool
 from .scene import InputError
 
 PARTS = ("all", "direct", "indirect")
@@ -90,7 +91,6 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
         H += ffm.pooled_light(xr, nr, V, np.where(own, 0.0, F), E_c, rays, caster, off, r)
         return H
 
-    from .raycast import thread_pool
     jobs = list(zip(blocks, rng.spawn(len(blocks))))
     threads = max(1, int(sol.settings.threads))
     res = map(block, jobs) if threads == 1 or len(jobs) == 1 else thread_pool(threads).map(block, jobs)

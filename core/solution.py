@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import mesh as meshm
+from .gather import incoming_at
 from .reconstruct import corner_values, weld_corners
 
 QUANTITIES = ("radiance", "incoming", "direct", "indirect")
@@ -159,7 +160,6 @@ class Solution:
             vals = self.sample(tris, u, v, sides, quantity).reshape(T, 3, 3)
             vals[side == 0] = 0.0
             return vals
-        from .gather import incoming_at
         vals = np.zeros((3 * T, 3))
         ok = np.flatnonzero((sides != 0) & self.scene.valid[tris])
         if ok.size:

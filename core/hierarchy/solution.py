@@ -12,6 +12,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from ..gather import _locate
 from ..reconstruct import corner_values, weld_corners
 from ..solution import Solution
 from .tree import SURFACE
@@ -69,7 +70,6 @@ class HierarchicalSolution(Solution):
         ``core.incoming_at``: interpolated from the leaf under each point (found by a short ray
         back along the normal). The links are not evaluated per point: a texel's gather is its
         leaf's value."""
-        from ..gather import _locate
         out = np.zeros((len(x), 3))
         tri, u, v, side = _locate(self, x, nx)
         ok = tri >= 0

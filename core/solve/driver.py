@@ -7,13 +7,16 @@ from dataclasses import replace
 
 import numpy as np
 
+from .. import hierarchy
 from .. import mesh as meshm
 from .. import sampling
+from ..hierarchy.solution import HierarchicalSolution
 from ..lights import direct_from_lights
 from ..merge import merge_coplanar
 from ..raycast import RayCaster
 from ..reconstruct import corner_values, weld_corners
 from ..scene import InputError, Scene
+from ..solution import Solution
 from .contacts import _refine_contacts
 from .gaps import _gap_cuts, _gap_patches, _probe_gaps, _refine_gaps
 from .settings import Cancelled, LUMA, Settings, Stats, _MERGE_MAX_TRIANGLES, estimate
@@ -286,15 +289,12 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
         stats.warnings.append(f"not converged: residual {stats.residual:.3g} of emitted power after "
                               f"{stats.iterations} iterations (bound {s.max_iterations})")
     pg.report(1.0, "done")
-    from ..solution import Solution
     stats.n_merged_triangles = 0 if cmap is None else int(np.count_nonzero(cmap.merged))
     return Solution(input_scene, s, mesh, ffs, H_final, H_lights, E_p, shot, stats, mesh_scene=scene, cmap=cmap)
 
 
 def _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster_all, rng, pg, stats):
     """``solve`` by hierarchical radiosity (``core.hierarchy``) on the mesh scene ``scene``."""
-    from .. import hierarchy
-    from ..hierarchy.solution import HierarchicalSolution
     pg.stage("meshing")
     offset = 2e-5 * scene.diagonal
     h, links, H_leaf, H_direct, B = hierarchy.solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats)

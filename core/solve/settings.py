@@ -8,6 +8,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .. import mesh as meshm
+from ..hierarchy import estimate as hier_estimate
 from ..scene import InputError, Scene
 
 
@@ -251,7 +252,6 @@ def estimate(scene: Scene, settings: Settings | None = None) -> dict:
     tris = np.flatnonzero(scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0)))
     sides = 1.0 + scene.two_sided[tris]
     if s.method == "hierarchical":
-        from ..hierarchy import estimate as hier_estimate
         return hier_estimate(scene, s, int(np.sum(sides)))
     n = meshm.subdivision_levels(scene, tris, s.element_size)
     m = meshm.subdivision_levels(scene, tris, s.patch_size)
