@@ -25,7 +25,8 @@ import dataclasses
 
 import numpy as np
 
-from .lightmap import AtlasLayout, LightmapSettings, Unwrap, _name, baked_objects, unwrap
+from .lightmap.atlas import AtlasLayout, Unwrap, unwrap
+from .lightmap.settings import LightmapSettings, _name, baked_objects
 from .scene import Scene
 
 

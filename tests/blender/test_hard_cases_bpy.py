@@ -380,7 +380,10 @@ def _fail_points():
     import importlib
     from radiosity_addon import apply, export, lightmap_apply
     # (``core.solve`` is the function; the package's modules are reached by their full names.)
-    mod = {name: importlib.import_module(f"core.{name}") for name in ("formfactors", "lightmap", "mesh", "solve.driver")}
+    # Each function is replaced where its caller looks it up: ``rasterize`` in core.lightmap.bake
+    # (bake_lightmaps calls it), ``write_exr`` in core.lightmap (the add-on calls it there).
+    mod = {name: importlib.import_module(f"core.{name}")
+           for name in ("formfactors", "lightmap", "lightmap.bake", "mesh", "solve.driver")}
     # stage: (where, function, calls that succeed first, a word the message must hold, targets)
     both = ("VERTEX_COLORS", "IMAGE_TEXTURES")
     return {
@@ -388,7 +391,7 @@ def _fail_points():
         "meshing": (mod["mesh"], "build_two_level", 0, "meshing", both),
         "form factors": (mod["formfactors"], "form_factor_block", 1, "form factors", both),
         "solve": (mod["solve.driver"], "_run_method", 0, "solve", both),
-        "lightmap texels": (mod["lightmap"], "rasterize", 1, "lightmap", ("IMAGE_TEXTURES",)),
+        "lightmap texels": (mod["lightmap.bake"], "rasterize", 1, "lightmap", ("IMAGE_TEXTURES",)),
         # Write-back: the second object's attribute, the second image file, the second material.
         "write-back": (apply, "_make_active", 1, "writing the results", ("VERTEX_COLORS",)),
         "write-back, files": (mod["lightmap"], "write_exr", 1, "writing the results", ("IMAGE_TEXTURES",)),
@@ -543,7 +546,7 @@ def test_failed_lightmap_rebake_keeps_previous_files_and_file(sample, tmp_path, 
     # after the first image was written.
     operators.finish(bpy.context, job, output)
     first_files, first_state = files_in(out), full_state(out)
-    real_oiio = lm._oiio
+    real_oiio = lm.files._oiio
 
     class FailSecondWrite:
         """OpenImageIO whose writer writes the first image and fails on the second's pixels."""
@@ -577,10 +580,11 @@ def test_failed_lightmap_rebake_keeps_previous_files_and_file(sample, tmp_path, 
             return Creator
 
     fake = FailSecondWrite()
-    monkeypatch.setattr(lm, "_oiio", lambda: fake)
+    # write_exr looks _oiio up in its own module, core.lightmap.files.
+    monkeypatch.setattr(lm.files, "_oiio", lambda: fake)
     with pytest.raises(Exception, match="injected write failure"):
         operators.finish(bpy.context, job, again)
-    monkeypatch.setattr(lm, "_oiio", real_oiio)
+    monkeypatch.setattr(lm.files, "_oiio", real_oiio)
     assert fake.n == 2
     assert files_in(out) == first_files and full_state(out) == first_state
 
