@@ -59,17 +59,25 @@ def test_a_room_of_large_objects_gets_no_contact_splits():
     assert sol.stats.n_contact_split == 0
 
 
-def test_contact_refinement_stops_at_its_bound_and_says_so():
+def test_contact_refinement_spends_its_bound_on_the_coarsest_leaves_and_says_so():
     # Many small cubes: the first level would split more than a tenth of the elements (and 1000).
+    # It splits its share of the bound, the floor's elements round the cubes (coarse against a
+    # 4 cm cube) before the cubes' own faces, and the levels after it theirs.
     objects = {"Floor": samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5)),
                "Lamp": samples.quad([(-0.2, -0.2, 1.0), (-0.2, 0.2, 1.0), (0.2, 0.2, 1.0), (0.2, -0.2, 1.0)],
                                     (0, 0, 0), (5.0, 5.0, 5.0))}
     for i, x in enumerate(np.linspace(-0.9, 0.9, 10)):
         for j, y in enumerate(np.linspace(-0.9, 0.9, 10)):
             objects[f"C{i}{j}"] = samples.box((x, y, 0.0), (0.04, 0.04, 0.04), 0.0, (0.5, 0.5, 0.5))
-    scene, _ = samples.scene_from_objects(objects)
+    scene, names = samples.scene_from_objects(objects)
     sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
-    assert any("contact refinement stopped at its bound" in w for w in sol.stats.warnings)
+    assert any("contact refinement reached its bound" in w for w in sol.stats.warnings)
+    unsplit = core.solve(scene, core.Settings.from_quality("MEDIUM", contact_levels=0))
+    bound = max(int(0.1 * unsplit.stats.n_elements), 1000)
+    assert 0.8 * bound <= sol.stats.n_contact_split <= bound
+    el, leaves, level = _leaf_levels(sol, scene, names.index("Floor"))
+    cube_levels = np.concatenate([_leaf_levels(sol, scene, i)[2] for i, n in enumerate(names) if n.startswith("C")])
+    assert level.max() >= 2 and level.max() > cube_levels.max()
     assert np.all(np.isfinite(sol.element_radiance))
 
 
