@@ -22,6 +22,7 @@ noise (two seeds at half the samples each) beside it.
     .venv/bin/python tools/issue15_scene_vs_cycles.py [--samples 1024] [--quality MEDIUM]
                                                        [--solver AUTO|TWO_LEVEL|HIERARCHICAL]
                                                        [--texels-per-meter 16] [--out DIR]
+                                                       [--cycles-cache FILE.npz] [--save-texels]
 
 Runs in either venv (bpy 5.0.1 or 4.5.15). Prints one line per object and a summary; writes
 ``issue15_figures.json`` into ``--out``.
@@ -452,6 +453,38 @@ def _bake_copy_means(operators, in_copy, args):
     return out
 
 
+def _cached_cycles(path, sizes, half):
+    """Cycles' two bakes from ``path`` (see ``_save_cycles``) as [BakeResult, BakeResult], or []
+    when there is no such file or it holds other objects, sizes or samples."""
+    if not path or not os.path.exists(path):
+        return []
+    from bench.cycles_bake import BakeResult
+    data = np.load(path, allow_pickle=False)
+    record = json.loads(str(data["record"]))
+    if record != dict(sizes={k: list(v) for k, v in sizes.items()}, half=half):
+        print(f"Cycles cache {path}: other objects, sizes or samples; baking again")
+        return []
+    refs = []
+    for seed in (0, 1):
+        res = BakeResult()
+        for i, name in enumerate(sizes):
+            res.images[name] = data[f"image_{seed}_{i}"]
+            res.masks[name] = data[f"mask_{seed}_{i}"]
+        refs.append(res)
+    print(f"Cycles: read from {path}")
+    return refs
+
+
+def _save_cycles(path, refs, sizes, half):
+    """Write Cycles' two bakes (images and masks per object, in ``sizes``' order) to ``path``."""
+    arrays = dict(record=json.dumps(dict(sizes={k: list(v) for k, v in sizes.items()}, half=half)))
+    for seed, res in enumerate(refs):
+        for i, name in enumerate(sizes):
+            arrays[f"image_{seed}_{i}"] = res.images[name]
+            arrays[f"mask_{seed}_{i}"] = res.masks[name]
+    np.savez_compressed(path, **arrays)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=1024, help="Cycles samples per texel (two seeds at half each)")
@@ -460,6 +493,12 @@ def main(argv=None):
     ap.add_argument("--texels-per-meter", type=float, default=16.0)
     ap.add_argument("--out", default=None, help="folder for the .blend files, lightmaps and figures")
     ap.add_argument("--skip-cycles", action="store_true", help="only compare with the add-on's own bake of the copy")
+    ap.add_argument("--cycles-cache", default=None,
+                    help="an .npz of Cycles' bakes: read when it holds these objects at these sizes and samples, "
+                         "else written after baking (the scene and its layout do not depend on the solver)")
+    ap.add_argument("--save-texels", action="store_true",
+                    help="write texels.npz into --out: per compared object its texels' ours and Cycles' values "
+                         "and their (row, column) in the atlas")
     ap.add_argument("--no-scatter", action="store_true",
                     help="leave out the geometry-nodes scatterings (with them, each box on the tray is compared "
                          "as 'Tray #<instance index>', each pebble and crate as '<object> (<rug> #<instance "
@@ -521,13 +560,15 @@ def main(argv=None):
     sizes = {in_copy[name]: (layout.atlases[layout.object_atlas[oid]].width,
                              layout.atlases[layout.object_atlas[oid]].height) for name, oid in compared.items()}
     half = max(1, args.samples // 2)
-    refs = []
+    refs = [] if args.skip_cycles else _cached_cycles(args.cycles_cache, sizes, half)
     cycles_seconds = 0.0
-    for seed in (() if args.skip_cycles else (1, 2)):
+    for seed in (() if args.skip_cycles or refs else (1, 2)):
         res = bake_diffuse(objects=list(sizes), uv_map="Lightmap", resolution=sizes, samples=half, seed=seed,
                            max_bounces=64, diffuse_bounces=64)
         refs.append(res)
         cycles_seconds += res.seconds
+    if args.cycles_cache and refs and cycles_seconds > 0:
+        _save_cycles(args.cycles_cache, refs, sizes, half)
     print(f"Cycles: {cycles_seconds:.1f} s for {2 * half} samples per texel")
     # The add-on's own bake of the copy (every object plain there), after Cycles' (it re-lays out the
     # copy's UVs): isolates the regions, tiles and carried UVs from the solver's own error.
@@ -544,6 +585,7 @@ def main(argv=None):
         elif " #" in key:
             kind_of[key] = "node instances"
     from core import lightmap as lm
+    texels = {}
     for name, oid in compared.items():
         copy = in_copy[name]
         a = layout.object_atlas[oid]
@@ -562,9 +604,16 @@ def main(argv=None):
         theirs = ref[mask].astype(np.float64)
         noise = float(np.sqrt(np.mean(((refs[0].images[copy] - refs[1].images[copy])[mask] / 2.0) ** 2))
                       / theirs.mean())
+        if args.save_texels:
+            rows, cols = np.nonzero(mask)
+            texels[name] = dict(ours=ours, cycles=theirs, rc=np.stack([rows, cols], 1), atlas=a)
         figures[name].update(texels=int(mask.sum()),
                              mean_ratio=float(ours.mean() / theirs.mean()),
                              texel_error=relative_rmse(ours, theirs), cycles_noise=noise)
+    if texels:
+        np.savez_compressed(os.path.join(out, "texels.npz"), **{
+            f"{i}_{part}": np.asarray(t[part]) for i, t in enumerate(texels.values()) for part in t},
+            names=np.array(list(texels)))
     print(f"{'object':20s} {'role':10s} {'vs plain copy':>13s} {'texels':>6s} {'mean':>7s} {'texel err':>9s} "
           f"{'Cycles noise':>12s}")
     for name, f in figures.items():
