@@ -41,6 +41,11 @@ class Solution:
         self.element_vertices = el.vertices[leaves]
         self.element_normal = el.normal[leaves]
         self.element_area = el.area[leaves]
+        # Buried elements (inside a closed volume, flat against another surface) take no part
+        # in the solve, and show no light, as Cycles sees them (a box's bottom on a tray and
+        # reaching over its edge showed the table's light, 5-40 x Cycles' dark texels there).
+        buried = ~mesh.element_live[leaves]
+        H = np.where(buried[:, None], 0.0, H)
         self.element_incoming = H
         ms = self._mscene
         rho = ms.reflectance[self._element_ctri]
@@ -49,7 +54,8 @@ class Solution:
         # The direct part: singular lights + sky, plus every emitting patch's own emission.
         emitters = np.flatnonzero(E_p.max(axis=1) > 0)
         ffs.columns(emitters)
-        self.element_direct = H_lights[leaves] + ffs.F[np.ix_(leaves, emitters)].astype(np.float64) @ E_p[emitters]
+        self.element_direct = np.where(buried[:, None], 0.0, H_lights[leaves] + ffs.F[np.ix_(leaves, emitters)].astype(
+            np.float64) @ E_p[emitters])
         self.patch_radiance = shot.copy()
         self.patch_emission = E_p
         self._patches = mesh.patches
