@@ -36,21 +36,28 @@ def write_exr(path, image, compression="zip", attributes=None):
     H, W, C = image.shape
     if not np.all(np.isfinite(image)):
         raise ValueError(f"write_exr: image has {int(np.count_nonzero(~np.isfinite(image)))} non-finite values")
+    spec = oiio.ImageSpec(W, H, C, "half")
+    spec.attribute("compression", compression)
+    spec.attribute("DateTime", "")      # no write time: the same image gives the same bytes
+    for name, value in dict(attributes or {}).items():
+        spec.attribute(str(name), str(value))
+    return _write_atomically(oiio, path, "exr", spec, image)
+
+
+def _write_atomically(oiio, path, ext, spec, pixels):
+    """Write ``pixels`` (top row first) with ``spec`` to ``path`` under a temporary name in the
+    same folder (made if missing), renamed over ``path`` only when complete: a failed write
+    leaves any previous file intact. Raises OSError on failure; returns ``path``."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp.exr")
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp.{ext}")
     try:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
-            raise OSError(f"cannot create EXR writer for {tmp}: {oiio.geterror()}")
-        spec = oiio.ImageSpec(W, H, C, "half")
-        spec.attribute("compression", compression)
-        spec.attribute("DateTime", "")      # no write time: the same image gives the same bytes
-        for name, value in dict(attributes or {}).items():
-            spec.attribute(str(name), str(value))
+            raise OSError(f"cannot create {ext.upper()} writer for {tmp}: {oiio.geterror()}")
         if not out.open(tmp, spec):
             raise OSError(f"cannot open {tmp} for writing: {out.geterror()}")
-        ok = out.write_image(image)
+        ok = out.write_image(pixels)
         out.close()
         if not ok:
             raise OSError(f"writing {tmp} failed: {out.geterror()}")
@@ -114,22 +121,7 @@ def write_png(path, image, exposure=None, scale=1):
         rgb = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
     rgb = np.ascontiguousarray(rgb[::-1])
     H, W = rgb.shape[:2]
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp.png")
-    try:
-        out = oiio.ImageOutput.create(tmp)
-        if out is None:
-            raise OSError(f"cannot create PNG writer for {tmp}: {oiio.geterror()}")
-        if not out.open(tmp, oiio.ImageSpec(W, H, rgb.shape[2], "uint8")):
-            raise OSError(f"cannot open {tmp}: {out.geterror()}")
-        out.write_image(rgb)
-        out.close()
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    return _write_atomically(oiio, path, "png", oiio.ImageSpec(W, H, rgb.shape[2], "uint8"), rgb)
 
 
 def write_lightmaps(result: LightmapResult, folder, basename="lightmap", png=False):
