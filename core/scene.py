@@ -190,6 +190,21 @@ class Scene:
         return float(np.linalg.norm(hi - lo))
 
     @property
+    def object_sizes(self) -> np.ndarray:
+        """(max object_id + 1,) the bounding-box diagonal of each object's valid triangles, metres
+        (inf for an object without any; computed once)."""
+        if getattr(self, "_object_sizes", None) is None:
+            oid = self.object_id[self.valid]
+            pts = self.corners[self.valid]
+            n_obj = int(self.object_id.max()) + 1 if self.T else 0
+            lo = np.full((n_obj, 3), np.inf)
+            hi = np.full((n_obj, 3), -np.inf)
+            np.minimum.at(lo, oid, pts.min(axis=1))
+            np.maximum.at(hi, oid, pts.max(axis=1))
+            self._object_sizes = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), np.inf)
+        return self._object_sizes.copy()
+
+    @property
     def emitted_power(self) -> float:
         """Total emitted flux of the emissive triangles, sum over channels of pi L A (x2 if two-sided)."""
         sides = np.where(self.two_sided, 2.0, 1.0)

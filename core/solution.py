@@ -147,6 +147,23 @@ class Solution:
             out[ok] = np.einsum("nk,nkc->nc", w, cv)
         return out
 
+    def buried_at(self, triangles, u, v, side) -> np.ndarray:
+        """(N,) bool: the leaf element under barycentrics (u, v) (N,) of input ``triangles`` (N,)
+        on ``side`` (N,) is buried (inside a closed volume, flat against another surface: it shows
+        no light); False where the side has no elements."""
+        triangles = np.asarray(triangles, np.int64)
+        out = np.zeros(len(triangles), bool)
+        if self._mesh is None:          # (the hierarchy buries nothing)
+            return out
+        if self._cmap is not None:
+            triangles, u, v = self._cmap.to_coarse(self.scene, self._mscene, triangles, u, v)
+        sidx = self._mesh.side_lookup[2 * triangles + (np.asarray(side) < 0)]
+        ok = np.flatnonzero(sidx >= 0)
+        if ok.size:
+            elem, _, _ = meshm.locate(self._mesh, sidx[ok], np.asarray(u)[ok], np.asarray(v)[ok])
+            out[ok] = ~self._mesh.element_live[elem]
+        return out
+
     def triangle_corner_values(self, quantity: str = "radiance", exact: bool = True) -> np.ndarray:
         """(T, 3, 3) values at every input triangle's corners (0 for invalid ones).
 

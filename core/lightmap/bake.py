@@ -20,6 +20,7 @@ from ..gather import incoming_at
 from ..mesh import inset_bary
 from ..scene import Scene
 from ..solve import Cancelled
+from ..solve.settings import SMALL_OBJECT_ELEMENTS
 from .atlas import Unwrap, unwrap
 from .filters import _lookup_support, dilate, seam_edges, stitch_seams
 from .leaks import _Rays, fix_leaks, near_corner, near_gap, pierced
@@ -185,6 +186,18 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
                                        seed=settings.seed)
             stats["near_corner"] = stats.get("near_corner", 0) + int(np.count_nonzero(corner))
             gather |= corner
+        if settings.small_gather and not settings.final_gather and element_size:
+            # Objects smaller than a few elements (a box on a tray, a pebble) have a face or two of
+            # elements each: their light varies within an element, so their samples gather it; not
+            # those on buried elements (a box's bottom reaching over the tray's edge shows no light).
+            small = scene.object_sizes < SMALL_OBJECT_ELEMENTS * float(element_size)
+            todo = np.flatnonzero(keep & ~gather & small[scene.object_id[smp.triangle]])
+            if todo.size and hasattr(solution, "buried_at"):
+                tri = smp.triangle[todo]
+                side = np.where(np.einsum("nd,nd->n", smp.normal[todo], scene.normals[tri]) >= 0, 1, -1)
+                todo = todo[~solution.buried_at(tri, smp.bary[todo, 1], smp.bary[todo, 2], side)]
+            stats["small_object"] = stats.get("small_object", 0) + int(todo.size)
+            gather[todo] = True
 
         # Evaluate the kept samples: H per sample, in chunks so progress and cancel stay live.
         t0 = time.perf_counter()

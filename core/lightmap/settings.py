@@ -67,6 +67,10 @@ class LightmapSettings:
         indirect light by final gather: within a few centimetres of a concave corner the light
         falls off faster than interpolated elements can follow (Cornell box: the texel row along
         each corner read 1.3-1.5x Cycles' bake).
+    small_gather : samples on objects smaller than ``SMALL_OBJECT_ELEMENTS`` (3) element sizes
+        (their bounding-box diagonal) take their indirect light by final gather, except on buried
+        elements: a box of 8 cm has a face or two of elements each, and interpolating them missed
+        issue 15's tray boxes by -7..+6 % (gathered: -5..+3 %), for a few hundred texels.
     corner_detail : levels of sub-triangles that stand in for the elements near a corner in those
         samples' gather, each with its own gathered light (``core.gather._corner_detail``; 0 = off).
         Where texels are much finer than the elements: at 16 texels/m on the Cornell box (MEDIUM,
@@ -115,6 +119,7 @@ class LightmapSettings:
     pierce_gather: bool = True
     gap_gather: bool = True
     corner_gather: bool = True
+    small_gather: bool = True
     corner_reach: float = 0.75
     corner_detail: int = 0
     valid_fraction: float = 0.5

@@ -7,7 +7,7 @@ import numpy as np
 
 from .. import formfactors as ffm
 from .. import mesh as meshm
-from .settings import _CONTACT_FRACTION, _CONTACT_MIN
+from .settings import _CONTACT_FRACTION, _CONTACT_MIN, SMALL_OBJECT_ELEMENTS
 
 
 def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size, directions=8,
@@ -32,15 +32,8 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
     if int(levels) <= 0:
         return 0
     # Each object's size (its bounding box diagonal), and what counts as small: 3 element sizes.
-    oid = scene.object_id[scene.valid]
-    pts = scene.corners[scene.valid]
-    n_obj = int(scene.object_id.max()) + 1
-    lo = np.full((n_obj, 3), np.inf)
-    hi = np.full((n_obj, 3), -np.inf)
-    np.minimum.at(lo, oid, pts.min(axis=1))
-    np.maximum.at(hi, oid, pts.max(axis=1))
-    obj_size = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), np.inf)
-    small_object = 3.0 * element_size
+    obj_size = scene.object_sizes
+    small_object = SMALL_OBJECT_ELEMENTS * element_size
     budget = max(int(_CONTACT_FRACTION * len(mesh.leaves)), _CONTACT_MIN)
     capped = False
     for level in range(int(levels)):

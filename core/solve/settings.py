@@ -27,6 +27,9 @@ _MERGE_MAX_TRIANGLES = 200_000
 # gap refinement as many again (``_refine_gaps``). ``estimate`` counts both.
 _CONTACT_FRACTION = 0.1
 _CONTACT_MIN = 1000
+# An object is small against the elements under this many element sizes (its bounding-box
+# diagonal): contact refinement splits along its foot, the lightmap gathers its texels' light.
+SMALL_OBJECT_ELEMENTS = 3.0
 
 
 class Cancelled(Exception):

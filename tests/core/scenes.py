@@ -3,6 +3,7 @@
 import numpy as np
 
 import core
+from core import samples
 
 
 def quads_scene(quads, reflectance, emission, **kw):
@@ -65,3 +66,19 @@ def point_to_rect(px, py, x0, x1, y0, y1, h):
         return np.sign(x) * np.sign(y) * parallel_rect_ff(np.abs(x), np.abs(y), h)
     return (corner(x1 - px, y1 - py) - corner(x0 - px, y1 - py) - corner(x1 - px, y0 - py)
             + corner(x0 - px, y0 - py))
+
+
+def tray_on_table():
+    """(scene, names): a closed room; a table top, a tray (one quad, lit from above, its underside
+    skipped as unlit) 1 mm over it, and 8 cm boxes standing on the tray, some reaching over its
+    edges; an emissive ceiling panel."""
+    grey = (0.6, 0.6, 0.6)
+    objects = samples.room((3.0, 3.0, 2.5), grey)
+    objects["Table"] = samples.quad([(0.8, 0.8, 0.72), (2.2, 0.8, 0.72), (2.2, 2.2, 0.72), (0.8, 2.2, 0.72)], grey)
+    objects["Tray"] = samples.quad([(1.1, 1.3, 0.721), (1.9, 1.3, 0.721), (1.9, 1.7, 0.721), (1.1, 1.7, 0.721)],
+                                   grey)
+    for i, (x, y) in enumerate([(1.12, 1.4), (1.3, 1.32), (1.5, 1.5), (1.7, 1.69), (1.88, 1.45), (1.3, 1.6)]):
+        objects[f"Box{i}"] = samples.box((x, y, 0.721), (0.08, 0.08, 0.08), 15.0 * i, grey, bottom=True)
+    objects["Panel"] = samples.quad([(1.0, 1.0, 2.45), (1.0, 2.0, 2.45), (2.0, 2.0, 2.45), (2.0, 1.0, 2.45)],
+                                    (0, 0, 0), (4.0, 4.0, 4.0))
+    return samples.scene_from_objects(objects)

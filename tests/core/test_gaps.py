@@ -7,7 +7,7 @@ import core
 from core import mesh as meshm
 from core import samples
 
-from scenes import outgoing_power
+from scenes import outgoing_power, tray_on_table
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 
@@ -65,27 +65,12 @@ def test_a_dark_gap_gets_no_gap_splits():
     assert sol.stats.n_gap_split == 0
 
 
-def _tray_on_table():
-    # A closed room; a table top, a tray (one quad, lit from above, its underside skipped as
-    # unlit) 1 mm over it, and 8 cm boxes standing on the tray, some reaching over its edges.
-    grey = (0.6, 0.6, 0.6)
-    objects = samples.room((3.0, 3.0, 2.5), grey)
-    objects["Table"] = samples.quad([(0.8, 0.8, 0.72), (2.2, 0.8, 0.72), (2.2, 2.2, 0.72), (0.8, 2.2, 0.72)], grey)
-    objects["Tray"] = samples.quad([(1.1, 1.3, 0.721), (1.9, 1.3, 0.721), (1.9, 1.7, 0.721), (1.1, 1.7, 0.721)],
-                                   grey)
-    for i, (x, y) in enumerate([(1.12, 1.4), (1.3, 1.32), (1.5, 1.5), (1.7, 1.69), (1.88, 1.45), (1.3, 1.6)]):
-        objects[f"Box{i}"] = samples.box((x, y, 0.721), (0.08, 0.08, 0.08), 15.0 * i, grey, bottom=True)
-    objects["Panel"] = samples.quad([(1.0, 1.0, 2.45), (1.0, 2.0, 2.45), (2.0, 2.0, 2.45), (2.0, 1.0, 2.45)],
-                                    (0, 0, 0), (4.0, 4.0, 4.0))
-    return samples.scene_from_objects(objects)
-
-
 def test_light_into_the_gap_under_a_tray_is_not_put_on_the_boxes_beside_it():
     # The table's elements half under the tray send light from their other half only, and what
     # reaches the boxes' bottoms over the tray's edge (buried: flat on the tray at their centres)
     # is no near-field error: the table's columns are not scaled up onto the boxes' sides by the
     # tray's edge (they read up to 8x their gathered light, 3x at the 95th percentile).
-    scene, names = _tray_on_table()
+    scene, names = tray_on_table()
     sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
     boxes = np.isin(scene.object_id[sol.element_triangle], [i for i, n in enumerate(names) if n.startswith("Box")])
     side = boxes & (np.abs(sol.element_normal[:, 2]) < 0.5)

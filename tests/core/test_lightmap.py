@@ -15,6 +15,8 @@ import core
 from core import lightmap as lm
 from core import samples
 
+from scenes import tray_on_table
+
 DATA = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data")
 OUT = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(__file__))), "test_output")
 
@@ -561,3 +563,33 @@ def test_closed_objects_are_found_by_their_edges():
     scene, names = samples.scene_from_objects(objs)
     rows = lm._closed_rows(scene, np.arange(scene.T))
     assert sorted(set(scene.object_id[rows].tolist())) == [names.index("Closed")]
+
+
+def test_small_objects_gather_their_texels_light_and_nothing_else_does():
+    # Boxes of 8 cm (under 3 MEDIUM element sizes) take their indirect light by final gather,
+    # as a bake with final_gather everywhere gives it; the table (not small) keeps interpolating.
+    scene, names = tray_on_table()
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
+    boxes = tuple(i for i, n in enumerate(names) if n.startswith("Box"))
+    small = scene.object_sizes < 3.0 * sol.settings.element_size
+    assert small[list(boxes)].all() and not small[names.index("Table")]
+
+    def bake(objects, **kw):
+        res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=32, objects=objects, **kw), names)
+        return res, np.concatenate([m.image[m.kind == lm.KIND_COVERED] for m in res.lightmaps])
+
+    on, img_on = bake(boxes)
+    off, img_off = bake(boxes, small_gather=False)
+    fg, img_fg = bake(boxes, final_gather=True)
+    assert on.stats["small_object"] > 0.5 * on.stats["samples"]
+    # Texels on live elements are the gathered ones, up to the gather's noise (a sample's rays
+    # depend on the samples gathered with it); interpolated, a tenth are 20-25 % off.
+    luma = np.array([0.2126, 0.7152, 0.0722])
+    r_on = (img_on @ luma) / np.maximum(img_fg @ luma, 1e-9)
+    r_off = (img_off @ luma) / np.maximum(img_fg @ luma, 1e-9)
+    assert np.percentile(np.abs(r_on - 1), 90) < 0.03, np.percentile(r_on, [5, 50, 95])
+    assert np.percentile(np.abs(r_off - 1), 90) > 0.1, np.percentile(r_off, [5, 50, 95])
+    table = (names.index("Table"),)
+    t_on, img_t_on = bake(table)
+    t_off, img_t_off = bake(table, small_gather=False)
+    assert t_on.stats.get("small_object", 0) == 0 and np.array_equal(img_t_on, img_t_off)
