@@ -54,7 +54,7 @@ TEXELS_PER_METER = 8.0
 #: Seconds each bake may take before it is stopped (so the bench always finishes).
 TIME_LIMIT = 900.0
 #: Preferred order of stage columns; stages not listed follow in the order they appear.
-STAGE_ORDER = ["export", "meshing", "refinement", "direct lights", "form factors", "solve", "near detail",
+STAGE_ORDER = ["export", "estimate", "meshing", "refinement", "direct lights", "form factors", "solve", "near detail",
                "lightmaps", "write", "save"]
 
 

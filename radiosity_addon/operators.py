@@ -152,14 +152,17 @@ def prepare(context, progress=None, cancel=None, overrides=None, report=None, bl
         setattr(settings, key, value)
     report.update(triangles=int(scene.T), objects=len(info.objects))
     try:
+        t_est = time.perf_counter()
         est = core.estimate(scene, settings)
+        t_est = time.perf_counter() - t_est
         resolved = settings.validated(scene)
     except core.InputError as exc:
         raise BakeError(f"Bake settings: {exc}") from None
     report["estimate"] = {k: int(v) for k, v in est.items()}
     report["settings"] = dict(method=resolved.method, element_size=resolved.element_size,
                               patch_size=resolved.patch_size, memory_budget=resolved.memory_budget)
-    report.setdefault("seconds", {})["export"] = time.perf_counter() - t_start
+    report.setdefault("seconds", {})["export"] = time.perf_counter() - t_start - t_est
+    report["seconds"]["estimate"] = t_est
     gib = est["bytes"] / 2 ** 30
     if est["bytes"] > settings.memory_budget:
         raise BakeError(_too_large(core, scene, settings, resolved, est))
@@ -178,7 +181,7 @@ def prepare(context, progress=None, cancel=None, overrides=None, report=None, bl
         if getattr(props, "reuse_lightmap_uv", False):
             job.lightmap_uvs = lightmaps.existing_uvs(info, scene, lightmaps._baked_objects(info, scene))
     step(0.0, "export: done")
-    report["seconds"]["export"] = time.perf_counter() - t_start
+    report["seconds"]["export"] = time.perf_counter() - t_start - t_est
     return job
 
 
@@ -192,16 +195,21 @@ def _too_large(core, scene, settings, resolved, est):
         rows = scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0))
         sides = int(np.sum(1 + scene.two_sided[rows]))
         # The most triangle sides whose estimate fits the budget (the estimate grows with them).
+        # (Where even the tree was over the budget, the scene was not probed: its bounds say at
+        # most how many fit.)
+        bound = bool(est.get("bound"))
         lo, hi = 1, max(sides, 2)
         while hi - lo > max(1, lo // 100):
             mid = (lo + hi) // 2
-            lo, hi = (mid, hi) if hier_estimate(scene, resolved, mid)["bytes"] <= budget else (lo, mid)
-        return (f"Too many links for the hierarchical solver: about {est.get('nodes', 0):,} nodes and "
-                f"{est.get('links', 0):,} links would need {est['bytes'] / 2 ** 30:,.1f} GB (limit "
+            lo, hi = (mid, hi) if hier_estimate(scene, resolved, mid, probe=not bound)["bytes"] <= budget else (lo, mid)
+        need = (f"its tree alone ({est.get('nodes', 0):,} nodes) would need at least {est['bytes'] / 2 ** 30:,.1f} GB"
+                if bound else f"about {est.get('nodes', 0):,} nodes and {est.get('links', 0):,} links would need "
+                              f"{est['bytes'] / 2 ** 30:,.1f} GB")
+        return (f"Too many links for the hierarchical solver: {need} (limit "
                 f"{budget / 2 ** 30:.1f} GB). The scene has {int(np.count_nonzero(rows)):,} triangles that receive "
-                f"or emit light ({sides:,} sides); about {lo:,} sides fit. Reduce them (a Decimate modifier, "
-                f"simpler stand-ins for detailed objects) or turn off 'Receives Light' on detailed objects (they "
-                f"still cast shadows)")
+                f"or emit light ({sides:,} sides); {'at most ' if bound else ''}about {lo:,} sides fit. Reduce them "
+                f"(a Decimate modifier, simpler stand-ins for detailed objects) or turn off 'Receives Light' on "
+                f"detailed objects (they still cast shadows)")
     switch = " or set Solver to Automatic or Hierarchical (memory grows with the scene, not its square)"
 
     def estimate_at(size):

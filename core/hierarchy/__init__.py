@@ -14,6 +14,8 @@ Memory and time grow with links and nodes, not with the square of the scene.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..lights import direct_from_lights
@@ -23,31 +25,141 @@ from .solution import point_values
 from .solver import PushPull
 from .tree import N_MOMENTS, SURFACE, Hierarchy
 
-# Bytes per final link (arrays of links, the solver's basis) and per node (the tree's arrays, and
-# the solver's per node: E, rho, B, H (3 each), the binned incoming light and radiance moments
-# (N_MOMENTS x 3 each)).
-LINK_BYTES = 8 + 8 + 8 + 24 + 8 + 80 + 48
-NODE_BYTES = sum(np.dtype(dt).itemsize * int(np.prod(shape)) for shape, dt, _ in Hierarchy._FIELDS.values()) + \
-    8 * (4 * 3 + 2 * N_MOMENTS * 3)
+# Bytes (``_bytes``): the tree's arrays per node (``Hierarchy._FIELDS``, held at up to 1.5 x in
+# their capacity) and the solver's per node (E, rho, B, H, the binned incoming light twice, the
+# cluster moments buffer, the oracle's moments); per final link 400, measured (the peak RSS of
+# solves of the Cornell box and the offices at N = 2 and 4 over their counts; at N = 2, 4, 8 these
+# sizes over the solve's own counts give 1.12, 1.23 and 1.01 x its peak RSS: ``Links``, 56, twice
+# while the relink rounds concatenate, the sweep's index arrays, and a cluster source's bin
+# directions, 144, and moments while gathered, 432); per candidate link of the refinement's
+# largest level its arrays (ends, weights, the oracle's figures); the CHUNK links assessed at once
+# with their rays (2.5 kB each, padded to the most rays of the chunk); the ray casters per triangle.
+TREE_NODE_BYTES = sum(np.dtype(dt).itemsize * int(np.prod(shape)) for shape, dt, _ in Hierarchy._FIELDS.values())
+SOLVER_NODE_BYTES = 8 * (4 * 3 + 3 * N_MOMENTS * 3 + N_MOMENTS)
+LINK_BYTES = 400
+CANDIDATE_BYTES = 8 + 8 + 8 + 24 + 8 * 6 + 4
+CHUNK_BYTES = 2500 * linkm.CHUNK
+TRIANGLE_BYTES = 400
 LIGHT_POINTS = 4
 K_PROBE_POINTS = 4
 SOURCE_FACTOR = 8.0     # a source of uneven radiance is split when its links carry this many eps
 ROUND_TOLERANCE = 1e-2  # Jacobi residual of the rounds before the last (they only steer the relinking)
 MAX_SWEEPS = 1000       # Jacobi sweeps per solve at most (albedo 0.99 needs about 700 for 1e-3)
+# The estimate's sampled refinement (``_probe``): candidate links it follows per level, of those
+# with an emitting end (32 rays each at PREVIEW) and of the rest (4 rays). Measured on the
+# offices (four seeds each): its final links vary by 3, 9 and 15 % (standard deviation) at
+# N = 2, 4 and 8, and it takes 1, 2 and 8 s there.
+SAMPLE_CAP = (1_000, 5_000)
+# Final links over the first refinement's, with the relink rounds (they re-examine every link
+# with the solved radiance). Measured, the solve's links over the sampled first refinement's
+# (mean of four seeds): Cornell box 1.32, offices at N = 2, 4, 8: 1.21, 1.49, 1.62; 1.4 is
+# within 16 % of each.
+RELINK_GROWTH = 1.4
+BACK_SAMPLE = 2_000     # back sides the estimate probes as the solve does, to count those it keeps
+PROBE_LIGHT_RATIO = 4   # the estimate casts this many times fewer rays to the lights and sky
+PROBE_SEED = 0x357
 
 
-def estimate(scene, s, n_sides: int) -> dict:
+def _bytes(nodes, links, candidates, triangles):
+    """Bytes of a hierarchical solve of ``nodes`` nodes, ``links`` final links, ``candidates``
+    candidate links in its largest level and ``triangles`` scene triangles (counts, floats allowed)."""
+    return int(nodes * (1.5 * TREE_NODE_BYTES + SOLVER_NODE_BYTES) + links * LINK_BYTES +
+               candidates * CANDIDATE_BYTES + CHUNK_BYTES * min(candidates / linkm.CHUNK, 1.0) +
+               triangles * TRIANGLE_BYTES)
+
+
+_PROBES = {}
+
+
+def estimate(scene, s, n_sides: int, probe: bool = True) -> dict:
     """Predicted nodes, links and bytes of a hierarchical solve of ``n_sides`` active sides.
 
-    Links grow as S log S for S sides (initial linking with clusters; Smits et al. 1994); the
-    constant is the one measured on the furnished offices (docs/scale.md). Refinement stops at
-    the memory budget (with a warning), so this is a guide, not a bound.
+    The tree alone has at least 2 F - 1 nodes for the F front sides among them (a solve keeps
+    every front side): where those are over the memory budget, that lower bound is returned
+    (``bound`` True, links 0) without looking further.
+    Otherwise the counts come from a sampled run of the solve's own first refinement
+    (``_probe``, once per scene and settings): the tree over the scene's sides, the singular
+    lights at them, the oracle fed as the solve feeds it, and ``links.refine`` with each level
+    cut to SAMPLE_CAP candidates per stratum, drawn in proportion to the links each stands for
+    (``links._resample``). What becomes of a link depends only on its two nodes and the
+    oracle, so the weighted counts of final links and of candidates of the largest level are
+    unbiased estimates of the full refinement's (see SAMPLE_CAP for their spread); surface
+    nodes made are counted from the nodes the drawn links split (too few: a node few links
+    split is often missed; the tree's nodes, exact, are most of them). The relink rounds after
+    the solve re-examine links with the solved radiance and add RELINK_GROWTH x more. For
+    another ``n_sides`` than the scene's (what would fit), the scene's counts per side are
+    scaled. Bytes: ``_bytes``. Refinement also stops at the memory budget (with a warning).
     """
+    from ..solve.sides import _emits
     S = max(int(n_sides), 1)
-    nodes = 3 * S
-    links = int(2 * S * max(np.log2(S), 1.0))
-    return dict(elements=4 * S, nodes=nodes, links=links, patches=0,
-                bytes=int(links * LINK_BYTES + nodes * NODE_BYTES))
+    T = int(scene.T)
+    # The sides every solve keeps (the front sides; back sides only where light reaches them).
+    cand = scene.valid & (scene.receives_light | _emits(scene))
+    fronts = max(S * np.count_nonzero(cand) / max(np.sum(1 + scene.two_sided[cand]), 1), 1.0)
+    floor = _bytes(2 * fronts - 1, 0, 0, T)
+    if not probe or floor > s.memory_budget:
+        return dict(elements=int(fronts), nodes=int(2 * fronts - 1), links=0, patches=0, bytes=floor, bound=True)
+    p = _probe(scene, s)
+    f = S / max(p["sides"], 1)
+    grow = RELINK_GROWTH if int(s.relink_rounds) > 0 else 1.0
+    nodes = (p["tree"] + p["made"] * grow) * f
+    links, cand = p["links"] * grow * f, p["candidates"] * f
+    surface = nodes - (p["roots"] - 1) * f
+    leaves = p["roots"] * f + 0.75 * (surface - p["roots"] * f)
+    return dict(elements=int(leaves), nodes=int(nodes), links=int(links), patches=0,
+                bytes=_bytes(nodes, links, cand, T), bound=False)
+
+
+def _probe(scene, s) -> dict:
+    """The sampled first refinement of ``estimate`` (cached per scene object and settings):
+    dict(sides: counted as ``core.estimate`` counts them, roots: the sides the tree holds, tree:
+    its nodes before the refinement, made: surface nodes the refinement made, links: its final
+    links, candidates: those of its largest level) of the whole scene, the last three weighted."""
+    import copy
+    import weakref
+
+    from ..raycast import RayCaster
+    from ..solve.sides import _active_sides, _emits
+    key = (id(scene), repr(s))
+    if key in _PROBES:
+        return _PROBES[key]
+    rng = np.random.default_rng(PROBE_SEED)
+    seen = np.flatnonzero(scene.valid & (scene.casts_shadows | scene.receives_light | _emits(scene)))
+    cand = np.flatnonzero(scene.valid & (scene.receives_light | _emits(scene)))
+    lo, hi = scene.bounds
+    centre, scale = 0.5 * (lo + hi), max(scene.diagonal, 1e-30)
+    occ = np.flatnonzero(scene.valid & scene.casts_shadows)
+    caster = RayCaster(scene.corners[occ], occ, centre, scale, s.threads, transparency=scene.textures, seed=s.seed)
+    caster_all = RayCaster(scene.corners[seen], seen, centre, scale, s.threads)
+    # The back sides the solve keeps, from 2 probe rays each instead of its 16; and how many its
+    # 16 would keep, from BACK_SAMPLE of them drawn at random (more: those lit through a gap).
+    tris, signs, _, _ = _active_sides(scene, caster_all, caster, np.random.default_rng(0x5EED), n_probe=2)
+    backs = cand[scene.two_sided[cand]]
+    n_sides = len(tris)
+    if backs.size:
+        part = copy.copy(scene)
+        part.two_sided = np.zeros(scene.T, bool)
+        drawn = rng.choice(backs, min(BACK_SAMPLE, backs.size), replace=False)
+        part.two_sided[drawn] = True
+        _, sg, _, _ = _active_sides(part, caster_all, caster, np.random.default_rng(0x5EED), n_probe=16)
+        n_sides = int(np.sum(signs > 0)) + max(np.sum(sg < 0) * backs.size / drawn.size, np.sum(signs < 0))
+    offset = 2e-5 * scene.diagonal
+    # The lights at the sides with a quarter of the solve's shadow and sky rays.
+    few = replace(s, light_samples=max(4, s.light_samples // PROBE_LIGHT_RATIO),
+                  sky_samples=max(4, s.sky_samples // PROBE_LIGHT_RATIO))
+    h, eps, min_edge, oracle_for, B0, H0 = _start(scene, few, tris, signs, caster, offset, rng, None)
+    n_tree = len(h)
+    orc = oracle_for(B0, H0)
+    orc.max_links = 1 << 62
+    _, st = linkm.refine(h, scene, caster, offset, orc, [h.root], [h.root], sample=(SAMPLE_CAP, rng))
+    # Counts of the solve's sides: the tree 2 nodes more per side, the rest in proportion.
+    more = n_sides / max(len(tris), 1)
+    out = dict(sides=int(np.sum(1 + scene.two_sided[cand])), roots=int(h.n_roots) * more,
+               tree=n_tree + 2 * (n_sides - len(tris)), made=st["nodes"] * more, links=st["links"] * more,
+               candidates=st["peak_candidates"] * more)
+    _PROBES[key] = out
+    weakref.finalize(scene, _PROBES.pop, key, None)
+    return out
 
 
 def _node_materials(scene, h):
@@ -99,20 +211,29 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     if n == 0:
         return np.zeros(0, bool)
     k = rays // K_PROBE_POINTS
-    pts = np.repeat(h.samples[nodes][:, :K_PROBE_POINTS], k, axis=1).reshape(-1, 3)
-    nrm = np.repeat(h.normal[nodes], K_PROBE_POINTS * k, axis=0)
-    hit, _ = caster_all.intersect(pts + offset * nrm, _cosine_dirs(nrm, rng))
-    return (hit >= 0).reshape(n, -1).all(axis=1)
+    out = np.empty(n, bool)
+    step = max(linkm.CHUNK // 4, 1)                  # nodes at once: their rays' buffers stay bounded
+    for a in range(0, n, step):
+        nd = nodes[a:a + step]
+        pts = np.repeat(h.samples[nd][:, :K_PROBE_POINTS], k, axis=1).reshape(-1, 3)
+        nrm = np.repeat(h.normal[nd], K_PROBE_POINTS * k, axis=0)
+        hit, _ = caster_all.intersect(pts + offset * nrm, _cosine_dirs(nrm, rng))
+        out[a:a + step] = (hit >= 0).reshape(len(nd), -1).all(axis=1)
+    return out
 
 
-def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
-    """Hierarchical solve of ``scene`` (the mesh scene) over sides (tris, signs).
+def _start(scene, s, tris, signs, caster, offset, rng, pg, state=None):
+    """The solve up to its first refinement: the tree over sides (tris, signs), the singular
+    lights and the sky at the sides (those whose sample points disagree split while what they
+    would reflect differently is over eps), the tolerance, and the first radiance estimate.
 
-    Returns (h, links, H_leaf (Lv, 3) incoming, H_direct (Lv, 3) its first-bounce part, B (N, 3)
-    radiance of every surface node) and fills ``stats``.
+    Returns (h, eps, min_edge, oracle_for(B_nodes, H_nodes, src_weight=None, max_links=...) ->
+    Oracle, B (N, 3) first radiance of every node, H (N, 3) its incoming light); ``state``
+    (a dict) receives H_l and lit (N,) for the solve's later rounds.
     """
     h = Hierarchy.build(scene, tris, signs, rng)
-    pg.report(0.05, f"hierarchy: {len(tris)} sides, {len(h) - len(tris)} clusters")
+    if pg is not None:
+        pg.report(0.05, f"hierarchy: {len(tris)} sides, {len(h) - len(tris)} clusters")
     min_edge = float(s.element_size) * float(s.min_element_ratio)
     has_lights = bool(scene.lights) or scene.sky is not None
 
@@ -131,29 +252,44 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         eps = s.link_tolerance * _first_bounce_power(scene, h, H_l)
         rho_lum = scene.reflectance[h.tri[todo]] @ linkm.LUMA
         todo = h.split(scene, todo[(rho_lum * spread * h.area[todo] > eps) & (h.edge[todo] > min_edge)])
-    pg.stage("direct lights")
+    if pg is not None:
+        pg.stage("direct lights")
     ref_power = _first_bounce_power(scene, h, _resize(H_l, len(h)))
-    budget_links = max(int((s.memory_budget - 4 * len(h) * NODE_BYTES) // LINK_BYTES), 1000)
 
-    def oracle_for(B_nodes, H_nodes, src_weight=None):
+    def oracle_for(B_nodes, H_nodes, src_weight=None, max_links=1 << 62):
         E_now, _ = _node_materials(scene, h)
         return linkm.Oracle(eps=eps, min_edge=min_edge, near=s.near_ratio,
                             rays=int(s.rays_per_ff), emitter_rays=int(s.emitter_rays),
                             M_lum=linkm.luminance_moments(h, B_nodes), B_max=linkm.brightest(h, B_nodes),
-                            emits=linkm.brightest(h, E_now) > 0, max_links=budget_links,
+                            emits=linkm.brightest(h, E_now) > 0, max_links=max_links,
                             H_rcv=_area_mean(h, H_nodes @ linkm.LUMA), relative=float(s.link_relative),
                             src_weight=src_weight)
 
-    # Links from the root's link to itself, the oracle fed with the first bounce's radiance plus
-    # an ambient estimate (the emitted and lit power spread over every side, times the bounce
-    # series 1 / (1 - mean albedo)): a wall no light reaches directly still reflects.
+    # The oracle's first radiance: the first bounce plus an ambient estimate (the emitted and lit
+    # power spread over every side, times the bounce series 1 / (1 - mean albedo)): a wall no
+    # light reaches directly still reflects.
     E, rho = _node_materials(scene, h)
     pp = PushPull(h, linkm.Links.empty(), E, rho)
     lv = pp.leaves
     rho_mean = float(np.average(rho[lv] @ linkm.LUMA, weights=h.area[lv]))
     H_amb = ref_power / max(float(h.area[lv].sum()), 1e-300) / max(1.0 - rho_mean, 0.05)
-    B = pp.pull(E[lv] + rho[lv] * (H_l[lv] + H_amb))
-    links, lst = linkm.refine(h, scene, caster, offset, oracle_for(B, pp.pull(H_l[lv] + H_amb)), [h.root], [h.root],
+    if state is not None:
+        state.update(H_l=H_l, lit=lit)
+    return h, eps, min_edge, oracle_for, pp.pull(E[lv] + rho[lv] * (H_l[lv] + H_amb)), pp.pull(H_l[lv] + H_amb)
+
+
+def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
+    """Hierarchical solve of ``scene`` (the mesh scene) over sides (tris, signs).
+
+    Returns (h, links, H_leaf (Lv, 3) incoming, H_direct (Lv, 3) its first-bounce part, B (N, 3)
+    radiance of every surface node) and fills ``stats``.
+    """
+    state = {}
+    h, eps, min_edge, oracle_for, B, H0 = _start(scene, s, tris, signs, caster, offset, rng, pg, state)
+    H_l, lit = state["H_l"], state["lit"]
+    has_lights = bool(scene.lights) or scene.sky is not None
+    budget_links = max(int((s.memory_budget - _bytes(len(h), 0, linkm.CHUNK, scene.T)) // LINK_BYTES), 1000)
+    links, lst = linkm.refine(h, scene, caster, offset, oracle_for(B, H0, max_links=budget_links), [h.root], [h.root],
                               progress=lambda lvl, n: pg.report(0.1, f"linking: level {lvl}, {n:,} links"))
     pg.stage("links")
 
@@ -170,6 +306,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
             H_l[new] = _lights_at(scene, h, new, caster, offset, rng, s)[0]
         lit[new] = True
         E, rho = _node_materials(scene, h)
+        pp = None                                    # (the last round's buffers go before the new ones)
         pp = PushPull(h, links, E, rho)
         lv = pp.leaves
         enc = _resize(enc, len(h))
@@ -194,8 +331,8 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         weights = _sample_weights(scene, h, B)
         links = _revisit(h, links, caster, offset, s, E, weights)
         # Re-examine every link with the solved radiance; refine those now over the tolerance.
-        orc = oracle_for(B, pp.pull(H_leaf), weights)
-        _, _, err, _, _ = linkm.estimate_links(h, links.rcv, links.src, orc.M_lum, orc.B_max)
+        orc = oracle_for(B, pp.pull(H_leaf), weights, max_links=budget_links)
+        err = linkm.link_errors(h, links.rcv, links.src, orc.M_lum, orc.B_max)
         can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
         redo = (err > eps) & can
         # A source of uneven radiance (the ceiling round a light 1 cm under it) whose links each
@@ -268,7 +405,11 @@ def _revisit(h, links, caster, offset, s, E, weights):
     em = linkm.brightest(h, E) > 0
     part = np.flatnonzero((links.V > 0) & (links.V != 1.0))
     rays = np.where(em[links.src[part]], int(s.emitter_rays), int(s.rays_per_ff))
-    V_new = linkm.visibility(h, caster, offset, links.rcv[part], links.src[part], rays, weights)
+    V_new = np.empty(len(part))
+    for a in range(0, len(part), linkm.CHUNK):       # CHUNK at a time: the rays' buffers stay bounded
+        i = part[a:a + linkm.CHUNK]
+        V_new[a:a + linkm.CHUNK] = linkm.visibility(h, caster, offset, links.rcv[i], links.src[i],
+                                                    rays[a:a + linkm.CHUNK], weights)
     k, V = links.k.copy(), links.V.copy()
     k[part] = links.k[part] / links.V[part] * V_new
     V[part] = V_new

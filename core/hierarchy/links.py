@@ -374,43 +374,128 @@ def point_factors(h, r, s, pts):
 
 
 
-def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=None, max_rounds=400):
+CHUNK = 1 << 14        # links assessed at once (the oracle's and the rays' buffers scale with it)
+
+
+def _assess(h, caster, offset, oracle, r, s):
+    """The oracle and visibility of candidate links r <- s, CHUNK at a time (their temporaries,
+    about 1 kB per link with its rays, then stay bounded): (keep (n,) bool: not wholly behind,
+    and for the kept: w, dist, err, est, V, unknown, rays)."""
+    parts = []
+    for a in range(0, len(r), CHUNK):
+        rc, sc = r[a:a + CHUNK], s[a:a + CHUNK]
+        w, dist, err, behind, est = estimate_links(h, rc, sc, oracle.M_lum, oracle.B_max)
+        k = ~behind
+        rc, sc = rc[k], sc[k]
+        # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
+        # ceiling over a light, hidden from the room by it, never splits the room).
+        rays = np.where(oracle.emits[sc], oracle.emitter_rays, oracle.rays)
+        V, unknown = visibility(h, caster, offset, rc, sc, rays, oracle.src_weight, return_unknown=True)
+        parts.append((k, w[k], dist[k], err[k], est[k], V, unknown, rays))
+    if not parts:
+        z = np.zeros(0)
+        return np.zeros(0, bool), np.zeros((0, 3)), z, z, z, z, np.zeros(0, bool), np.zeros(0, np.int64)
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(8))
+
+
+def link_errors(h, r, s, M_lum, B_max):
+    """(n,) the oracle's err (``estimate_links``) of links r <- s (n,), CHUNK at a time: its
+    temporaries (the ends' moments, about 0.6 kB a link) stay bounded whatever n."""
+    err = np.empty(len(r))
+    for a in range(0, len(r), CHUNK):
+        err[a:a + CHUNK] = estimate_links(h, r[a:a + CHUNK], s[a:a + CHUNK], M_lum, B_max)[2]
+    return err
+
+
+def _resample(h, oracle, r, s, wt, cap, rng):
+    """At most cap = (n_emitting, n_other) of the candidate links r <- s (n,) of weights wt (n,)
+    (the links of the full refinement each stands for) per stratum, the sum of the weights kept.
+
+    Clusters' links to themselves (all their members' links to one another) are kept; links with
+    an emitting end (they refine far) and the rest are two strata. Each is ordered by a rough
+    power of its links over their tolerance (the source's brightest radiance x both areas /
+    (pi d^2) / ``Oracle.tolerance``: links alike in it refine alike) and drawn systematically
+    in proportion to weight (one random offset, n equal steps along the summed weights): a link
+    drawn k times of n keeps k x its stratum's weight / n. The expected weight of every link is
+    its own (unbiased), and the weights stay equal within a stratum instead of multiplying down
+    the levels. (Drawn in proportion to that ratio instead, as a guess of the links each would
+    become, the offices' counts came out 3 x too low: it ranges over decades.)
+    Returns (r, s, wt), the kept links in their order.
+    """
+    stratum = np.where(r == s, 0, np.where(oracle.emits[r] | oracle.emits[s], 1, 2))
+    keep, kw = [np.flatnonzero(stratum == 0)], [wt[stratum == 0]]
+    for k, n in ((1, int(cap[0])), (2, int(cap[1]))):
+        idx = np.flatnonzero(stratum == k)
+        if idx.size <= n:
+            keep.append(idx)
+            kw.append(wt[idx])
+            continue
+        d2 = np.maximum(np.sum((h.centre[s[idx]] - h.centre[r[idx]]) ** 2, axis=1), 1e-18)
+        over = oracle.B_max[s[idx]] * h.area[r[idx]] * h.area[s[idx]] / (np.pi * d2) / oracle.tolerance(h, r[idx])
+        idx = idx[np.argsort(over, kind="stable")]
+        cw = np.cumsum(wt[idx])
+        step = cw[-1] / n
+        at = np.minimum(np.searchsorted(cw, (rng.random() + np.arange(n)) * step, side="right"), idx.size - 1)
+        drawn, times = np.unique(at, return_counts=True)
+        keep.append(idx[drawn])
+        kw.append(times * step)
+    pick = np.concatenate(keep)
+    order = np.argsort(pick, kind="stable")
+    return r[pick[order]], s[pick[order]], np.concatenate(kw)[order]
+
+
+def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=None, max_rounds=400,
+           sample=None):
     """Refine candidate links (cand_r <- cand_s) into final ``Links``; splits surfaces as needed.
 
     Returns (links, stats) with stats dict(levels, candidates, rays, dropped_behind,
     dropped_occluded, capped) where capped says the link budget stopped the refinement.
+
+    sample : None, or (cap, rng) for a sampled refinement (``estimate``): every level keeps at
+    most cap = (n_emitting, n_other) links per stratum (``_resample``), each weighted by the links of the full
+    refinement it stands for. What becomes of a link depends only on its two nodes and the
+    oracle, so the weighted counts are unbiased estimates of the full refinement's: stats
+    then also holds ``links`` (final links), ``nodes`` (surface nodes made) and
+    ``peak_candidates`` (the most candidates of one level), all weighted, and the links returned
+    are empty (their form factors are not computed).
     """
     r, s = np.asarray(cand_r, np.int64), np.asarray(cand_s, np.int64)
+    wt = np.ones(len(r))
     final = []
     n_final = 0
     st = dict(levels=0, candidates=0, rays=0, dropped_behind=0, dropped_occluded=0, capped=False)
+    if sample is not None:
+        st.update(links=0.0, nodes=0.0, peak_candidates=0.0)
     for level in range(max_rounds):
         if r.size == 0:
             break
         st["levels"] = level + 1
         st["candidates"] += int(r.size)
+        if sample is not None:
+            st["peak_candidates"] = max(st["peak_candidates"], float(wt.sum()))
+            r, s, wt = _resample(h, oracle, r, s, wt, *sample)
         # A cluster's link to itself becomes its children's links; a surface's is dropped.
         same = r == s
         if same.any():
-            cl = r[same & (h.kind[r] == CLUSTER)]
+            sc = same & (h.kind[r] == CLUSTER)
+            cl = r[sc]
             a, b = _expand_self(h, cl)
+            n_each = (h.children[cl] >= 0).sum(axis=1) ** 2
+            wt = np.concatenate([wt[~same], np.repeat(wt[sc], n_each)])
             r, s = np.concatenate([r[~same], a]), np.concatenate([s[~same], b])
             same = r == s
             keep_self = same
-            r_self, s_self = r[keep_self], s[keep_self]
-            r, s = r[~keep_self], s[~keep_self]
+            r_self, s_self, wt_self = r[keep_self], s[keep_self], wt[keep_self]
+            r, s, wt = r[~keep_self], s[~keep_self], wt[~keep_self]
         else:
             r_self = s_self = np.zeros(0, np.int64)
-        # The oracle: what each link would carry, and whether its estimate can be trusted.
-        w, dist, err, behind, est = estimate_links(h, r, s, oracle.M_lum, oracle.B_max)
-        st["dropped_behind"] += int(np.count_nonzero(behind))
-        keep = ~behind
-        r, s, w, dist, err, est = r[keep], s[keep], w[keep], dist[keep], err[keep], est[keep]
+            wt_self = np.zeros(0)
+        # The oracle: what each link would carry, and whether its estimate can be trusted; and
+        # visibility rays between the ends of the links not wholly behind one another.
+        keep, w, dist, err, est, V, unknown, rays = _assess(h, caster, offset, oracle, r, s)
+        st["dropped_behind"] += int(np.count_nonzero(~keep))
+        r, s, wt = r[keep], s[keep], wt[keep]
         tol = oracle.tolerance(h, r)
-        # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
-        # ceiling over a light, hidden from the room by it, never splits the room).
-        rays = np.where(oracle.emits[s], oracle.emitter_rays, oracle.rays)
-        V, unknown = visibility(h, caster, offset, r, s, rays, oracle.src_weight, return_unknown=True)
         st["rays"] += int(rays.sum())
         # A link whose cluster end had no sample facing the other is split, unless it carries
         # little (a tenth of eps): its rays say nothing.
@@ -425,7 +510,7 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         # (A few rays can all miss a partly visible pair: one that would split is never dropped.)
         seen = (V > 0) | (err > tol)
         st["dropped_occluded"] += int(np.count_nonzero(~seen))
-        r, s, w, dist, err, est, V, tol, force = (a[seen] for a in (r, s, w, dist, err, est, V, tol, force))
+        r, s, w, dist, err, est, V, tol, force, wt = (a[seen] for a in (r, s, w, dist, err, est, V, tol, force, wt))
         near = dist < oracle.near * (h.radius[r] + h.radius[s])
         capped = bool(n_final + r.size > oracle.max_links)
         go = not capped
@@ -451,8 +536,14 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         can_r &= ~relative_only
         split = (can_r | can_s) & (err > tol) & go
         done = np.flatnonzero(~split)
-        if done.size:
-            k = kernel(h, r[done], s[done], w[done], dist[done], V[done], near[done])
+        if done.size and sample is not None:
+            # (A sampled refinement only counts its final links: no form factors.)
+            st["links"] += float(wt[done].sum())
+            n_final += done.size
+        elif done.size:
+            # (CHUNK at a time: close pairs' exact form factors take a few kB each while computed.)
+            k = np.concatenate([kernel(h, *(a[c] for a in (r, s, w, dist, V, near)))
+                                for c in np.array_split(done, -(-done.size // CHUNK))])
             final.append(Links(r[done], s[done], k, w[done], V[done]))
             n_final += done.size
         # Split each refined link at its larger splittable end (surfaces get children now).
@@ -461,6 +552,14 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         end = np.where(at_r, r[sp], s[sp])
         need = np.unique(end[(h.kind[end] == SURFACE) & (h.children[end, 0] < 0)])
         if need.size:
+            if sample is not None:
+                # A node asked for by m sampled links of weight w stands for about m w links of
+                # the full refinement, of which at least one was drawn with 1 - (1 - 1/w)^(m w).
+                sf = (h.kind[end] == SURFACE) & (h.children[end, 0] < 0)
+                _, inv, m = np.unique(end[sf], return_inverse=True, return_counts=True)
+                w_mean = np.bincount(inv, wt[sp][sf]) / m
+                seen_p = 1.0 - (1.0 - 1.0 / np.maximum(w_mean, 1.0)) ** (m * w_mean)
+                st["nodes"] += 4.0 * float(np.sum(1.0 / np.maximum(seen_p, 1e-12)))
             new = h.split(scene, need)
             # New pieces carry their parent's radiance (per area) and emission until solved.
             par = h.parent[new]
@@ -480,6 +579,7 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         s_new = np.where(at, oth, kids)
         r = np.concatenate([r_new, r_self])
         s = np.concatenate([s_new, s_self])
+        wt = np.concatenate([np.repeat(wt[sp], ok.sum(axis=1)), wt_self])
         if progress is not None:
             progress(level, n_final)
     if r.size:

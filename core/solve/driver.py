@@ -76,6 +76,12 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     if not scene.has_light:
         raise InputError("no light in the scene: no emissive triangle, light or sky with non-zero strength")
     est = estimate(scene, s)
+    if est["bytes"] > s.memory_budget and s.method == "hierarchical" and est.get("bound"):
+        raise InputError(
+            f"the hierarchical solve would need at least {est['bytes'] / 2**30:.1f} GiB (its tree alone: "
+            f"{est['nodes']:,} nodes over the {est['elements']:,} front sides) but the budget is "
+            f"{s.memory_budget / 2**30:.1f} GiB: raise memory_budget or reduce the triangles that receive or "
+            f"emit light")
     if est["bytes"] > s.memory_budget and s.method == "hierarchical":
         raise InputError(
             f"the hierarchical solve would need about {est['bytes'] / 2**30:.1f} GiB (about {est['nodes']:,} "

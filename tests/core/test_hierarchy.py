@@ -112,9 +112,108 @@ def test_solution_answers_like_the_two_level_one():
     assert np.all(np.abs(H @ LUMA / floor - 1) < 0.3)
 
 
-def test_link_refinement_stops_at_the_memory_budget_and_says_so():
+def test_estimate_predicts_the_links_and_nodes_of_the_solve():
+    # The Cornell box: links and nodes estimated before allocating within 30 % of the solve's,
+    # and the bytes within 30 % of what the counts take (the same per-item sizes); links per
+    # level reported for every link.
+    import core.hierarchy as hier
+    from core.samples import cornell_box_scene
+    scene, _ = cornell_box_scene()
+    s = core.Settings.from_quality("PREVIEW", method="hierarchical")
+    est = core.estimate(scene, s)
+    sol = core.solve(scene, s)
+    st = sol.stats
+    assert not est["bound"]
+    assert abs(est["links"] / st.n_links - 1) < 0.3, (est, st.n_links)
+    assert abs(est["nodes"] / st.n_nodes - 1) < 0.3, (est, st.n_nodes)
+    assert abs(est["elements"] / st.n_elements - 1) < 0.3, (est, st.n_elements)
+    assert sum(st.links_per_level.values()) == st.n_links
+    held = hier._bytes(st.n_nodes, st.n_links, 0, scene.T)
+    assert 0.7 * held < est["bytes"] < 1.3 * held + hier.CHUNK_BYTES
+    # Another side count (what would fit) scales the scene's counts; a tree over the budget is a bound.
+    sv = s.validated(scene)
+    assert abs(hier.estimate(scene, sv, 50)["links"] / hier.estimate(scene, sv, 100)["links"] - 0.5) < 0.01
+    tiny = hier.estimate(scene, core.Settings.from_quality("PREVIEW", method="hierarchical",
+                                                           memory_budget=1000).validated(scene), 38)
+    assert tiny["bound"] and tiny["bytes"] > 1000
+
+
+def _first_refinement(scene, s, sample=None):
+    """The hierarchical solve's first refinement of ``scene``: (links, refine's stats, surface
+    nodes it made)."""
+    import core.hierarchy as hier
+    import core.hierarchy.links as linkm
+    from core.raycast import RayCaster
+    from core.solve.sides import _active_sides
+    s = s.validated(scene)
+    lo, hi = scene.bounds
+    centre, scale = 0.5 * (lo + hi), scene.diagonal
+    every = np.flatnonzero(scene.valid)
+    caster = RayCaster(scene.corners[every], every, centre, scale, 1)
+    tris, signs, _, _ = _active_sides(scene, caster, caster, np.random.default_rng(1))
+    offset = 2e-5 * scene.diagonal
+    h, _, _, oracle_for, B, H = hier._start(scene, s, tris, signs, caster, offset, np.random.default_rng(2), None)
+    n = len(h)
+    links, st = linkm.refine(h, scene, caster, offset, oracle_for(B, H), [h.root], [h.root], sample=sample)
+    return links, st, len(h) - n
+
+
+def test_sampled_refinement_counts_what_the_full_one_makes():
+    # With caps above every level's candidates no link is left out: the weighted counts are the
+    # full refinement's exactly. With caps of 2,000 links per level (of up to ~16,000) they are
+    # estimates: the links within 20 % of the full count (0.93-1.11 over four seeds); the
+    # nodes seen are fewer (0.78-0.83), never more.
+    from core.samples import cornell_box_scene
+    scene, _ = cornell_box_scene()
+    s = core.Settings.from_quality("PREVIEW", method="hierarchical")
+    links, full, made = _first_refinement(scene, s)
+    assert len(links) > 20_000 and made > 1000
+    none, every, _ = _first_refinement(scene, s, sample=((1 << 40, 1 << 40), np.random.default_rng(3)))
+    assert len(none) == 0 and every["links"] == len(links) and every["nodes"] == made
+    assert every["peak_candidates"] >= every["candidates"] / every["levels"]
+    _, few, _ = _first_refinement(scene, s, sample=((2000, 2000), np.random.default_rng(3)))
+    assert few["candidates"] < 0.4 * full["candidates"]
+    assert abs(few["links"] / len(links) - 1) < 0.2, (few["links"], len(links))
+    assert few["nodes"] < 1.1 * made
+
+
+def test_resampling_keeps_the_weight_of_every_stratum():
+    # _resample: self links all kept; of the emitting and the other links at most their cap,
+    # drawn from the candidates, their summed weight that of the stratum (so the counts stay
+    # unbiased); below the cap nothing changes.
+    import core.hierarchy.links as linkm
+    from types import SimpleNamespace
+    rng = np.random.default_rng(5)
+    n_nodes, n = 50, 4000
+    h = SimpleNamespace(centre=rng.random((n_nodes, 3)), area=rng.random(n_nodes) + 0.1)
+    emits = np.zeros(n_nodes, bool)
+    emits[:5] = True
+    orc = linkm.Oracle(eps=1.0, min_edge=0.1, near=1.0, rays=4, emitter_rays=32, M_lum=np.zeros((n_nodes, 18)),
+                       B_max=rng.random(n_nodes), emits=emits, max_links=1 << 40, H_rcv=np.ones(n_nodes), relative=0.0)
+    r, s = rng.integers(0, n_nodes, n), rng.integers(0, n_nodes, n)
+    wt = rng.random(n) * 3
+    r2, s2, w2 = linkm._resample(h, orc, r, s, wt, (100, 200), rng)
+    stratum = lambda r, s: np.where(r == s, 0, np.where(emits[r] | emits[s], 1, 2))
+    for k, cap in ((0, None), (1, 100), (2, 200)):
+        a, b = stratum(r, s) == k, stratum(r2, s2) == k
+        assert np.isclose(w2[b].sum(), wt[a].sum())
+        if cap is None:
+            assert b.sum() == a.sum()
+        else:
+            assert a.sum() > cap >= b.sum() > 0.5 * cap
+    pairs = set(zip(r.tolist(), s.tolist()))
+    assert all(p in pairs for p in zip(r2.tolist(), s2.tolist()))
+    same = linkm._resample(h, orc, r, s, wt, (n, n), rng)
+    assert all(np.array_equal(x, y) for x, y in zip(same, (r, s, wt)))
+
+
+def test_link_refinement_stops_at_the_memory_budget_and_says_so(monkeypatch):
+    # An estimate short of the links (as if the relink rounds added none) passes the check before
+    # allocating; the refinement then stops at the budget and says so.
+    import core.hierarchy as hier
     scene, names = _room_scene(("Ceiling",))
     free = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical"))
+    monkeypatch.setattr(hier, "RELINK_GROWTH", 0.3)
     s = core.Settings.from_quality("PREVIEW", method="hierarchical")
     s.memory_budget = core.estimate(scene, s)["bytes"]          # passes the check before allocating
     tight = core.solve(scene, s)
