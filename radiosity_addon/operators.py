@@ -207,7 +207,10 @@ def _too_large(core, scene, settings, resolved, est):
                               f"{est['bytes'] / 2 ** 30:,.1f} GB")
         return (f"Too many links for the hierarchical solver: {need} (limit "
                 f"{budget / 2 ** 30:.1f} GB). The scene has {int(np.count_nonzero(rows)):,} triangles that receive "
-                f"or emit light ({sides:,} sides); {'at most ' if bound else ''}about {lo:,} sides fit. Reduce them "
+                f"or emit light ({sides:,} sides); "
+                + (f"at most about {lo:,} sides fit (counting the tree alone; its links take more). " if bound else
+                   f"about {lo:,} sides fit. ") +
+                f"Reduce them "
                 f"(a Decimate modifier, simpler stand-ins for detailed objects) or turn off 'Receives Light' on "
                 f"detailed objects (they still cast shadows)")
     switch = " or set Solver to Automatic or Hierarchical (memory grows with the scene, not its square)"

@@ -248,8 +248,12 @@ class Stats:
 def estimate(scene: Scene, settings: Settings | None = None) -> dict:
     """Element, patch and memory estimate of a solve, before anything large is allocated.
 
-    Returns dict(elements=int, patches=int, bytes=int) (hierarchical: also nodes, links) assuming both sides of two-sided triangles
-    and no adaptive splits beyond the first level (an upper bound for typical scenes).
+    Returns dict(elements=int, patches=int, bytes=int). Two-level solvers: assuming both sides
+    of two-sided triangles and no adaptive splits beyond the first level (an upper bound for
+    typical scenes). Hierarchical: also nodes, links and bound (``core.hierarchy.estimate``: a
+    sampled run of the solve's first refinement, a few seconds on large scenes, done once per
+    scene and settings; or, bound True, the tree's lower bound where even that is over
+    ``memory_budget``).
     """
     s = (settings or Settings()).validated(scene)
     tris = np.flatnonzero(scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0)))
