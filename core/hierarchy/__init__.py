@@ -47,14 +47,14 @@ ROUND_TOLERANCE = 1e-2  # Jacobi residual of the rounds before the last (they on
 MAX_SWEEPS = 1000       # Jacobi sweeps per solve at most (albedo 0.99 needs about 700 for 1e-3)
 # The estimate's sampled refinement (``_probe``): candidate links it follows per level, of those
 # with an emitting end (32 rays each at PREVIEW) and of the rest (4 rays). Measured on the
-# offices (four seeds each): its final links vary by 3, 9 and 15 % (standard deviation) at
-# N = 2, 4 and 8, and it takes 1, 2 and 8 s there.
+# offices (six seeds each): its final links vary by 4, 4 and 5 % (standard deviation) at
+# N = 2, 4 and 8, within 8 % of the unsampled refinement's, and it takes 1, 2-4 and 8-12 s.
 SAMPLE_CAP = (1_000, 5_000)
 # Final links over the first refinement's, with the relink rounds (they re-examine every link
 # with the solved radiance). Measured, the solve's links over the sampled first refinement's
-# (mean of four seeds): Cornell box 1.32, offices at N = 2, 4, 8: 1.21, 1.49, 1.62; 1.4 is
-# within 16 % of each.
-RELINK_GROWTH = 1.4
+# (mean over seeds): Cornell box 1.30 (PREVIEW) and 1.39 (MEDIUM), offices at N = 2, 4, 8:
+# 1.15, 1.50, 1.49; 1.3 is within 15 % of each.
+RELINK_GROWTH = 1.3
 BACK_SAMPLE = 2_000     # back sides the estimate probes as the solve does, to count those it keeps
 PROBE_LIGHT_RATIO = 4   # the estimate casts this many times fewer rays to the lights and sky
 PROBE_SEED = 0x357

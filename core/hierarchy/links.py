@@ -407,19 +407,26 @@ def link_errors(h, r, s, M_lum, B_max):
     return err
 
 
+# A sampled refinement (``_resample``) draws a link over its tolerance by x in proportion to
+# min(x, SAMPLE_FAVOUR) (x its links' rough power over their tolerance, a guess at the links it
+# will become). Measured on the offices at N = 2, 4, 8 (six seeds each, final links of the first
+# refinement): drawn in proportion to weight alone, their spread was 8, 11 and 15 %; with 16,
+# 4, 4 and 5 %, within 8 % of the unsampled count; unbounded, 3 x too low (x spans decades).
+SAMPLE_FAVOUR = 16.0
+
+
 def _resample(h, oracle, r, s, wt, cap, rng):
     """At most cap = (n_emitting, n_other) of the candidate links r <- s (n,) of weights wt (n,)
     (the links of the full refinement each stands for) per stratum, the sum of the weights kept.
 
     Clusters' links to themselves (all their members' links to one another) are kept; links with
-    an emitting end (they refine far) and the rest are two strata. Each is ordered by a rough
+    an emitting end (they refine far) and the rest are two strata. Each is ordered by x, a rough
     power of its links over their tolerance (the source's brightest radiance x both areas /
-    (pi d^2) / ``Oracle.tolerance``: links alike in it refine alike) and drawn systematically
-    in proportion to weight (one random offset, n equal steps along the summed weights): a link
-    drawn k times of n keeps k x its stratum's weight / n. The expected weight of every link is
-    its own (unbiased), and the weights stay equal within a stratum instead of multiplying down
-    the levels. (Drawn in proportion to that ratio instead, as a guess of the links each would
-    become, the offices' counts came out 3 x too low: it ranges over decades.)
+    (pi d^2) / ``Oracle.tolerance``: links alike in it refine alike), and drawn systematically
+    (one random offset, n equal steps) along the summed q = weight x g, g = min(max(x, 1),
+    SAMPLE_FAVOUR), so that links that will refine further are drawn more often: a link drawn k
+    times keeps the weight k x step / g. The expected weight of every link is its own
+    (unbiased).
     Returns (r, s, wt), the kept links in their order.
     """
     stratum = np.where(r == s, 0, np.where(oracle.emits[r] | oracle.emits[s], 1, 2))
@@ -432,13 +439,14 @@ def _resample(h, oracle, r, s, wt, cap, rng):
             continue
         d2 = np.maximum(np.sum((h.centre[s[idx]] - h.centre[r[idx]]) ** 2, axis=1), 1e-18)
         over = oracle.B_max[s[idx]] * h.area[r[idx]] * h.area[s[idx]] / (np.pi * d2) / oracle.tolerance(h, r[idx])
-        idx = idx[np.argsort(over, kind="stable")]
-        cw = np.cumsum(wt[idx])
+        order = np.argsort(over, kind="stable")
+        idx, g = idx[order], np.clip(over[order], 1.0, SAMPLE_FAVOUR)
+        cw = np.cumsum(wt[idx] * g)
         step = cw[-1] / n
         at = np.minimum(np.searchsorted(cw, (rng.random() + np.arange(n)) * step, side="right"), idx.size - 1)
         drawn, times = np.unique(at, return_counts=True)
         keep.append(idx[drawn])
-        kw.append(times * step)
+        kw.append(times * step / g[drawn])
     pick = np.concatenate(keep)
     order = np.argsort(pick, kind="stable")
     return r[pick[order]], s[pick[order]], np.concatenate(kw)[order]

@@ -179,30 +179,45 @@ def test_sampled_refinement_counts_what_the_full_one_makes():
 
 def test_resampling_keeps_the_weight_of_every_stratum():
     # _resample: self links all kept; of the emitting and the other links at most their cap,
-    # drawn from the candidates, their summed weight that of the stratum (so the counts stay
-    # unbiased); below the cap nothing changes.
+    # drawn from the candidates; below the cap nothing changes. Where no link is over its
+    # tolerance (all drawn alike) a stratum's summed weight is kept exactly; where links are
+    # (up to 1e3 x over it, drawn up to 16 x as often) every link's weight is kept on
+    # average over draws (unbiased): within 2 % summed, within 10 % over each tenth of them.
     import core.hierarchy.links as linkm
     from types import SimpleNamespace
     rng = np.random.default_rng(5)
-    n_nodes, n = 50, 4000
+    n_nodes, n = 100, 4000
     h = SimpleNamespace(centre=rng.random((n_nodes, 3)), area=rng.random(n_nodes) + 0.1)
     emits = np.zeros(n_nodes, bool)
     emits[:5] = True
-    orc = linkm.Oracle(eps=1.0, min_edge=0.1, near=1.0, rays=4, emitter_rays=32, M_lum=np.zeros((n_nodes, 18)),
-                       B_max=rng.random(n_nodes), emits=emits, max_links=1 << 40, H_rcv=np.ones(n_nodes), relative=0.0)
-    r, s = rng.integers(0, n_nodes, n), rng.integers(0, n_nodes, n)
+    code = rng.choice(n_nodes * n_nodes, n, replace=False)           # distinct pairs
+    r, s = code // n_nodes, code % n_nodes
     wt = rng.random(n) * 3
-    r2, s2, w2 = linkm._resample(h, orc, r, s, wt, (100, 200), rng)
     stratum = lambda r, s: np.where(r == s, 0, np.where(emits[r] | emits[s], 1, 2))
-    for k, cap in ((0, None), (1, 100), (2, 200)):
-        a, b = stratum(r, s) == k, stratum(r2, s2) == k
-        assert np.isclose(w2[b].sum(), wt[a].sum())
-        if cap is None:
-            assert b.sum() == a.sum()
-        else:
-            assert a.sum() > cap >= b.sum() > 0.5 * cap
-    pairs = set(zip(r.tolist(), s.tolist()))
-    assert all(p in pairs for p in zip(r2.tolist(), s2.tolist()))
+    for spread in (0.0, 3.0):
+        B_max = (1e-6 if spread == 0 else 1.0) * 10.0 ** rng.uniform(-spread, spread, n_nodes)
+        orc = linkm.Oracle(eps=1.0, min_edge=0.1, near=1.0, rays=4, emitter_rays=32, M_lum=np.zeros((n_nodes, 18)),
+                           B_max=B_max, emits=emits, max_links=1 << 40, H_rcv=np.ones(n_nodes), relative=0.0)
+        kept = np.zeros(n)
+        draws = 1 if spread == 0 else 400
+        for _ in range(draws):
+            r2, s2, w2 = linkm._resample(h, orc, r, s, wt, (100, 200), rng)
+            i = np.searchsorted(np.sort(code), r2 * n_nodes + s2)
+            assert np.array_equal(np.sort(code)[i], r2 * n_nodes + s2)   # drawn from the candidates
+            kept[np.argsort(code)[i]] += w2 / draws
+            for k, cap in ((0, None), (1, 100), (2, 200)):
+                a, b = stratum(r, s) == k, stratum(r2, s2) == k
+                assert b.sum() == a.sum() if cap is None else a.sum() > cap >= b.sum() > 0.2 * cap
+        for k in (0, 1, 2):
+            a = stratum(r, s) == k
+            if spread == 0:
+                assert np.isclose(kept[a].sum(), wt[a].sum())
+            else:
+                assert abs(kept[a].sum() / wt[a].sum() - 1) < 0.02, k
+        if spread > 0:
+            a = np.flatnonzero(stratum(r, s) == 2)
+            for part in np.array_split(a[np.argsort(B_max[s[a]])], 10):
+                assert abs(kept[part].sum() / wt[part].sum() - 1) < 0.1
     same = linkm._resample(h, orc, r, s, wt, (n, n), rng)
     assert all(np.array_equal(x, y) for x, y in zip(same, (r, s, wt)))
 
