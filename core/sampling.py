@@ -146,6 +146,34 @@ def _cosine_dirs(normals, rng, repeat=1):
     return out
 
 
+def _cosine_dirs_part(normals, rng, M, lo):
+    """(m, 3) rays lo:lo + m of ``_cosine_dirs`` over M rays (one per normal) drawn from ``rng``
+    in its state now, for the m = len(normals) (m, 3) normals of those rays, without drawing the
+    others and without moving ``rng`` (a PCG64 stream: copied and skipped ahead; a double is one
+    64-bit draw). ``_skip_cosine_dirs`` then moves ``rng`` past all M."""
+    m = len(normals)
+    draw = []
+    for j in range(3):                               # phi, then a, then b, M each
+        g = np.random.Generator(np.random.PCG64())
+        g.bit_generator.state = rng.bit_generator.state
+        g.bit_generator.advance(j * M + lo)
+        draw.append(g.random(m))
+    phi, a, b = draw[0] * 2 * np.pi, draw[1], draw[2]
+    out = np.empty((m, 3))
+    for s, t, bt, n in _turned_frames(normals, phi, 1):
+        out[s] = _cosine_block(t, bt, n, a[s], b[s])
+    return out
+
+
+def _skip_cosine_dirs(rng, M):
+    """Move ``rng`` (PCG64) past the 3 M numbers ``_cosine_dirs`` draws for M rays, as if it had."""
+    state = rng.bit_generator.state
+    rng.bit_generator.advance(3 * M)
+    moved = rng.bit_generator.state
+    moved["has_uint32"], moved["uinteger"] = state["has_uint32"], state["uinteger"]
+    rng.bit_generator.state = moved
+
+
 def _cosine_block(t, bt, n, a, b):
     """(k x repeat, 3) the directions of ``_cosine_dirs`` from one block of ``_turned_frames``
     (t, bt (k, repeat, 3), n (k, 1, 3)) and its random numbers a, b (k x repeat,)."""

@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..lights import direct_from_lights
-from ..sampling import _cosine_dirs
+from ..sampling import _cosine_dirs, _cosine_dirs_part, _skip_cosine_dirs
 from . import links as linkm
 from .solution import point_values
 from .solver import PushPull
@@ -211,14 +211,23 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     if n == 0:
         return np.zeros(0, bool)
     k = rays // K_PROBE_POINTS
+    per = K_PROBE_POINTS * k
+    if not isinstance(rng.bit_generator, np.random.PCG64):
+        pts = np.repeat(h.samples[nodes][:, :K_PROBE_POINTS], k, axis=1).reshape(-1, 3)
+        nrm = np.repeat(h.normal[nodes], per, axis=0)
+        hit, _ = caster_all.intersect(pts + offset * nrm, _cosine_dirs(nrm, rng))
+        return (hit >= 0).reshape(n, -1).all(axis=1)
+    # CHUNK / 4 nodes at a time (their rays' buffers stay bounded), with the directions all the
+    # rays at once would have had from rng.
     out = np.empty(n, bool)
-    step = max(linkm.CHUNK // 4, 1)                  # nodes at once: their rays' buffers stay bounded
+    step = max(linkm.CHUNK // 4, 1)
     for a in range(0, n, step):
         nd = nodes[a:a + step]
         pts = np.repeat(h.samples[nd][:, :K_PROBE_POINTS], k, axis=1).reshape(-1, 3)
-        nrm = np.repeat(h.normal[nd], K_PROBE_POINTS * k, axis=0)
-        hit, _ = caster_all.intersect(pts + offset * nrm, _cosine_dirs(nrm, rng))
+        nrm = np.repeat(h.normal[nd], per, axis=0)
+        hit, _ = caster_all.intersect(pts + offset * nrm, _cosine_dirs_part(nrm, rng, n * per, a * per))
         out[a:a + step] = (hit >= 0).reshape(len(nd), -1).all(axis=1)
+    _skip_cosine_dirs(rng, n * per)
     return out
 
 
