@@ -203,3 +203,21 @@ def test_direct_from_patches_has_no_emitters_to_sum():
     none = np.zeros(0, np.int64)
     assert gather._direct_from_patches(sol, np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), none, 16,
                                        np.random.default_rng(0)).shape == (3, 3)
+
+
+def test_cosine_directions_in_parts_are_those_drawn_at_once():
+    # _cosine_dirs_part over consecutive pieces, then _skip_cosine_dirs: the same directions, bit
+    # for bit, as _cosine_dirs over all the rays at once, and the rng left where it would be (its
+    # next doubles and its buffered 32-bit draw the same).
+    from core.sampling import _cosine_dirs, _cosine_dirs_part, _skip_cosine_dirs
+    nrm = np.random.default_rng(7).normal(size=(50_000, 3))
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    one, parts = np.random.default_rng(3), np.random.default_rng(3)
+    for g in (one, parts):
+        g.integers(0, 10, dtype=np.int32)           # leaves half of a 64-bit draw buffered
+    whole = _cosine_dirs(nrm, one)
+    pieces = [_cosine_dirs_part(nrm[a:a + 7000], parts, len(nrm), a) for a in range(0, len(nrm), 7000)]
+    _skip_cosine_dirs(parts, len(nrm))
+    assert np.array_equal(whole, np.concatenate(pieces))
+    assert np.array_equal(one.random(5), parts.random(5))
+    assert np.array_equal(one.integers(0, 1 << 30, 3, dtype=np.int32), parts.integers(0, 1 << 30, 3, dtype=np.int32))
