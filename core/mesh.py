@@ -15,7 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .sampling import _cosine_dirs, square_to_triangle, stratified_pattern
+from .sampling import _cosine_dirs
 
 
 @lru_cache(maxsize=64)
@@ -149,9 +149,7 @@ class TwoLevelMesh:
     (E,), element_level (E,), element_children (E,) (first of 4 children, -1 for a leaf);
     base_start (P,): first level-0 element of each patch; element_live (E,): False for buried
     elements (inside closed volumes: under a box standing on a floor), which take no part in patch
-    averages; element_cover (E,): the covered part of a live element (a floor element reaching
-    under a box, a table's under a tray), left out of its weight. After ``bury``, patches.area is
-    the live, uncovered area. patch_gap (P,) bool or None: patches
+    averages. After ``bury``, patches.area is the live area. patch_gap (P,) bool or None: patches
     inside a gap (set by the solve; their corners are not welded to the rest).
     """
 
@@ -173,11 +171,10 @@ class TwoLevelMesh:
     base_start: np.ndarray
     element_live: np.ndarray = None
     patch_gap: np.ndarray = None
-    element_cover: np.ndarray = None
 
     def weight(self, idx) -> np.ndarray:
-        """(len(idx),) m^2: the uncovered areas of elements, for patch averages; 0 for buried ones."""
-        return self.elements.area[idx] * self.element_live[idx] * (1.0 - self.element_cover[idx])
+        """(len(idx),) m^2: element areas for patch averages; 0 for buried elements."""
+        return self.elements.area[idx] * self.element_live[idx]
 
     def members(self, leaves) -> tuple[np.ndarray, np.ndarray]:
         """(order (L,), starts (P + 1,)): positions in ``leaves`` (L,) grouped by patch; patch p's
@@ -365,7 +362,7 @@ def build_two_level(scene, sides_tri, sides_sign, element_size, patch_size, fine
                         patch_k=patch_k, side_lookup=side_lookup, patches=patches, elements=elements,
                         element_patch=e_patch, element_level=np.zeros(E, np.int64),
                         element_children=np.full(E, -1, np.int64), base_start=base_start,
-                        element_live=np.ones(E, bool), element_cover=np.zeros(E))
+                        element_live=np.ones(E, bool))
 
 
 _CHILDREN = np.array([[[1, 0, 0], [.5, .5, 0], [.5, 0, .5]],
@@ -396,7 +393,6 @@ def split_elements(scene, mesh: TwoLevelMesh, which: np.ndarray) -> np.ndarray:
     mesh.element_level = np.concatenate([mesh.element_level, np.repeat(mesh.element_level[which] + 1, 4)])
     mesh.element_children = np.concatenate([mesh.element_children, np.full(4 * len(which), -1, np.int64)])
     mesh.element_live = np.concatenate([mesh.element_live, np.repeat(mesh.element_live[which], 4)])
-    mesh.element_cover = np.concatenate([mesh.element_cover, np.repeat(mesh.element_cover[which], 4)])
     mesh.element_children[which] = start + 4 * np.arange(len(which))
     return np.arange(start, start + 4 * len(which))
 
@@ -566,10 +562,9 @@ def _covers(scene, own, x, other, C, eps):
     return (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & flat & ~same_surface & (other != own)
 
 
-def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, scene=None, n_cover=16):
-    """Mark elements buried inside closed volumes, measure the covered part of the others, and
-    shrink patch areas to their live, uncovered part; returns how many of ``leaves`` (default:
-    every leaf) were buried.
+def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, scene=None):
+    """Mark elements buried inside closed volumes and shrink patch areas to their live part;
+    returns how many of ``leaves`` (default: every leaf) were buried.
 
     With ``scene`` (the mesh's scene), an element whose centre lies flat against another surface
     (``flush_contact``: a box's bottom on a floor) is buried too.
@@ -578,40 +573,20 @@ def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, sc
     no elements (the inside of a closed box, the floor under it). Without this, a floor patch
     half under a box would average its dark buried half into the light it shoots, and lose power.
     An element whose centre is under a small box but which reaches out from under it is split by
-    contact refinement, and its children are tested again (``leaves``). Of a live element, the
-    part covered so (``element_cover``) is measured at ``n_cover`` stratified points, one probe
-    ray each: a table's element half under a tray 1 mm over it sends light from its other half
-    only, and a patch that counted the whole would claim light that lands nowhere (the solve's
-    energy closure then put it on the boxes beside the tray, 1.5-2x too bright).
+    contact refinement, and its children are tested again (``leaves``).
     """
     el = mesh.elements
     idx = mesh.leaves if leaves is None else np.asarray(leaves, np.int64)
-
-    def dead(points, normals):
-        # A ray from the point meets the back of a side without elements: no light leaves there.
-        dirs = _cosine_dirs(normals, rng)
-        hit, _, _, _, back = caster_all.intersect(points + offset * normals, dirs, barycentrics=True)
-        return (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
-
     reps = np.repeat(idx, n_probe)
-    buried = dead(el.centroid[reps], el.normal[reps]).reshape(len(idx), n_probe).all(axis=1)
+    dirs = _cosine_dirs(el.normal[reps], rng)
+    hit, _, _, _, back = caster_all.intersect(el.centroid[reps] + offset * el.normal[reps], dirs, barycentrics=True)
+    dead_ray = (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
+    buried = dead_ray.reshape(len(idx), n_probe).all(axis=1)
     # Flat against another surface (a box's bottom on a floor): no probe ray can tell, its origin
     # is lifted beyond that surface.
     if scene is not None:
         buried |= flush_contact(scene, el.tri[idx], el.centroid[idx], el.normal[idx], offset)
     mesh.element_live[idx] = ~buried
-    # The covered part of each live element: its points whose ray is dead, or that lie flat
-    # against another surface.
-    live = idx[~buried]
-    mesh.element_cover[idx] = 0.0
-    if live.size and n_cover > 0:
-        ab = (stratified_pattern(n_cover)[None] + rng.random((live.size, 1, 2))) % 1.0
-        pts = bary_to_points(el.vertices[live], square_to_triangle(ab)).reshape(-1, 3)
-        nrm = np.repeat(el.normal[live], n_cover, axis=0)
-        covered = dead(pts, nrm)
-        if scene is not None:
-            covered |= flush_contact(scene, np.repeat(el.tri[live], n_cover), pts, nrm, offset)
-        mesh.element_cover[live] = covered.reshape(live.size, n_cover).mean(axis=1)
     every = mesh.leaves
     live_area = np.bincount(mesh.element_patch[every], mesh.weight(every), minlength=len(mesh.patches))
     mesh.patches.area = np.maximum(live_area, 1e-300)
