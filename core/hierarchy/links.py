@@ -177,6 +177,11 @@ def _height_above(h, a, b):
     return top
 
 
+# Rays per batch of links in ``visibility``: bounds its per-ray temporaries (about 300 bytes a
+# ray) whatever the number of links.
+VIS_BATCH_RAYS = 1 << 20
+
+
 def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=False):
     """(n,) visible fraction of links r <- s: ``rays`` (n,) segments between stored samples.
 
@@ -189,13 +194,27 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     what its visible part sends, not its mean radiance times its visible area.
     return_unknown : also return (n,) bool, links whose cluster end has no sample facing the
     other (its V says nothing; refinement splits them).
+    Links are cast in batches of whole links of about ``VIS_BATCH_RAYS`` rays, in order (the
+    result does not depend on the batching).
     """
     n = len(r)
     V = np.ones(n)
     unknown = np.zeros(n, bool)
     if n == 0 or caster.empty:
         return (V, unknown) if return_unknown else V
-    R = int(rays.max())
+    rays = np.broadcast_to(np.asarray(rays, np.int64), (n,))
+    ends = np.cumsum(rays)
+    cuts = np.searchsorted(ends, np.arange(VIS_BATCH_RAYS, int(ends[-1]), VIS_BATCH_RAYS), side="right")
+    bounds = np.unique(np.concatenate([[0], cuts, [n]]))
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        V[lo:hi], unknown[lo:hi] = _visibility_batch(h, caster, offset, r[lo:hi], s[lo:hi], rays[lo:hi],
+                                                     src_weight)
+    return (V, unknown) if return_unknown else V
+
+
+def _visibility_batch(h, caster, offset, r, s, rays, src_weight):
+    """``visibility`` of one batch of links r <- s (n,) with ``rays`` (n,): (V (n,), unknown (n,))."""
+    n = len(r)
     K = K_SAMPLES
     # A cluster's rays start (end) at its samples on sides facing the other end, so that its
     # back never decides; a cluster with no such sample among its K leaves V unknown.
@@ -207,16 +226,17 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     fs[unknown] = True
     order_r, cr = _facing_first(fr)
     order_s, cs = _facing_first(fs)
+    # One row per ray (M = sum of rays): its link li (M,) and its index t (M,) among that link's rays.
+    li = np.repeat(np.arange(n), rays)
+    t = np.arange(len(li)) - np.repeat(np.cumsum(rays) - rays, rays)
     # Sample pairs of a link: rotated per link through its facing samples at both ends.
-    t = np.arange(R)[None, :]
-    rot = ((r * 7919 + s * 104729) % (K * K))[:, None]
-    i_rank = (rot + t) % cr
-    j_rank = (rot // K + 3 * t + t // cr) % cs
-    use = t < rays[:, None]
-    li = np.repeat(np.arange(n), R)[use.reshape(-1)]
+    rot = ((r * 7919 + s * 104729) % (K * K))[li]
+    c_r, c_s = cr[li, 0], cs[li, 0]
+    i_rank = (rot + t) % c_r
+    j_rank = (rot // K + 3 * t + t // c_r) % c_s
     # Rows of the flattened (N K, 3) sample arrays.
-    ip = r[li] * K + np.take_along_axis(order_r, i_rank, axis=1)[use]
-    jq = s[li] * K + np.take_along_axis(order_s, j_rank, axis=1)[use]
+    ip = r[li] * K + order_r[li, i_rank]
+    jq = s[li] * K + order_s[li, j_rank]
     pts, nrms = h.samples.reshape(-1, 3), h.sample_normal.reshape(-1, 3)
     p, q = pts[ip], pts[jq]
     npn, nq = nrms[ip], nrms[jq]
@@ -237,7 +257,7 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     # (A partly visible source whose bright part is the visible one gives more than V = 1 would,
     # up to twice: beyond that the few samples are not trusted.)
     V = np.where(np.bincount(li, blocked, minlength=n) == 0, 1.0, np.minimum(V, 2.0))
-    return (V, unknown) if return_unknown else V
+    return V, unknown
 
 
 def _facing(h, nodes, d):
@@ -253,11 +273,12 @@ def _facing(h, nodes, d):
 def _facing_first(f):
     """(order (n, K), count (n, 1)): each row's sample indices with the facing ones (f (n, K)
     bool) first, in their order, and how many face."""
-    order = np.broadcast_to(np.arange(K_SAMPLES), f.shape).copy()
-    some = np.flatnonzero(~f.all(axis=1))
-    if some.size:
-        order[some] = np.argsort(~f[some], axis=1, kind="stable")
-    return order, f.sum(axis=1)[:, None]
+    count = f.sum(axis=1)[:, None]
+    # Each sample's place: its rank among the facing ones, or after them among the others.
+    place = np.where(f, np.cumsum(f, axis=1) - 1, count + np.cumsum(~f, axis=1) - 1)
+    order = np.empty(f.shape, np.int64)
+    np.put_along_axis(order, place, np.broadcast_to(np.arange(K_SAMPLES), f.shape), axis=1)
+    return order, count
 
 
 def sample_weights(h, B_lum_at):
