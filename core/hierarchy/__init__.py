@@ -99,9 +99,11 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     if n == 0:
         return np.zeros(0, bool)
     k = rays // K_PROBE_POINTS
-    pts = np.repeat(h.samples[nodes][:, :K_PROBE_POINTS], k, axis=1).reshape(-1, 3)
-    nrm = np.repeat(h.normal[nodes], K_PROBE_POINTS * k, axis=0)
-    hit, _ = caster_all.intersect(pts + offset * nrm, _cosine_dirs(nrm, rng))
+    pts = np.repeat(h.samples[nodes][:, :K_PROBE_POINTS], k, axis=1)              # (n, 4 k, 3)
+    nrm = h.normal[nodes]
+    # One frame per node, its 4 k directions turned in it (``_cosine_dirs``' repeat).
+    org = (pts + offset * nrm[:, None, :]).reshape(-1, 3)
+    hit, _ = caster_all.intersect(org, _cosine_dirs(nrm, rng, repeat=K_PROBE_POINTS * k))
     return (hit >= 0).reshape(n, -1).all(axis=1)
 
 

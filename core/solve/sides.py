@@ -68,8 +68,9 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     reps = np.repeat(np.arange(len(side_ids)), n_probe)
     uv = stratified_uv(n_probe, len(side_ids), rng).reshape(-1, 2)
     pts = meshm.bary_to_points(scene.corners[tri[reps]], uv[:, None, :])[:, 0]
-    nrm = scene.normals[tri[reps]] * sign[reps, None]
-    dirs = _cosine_dirs(nrm, rng)
+    nrm_side = scene.normals[tri] * sign[:, None]
+    nrm = nrm_side[reps]
+    dirs = _cosine_dirs(nrm_side, rng, repeat=n_probe)
     off = 1e-5 * scene.diagonal
     hit, _, u_hit, v_hit, back = caster_all.intersect(pts + off * nrm, dirs, barycentrics=True)
     # A back side is kept if it emits, if light reaches its probe points directly, or if its
