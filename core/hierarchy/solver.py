@@ -39,9 +39,24 @@ class PushPull:
         self._q_index = (links.rcv[cr][:, None] * N_MOMENTS + col).reshape(-1)
         self._q_weight = links.w[cr].reshape(-1)
         self._sr = np.flatnonzero(self.surf_rcv)
+        self._sr_rcv = rcv[self._sr]
+        self._index = {}
         self.levels = h.by_depth()
-        # The clusters of each level, deepest last (their moments are summed bottom up).
-        self._cluster_levels = [lvl[h.kind[lvl] == CLUSTER] for lvl in self.levels]
+        # The clusters of each level with their two children, deepest last (their moments are
+        # summed bottom up).
+        self._cluster_levels = []
+        for lvl in self.levels:
+            cl = lvl[h.kind[lvl] == CLUSTER]
+            self._cluster_levels.append((cl, h.children[cl, 0], h.children[cl, 1]))
+        # Each level below the root for ``push``: (clusters under a cluster, their parents;
+        # surfaces under a cluster, their parents and normals; surfaces under a surface, their
+        # parents).
+        self._push_levels = []
+        for nodes in self.levels[1:]:
+            pc = h.kind[h.parent[nodes]] == CLUSTER
+            a, b = nodes[pc], nodes[~pc]
+            ac, asf = a[h.kind[a] == CLUSTER], a[h.kind[a] == SURFACE]
+            self._push_levels.append((ac, h.parent[ac], asf, h.parent[asf], h.normal[asf], b, h.parent[b]))
         self._M = None
         self.leaves = h.leaves()
         self.is_leaf = np.zeros(self.N, bool)
@@ -50,6 +65,7 @@ class PushPull:
         # faces it (``tree.evaluate`` with the bins' signs taken from the geometry).
         cs = np.flatnonzero(~self.surf_src)
         self._cs = cs
+        self._cs_src = src[cs]
         wn = -links.w[cs]
         faces = np.einsum("nbd,nd->nb", h.moments[src[cs]].reshape(-1, N_BINS, 3), wn) > 0
         self._cs_dir = (faces[:, :, None] * wn[:, None, :]).reshape(-1, N_MOMENTS)
@@ -74,25 +90,32 @@ class PushPull:
         self.leaf_scale = np.where(F_sum > 0, scale, 1.0)
         return F_sum
 
+    def _indices(self, C):
+        """(rows of H_own (n_sr C,), rows of Q_own (3 n_cr C,)) in the flattened (N C,) and
+        (N 18 C,) arrays that ``gather`` adds into, for C channels (made once per C)."""
+        if C not in self._index:
+            ch = np.arange(C)
+            self._index[C] = ((self._sr_rcv[:, None] * C + ch).reshape(-1),
+                              (self._q_index[:, None] * C + ch).reshape(-1))
+        return self._index[C]
+
     def gather(self, B):
         """(H_own (N, C), Q_own (N, 18, C)): what each node receives directly over its links."""
         L = self.links
-        C = B.shape[1]
-        X = B[L.src].copy()
+        N, C = self.N, B.shape[1]
+        X = B[L.src]
         if self.any_cluster_src:
-            cs = self._cs
             M = self.cluster_moments(B)
-            X[cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, M[L.src[cs]]), 0.0)
+            X[self._cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, M[self._cs_src]), 0.0)
         KX = X * L.k[:, None]
-        H_own = np.zeros((self.N, C))
-        sr, cr = self._sr, self._cr
-        for c in range(C):
-            H_own[:, c] = np.bincount(L.rcv[sr], KX[sr, c], minlength=self.N)
-        Q_own = np.zeros((self.N, N_MOMENTS, C))
-        if cr.size:
-            for c in range(C):
-                Q_own[:, :, c] = np.bincount(self._q_index, self._q_weight * np.repeat(KX[cr, c], 3),
-                                             minlength=self.N * N_MOMENTS).reshape(self.N, N_MOMENTS)
+        # Every channel in one sum: link contributions added per (node, channel) in link order.
+        h_rows, q_rows = self._indices(C)
+        H_own = np.bincount(h_rows, KX[self._sr].reshape(-1), minlength=N * C).reshape(N, C)
+        if self._cr.size:
+            q_w = self._q_weight[:, None] * np.repeat(KX[self._cr], 3, axis=0)
+            Q_own = np.bincount(q_rows, q_w.reshape(-1), minlength=N * N_MOMENTS * C).reshape(N, N_MOMENTS, C)
+        else:
+            Q_own = np.zeros((N, N_MOMENTS, C))
         return H_own, Q_own
 
     def cluster_moments(self, B):
@@ -104,32 +127,29 @@ class PushPull:
         if self._M is None or self._M.shape[2] != C:
             self._M = np.zeros((self.N, N_MOMENTS, C))
         M = self._M
-        r = np.arange(h.n_roots)
-        M[r] = h.moments[r][:, :, None] * B[r][:, None, :]
-        for cl in reversed(self._cluster_levels):
+        nr = h.n_roots
+        M[:nr] = h.moments[:nr][:, :, None] * B[:nr][:, None, :]
+        for cl, c0, c1 in reversed(self._cluster_levels):
             if cl.size:
-                M[cl] = M[h.children[cl, 0]] + M[h.children[cl, 1]]
+                M[cl] = M[c0] + M[c1]
         return M
 
     def push(self, H_own, Q_own):
-        """(N, C) H accumulated down to every surface node (its own links plus its ancestors')."""
-        h = self.h
+        """(N, C) H accumulated down to every surface node (its own links plus its ancestors').
+
+        Q_own is accumulated in place (its rows end as each cluster's form with its ancestors').
+        """
         H = H_own.copy()
-        Q = Q_own.copy()
-        for nodes in self.levels[1:]:
-            p = h.parent[nodes]
-            pc = h.kind[p] == CLUSTER
+        Q = Q_own
+        for ac, p_ac, asf, p_asf, n_asf, b, p_b in self._push_levels:
             # Under a cluster: clusters add its form, surfaces take it at their normal.
-            a = nodes[pc]
-            if a.size:
-                ac = a[h.kind[a] == CLUSTER]
-                Q[ac] += Q[h.parent[ac]]
-                asf = a[h.kind[a] == SURFACE]
-                if asf.size:
-                    H[asf] += evaluate(Q[h.parent[asf]], h.normal[asf])
-            b = nodes[~pc]
+            if ac.size:
+                Q[ac] += Q[p_ac]
+            if asf.size:
+                H[asf] += evaluate(Q[p_asf], n_asf)
+            # Under a surface: its H.
             if b.size:
-                H[b] += H[h.parent[b]]
+                H[b] += H[p_b]
         return H
 
     def pull(self, B_leaf_nodes):
