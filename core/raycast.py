@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -82,6 +83,7 @@ class RayCaster:
         self.ids = np.arange(len(corners)) if ids is None else np.asarray(ids)
         self.threads = max(1, int(threads or os.cpu_count() or 1))
         self.rays_cast = 0
+        self._count_lock = threading.Lock()
         self.empty = len(corners) == 0
         self.transparency = None
         self.layer_hits = 0                 # see-through hits traced (for the cost figures)
@@ -107,6 +109,11 @@ class RayCaster:
             c = corners[see]
             self._see_normal = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
             self._see_normal /= np.maximum(np.linalg.norm(self._see_normal, axis=1, keepdims=True), 1e-300)
+
+    def _count(self, R):
+        """Add R rays to ``rays_cast`` (queries may come from several threads at once)."""
+        with self._count_lock:
+            self.rays_cast += R
 
     def _build(self, soup):
         rtcore_scene, TriangleMesh = _import_embree()
@@ -178,7 +185,7 @@ class RayCaster:
         if self.transparency is None:
             return np.repeat((~self.occluded(origins, dirs, dist, threads))[:, None].astype(np.float64), 3, axis=1)
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0:
             return np.zeros((0, 3))
         o, d = self._to_unit(origins, dirs)
@@ -205,7 +212,7 @@ class RayCaster:
         off their surface; the far limit should stop short of the target surface.
         """
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             return np.zeros(R, bool)
         o, d = self._to_unit(origins, dirs)
@@ -226,7 +233,7 @@ class RayCaster:
         normalisation). Defaults to one thread: callers that want two split the work themselves.
         """
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             return np.zeros(R, bool)
         o = np.ascontiguousarray(((np.asarray(origins) - self.centre) / self.scale).astype(np.float32))
@@ -244,7 +251,7 @@ class RayCaster:
         """Like ``occluded_segments`` for arrays already in the unit space (float32, one thread):
         o = (origin - centre) / scale, d = vector / scale, stop a fraction of d."""
         R = len(o)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             return np.zeros(R, bool)
         if self.transparency is not None:
@@ -261,7 +268,7 @@ class RayCaster:
         u c1 + v c2) and ``backface`` (R,) bool (the ray met the triangle's back side).
         """
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             miss = np.full(R, -1, np.int64), np.full(R, np.inf)
             return miss + ((np.zeros(R), np.zeros(R), np.zeros(R, bool)) if barycentrics else ())

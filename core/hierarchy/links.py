@@ -29,6 +29,7 @@ import numpy as np
 
 from .. import formfactors as ffm
 from .. import mesh as meshm
+from ..raycast import thread_pool
 from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magnitude
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -178,8 +179,8 @@ def _height_above(h, a, b):
 
 
 # Rays per batch of links in ``visibility``: bounds its per-ray temporaries (about 300 bytes a
-# ray) whatever the number of links.
-VIS_BATCH_RAYS = 1 << 20
+# ray, per thread) whatever the number of links.
+VIS_BATCH_RAYS = 1 << 19
 
 
 def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=False):
@@ -194,8 +195,9 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     what its visible part sends, not its mean radiance times its visible area.
     return_unknown : also return (n,) bool, links whose cluster end has no sample facing the
     other (its V says nothing; refinement splits them).
-    Links are cast in batches of whole links of about ``VIS_BATCH_RAYS`` rays, in order (the
-    result does not depend on the batching).
+    Links go in batches of whole links of about ``VIS_BATCH_RAYS`` rays, on the caster's
+    threads (one batch per thread; in order where see-through triangles draw from the caster's
+    random stream): the result does not depend on the batching.
     """
     n = len(r)
     V = np.ones(n)
@@ -206,14 +208,23 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     ends = np.cumsum(rays)
     cuts = np.searchsorted(ends, np.arange(VIS_BATCH_RAYS, int(ends[-1]), VIS_BATCH_RAYS), side="right")
     bounds = np.unique(np.concatenate([[0], cuts, [n]]))
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        V[lo:hi], unknown[lo:hi] = _visibility_batch(h, caster, offset, r[lo:hi], s[lo:hi], rays[lo:hi],
-                                                     src_weight)
+    batches = list(zip(bounds[:-1], bounds[1:]))
+    parallel = caster.threads > 1 and len(batches) > 1 and getattr(caster, "transparency", None) is None
+
+    def batch(b):
+        lo, hi = b
+        return _visibility_batch(h, caster, offset, r[lo:hi], s[lo:hi], rays[lo:hi], src_weight,
+                                 1 if parallel else caster.threads)
+
+    done = thread_pool(caster.threads).map(batch, batches) if parallel else map(batch, batches)
+    for (lo, hi), (V_b, unknown_b) in zip(batches, done):
+        V[lo:hi], unknown[lo:hi] = V_b, unknown_b
     return (V, unknown) if return_unknown else V
 
 
-def _visibility_batch(h, caster, offset, r, s, rays, src_weight):
-    """``visibility`` of one batch of links r <- s (n,) with ``rays`` (n,): (V (n,), unknown (n,))."""
+def _visibility_batch(h, caster, offset, r, s, rays, src_weight, threads):
+    """``visibility`` of one batch of links r <- s (n,) with ``rays`` (n,), its rays cast on
+    ``threads``: (V (n,), unknown (n,))."""
     n = len(r)
     K = K_SAMPLES
     # A cluster's rays start (end) at its samples on sides facing the other end, so that its
@@ -244,7 +255,7 @@ def _visibility_batch(h, caster, offset, r, s, rays, src_weight):
     # Step both ends off their surfaces, towards each other.
     p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
     q = q - offset * np.sign(np.einsum("ij,ij->i", nq, v))[:, None] * nq
-    blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=caster.threads)
+    blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=threads)
     u = v / np.maximum(np.linalg.norm(v, axis=1), 1e-300)[:, None]
     wt = np.maximum(np.einsum("ij,ij->i", npn, u), 0.0) * np.maximum(-np.einsum("ij,ij->i", nq, u), 0.0)
     w_sum = np.bincount(li, wt, minlength=n)

@@ -138,8 +138,8 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
     timings["unwrap"] = time.perf_counter() - t0
     # The texel tests' rays (leaks, corners, intersection lines) pass cut-outs and glass: those
     # triangles let light through, so they neither hide a sample nor close a space off.
-    rays = _Rays(scene, np.flatnonzero(scene.valid & scene.casts_shadows & ~scene.see_through)) \
-        if settings.leak_fix else None
+    rays = _Rays(scene, np.flatnonzero(scene.valid & scene.casts_shadows & ~scene.see_through),
+                 threads=getattr(getattr(solution, "settings", None), "threads", 1)) if settings.leak_fix else None
     timings.update(raster=0.0, leaks=0.0, evaluate=0.0, fill=0.0, seams=0.0)
     stats = dict(samples=0, dropped_inside=0, texels=0, seam_rms_before=[], seam_rms_after=[])
     lightmaps = []

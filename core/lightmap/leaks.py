@@ -13,19 +13,25 @@ from __future__ import annotations
 import numpy as np
 
 from ..mesh import flush_contact
+from ..raycast import thread_pool
 from ..scene import Scene
 from .raster import TexelSamples
 from .settings import LightmapSettings
 
 
+# Rays per chunk of a ``_Rays`` query on its threads.
+_CHUNK = 1 << 15
+
+
 class _Rays:
     """Embree scene of the shadow-casting triangles (or of ``rows``), shifted to its centre for
-    float32 precision."""
+    float32 precision; queries of many rays run in chunks on ``threads`` threads."""
 
-    def __init__(self, scene: Scene, rows=None):
+    def __init__(self, scene: Scene, rows=None, threads=1):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
+        self.threads = max(1, int(threads))
         self.rows = np.flatnonzero(scene.valid & scene.casts_shadows) if rows is None else np.asarray(rows)
         lo, hi = scene.bounds
         self.centre = 0.5 * (lo + hi)
@@ -36,35 +42,54 @@ class _Rays:
             self._scene = rtcore_scene.EmbreeScene()
             soup = np.ascontiguousarray(scene.corners[self.rows] - self.centre, np.float32)
             TriangleMesh(self._scene, soup)
+            # Commit the scene now (Embree does at the first query), from one thread.
+            self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
 
     def closed_objects(self, scene: Scene):
         """A _Rays of only the closed objects among these triangles (``_closed_rows``), or None;
         built once and kept (the bake shares one _Rays across its images)."""
         if not hasattr(self, "_closed"):
             rows = _closed_rows(scene, self.rows)
-            self._closed = _Rays(scene, rows) if rows.size else None
+            self._closed = _Rays(scene, rows, self.threads) if rows.size else None
         return self._closed
+
+    def _map(self, fn, R):
+        """``fn(lo, hi)`` over chunks of R rays, on the thread pool when there are several; in order."""
+        bounds = [(lo, min(R, lo + _CHUNK)) for lo in range(0, R, _CHUNK)]
+        if self.threads == 1 or len(bounds) == 1:
+            return [fn(lo, hi) for lo, hi in bounds]
+        return list(thread_pool(self.threads).map(lambda b: fn(*b), bounds))
 
     def first_hit(self, origins, dirs):
         """(tri (R,) int scene row or -1, t (R,) float) of the first hits."""
         R = len(origins)
         if self._scene is None or R == 0:
             return np.full(R, -1, np.int64), np.full(R, np.inf)
-        out = self._scene.run(np.ascontiguousarray(origins - self.centre, np.float32),
-                              np.ascontiguousarray(dirs, np.float32), output=1)
-        prim = out["primID"].astype(np.int64)
+        o = np.ascontiguousarray(origins - self.centre, np.float32)
+        d = np.ascontiguousarray(dirs, np.float32)
+
+        def run(lo, hi):
+            out = self._scene.run(o[lo:hi], d[lo:hi], output=1)
+            return out["primID"].astype(np.int64), out["tfar"].astype(np.float64)
+
+        parts = self._map(run, R)
+        prim = np.concatenate([p[0] for p in parts])
         tri = np.where(prim >= 0, self.rows[np.maximum(prim, 0)], -1)
-        return tri, np.where(prim >= 0, out["tfar"].astype(np.float64), np.inf)
+        return tri, np.where(prim >= 0, np.concatenate([p[1] for p in parts]), np.inf)
 
     def occluded(self, origins, dirs, dists):
         """(R,) bool: something blocks the ray before ``dists``."""
         R = len(origins)
         if self._scene is None or R == 0:
             return np.zeros(R, bool)
-        res = self._scene.run(np.ascontiguousarray(origins - self.centre, np.float32),
-                              np.ascontiguousarray(dirs, np.float32), query="OCCLUDED",
-                              dists=np.ascontiguousarray(dists, np.float32))
-        return res == 0
+        o = np.ascontiguousarray(origins - self.centre, np.float32)
+        d = np.ascontiguousarray(dirs, np.float32)
+        far = np.ascontiguousarray(np.broadcast_to(dists, (R,)), np.float32)
+
+        def run(lo, hi):
+            return self._scene.run(o[lo:hi], d[lo:hi], query="OCCLUDED", dists=far[lo:hi].copy()) == 0
+
+        return np.concatenate(self._map(run, R))
 
 
 def _frame(n):
