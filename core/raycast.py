@@ -278,6 +278,8 @@ class RayCaster:
             res = self._scene.run(o[lo:hi], d[lo:hi], output=1)
             prim = np.asarray(res["primID"], np.int64)
             t = np.asarray(res["tfar"], np.float64)
+            if not barycentrics:
+                return prim, t
             ng = np.asarray(res["Ng"], np.float64).reshape(-1, 3)
             return prim, t, np.asarray(res["u"], np.float64), np.asarray(res["v"], np.float64), \
                 np.einsum("ij,ij->i", ng, d[lo:hi]) > 0

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..lights import direct_from_lights
-from ..sampling import _cosine_dirs
+from ..sampling import _cosine_dir_chunks
 from . import links as linkm
 from .solution import point_values
 from .solver import PushPull
@@ -99,12 +99,16 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     if n == 0:
         return np.zeros(0, bool)
     k = rays // K_PROBE_POINTS
-    pts = np.repeat(h.samples[nodes][:, :K_PROBE_POINTS], k, axis=1)              # (n, 4 k, 3)
     nrm = h.normal[nodes]
-    # One frame per node, its 4 k directions turned in it (``_cosine_dirs``' repeat).
-    org = (pts + offset * nrm[:, None, :]).reshape(-1, 3)
-    hit, _ = caster_all.intersect(org, _cosine_dirs(nrm, rng, repeat=K_PROBE_POINTS * k))
-    return (hit >= 0).reshape(n, -1).all(axis=1)
+    out = np.empty(n, bool)
+    # One frame per node, its 4 k directions turned in it (``_cosine_dirs``' repeat), cast a
+    # chunk of nodes at a time (about 1 M rays: bounded temporaries).
+    for lo, hi, dirs in _cosine_dir_chunks(nrm, rng, repeat=K_PROBE_POINTS * k):
+        pts = np.repeat(h.samples[nodes[lo:hi]][:, :K_PROBE_POINTS], k, axis=1)      # (m, 4 k, 3)
+        org = (pts + offset * nrm[lo:hi, None, :]).reshape(-1, 3)
+        hit, _ = caster_all.intersect(org, dirs)
+        out[lo:hi] = (hit >= 0).reshape(hi - lo, -1).all(axis=1)
+    return out
 
 
 def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):

@@ -118,9 +118,15 @@ def _expand_self(h, nodes):
     return a[ok], b[ok]
 
 
+# Links per chunk of ``estimate_links``: bounds its per-link temporaries (about 1.5 kB a link:
+# the nodes' (n, 18) moments, their (n, 3, 3) corners) whatever the number of links.
+ESTIMATE_CHUNK = 1 << 17
+
+
 def estimate_links(h, r, s, M_lum, B_max=None):
     """Geometry and the oracle's power estimate of links r <- s: (w (n, 3), dist (n,), err (n,),
     behind (n,) bool: the pair cannot exchange light, est (n,): err before the inflation).
+    Links go in chunks of ``ESTIMATE_CHUNK`` (each link's estimate is its own).
 
     err is the power / pi the link would carry, I_s(-w) P_r(w) / (pi d^2): the B x F x A of
     Hanrahan et al. (with B_max (N,), the source's intensity taken at its brightest side's
@@ -130,6 +136,19 @@ def estimate_links(h, r, s, M_lum, B_max=None):
     longer bounds what their nearest parts exchange (infinite once the bounding spheres meet,
     but never more than the source sends or the receiver could take at the source's radiance).
     """
+    n = len(r)
+    if n <= ESTIMATE_CHUNK:
+        return _estimate_chunk(h, r, s, M_lum, B_max)
+    w, dist, err, behind, est = np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n, bool), np.empty(n)
+    for lo in range(0, n, ESTIMATE_CHUNK):
+        hi = min(n, lo + ESTIMATE_CHUNK)
+        w[lo:hi], dist[lo:hi], err[lo:hi], behind[lo:hi], est[lo:hi] = \
+            _estimate_chunk(h, r[lo:hi], s[lo:hi], M_lum, B_max)
+    return w, dist, err, behind, est
+
+
+def _estimate_chunk(h, r, s, M_lum, B_max):
+    """``estimate_links`` of one chunk of links r <- s (n,): (w, dist, err, behind, est)."""
     d = h.centre[s] - h.centre[r]
     dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
     w = d / dist[:, None]

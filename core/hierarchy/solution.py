@@ -102,15 +102,40 @@ def point_values(scene, h, leaves, values):
     pos[leaves] = np.arange(len(leaves))
 
     def at(roots, uv):
-        leaf, w = locate_leaf(h, roots, uv[:, 0], uv[:, 1])
-        return np.einsum("nk,nkc->nc", w, cv[pos[leaf]])
+        # Chunks of points, each located and interpolated alone (bounded temporaries).
+        out = np.empty((len(roots), cv.shape[2]))
+        for lo in range(0, len(roots), LOCATE_CHUNK):
+            hi = min(len(roots), lo + LOCATE_CHUNK)
+            leaf, w = locate_leaf(h, roots[lo:hi], uv[lo:hi, 0], uv[lo:hi, 1])
+            out[lo:hi] = np.einsum("nk,nkc->nc", w, cv[pos[leaf]])
+        return out
     return at
+
+
+# Points per chunk of ``locate_leaf``: bounds its temporaries (about 400 bytes a point) whatever
+# the number of points (every node's samples at once: 3.2 M points on the 8 x 8 office).
+LOCATE_CHUNK = 1 << 18
 
 
 def locate_leaf(h, node, u, v):
     """Leaf (n,) under barycentrics (u, v) (n,) of each root side ``node`` (n,), and the point's
-    barycentric weights (n, 3) in that leaf's corners."""
-    node = np.asarray(node, np.int64).copy()
+    barycentric weights (n, 3) in that leaf's corners; in chunks of ``LOCATE_CHUNK`` points (each
+    point's answer is its own)."""
+    node = np.asarray(node, np.int64)
+    u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
+    n = len(node)
+    if n <= LOCATE_CHUNK:
+        return _locate_chunk(h, node, u, v)
+    leaf, w = np.empty(n, np.int64), np.empty((n, 3))
+    for lo in range(0, n, LOCATE_CHUNK):
+        hi = min(n, lo + LOCATE_CHUNK)
+        leaf[lo:hi], w[lo:hi] = _locate_chunk(h, node[lo:hi], u[lo:hi], v[lo:hi])
+    return leaf, w
+
+
+def _locate_chunk(h, node, u, v):
+    """``locate_leaf`` of one chunk of points: (leaf (n,), weights (n, 3))."""
+    node = node.copy()
     p = np.stack([u, v], axis=1)
     for _ in range(64):
         ch = h.children[node, 0]
