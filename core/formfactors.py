@@ -183,20 +183,22 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
         return out
     n, K = rows.size, K_all[rows]
     # Stratified picks from each row's cumulative distribution, all rows in one sorted array.
-    cum = np.cumsum(s[rows], axis=1) / total[rows, None] + np.arange(n)[:, None]
-    last = C - 1 - np.argmax(s[rows][:, ::-1] > 0, axis=1)                                    # (n,)
+    s_rows = np.take(s, rows, axis=0)
+    cum = np.cumsum(s_rows, axis=1) / total[rows, None] + np.arange(n)[:, None]
+    last = C - 1 - np.argmax(s_rows[:, ::-1] > 0, axis=1)                                     # (n,)
     row = np.repeat(np.arange(n), K)                                                           # (m,) rays
     k = np.arange(row.size) - np.repeat(np.cumsum(K) - K, K)
     u = (k + rng.random(n)[row]) / K[row] + row
     col = np.searchsorted(cum.reshape(-1), u) - row * C
     pick = np.minimum(np.maximum(col, 0), last[row])
     # A uniform point on each picked triangle, as a segment from the lifted origin to it.
-    V = src_vertices[pick]                                                                     # (m, 3, 3)
+    # (Rows are gathered with np.take: the same values as indexing, several times faster.)
+    V = np.take(src_vertices, pick, axis=0)                                                    # (m, 3, 3)
     lam = _inset_fraction(src_vertices, 4.0 * offset)[pick, None]
     uv = (1.0 - lam) * square_to_triangle(rng.random((row.size, 2))) + lam / 3.0
     inv = 1.0 / caster.scale
     off_u = offset * inv
-    xr, nr = x[rows][row], nx[rows][row]
+    xr, nr = np.take(x, rows[row], axis=0), np.take(nx, rows[row], axis=0)
     target = V[:, 0] + uv[:, 0:1] * (V[:, 1] - V[:, 0]) + uv[:, 1:2] * (V[:, 2] - V[:, 0])
     vec = (target - xr) * inv - off_u * nr
     above = _dot(vec, nr) > -off_u
@@ -205,7 +207,7 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     org = (xr - caster.centre) * inv + off_u * nr
     occ = caster.occluded_unit(org.astype(np.float32), vec.astype(np.float32), stop.astype(np.float32))
     # Each ray carries its source's colour (E / sum(E)); the row's light times the visible mean.
-    Ec = E[pick]
+    Ec = np.take(E, pick, axis=0)
     w = (Ec / np.maximum(Ec.sum(axis=1, keepdims=True), 1e-300)) * (above & ~occ)[:, None]
     n_above = np.bincount(row, above, minlength=n)
     lit = np.stack([np.bincount(row, w[:, c], minlength=n) for c in range(3)], axis=1)

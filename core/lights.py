@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import InputError
 from .raycast import thread_pool
-from .sampling import _blocks, _cosine_block, _disk_jitter, _stratified_cosine_block, _turned_block, fixed_frames
+from .sampling import _blocks, _cosine_block, _disk_jitter, _stratified_cosine_block, _turned_block, fixed_frames, norm3
 
 
 def _vec3(name, value):
@@ -275,18 +275,19 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
         # Shadows: the fraction of rays to points on the light's disk (or the sun's cone) that pass.
         n_rays = samples if soft else 1
         rep = np.repeat(lit, n_rays)
+        org_rep = np.take(org, rep, axis=0)          # (np.take: as indexing, several times faster)
         if isinstance(light, SunLight):
-            dirs = to_light[rep]
+            dirs = np.take(to_light, rep, axis=0)
             if soft:
                 dirs = dirs + _disk_jitter(to_light[lit], np.tan(0.5 * light.angle), len(rep), rng, n_rays)
             dist = np.full(len(rep), far)
         else:
             target = light.position + (_disk_jitter(to_light[lit], light.radius, len(rep), rng, n_rays) if soft else 0.0)
-            dirs = target - org[rep]
-            dist = np.linalg.norm(dirs, axis=1) - offset
+            dirs = target - org_rep
+            dist = norm3(dirs) - offset
         if getattr(caster, "transparency", None) is not None:
             # Cut-outs and glass on the way: each ray keeps a colour (no noise from drawing).
-            thr = caster.transmittance(org[rep], dirs, dist).reshape(len(lit), n_rays, 3)
+            thr = caster.transmittance(org_rep, dirs, dist).reshape(len(lit), n_rays, 3)
             if soft and not isinstance(light, SunLight) and light.soft_falloff:
                 to_pt = target - x[rep]
                 t2 = np.maximum(np.einsum("ij,ij->i", to_pt, to_pt), 1e-300)
@@ -301,7 +302,7 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             full[lit] = vis3
             H += value * full
             continue
-        occ = caster.occluded(org[rep], dirs, dist).reshape(len(lit), n_rays)
+        occ = caster.occluded(org_rep, dirs, dist).reshape(len(lit), n_rays)
         vis = np.ones(N)
         if soft and not isinstance(light, SunLight) and light.soft_falloff:
             # Each point of the disk carries cos_receiver x cos_disk / t^2 of its light.

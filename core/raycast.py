@@ -29,6 +29,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from .sampling import norm3
+
 # Rays per thread chunk: large enough to amortise the call, small enough to balance two cores.
 _CHUNK = 1 << 17
 
@@ -195,7 +197,7 @@ class RayCaster:
     def _to_unit(self, origins, dirs):
         o = ((np.asarray(origins, np.float64) - self.centre) / self.scale).astype(np.float32)
         d = np.asarray(dirs, np.float64)
-        d = (d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)).astype(np.float32)
+        d = (d / np.maximum(norm3(d), 1e-300)[:, None]).astype(np.float32)
         return np.ascontiguousarray(o), np.ascontiguousarray(d)
 
     def _map(self, fn, R, threads=None):

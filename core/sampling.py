@@ -15,6 +15,18 @@ import numpy as np
 
 
 # ---------------------------------------------------------------------------------------------
+# Array helpers
+# ---------------------------------------------------------------------------------------------
+
+def norm3(v: np.ndarray) -> np.ndarray:
+    """(...,) Euclidean lengths of vectors v (..., 3): bit for bit ``np.linalg.norm(v, axis=-1)``
+    (the same sum (x^2 + y^2) + z^2), several times faster on short rows (no (..., 3) squares
+    reduced along a length-3 axis)."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return np.sqrt(x * x + y * y + z * z)
+
+
+# ---------------------------------------------------------------------------------------------
 # Points in the unit square and on triangles
 # ---------------------------------------------------------------------------------------------
 
@@ -75,10 +87,10 @@ def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
 
 def fixed_frames(normals):
     """(N, 3, 3) orthonormal frames with z = unit ``normals`` (N, 3), tangent from a fixed axis."""
-    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    n = normals / norm3(normals)[:, None]
     helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
     t = np.cross(n, helper)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    t /= norm3(t)[:, None]
     return np.stack([t, np.cross(n, t), n], axis=1)
 
 

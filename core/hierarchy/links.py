@@ -30,6 +30,7 @@ import numpy as np
 from .. import formfactors as ffm
 from .. import mesh as meshm
 from ..raycast import thread_pool
+from ..sampling import norm3
 from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magnitude
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -148,9 +149,10 @@ def estimate_links(h, r, s, M_lum, B_max=None):
 
 
 def _estimate_chunk(h, r, s, M_lum, B_max):
-    """``estimate_links`` of one chunk of links r <- s (n,): (w, dist, err, behind, est)."""
-    d = h.centre[s] - h.centre[r]
-    dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    """``estimate_links`` of one chunk of links r <- s (n,): (w, dist, err, behind, est).
+    (Rows of the node arrays are gathered with np.take: the same values as indexing, faster.)"""
+    d = np.take(h.centre, s, axis=0) - np.take(h.centre, r, axis=0)
+    dist = np.maximum(norm3(d), 1e-9)
     w = d / dist[:, None]
     rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
     # A one-sided surface sees nothing wholly behind (or in) its plane.
@@ -163,15 +165,16 @@ def _estimate_chunk(h, r, s, M_lum, B_max):
         i = np.flatnonzero(ss)
         top = _height_above(h, s[i], r[i])
         behind[i] |= top <= 1e-9 * (h.radius[r[i]] + h.radius[s[i]])
-    P_r = np.maximum(evaluate(h.moments[r], w), 0.0)
-    P_r = np.where(rs, h.area[r] * np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), P_r)
-    I_s = np.maximum(evaluate(M_lum[s], -w), 0.0)
+    P_r = np.maximum(evaluate(np.take(h.moments, r, axis=0), w), 0.0)
+    P_r = np.where(rs, h.area[r] * np.maximum(np.einsum("ij,ij->i", np.take(h.normal, r, axis=0), w), 0.0), P_r)
+    M_s = np.take(M_lum, s, axis=0)
+    I_s = np.maximum(evaluate(M_s, -w), 0.0)
     if B_max is not None:
-        P_s = np.maximum(evaluate(h.moments[s], -w), 0.0)
+        P_s = np.maximum(evaluate(np.take(h.moments, s, axis=0), -w), 0.0)
         I_s = np.maximum(I_s, B_max[s] * P_s)
     gap = dist - h.radius[r] - h.radius[s]
     # Close pairs: bound with the whole intensity and area (any orientation) over the gap.
-    I_all = magnitude(M_lum[s])
+    I_all = magnitude(M_s)
     close = gap < dist
     est = I_s * P_r / (np.pi * dist ** 2)
     err = est
@@ -188,12 +191,12 @@ def _estimate_chunk(h, r, s, M_lum, B_max):
 def _height_above(h, a, b):
     """(n,) the greatest height of node b above surface a's plane (b's corners if a surface,
     else its bounding sphere)."""
-    n, c = h.normal[a], h.centre[a]
-    top = np.einsum("ij,ij->i", n, h.centre[b] - c) + h.radius[b]
+    n, c = np.take(h.normal, a, axis=0), np.take(h.centre, a, axis=0)
+    top = np.einsum("ij,ij->i", n, np.take(h.centre, b, axis=0) - c) + h.radius[b]
     sb = h.kind[b] == SURFACE
     if sb.any():
         j = np.flatnonzero(sb)
-        top[j] = np.einsum("ikd,id->ik", h.vertices[b[j]] - c[j][:, None, :], n[j]).max(axis=1)
+        top[j] = np.einsum("ikd,id->ik", np.take(h.vertices, b[j], axis=0) - c[j][:, None, :], n[j]).max(axis=1)
     return top
 
 
@@ -248,7 +251,7 @@ def _visibility_batch(h, caster, offset, r, s, rays, src_weight, threads):
     K = K_SAMPLES
     # A cluster's rays start (end) at its samples on sides facing the other end, so that its
     # back never decides; a cluster with no such sample among its K leaves V unknown.
-    d = h.centre[s] - h.centre[r]
+    d = np.take(h.centre, s, axis=0) - np.take(h.centre, r, axis=0)
     fr = _facing(h, r, d)
     fs = _facing(h, s, -d)
     unknown = ~fr.any(axis=1) | ~fs.any(axis=1)
@@ -264,18 +267,19 @@ def _visibility_batch(h, caster, offset, r, s, rays, src_weight, threads):
     c_r, c_s = cr[li, 0], cs[li, 0]
     i_rank = (rot + t) % c_r
     j_rank = (rot // K + 3 * t + t // c_r) % c_s
-    # Rows of the flattened (N K, 3) sample arrays.
-    ip = r[li] * K + order_r[li, i_rank]
-    jq = s[li] * K + order_s[li, j_rank]
+    # Rows of the flattened (N K, 3) sample arrays (gathered with np.take: the same values as
+    # indexing, several times faster).
+    ip = r[li] * K + order_r.reshape(-1)[li * K + i_rank]
+    jq = s[li] * K + order_s.reshape(-1)[li * K + j_rank]
     pts, nrms = h.samples.reshape(-1, 3), h.sample_normal.reshape(-1, 3)
-    p, q = pts[ip], pts[jq]
-    npn, nq = nrms[ip], nrms[jq]
+    p, q = np.take(pts, ip, axis=0), np.take(pts, jq, axis=0)
+    npn, nq = np.take(nrms, ip, axis=0), np.take(nrms, jq, axis=0)
     v = q - p
     # Step both ends off their surfaces, towards each other.
     p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
     q = q - offset * np.sign(np.einsum("ij,ij->i", nq, v))[:, None] * nq
     blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=threads)
-    u = v / np.maximum(np.linalg.norm(v, axis=1), 1e-300)[:, None]
+    u = v / np.maximum(norm3(v), 1e-300)[:, None]
     wt = np.maximum(np.einsum("ij,ij->i", npn, u), 0.0) * np.maximum(-np.einsum("ij,ij->i", nq, u), 0.0)
     w_sum = np.bincount(li, wt, minlength=n)
     lit = ~blocked if src_weight is None else ~blocked * src_weight.reshape(-1)[jq]
@@ -296,7 +300,7 @@ def _facing(h, nodes, d):
     f = np.ones((len(nodes), K_SAMPLES), bool)
     cl = np.flatnonzero(h.kind[nodes] != SURFACE)
     if cl.size:
-        f[cl] = np.einsum("nkd,nd->nk", h.sample_normal[nodes[cl]], d[cl]) > 0
+        f[cl] = np.einsum("nkd,nd->nk", np.take(h.sample_normal, nodes[cl], axis=0), d[cl]) > 0
     return f
 
 
@@ -330,8 +334,8 @@ def kernel(h, r, s, w, dist, V, near):
     V / (pi d^2). The source term is B_s for a surface source and I_s(-w) for a cluster.
     """
     rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
-    cos_r = np.where(rs, np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), 1.0)
-    cos_s = np.where(ss, np.maximum(np.einsum("ij,ij->i", h.normal[s], -w), 0.0), 1.0)
+    cos_r = np.where(rs, np.maximum(np.einsum("ij,ij->i", np.take(h.normal, r, axis=0), w), 0.0), 1.0)
+    cos_s = np.where(ss, np.maximum(np.einsum("ij,ij->i", np.take(h.normal, s, axis=0), -w), 0.0), 1.0)
     A_s = np.where(ss, h.area[s], 1.0)
     d2 = dist ** 2
     k = V * cos_r * cos_s * A_s / (np.pi * d2)
@@ -340,7 +344,7 @@ def kernel(h, r, s, w, dist, V, near):
     k = np.where(both, disk, k)
     # No link gives its receiver more than the source's radiance (F <= 1): a cluster pair
     # accepted close, for the little it carries, has a 1 / d^2 that would otherwise run away.
-    P_s = np.where(ss, 1.0, np.maximum(evaluate(h.moments[s], -w), 1e-300))
+    P_s = np.where(ss, 1.0, np.maximum(evaluate(np.take(h.moments, s, axis=0), -w), 1e-300))
     k = np.minimum(k, 1.0 / P_s)
     # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
     exact = np.flatnonzero(both & (near | close_pair(h, r, s, dist)))

@@ -103,16 +103,17 @@ class PushPull:
         """(H_own (N, C), Q_own (N, 18, C)): what each node receives directly over its links."""
         L = self.links
         N, C = self.N, B.shape[1]
-        X = B[L.src]
+        # (Rows are gathered with np.take: the same values as indexing, several times faster.)
+        X = np.take(B, L.src, axis=0)
         if self.any_cluster_src:
             M = self.cluster_moments(B)
-            X[self._cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, M[self._cs_src]), 0.0)
+            X[self._cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, np.take(M, self._cs_src, axis=0)), 0.0)
         KX = X * L.k[:, None]
         # Every channel in one sum: link contributions added per (node, channel) in link order.
         h_rows, q_rows = self._indices(C)
-        H_own = np.bincount(h_rows, KX[self._sr].reshape(-1), minlength=N * C).reshape(N, C)
+        H_own = np.bincount(h_rows, np.take(KX, self._sr, axis=0).reshape(-1), minlength=N * C).reshape(N, C)
         if self._cr.size:
-            q_w = self._q_weight[:, None] * np.repeat(KX[self._cr], 3, axis=0)
+            q_w = self._q_weight[:, None] * np.repeat(np.take(KX, self._cr, axis=0), 3, axis=0)
             Q_own = np.bincount(q_rows, q_w.reshape(-1), minlength=N * N_MOMENTS * C).reshape(N, N_MOMENTS, C)
         else:
             Q_own = np.zeros((N, N_MOMENTS, C))
@@ -131,7 +132,7 @@ class PushPull:
         M[:nr] = h.moments[:nr][:, :, None] * B[:nr][:, None, :]
         for cl, c0, c1 in reversed(self._cluster_levels):
             if cl.size:
-                M[cl] = M[c0] + M[c1]
+                M[cl] = np.take(M, c0, axis=0) + np.take(M, c1, axis=0)
         return M
 
     def push(self, H_own, Q_own):
@@ -144,12 +145,12 @@ class PushPull:
         for ac, p_ac, asf, p_asf, n_asf, b, p_b in self._push_levels:
             # Under a cluster: clusters add its form, surfaces take it at their normal.
             if ac.size:
-                Q[ac] += Q[p_ac]
+                Q[ac] += np.take(Q, p_ac, axis=0)
             if asf.size:
-                H[asf] += evaluate(Q[p_asf], n_asf)
+                H[asf] += evaluate(np.take(Q, p_asf, axis=0), n_asf)
             # Under a surface: its H.
             if b.size:
-                H[b] += H[p_b]
+                H[b] += np.take(H, p_b, axis=0)
         return H
 
     def pull(self, B_leaf_nodes):
@@ -164,7 +165,7 @@ class PushPull:
                 continue
             ch = h.children[inner]
             a = h.area[ch]
-            B[inner] = np.einsum("nk,nkc->nc", a, B[ch]) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
+            B[inner] = np.einsum("nk,nkc->nc", a, np.take(B, ch, axis=0)) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
         return B
 
     def solve(self, H_lights_leaf, tolerance=1e-3, max_sweeps=200, B0=None, progress=None):

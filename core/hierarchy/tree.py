@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import mesh as meshm
-from ..sampling import square_to_triangle, stratified_pattern
+from ..sampling import norm3, square_to_triangle, stratified_pattern
 
 CLUSTER, SURFACE = 0, 1
 K_SAMPLES = 8          # stored sample points per node (visibility rays pick among them)
@@ -70,7 +70,7 @@ def magnitude(m: np.ndarray) -> np.ndarray:
     """(N[, C]) sum over bins of |m_b|: the projected area (or intensity) bound in any direction."""
     if m.ndim == 3:
         return np.linalg.norm(m.reshape(len(m), N_BINS, 3, m.shape[2]), axis=2).sum(axis=1)
-    return np.linalg.norm(m.reshape(len(m), N_BINS, 3), axis=2).sum(axis=1)
+    return norm3(m.reshape(len(m), N_BINS, 3)).sum(axis=1)
 
 
 class Hierarchy:

@@ -146,15 +146,16 @@ def _buried(scene: Scene, closed: _Rays, origin, dirs, max_hits=64):
     live = np.arange(R)
     o = origin.copy()
     for _step in range(max_hits):
-        tri, t = closed.first_hit(o[live], dirs[live])
-        hit = tri >= 0
-        if not hit.any():
+        tri, t = closed.first_hit(np.take(o, live, axis=0), np.take(dirs, live, axis=0))
+        hit = np.flatnonzero(tri >= 0)
+        if hit.size == 0:
             break
         live, tri, t = live[hit], tri[hit], t[hit]
         rec_ray.append(live)
         rec_obj.append(scene.object_id[tri])
-        rec_back.append(np.einsum("rd,rd->r", dirs[live], scene.normals[tri]) > 0)
-        o[live] = o[live] + (t + closed.eps)[:, None] * dirs[live]
+        d_live = np.take(dirs, live, axis=0)
+        rec_back.append(np.einsum("rd,rd->r", d_live, np.take(scene.normals, tri, axis=0)) > 0)
+        o[live] = np.take(o, live, axis=0) + (t + closed.eps)[:, None] * d_live
     if not rec_ray:
         return out
     ray, obj, back = np.concatenate(rec_ray), np.concatenate(rec_obj), np.concatenate(rec_back)
@@ -212,13 +213,16 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         u1 = (ii[k] + jitter[k, 0, rows]) / g
         u2 = (jj[k] + jitter[k, 1, rows]) / int(np.ceil(K / g))
         r, phi = np.sqrt(u1), 2 * np.pi * u2
-        d = (r * np.cos(phi))[:, None] * t[rows] + (r * np.sin(phi))[:, None] * b[rows] \
-            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * n[rows]
-        tri, _ = rays.first_hit(origin[rows], d)
-        hit = tri >= 0
+        # (Rows are gathered with np.take: the same values as indexing, several times faster.)
+        d = (r * np.cos(phi))[:, None] * np.take(t, rows, axis=0) + (r * np.sin(phi))[:, None] * np.take(b, rows, axis=0) \
+            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * np.take(n, rows, axis=0)
+        o = np.take(origin, rows, axis=0)
+        tri, _ = rays.first_hit(o, d)
+        hit = np.flatnonzero(tri >= 0)
         is_back = np.zeros(len(rows), bool)
-        is_back[hit] = (np.einsum("sd,sd->s", d[hit], rays.normals[tri[hit]]) > 0) & ~emissive[tri[hit]]
-        buried = _buried(scene, closed, origin[rows], d) if closed is not None else np.zeros(len(rows), bool)
+        is_back[hit] = (np.einsum("sd,sd->s", np.take(d, hit, axis=0), np.take(rays.normals, tri[hit], axis=0)) > 0) \
+            & ~emissive[tri[hit]]
+        buried = _buried(scene, closed, o, d) if closed is not None else np.zeros(len(rows), bool)
         return is_back, buried
 
     def count(rows, ks):

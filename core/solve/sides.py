@@ -7,7 +7,7 @@ import numpy as np
 
 from .. import mesh as meshm
 from ..lights import SunLight
-from ..sampling import _cosine_dirs, stratified_uv
+from ..sampling import _cosine_dirs, norm3, stratified_uv
 
 
 def _emits(scene):
@@ -29,13 +29,13 @@ def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
         w = scene.areas[em] * scene.emission[em].sum(axis=1)
         pick = em[rng.choice(em.size, size=(N, n_samples), p=w / w.sum())].reshape(-1)
         uv = stratified_uv(1, len(pick), rng)
-        y = meshm.bary_to_points(scene.corners[pick], uv)[:, 0]
+        y = meshm.bary_to_points(np.take(scene.corners, pick, axis=0), uv)[:, 0]
         xr = np.repeat(x, n_samples, axis=0)
         d = y - xr
-        facing_src = -np.einsum("ij,ij->i", d, scene.normals[pick])
+        facing_src = -np.einsum("ij,ij->i", d, np.take(scene.normals, pick, axis=0))
         faces = (facing_src > 0) | scene.two_sided[pick]
         faces &= np.einsum("ij,ij->i", d, np.repeat(nx, n_samples, axis=0)) > 0
-        dist = np.linalg.norm(d, axis=1)
+        dist = norm3(d)
         free = ~caster.occluded(xr, d, dist - 2 * offset)
         lit |= (faces & free).reshape(N, n_samples).any(axis=1)
     far = 4.0 * scene.diagonal
@@ -45,7 +45,7 @@ def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
             dist = np.full(N, far)
         else:
             d = light.position - x
-            dist = np.linalg.norm(d, axis=1) - offset
+            dist = norm3(d) - offset
         faces = np.einsum("ij,ij->i", d, nx) > 0
         lit |= faces & ~caster.occluded(x, d, dist)
     if scene.sky is not None and scene.sky.radiance.max() > 0:
@@ -67,7 +67,7 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     sign = np.where(side_ids % 2 == 0, 1.0, -1.0)
     reps = np.repeat(np.arange(len(side_ids)), n_probe)
     uv = stratified_uv(n_probe, len(side_ids), rng).reshape(-1, 2)
-    pts = meshm.bary_to_points(scene.corners[tri[reps]], uv[:, None, :])[:, 0]
+    pts = meshm.bary_to_points(np.take(scene.corners, tri[reps], axis=0), uv[:, None, :])[:, 0]
     nrm_side = scene.normals[tri] * sign[:, None]
     nrm = nrm_side[reps]
     dirs = _cosine_dirs(nrm_side, rng, repeat=n_probe)
