@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import InputError
 from .raycast import thread_pool
-from .sampling import _blocks, _cosine_block, _disk_jitter, _stratified_cosine_block, _turned_block, fixed_frames, norm3
+from .sampling import _blocks, _cosine_turned_block, _disk_jitter, _stratified_cosine_block, fixed_frames, norm3
 
 
 def _vec3(name, value):
@@ -336,8 +336,7 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
             if stratified_sky:
                 dirs = _stratified_cosine_block(frames, xi, lo, hi, sky_samples)
             else:
-                s, t, bt, n = _turned_block(frames, phi, lo, hi, sky_samples)
-                dirs = _cosine_block(t, bt, n, a[s], b[s])
+                dirs = _cosine_turned_block(frames, phi, a, b, lo, hi, sky_samples)
             o = np.repeat(org[lo:hi], sky_samples, axis=0)
             dist = np.full(len(o), far)
             if see_through:

@@ -65,12 +65,18 @@ def map_cells(parent: np.ndarray, local: np.ndarray) -> np.ndarray:
 
 
 def bary_to_points(corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Points (N, ..., 3) from triangle corners (N, 3, 3) and barycentrics uv (N, ..., 2)."""
-    shape = (corners.shape[0],) + (1,) * (uv.ndim - 2) + (3,)
-    c0 = corners[:, 0].reshape(shape)
-    e1 = (corners[:, 1] - corners[:, 0]).reshape(shape)
-    e2 = (corners[:, 2] - corners[:, 0]).reshape(shape)
-    return c0 + uv[..., 0:1] * e1 + uv[..., 1:2] * e2
+    """Points (N, ..., 3) from triangle corners (N, 3, 3) and barycentrics uv (N, ..., 2):
+    c0 + u (c1 - c0) + v (c2 - c0), one coordinate at a time (numpy's loops then run along the
+    points, not over three coordinates: several times faster, the same values bit for bit)."""
+    shape = (corners.shape[0],) + (1,) * (uv.ndim - 2)
+    u, v = uv[..., 0], uv[..., 1]
+    out = np.empty(np.broadcast_shapes(shape, u.shape) + (3,))
+    for c in range(3):
+        c0 = corners[:, 0, c]
+        e1 = (corners[:, 1, c] - c0).reshape(shape)
+        e2 = (corners[:, 2, c] - c0).reshape(shape)
+        out[..., c] = c0.reshape(shape) + u * e1 + v * e2
+    return out
 
 
 def inset_bary(corners: np.ndarray, bary: np.ndarray, dist) -> np.ndarray:

@@ -153,8 +153,9 @@ def _cosine_dirs(normals, rng, repeat=1):
     phi = rng.random(M) * 2 * np.pi
     a, b = rng.random(M), rng.random(M)
     out = np.empty((M, 3))
-    for s, t, bt, n in _turned_frames(normals, phi, repeat):
-        out[s] = _cosine_block(t, bt, n, a[s], b[s])
+    f = fixed_frames(normals)
+    for lo, hi in _blocks(len(f), repeat):
+        out[lo * repeat:hi * repeat] = _cosine_turned_block(f, phi, a, b, lo, hi, repeat)
     return out
 
 
@@ -177,8 +178,7 @@ def _cosine_dir_chunks(normals, rng, repeat=1, rays=1 << 20):
         out = np.empty(((hi - lo) * repeat, 3))
         # The chunk's rays block by block, as ``_turned_frames`` makes them.
         for b_lo, b_hi in _blocks(hi - lo, repeat):
-            s, t, bt, n = _turned_block(f, phi, lo + b_lo, lo + b_hi, repeat)
-            out[b_lo * repeat:b_hi * repeat] = _cosine_block(t, bt, n, a[s], b[s])
+            out[b_lo * repeat:b_hi * repeat] = _cosine_turned_block(f, phi, a, b, lo + b_lo, lo + b_hi, repeat)
         yield lo, hi, out
 
 
@@ -186,11 +186,38 @@ def _cosine_block(t, bt, n, a, b):
     """(k x repeat, 3) the directions of ``_cosine_dirs`` from one block of ``_turned_frames``
     (t, bt (k, repeat, 3), n (k, 1, 3)) and its random numbers a, b (k x repeat,)."""
     k, repeat = t.shape[:2]
-    a, b = a.reshape(k, repeat, 1), b.reshape(k, repeat, 1)
+    a, b = a.reshape(k, repeat), b.reshape(k, repeat)
     sa, ang = np.sqrt(a), 2 * np.pi * b
-    d = (sa * np.cos(ang)) * t
-    d += (sa * np.sin(ang)) * bt
-    d += np.sqrt(np.maximum(1 - a, 0)) * n
+    wt, wb, wn = sa * np.cos(ang), sa * np.sin(ang), np.sqrt(np.maximum(1 - a, 0))
+    # One coordinate at a time: (k, repeat) loops along the rays, not over three coordinates.
+    d = np.empty((k, repeat, 3))
+    for c in range(3):
+        dc = wt * t[..., c]
+        dc += wb * bt[..., c]
+        dc += wn * n[..., c]
+        d[..., c] = dc
+    return d.reshape(-1, 3)
+
+
+def _cosine_turned_block(f, phi, a, b, lo, hi, repeat):
+    """(k x repeat, 3) ``_cosine_block`` of ``_turned_block(f, phi, lo, hi, repeat)`` with the
+    block's random numbers a, b (N x repeat,) in one pass, one coordinate at a time, without
+    the (k, repeat, 3) turned tangents: the same arithmetic, bit for bit."""
+    k = hi - lo
+    rays = slice(lo * repeat, hi * repeat)
+    p = phi[rays].reshape(k, repeat)
+    cs, sn = np.cos(p), np.sin(p)
+    a, b = a[rays].reshape(k, repeat), b[rays].reshape(k, repeat)
+    sa, ang = np.sqrt(a), 2 * np.pi * b
+    wt, wb, wn = sa * np.cos(ang), sa * np.sin(ang), np.sqrt(np.maximum(1 - a, 0))
+    d = np.empty((k, repeat, 3))
+    for c in range(3):
+        # The turned tangents' coordinate c, then the direction's.
+        tc, bc = f[lo:hi, 0, c:c + 1], f[lo:hi, 1, c:c + 1]
+        dc = wt * (cs * tc + sn * bc)
+        dc += wb * (-sn * tc + cs * bc)
+        dc += wn * f[lo:hi, 2, c:c + 1]
+        d[..., c] = dc
     return d.reshape(-1, 3)
 
 
@@ -224,6 +251,9 @@ def _stratified_cosine_block(frames, xi, lo, hi, S):
     u1 = (p[None, :, 0] + xi[lo:hi, 0:1]) % 1.0                           # (k, S)
     r = np.sqrt(u1)
     f = frames[lo:hi]
-    d = ((r * (ca * ct - sa * st))[..., None] * f[:, None, 0] + (r * (sa * ct + ca * st))[..., None] * f[:, None, 1]
-         + np.sqrt(1.0 - u1)[..., None] * f[:, None, 2])
+    wt, wb, wn = r * (ca * ct - sa * st), r * (sa * ct + ca * st), np.sqrt(1.0 - u1)       # (k, S)
+    # One coordinate at a time: (k, S) loops along the rays, not over three coordinates.
+    d = np.empty((hi - lo, S, 3))
+    for c in range(3):
+        d[..., c] = wt * f[:, 0, c:c + 1] + wb * f[:, 1, c:c + 1] + wn * f[:, 2, c:c + 1]
     return d.reshape(-1, 3)
