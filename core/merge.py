@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .sampling import row_ids
 from .scene import Scene
 
 
@@ -94,12 +95,10 @@ def _regions(scene: Scene, tol: float):
     mats = np.c_[scene.reflectance, scene.emission]
     plane = np.c_[np.round(n * 1e6), np.round(offset / tol)]
     key = np.c_[attrs, np.round(mats * 1e9), plane].astype(np.int64)
-    _, key_id = np.unique(key, axis=0, return_inverse=True)
-    key_id = np.where(valid, key_id.reshape(-1), -1)
+    key_id = np.where(valid, row_ids(key), -1)
     # Welded vertex ids: positions on a grid of tol.
     q = np.round(scene.positions / tol).astype(np.int64)
-    _, vid = np.unique(q, axis=0, return_inverse=True)
-    vid = vid.reshape(-1)[scene.triangles]                                             # (T, 3)
+    vid = row_ids(q)[scene.triangles]                                                  # (T, 3)
     # Triangles sharing an undirected edge and a key are joined (union-find over edge pairs).
     tids = np.repeat(np.arange(T), 3)
     a, b = vid.reshape(-1), np.roll(vid, -1, axis=1).reshape(-1)

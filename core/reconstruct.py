@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .sampling import row_ids
+
 SMOOTH_COS = np.cos(np.radians(45.0))
 
 
@@ -36,8 +38,8 @@ def weld_corners(scene, elements, leaves, region=None) -> Weld:
     key[:, :3] = np.round(pts / q).astype(np.int64)
     key[:, 3] = np.repeat(scene.smooth_group[elements.tri[leaves]], 3)
     key[:, 4] = 0 if region is None else np.repeat(np.asarray(region, np.int64), 3)
-    _, vid = np.unique(key, axis=0, return_inverse=True)
-    return Weld(vid=vid.reshape(-1), normal=elements.normal[leaves], area=elements.area[leaves])
+    vid = row_ids(key)
+    return Weld(vid=vid, normal=elements.normal[leaves], area=elements.area[leaves])
 
 
 def corner_values(weld: Weld, values: np.ndarray) -> np.ndarray:

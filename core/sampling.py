@@ -26,6 +26,25 @@ def norm3(v: np.ndarray) -> np.ndarray:
     return np.sqrt(x * x + y * y + z * z)
 
 
+def row_ids(keys: np.ndarray) -> np.ndarray:
+    """(n,) int64 id of each row of integer ``keys`` (n, k): its rank among the distinct rows in
+    lexicographic order, bit for bit ``np.unique(keys, axis=0, return_inverse=True)[1]``, about
+    three times faster (one lexsort of the columns, not a sort of (n,) k-field records)."""
+    keys = np.asarray(keys)
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    # Sort the rows, mark where a row differs from the one before, number the runs.
+    order = np.lexsort(keys.T[::-1])
+    k = keys[order]
+    step = np.empty(n, bool)
+    step[0] = True
+    step[1:] = (k[1:] != k[:-1]).any(axis=1)
+    ids = np.empty(n, np.int64)
+    ids[order] = np.cumsum(step) - 1
+    return ids
+
+
 # ---------------------------------------------------------------------------------------------
 # Points in the unit square and on triangles
 # ---------------------------------------------------------------------------------------------

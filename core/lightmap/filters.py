@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..sampling import row_ids
 from ..scene import Scene
 from .atlas import Unwrap
 
@@ -130,8 +131,7 @@ def seam_edges(scene: Scene, layout: Unwrap, atlas_index: int, max_angle_deg: fl
     # Weld vertices by position so split vertices still match.
     corners = scene.corners[rows].reshape(-1, 3)
     q = np.round(corners / max(scene.diagonal, 1e-12) * 2 ** 20).astype(np.int64)
-    _, vid = np.unique(q, axis=0, return_inverse=True)
-    vid = vid.reshape(-1, 3)
+    vid = row_ids(q).reshape(-1, 3)
     uv = layout.triangle_uv[rows] * [W, H]
     e_tri = np.repeat(np.arange(len(rows)), 3)
     e_k = np.tile(np.arange(3), len(rows))

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..mesh import flush_contact
 from ..raycast import thread_pool
+from ..sampling import row_ids
 from ..scene import Scene
 from .raster import TexelSamples
 from .settings import LightmapSettings
@@ -113,9 +114,7 @@ def _closed_rows(scene: Scene, rows: np.ndarray) -> np.ndarray:
     if rows.size == 0:
         return rows
     q = max(scene.diagonal, 1e-30) * 1e-7
-    _, vid = np.unique(np.round(scene.corners[rows].reshape(-1, 3) / q).astype(np.int64), axis=0,
-                       return_inverse=True)
-    vid = vid.reshape(-1, 3)
+    vid = row_ids(np.round(scene.corners[rows].reshape(-1, 3) / q).astype(np.int64)).reshape(-1, 3)
     _, obj = np.unique(scene.object_id[rows], return_inverse=True)
     nv = int(vid.max()) + 1
     a, b = vid.reshape(-1), np.roll(vid, -1, axis=1).reshape(-1)
@@ -123,8 +122,7 @@ def _closed_rows(scene: Scene, rows: np.ndarray) -> np.ndarray:
     proper = a != b
     fwd = np.stack([o * nv + a, b], 1)
     rev = np.stack([o * nv + b, a], 1)
-    _, ids = np.unique(np.concatenate([fwd, rev]), axis=0, return_inverse=True)
-    ids = ids.reshape(-1)
+    ids = row_ids(np.concatenate([fwd, rev]))
     fwd_id, rev_id = ids[:len(fwd)], ids[len(fwd):]
     counts = np.bincount(fwd_id, minlength=int(ids.max()) + 1)
     has_rev = counts[rev_id] == 1
