@@ -16,7 +16,7 @@ import numpy as np
 
 from .mesh import bary_to_points
 from .raycast import thread_pool
-from .sampling import fixed_frames, hash_uniform, square_to_triangle, stratified_pattern
+from .sampling import cross3, fixed_frames, hash_uniform, norm3, square_to_triangle, stratified_pattern
 
 # Live pairs per numpy slice: temporaries of a few MB stay in cache.
 _SLICE = 16384
@@ -82,8 +82,8 @@ def lambert_clipped(rel, normal):
     poly = np.take_along_axis(slots, np.maximum(ff, 0)[..., None], axis=1)   # (N, 6, 3)
     # Lambert's formula over consecutive vertices; gamma by atan2 for stability near 0 and pi.
     a, b = poly, np.roll(poly, -1, axis=1)
-    c = np.cross(a, b)
-    cn = np.linalg.norm(c, axis=2)
+    c = cross3(a, b)
+    cn = norm3(c)
     gamma = np.arctan2(cn, _dot(a, b))
     with np.errstate(divide="ignore", invalid="ignore"):
         term = np.where(cn > 1e-300, gamma * _dot(c, normal[:, None, :]) / cn, 0.0)
@@ -389,8 +389,8 @@ def _inset_fraction(corners, dist):
     """(n,) how far ``_inset_uv`` moves points of triangles ``corners`` (n, 3, 3) towards their
     centroid: ``dist`` metres over the inradius, at most a quarter."""
     e = corners - np.roll(corners, 1, axis=1)
-    perim = np.linalg.norm(e, axis=2).sum(axis=1)
-    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    perim = norm3(e).sum(axis=1)
+    area2 = norm3(cross3(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
     r_in = area2 / np.maximum(perim, 1e-300)                   # inradius of each triangle
     return np.minimum(0.25, dist / np.maximum(r_in, 1e-300))
 

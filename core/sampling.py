@@ -26,6 +26,18 @@ def norm3(v: np.ndarray) -> np.ndarray:
     return np.sqrt(x * x + y * y + z * z)
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., 3) cross products of vectors a, b (..., 3) (broadcast): bit for bit ``np.cross``
+    (the same a1 b2 - a2 b1, ... per component), without its per-call set-up and moved axes."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
 def row_ids(keys: np.ndarray) -> np.ndarray:
     """(n,) int64 id of each row of integer ``keys`` (n, k): its rank among the distinct rows in
     lexicographic order, bit for bit ``np.unique(keys, axis=0, return_inverse=True)[1]``, about
@@ -108,9 +120,9 @@ def fixed_frames(normals):
     """(N, 3, 3) orthonormal frames with z = unit ``normals`` (N, 3), tangent from a fixed axis."""
     n = normals / norm3(normals)[:, None]
     helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t = np.cross(n, helper)
+    t = cross3(n, helper)
     t /= norm3(t)[:, None]
-    return np.stack([t, np.cross(n, t), n], axis=1)
+    return np.stack([t, cross3(n, t), n], axis=1)
 
 
 def random_frames(normals, rng, repeat=1):
