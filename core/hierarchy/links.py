@@ -415,11 +415,21 @@ _SPREAD_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5]
                          [0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.05, 0.05, 0.9]])
 
 
+# (link, point) pairs per chunk of ``point_factors``: bounds the clipped polygons' temporaries
+# (about 2 kB a pair) whatever the number of close links.
+POINT_CHUNK = 1 << 16
+
+
 def point_factors(h, r, s, pts):
     """(n, P) Lambert's exact form factor from points pts (n, P, 3) of surface receivers r (n,)
     to surface sources s (n,), unoccluded; zero at points behind the source (a side radiates
-    only to its front)."""
-    P = pts.shape[1]
+    only to its front). Links go in chunks of about ``POINT_CHUNK`` (link, point) pairs (each
+    pair's form factor is its own)."""
+    n, P = pts.shape[:2]
+    per = max(1, POINT_CHUNK // max(P, 1))
+    if n > per:
+        return np.concatenate([point_factors(h, r[lo:lo + per], s[lo:lo + per], pts[lo:lo + per])
+                               for lo in range(0, n, per)])
     rel = h.vertices[s][:, None, :, :] - pts[:, :, None, :]             # (n, P, 3, 3)
     nrm = np.repeat(h.normal[r], P, axis=0)
     F = ffm.lambert_clipped(rel.reshape(-1, 3, 3), nrm).reshape(-1, P)
