@@ -24,22 +24,43 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+
+from .sampling import norm3
 
 # Rays per thread chunk: large enough to amortise the call, small enough to balance two cores.
 _CHUNK = 1 << 17
 
 _POOLS: dict = {}
+_POOL_PREFIX = "radiosity-pool"
+
+
+class _Inline:
+    """``map`` in the calling thread, in order (what ``thread_pool`` gives its own workers)."""
+
+    @staticmethod
+    def map(fn, *iterables):
+        return map(fn, *iterables)
+
+
+_INLINE = _Inline()
 
 
 def thread_pool(threads: int) -> ThreadPoolExecutor:
     """The process's one pool of ``threads`` workers, made on first use and kept: starting
-    threads per call cost PREVIEW on the Cornell box 0.18 s of about 1.3 s (90 thread starts)."""
+    threads per call cost PREVIEW on the Cornell box 0.18 s of about 1.3 s (90 thread starts).
+
+    Called from one of its own workers it maps in that worker instead: a worker that waits on
+    work queued behind the pool's other busy workers would wait for ever. Results are the same
+    (every caller gives each chunk its own random stream, and takes the results in order)."""
+    if threading.current_thread().name.startswith(_POOL_PREFIX):
+        return _INLINE
     pool = _POOLS.get(int(threads))
     if pool is None:
-        pool = _POOLS[int(threads)] = ThreadPoolExecutor(int(threads), thread_name_prefix="radiosity")
+        pool = _POOLS[int(threads)] = ThreadPoolExecutor(int(threads), thread_name_prefix=_POOL_PREFIX)
     return pool
 
 
@@ -82,6 +103,7 @@ class RayCaster:
         self.ids = np.arange(len(corners)) if ids is None else np.asarray(ids)
         self.threads = max(1, int(threads or os.cpu_count() or 1))
         self.rays_cast = 0
+        self._count_lock = threading.Lock()
         self.empty = len(corners) == 0
         self.transparency = None
         self.layer_hits = 0                 # see-through hits traced (for the cost figures)
@@ -107,6 +129,11 @@ class RayCaster:
             c = corners[see]
             self._see_normal = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
             self._see_normal /= np.maximum(np.linalg.norm(self._see_normal, axis=1, keepdims=True), 1e-300)
+
+    def _count(self, R):
+        """Add R rays to ``rays_cast`` (queries may come from several threads at once)."""
+        with self._count_lock:
+            self.rays_cast += R
 
     def _build(self, soup):
         rtcore_scene, TriangleMesh = _import_embree()
@@ -178,7 +205,7 @@ class RayCaster:
         if self.transparency is None:
             return np.repeat((~self.occluded(origins, dirs, dist, threads))[:, None].astype(np.float64), 3, axis=1)
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0:
             return np.zeros((0, 3))
         o, d = self._to_unit(origins, dirs)
@@ -188,7 +215,7 @@ class RayCaster:
     def _to_unit(self, origins, dirs):
         o = ((np.asarray(origins, np.float64) - self.centre) / self.scale).astype(np.float32)
         d = np.asarray(dirs, np.float64)
-        d = (d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)).astype(np.float32)
+        d = (d / np.maximum(norm3(d), 1e-300)[:, None]).astype(np.float32)
         return np.ascontiguousarray(o), np.ascontiguousarray(d)
 
     def _map(self, fn, R, threads=None):
@@ -205,7 +232,7 @@ class RayCaster:
         off their surface; the far limit should stop short of the target surface.
         """
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             return np.zeros(R, bool)
         o, d = self._to_unit(origins, dirs)
@@ -226,7 +253,7 @@ class RayCaster:
         normalisation). Defaults to one thread: callers that want two split the work themselves.
         """
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             return np.zeros(R, bool)
         o = np.ascontiguousarray(((np.asarray(origins) - self.centre) / self.scale).astype(np.float32))
@@ -244,7 +271,7 @@ class RayCaster:
         """Like ``occluded_segments`` for arrays already in the unit space (float32, one thread):
         o = (origin - centre) / scale, d = vector / scale, stop a fraction of d."""
         R = len(o)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             return np.zeros(R, bool)
         if self.transparency is not None:
@@ -261,7 +288,7 @@ class RayCaster:
         u c1 + v c2) and ``backface`` (R,) bool (the ray met the triangle's back side).
         """
         R = len(origins)
-        self.rays_cast += R
+        self._count(R)
         if R == 0 or self.empty:
             miss = np.full(R, -1, np.int64), np.full(R, np.inf)
             return miss + ((np.zeros(R), np.zeros(R), np.zeros(R, bool)) if barycentrics else ())
@@ -271,6 +298,8 @@ class RayCaster:
             res = self._scene.run(o[lo:hi], d[lo:hi], output=1)
             prim = np.asarray(res["primID"], np.int64)
             t = np.asarray(res["tfar"], np.float64)
+            if not barycentrics:
+                return prim, t
             ng = np.asarray(res["Ng"], np.float64).reshape(-1, 3)
             return prim, t, np.asarray(res["u"], np.float64), np.asarray(res["v"], np.float64), \
                 np.einsum("ij,ij->i", ng, d[lo:hi]) > 0

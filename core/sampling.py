@@ -15,6 +15,49 @@ import numpy as np
 
 
 # ---------------------------------------------------------------------------------------------
+# Array helpers
+# ---------------------------------------------------------------------------------------------
+
+def norm3(v: np.ndarray) -> np.ndarray:
+    """(...,) Euclidean lengths of vectors v (..., 3): bit for bit ``np.linalg.norm(v, axis=-1)``
+    (the same sum (x^2 + y^2) + z^2), several times faster on short rows (no (..., 3) squares
+    reduced along a length-3 axis)."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return np.sqrt(x * x + y * y + z * z)
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., 3) cross products of vectors a, b (..., 3) (broadcast): bit for bit ``np.cross``
+    (the same a1 b2 - a2 b1, ... per component), without its per-call set-up and moved axes."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
+def row_ids(keys: np.ndarray) -> np.ndarray:
+    """(n,) int64 id of each row of integer ``keys`` (n, k): its rank among the distinct rows in
+    lexicographic order, bit for bit ``np.unique(keys, axis=0, return_inverse=True)[1]``, about
+    three times faster (one lexsort of the columns, not a sort of (n,) k-field records)."""
+    keys = np.asarray(keys)
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    # Sort the rows, mark where a row differs from the one before, number the runs.
+    order = np.lexsort(keys.T[::-1])
+    k = keys[order]
+    step = np.empty(n, bool)
+    step[0] = True
+    step[1:] = (k[1:] != k[:-1]).any(axis=1)
+    ids = np.empty(n, np.int64)
+    ids[order] = np.cumsum(step) - 1
+    return ids
+
+
+# ---------------------------------------------------------------------------------------------
 # Points in the unit square and on triangles
 # ---------------------------------------------------------------------------------------------
 
@@ -75,11 +118,11 @@ def stratified_uv(S: int, N: int, rng, keys=None) -> np.ndarray:
 
 def fixed_frames(normals):
     """(N, 3, 3) orthonormal frames with z = unit ``normals`` (N, 3), tangent from a fixed axis."""
-    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    n = normals / norm3(normals)[:, None]
     helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    t = np.cross(n, helper)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    return np.stack([t, np.cross(n, t), n], axis=1)
+    t = cross3(n, helper)
+    t /= norm3(t)[:, None]
+    return np.stack([t, cross3(n, t), n], axis=1)
 
 
 def random_frames(normals, rng, repeat=1):
@@ -141,48 +184,71 @@ def _cosine_dirs(normals, rng, repeat=1):
     phi = rng.random(M) * 2 * np.pi
     a, b = rng.random(M), rng.random(M)
     out = np.empty((M, 3))
-    for s, t, bt, n in _turned_frames(normals, phi, repeat):
-        out[s] = _cosine_block(t, bt, n, a[s], b[s])
+    f = fixed_frames(normals)
+    for lo, hi in _blocks(len(f), repeat):
+        out[lo * repeat:hi * repeat] = _cosine_turned_block(f, phi, a, b, lo, hi, repeat)
     return out
 
 
-def _cosine_dirs_part(normals, rng, M, lo):
-    """(m, 3) rays lo:lo + m of ``_cosine_dirs`` over M rays (one per normal) drawn from ``rng``
-    in its state now, for the m = len(normals) (m, 3) normals of those rays, without drawing the
-    others and without moving ``rng`` (a PCG64 stream: copied and skipped ahead; a double is one
-    64-bit draw). ``_skip_cosine_dirs`` then moves ``rng`` past all M."""
-    m = len(normals)
-    draw = []
-    for j in range(3):                               # phi, then a, then b, M each
-        g = np.random.Generator(np.random.PCG64())
-        g.bit_generator.state = rng.bit_generator.state
-        g.bit_generator.advance(j * M + lo)
-        draw.append(g.random(m))
-    phi, a, b = draw[0] * 2 * np.pi, draw[1], draw[2]
-    out = np.empty((m, 3))
-    for s, t, bt, n in _turned_frames(normals, phi, 1):
-        out[s] = _cosine_block(t, bt, n, a[s], b[s])
-    return out
+def _cosine_dir_chunks(normals, rng, repeat=1, rays=1 << 20):
+    """``_cosine_dirs`` a chunk of normals at a time: yields (lo, hi, dirs ((hi - lo) x repeat,
+    3)) for consecutive ranges of ``normals`` (N, 3) of about ``rays`` directions each.
 
-
-def _skip_cosine_dirs(rng, M):
-    """Move ``rng`` (PCG64) past the 3 M numbers ``_cosine_dirs`` draws for M rays, as if it had."""
-    state = rng.bit_generator.state
-    rng.bit_generator.advance(3 * M)
-    moved = rng.bit_generator.state
-    moved["has_uint32"], moved["uinteger"] = state["has_uint32"], state["uinteger"]
-    rng.bit_generator.state = moved
+    Every random number is drawn first, in ``_cosine_dirs``' order, and each direction is made by
+    the same arithmetic: the directions are those of ``_cosine_dirs``, bit for bit, without all
+    (N x repeat, 3) of them (nor the caller's rays from them) at once.
+    """
+    N = len(normals)
+    M = N * repeat
+    phi = rng.random(M) * 2 * np.pi
+    a, b = rng.random(M), rng.random(M)
+    f = fixed_frames(normals)
+    per = max(1, int(rays) // max(int(repeat), 1))
+    for lo in range(0, N, per):
+        hi = min(N, lo + per)
+        out = np.empty(((hi - lo) * repeat, 3))
+        # The chunk's rays block by block, as ``_turned_frames`` makes them.
+        for b_lo, b_hi in _blocks(hi - lo, repeat):
+            out[b_lo * repeat:b_hi * repeat] = _cosine_turned_block(f, phi, a, b, lo + b_lo, lo + b_hi, repeat)
+        yield lo, hi, out
 
 
 def _cosine_block(t, bt, n, a, b):
     """(k x repeat, 3) the directions of ``_cosine_dirs`` from one block of ``_turned_frames``
     (t, bt (k, repeat, 3), n (k, 1, 3)) and its random numbers a, b (k x repeat,)."""
     k, repeat = t.shape[:2]
-    a, b = a.reshape(k, repeat, 1), b.reshape(k, repeat, 1)
+    a, b = a.reshape(k, repeat), b.reshape(k, repeat)
     sa, ang = np.sqrt(a), 2 * np.pi * b
-    d = (sa * np.cos(ang)) * t
-    d += (sa * np.sin(ang)) * bt
-    d += np.sqrt(np.maximum(1 - a, 0)) * n
+    wt, wb, wn = sa * np.cos(ang), sa * np.sin(ang), np.sqrt(np.maximum(1 - a, 0))
+    # One coordinate at a time: (k, repeat) loops along the rays, not over three coordinates.
+    d = np.empty((k, repeat, 3))
+    for c in range(3):
+        dc = wt * t[..., c]
+        dc += wb * bt[..., c]
+        dc += wn * n[..., c]
+        d[..., c] = dc
+    return d.reshape(-1, 3)
+
+
+def _cosine_turned_block(f, phi, a, b, lo, hi, repeat):
+    """(k x repeat, 3) ``_cosine_block`` of ``_turned_block(f, phi, lo, hi, repeat)`` with the
+    block's random numbers a, b (N x repeat,) in one pass, one coordinate at a time, without
+    the (k, repeat, 3) turned tangents: the same arithmetic, bit for bit."""
+    k = hi - lo
+    rays = slice(lo * repeat, hi * repeat)
+    p = phi[rays].reshape(k, repeat)
+    cs, sn = np.cos(p), np.sin(p)
+    a, b = a[rays].reshape(k, repeat), b[rays].reshape(k, repeat)
+    sa, ang = np.sqrt(a), 2 * np.pi * b
+    wt, wb, wn = sa * np.cos(ang), sa * np.sin(ang), np.sqrt(np.maximum(1 - a, 0))
+    d = np.empty((k, repeat, 3))
+    for c in range(3):
+        # The turned tangents' coordinate c, then the direction's.
+        tc, bc = f[lo:hi, 0, c:c + 1], f[lo:hi, 1, c:c + 1]
+        dc = wt * (cs * tc + sn * bc)
+        dc += wb * (-sn * tc + cs * bc)
+        dc += wn * f[lo:hi, 2, c:c + 1]
+        d[..., c] = dc
     return d.reshape(-1, 3)
 
 
@@ -216,6 +282,9 @@ def _stratified_cosine_block(frames, xi, lo, hi, S):
     u1 = (p[None, :, 0] + xi[lo:hi, 0:1]) % 1.0                           # (k, S)
     r = np.sqrt(u1)
     f = frames[lo:hi]
-    d = ((r * (ca * ct - sa * st))[..., None] * f[:, None, 0] + (r * (sa * ct + ca * st))[..., None] * f[:, None, 1]
-         + np.sqrt(1.0 - u1)[..., None] * f[:, None, 2])
+    wt, wb, wn = r * (ca * ct - sa * st), r * (sa * ct + ca * st), np.sqrt(1.0 - u1)       # (k, S)
+    # One coordinate at a time: (k, S) loops along the rays, not over three coordinates.
+    d = np.empty((hi - lo, S, 3))
+    for c in range(3):
+        d[..., c] = wt * f[:, 0, c:c + 1] + wb * f[:, 1, c:c + 1] + wn * f[:, 2, c:c + 1]
     return d.reshape(-1, 3)

@@ -29,6 +29,8 @@ import numpy as np
 
 from .. import formfactors as ffm
 from .. import mesh as meshm
+from ..raycast import thread_pool
+from ..sampling import norm3
 from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magnitude
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -117,9 +119,15 @@ def _expand_self(h, nodes):
     return a[ok], b[ok]
 
 
+# Links per chunk of ``estimate_links``: bounds its per-link temporaries (about 1.5 kB a link:
+# the nodes' (n, 18) moments, their (n, 3, 3) corners) whatever the number of links.
+ESTIMATE_CHUNK = 1 << 17
+
+
 def estimate_links(h, r, s, M_lum, B_max=None):
     """Geometry and the oracle's power estimate of links r <- s: (w (n, 3), dist (n,), err (n,),
     behind (n,) bool: the pair cannot exchange light, est (n,): err before the inflation).
+    Links go in chunks of ``ESTIMATE_CHUNK`` (each link's estimate is its own).
 
     err is the power / pi the link would carry, I_s(-w) P_r(w) / (pi d^2): the B x F x A of
     Hanrahan et al. (with B_max (N,), the source's intensity taken at its brightest side's
@@ -129,8 +137,22 @@ def estimate_links(h, r, s, M_lum, B_max=None):
     longer bounds what their nearest parts exchange (infinite once the bounding spheres meet,
     but never more than the source sends or the receiver could take at the source's radiance).
     """
-    d = h.centre[s] - h.centre[r]
-    dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    n = len(r)
+    if n <= ESTIMATE_CHUNK:
+        return _estimate_chunk(h, r, s, M_lum, B_max)
+    w, dist, err, behind, est = np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n, bool), np.empty(n)
+    for lo in range(0, n, ESTIMATE_CHUNK):
+        hi = min(n, lo + ESTIMATE_CHUNK)
+        w[lo:hi], dist[lo:hi], err[lo:hi], behind[lo:hi], est[lo:hi] = \
+            _estimate_chunk(h, r[lo:hi], s[lo:hi], M_lum, B_max)
+    return w, dist, err, behind, est
+
+
+def _estimate_chunk(h, r, s, M_lum, B_max):
+    """``estimate_links`` of one chunk of links r <- s (n,): (w, dist, err, behind, est).
+    (Rows of the node arrays are gathered with np.take: the same values as indexing, faster.)"""
+    d = np.take(h.centre, s, axis=0) - np.take(h.centre, r, axis=0)
+    dist = np.maximum(norm3(d), 1e-9)
     w = d / dist[:, None]
     rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
     # A one-sided surface sees nothing wholly behind (or in) its plane.
@@ -143,15 +165,16 @@ def estimate_links(h, r, s, M_lum, B_max=None):
         i = np.flatnonzero(ss)
         top = _height_above(h, s[i], r[i])
         behind[i] |= top <= 1e-9 * (h.radius[r[i]] + h.radius[s[i]])
-    P_r = np.maximum(evaluate(h.moments[r], w), 0.0)
-    P_r = np.where(rs, h.area[r] * np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), P_r)
-    I_s = np.maximum(evaluate(M_lum[s], -w), 0.0)
+    P_r = np.maximum(evaluate(np.take(h.moments, r, axis=0), w), 0.0)
+    P_r = np.where(rs, h.area[r] * np.maximum(np.einsum("ij,ij->i", np.take(h.normal, r, axis=0), w), 0.0), P_r)
+    M_s = np.take(M_lum, s, axis=0)
+    I_s = np.maximum(evaluate(M_s, -w), 0.0)
     if B_max is not None:
-        P_s = np.maximum(evaluate(h.moments[s], -w), 0.0)
+        P_s = np.maximum(evaluate(np.take(h.moments, s, axis=0), -w), 0.0)
         I_s = np.maximum(I_s, B_max[s] * P_s)
     gap = dist - h.radius[r] - h.radius[s]
     # Close pairs: bound with the whole intensity and area (any orientation) over the gap.
-    I_all = magnitude(M_lum[s])
+    I_all = magnitude(M_s)
     close = gap < dist
     est = I_s * P_r / (np.pi * dist ** 2)
     err = est
@@ -168,13 +191,18 @@ def estimate_links(h, r, s, M_lum, B_max=None):
 def _height_above(h, a, b):
     """(n,) the greatest height of node b above surface a's plane (b's corners if a surface,
     else its bounding sphere)."""
-    n, c = h.normal[a], h.centre[a]
-    top = np.einsum("ij,ij->i", n, h.centre[b] - c) + h.radius[b]
+    n, c = np.take(h.normal, a, axis=0), np.take(h.centre, a, axis=0)
+    top = np.einsum("ij,ij->i", n, np.take(h.centre, b, axis=0) - c) + h.radius[b]
     sb = h.kind[b] == SURFACE
     if sb.any():
         j = np.flatnonzero(sb)
-        top[j] = np.einsum("ikd,id->ik", h.vertices[b[j]] - c[j][:, None, :], n[j]).max(axis=1)
+        top[j] = np.einsum("ikd,id->ik", np.take(h.vertices, b[j], axis=0) - c[j][:, None, :], n[j]).max(axis=1)
     return top
+
+
+# Rays per batch of links in ``visibility``: bounds its per-ray temporaries (about 300 bytes a
+# ray, per thread) whatever the number of links.
+VIS_BATCH_RAYS = 1 << 19
 
 
 def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=False):
@@ -189,17 +217,41 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     what its visible part sends, not its mean radiance times its visible area.
     return_unknown : also return (n,) bool, links whose cluster end has no sample facing the
     other (its V says nothing; refinement splits them).
+    Links go in batches of whole links of about ``VIS_BATCH_RAYS`` rays, on the caster's
+    threads (one batch per thread; in order where see-through triangles draw from the caster's
+    random stream): the result does not depend on the batching.
     """
     n = len(r)
     V = np.ones(n)
     unknown = np.zeros(n, bool)
     if n == 0 or caster.empty:
         return (V, unknown) if return_unknown else V
-    R = int(rays.max())
+    rays = np.broadcast_to(np.asarray(rays, np.int64), (n,))
+    ends = np.cumsum(rays)
+    cuts = np.searchsorted(ends, np.arange(VIS_BATCH_RAYS, int(ends[-1]), VIS_BATCH_RAYS), side="right")
+    bounds = np.unique(np.concatenate([[0], cuts, [n]]))
+    batches = list(zip(bounds[:-1], bounds[1:]))
+    parallel = caster.threads > 1 and len(batches) > 1 and getattr(caster, "transparency", None) is None
+
+    def batch(b):
+        lo, hi = b
+        return _visibility_batch(h, caster, offset, r[lo:hi], s[lo:hi], rays[lo:hi], src_weight,
+                                 1 if parallel else caster.threads)
+
+    done = thread_pool(caster.threads).map(batch, batches) if parallel else map(batch, batches)
+    for (lo, hi), (V_b, unknown_b) in zip(batches, done):
+        V[lo:hi], unknown[lo:hi] = V_b, unknown_b
+    return (V, unknown) if return_unknown else V
+
+
+def _visibility_batch(h, caster, offset, r, s, rays, src_weight, threads):
+    """``visibility`` of one batch of links r <- s (n,) with ``rays`` (n,), its rays cast on
+    ``threads``: (V (n,), unknown (n,))."""
+    n = len(r)
     K = K_SAMPLES
     # A cluster's rays start (end) at its samples on sides facing the other end, so that its
     # back never decides; a cluster with no such sample among its K leaves V unknown.
-    d = h.centre[s] - h.centre[r]
+    d = np.take(h.centre, s, axis=0) - np.take(h.centre, r, axis=0)
     fr = _facing(h, r, d)
     fs = _facing(h, s, -d)
     unknown = ~fr.any(axis=1) | ~fs.any(axis=1)
@@ -207,25 +259,27 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     fs[unknown] = True
     order_r, cr = _facing_first(fr)
     order_s, cs = _facing_first(fs)
+    # One row per ray (M = sum of rays): its link li (M,) and its index t (M,) among that link's rays.
+    li = np.repeat(np.arange(n), rays)
+    t = np.arange(len(li)) - np.repeat(np.cumsum(rays) - rays, rays)
     # Sample pairs of a link: rotated per link through its facing samples at both ends.
-    t = np.arange(R)[None, :]
-    rot = ((r * 7919 + s * 104729) % (K * K))[:, None]
-    i_rank = (rot + t) % cr
-    j_rank = (rot // K + 3 * t + t // cr) % cs
-    use = t < rays[:, None]
-    li = np.repeat(np.arange(n), R)[use.reshape(-1)]
-    # Rows of the flattened (N K, 3) sample arrays.
-    ip = r[li] * K + np.take_along_axis(order_r, i_rank, axis=1)[use]
-    jq = s[li] * K + np.take_along_axis(order_s, j_rank, axis=1)[use]
+    rot = ((r * 7919 + s * 104729) % (K * K))[li]
+    c_r, c_s = cr[li, 0], cs[li, 0]
+    i_rank = (rot + t) % c_r
+    j_rank = (rot // K + 3 * t + t // c_r) % c_s
+    # Rows of the flattened (N K, 3) sample arrays (gathered with np.take: the same values as
+    # indexing, several times faster).
+    ip = r[li] * K + order_r.reshape(-1)[li * K + i_rank]
+    jq = s[li] * K + order_s.reshape(-1)[li * K + j_rank]
     pts, nrms = h.samples.reshape(-1, 3), h.sample_normal.reshape(-1, 3)
-    p, q = pts[ip], pts[jq]
-    npn, nq = nrms[ip], nrms[jq]
+    p, q = np.take(pts, ip, axis=0), np.take(pts, jq, axis=0)
+    npn, nq = np.take(nrms, ip, axis=0), np.take(nrms, jq, axis=0)
     v = q - p
     # Step both ends off their surfaces, towards each other.
     p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
     q = q - offset * np.sign(np.einsum("ij,ij->i", nq, v))[:, None] * nq
-    blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=caster.threads)
-    u = v / np.maximum(np.linalg.norm(v, axis=1), 1e-300)[:, None]
+    blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=threads)
+    u = v / np.maximum(norm3(v), 1e-300)[:, None]
     wt = np.maximum(np.einsum("ij,ij->i", npn, u), 0.0) * np.maximum(-np.einsum("ij,ij->i", nq, u), 0.0)
     w_sum = np.bincount(li, wt, minlength=n)
     lit = ~blocked if src_weight is None else ~blocked * src_weight.reshape(-1)[jq]
@@ -237,7 +291,7 @@ def visibility(h, caster, offset, r, s, rays, src_weight=None, return_unknown=Fa
     # (A partly visible source whose bright part is the visible one gives more than V = 1 would,
     # up to twice: beyond that the few samples are not trusted.)
     V = np.where(np.bincount(li, blocked, minlength=n) == 0, 1.0, np.minimum(V, 2.0))
-    return (V, unknown) if return_unknown else V
+    return V, unknown
 
 
 def _facing(h, nodes, d):
@@ -246,18 +300,19 @@ def _facing(h, nodes, d):
     f = np.ones((len(nodes), K_SAMPLES), bool)
     cl = np.flatnonzero(h.kind[nodes] != SURFACE)
     if cl.size:
-        f[cl] = np.einsum("nkd,nd->nk", h.sample_normal[nodes[cl]], d[cl]) > 0
+        f[cl] = np.einsum("nkd,nd->nk", np.take(h.sample_normal, nodes[cl], axis=0), d[cl]) > 0
     return f
 
 
 def _facing_first(f):
     """(order (n, K), count (n, 1)): each row's sample indices with the facing ones (f (n, K)
     bool) first, in their order, and how many face."""
-    order = np.broadcast_to(np.arange(K_SAMPLES), f.shape).copy()
-    some = np.flatnonzero(~f.all(axis=1))
-    if some.size:
-        order[some] = np.argsort(~f[some], axis=1, kind="stable")
-    return order, f.sum(axis=1)[:, None]
+    count = f.sum(axis=1)[:, None]
+    # Each sample's place: its rank among the facing ones, or after them among the others.
+    place = np.where(f, np.cumsum(f, axis=1) - 1, count + np.cumsum(~f, axis=1) - 1)
+    order = np.empty(f.shape, np.int64)
+    np.put_along_axis(order, place, np.broadcast_to(np.arange(K_SAMPLES), f.shape), axis=1)
+    return order, count
 
 
 def sample_weights(h, B_lum_at):
@@ -279,8 +334,8 @@ def kernel(h, r, s, w, dist, V, near):
     V / (pi d^2). The source term is B_s for a surface source and I_s(-w) for a cluster.
     """
     rs, ss = h.kind[r] == SURFACE, h.kind[s] == SURFACE
-    cos_r = np.where(rs, np.maximum(np.einsum("ij,ij->i", h.normal[r], w), 0.0), 1.0)
-    cos_s = np.where(ss, np.maximum(np.einsum("ij,ij->i", h.normal[s], -w), 0.0), 1.0)
+    cos_r = np.where(rs, np.maximum(np.einsum("ij,ij->i", np.take(h.normal, r, axis=0), w), 0.0), 1.0)
+    cos_s = np.where(ss, np.maximum(np.einsum("ij,ij->i", np.take(h.normal, s, axis=0), -w), 0.0), 1.0)
     A_s = np.where(ss, h.area[s], 1.0)
     d2 = dist ** 2
     k = V * cos_r * cos_s * A_s / (np.pi * d2)
@@ -289,7 +344,7 @@ def kernel(h, r, s, w, dist, V, near):
     k = np.where(both, disk, k)
     # No link gives its receiver more than the source's radiance (F <= 1): a cluster pair
     # accepted close, for the little it carries, has a 1 / d^2 that would otherwise run away.
-    P_s = np.where(ss, 1.0, np.maximum(evaluate(h.moments[s], -w), 1e-300))
+    P_s = np.where(ss, 1.0, np.maximum(evaluate(np.take(h.moments, s, axis=0), -w), 1e-300))
     k = np.minimum(k, 1.0 / P_s)
     # Close pairs: Lambert's exact point-to-triangle formula, averaged over receiver points.
     exact = np.flatnonzero(both & (near | close_pair(h, r, s, dist)))
@@ -360,11 +415,21 @@ _SPREAD_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5]
                          [0.9, 0.05, 0.05], [0.05, 0.9, 0.05], [0.05, 0.05, 0.9]])
 
 
+# (link, point) pairs per chunk of ``point_factors``: bounds the clipped polygons' temporaries
+# (about 2 kB a pair) whatever the number of close links.
+POINT_CHUNK = 1 << 16
+
+
 def point_factors(h, r, s, pts):
     """(n, P) Lambert's exact form factor from points pts (n, P, 3) of surface receivers r (n,)
     to surface sources s (n,), unoccluded; zero at points behind the source (a side radiates
-    only to its front)."""
-    P = pts.shape[1]
+    only to its front). Links go in chunks of about ``POINT_CHUNK`` (link, point) pairs (each
+    pair's form factor is its own)."""
+    n, P = pts.shape[:2]
+    per = max(1, POINT_CHUNK // max(P, 1))
+    if n > per:
+        return np.concatenate([point_factors(h, r[lo:lo + per], s[lo:lo + per], pts[lo:lo + per])
+                               for lo in range(0, n, per)])
     rel = h.vertices[s][:, None, :, :] - pts[:, :, None, :]             # (n, P, 3, 3)
     nrm = np.repeat(h.normal[r], P, axis=0)
     F = ffm.lambert_clipped(rel.reshape(-1, 3, 3), nrm).reshape(-1, P)

@@ -13,19 +13,26 @@ from __future__ import annotations
 import numpy as np
 
 from ..mesh import flush_contact
+from ..raycast import thread_pool
+from ..sampling import row_ids
 from ..scene import Scene
 from .raster import TexelSamples
 from .settings import LightmapSettings
 
 
+# Rays per chunk of a ``_Rays`` query on its threads.
+_CHUNK = 1 << 15
+
+
 class _Rays:
     """Embree scene of the shadow-casting triangles (or of ``rows``), shifted to its centre for
-    float32 precision."""
+    float32 precision; queries of many rays run in chunks on ``threads`` threads."""
 
-    def __init__(self, scene: Scene, rows=None):
+    def __init__(self, scene: Scene, rows=None, threads=1):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
+        self.threads = max(1, int(threads))
         self.rows = np.flatnonzero(scene.valid & scene.casts_shadows) if rows is None else np.asarray(rows)
         lo, hi = scene.bounds
         self.centre = 0.5 * (lo + hi)
@@ -36,35 +43,54 @@ class _Rays:
             self._scene = rtcore_scene.EmbreeScene()
             soup = np.ascontiguousarray(scene.corners[self.rows] - self.centre, np.float32)
             TriangleMesh(self._scene, soup)
+            # Commit the scene now (Embree does at the first query), from one thread.
+            self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), query="OCCLUDED")
 
     def closed_objects(self, scene: Scene):
         """A _Rays of only the closed objects among these triangles (``_closed_rows``), or None;
         built once and kept (the bake shares one _Rays across its images)."""
         if not hasattr(self, "_closed"):
             rows = _closed_rows(scene, self.rows)
-            self._closed = _Rays(scene, rows) if rows.size else None
+            self._closed = _Rays(scene, rows, self.threads) if rows.size else None
         return self._closed
+
+    def _map(self, fn, R):
+        """``fn(lo, hi)`` over chunks of R rays, on the thread pool when there are several; in order."""
+        bounds = [(lo, min(R, lo + _CHUNK)) for lo in range(0, R, _CHUNK)]
+        if self.threads == 1 or len(bounds) == 1:
+            return [fn(lo, hi) for lo, hi in bounds]
+        return list(thread_pool(self.threads).map(lambda b: fn(*b), bounds))
 
     def first_hit(self, origins, dirs):
         """(tri (R,) int scene row or -1, t (R,) float) of the first hits."""
         R = len(origins)
         if self._scene is None or R == 0:
             return np.full(R, -1, np.int64), np.full(R, np.inf)
-        out = self._scene.run(np.ascontiguousarray(origins - self.centre, np.float32),
-                              np.ascontiguousarray(dirs, np.float32), output=1)
-        prim = out["primID"].astype(np.int64)
+        o = np.ascontiguousarray(origins - self.centre, np.float32)
+        d = np.ascontiguousarray(dirs, np.float32)
+
+        def run(lo, hi):
+            out = self._scene.run(o[lo:hi], d[lo:hi], output=1)
+            return out["primID"].astype(np.int64), out["tfar"].astype(np.float64)
+
+        parts = self._map(run, R)
+        prim = np.concatenate([p[0] for p in parts])
         tri = np.where(prim >= 0, self.rows[np.maximum(prim, 0)], -1)
-        return tri, np.where(prim >= 0, out["tfar"].astype(np.float64), np.inf)
+        return tri, np.where(prim >= 0, np.concatenate([p[1] for p in parts]), np.inf)
 
     def occluded(self, origins, dirs, dists):
         """(R,) bool: something blocks the ray before ``dists``."""
         R = len(origins)
         if self._scene is None or R == 0:
             return np.zeros(R, bool)
-        res = self._scene.run(np.ascontiguousarray(origins - self.centre, np.float32),
-                              np.ascontiguousarray(dirs, np.float32), query="OCCLUDED",
-                              dists=np.ascontiguousarray(dists, np.float32))
-        return res == 0
+        o = np.ascontiguousarray(origins - self.centre, np.float32)
+        d = np.ascontiguousarray(dirs, np.float32)
+        far = np.ascontiguousarray(np.broadcast_to(dists, (R,)), np.float32)
+
+        def run(lo, hi):
+            return self._scene.run(o[lo:hi], d[lo:hi], query="OCCLUDED", dists=far[lo:hi].copy()) == 0
+
+        return np.concatenate(self._map(run, R))
 
 
 def _frame(n):
@@ -88,9 +114,7 @@ def _closed_rows(scene: Scene, rows: np.ndarray) -> np.ndarray:
     if rows.size == 0:
         return rows
     q = max(scene.diagonal, 1e-30) * 1e-7
-    _, vid = np.unique(np.round(scene.corners[rows].reshape(-1, 3) / q).astype(np.int64), axis=0,
-                       return_inverse=True)
-    vid = vid.reshape(-1, 3)
+    vid = row_ids(np.round(scene.corners[rows].reshape(-1, 3) / q).astype(np.int64)).reshape(-1, 3)
     _, obj = np.unique(scene.object_id[rows], return_inverse=True)
     nv = int(vid.max()) + 1
     a, b = vid.reshape(-1), np.roll(vid, -1, axis=1).reshape(-1)
@@ -98,8 +122,7 @@ def _closed_rows(scene: Scene, rows: np.ndarray) -> np.ndarray:
     proper = a != b
     fwd = np.stack([o * nv + a, b], 1)
     rev = np.stack([o * nv + b, a], 1)
-    _, ids = np.unique(np.concatenate([fwd, rev]), axis=0, return_inverse=True)
-    ids = ids.reshape(-1)
+    ids = row_ids(np.concatenate([fwd, rev]))
     fwd_id, rev_id = ids[:len(fwd)], ids[len(fwd):]
     counts = np.bincount(fwd_id, minlength=int(ids.max()) + 1)
     has_rev = counts[rev_id] == 1
@@ -121,15 +144,16 @@ def _buried(scene: Scene, closed: _Rays, origin, dirs, max_hits=64):
     live = np.arange(R)
     o = origin.copy()
     for _step in range(max_hits):
-        tri, t = closed.first_hit(o[live], dirs[live])
-        hit = tri >= 0
-        if not hit.any():
+        tri, t = closed.first_hit(np.take(o, live, axis=0), np.take(dirs, live, axis=0))
+        hit = np.flatnonzero(tri >= 0)
+        if hit.size == 0:
             break
         live, tri, t = live[hit], tri[hit], t[hit]
         rec_ray.append(live)
         rec_obj.append(scene.object_id[tri])
-        rec_back.append(np.einsum("rd,rd->r", dirs[live], scene.normals[tri]) > 0)
-        o[live] = o[live] + (t + closed.eps)[:, None] * dirs[live]
+        d_live = np.take(dirs, live, axis=0)
+        rec_back.append(np.einsum("rd,rd->r", d_live, np.take(scene.normals, tri, axis=0)) > 0)
+        o[live] = np.take(o, live, axis=0) + (t + closed.eps)[:, None] * d_live
     if not rec_ray:
         return out
     ray, obj, back = np.concatenate(rec_ray), np.concatenate(rec_obj), np.concatenate(rec_back)
@@ -187,13 +211,16 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
         u1 = (ii[k] + jitter[k, 0, rows]) / g
         u2 = (jj[k] + jitter[k, 1, rows]) / int(np.ceil(K / g))
         r, phi = np.sqrt(u1), 2 * np.pi * u2
-        d = (r * np.cos(phi))[:, None] * t[rows] + (r * np.sin(phi))[:, None] * b[rows] \
-            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * n[rows]
-        tri, _ = rays.first_hit(origin[rows], d)
-        hit = tri >= 0
+        # (Rows are gathered with np.take: the same values as indexing, several times faster.)
+        d = (r * np.cos(phi))[:, None] * np.take(t, rows, axis=0) + (r * np.sin(phi))[:, None] * np.take(b, rows, axis=0) \
+            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * np.take(n, rows, axis=0)
+        o = np.take(origin, rows, axis=0)
+        tri, _ = rays.first_hit(o, d)
+        hit = np.flatnonzero(tri >= 0)
         is_back = np.zeros(len(rows), bool)
-        is_back[hit] = (np.einsum("sd,sd->s", d[hit], rays.normals[tri[hit]]) > 0) & ~emissive[tri[hit]]
-        buried = _buried(scene, closed, origin[rows], d) if closed is not None else np.zeros(len(rows), bool)
+        is_back[hit] = (np.einsum("sd,sd->s", np.take(d, hit, axis=0), np.take(rays.normals, tri[hit], axis=0)) > 0) \
+            & ~emissive[tri[hit]]
+        buried = _buried(scene, closed, o, d) if closed is not None else np.zeros(len(rows), bool)
         return is_back, buried
 
     def count(rows, ks):
