@@ -69,8 +69,9 @@ class LightmapSettings:
         each corner read 1.3-1.5x Cycles' bake).
     small_gather : samples on objects smaller than ``SMALL_OBJECT_ELEMENTS`` (3) element sizes
         (their bounding-box diagonal) take their indirect light by final gather, except on buried
-        elements: a box of 8 cm has a face or two of elements each, and interpolating them missed
-        issue 15's tray boxes by -7..+6 % (gathered: -5..+3 %), for a few hundred texels.
+        elements: a box of 8 cm has a face or two of elements, and interpolated, issue 15's
+        tray boxes were -6.9..+5.6 % of Cycles' bake, gathered -7.0..-0.6 % (seven of eight
+        within 3.9 %), for a few hundred texels.
     corner_detail : levels of sub-triangles that stand in for the elements near a corner in those
         samples' gather, each with its own gathered light (``core.gather._corner_detail``; 0 = off).
         Where texels are much finer than the elements: at 16 texels/m on the Cornell box (MEDIUM,
