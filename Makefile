@@ -34,11 +34,16 @@ test: test-core test-blender test-blender45 build
 test-core: $(VENV)/.installed
 	$(PYV) -m pytest -q tests/core
 
+# The bpy suites run once more if the process died of a signal (a native crash: bpy 4.5.15 has
+# crashed about once in six runs, in xatlas, Cycles or an image reload, never in the same test);
+# a failing test fails at once, and a crash that repeats fails the second run.
+ONCE_MORE_IF_CRASHED = || { rc=$$?; [ $$rc -ge 128 ] || exit $$rc; echo "the suite died of signal $$((rc - 128)); running it once more"; $(1) -m pytest -q tests/blender; }
+
 test-blender: $(VENV)/.installed
-	$(PYV) -m pytest -q tests/blender
+	$(PYV) -m pytest -q tests/blender $(call ONCE_MORE_IF_CRASHED,$(PYV))
 
 test-blender45: $(VENV45)/.installed
-	$(PYV45) -m pytest -q tests/blender
+	$(PYV45) -m pytest -q tests/blender $(call ONCE_MORE_IF_CRASHED,$(PYV45))
 
 # The extension zip: fetch the platform wheels, then Blender's own validate + build.
 build: $(VENV)/.installed

@@ -1461,7 +1461,7 @@ def _load_image(name, path, packed_as=None):
     write-back succeeded: ``_settle_names`` gives the new one its name then)."""
     img = bpy.data.images.get(name)
     if packed_as is None and img is not None and TAG in img.keys() and img.packed_file is None:
-        img.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
+        img.filepath_raw = bpy.path.relpath(path) if bpy.data.filepath else path
         img.reload()
         return img
     img = bpy.data.images.load(path, check_existing=False)
@@ -1472,7 +1472,9 @@ def _load_image(name, path, packed_as=None):
         img.filepath_raw = packed_as
     elif bpy.data.filepath:
         try:
-            img.filepath = bpy.path.relpath(path)
+            # The same file, relative: filepath_raw, not filepath, which reloads the image it
+            # was just loaded as (bpy 4.5.15 once crashed in that reload after a Cycles bake).
+            img.filepath_raw = bpy.path.relpath(path)
         except ValueError:  # another drive on Windows
             pass
     return img
@@ -1781,7 +1783,7 @@ class _PreviousLightmaps:
         for name, (path, _) in self.images.items():
             img = bpy.data.images.get(name)
             if img is not None and img.packed_file is None:   # packed ones were never touched
-                img.filepath = path
+                img.filepath_raw = path
                 img.reload()
         for mesh_name, (layer_name, buf, active, render) in self.uvs.items():
             mesh = bpy.data.meshes.get(mesh_name)
