@@ -64,6 +64,15 @@ def thread_pool(threads: int) -> ThreadPoolExecutor:
     return pool
 
 
+def map_chunks(fn, R, threads, chunk=_CHUNK):
+    """[fn(lo, hi) for each chunk of ``chunk`` of R rays], in order: on the thread pool when
+    ``threads`` > 1 and there are several chunks, else in the calling thread."""
+    bounds = [(lo, min(R, lo + chunk)) for lo in range(0, R, chunk)]
+    if threads == 1 or len(bounds) == 1:
+        return [fn(lo, hi) for lo, hi in bounds]
+    return list(thread_pool(threads).map(lambda b: fn(*b), bounds))
+
+
 def _import_embree():
     try:
         from embreex import rtcore_scene
@@ -220,10 +229,7 @@ class RayCaster:
 
     def _map(self, fn, R, threads=None):
         """Run ``fn(lo, hi)`` over chunks of R rays on the thread pool; results in order."""
-        bounds = [(lo, min(R, lo + _CHUNK)) for lo in range(0, R, _CHUNK)]
-        if (threads or self.threads) == 1 or len(bounds) == 1:
-            return [fn(lo, hi) for lo, hi in bounds]
-        return list(thread_pool(self.threads).map(lambda b: fn(*b), bounds))
+        return map_chunks(fn, R, self.threads if (threads or self.threads) > 1 else 1)
 
     def occluded(self, origins, dirs, dist, threads=None):
         """(R,) bool: does anything lie along each ray before ``dist`` (R,) metres?

@@ -133,17 +133,24 @@ class Solution:
             triangles, u, v = self._cmap.to_coarse(self.scene, self._mscene, triangles, u, v)
         return self._sample_mesh(triangles, u, v, side, quantity)
 
+    def _leaf_at(self, triangles, u, v, side):
+        """(ok (n,) positions among the N points whose side has elements, elem (n,) the leaf
+        element under each, w (n, 3) its corner weights there) for barycentrics (u, v) (N,) of
+        ``triangles`` (N,) of the scene the mesh lies on, on ``side`` (N,)."""
+        triangles = np.asarray(triangles, np.int64)
+        sidx = self._mesh.side_lookup[2 * triangles + (np.asarray(side) < 0)]
+        ok = np.flatnonzero(sidx >= 0)
+        if ok.size == 0:
+            return ok, ok, np.zeros((0, 3))
+        elem, _, w = meshm.locate(self._mesh, sidx[ok], np.asarray(u)[ok], np.asarray(v)[ok])
+        return ok, elem, w
+
     def _sample_mesh(self, triangles, u, v, side, quantity: str = "incoming") -> np.ndarray:
         """``sample`` on the triangles of the scene the mesh lies on (merged or input)."""
-        triangles = np.asarray(triangles, np.int64)
-        side = np.asarray(side)
-        sidx = self._mesh.side_lookup[2 * triangles + (side < 0)]
         out = np.zeros((len(triangles), 3))
-        ok = np.flatnonzero(sidx >= 0)
+        ok, elem, w = self._leaf_at(triangles, u, v, side)
         if ok.size:
-            elem, _, w = meshm.locate(self._mesh, sidx[ok], np.asarray(u)[ok], np.asarray(v)[ok])
-            pos = self._leaf_pos[elem]
-            cv = self.element_corner_values(quantity)[pos]
+            cv = self.element_corner_values(quantity)[self._leaf_pos[elem]]
             out[ok] = np.einsum("nk,nkc->nc", w, cv)
         return out
 
@@ -151,17 +158,13 @@ class Solution:
         """(N,) bool: the leaf element under barycentrics (u, v) (N,) of input ``triangles`` (N,)
         on ``side`` (N,) is buried (inside a closed volume, flat against another surface: it shows
         no light); False where the side has no elements."""
-        triangles = np.asarray(triangles, np.int64)
         out = np.zeros(len(triangles), bool)
         if self._mesh is None:          # (the hierarchy buries nothing)
             return out
         if self._cmap is not None:
             triangles, u, v = self._cmap.to_coarse(self.scene, self._mscene, triangles, u, v)
-        sidx = self._mesh.side_lookup[2 * triangles + (np.asarray(side) < 0)]
-        ok = np.flatnonzero(sidx >= 0)
-        if ok.size:
-            elem, _, _ = meshm.locate(self._mesh, sidx[ok], np.asarray(u)[ok], np.asarray(v)[ok])
-            out[ok] = ~self._mesh.element_live[elem]
+        ok, elem, _ = self._leaf_at(triangles, u, v, side)
+        out[ok] = ~self._mesh.element_live[elem]
         return out
 
     def triangle_corner_values(self, quantity: str = "radiance", exact: bool = True) -> np.ndarray:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..mesh import flush_contact
-from ..raycast import thread_pool
+from ..raycast import map_chunks
 from ..sampling import row_ids
 from ..scene import Scene
 from .raster import TexelSamples
@@ -54,13 +54,6 @@ class _Rays:
             self._closed = _Rays(scene, rows, self.threads) if rows.size else None
         return self._closed
 
-    def _map(self, fn, R):
-        """``fn(lo, hi)`` over chunks of R rays, on the thread pool when there are several; in order."""
-        bounds = [(lo, min(R, lo + _CHUNK)) for lo in range(0, R, _CHUNK)]
-        if self.threads == 1 or len(bounds) == 1:
-            return [fn(lo, hi) for lo, hi in bounds]
-        return list(thread_pool(self.threads).map(lambda b: fn(*b), bounds))
-
     def first_hit(self, origins, dirs):
         """(tri (R,) int scene row or -1, t (R,) float) of the first hits."""
         R = len(origins)
@@ -73,7 +66,7 @@ class _Rays:
             out = self._scene.run(o[lo:hi], d[lo:hi], output=1)
             return out["primID"].astype(np.int64), out["tfar"].astype(np.float64)
 
-        parts = self._map(run, R)
+        parts = map_chunks(run, R, self.threads, _CHUNK)
         prim = np.concatenate([p[0] for p in parts])
         tri = np.where(prim >= 0, self.rows[np.maximum(prim, 0)], -1)
         return tri, np.where(prim >= 0, np.concatenate([p[1] for p in parts]), np.inf)
@@ -90,7 +83,7 @@ class _Rays:
         def run(lo, hi):
             return self._scene.run(o[lo:hi], d[lo:hi], query="OCCLUDED", dists=far[lo:hi].copy()) == 0
 
-        return np.concatenate(self._map(run, R))
+        return np.concatenate(map_chunks(run, R, self.threads, _CHUNK))
 
 
 def _frame(n):

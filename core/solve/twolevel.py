@@ -195,15 +195,16 @@ class _FormFactors:
         # At most NEAR_SCALE_MAX x: a centre's quadrature is not that far off (at most 1.8 x on the
         # Cornell box); a larger deficit is light that lands where the elements do not count it
         # (the boxes' bottoms over a table's edge, a tray's underside skipped as unlit), and
-        # scaled onto the few near receivers it made the boxes beside a tray 2-27 x too bright.
+        # scaled onto the few near receivers it made the boxes beside a tray 2-100 x too bright.
         s_near = np.where(near_part > 0, (1.0 - far_part) / np.maximum(near_part, 1e-300), 1.0)
         ok = (near_part > 0) & (s_near > 0)
+        bounded = s_near >= NEAR_SCALE_MAX
         s_near = np.minimum(s_near, NEAR_SCALE_MAX)
         Fl = np.where(near & ok[None, :], Fl * s_near[None, :], Fl)
         # What is left (no receiver close by, all far or too coarse to see it close; or the
         # near scale at its bound): the whole column is scaled.
         closure = (w @ Fl) / area
-        whole = (~ok | (s_near == NEAR_SCALE_MAX)) & (closure > 0)
+        whole = (~ok | bounded) & (closure > 0)
         Fl[:, whole] /= closure[whole]
         self.F[leaves[:, None], cols[None, :]] = Fl.astype(np.float32)
 
