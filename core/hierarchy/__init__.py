@@ -32,8 +32,8 @@ from .tree import N_MOMENTS, SURFACE, Hierarchy
 # sizes over the solve's own counts give 1.12, 1.23 and 1.01 x its peak RSS: ``Links``, 56, twice
 # while the relink rounds concatenate, the sweep's index arrays, and a cluster source's bin
 # directions, 144, and moments while gathered, 432); per candidate link of the refinement's
-# largest level its arrays (ends, weights, the oracle's figures); the CHUNK links assessed at once
-# with their rays (2.5 kB each, padded to the most rays of the chunk); the ray casters per triangle.
+# largest level its arrays (ends, weights, the oracle's figures); the CHUNK links each thread
+# assesses at once with their rays (2.5 kB each, padded to the most rays of the chunk); the ray casters per triangle.
 TREE_NODE_BYTES = sum(np.dtype(dt).itemsize * int(np.prod(shape)) for shape, dt, _ in Hierarchy._FIELDS.values())
 SOLVER_NODE_BYTES = 8 * (4 * 3 + 3 * N_MOMENTS * 3 + N_MOMENTS)
 LINK_BYTES = 400
@@ -60,11 +60,12 @@ PROBE_LIGHT_RATIO = 4   # the estimate casts this many times fewer rays to the l
 PROBE_SEED = 0x357
 
 
-def _bytes(nodes, links, candidates, triangles):
+def _bytes(nodes, links, candidates, triangles, threads):
     """Bytes of a hierarchical solve of ``nodes`` nodes, ``links`` final links, ``candidates``
-    candidate links in its largest level and ``triangles`` scene triangles (counts, floats allowed)."""
+    candidate links in its largest level and ``triangles`` scene triangles (counts, floats
+    allowed), on ``threads`` threads (each assesses a chunk of links at once)."""
     return int(nodes * (1.5 * TREE_NODE_BYTES + SOLVER_NODE_BYTES) + links * LINK_BYTES +
-               candidates * CANDIDATE_BYTES + CHUNK_BYTES * min(candidates / linkm.CHUNK, 1.0) +
+               candidates * CANDIDATE_BYTES + CHUNK_BYTES * min(candidates / linkm.CHUNK, max(int(threads), 1)) +
                triangles * TRIANGLE_BYTES)
 
 
@@ -96,7 +97,7 @@ def estimate(scene, s, n_sides: int, probe: bool = True) -> dict:
     # The sides every solve keeps (the front sides; back sides only where light reaches them).
     cand = scene.valid & (scene.receives_light | _emits(scene))
     fronts = max(S * np.count_nonzero(cand) / max(np.sum(1 + scene.two_sided[cand]), 1), 1.0)
-    floor = _bytes(2 * fronts - 1, 0, 0, T)
+    floor = _bytes(2 * fronts - 1, 0, 0, T, s.threads)
     if not probe or floor > s.memory_budget:
         return dict(elements=int(fronts), nodes=int(2 * fronts - 1), links=0, patches=0, bytes=floor, bound=True)
     p = _probe(scene, s)
@@ -107,7 +108,7 @@ def estimate(scene, s, n_sides: int, probe: bool = True) -> dict:
     surface = nodes - (p["roots"] - 1) * f
     leaves = p["roots"] * f + 0.75 * (surface - p["roots"] * f)
     return dict(elements=int(leaves), nodes=int(nodes), links=int(links), patches=0,
-                bytes=_bytes(nodes, links, cand, T), bound=False)
+                bytes=_bytes(nodes, links, cand, T, s.threads), bound=False)
 
 
 def _probe(scene, s) -> dict:
@@ -289,7 +290,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     h, eps, min_edge, oracle_for, B, H0 = _start(scene, s, tris, signs, caster, offset, rng, pg, state)
     H_l, lit = state["H_l"], state["lit"]
     has_lights = bool(scene.lights) or scene.sky is not None
-    budget_links = max(int((s.memory_budget - _bytes(len(h), 0, linkm.CHUNK, scene.T)) // LINK_BYTES), 1000)
+    budget_links = max(int((s.memory_budget - _bytes(len(h), 0, linkm.CHUNK * max(int(s.threads), 1), scene.T, s.threads)) // LINK_BYTES), 1000)
     links, lst = linkm.refine(h, scene, caster, offset, oracle_for(B, H0, max_links=budget_links), [h.root], [h.root],
                               progress=lambda lvl, n: pg.report(0.1, f"linking: level {lvl}, {n:,} links"))
     pg.stage("links")
@@ -406,11 +407,10 @@ def _revisit(h, links, caster, offset, s, E, weights):
     em = linkm.brightest(h, E) > 0
     part = np.flatnonzero((links.V > 0) & (links.V != 1.0))
     rays = np.where(em[links.src[part]], int(s.emitter_rays), int(s.rays_per_ff))
-    V_new = np.empty(len(part))
-    for a in range(0, len(part), linkm.CHUNK):       # CHUNK at a time: the rays' buffers stay bounded
-        i = part[a:a + linkm.CHUNK]
-        V_new[a:a + linkm.CHUNK] = linkm.visibility(h, caster, offset, links.rcv[i], links.src[i],
-                                                    rays[a:a + linkm.CHUNK], weights)
+    # In link chunks (the rays' buffers stay bounded), on the caster's threads.
+    V_new = np.concatenate([np.zeros(0)] + linkm.link_chunks(
+        lambda a, b: linkm.visibility(h, caster, offset, links.rcv[part[a:b]], links.src[part[a:b]],
+                                      rays[a:b], weights), len(part), caster))
     k, V = links.k.copy(), links.V.copy()
     k[part] = links.k[part] / links.V[part] * V_new
     V[part] = V_new

@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import formfactors as ffm
 from .. import mesh as meshm
-from ..raycast import thread_pool
+from ..raycast import map_chunks, thread_pool
 from ..sampling import norm3
 from .tree import CLUSTER, K_SAMPLES, N_MOMENTS, SURFACE, basis, evaluate, magnitude
 
@@ -439,16 +439,26 @@ def point_factors(h, r, s, pts):
 
 
 
-CHUNK = 1 << 14        # links assessed at once (the oracle's and the rays' buffers scale with it)
+CHUNK = 1 << 14        # links assessed at once per thread (the oracle's and the rays' buffers scale with it)
+PARALLEL_MIN = 1 << 10  # links below which a chunk is not split further across threads
+
+
+def link_chunks(fn, n, caster):
+    """[fn(lo, hi) for each chunk of the n links], in order: chunks of at most CHUNK links, on
+    the caster's threads (n split evenly across them when fewer than threads x CHUNK, into
+    chunks of at least PARALLEL_MIN) unless the caster draws random numbers (see-through
+    triangles: their stream is drawn in order). Each link's result is its own, so the results
+    do not depend on the chunking."""
+    threads = caster.threads if getattr(caster, "transparency", None) is None else 1
+    return map_chunks(fn, n, threads, chunk=min(CHUNK, max(PARALLEL_MIN, -(-n // threads))))
 
 
 def _assess(h, caster, offset, oracle, r, s):
-    """The oracle and visibility of candidate links r <- s, CHUNK at a time (their temporaries,
-    about 1 kB per link with its rays, then stay bounded): (keep (n,) bool: not wholly behind,
-    and for the kept: w, dist, err, est, V, unknown, rays)."""
-    parts = []
-    for a in range(0, len(r), CHUNK):
-        rc, sc = r[a:a + CHUNK], s[a:a + CHUNK]
+    """The oracle and visibility of candidate links r <- s, in ``link_chunks`` (their
+    temporaries, about 1 kB per link with its rays, then stay bounded): (keep (n,) bool: not
+    wholly behind, and for the kept: w, dist, err, est, V, unknown, rays)."""
+    def chunk(a, b):
+        rc, sc = r[a:b], s[a:b]
         w, dist, err, behind, est = estimate_links(h, rc, sc, oracle.M_lum, oracle.B_max)
         k = ~behind
         rc, sc = rc[k], sc[k]
@@ -456,7 +466,9 @@ def _assess(h, caster, offset, oracle, r, s):
         # ceiling over a light, hidden from the room by it, never splits the room).
         rays = np.where(oracle.emits[sc], oracle.emitter_rays, oracle.rays)
         V, unknown = visibility(h, caster, offset, rc, sc, rays, oracle.src_weight, return_unknown=True)
-        parts.append((k, w[k], dist[k], err[k], est[k], V, unknown, rays))
+        return k, w[k], dist[k], err[k], est[k], V, unknown, rays
+
+    parts = link_chunks(chunk, len(r), caster)
     if not parts:
         z = np.zeros(0)
         return np.zeros(0, bool), np.zeros((0, 3)), z, z, z, z, np.zeros(0, bool), np.zeros(0, np.int64)

@@ -128,8 +128,8 @@ def test_estimate_predicts_the_links_and_nodes_of_the_solve():
     assert abs(est["nodes"] / st.n_nodes - 1) < 0.3, (est, st.n_nodes)
     assert abs(est["elements"] / st.n_elements - 1) < 0.3, (est, st.n_elements)
     assert sum(st.links_per_level.values()) == st.n_links
-    held = hier._bytes(st.n_nodes, st.n_links, 0, scene.T)
-    assert 0.7 * held < est["bytes"] < 1.3 * held + hier.CHUNK_BYTES
+    held = hier._bytes(st.n_nodes, st.n_links, 0, scene.T, s.threads)
+    assert 0.7 * held < est["bytes"] < 1.3 * held + hier.CHUNK_BYTES * s.threads
     # Another side count (what would fit) scales the scene's counts; a tree over the budget is a bound.
     sv = s.validated(scene)
     assert abs(hier.estimate(scene, sv, 50)["links"] / hier.estimate(scene, sv, 100)["links"] - 0.5) < 0.01
