@@ -50,6 +50,33 @@ def lambert_triangle(rel, normal):
     return np.minimum(np.abs(term.sum(axis=1)) / (2.0 * np.pi), 1.0)
 
 
+def vector_factor(rel):
+    """(Phi (N, 3), omega (N,)): the vector form factor and the solid angle of triangles seen from
+    a point, corners rel (N, 3, 3) relative to it.
+
+    Phi = (1/2pi) sum_i gamma_i (R_i x R_i+1) / |R_i x R_i+1|, turned to point towards the
+    triangle: a surface of unit normal n with the triangle wholly above its horizon has form
+    factor n . Phi (``lambert_triangle``); |Phi| <= omega / pi, equal
+    for a small triangle (Phi = omega / pi times its direction). omega by Van Oosterom and
+    Strackee (1983): tan(omega / 2) = |R1 . (R2 x R3)| / (r1 r2 r3 + (R1.R2) r3 + (R1.R3) r2 + (R2.R3) r1).
+    """
+    nxt = [1, 2, 0]
+    b = rel[:, nxt]
+    c = np.cross(rel, b)
+    cn = np.linalg.norm(c, axis=2)
+    gamma = np.arctan2(cn, _dot(rel, b))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi = np.where((cn > 1e-300)[..., None], gamma[..., None] * c / cn[..., None], 0.0).sum(axis=1) / (2.0 * np.pi)
+    # Towards the triangle (the sum's sign follows the corners' winding).
+    phi *= np.where(_dot(phi, rel.mean(axis=1)) < 0, -1.0, 1.0)[:, None]
+    r = np.linalg.norm(rel, axis=2)
+    num = np.abs(_dot(rel[:, 0], np.cross(rel[:, 1], rel[:, 2])))
+    den = (r[:, 0] * r[:, 1] * r[:, 2] + _dot(rel[:, 0], rel[:, 1]) * r[:, 2]
+           + _dot(rel[:, 0], rel[:, 2]) * r[:, 1] + _dot(rel[:, 1], rel[:, 2]) * r[:, 0])
+    omega = 2.0 * np.arctan2(num, den)
+    return phi, omega
+
+
 def lambert_clipped(rel, normal):
     """Unoccluded point-to-triangle form factors with the triangle clipped to the horizon.
 

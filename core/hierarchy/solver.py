@@ -6,9 +6,12 @@ A sweep, given every surface node's radiance B (N, C):
     dotted with -w over the orientation bins whose vector area faces -w (fixed per link by the
     geometry, so the sweep is one product per link), clamped at 0;
   * gather: a surface receiver adds k X to its H (H = irradiance / pi); a cluster receiver adds
-    k X basis(w) to its binned form Q (N, 18, C) of incoming light (``tree.basis``);
-  * push, top down: a cluster's Q goes to its children; a surface under a cluster takes Q at its
-    normal; a surface's H goes to its children;
+    k X basis(w) to its binned form Q (N, 18, C) of incoming light (``tree.basis``) and k X to
+    the bin's sum S (N, 6, C); from a surface source, the triangle's vector form factor and solid
+    angle / pi from the cluster's centre (times V) stand for k w and k;
+  * push, top down: a cluster's Q and S go to its children; a surface under a cluster takes Q at
+    its normal, each bin spread as its S says (``tree.evaluate_spread``); a surface's H goes to
+    its children;
   * at the leaves B = E + rho (H + H_lights); pull, bottom up: a surface's B is the area-weighted
     mean of its children's.
 Jacobi sweeps from B = E converge like the scene's albedo to the power of the sweep count.
@@ -18,7 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .tree import CLUSTER, N_BINS, N_MOMENTS, SURFACE, bin_of, evaluate
+from ..formfactors import vector_factor
+from .tree import CLUSTER, N_BINS, N_MOMENTS, SURFACE, bin_of, evaluate_spread
 
 
 class PushPull:
@@ -32,12 +36,27 @@ class PushPull:
         rcv, src = links.rcv, links.src
         self.surf_src = h.kind[src] == SURFACE
         self.surf_rcv = h.kind[rcv] == SURFACE
-        # Cluster receivers add k X w into the bin of w: three entries of Q per link.
+        # Cluster receivers add X g into the bin of g, three entries of Q per link, and X g_s into
+        # the bin's scalar sum S (N, 6, C): g = k w and g_s = k for a cluster source; for a surface
+        # source, whose triangle may fill a wide cone seen from the cluster (the floor under a
+        # plant), its vector form factor and solid angle / pi from the cluster's centre, times V
+        # (``formfactors.vector_factor``: the same k w and k for a small, far source).
         cr = np.flatnonzero(~self.surf_rcv)
         self._cr = cr
-        col = 3 * bin_of(links.w[cr])[:, None] + np.arange(3)[None, :]        # (l, 3)
+        g = links.k[cr][:, None] * links.w[cr]
+        g_s = links.k[cr].copy()
+        ss = np.flatnonzero(self.surf_src[cr])
+        if ss.size:
+            l = cr[ss]
+            phi, omega = vector_factor(h.vertices[src[l]] - h.centre[rcv[l]][:, None, :])
+            g[ss] = links.V[l][:, None] * phi
+            g_s[ss] = links.V[l] * omega / np.pi
+        b = bin_of(np.where(np.any(g != 0, axis=1)[:, None], g, links.w[cr]))
+        col = 3 * b[:, None] + np.arange(3)[None, :]                          # (l, 3)
         self._q_index = (links.rcv[cr][:, None] * N_MOMENTS + col).reshape(-1)
-        self._q_weight = links.w[cr].reshape(-1)
+        self._s_index = links.rcv[cr] * N_BINS + b
+        self._q_weight = g.reshape(-1)
+        self._s_weight = g_s
         self._sr = np.flatnonzero(self.surf_rcv)
         self._sr_rcv = rcv[self._sr]
         self._index = {}
@@ -91,33 +110,46 @@ class PushPull:
         return F_sum
 
     def _indices(self, C):
-        """(rows of H_own (n_sr C,), rows of Q_own (3 n_cr C,)) in the flattened (N C,) and
-        (N 18 C,) arrays that ``gather`` adds into, for C channels (made once per C)."""
+        """(rows of H_own (n_sr C,), rows of Q_own (3 n_cr C,), rows of S_own (n_cr C,)) in the
+        flattened (N C,), (N 18 C,) and (N 6 C,) arrays that ``gather`` adds into, for C channels
+        (made once per C)."""
         if C not in self._index:
             ch = np.arange(C)
             self._index[C] = ((self._sr_rcv[:, None] * C + ch).reshape(-1),
-                              (self._q_index[:, None] * C + ch).reshape(-1))
+                              (self._q_index[:, None] * C + ch).reshape(-1),
+                              (self._s_index[:, None] * C + ch).reshape(-1))
         return self._index[C]
 
     def gather(self, B):
-        """(H_own (N, C), Q_own (N, 18, C)): what each node receives directly over its links."""
+        """(H_own (N, C), Q_own (N, 18, C), S_own (N, 6, C)): what each node receives directly
+        over its links (a cluster: binned by direction, as vectors and as sums)."""
         L = self.links
         N, C = self.N, B.shape[1]
+        X = self.source_terms(B)
+        KX = X * L.k[:, None]
+        # Every channel in one sum: link contributions added per (node, channel) in link order.
+        h_rows, q_rows, s_rows = self._indices(C)
+        H_own = np.bincount(h_rows, np.take(KX, self._sr, axis=0).reshape(-1), minlength=N * C).reshape(N, C)
+        if self._cr.size:
+            X_c = np.take(X, self._cr, axis=0)
+            q_w = self._q_weight[:, None] * np.repeat(X_c, 3, axis=0)
+            Q_own = np.bincount(q_rows, q_w.reshape(-1), minlength=N * N_MOMENTS * C).reshape(N, N_MOMENTS, C)
+            S_own = np.bincount(s_rows, (self._s_weight[:, None] * X_c).reshape(-1),
+                                minlength=N * N_BINS * C).reshape(N, N_BINS, C)
+        else:
+            Q_own, S_own = np.zeros((N, N_MOMENTS, C)), np.zeros((N, N_BINS, C))
+        return H_own, Q_own, S_own
+
+    def source_terms(self, B):
+        """(L, C) what each link's source sends, given every surface node's radiance B (N, C):
+        B_s for a surface source, for a cluster its intensity towards the receiver (the module's
+        docstring)."""
         # (Rows are gathered with np.take: the same values as indexing, several times faster.)
-        X = np.take(B, L.src, axis=0)
+        X = np.take(B, self.links.src, axis=0)
         if self.any_cluster_src:
             M = self.cluster_moments(B)
             X[self._cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, np.take(M, self._cs_src, axis=0)), 0.0)
-        KX = X * L.k[:, None]
-        # Every channel in one sum: link contributions added per (node, channel) in link order.
-        h_rows, q_rows = self._indices(C)
-        H_own = np.bincount(h_rows, np.take(KX, self._sr, axis=0).reshape(-1), minlength=N * C).reshape(N, C)
-        if self._cr.size:
-            q_w = self._q_weight[:, None] * np.repeat(np.take(KX, self._cr, axis=0), 3, axis=0)
-            Q_own = np.bincount(q_rows, q_w.reshape(-1), minlength=N * N_MOMENTS * C).reshape(N, N_MOMENTS, C)
-        else:
-            Q_own = np.zeros((N, N_MOMENTS, C))
-        return H_own, Q_own
+        return X
 
     def cluster_moments(self, B):
         """(N, 18, C) radiance moments (``links.radiance_moments``) of every cluster and side root;
@@ -135,19 +167,22 @@ class PushPull:
                 M[cl] = np.take(M, c0, axis=0) + np.take(M, c1, axis=0)
         return M
 
-    def push(self, H_own, Q_own):
+    def push(self, H_own, Q_own, S_own):
         """(N, C) H accumulated down to every surface node (its own links plus its ancestors').
 
-        Q_own is accumulated in place (its rows end as each cluster's form with its ancestors').
+        Q_own and S_own are accumulated in place (their rows end as each cluster's form with its
+        ancestors'). A surface under a cluster takes the form at its normal with each bin's
+        spread (``tree.evaluate_spread``).
         """
         H = H_own.copy()
-        Q = Q_own
+        Q, S = Q_own, S_own
         for ac, p_ac, asf, p_asf, n_asf, b, p_b in self._push_levels:
             # Under a cluster: clusters add its form, surfaces take it at their normal.
             if ac.size:
                 Q[ac] += np.take(Q, p_ac, axis=0)
+                S[ac] += np.take(S, p_ac, axis=0)
             if asf.size:
-                H[asf] += evaluate(np.take(Q, p_asf, axis=0), n_asf)
+                H[asf] += evaluate_spread(np.take(Q, p_asf, axis=0), np.take(S, p_asf, axis=0), n_asf)
             # Under a surface: its H.
             if b.size:
                 H[b] += np.take(H, p_b, axis=0)
@@ -182,8 +217,7 @@ class PushPull:
         H_leaf = H_lights_leaf.copy()
         residual, sweeps, converged = np.inf, 0, False
         for sweeps in range(1, max_sweeps + 1):
-            H_own, Q_own = self.gather(B)
-            H_leaf = self.push(H_own, Q_own)[lv] * self.leaf_scale[:, None] + H_lights_leaf
+            H_leaf = self.push(*self.gather(B))[lv] * self.leaf_scale[:, None] + H_lights_leaf
             B_leaf = E_l + rho_l * H_leaf
             change = float(np.sum(A_l[:, None] * np.abs(B_leaf - B[lv])))
             B = self.pull(B_leaf)

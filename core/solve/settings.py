@@ -151,11 +151,11 @@ class Settings:
         "PREVIEW": dict(element_fraction=1 / 8, rays_per_ff=4, emitter_rays=32, far_rays=1, adaptive=False,
                         max_levels=0),
         "MEDIUM": dict(element_fraction=1 / 16, rays_per_ff=4, emitter_rays=32, far_rays=2, adaptive=False,
-                       contact_levels=5),
+                       contact_levels=5, link_tolerance=3e-4),
         "HIGH": dict(element_fraction=1 / 28, rays_per_ff=6, emitter_rays=64, far_rays=4, adaptive=False,
-                     contact_levels=5, gap_elements=5.0),
+                     contact_levels=5, gap_elements=5.0, link_tolerance=1e-4),
         "PRODUCTION": dict(element_fraction=1 / 40, rays_per_ff=8, emitter_rays=128, far_rays=8, adaptive=False,
-                           contact_levels=5, gap_elements=5.0),
+                           contact_levels=5, gap_elements=5.0, link_tolerance=1e-4),
     }
 
     @classmethod

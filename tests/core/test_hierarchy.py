@@ -303,3 +303,59 @@ def test_links_carry_what_rays_see_among_furniture():
         m = np.isin(oid, [names.index(n) for n in members])
         ratio[g] = float(np.sum(A[m] * H_links[m]) / np.sum(A[m] * H_rays[m]))
     assert abs(ratio["room"] - 1) < 0.05 and abs(ratio["furniture"] - 1) < 0.12, ratio   # measured 0.995, 0.94
+
+
+def test_spread_of_binned_light_matches_the_clamped_cosine_sum():
+    # Light from many directions in one orientation bin (a floor under a plant, a wall beside a
+    # monitor) reaches a tilted surface through the directions above its horizon: the vector sum
+    # alone cancels them (13-17 % low over random normals); each bin as a cone of the spread its
+    # vector and scalar sums give is within 2 % on average and 4 % RMS.
+    from core.hierarchy.tree import N_BINS, bin_of, evaluate_spread
+    rng = np.random.default_rng(5)
+    w = rng.normal(size=(60_000, 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    n = rng.normal(size=(400, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    for sel in (w[:, 2] >= 0.5, w[:, 2] >= 0.0, w @ np.array([0.6, 0.0, 0.8]) >= 0.0, np.ones(len(w), bool)):
+        ws = w[sel]
+        q = np.full(len(ws), 1.0 / len(ws))
+        V = np.zeros((N_BINS, 3))
+        S = np.zeros(N_BINS)
+        np.add.at(V, bin_of(ws), q[:, None] * ws)
+        np.add.at(S, bin_of(ws), q)
+        exact = np.maximum(n @ ws.T, 0.0) @ q
+        m = np.repeat(V.reshape(1, -1, 1), len(n), axis=0)
+        got = evaluate_spread(m, np.repeat(S.reshape(1, -1, 1), len(n), axis=0), n)[:, 0]
+        old = evaluate(m[:, :, 0], n)
+        assert abs(got.mean() / exact.mean() - 1) < 0.02
+        assert np.sqrt(np.mean((got - exact) ** 2)) < 0.04 * exact.mean()
+        assert old.mean() < 0.9 * exact.mean()              # what the vector sum alone gives
+    # A collimated bin is the vector form exactly.
+    one = basis(np.array([[0.3, -0.2, 0.932]]) / np.linalg.norm([0.3, -0.2, 0.932]))
+    s = np.zeros((1, N_BINS, 1))
+    s[0, bin_of(one.reshape(N_BINS, 3)[[4]])[0], 0] = 1.0
+    assert evaluate_spread(one[:, :, None], s, n[:1])[0, 0] == pytest.approx(evaluate(one, n[:1])[0], abs=1e-12)
+
+
+def test_vector_factor_gives_lambert_form_factors_and_solid_angles():
+    # A cluster linked to a large surface source bins the triangle's vector form factor and solid
+    # angle (the cone the light arrives in): n . Phi is Lambert's form factor for every normal
+    # with the triangle above its horizon, and omega the triangle's solid angle: a cube's face seen
+    # from its centre (two triangles) is 4 pi / 6.
+    from core.formfactors import lambert_triangle, vector_factor
+    rng = np.random.default_rng(2)
+    tri = np.array([[0.0, 0.0, 1.0], [1.5, 0.0, 1.2], [0.0, 2.0, 0.8]])
+    p = rng.uniform(-0.5, 0.5, (200, 3)) * [1, 1, 0.4]
+    rel = tri[None] - p[:, None, :]
+    phi, omega = vector_factor(rel)
+    n = rng.normal(size=(200, 3))
+    n[:, 2] = np.abs(n[:, 2]) + 2.0
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    above = (np.einsum("nkd,nd->nk", rel, n) > 0).all(axis=1)
+    np.testing.assert_allclose(np.einsum("nd,nd->n", phi, n)[above], lambert_triangle(rel, n)[above], rtol=1e-10)
+    assert np.all(np.linalg.norm(phi, axis=1) <= omega / np.pi + 1e-12)
+    face = np.array([[[-1, -1, 1], [1, -1, 1], [1, 1, 1]], [[-1, -1, 1], [1, 1, 1], [-1, 1, 1]]], float)
+    assert vector_factor(face)[1].sum() == pytest.approx(4 * np.pi / 6, rel=1e-12)
+    far = tri[None] * 1e-3 + [0.0, 0.0, 10.0]
+    ph, om = vector_factor(far)
+    assert np.linalg.norm(ph) == pytest.approx(om[0] / np.pi, rel=1e-6)      # a small source: collimated
