@@ -284,7 +284,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     """Hierarchical solve of ``scene`` (the mesh scene) over sides (tris, signs).
 
     Returns (h, links, H_leaf (Lv, 3) incoming, H_direct (Lv, 3) its first-bounce part, B (N, 3)
-    radiance of every surface node, the last round's ``solver.PushPull``) and fills ``stats``.
+    radiance of every surface node) and fills ``stats``.
     """
     state = {}
     h, eps, min_edge, oracle_for, B, H0 = _start(scene, s, tris, signs, caster, offset, rng, pg, state)
@@ -376,7 +376,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     if lst["capped"]:
         stats.warnings.append(f"link refinement stopped at the memory budget ({len(links):,} links): "
                               "raise memory_budget or link_tolerance")
-    return h, links, H_leaf, H_direct, B, pp
+    return h, links, H_leaf, H_direct, B
 
 
 def _area_mean(h, v):

@@ -276,18 +276,13 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
 
 def near_gap(solution, positions, normals, reach, chunk: int = 4096) -> np.ndarray:
     """(N,) bool: points within ``reach`` metres (scalar or (N,); plus the patch's radius) of a bright patch inside
-    a gap, on a surface facing the same way (solution._mesh.patch_gap; none without it; a
-    solution with its own ``near_gap`` method answers instead).
+    a gap, on a surface facing the same way (solution._mesh.patch_gap; none without it).
 
     Bright: reflecting more than twice the area-weighted mean of the patches that do not emit (the
     ceiling over a light 1 cm under it); a dark gap (the floor under a box resting on it) has no
     light to escape. positions (N, 3) m, normals (N, 3) unit: surface points, as given to
     core.incoming_at.
     """
-    own = getattr(solution, "near_gap", None)
-    if callable(own):
-        # A solution that knows its own near field (the hierarchy's links) answers itself.
-        return own(positions, normals, reach)
     out = np.zeros(len(positions), bool)
     mesh = getattr(solution, "_mesh", None)
     gap = getattr(mesh, "patch_gap", None)

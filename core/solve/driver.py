@@ -303,7 +303,7 @@ def _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster
     """``solve`` by hierarchical radiosity (``core.hierarchy``) on the mesh scene ``scene``."""
     pg.stage("meshing")
     offset = 2e-5 * scene.diagonal
-    h, links, H_leaf, H_direct, B, pp = hierarchy.solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats)
+    h, links, H_leaf, H_direct, B = hierarchy.solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats)
     stats.n_elements = int(len(H_leaf))
     stats.n_patches = 0
     stats.n_sides = int(len(tris))
@@ -317,4 +317,4 @@ def _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster
     stats.n_merged_triangles = 0 if cmap is None else int(np.count_nonzero(cmap.merged))
     pg.report(1.0, "done")
     return HierarchicalSolution(input_scene, s, h, links, H_leaf, H_direct, B, stats, caster, caster_all, offset,
-                                mesh_scene=scene, cmap=cmap, pushpull=pp)
+                                mesh_scene=scene, cmap=cmap)
