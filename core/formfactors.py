@@ -29,13 +29,11 @@ def _dot(a, b):
     return np.einsum("...i,...i->...", a, b)
 
 
-def lambert_triangle(rel, normal):
-    """Unoccluded point-to-triangle form factors (N,) for triangles wholly above the horizon.
-
-    rel : (N, 3, 3) corners relative to the receiver point; normal : (N, 3) unit receiver normals.
-    F = (1/2pi) |sum_i gamma_i n.(R_i x R_i+1) / |R_i x R_i+1||, gamma_i the angle R_i, R_i+1.
-    Written per component on (N, 3) arrays: several times faster than np.cross on (N, 3, 3).
-    """
+def _vector_sum(rel):
+    """(N, 3) (1/2pi) sum_i gamma_i (R_i x R_i+1) / |R_i x R_i+1| over the edges of triangles with
+    corners rel (N, 3, 3) relative to a point, gamma_i the angle R_i, R_i+1 (its sign follows the
+    corners' winding). Written per component on (N, 3) arrays: several times faster than np.cross
+    on (N, 3, 3)."""
     ax, ay, az = rel[:, :, 0], rel[:, :, 1], rel[:, :, 2]
     nxt = [1, 2, 0]
     bx, by, bz = ax[:, nxt], ay[:, nxt], az[:, nxt]
@@ -44,37 +42,38 @@ def lambert_triangle(rel, normal):
     cz = ax * by - ay * bx
     cn = np.sqrt(cx * cx + cy * cy + cz * cz)
     gamma = np.arctan2(cn, ax * bx + ay * by + az * bz)
-    cdn = cx * normal[:, 0:1] + cy * normal[:, 1:2] + cz * normal[:, 2:3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        term = np.where(cn > 1e-300, gamma * cdn / cn, 0.0)
-    return np.minimum(np.abs(term.sum(axis=1)) / (2.0 * np.pi), 1.0)
+        g = np.where(cn > 1e-300, gamma / cn, 0.0) / (2.0 * np.pi)
+    return np.stack([(g * cx).sum(axis=1), (g * cy).sum(axis=1), (g * cz).sum(axis=1)], axis=1)
+
+
+def lambert_triangle(rel, normal):
+    """Unoccluded point-to-triangle form factors (N,) for triangles wholly above the horizon.
+
+    rel : (N, 3, 3) corners relative to the receiver point; normal : (N, 3) unit receiver normals.
+    F = (1/2pi) |sum_i gamma_i n.(R_i x R_i+1) / |R_i x R_i+1||, gamma_i the angle R_i, R_i+1
+    (``_vector_sum`` dotted with n).
+    """
+    return np.minimum(np.abs(_dot(_vector_sum(rel), normal)), 1.0)
 
 
 def vector_factor(rel):
     """(Phi (N, 3), omega (N,)): the vector form factor and the solid angle of triangles seen from
     a point, corners rel (N, 3, 3) relative to it.
 
-    Phi = (1/2pi) sum_i gamma_i (R_i x R_i+1) / |R_i x R_i+1|, turned to point towards the
-    triangle: a surface of unit normal n with the triangle wholly above its horizon has form
-    factor n . Phi (``lambert_triangle``); |Phi| <= omega / pi, equal
-    for a small triangle (Phi = omega / pi times its direction). omega by Van Oosterom and
-    Strackee (1983): tan(omega / 2) = |R1 . (R2 x R3)| / (r1 r2 r3 + (R1.R2) r3 + (R1.R3) r2 + (R2.R3) r1).
+    Phi is ``_vector_sum`` turned to point towards the triangle: a surface of unit normal n with
+    the triangle wholly above its horizon has form factor n . Phi (``lambert_triangle``);
+    |Phi| <= omega / pi, equal for a small triangle (Phi = omega / pi times its direction). omega
+    by Van Oosterom and Strackee (1983): tan(omega / 2) = |R1 . (R2 x R3)| / (r1 r2 r3 +
+    (R1.R2) r3 + (R1.R3) r2 + (R2.R3) r1).
     """
-    nxt = [1, 2, 0]
-    b = rel[:, nxt]
-    c = np.cross(rel, b)
-    cn = np.linalg.norm(c, axis=2)
-    gamma = np.arctan2(cn, _dot(rel, b))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        phi = np.where((cn > 1e-300)[..., None], gamma[..., None] * c / cn[..., None], 0.0).sum(axis=1) / (2.0 * np.pi)
-    # Towards the triangle (the sum's sign follows the corners' winding).
+    phi = _vector_sum(rel)
     phi *= np.where(_dot(phi, rel.mean(axis=1)) < 0, -1.0, 1.0)[:, None]
-    r = np.linalg.norm(rel, axis=2)
-    num = np.abs(_dot(rel[:, 0], np.cross(rel[:, 1], rel[:, 2])))
+    r = norm3(rel)
+    num = np.abs(_dot(rel[:, 0], cross3(rel[:, 1], rel[:, 2])))
     den = (r[:, 0] * r[:, 1] * r[:, 2] + _dot(rel[:, 0], rel[:, 1]) * r[:, 2]
            + _dot(rel[:, 0], rel[:, 2]) * r[:, 1] + _dot(rel[:, 1], rel[:, 2]) * r[:, 0])
-    omega = 2.0 * np.arctan2(num, den)
-    return phi, omega
+    return phi, 2.0 * np.arctan2(num, den)
 
 
 def lambert_clipped(rel, normal):

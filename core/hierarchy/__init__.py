@@ -119,19 +119,13 @@ def _probe(scene, s) -> dict:
     import copy
     import weakref
 
-    from ..raycast import RayCaster
-    from ..solve.sides import _active_sides, _emits
+    from ..solve.sides import _active_sides, _emits, ray_casters
     key = (id(scene), repr(s))
     if key in _PROBES:
         return _PROBES[key]
     rng = np.random.default_rng(PROBE_SEED)
-    seen = np.flatnonzero(scene.valid & (scene.casts_shadows | scene.receives_light | _emits(scene)))
     cand = np.flatnonzero(scene.valid & (scene.receives_light | _emits(scene)))
-    lo, hi = scene.bounds
-    centre, scale = 0.5 * (lo + hi), max(scene.diagonal, 1e-30)
-    occ = np.flatnonzero(scene.valid & scene.casts_shadows)
-    caster = RayCaster(scene.corners[occ], occ, centre, scale, s.threads, transparency=scene.textures, seed=s.seed)
-    caster_all = RayCaster(scene.corners[seen], seen, centre, scale, s.threads)
+    caster, caster_all = ray_casters(scene, s)
     # The back sides the solve keeps, from 2 probe rays each instead of its 16; and how many its
     # 16 would keep, from BACK_SAMPLE of them drawn at random (more: those lit through a gap).
     tris, signs, _, _ = _active_sides(scene, caster_all, caster, np.random.default_rng(0x5EED), n_probe=2)

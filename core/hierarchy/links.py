@@ -480,7 +480,7 @@ def link_errors(h, r, s, M_lum, B_max):
     temporaries (the ends' moments, about 0.6 kB a link) stay bounded whatever n."""
     err = np.empty(len(r))
     for a in range(0, len(r), CHUNK):
-        err[a:a + CHUNK] = estimate_links(h, r[a:a + CHUNK], s[a:a + CHUNK], M_lum, B_max)[2]
+        err[a:a + CHUNK] = _estimate_chunk(h, r[a:a + CHUNK], s[a:a + CHUNK], M_lum, B_max)[2]
     return err
 
 

@@ -13,14 +13,13 @@ from .. import sampling
 from ..hierarchy.solution import HierarchicalSolution
 from ..lights import direct_from_lights
 from ..merge import merge_coplanar
-from ..raycast import RayCaster
 from ..reconstruct import corner_values, weld_corners
 from ..scene import InputError, Scene
 from ..solution import Solution
 from .contacts import _refine_contacts
 from .gaps import _gap_cuts, _gap_patches, _probe_gaps, _refine_gaps
 from .settings import Cancelled, LUMA, Settings, Stats, _MERGE_MAX_TRIANGLES, estimate
-from .sides import _active_sides, _emits, _occlusion_possible
+from .sides import _active_sides, _occlusion_possible, ray_casters
 from .twolevel import _FormFactors, _NearDetail, _display_H, _run_method
 
 
@@ -104,14 +103,7 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     pg.report(0.0, "building ray-tracing scenes")
 
     # Ray scenes: occluders (shadow casters) and everything that can be seen (for probes, hemicube).
-    seen_mask = scene.valid & (scene.casts_shadows | scene.receives_light | _emits(scene))
-    seen_tris = np.flatnonzero(seen_mask)
-    lo, hi = scene.bounds
-    centre, scale = 0.5 * (lo + hi), max(scene.diagonal, 1e-30)
-    occ_tris = np.flatnonzero(scene.valid & scene.casts_shadows)
-    caster = RayCaster(scene.corners[occ_tris], occ_tris, centre, scale, s.threads,
-                       transparency=scene.textures, seed=s.seed)   # cut-outs and glass pass rays
-    caster_all = RayCaster(scene.corners[seen_tris], seen_tris, centre, scale, s.threads)
+    caster, caster_all = ray_casters(scene, s)
 
     # Mesh: active sides (back sides only where light can reach them), patches and elements.
     # The mesh's probes draw from their own fixed stream: the same scene gets the same mesh

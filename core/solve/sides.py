@@ -1,5 +1,5 @@
-"""Which triangle sides take part (back sides only where light can reach them), and which pairs of
-sides need visibility rays at all."""
+"""Which triangle sides take part (back sides only where light can reach them), which pairs of
+sides need visibility rays at all, and the two ray scenes the solvers cast against."""
 
 from __future__ import annotations
 
@@ -7,11 +7,24 @@ import numpy as np
 
 from .. import mesh as meshm
 from ..lights import SunLight
+from ..raycast import RayCaster
 from ..sampling import _cosine_dirs, norm3, stratified_uv
 
 
 def _emits(scene):
     return scene.emission.max(axis=1) > 0
+
+
+def ray_casters(scene, s):
+    """(caster, caster_all): RayCasters of ``scene``'s occluders (shadow casters; cut-outs and
+    glass pass rays through ``scene.textures``) and of everything that can be seen (casts, receives
+    or emits: for probes), both in the scene's unit box, on ``s.threads`` threads."""
+    seen = np.flatnonzero(scene.valid & (scene.casts_shadows | scene.receives_light | _emits(scene)))
+    occ = np.flatnonzero(scene.valid & scene.casts_shadows)
+    lo, hi = scene.bounds
+    centre, scale = 0.5 * (lo + hi), max(scene.diagonal, 1e-30)
+    caster = RayCaster(scene.corners[occ], occ, centre, scale, s.threads, transparency=scene.textures, seed=s.seed)
+    return caster, RayCaster(scene.corners[seen], seen, centre, scale, s.threads)
 
 
 def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
