@@ -89,8 +89,10 @@ class PushPull:
         faces = np.einsum("nbd,nd->nb", h.moments[src[cs]].reshape(-1, N_BINS, 3), wn) > 0
         self._cs_dir = (faces[:, :, None] * wn[:, None, :]).reshape(-1, N_MOMENTS)
         self.any_cluster_src = bool(cs.size)
-        # Per-leaf factor on the gathered light (``normalise``); 1 until set.
+        # Per-leaf factor on the gathered light (``normalise``); 1 until set. The leaves that have
+        # links (their own or their ancestors'): the sweeps' convergence is measured on them.
         self.leaf_scale = np.ones(len(self.leaves))
+        self.exchanges = np.ones(len(self.leaves), bool)
 
     def normalise(self, enclosed):
         """Make the form factors of every leaf that probe rays found ``enclosed`` (Lv,) bool (a
@@ -107,6 +109,7 @@ class PushPull:
         # ceiling over a light 1 cm under it): both are left as they are.
         scale = np.where(enclosed & (F_sum > 0.8) & (F_sum < 1.25), 1.0 / np.maximum(F_sum, 1e-12), 1.0)
         self.leaf_scale = np.where(F_sum > 0, scale, 1.0)
+        self.exchanges = F_sum > 0
         return F_sum
 
     def _indices(self, C):
@@ -174,7 +177,7 @@ class PushPull:
         ancestors'). A surface under a cluster takes the form at its normal with each bin's
         spread (``tree.evaluate_spread``).
         """
-        H = H_own.copy()
+        H = H_own.astype(np.float64)          # (a copy; bincount of no links gives integers)
         Q, S = Q_own, S_own
         for ac, p_ac, asf, p_asf, n_asf, b, p_b in self._push_levels:
             # Under a cluster: clusters add its form, surfaces take it at their normal.
@@ -207,21 +210,35 @@ class PushPull:
         """Jacobi sweeps to convergence. H_lights_leaf (Lv, C): singular lights + sky at the leaves.
 
         Returns (H_leaf (Lv, C) incoming, B (N, C) radiance, sweeps, residual, converged): the
-        residual is the last sweep's change of reflected power over the emitted-plus-lit power.
+        residual is the reflected power still to come, estimated from the last sweeps' changes,
+        over the emitted-plus-lit power of the leaves that exchange light (``exchanges``).
+
+        Sweep n changes the reflected power by about q^n (q the scene's mean albedo, as the
+        eigenvalue the sweeps approach): what is still to come is the last change times
+        q / (1 - q), with q the ratio of the last two changes. The last change alone understated
+        it 2-3 x in rooms of albedo 0.6-0.75 (the sun room's interior came out 1.5 % dark).
+        Leaves without links (a roof seeing only sky) are left out of the reference: their
+        sunlit power is large and never changes.
         """
         lv = self.leaves
         E_l, rho_l = self.E[lv], self.rho[lv]
         A_l = self.h.area[lv]
         B = self.pull(E_l + rho_l * H_lights_leaf) if B0 is None else B0
-        ref = float(np.sum(A_l[:, None] * (E_l + rho_l * H_lights_leaf))) or 1.0
+        A_x = np.where(self.exchanges, A_l, 0.0)
+        ref = float(np.sum(A_x[:, None] * (E_l + rho_l * H_lights_leaf))) or 1.0
         H_leaf = H_lights_leaf.copy()
         residual, sweeps, converged = np.inf, 0, False
+        last = None
         for sweeps in range(1, max_sweeps + 1):
             H_leaf = self.push(*self.gather(B))[lv] * self.leaf_scale[:, None] + H_lights_leaf
             B_leaf = E_l + rho_l * H_leaf
-            change = float(np.sum(A_l[:, None] * np.abs(B_leaf - B[lv])))
+            change = float(np.sum(A_x[:, None] * np.abs(B_leaf - B[lv])))
             B = self.pull(B_leaf)
-            residual = change / ref
+            # The ratio of successive changes, bounded below 1 (a first sweep, or one that did
+            # not shrink, counts as albedo 0.95).
+            q = min(change / last, 0.95) if last else 0.95
+            last = change
+            residual = change * q / (1.0 - q) / ref
             if not np.isfinite(residual):
                 raise FloatingPointError(f"hierarchical solve diverged at sweep {sweeps} (residual {residual})")
             if progress is not None:

@@ -97,6 +97,23 @@ def test_lit_room_agrees_with_the_two_level_solver():
         np.testing.assert_allclose(a[lit], b[lit], rtol=0.02, err_msg=q)
 
 
+def test_sweeps_stop_when_what_is_still_to_come_is_within_the_tolerance():
+    # A closed room of albedo 0.75 lit by its ceiling, beside a 20 x 20 m emitting plane that sees
+    # nothing (a sunlit roof): the sweeps' stopping rule must not count the plane's power, and must
+    # count the light still to come (the last change times q / (1 - q)), not the last change.
+    # Stopped on the last change over all the power, the room came out up to 4.5 % dark.
+    objs = room((4.0, 3.0, 2.5), (0.75, 0.75, 0.75))
+    objs["Ceiling"]["emission"] = np.ones(3)
+    objs["Roof"] = quad([(-8, -8, 3.0), (12, -8, 3.0), (12, 12, 3.0), (-8, 12, 3.0)], (0.5, 0.5, 0.5), (1, 1, 1))
+    scene, names = scene_from_objects(objs, two_sided=np.zeros(2 * len(objs), bool))
+    s = core.Settings.from_quality("PREVIEW", method="hierarchical")
+    sol = core.solve(scene, s)
+    tight = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical", tolerance=1e-9))
+    a, b = _object_means(sol, scene, names, "indirect"), _object_means(tight, scene, names, "indirect")
+    assert sol.stats.converged and sol.stats.residual < s.tolerance
+    np.testing.assert_allclose(a[:6], b[:6], rtol=2e-3)
+
+
 def test_solution_answers_like_the_two_level_one():
     # The add-on's and the lightmaps' queries work on the hierarchy's leaves.
     scene, names = _room_scene(("Ceiling",))
