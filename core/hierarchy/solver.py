@@ -89,10 +89,15 @@ class PushPull:
         faces = np.einsum("nbd,nd->nb", h.moments[src[cs]].reshape(-1, N_BINS, 3), wn) > 0
         self._cs_dir = (faces[:, :, None] * wn[:, None, :]).reshape(-1, N_MOMENTS)
         self.any_cluster_src = bool(cs.size)
-        # Per-leaf factor on the gathered light (``normalise``); 1 until set. The leaves that have
-        # links (their own or their ancestors'): the sweeps' convergence is measured on them.
+        # Per-leaf factor on the gathered light (``normalise``); 1 until set.
         self.leaf_scale = np.ones(len(self.leaves))
-        self.exchanges = np.ones(len(self.leaves), bool)
+        # The leaves whose light some link carries (they, an ancestor or a cluster above them is
+        # a link's source): the sweeps' convergence is measured on their power.
+        sends = np.zeros(self.N, bool)
+        sends[src] = True
+        for nodes in self.levels[1:]:
+            sends[nodes] |= sends[h.parent[nodes]]
+        self.exchanges = sends[self.leaves]
 
     def normalise(self, enclosed):
         """Make the form factors of every leaf that probe rays found ``enclosed`` (Lv,) bool (a
@@ -109,7 +114,6 @@ class PushPull:
         # ceiling over a light 1 cm under it): both are left as they are.
         scale = np.where(enclosed & (F_sum > 0.8) & (F_sum < 1.25), 1.0 / np.maximum(F_sum, 1e-12), 1.0)
         self.leaf_scale = np.where(F_sum > 0, scale, 1.0)
-        self.exchanges = F_sum > 0
         return F_sum
 
     def _indices(self, C):
@@ -211,14 +215,14 @@ class PushPull:
 
         Returns (H_leaf (Lv, C) incoming, B (N, C) radiance, sweeps, residual, converged): the
         residual is the reflected power still to come, estimated from the last sweeps' changes,
-        over the emitted-plus-lit power of the leaves that exchange light (``exchanges``).
+        over the emitted-plus-lit power of the leaves whose light some link carries (``exchanges``).
 
         Sweep n changes the reflected power by about q^n (q the scene's mean albedo, as the
         eigenvalue the sweeps approach): what is still to come is the last change times
         q / (1 - q), with q the ratio of the last two changes. The last change alone understated
         it 2-3 x in rooms of albedo 0.6-0.75 (the sun room's interior came out 1.5 % dark).
-        Leaves without links (a roof seeing only sky) are left out of the reference: their
-        sunlit power is large and never changes.
+        Leaves no link carries light from (a roof seeing only sky) are left out of the
+        reference: their sunlit power is large and reaches nothing.
         """
         lv = self.leaves
         E_l, rho_l = self.E[lv], self.rho[lv]

@@ -219,6 +219,10 @@ class _FormFactors:
         # Same leaves: only the columns computed since the last refresh need their gains.
         self._gain_columns(np.flatnonzero(self.done & ~self._gained))
 
+    def sinks(self) -> np.ndarray:
+        """(P,) bool: patches whose column is computed and lands on no element (closure 0)."""
+        return self._gained & (self.closure <= 0)
+
     def _gain_columns(self, cols):
         """gain[p, q, c] = sum over q's elements e of (A_e / A_q) rho_e,c F_ep (stored by shooter p,
         so a shot reads one contiguous (P, 3) block); closure[p] =
@@ -395,6 +399,18 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
     def power(x):
         return np.pi * np.abs(x).sum(axis=1) * A
 
+    # Emission + first bounce of the lights per patch: the tolerance is a share of the power of
+    # the patches whose light lands somewhere (``exchanged``).
+    B_first = E_p + aggregate(refl_e(leaves) * H_lights[leaves], leaves)
+    P_first = power(B_first)
+
+    def exchanged():
+        """The emitted-plus-lit power less that of the patches whose computed column lands on no
+        element (``closure`` 0): a sunlit roof that sees only sky is left out, as the hierarchical
+        solver leaves it out (its power was 17 x a test room's beside it, whose solve then
+        stopped 4-5 % short). Columns not computed yet count."""
+        return max(norm - float(P_first[ffs.sinks()].sum()), 1e-300)
+
     def update_H():
         Fv = ffs.F if len(leaves) == ffs.F.shape[0] else ffs.F[leaves]    # no copy when unsplit
         H[leaves] = H_lights[leaves] + (Fv @ shot.astype(np.float32)).astype(np.float64)
@@ -411,7 +427,7 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
                 stats.time_history.append(time.perf_counter() - t0)
                 pg.report(0.1 + 0.85 * min(1.0, np.log(max(total, tol_power) / norm) / np.log(s.tolerance)),
                           f"shooting: unshot {total / norm:.2e}")
-            if total <= tol_power:
+            if total <= s.tolerance * exchanged():
                 stats.converged = True
                 break
             if watch is not None and it % max(1, P // 20) == 0:
@@ -427,7 +443,7 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
             unshot[p] -= amount
             unshot += ffs.gain[p] * amount[None, :]
             stats.iterations += 1
-        stats.residual = float(power(unshot).sum()) / norm
+        stats.residual = float(power(unshot).sum()) / exchanged()
         update_H()
         if stats.converged or not s.fallback:
             return
@@ -441,12 +457,12 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
     # Gathering and direct solves need every column: K = Agg rho F at the patch level.
     ffs.all_columns(lambda f: pg.report(0.1 + 0.5 * f, "form factors"))
     K = np.ascontiguousarray(ffs.gain.transpose(2, 1, 0), dtype=np.float64)   # (3, P, P): K[c, q, p]
-    Bp = E_p + aggregate(refl_e(leaves) * H_lights[leaves], leaves)  # emission + first bounce of lights
+    Bp = B_first                                    # emission + first bounce of lights
     X = shot.copy() if shot.any() else Bp.copy()
 
     def residual(X):
         R = Bp.T + np.einsum("cpq,qc->cp", K, X) - X.T
-        return float(power(R.T).sum()) / norm
+        return float(power(R.T).sum()) / exchanged()
 
     if s.method == "direct":
         for c in range(3):

@@ -82,3 +82,14 @@ def tray_on_table():
     objects["Panel"] = samples.quad([(1.0, 1.0, 2.45), (1.0, 2.0, 2.45), (2.0, 2.0, 2.45), (2.0, 1.0, 2.45)],
                                     (0, 0, 0), (4.0, 4.0, 4.0))
     return samples.scene_from_objects(objects)
+
+
+def room_beside_a_lit_roof(rho=0.75):
+    """A closed 4 x 3 x 2.5 m room of albedo ``rho`` lit by its emitting ceiling, beside a 20 x 20 m
+    emitting plane over it, facing away, that sees nothing (a sunlit roof): (scene, names), the
+    room's six walls first. The plane's power is 17 x the room's and never meets another surface."""
+    objs = samples.room((4.0, 3.0, 2.5), (rho, rho, rho))
+    objs["Ceiling"]["emission"] = np.ones(3)
+    objs["Roof"] = samples.quad([(-8, -8, 3.0), (12, -8, 3.0), (12, 12, 3.0), (-8, 12, 3.0)], (0.5, 0.5, 0.5),
+                                (1.0, 1.0, 1.0))
+    return samples.scene_from_objects(objs, two_sided=np.zeros(2 * len(objs), bool))

@@ -7,6 +7,7 @@ import pytest
 import core
 from core.hierarchy.tree import CLUSTER, SURFACE, Hierarchy, basis, evaluate
 from core.samples import quad, room, scene_from_objects
+from scenes import room_beside_a_lit_roof
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 
@@ -102,10 +103,7 @@ def test_sweeps_stop_when_what_is_still_to_come_is_within_the_tolerance():
     # nothing (a sunlit roof): the sweeps' stopping rule must not count the plane's power, and must
     # count the light still to come (the last change times q / (1 - q)), not the last change.
     # Stopped on the last change over all the power, the room came out up to 4.5 % dark.
-    objs = room((4.0, 3.0, 2.5), (0.75, 0.75, 0.75))
-    objs["Ceiling"]["emission"] = np.ones(3)
-    objs["Roof"] = quad([(-8, -8, 3.0), (12, -8, 3.0), (12, 12, 3.0), (-8, 12, 3.0)], (0.5, 0.5, 0.5), (1, 1, 1))
-    scene, names = scene_from_objects(objs, two_sided=np.zeros(2 * len(objs), bool))
+    scene, names = room_beside_a_lit_roof()
     s = core.Settings.from_quality("PREVIEW", method="hierarchical")
     sol = core.solve(scene, s)
     tight = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical", tolerance=1e-9))

@@ -5,7 +5,7 @@ import pytest
 
 import core
 from core import samples
-from scenes import object_mean, quads_scene, unit_cube_faces
+from scenes import object_mean, quads_scene, room_beside_a_lit_roof, unit_cube_faces
 
 
 def cube(rho, emit_top=1.0):
@@ -169,3 +169,18 @@ def test_auto_method_picks_by_the_two_level_mesh_size():
         "PREVIEW", method="hierarchical", element_size=0.01))
     sol = core.solve(scene, small)
     assert sol.stats.method == "shooting" and sol.stats.summary().startswith("shooting: ")
+
+
+@pytest.mark.parametrize("method", ["shooting", "jacobi"])
+def test_two_level_stops_on_the_power_of_the_patches_that_exchange_light(method):
+    # Beside a sunlit roof that sees nothing (17 x the room's power), the tolerance is a share of
+    # the power of the patches that receive light from others: the room comes out as a tightly
+    # converged solve has it. As a share of all the power, both stopped the room 4.4-4.6 % dark.
+    scene, names = room_beside_a_lit_roof()
+    s = core.Settings.from_quality("PREVIEW", method=method)
+    sol = core.solve(scene, s)
+    tight = core.solve(scene, core.Settings.from_quality("PREVIEW", method=method, tolerance=1e-8))
+    assert sol.stats.converged and sol.stats.residual <= s.tolerance
+    for obj in range(6):
+        np.testing.assert_allclose(object_mean(sol, scene, obj, "indirect"), object_mean(tight, scene, obj, "indirect"),
+                                   rtol=2e-3, err_msg=names[obj])
