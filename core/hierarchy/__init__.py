@@ -43,7 +43,8 @@ TRIANGLE_BYTES = 400
 LIGHT_POINTS = 4
 K_PROBE_POINTS = 4
 SOURCE_FACTOR = 8.0     # a source of uneven radiance is split when its links carry this many eps
-ROUND_TOLERANCE = 1e-2  # Jacobi residual of the rounds before the last (they only steer the relinking)
+ROUND_TOLERANCE = 3e-2  # residual of the rounds before the last (they only steer the relinking): the
+                        # light still to come, about 3 x the last change that stopped them at 1e-2
 MAX_SWEEPS = 1000       # Jacobi sweeps per solve at most (albedo 0.99 needs about 700 for 1e-3)
 # The estimate's sampled refinement (``_probe``): candidate links it follows per level, of those
 # with an emitting end (32 rays each at PREVIEW) and of the rest (4 rays). Measured on the
