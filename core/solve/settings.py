@@ -46,7 +46,9 @@ class Settings:
     ``validated`` resolves it and ``Stats.method`` says which ran).
     element_size : target element edge, m (None: scene diagonal / 25).
     patch_size : target shooting-patch edge, m (None: 4 x element_size).
-    tolerance : stop when unshot (or residual) power <= tolerance x emitted power (1e-3 typical).
+    tolerance : stop when unshot (or residual) power, or in the hierarchical solver the light
+        still to come, <= tolerance x the emitted-plus-lit power of the surfaces whose light
+        lands somewhere (1e-3 typical).
     max_iterations : bound on shots (shooting) or sweeps (gathering).
     rays_per_ff : visibility rays per (element, patch) pair (4 typical).
     emitter_rays : visibility rays per pair for emitting patches (64 typical; penumbrae).

@@ -393,7 +393,6 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
     P = len(mesh.patches)
     A = mesh.patches.area
     norm = max(total_power, 1e-300)
-    tol_power = s.tolerance * norm
     ffs.refresh_gain(leaves)
 
     def power(x):
@@ -408,7 +407,7 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
         """The emitted-plus-lit power less that of the patches whose computed column lands on no
         element (``closure`` 0): a sunlit roof that sees only sky is left out, as the hierarchical
         solver leaves it out (its power was 17 x a test room's beside it, whose solve then
-        stopped 4-5 % short). Columns not computed yet count."""
+        stopped 4-5 % short). Columns not computed yet count: it changes only as columns come."""
         return max(norm - float(P_first[ffs.sinks()].sum()), 1e-300)
 
     def update_H():
@@ -419,15 +418,16 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
         # Southwell: shoot the patch with the most unshot power; columns come in batches on demand.
         update_H()
         unshot = E_p + aggregate(refl_e(leaves) * H[leaves], leaves) - shot
+        x_norm = exchanged()
         for it in range(s.max_iterations - stats.iterations):
             pw = power(unshot)
             total = float(pw.sum())
             if it % 16 == 0:
-                stats.unshot_history.append(total / norm)
+                stats.unshot_history.append(total / x_norm)
                 stats.time_history.append(time.perf_counter() - t0)
-                pg.report(0.1 + 0.85 * min(1.0, np.log(max(total, tol_power) / norm) / np.log(s.tolerance)),
-                          f"shooting: unshot {total / norm:.2e}")
-            if total <= s.tolerance * exchanged():
+                pg.report(0.1 + 0.85 * min(1.0, np.log(max(total / x_norm, s.tolerance)) / np.log(s.tolerance)),
+                          f"shooting: unshot {total / x_norm:.2e}")
+            if total <= s.tolerance * x_norm:
                 stats.converged = True
                 break
             if watch is not None and it % max(1, P // 20) == 0:
@@ -438,12 +438,13 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
                 # Compute p's column with the 15 next most powerful undone ones (amortised numpy).
                 todo = np.flatnonzero(~ffs.done & (np.arange(P) != p))
                 ffs.columns(np.r_[p, todo[np.argsort(-pw[todo], kind="stable")[:15]]])
+                x_norm = exchanged()
             amount = s.overshoot * unshot[p]
             shot[p] += amount
             unshot[p] -= amount
             unshot += ffs.gain[p] * amount[None, :]
             stats.iterations += 1
-        stats.residual = float(power(unshot).sum()) / exchanged()
+        stats.residual = float(power(unshot).sum()) / x_norm
         update_H()
         if stats.converged or not s.fallback:
             return
@@ -459,10 +460,11 @@ def _run_method(s, mesh, ffs, E_p, shot, H, H_lights, leaves, aggregate, refl_e,
     K = np.ascontiguousarray(ffs.gain.transpose(2, 1, 0), dtype=np.float64)   # (3, P, P): K[c, q, p]
     Bp = B_first                                    # emission + first bounce of lights
     X = shot.copy() if shot.any() else Bp.copy()
+    x_norm = exchanged()                            # (every column is computed now)
 
     def residual(X):
         R = Bp.T + np.einsum("cpq,qc->cp", K, X) - X.T
-        return float(power(R.T).sum()) / exchanged()
+        return float(power(R.T).sum()) / x_norm
 
     if s.method == "direct":
         for c in range(3):
