@@ -9,6 +9,13 @@ from .. import formfactors as ffm
 from .. import mesh as meshm
 from .settings import _CONTACT_FRACTION, _CONTACT_MIN, SMALL_OBJECT_ELEMENTS
 
+# Partly covered leaves are split this many levels (each a quarter of the area): the leaf's
+# visible strip then carries its own light; deeper levels only resolve a penumbra as wide as
+# the cover's height (a millimetre), which no receiver of the strip tells apart.
+_COVER_LEVELS = 2
+# A surface within this share of a leaf's size over a point of it covers that point.
+_COVER_HEIGHT = 0.25
+
 
 def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size, directions=8,
                      warnings=None):
@@ -27,6 +34,13 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
     against the smaller of the two objects first (size over that object's size: the tray under
     a row of 8 cm boxes before the feet of a chair), and a warning says so: the lines where the
     light changes most within an element are the ones resolved.
+
+    A live leaf part of which lies under a surface close over it (``_partly_covered``: a tray
+    1 mm over a table, a rug on a floor; one of the two objects small) is split too, on the first
+    ``_COVER_LEVELS`` levels and before the others within the bound: rays along the surface pass
+    under such a cover, and the leaf's mean, dark where it is covered, is the light its visible
+    strip shows the objects beside it (issue 15's boxes on the tray gathered the table beyond the
+    tray's edge at 0.66 of its light, and read 2-4 % dark).
     """
     total = 0
     if int(levels) <= 0:
@@ -62,6 +76,14 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
         turn = rng.random(len(leaves)) * 2 * np.pi / directions
         hit = ffm.along_surface(caster_all, el.centroid[leaves], el.normal[leaves], offset, accept, directions,
                                 turn)
+        # Partly covered: a surface lies close over part of the leaf (a tray 1 mm over a table).
+        # Rays along the surface pass under such a cover, and the leaf's mean light, dark where
+        # it is covered, is what its visible part shows to the objects near it.
+        if level < _COVER_LEVELS:
+            covered, over = _partly_covered(scene, el.vertices[leaves], el.normal[leaves], caster_all, offset)
+            new = covered & ~hit & live & (np.minimum(own, over) < small_object)
+            need[new] = np.inf          # first within the bound: a few leaves, two levels
+            hit |= new
         if not hit.any():
             break
         split = np.flatnonzero(hit)
@@ -79,3 +101,26 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
                         f"the coarsest against the objects they meet first; a scene of many small objects: "
                         f"lower contact_levels or the element size)")
     return total
+
+
+def _partly_covered(scene, V, n, caster_all, offset):
+    """((W,) bool, (W,) m): leaves (corners V (W, 3, 3) m, unit normals n (W, 3), their lit side)
+    over some but not all of whose four child centres a surface lies within ``_COVER_HEIGHT``
+    of the leaf's size, along the normal (rays lifted 4 ``offset`` off the leaf), that is not
+    emissive (a light close under a ceiling has the gap cuts); and the size (bounding-box
+    diagonal, m) of the covering object (inf where none)."""
+    W = len(V)
+    if W == 0:
+        return np.zeros(0, bool), np.zeros(0)
+    size = meshm.longest_edge(V)
+    centres = meshm.children(V).mean(axis=1).reshape(W, 4, 3)
+    nn = np.repeat(n, 4, axis=0)
+    tri, dist = caster_all.intersect(centres.reshape(-1, 3) + 4.0 * offset * nn, nn)
+    close = (tri >= 0) & (dist < _COVER_HEIGHT * np.repeat(size, 4))
+    close[close] &= scene.emission[tri[close]].max(axis=1) <= 0
+    close = close.reshape(W, 4)
+    some = close.any(axis=1)
+    over = np.full(W, np.inf)
+    rows, k = np.nonzero(close)
+    np.minimum.at(over, rows, scene.object_sizes[scene.object_id[tri.reshape(W, 4)[rows, k]]])
+    return some & ~close.all(axis=1), over

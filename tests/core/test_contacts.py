@@ -7,7 +7,9 @@ import pytest
 import core
 from core import samples
 
-from scenes import outgoing_power
+from scenes import outgoing_power, tray_on_table
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 def _cube_on_floor(cube=0.05):
@@ -104,3 +106,33 @@ def test_an_element_partly_under_a_small_box_is_not_buried_whole():
     live_area = float(np.sum(mesh.weight(leaves[on_floor])))
     assert live_area == pytest.approx(4.0 - cube ** 2, abs=cube ** 2)
     assert sol.stats.n_buried > 0 and sol.stats.n_contact_split > 0
+
+
+def test_the_surface_beside_a_plate_lying_on_it_shows_its_own_light():
+    # A tray 1 mm over a table: rays along the table pass under it, so only the partly covered
+    # test splits the table's elements along its outline. Without it those elements carried the
+    # mean of their lit and covered parts, and the boxes on the tray, which see the table beyond
+    # its edge, gathered 2.2 % less indirect light than with elements of 1/40 of the diagonal.
+    scene, names = tray_on_table()
+    boxes = [i for i, n in enumerate(names) if n.startswith("Box")]
+    rows = np.flatnonzero(np.isin(scene.object_id, boxes) & (np.abs(scene.normals[:, 2]) < 0.5))
+    c = scene.corners[rows]
+    low = c[np.arange(len(rows)), c[:, :, 2].argmin(axis=1)]
+    x, n = 0.5 * (low + c.mean(axis=1)), scene.normals[rows]     # the sides' lower halves
+    gathered = {}
+    for fraction in (1 / 16, 1 / 40):
+        sol = core.solve(scene, core.Settings.from_quality("MEDIUM", element_fraction=fraction))
+        gathered[fraction] = core.incoming_at(sol, x + 1e-4 * n, n, part="indirect", final_gather=True) @ LUMA
+        if fraction == 1 / 16:
+            medium = sol
+    assert abs(gathered[1 / 16].sum() / gathered[1 / 40].sum() - 1) < 0.012
+    # The splits are the table's along the tray's outline (and the contact lines'), not the room's.
+    mesh = medium._mesh
+    split = mesh.leaves[mesh.element_level[mesh.leaves] > 0]
+    obj = scene.object_id[mesh.elements.tri[split]]
+    walls = [names.index(w) for w in names if w not in ("Table", "Tray", "Panel") and not w.startswith("Box")]
+    assert np.isin(names.index("Table"), obj) and not np.isin(obj, walls + [names.index("Panel")]).any()
+    table = split[obj == names.index("Table")]
+    cx, cy = mesh.elements.centroid[table, 0], mesh.elements.centroid[table, 1]
+    out = np.hypot(np.maximum(np.maximum(1.1 - cx, cx - 1.9), 0), np.maximum(np.maximum(1.3 - cy, cy - 1.7), 0))
+    assert np.all(out < 0.2)

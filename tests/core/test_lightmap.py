@@ -6,6 +6,7 @@ point-to-polygon form factor F = (1/2pi) sum_i gamma_i n.(R_i x R_i+1)/|R_i x R_
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -573,6 +574,9 @@ def test_small_objects_gather_their_texels_light_and_nothing_else_does():
     boxes = tuple(i for i, n in enumerate(names) if n.startswith("Box"))
     small = scene.object_sizes < 3.0 * sol.settings.element_size
     assert small[list(boxes)].all() and not small[names.index("Table")]
+    # The gathers with 4x the preset's rays: a sample's rays depend on the samples gathered with
+    # it, and at the preset's the two bakes' texels differ by 2-3 % (p90) from that alone.
+    sol.settings = dataclasses.replace(sol.settings, rays_per_ff=16)
 
     def bake(objects, **kw):
         res = lm.bake_lightmaps(sol, scene, lm.LightmapSettings(texels_per_meter=32, objects=objects, **kw), names)
