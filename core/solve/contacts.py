@@ -39,7 +39,7 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
     1 mm over a table, a rug on a floor; one of the two objects small) is split too, on the first
     ``_COVER_LEVELS`` levels and before the others within the bound: rays along the surface pass
     under such a cover, and the leaf's mean, dark where it is covered, is the light its visible
-    strip shows the objects beside it (issue 15's boxes on the tray gathered the table beyond the
+    strip shows the objects beside it (boxes standing on a tray gathered the table beyond the
     tray's edge at 0.66 of its light, and read 2-4 % dark).
     """
     total = 0
