@@ -4,8 +4,9 @@
 (1989): for each (receiver point, source patch) pair, the unoccluded form factor is exact
 (Lambert's point-to-polygon formula, with the source clipped to the receiver's horizon) for
 every pair, near or far, so no disk or point approximation ever breaks down when an emitter is
-1 cm from a ceiling; it is multiplied by the fraction of stratified sample rays from
-the receiver to the patch that arrive unoccluded, cast only where something can occlude.
+1 cm from a ceiling; it is multiplied by the share of stratified sample rays from the
+receiver to the patch that arrive unoccluded, each weighted by its point-to-point kernel
+(cos_r cos_s / d^2), cast only where something can occlude.
 ``hemicube_rows`` is Cohen & Greenberg (1985) with rays: one ray per hemicube cell weighted by
 its delta form factor, the cube randomly rotated per receiver against aliasing.
 """
@@ -191,10 +192,12 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     A point's K rays are stratified over the cumulative distribution of its sources' light
     s_j = F_ij sum(E_j) (ray k goes to the source where the distribution passes (k + xi) / K, xi
     one uniform shift per point), each to a uniform point of that triangle (kept a few offsets
-    inside its outline, as ``_inset_uv``). The estimate sum_j s_j x mean_k(V_k E_jk / sum(E_jk))
-    is unbiased for sum_j F_ij V_ij E_j, where V_ij is the visible fraction of triangle j. Rays
-    to points below the point's plane (a source crossing the horizon, whose F counts only the
-    part above) are left out of the mean; a point with none left keeps its unoccluded light.
+    inside its outline, as ``_inset_uv``). The estimate sum_j s_j x V_ij E_j / sum(E_j), V_ij the
+    kernel-weighted share (k = cos_r cos_s / d^2) of the point's rays to triangle j that arrive,
+    as ``form_factor_block``'s: exact where nothing occludes, and near a triangle its near part
+    counts as it lights the point. Rays to points below the point's plane (a source crossing
+    the horizon, whose F counts only the part above) are left out; a point with none left keeps
+    its unoccluded light.
     """
     R, C = F.shape
     out = np.zeros((R, 3))
@@ -232,9 +235,25 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     stop = 1.0 - off_u / np.sqrt(np.maximum(d2, 4 * off_u * off_u))
     org = (xr - caster.centre) * inv + off_u * nr
     occ = caster.occluded_unit(org.astype(np.float32), vec.astype(np.float32), stop.astype(np.float32))
-    # Each ray carries its source's colour (E / sum(E)); the row's light times the visible mean.
+    # Each ray carries its source's colour (E / sum(E)) and its kernel (cos_r cos_s / d^2) over
+    # the mean kernel of the point's rays above the horizon to the same triangle: the row's light
+    # times the mean. (Weighting by A_j k / (pi F_ij) instead would be unbiased, but no longer
+    # exact where nothing occludes: 1.3 % off under a ceiling of 512 emitters.)
     Ec = np.take(E, pick, axis=0)
-    w = (Ec / np.maximum(Ec.sum(axis=1, keepdims=True), 1e-300)) * (above & ~occ)[:, None]
+    edge = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
+    area2 = np.sqrt(_dot(edge, edge))
+    dv = target - xr
+    dd2 = _dot(dv, dv)
+    kern = np.maximum(_dot(dv, nr), 0.0) * np.abs(_dot(dv, edge)) / np.maximum(area2 * dd2 * dd2, 1e-300)
+    kern = np.where(above, kern, 0.0)
+    # (Rays run in order of point and, within a point, of triangle: a group is a run of keys.)
+    key = row.astype(np.int64) * C + pick
+    group = np.cumsum(np.r_[True, key[1:] != key[:-1]]) - 1
+    k_sum = np.bincount(group, kern)
+    k_cnt = np.bincount(group, above)
+    ratio = np.where(above, kern * k_cnt[group] / np.maximum(k_sum[group], 1e-300), 0.0)
+    ratio = np.where(above & (k_sum[group] <= 0), 1.0, ratio)
+    w = (Ec / np.maximum(Ec.sum(axis=1, keepdims=True), 1e-300)) * (ratio * (above & ~occ))[:, None]
     n_above = np.bincount(row, above, minlength=n)
     lit = np.stack([np.bincount(row, w[:, c], minlength=n) for c in range(3)], axis=1)
     lit *= (total[rows] / np.maximum(n_above, 1))[:, None]
@@ -331,7 +350,7 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     f_all = np.empty(ri.size)
     for lo in range(0, ri.size, _SLICE):
         sl = slice(lo, lo + _SLICE)
-        f_all[sl], r = _pairs_slice(x, nx, src_vertices, hp[sl], ri[sl], ci[sl], samples,
+        f_all[sl], r = _pairs_slice(x, nx, src_vertices, src_normal, hp[sl], ri[sl], ci[sl], samples,
                                      None if check is None else check[ri[sl], ci[sl]], caster, offset, rng,
                                      row_ids, col_ids, seed)
         rays += r
@@ -339,7 +358,8 @@ def form_factor_block(x, nx, src_vertices, src_normal, samples, check, caster, o
     return F, rays
 
 
-def _pairs_slice(x, nx, src_vertices, hp, ri, ci, samples, check, caster, offset, rng, row_ids, col_ids, seed):
+def _pairs_slice(x, nx, src_vertices, src_normal, hp, ri, ci, samples, check, caster, offset, rng, row_ids,
+                 col_ids, seed):
     """Form factors (n,) and rays cast for the live pairs (ri, ci) of ``form_factor_block``;
     hp (n, 3): the heights of each pair's patch corners over the receiver's plane."""
     rel = src_vertices[ci] - x[ri, None, :]
@@ -351,7 +371,11 @@ def _pairs_slice(x, nx, src_vertices, hp, ri, ci, samples, check, caster, offset
     if clip.size:
         f[clip] = lambert_clipped(rel[clip], n_r[clip])
     rays = 0
-    # Visibility: the fraction of stratified sample rays above the horizon that arrive unoccluded.
+    # Visibility: the share of the point-to-point kernel (cos_r cos_s / d^2) of the stratified
+    # sample rays that arrive unoccluded (zero below the receiver's horizon: a sample there would
+    # hit its own plane). Near a patch the kernel is far from uniform: a box's side over a sliver
+    # of tray 0.72 m long, whose far end lies behind other boxes, got 0.24 from the plain
+    # fraction of its rays where cosine rays find 0.40.
     need = f > 0
     if check is not None:
         need &= check
@@ -384,15 +408,14 @@ def _pairs_slice(x, nx, src_vertices, hp, ri, ci, samples, check, caster, offset
         stop = 1.0 - off_u / np.sqrt(np.maximum(d2, 4 * off_u * off_u))
         occ = caster.occluded_unit(org, vec.reshape(-1, 3), stop.reshape(-1)).reshape(chunk.size, samples)
         rays += occ.size
-        clipped = hmin[chunk] <= 0
-        if clipped.any():
-            # Samples below the receiver's horizon do not count (they would hit its own plane).
-            above = np.einsum("nsd,nd->ns", vec + org_rel[:, None, :], nrm) > 0
-            n_above = np.where(clipped, above.sum(axis=1), samples)
-            free = np.where(clipped, (above & ~occ).sum(axis=1), samples - occ.sum(axis=1))
-            f[chunk] *= free / np.maximum(n_above, 1)
-        else:
-            f[chunk] *= 1.0 - occ.mean(axis=1)
+        # Each sample's kernel, from the receiver point itself (the scale cancels in the share).
+        pv = (vec + org_rel[:, None, :]).astype(np.float64)
+        p2 = np.einsum("nsd,nsd->ns", pv, pv)
+        k = np.maximum(np.einsum("nsd,nd->ns", pv, n_r[chunk]), 0.0) \
+            * np.maximum(-np.einsum("nsd,nd->ns", pv, src_normal[ci[chunk]]), 0.0) / np.maximum(p2 * p2, 1e-300)
+        k_all = k.sum(axis=1)
+        f[chunk] *= np.where(k_all > 0, (k * ~occ).sum(axis=1) / np.maximum(k_all, 1e-300),
+                             1.0 - occ.mean(axis=1))
     return f, rays
 
 

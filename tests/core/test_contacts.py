@@ -108,24 +108,46 @@ def test_an_element_partly_under_a_small_box_is_not_buried_whole():
     assert sol.stats.n_buried > 0 and sol.stats.n_contact_split > 0
 
 
+def _gathered_by_rays(sol, x, n, rays=512, seed=3):
+    """(N,) indirect H (luminance) at points x (N, 3) with normals n by brute force: cosine rays,
+    the reflected radiance rho x H (``core.incoming_at``) where each lands; the same rays for
+    every solution of the scene (its estimate does not depend on the gather's own estimator)."""
+    rng = np.random.default_rng(seed)
+    t1 = np.cross(n, [0.0, 0.0, 1.0])
+    t1 /= np.linalg.norm(t1, axis=1)[:, None]
+    t2 = np.cross(n, t1)
+    u1, u2 = rng.random((2, len(x), rays))
+    r, phi = np.sqrt(u1), 2 * np.pi * u2
+    d = ((r * np.cos(phi))[..., None] * t1[:, None] + (r * np.sin(phi))[..., None] * t2[:, None]
+         + np.sqrt(1 - u1)[..., None] * n[:, None]).reshape(-1, 3)
+    o = np.repeat(x + 1e-4 * n, rays, axis=0)
+    hit, t, u, v, back = sol._caster_all.intersect(o, d, barycentrics=True)
+    ok = hit >= 0
+    tri = hit[ok]
+    q = o[ok] + t[ok, None] * d[ok]
+    qn = sol._mscene.normals[tri] * np.where(back[ok], -1.0, 1.0)[:, None]
+    H = core.incoming_at(sol, q + 1e-4 * qn, qn, triangles=tri, uv=np.stack([u[ok], v[ok]], 1))
+    out = np.zeros((len(o), 3))
+    out[ok] = sol._mscene.reflectance[tri] * H
+    return (out @ LUMA).reshape(len(x), rays).mean(axis=1)
+
+
 def test_the_surface_beside_a_plate_lying_on_it_shows_its_own_light():
     # A tray 1 mm over a table: rays along the table pass under it, so only the partly covered
     # test splits the table's elements along its outline. Without it those elements carried the
     # mean of their lit and covered parts, and the boxes on the tray, which see the table beyond
-    # its edge, gathered 2.2 % less indirect light than with elements of 1/40 of the diagonal.
+    # its edge, gathered (as their texels do) 2.3 % less indirect light than rays find in a
+    # solve with elements of 1/40 of the diagonal; with it 0.1 %.
     scene, names = tray_on_table()
     boxes = [i for i, n in enumerate(names) if n.startswith("Box")]
     rows = np.flatnonzero(np.isin(scene.object_id, boxes) & (np.abs(scene.normals[:, 2]) < 0.5))
     c = scene.corners[rows]
     low = c[np.arange(len(rows)), c[:, :, 2].argmin(axis=1)]
     x, n = 0.5 * (low + c.mean(axis=1)), scene.normals[rows]     # the sides' lower halves
-    gathered = {}
-    for fraction in (1 / 16, 1 / 40):
-        sol = core.solve(scene, core.Settings.from_quality("MEDIUM", element_fraction=fraction))
-        gathered[fraction] = core.incoming_at(sol, x + 1e-4 * n, n, part="indirect", final_gather=True) @ LUMA
-        if fraction == 1 / 16:
-            medium = sol
-    assert abs(gathered[1 / 16].sum() / gathered[1 / 40].sum() - 1) < 0.012
+    medium = core.solve(scene, core.Settings.from_quality("MEDIUM"))
+    fine = core.solve(scene, core.Settings.from_quality("MEDIUM", element_fraction=1 / 40))
+    gathered = core.incoming_at(medium, x + 1e-4 * n, n, part="indirect", final_gather=True) @ LUMA
+    assert abs(gathered.sum() / _gathered_by_rays(fine, x, n).sum() - 1) < 0.01
     # The splits are the table's along the tray's outline (and the contact lines'), not the room's.
     mesh = medium._mesh
     split = mesh.leaves[mesh.element_level[mesh.leaves] > 0]
