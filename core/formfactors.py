@@ -240,11 +240,12 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     # times the mean. (Weighting by A_j k / (pi F_ij) instead would be unbiased, but no longer
     # exact where nothing occludes: 1.3 % off under a ceiling of 512 emitters.)
     Ec = np.take(E, pick, axis=0)
+    # (cos_s from the triangle's unnormalised normal: a triangle's rays share its scale, which
+    # cancels in the ratio below.)
     edge = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
-    area2 = np.sqrt(_dot(edge, edge))
     dv = target - xr
     dd2 = _dot(dv, dv)
-    kern = np.maximum(_dot(dv, nr), 0.0) * np.abs(_dot(dv, edge)) / np.maximum(area2 * dd2 * dd2, 1e-300)
+    kern = np.maximum(_dot(dv, nr), 0.0) * np.abs(_dot(dv, edge)) / np.maximum(dd2 * dd2, 1e-300)
     kern = np.where(above, kern, 0.0)
     # (Rays run in order of point and, within a point, of triangle: a group is a run of keys.)
     key = row.astype(np.int64) * C + pick

@@ -80,7 +80,7 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
         # Rays along the surface pass under such a cover, and the leaf's mean light, dark where
         # it is covered, is what its visible part shows to the objects near it.
         if level < _COVER_LEVELS:
-            covered, over = _partly_covered(scene, el.vertices[leaves], el.normal[leaves], caster_all, offset)
+            covered, over = _partly_covered(scene, el.vertices[leaves], el.normal[leaves], size, caster_all, offset)
             new = covered & ~hit & live & (np.minimum(own, over) < small_object)
             need[new] = np.inf          # first within the bound: a few leaves, two levels
             hit |= new
@@ -103,16 +103,15 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
     return total
 
 
-def _partly_covered(scene, V, n, caster_all, offset):
-    """((W,) bool, (W,) m): leaves (corners V (W, 3, 3) m, unit normals n (W, 3), their lit side)
-    over some but not all of whose four child centres a surface lies within ``_COVER_HEIGHT``
-    of the leaf's size, along the normal (rays lifted 4 ``offset`` off the leaf), that is not
-    emissive (a light close under a ceiling has the gap cuts); and the size (bounding-box
-    diagonal, m) of the covering object (inf where none)."""
+def _partly_covered(scene, V, n, size, caster_all, offset):
+    """((W,) bool, (W,) m): leaves (corners V (W, 3, 3) m, unit normals n (W, 3), their lit side;
+    size (W,) m, their longest edge) over some but not all of whose four child centres a surface
+    lies within ``_COVER_HEIGHT`` of the leaf's size, along the normal (rays lifted 4 ``offset``
+    off the leaf), that is not emissive (a light close under a ceiling has the gap cuts); and the
+    size (bounding-box diagonal, m) of the covering object (inf where none)."""
     W = len(V)
     if W == 0:
         return np.zeros(0, bool), np.zeros(0)
-    size = meshm.longest_edge(V)
     centres = meshm.children(V).mean(axis=1).reshape(W, 4, 3)
     nn = np.repeat(n, 4, axis=0)
     tri, dist = caster_all.intersect(centres.reshape(-1, 3) + 4.0 * offset * nn, nn)

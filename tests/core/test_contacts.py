@@ -6,6 +6,7 @@ import pytest
 
 import core
 from core import samples
+from core.sampling import _cosine_dirs
 
 from scenes import outgoing_power, tray_on_table
 
@@ -112,14 +113,7 @@ def _gathered_by_rays(sol, x, n, rays=512, seed=3):
     """(N,) indirect H (luminance) at points x (N, 3) with normals n by brute force: cosine rays,
     the reflected radiance rho x H (``core.incoming_at``) where each lands; the same rays for
     every solution of the scene (its estimate does not depend on the gather's own estimator)."""
-    rng = np.random.default_rng(seed)
-    t1 = np.cross(n, [0.0, 0.0, 1.0])
-    t1 /= np.linalg.norm(t1, axis=1)[:, None]
-    t2 = np.cross(n, t1)
-    u1, u2 = rng.random((2, len(x), rays))
-    r, phi = np.sqrt(u1), 2 * np.pi * u2
-    d = ((r * np.cos(phi))[..., None] * t1[:, None] + (r * np.sin(phi))[..., None] * t2[:, None]
-         + np.sqrt(1 - u1)[..., None] * n[:, None]).reshape(-1, 3)
+    d = _cosine_dirs(n, np.random.default_rng(seed), repeat=rays)
     o = np.repeat(x + 1e-4 * n, rays, axis=0)
     hit, t, u, v, back = sol._caster_all.intersect(o, d, barycentrics=True)
     ok = hit >= 0
@@ -136,8 +130,8 @@ def test_the_surface_beside_a_plate_lying_on_it_shows_its_own_light():
     # A tray 1 mm over a table: rays along the table pass under it, so only the partly covered
     # test splits the table's elements along its outline. Without it those elements carried the
     # mean of their lit and covered parts, and the boxes on the tray, which see the table beyond
-    # its edge, gathered (as their texels do) 2.3 % less indirect light than rays find in a
-    # solve with elements of 1/40 of the diagonal; with it 0.1 %.
+    # its edge, gathered (as their texels do) 2.4 % less indirect light than rays find in a
+    # solve with elements of 1/40 of the diagonal; with it 0.2 %.
     scene, names = tray_on_table()
     boxes = [i for i, n in enumerate(names) if n.startswith("Box")]
     rows = np.flatnonzero(np.isin(scene.object_id, boxes) & (np.abs(scene.normals[:, 2]) < 0.5))
