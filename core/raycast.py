@@ -73,6 +73,57 @@ def map_chunks(fn, R, threads, chunk=_CHUNK):
     return list(thread_pool(threads).map(lambda b: fn(*b), bounds))
 
 
+# (get, set) of the BLAS numpy runs on, its symbol names as OpenBLAS builds spell them.
+_BLAS_SYMBOLS = (("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+                 ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                 ("openblas_get_num_threads", "openblas_set_num_threads"))
+_BLAS: list = []
+
+
+def _blas_threads():
+    """(get, set) ctypes functions of the OpenBLAS loaded into this process, or None (another
+    BLAS, or no /proc to find it in: then nothing is changed)."""
+    if not _BLAS:
+        found = None
+        try:
+            import ctypes
+            with open("/proc/self/maps") as maps:
+                paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
+            for path in paths:
+                lib = ctypes.CDLL(path)
+                for get, put in _BLAS_SYMBOLS:
+                    if hasattr(lib, get) and hasattr(lib, put):
+                        found = getattr(lib, get), getattr(lib, put)
+                        found[0].restype, found[1].argtypes = ctypes.c_int, [ctypes.c_int]
+                        break
+                if found:
+                    break
+        except (OSError, ValueError):
+            found = None
+        _BLAS.append(found)
+    return _BLAS[0]
+
+
+@contextlib.contextmanager
+def single_threaded_blas():
+    """Run numpy's BLAS (OpenBLAS) on one thread inside the block, and restore its count after.
+
+    Usable as a decorator. The core's matrix products are small and many, and run on its own ray
+    threads: OpenBLAS's workers spin on sched_yield between such calls and take a core from them
+    (4 x 4 office, PREVIEW: 8 s of the bake's 12 s system time; 45.1 -> 39.8 s wall, medians of 3).
+    """
+    calls = _blas_threads()
+    if calls is None:
+        yield
+        return
+    before = int(calls[0]())
+    calls[1](1)
+    try:
+        yield
+    finally:
+        calls[1](max(before, 1))
+
+
 def _import_embree():
     try:
         from embreex import rtcore_scene

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..gather import incoming_at
 from ..mesh import inset_bary
+from ..raycast import single_threaded_blas
 from ..scene import Scene
 from ..solve import Cancelled
 from ..solve.settings import SMALL_OBJECT_ELEMENTS
@@ -101,6 +102,7 @@ def _texture_footprint(scene: Scene, layout: Unwrap, atlas_index: int, smp: Texe
     return albedo / len(offs), emit / len(offs)
 
 
+@single_threaded_blas()
 def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = None, names=None,
                    layout: Unwrap | None = None, progress=None, cancel=None, incoming=None) -> LightmapResult:
     """Bake one lightmap per atlas from a radiosity ``solution`` of ``scene``.

@@ -13,6 +13,7 @@ from .. import sampling
 from ..hierarchy.solution import HierarchicalSolution
 from ..lights import direct_from_lights
 from ..merge import merge_coplanar
+from ..raycast import single_threaded_blas
 from ..reconstruct import corner_values, weld_corners
 from ..scene import InputError, Scene
 from ..solution import Solution
@@ -54,6 +55,7 @@ class _Progress:
         self._t, self._ff = now, ff
 
 
+@single_threaded_blas()
 def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=None, observer=None) -> "Solution":
     """Solve the radiosity of ``scene``; see the module docstring and ``Settings``.
 
