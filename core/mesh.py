@@ -568,6 +568,23 @@ def _covers(scene, own, x, other, C, eps):
     return (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & flat & ~same_surface & (other != own)
 
 
+def buried_points(mesh: TwoLevelMesh, caster_all, rng, offset, tri, points, normals, n_probe=8, scene=None):
+    """(N,) bool: is each point (N, 3) m on triangle ``tri`` (N,), on the side its unit normal
+    (N, 3) faces, buried (``bury``'s test): every one of ``n_probe`` cosine rays from it, lifted
+    ``offset`` m, meets the back of a side without elements (inside a closed box, the floor under
+    it), or, with ``scene``, the point lies flat against another surface (``flush_contact``)."""
+    reps = np.repeat(np.arange(len(points)), n_probe)
+    dirs = _cosine_dirs(normals[reps], rng)
+    hit, _, _, _, back = caster_all.intersect(points[reps] + offset * normals[reps], dirs, barycentrics=True)
+    dead_ray = (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
+    buried = dead_ray.reshape(len(points), n_probe).all(axis=1)
+    # Flat against another surface (a box's bottom on a floor): no probe ray can tell, its origin
+    # is lifted beyond that surface.
+    if scene is not None:
+        buried |= flush_contact(scene, tri, points, normals, offset)
+    return buried
+
+
 def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, scene=None):
     """Mark elements buried inside closed volumes and shrink patch areas to their live part;
     returns how many of ``leaves`` (default: every leaf) were buried.
@@ -583,15 +600,8 @@ def bury(mesh: TwoLevelMesh, caster_all, rng, offset, n_probe=8, leaves=None, sc
     """
     el = mesh.elements
     idx = mesh.leaves if leaves is None else np.asarray(leaves, np.int64)
-    reps = np.repeat(idx, n_probe)
-    dirs = _cosine_dirs(el.normal[reps], rng)
-    hit, _, _, _, back = caster_all.intersect(el.centroid[reps] + offset * el.normal[reps], dirs, barycentrics=True)
-    dead_ray = (hit >= 0) & back & (mesh.side_lookup[2 * np.maximum(hit, 0) + 1] < 0)
-    buried = dead_ray.reshape(len(idx), n_probe).all(axis=1)
-    # Flat against another surface (a box's bottom on a floor): no probe ray can tell, its origin
-    # is lifted beyond that surface.
-    if scene is not None:
-        buried |= flush_contact(scene, el.tri[idx], el.centroid[idx], el.normal[idx], offset)
+    buried = buried_points(mesh, caster_all, rng, offset, el.tri[idx], el.centroid[idx], el.normal[idx], n_probe,
+                           scene)
     mesh.element_live[idx] = ~buried
     every = mesh.leaves
     live_area = np.bincount(mesh.element_patch[every], mesh.weight(every), minlength=len(mesh.patches))

@@ -25,10 +25,12 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
     offsets off it, meets a surface within its size (longest edge) and one of the two objects is
     smaller than 3 element sizes (a 5 cm cube on a floor: its faces and the floor round it; not a
     room's own corners). Its children are tested again at their own size on the next level, so
-    the refinement narrows towards the line. A buried leaf is split only if it is larger than the
-    object over its centre: most of it lies outside (at HIGH on the proximity case a 19 cm floor
-    element west of a 5 cm cube had its centre under it and was buried whole, and the cube's
-    foot read 5x Cycles); the caller buries the children again. At most a tenth of the leaves
+    the refinement narrows towards the line. A buried leaf is split where it straddles what buries
+    it (``_straddling``: some of its four child centres are buried, some not): buried whole it
+    shows no light, though the objects beside it see its outer part (at HIGH on the proximity
+    case a 19 cm floor element west of a 5 cm cube had its centre under it, and the cube's foot
+    read 5x Cycles; issue 15's crate on a mat's edge saw two such pieces of mat and read 4.3 %
+    dark); the caller buries the children again. At most a tenth of the leaves
     (or 1000) are split in all (``estimate`` counts that). A level that would pass that bound
     splits its share of what is left (the rest over the levels to come), its leaves coarsest
     against the smaller of the two objects first (size over that object's size: the tray under
@@ -64,11 +66,10 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
         def accept(rows, tri, dist):
             # Within the leaf's size, and one of the two objects small against the elements (a
             # room's own corners are resolved by its elements and the lightmap's corner gather);
-            # a buried leaf only if it is larger than the object over its centre: then most of
-            # it lies outside (a 19 cm floor element under a 5 cm cube).
+            # live leaves only (buried ones that reach out from under their cover: below).
             other = obj_size[scene.object_id[tri]]
             smaller = np.minimum(own[rows], other)
-            ok = (dist < size[rows]) & (smaller < small_object) & (live[rows] | (size[rows] > other))
+            ok = (dist < size[rows]) & (smaller < small_object) & live[rows]
             need[rows[ok]] = size[rows[ok]] / smaller[ok]
             return ok
 
@@ -84,6 +85,17 @@ def _refine_contacts(scene, mesh, caster_all, levels, offset, rng, element_size,
             new = covered & ~hit & live & (np.minimum(own, over) < small_object)
             need[new] = np.inf          # first within the bound: a few leaves, two levels
             hit |= new
+        # Straddling: a buried leaf that reaches out from under what buries it (its centre under
+        # a crate, a corner beside it). Buried whole it shows no light, though the crate's faces
+        # see its outer part; split, its children are buried or not on their own.
+        dead = np.flatnonzero(~live & ~hit)
+        if dead.size:
+            straddles, over = _straddling(scene, mesh, leaves[dead], caster_all, rng, offset)
+            smaller = np.minimum(own[dead], over)
+            pick = straddles & (smaller < small_object)
+            new = dead[pick]
+            need[new] = size[new] / smaller[pick]
+            hit[new] = True
         if not hit.any():
             break
         split = np.flatnonzero(hit)
@@ -123,3 +135,20 @@ def _partly_covered(scene, V, n, size, caster_all, offset):
     rows, k = np.nonzero(close)
     np.minimum.at(over, rows, scene.object_sizes[scene.object_id[tri.reshape(W, 4)[rows, k]]])
     return some & ~close.all(axis=1), over
+
+
+def _straddling(scene, mesh, leaves, caster_all, rng, offset):
+    """((B,) bool, (B,) m): buried ``leaves`` (B,) some but not all of whose four child centres are
+    buried (``mesh.buried_points``), and the size (bounding-box diagonal) of the object over each
+    leaf's centre (the first surface along its normal, lifted 4 ``offset`` m; inf where none)."""
+    el = mesh.elements
+    B = len(leaves)
+    if B == 0:
+        return np.zeros(0, bool), np.zeros(0)
+    centres = meshm.children(el.vertices[leaves]).mean(axis=1)                # (4B, 3)
+    nn = np.repeat(el.normal[leaves], 4, axis=0)
+    buried = meshm.buried_points(mesh, caster_all, rng, offset, np.repeat(el.tri[leaves], 4), centres, nn,
+                                 scene=scene).reshape(B, 4)
+    tri, _ = caster_all.intersect(el.centroid[leaves] + 4.0 * offset * el.normal[leaves], el.normal[leaves])
+    over = np.where(tri >= 0, scene.object_sizes[scene.object_id[np.maximum(tri, 0)]], np.inf)
+    return buried.any(axis=1) & ~buried.all(axis=1), over

@@ -109,6 +109,53 @@ def test_an_element_partly_under_a_small_box_is_not_buried_whole():
     assert sol.stats.n_buried > 0 and sol.stats.n_contact_split > 0
 
 
+def _floor_barycentrics(scene, floor_id, p):
+    """(triangle, u, v) of points p (N, 3) on the floor object's triangles (flat, z = 0)."""
+    tris = np.flatnonzero(scene.object_id == floor_id)
+    c = scene.corners[tris]
+    e1, e2, w = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0], p[:, None, :2] - c[None, :, 0, :2]
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    u = (w[..., 0] * e2[:, 1] - w[..., 1] * e2[:, 0]) / det
+    v = (e1[:, 0] * w[..., 1] - e1[:, 1] * w[..., 0]) / det
+    k = ((u >= 0) & (v >= 0) & (u + v <= 1)).argmax(axis=1)
+    rows = np.arange(len(p))
+    return tris[k], u[rows, k], v[rows, k]
+
+
+def test_the_floor_beside_turned_crates_is_not_buried():
+    # Six 25 cm crates at random turns on a floor of 19 cm elements: floor elements whose centres
+    # lie under a crate reach out beside it. Buried whole, that floor showed the crates' faces no
+    # light (issue 15's crate on a mat's edge read 4.3 % dark); split where they straddle the
+    # crate's outline, only their parts under it are buried. Before: 48 floor points 3.5 cm or
+    # more beside a crate lay on buried elements.
+    objects = {"Floor": samples.quad([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], (0.5, 0.5, 0.5)),
+               "Lamp": samples.quad([(-0.2, -0.2, 1.0), (-0.2, 0.2, 1.0), (0.2, 0.2, 1.0), (0.2, -0.2, 1.0)],
+                                    (0, 0, 0), (5.0, 5.0, 5.0))}
+    rng = np.random.default_rng(5)
+    crates = []
+    for i in range(6):
+        c, a = rng.uniform(-0.7, 0.7, 2), rng.uniform(0, 90)
+        crates.append((c, np.radians(a)))
+        objects[f"Crate{i}"] = samples.box((c[0], c[1], 0.0), (0.25, 0.25, 0.2), a, (0.5, 0.5, 0.5), bottom=True)
+    scene, names = samples.scene_from_objects(objects)
+    sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
+    assert sol.stats.n_buried > 0
+    # Floor points on a 1 cm grid, their distance to the nearest crate's footprint.
+    g = np.linspace(-0.99, 0.99, 199)
+    x, y = [q.reshape(-1) for q in np.meshgrid(g, g)]
+    dist = np.full(x.size, np.inf)
+    for c, a in crates:
+        lx = np.cos(a) * (x - c[0]) + np.sin(a) * (y - c[1])
+        ly = -np.sin(a) * (x - c[0]) + np.cos(a) * (y - c[1])
+        dist = np.minimum(dist, np.hypot(np.maximum(np.abs(lx) - 0.125, 0), np.maximum(np.abs(ly) - 0.125, 0)))
+    # (Beyond the leaves the bounded refinement reaches along the outlines: 2-3 cm.)
+    pick = dist > 0.035
+    p = np.stack([x[pick], y[pick], np.zeros(pick.sum())], axis=1)
+    tri, u, v = _floor_barycentrics(scene, names.index("Floor"), p)
+    buried = sol.buried_at(tri, u, v, np.ones(len(p), int))
+    assert not buried.any(), f"{int(buried.sum())} of {len(p)} floor points beside the crates are buried"
+
+
 def _gathered_by_rays(sol, x, n, rays=512, seed=3):
     """(N,) indirect H (luminance) at points x (N, 3) with normals n by brute force: cosine rays,
     the reflected radiance rho x H (``core.incoming_at``) where each lands; the same rays for
