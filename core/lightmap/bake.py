@@ -38,6 +38,10 @@ class Lightmap:
         at the chart's nearest point (touched, not covered), 3 carried from visible neighbours into a
         texel whose samples all lay inside geometry, 4 inside geometry and left black, 5 dilated
         padding. centre_inside : (H, W) bool (see TexelSamples). chart : (H, W) int.
+    valid : (H, W) float32, the share of each texel's subsamples that passed the leak tests (1
+        where none lay inside or behind geometry, 0 where all did or none were taken): a texel at
+        a box's foot, partly under it, shows the light of its visible part (Cycles' bake averages
+        the covered part in as black).
     """
 
     image: np.ndarray
@@ -45,6 +49,7 @@ class Lightmap:
     kind: np.ndarray
     centre_inside: np.ndarray
     chart: np.ndarray
+    valid: np.ndarray | None = None
 
 
 @dataclass
@@ -254,6 +259,8 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
         np.add.at(acc, smp.texel[idx], values)
         np.add.at(cnt, smp.texel[idx], 1.0)
         evaluated = cnt > 0
+        taken = np.bincount(smp.texel, minlength=H * W)
+        valid = (cnt / np.maximum(taken, 1)).astype(np.float32).reshape(H, W)
         img = np.zeros((H * W, 3))
         img[evaluated] = acc[evaluated] / cnt[evaluated, None]
         img = img.reshape(H, W, 3)
@@ -292,7 +299,7 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
 
         stats["texels"] += int(np.count_nonzero(kind))
         lightmaps.append(Lightmap(img.astype(np.float32), list(atlas.objects), kind,
-                                  smp.centre_inside, smp.texel_chart))
+                                  smp.centre_inside, smp.texel_chart, valid))
     step(1.0, "lightmaps done")
     stats["seconds"] = timings
     stats["estimate"] = est

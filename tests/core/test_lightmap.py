@@ -209,6 +209,30 @@ def test_texel_mostly_under_a_box_goes_to_the_fill():
     assert np.all(floor_map.kind[just_out] == lm.KIND_COVERED)
 
 
+def test_each_texel_says_how_much_of_it_lies_inside_geometry():
+    # Lightmap.valid: the share of a texel's subsamples that passed the leak tests. 1 on the open
+    # floor, 0 deep under the 17-degree box, in between only along its outline (the footprint
+    # reaches +-1/4 texel round a texel's centre).
+    scene, res = box_on_floor_bake(angle=17.0)
+    (floor_map,) = res.lightmaps
+    layout = res.unwrap
+    W, H = layout.atlases[0].width, layout.atlases[0].height
+    texel_m = 1.0 / 16.0
+    rows = np.flatnonzero(layout.triangle_atlas == 0)
+    uvs, xyz = layout.triangle_uv[rows].reshape(-1, 2), scene.corners[rows].reshape(-1, 3)
+    coef, *_ = np.linalg.lstsq(np.c_[uvs, np.ones(len(uvs))], xyz[:, :2], rcond=None)
+    U, V = np.meshgrid((np.arange(W) + 0.5) / W, (np.arange(H) + 0.5) / H)
+    centre_xy = np.c_[U.ravel(), V.ravel(), np.ones(U.size)] @ coef
+    d = (_inside_box_distance(centre_xy, 17.0) / texel_m).reshape(H, W)
+    valid = floor_map.valid
+    assert valid.shape == (H, W) and valid.min() >= 0.0 and valid.max() <= 1.0
+    on = floor_map.centre_inside & np.isin(floor_map.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED))
+    assert np.all(valid[on & (d < -0.5)] == 1.0)
+    assert np.all(valid[floor_map.centre_inside & (d > 0.5)] == 0.0)
+    partly = (valid > 0) & (valid < 1)
+    assert partly.sum() >= 10 and np.all(np.abs(d[partly]) < 0.5)
+
+
 # --------------------------------------------------------------------------------------------
 # Dilation and seams (with a smooth made-up light field: no solve needed)
 # --------------------------------------------------------------------------------------------
