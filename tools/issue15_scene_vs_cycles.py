@@ -17,7 +17,10 @@ keeps the grey Diffuse the bake gave it). Cycles then bakes Diffuse Direct + Ind
 the add-on's Light) of every compared object into an image of its atlas's size on that UV map, so
 the texels line up one to one. Figures per object: mean (ours / Cycles - 1) and the project's
 texel error (bench/metrics.py: RMSE over the texels both cover / Cycles' mean), with Cycles' own
-noise (two seeds at half the samples each) beside it.
+noise (two seeds at half the samples each) beside it; and both again over the texels wholly
+visible (``core.lightmap.Lightmap.valid`` 1: none of their subsamples inside geometry), since at a
+box's foot ours shows the visible part's light and Cycles' bake averages the covered part in as
+black.
 
     .venv/bin/python tools/issue15_scene_vs_cycles.py [--samples 1024] [--quality MEDIUM]
                                                        [--solver AUTO|TWO_LEVEL|HIERARCHICAL]
@@ -440,17 +443,69 @@ def _object_mean(result, info, oid):
     return float(img.image[mask].mean())
 
 
-def _bake_copy_means(operators, in_copy, args):
-    """{object name in the copy: mean texel} of the add-on's bake of the realised copy (the open file)."""
+def _bake_copy(operators, in_copy):
+    """The add-on's bake of the realised copy (the open file): ({object name in the copy: mean
+    texel}, {name: object id in that bake}, its LightmapResult)."""
     job = operators.prepare(bpy.context)
     output = operators.compute(job)
     operators.finish(bpy.context, job, output)
     wanted = set(in_copy.values())
-    out = {}
+    means, oids = {}, {}
     for oid, exp in enumerate(job.info.objects):
         if exp.name in wanted and not exp.is_instance and oid in output.lightmaps.unwrap.object_atlas:
-            out[exp.name] = _object_mean(output.lightmaps, job.info, oid)
-    return out
+            means[exp.name] = _object_mean(output.lightmaps, job.info, oid)
+            oids[exp.name] = oid
+    return means, oids, output.lightmaps, job.info
+
+
+def _cycles_of_copy(oids, result, half, cache):
+    """Cycles' two bakes (seeds 1, 2 at ``half`` samples) of the copy's objects ``oids`` on the UV
+    map the add-on's bake of the copy laid out, at its atlases' sizes: texel for texel what that
+    bake wrote. Its material hooks are taken out first (the Cycles bake sees the plain materials)."""
+    from radiosity_addon import lightmap_apply
+    layout = result.unwrap
+    sizes = {n: (layout.atlases[layout.object_atlas[o]].width, layout.atlases[layout.object_atlas[o]].height)
+             for n, o in oids.items()}
+    refs = _cached_cycles(cache, sizes, half)
+    if refs:
+        return refs
+    by_uv = {}
+    for name in oids:
+        ob = bpy.data.objects[name]
+        for slot in ob.material_slots:
+            lightmap_apply.remove_material_hook(slot.material)
+        by_uv.setdefault(ob.data.get(lightmap_apply.UV_TAG) or "Lightmap", []).append(name)
+    from bench.cycles_bake import BakeResult, bake_diffuse
+    for seed in (1, 2):
+        res = BakeResult()
+        for uv_map, names in by_uv.items():
+            part = bake_diffuse(objects=names, uv_map=uv_map, resolution={n: sizes[n] for n in names}, samples=half,
+                                seed=seed, max_bounces=64, diffuse_bounces=64)
+            res.images.update(part.images)
+            res.masks.update(part.masks)
+        refs.append(res)
+    if cache:
+        _save_cycles(cache, refs, sizes, half)
+    return refs
+
+
+def _texel_error(result, info, oid, refs, name):
+    """(texels, texel error, texel error over the wholly visible ones, mean ours / Cycles) of
+    object ``oid`` of a lightmap result against Cycles' two bakes ``refs`` of object ``name`` (the
+    same texels)."""
+    from bench.metrics import relative_rmse
+    from core import lightmap as lm
+    layout = result.unwrap
+    img = result.lightmaps[layout.object_atlas[oid]]
+    exp = info.objects[oid]
+    charts = np.unique(layout.triangle_chart[exp.tri_start:exp.tri_end])
+    mask = (np.isin(img.chart, charts[charts >= 0]) & img.centre_inside
+            & np.isin(img.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED)) & refs[0].masks[name] & refs[1].masks[name])
+    ours = img.image[mask].astype(np.float64)
+    theirs = (0.5 * (refs[0].images[name] + refs[1].images[name]))[mask].astype(np.float64)
+    seen = img.valid[mask] >= 1.0
+    return (int(mask.sum()), relative_rmse(ours, theirs), relative_rmse(ours[seen], theirs[seen]),
+            float(ours.mean() / theirs.mean()))
 
 
 def _cached_cycles(path, sizes, half):
@@ -493,6 +548,9 @@ def main(argv=None):
     ap.add_argument("--texels-per-meter", type=float, default=16.0)
     ap.add_argument("--out", default=None, help="folder for the .blend files, lightmaps and figures")
     ap.add_argument("--skip-cycles", action="store_true", help="only compare with the add-on's own bake of the copy")
+    ap.add_argument("--plain-texels", action="store_true",
+                    help="also bake Cycles on the add-on's bake of the copy, for each object's texel error as a "
+                         "plain object")
     ap.add_argument("--cycles-cache", default=None,
                     help="an .npz of Cycles' bakes: read when it holds these objects at these sizes and samples, "
                          "else written after baking (the scene and its layout do not depend on the solver)")
@@ -572,7 +630,11 @@ def main(argv=None):
     print(f"Cycles: {cycles_seconds:.1f} s for {2 * half} samples per texel")
     # The add-on's own bake of the copy (every object plain there), after Cycles' (it re-lays out the
     # copy's UVs): isolates the regions, tiles and carried UVs from the solver's own error.
-    plain = _bake_copy_means(operators, in_copy, args)
+    plain, copy_oids, copy_result, copy_info = _bake_copy(operators, in_copy)
+    # Cycles again, on the copy's own bake: each object's texel error as a plain, single-user,
+    # applied object (the fair yardstick for the same object baked as a duplicate or instance).
+    plain_refs = [] if args.skip_cycles or not args.plain_texels else _cycles_of_copy(
+        copy_oids, copy_result, half, args.cycles_cache and args.cycles_cache.replace(".npz", "_copy.npz"))
 
     figures = {}
     kind_of = {}
@@ -607,20 +669,38 @@ def main(argv=None):
         if args.save_texels:
             rows, cols = np.nonzero(mask)
             texels[name] = dict(ours=ours, cycles=theirs, rc=np.stack([rows, cols], 1), atlas=a)
+        # Texels wholly visible: none of their subsamples inside geometry (a texel at a box's foot
+        # is not: ours shows its visible part's light, Cycles' bake averages the covered part in
+        # as black).
+        seen = (img.valid[mask] >= 1.0) if img.valid is not None else np.ones(int(mask.sum()), bool)
         figures[name].update(texels=int(mask.sum()),
                              mean_ratio=float(ours.mean() / theirs.mean()),
-                             texel_error=relative_rmse(ours, theirs), cycles_noise=noise)
+                             texel_error=relative_rmse(ours, theirs), cycles_noise=noise,
+                             visible_texels=int(seen.sum()),
+                             visible_mean_ratio=float(ours[seen].mean() / theirs[seen].mean()),
+                             visible_texel_error=relative_rmse(ours[seen], theirs[seen]))
+        if plain_refs and copy in copy_oids:
+            n_plain, err_plain, vis_plain, mean_plain = _texel_error(copy_result, copy_info, copy_oids[copy],
+                                                                     plain_refs, copy)
+            figures[name].update(plain_copy_texels=n_plain, plain_copy_texel_error=err_plain,
+                                 plain_copy_visible_texel_error=vis_plain, plain_copy_mean_ratio=mean_plain)
     if texels:
         np.savez_compressed(os.path.join(out, "texels.npz"), **{
             f"{i}_{part}": np.asarray(t[part]) for i, t in enumerate(texels.values()) for part in t},
             names=np.array(list(texels)))
     print(f"{'object':20s} {'role':10s} {'vs plain copy':>13s} {'texels':>6s} {'mean':>7s} {'texel err':>9s} "
-          f"{'Cycles noise':>12s}")
+          f"{'Cycles noise':>12s} | wholly visible texels: {'texels':>6s} {'mean':>7s} {'texel err':>9s}")
     for name, f in figures.items():
         line = f"{name:20s} {f['role']:10s} {100 * (f['ours_vs_plain_copy'] - 1):+12.1f}%"
         if "mean_ratio" in f:
             line += (f" {f['texels']:6d} {100 * (f['mean_ratio'] - 1):+6.1f}% {100 * f['texel_error']:8.1f}% "
-                     f"{100 * f['cycles_noise']:11.1f}%")
+                     f"{100 * f['cycles_noise']:11.1f}% | {'':22s} {f['visible_texels']:6d} "
+                     f"{100 * (f['visible_mean_ratio'] - 1):+6.1f}% {100 * f['visible_texel_error']:8.1f}%")
+        if "plain_copy_texel_error" in f:
+            line += (f" | as a plain copy: mean {100 * (f['plain_copy_mean_ratio'] - 1):+5.1f}%, "
+                     f"{100 * f['plain_copy_texel_error']:5.1f}% "
+                     f"({100 * f['plain_copy_visible_texel_error']:4.1f}% wholly visible), "
+                     f"x{f['texel_error'] / f['plain_copy_texel_error']:.2f}")
         print(line)
     if args.skip_cycles:
         special = [abs(f["ours_vs_plain_copy"] - 1) for f in figures.values()
@@ -635,6 +715,14 @@ def main(argv=None):
                    special_worst_mean=max(abs(f["mean_ratio"] - 1) for f in special.values()),
                    special_worst_texel_error_vs_plain=max(f["texel_error"] for f in special.values())
                    / float(np.median(plain_errors)),
+                   visible_plain_median_texel_error=float(np.median(
+                       [f["visible_texel_error"] for f in figures.values() if f["role"] == "plain"])),
+                   visible_special_worst_mean=max(abs(f["visible_mean_ratio"] - 1) for f in special.values()),
+                   visible_special_worst_texel_error_vs_plain=max(f["visible_texel_error"] for f in special.values())
+                   / float(np.median([f["visible_texel_error"] for f in figures.values() if f["role"] == "plain"])),
+                   special_worst_texel_error_vs_own_plain_copy=max(
+                       (f["texel_error"] / f["plain_copy_texel_error"] for f in special.values()
+                        if "plain_copy_texel_error" in f), default=float("nan")),
                    special_worst_vs_plain_copy=max(abs(f["ours_vs_plain_copy"] - 1) for n, f in special.items()
                                                    if f["role"] != "scattered"),
                    ours_seconds=ours_seconds, cycles_seconds=cycles_seconds, samples=2 * half,
