@@ -182,26 +182,32 @@ def test_a_sliver_of_a_texel_is_sampled_along_its_length():
     assert xy[:, 1].max() - xy[:, 1].min() > 0.25
 
 
+def _turned_box_texels(fx, fy):
+    """The 17-degree box's floor bake: (its Lightmap, (H W, 2) floor xy of each texel's point
+    (fx, fy) into it, (H, W) that point's depth inside the box's outline in texels; negative
+    outside)."""
+    scene, res = box_on_floor_bake(angle=17.0)
+    (floor_map,) = res.lightmaps
+    layout = res.unwrap
+    W, H = layout.atlases[0].width, layout.atlases[0].height
+    rows = np.flatnonzero(layout.triangle_atlas == 0)
+    uvs, xyz = layout.triangle_uv[rows].reshape(-1, 2), scene.corners[rows].reshape(-1, 3)
+    coef, *_ = np.linalg.lstsq(np.c_[uvs, np.ones(len(uvs))], xyz[:, :2], rcond=None)
+    U, V = np.meshgrid((np.arange(W) + fx) / W, (np.arange(H) + fy) / H)
+    centre_xy = np.c_[U.ravel(), V.ravel(), np.ones(U.size)] @ coef
+    return floor_map, centre_xy, (_inside_box_distance(centre_xy, 17.0) * 16.0).reshape(H, W)
+
 def test_texel_mostly_under_a_box_goes_to_the_fill():
     # The 17-degree box: a texel whose centre lies just inside the box's outline has most of its
     # footprint (+-1/4 texel) under the box; it is left to the fill (LightmapSettings.valid_fraction)
     # instead of being set by its few visible samples. One whose centre lies just outside keeps
     # its samples. Texels within half a texel of a box corner are left out (the outline bends).
-    scene, res = box_on_floor_bake(angle=17.0)
-    (floor_map,) = res.lightmaps
-    layout = res.unwrap
-    W, H = layout.atlases[0].width, layout.atlases[0].height
+    floor_map, centre_xy, d = _turned_box_texels(0.501, 0.502)
     texel_m = 1.0 / 16.0
-    rows = np.flatnonzero(layout.triangle_atlas == 0)
-    uvs, xyz = layout.triangle_uv[rows].reshape(-1, 2), scene.corners[rows].reshape(-1, 3)
-    coef, *_ = np.linalg.lstsq(np.c_[uvs, np.ones(len(uvs))], xyz[:, :2], rcond=None)
-    U, V = np.meshgrid((np.arange(W) + 0.501) / W, (np.arange(H) + 0.502) / H)
-    centre_xy = np.c_[U.ravel(), V.ravel(), np.ones(U.size)] @ coef
-    d = (_inside_box_distance(centre_xy, 17.0) / texel_m).reshape(H, W)
     a = np.radians(17.0)
     corners = np.array([[np.cos(a) * x - np.sin(a) * y, np.sin(a) * x + np.cos(a) * y]
                         for x in (-0.5, 0.5) for y in (-0.5, 0.5)])
-    far = (np.linalg.norm(centre_xy[:, None, :] - corners[None], axis=2).min(axis=1) > 0.5 * texel_m).reshape(H, W)
+    far = (np.linalg.norm(centre_xy[:, None, :] - corners[None], axis=2).min(axis=1) > 0.5 * texel_m).reshape(d.shape)
     just_in = far & (d > 0.08) & (d < 0.25) & floor_map.centre_inside
     just_out = far & (d < -0.08) & (d > -0.25) & floor_map.centre_inside
     assert just_in.sum() >= 5 and just_out.sum() >= 5
@@ -213,19 +219,9 @@ def test_each_texel_says_how_much_of_it_lies_inside_geometry():
     # Lightmap.valid: the share of a texel's subsamples that passed the leak tests. 1 on the open
     # floor, 0 deep under the 17-degree box, in between only along its outline (the footprint
     # reaches +-1/4 texel round a texel's centre).
-    scene, res = box_on_floor_bake(angle=17.0)
-    (floor_map,) = res.lightmaps
-    layout = res.unwrap
-    W, H = layout.atlases[0].width, layout.atlases[0].height
-    texel_m = 1.0 / 16.0
-    rows = np.flatnonzero(layout.triangle_atlas == 0)
-    uvs, xyz = layout.triangle_uv[rows].reshape(-1, 2), scene.corners[rows].reshape(-1, 3)
-    coef, *_ = np.linalg.lstsq(np.c_[uvs, np.ones(len(uvs))], xyz[:, :2], rcond=None)
-    U, V = np.meshgrid((np.arange(W) + 0.5) / W, (np.arange(H) + 0.5) / H)
-    centre_xy = np.c_[U.ravel(), V.ravel(), np.ones(U.size)] @ coef
-    d = (_inside_box_distance(centre_xy, 17.0) / texel_m).reshape(H, W)
+    floor_map, _, d = _turned_box_texels(0.5, 0.5)
     valid = floor_map.valid
-    assert valid.shape == (H, W) and valid.min() >= 0.0 and valid.max() <= 1.0
+    assert valid.shape == d.shape and valid.min() >= 0.0 and valid.max() <= 1.0
     on = floor_map.centre_inside & np.isin(floor_map.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED))
     assert np.all(valid[on & (d < -0.5)] == 1.0)
     assert np.all(valid[floor_map.centre_inside & (d > 0.5)] == 0.0)
