@@ -432,15 +432,47 @@ def realise_copy(compared, info):
     bpy.context.view_layer.update()
 
 
-def _object_mean(result, info, oid):
-    """Mean of object ``oid``'s covered texels (centres on its triangles) in a lightmap result."""
-    from core import lightmap as lm
+def _object_texels(result, info, oid):
+    """(its Lightmap, (H, W) bool): object ``oid``'s image in a lightmap result and the texels of
+    its charts whose centres lie on its triangles."""
     layout = result.unwrap
     img = result.lightmaps[layout.object_atlas[oid]]
     exp = info.objects[oid]
     charts = np.unique(layout.triangle_chart[exp.tri_start:exp.tri_end])
-    mask = np.isin(img.chart, charts[charts >= 0]) & img.centre_inside & (img.kind == lm.KIND_COVERED)
-    return float(img.image[mask].mean())
+    return img, np.isin(img.chart, charts[charts >= 0]) & img.centre_inside
+
+
+def _object_mean(result, info, oid):
+    """Mean of object ``oid``'s covered texels (centres on its triangles) in a lightmap result."""
+    from core import lightmap as lm
+    img, on = _object_texels(result, info, oid)
+    return float(img.image[on & (img.kind == lm.KIND_COVERED)].mean())
+
+
+def _compared_texels(result, info, oid, refs, name):
+    """(mask (H, W), ours (n, 3), Cycles (n, 3), wholly visible (n,) bool): the texels of object
+    ``oid`` in a lightmap result that it covers or touches and that Cycles' two bakes ``refs`` of
+    object ``name`` cover, their values (Cycles: the mean of the two), and which of them have
+    none of their subsamples inside geometry (``Lightmap.valid`` 1)."""
+    from core import lightmap as lm
+    img, on = _object_texels(result, info, oid)
+    mask = on & np.isin(img.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED)) & refs[0].masks[name] & refs[1].masks[name]
+    ours = img.image[mask].astype(np.float64)
+    theirs = (0.5 * (refs[0].images[name] + refs[1].images[name]))[mask].astype(np.float64)
+    # (At a box's foot a texel is not wholly visible: ours shows its visible part's light, Cycles'
+    # bake averages the covered part in as black.)
+    seen = (img.valid[mask] >= 1.0) if img.valid is not None else np.ones(len(ours), bool)
+    return mask, ours, theirs, seen
+
+
+def _scores(ours, theirs, seen):
+    """Texels, mean ours / Cycles and texel error (bench/metrics.py), over all compared texels and
+    over the wholly visible ones (``visible_``)."""
+    from bench.metrics import relative_rmse
+    return dict(texels=len(ours), mean_ratio=float(ours.mean() / theirs.mean()),
+                texel_error=relative_rmse(ours, theirs), visible_texels=int(seen.sum()),
+                visible_mean_ratio=float(ours[seen].mean() / theirs[seen].mean()),
+                visible_texel_error=relative_rmse(ours[seen], theirs[seen]))
 
 
 def _bake_copy(operators, in_copy):
@@ -459,23 +491,31 @@ def _bake_copy(operators, in_copy):
 
 
 def _cycles_of_copy(oids, result, half, cache):
-    """Cycles' two bakes (seeds 1, 2 at ``half`` samples) of the copy's objects ``oids`` on the UV
-    map the add-on's bake of the copy laid out, at its atlases' sizes: texel for texel what that
-    bake wrote. Its material hooks are taken out first (the Cycles bake sees the plain materials)."""
+    """Cycles' two bakes (``_bake_cycles``) of the copy's objects ``oids`` on the UV map the
+    add-on's bake of the copy laid out, at its atlases' sizes: texel for texel what that bake
+    wrote. Its material hooks are taken out first (the Cycles bake sees the plain materials)."""
     from radiosity_addon import lightmap_apply
     layout = result.unwrap
     sizes = {n: (layout.atlases[layout.object_atlas[o]].width, layout.atlases[layout.object_atlas[o]].height)
              for n, o in oids.items()}
-    refs = _cached_cycles(cache, sizes, half)
-    if refs:
-        return refs
     by_uv = {}
     for name in oids:
         ob = bpy.data.objects[name]
         for slot in ob.material_slots:
             lightmap_apply.remove_material_hook(slot.material)
         by_uv.setdefault(ob.data.get(lightmap_apply.UV_TAG) or "Lightmap", []).append(name)
+    return _bake_cycles(by_uv, sizes, half, cache)[0]
+
+
+def _bake_cycles(by_uv, sizes, half, cache):
+    """([BakeResult, BakeResult], seconds baked): Cycles' bakes of the objects ``by_uv`` {UV map:
+    object names} at ``sizes`` {name: (W, H)}, seeds 1 and 2 at ``half`` samples each, read from
+    ``cache`` when it holds them (0 s), else baked and written there."""
+    refs = _cached_cycles(cache, sizes, half)
+    if refs:
+        return refs, 0.0
     from bench.cycles_bake import BakeResult, bake_diffuse
+    seconds = 0.0
     for seed in (1, 2):
         res = BakeResult()
         for uv_map, names in by_uv.items():
@@ -483,29 +523,11 @@ def _cycles_of_copy(oids, result, half, cache):
                                 seed=seed, max_bounces=64, diffuse_bounces=64)
             res.images.update(part.images)
             res.masks.update(part.masks)
+            seconds += part.seconds
         refs.append(res)
     if cache:
         _save_cycles(cache, refs, sizes, half)
-    return refs
-
-
-def _texel_error(result, info, oid, refs, name):
-    """(texels, texel error, texel error over the wholly visible ones, mean ours / Cycles) of
-    object ``oid`` of a lightmap result against Cycles' two bakes ``refs`` of object ``name`` (the
-    same texels)."""
-    from bench.metrics import relative_rmse
-    from core import lightmap as lm
-    layout = result.unwrap
-    img = result.lightmaps[layout.object_atlas[oid]]
-    exp = info.objects[oid]
-    charts = np.unique(layout.triangle_chart[exp.tri_start:exp.tri_end])
-    mask = (np.isin(img.chart, charts[charts >= 0]) & img.centre_inside
-            & np.isin(img.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED)) & refs[0].masks[name] & refs[1].masks[name])
-    ours = img.image[mask].astype(np.float64)
-    theirs = (0.5 * (refs[0].images[name] + refs[1].images[name]))[mask].astype(np.float64)
-    seen = img.valid[mask] >= 1.0
-    return (int(mask.sum()), relative_rmse(ours, theirs), relative_rmse(ours[seen], theirs[seen]),
-            float(ours.mean() / theirs.mean()))
+    return refs, seconds
 
 
 def _cached_cycles(path, sizes, half):
@@ -567,8 +589,6 @@ def main(argv=None):
 
     import radiosity_addon
     radiosity_addon.register()
-    from bench.cycles_bake import bake_diffuse
-    from bench.metrics import relative_rmse
     from radiosity_addon import operators
 
     roles = build_office(scatter=not args.no_scatter)
@@ -618,15 +638,8 @@ def main(argv=None):
     sizes = {in_copy[name]: (layout.atlases[layout.object_atlas[oid]].width,
                              layout.atlases[layout.object_atlas[oid]].height) for name, oid in compared.items()}
     half = max(1, args.samples // 2)
-    refs = [] if args.skip_cycles else _cached_cycles(args.cycles_cache, sizes, half)
-    cycles_seconds = 0.0
-    for seed in (() if args.skip_cycles or refs else (1, 2)):
-        res = bake_diffuse(objects=list(sizes), uv_map="Lightmap", resolution=sizes, samples=half, seed=seed,
-                           max_bounces=64, diffuse_bounces=64)
-        refs.append(res)
-        cycles_seconds += res.seconds
-    if args.cycles_cache and refs and cycles_seconds > 0:
-        _save_cycles(args.cycles_cache, refs, sizes, half)
+    refs, cycles_seconds = ([], 0.0) if args.skip_cycles else _bake_cycles({"Lightmap": list(sizes)}, sizes, half,
+                                                                            args.cycles_cache)
     print(f"Cycles: {cycles_seconds:.1f} s for {2 * half} samples per texel")
     # The add-on's own bake of the copy (every object plain there), after Cycles' (it re-lays out the
     # copy's UVs): isolates the regions, tiles and carried UVs from the solver's own error.
@@ -646,7 +659,6 @@ def main(argv=None):
             kind_of[key] = "node objects" if " #" in key else "instances"
         elif " #" in key:
             kind_of[key] = "node instances"
-    from core import lightmap as lm
     texels = {}
     for name, oid in compared.items():
         copy = in_copy[name]
@@ -656,34 +668,16 @@ def main(argv=None):
                                             ours_vs_plain_copy=own / plain[copy] if plain.get(copy) else float("nan"))
         if args.skip_cycles:
             continue
-        img = result.lightmaps[a]
-        charts = np.unique(layout.triangle_chart[info.objects[oid].tri_start:info.objects[oid].tri_end])
-        charts = charts[charts >= 0]
-        mask = (np.isin(img.chart, charts) & img.centre_inside & np.isin(img.kind, (lm.KIND_COVERED, lm.KIND_TOUCHED))
-                & refs[0].masks[copy] & refs[1].masks[copy])
-        ref = 0.5 * (refs[0].images[copy] + refs[1].images[copy])
-        ours = img.image[mask].astype(np.float64)
-        theirs = ref[mask].astype(np.float64)
+        mask, ours, theirs, seen = _compared_texels(result, info, oid, refs, copy)
         noise = float(np.sqrt(np.mean(((refs[0].images[copy] - refs[1].images[copy])[mask] / 2.0) ** 2))
                       / theirs.mean())
         if args.save_texels:
             rows, cols = np.nonzero(mask)
             texels[name] = dict(ours=ours, cycles=theirs, rc=np.stack([rows, cols], 1), atlas=a)
-        # Texels wholly visible: none of their subsamples inside geometry (a texel at a box's foot
-        # is not: ours shows its visible part's light, Cycles' bake averages the covered part in
-        # as black).
-        seen = (img.valid[mask] >= 1.0) if img.valid is not None else np.ones(int(mask.sum()), bool)
-        figures[name].update(texels=int(mask.sum()),
-                             mean_ratio=float(ours.mean() / theirs.mean()),
-                             texel_error=relative_rmse(ours, theirs), cycles_noise=noise,
-                             visible_texels=int(seen.sum()),
-                             visible_mean_ratio=float(ours[seen].mean() / theirs[seen].mean()),
-                             visible_texel_error=relative_rmse(ours[seen], theirs[seen]))
+        figures[name].update(cycles_noise=noise, **_scores(ours, theirs, seen))
         if plain_refs and copy in copy_oids:
-            n_plain, err_plain, vis_plain, mean_plain = _texel_error(copy_result, copy_info, copy_oids[copy],
-                                                                     plain_refs, copy)
-            figures[name].update(plain_copy_texels=n_plain, plain_copy_texel_error=err_plain,
-                                 plain_copy_visible_texel_error=vis_plain, plain_copy_mean_ratio=mean_plain)
+            plain_scores = _scores(*_compared_texels(copy_result, copy_info, copy_oids[copy], plain_refs, copy)[1:])
+            figures[name].update({f"plain_copy_{k}": v for k, v in plain_scores.items()})
     if texels:
         np.savez_compressed(os.path.join(out, "texels.npz"), **{
             f"{i}_{part}": np.asarray(t[part]) for i, t in enumerate(texels.values()) for part in t},
@@ -711,15 +705,15 @@ def main(argv=None):
         return 0
     plain_errors = [f["texel_error"] for f in figures.values() if f["role"] == "plain"]
     special = {n: f for n, f in figures.items() if f["role"] != "plain"}
+    visible_median = float(np.median([f["visible_texel_error"] for f in figures.values() if f["role"] == "plain"]))
     summary = dict(plain_median_texel_error=float(np.median(plain_errors)),
                    special_worst_mean=max(abs(f["mean_ratio"] - 1) for f in special.values()),
                    special_worst_texel_error_vs_plain=max(f["texel_error"] for f in special.values())
                    / float(np.median(plain_errors)),
-                   visible_plain_median_texel_error=float(np.median(
-                       [f["visible_texel_error"] for f in figures.values() if f["role"] == "plain"])),
+                   visible_plain_median_texel_error=visible_median,
                    visible_special_worst_mean=max(abs(f["visible_mean_ratio"] - 1) for f in special.values()),
                    visible_special_worst_texel_error_vs_plain=max(f["visible_texel_error"] for f in special.values())
-                   / float(np.median([f["visible_texel_error"] for f in figures.values() if f["role"] == "plain"])),
+                   / visible_median,
                    special_worst_texel_error_vs_own_plain_copy=max(
                        (f["texel_error"] / f["plain_copy_texel_error"] for f in special.values()
                         if "plain_copy_texel_error" in f), default=float("nan")),
