@@ -22,6 +22,7 @@ scene without see-through triangles builds nothing extra and runs exactly the ol
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import threading
@@ -77,31 +78,26 @@ def map_chunks(fn, R, threads, chunk=_CHUNK):
 _BLAS_SYMBOLS = (("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
                  ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
                  ("openblas_get_num_threads", "openblas_set_num_threads"))
-_BLAS: list = []
 
 
+@functools.lru_cache(maxsize=None)
 def _blas_threads():
     """(get, set) ctypes functions of the OpenBLAS loaded into this process, or None (another
-    BLAS, or no /proc to find it in: then nothing is changed)."""
-    if not _BLAS:
-        found = None
-        try:
-            import ctypes
-            with open("/proc/self/maps") as maps:
-                paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
-            for path in paths:
-                lib = ctypes.CDLL(path)
-                for get, put in _BLAS_SYMBOLS:
-                    if hasattr(lib, get) and hasattr(lib, put):
-                        found = getattr(lib, get), getattr(lib, put)
-                        found[0].restype, found[1].argtypes = ctypes.c_int, [ctypes.c_int]
-                        break
-                if found:
-                    break
-        except (OSError, ValueError):
-            found = None
-        _BLAS.append(found)
-    return _BLAS[0]
+    BLAS, or no /proc to find it in: then nothing is changed). Looked up once."""
+    try:
+        import ctypes
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
+        for path in paths:
+            lib = ctypes.CDLL(path)
+            for get, put in _BLAS_SYMBOLS:
+                if hasattr(lib, get) and hasattr(lib, put):
+                    calls = getattr(lib, get), getattr(lib, put)
+                    calls[0].restype, calls[1].argtypes = ctypes.c_int, [ctypes.c_int]
+                    return calls
+    except (OSError, ValueError):
+        pass
+    return None
 
 
 @contextlib.contextmanager
