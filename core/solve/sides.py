@@ -66,6 +66,10 @@ def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
     return lit
 
 
+# Probes per back side whose shadow rays go first; the rest only for sides none of these reached.
+FIRST_PROBES = 4
+
+
 def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     """Triangle sides that can receive or emit light: (tri (S,), sign (S,)), back sides pruned.
 
@@ -88,25 +92,29 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     hit, _, u_hit, v_hit, back = caster_all.intersect(pts + off * nrm, dirs, barycentrics=True)
     # A back side is kept if it emits, if light reaches its probe points directly, or if its
     # probe rays hit an emitting side or a directly lit point (one bounce); deeper darkness
-    # (light only after two or more bounces) is left without back elements.
+    # (light only after two or more bounces) is left without back elements. The cheap tests
+    # (an emitter hit, the sky) go first; the shadow rays of the others only for sides not yet
+    # known to be reached, a few probes per side first (a lit side mostly shows it at once).
     em = _emits(scene)
     reach = np.zeros(2 * T, bool)
     reach[2 * np.flatnonzero(em & scene.two_sided) + 1] = True
-    caster = caster_occ
-    lit_origin = _directly_lit(scene, caster, pts + off * nrm, nrm, rng, off)
-    reach[np.unique(side_ids[reps[lit_origin]])] = True
     ok = hit >= 0
     hit_emitter = ok & em[np.maximum(hit, 0)] & (~back | scene.two_sided[np.maximum(hit, 0)])
-    reach[np.unique(side_ids[reps[hit_emitter]])] = True
+    reach[side_ids[reps[hit_emitter]]] = True
     if scene.sky is not None and scene.sky.radiance.max() > 0:
-        reach[np.unique(side_ids[reps[~ok]])] = True
+        reach[side_ids[reps[~ok]]] = True
     sel = np.flatnonzero(ok & ~hit_emitter)
-    if sel.size:
-        ht = hit[sel]
-        q = meshm.bary_to_points(scene.corners[ht], np.stack([u_hit[sel], v_hit[sel]], 1)[:, None, :])[:, 0]
-        qn = scene.normals[ht] * np.where(back[sel], -1.0, 1.0)[:, None]
-        lit_hit = _directly_lit(scene, caster, q + off * qn, qn, rng, off)
-        reach[np.unique(side_ids[reps[sel[lit_hit]]])] = True
+    ht = hit[sel]
+    q = meshm.bary_to_points(scene.corners[ht], np.stack([u_hit[sel], v_hit[sel]], 1)[:, None, :])[:, 0]
+    qn = scene.normals[ht] * np.where(back[sel], -1.0, 1.0)[:, None]
+    probe_index = np.arange(len(reps)) - reps * n_probe
+    first = min(n_probe, FIRST_PROBES)
+    for lo, hi in ((0, first), (first, n_probe)):
+        for rows, x, nx in ((np.arange(len(reps)), pts + off * nrm, nrm), (sel, q + off * qn, qn)):
+            todo = (probe_index[rows] >= lo) & (probe_index[rows] < hi) & ~reach[side_ids[reps[rows]]]
+            if np.any(todo):
+                lit = _directly_lit(scene, caster_occ, x[todo], nx[todo], rng, off)
+                reach[side_ids[reps[rows[todo]]][lit]] = True
     front = cand
     back = cand[scene.two_sided[cand] & reach[2 * cand + 1]]
     skipped = int(np.count_nonzero(scene.two_sided[cand])) - len(back)
