@@ -158,12 +158,13 @@ def _sample_partial_texels(texels, tris, W, uv, S, footprint):
     F = 4 * S
     _, inside, pts = grid(ix + lo_f, ix + hi_f, iy + lo_f, iy + hi_f, F, np.arange(len(texels)))
     h = 0.5 * footprint / F
-    big = np.where(inside[..., None], pts, np.nan)
-    with np.errstate(invalid="ignore"):
-        x0 = np.clip(np.nanmin(big[..., 0], axis=1) - h, ix + lo_f, ix + hi_f)
-        x1 = np.clip(np.nanmax(big[..., 0], axis=1) + h, ix + lo_f, ix + hi_f)
-        y0 = np.clip(np.nanmin(big[..., 1], axis=1) - h, iy + lo_f, iy + hi_f)
-        y1 = np.clip(np.nanmax(big[..., 1], axis=1) + h, iy + lo_f, iy + hi_f)
+    # (Texels none of whose grid points land inside get infinite bounds; they are dropped below.)
+    lo_pts = np.where(inside[..., None], pts, np.inf).min(axis=1)
+    hi_pts = np.where(inside[..., None], pts, -np.inf).max(axis=1)
+    x0 = np.clip(lo_pts[:, 0] - h, ix + lo_f, ix + hi_f)
+    x1 = np.clip(hi_pts[:, 0] + h, ix + lo_f, ix + hi_f)
+    y0 = np.clip(lo_pts[:, 1] - h, iy + lo_f, iy + hi_f)
+    y1 = np.clip(hi_pts[:, 1] + h, iy + lo_f, iy + hi_f)
     found = inside.any(axis=1)
     out_t, out_tri, out_b = [], [], []
     todo = np.flatnonzero(found)
