@@ -71,6 +71,9 @@ def test_light_into_the_gap_under_a_tray_is_not_put_on_the_boxes_beside_it():
     # are not scaled up onto the boxes' sides by the tray's edge (they read up to 8x their
     # gathered light, 3.2x at the 95th percentile). (The sides' median stays 13 % over the
     # gather, as before: the table's elements half under the tray count their whole area.)
+    # The bounds are on percentiles and a loose maximum: the few sides' elements right over the
+    # tray's edge read 2-4x, and which of them reads most depends on ray hits at the edge: the
+    # same code and packages gave a maximum under 3.0 on one machine and 3.3 on another.
     scene, names = tray_on_table()
     sol = core.solve(scene, core.Settings.from_quality("MEDIUM"))
     boxes = np.isin(scene.object_id[sol.element_triangle], [i for i, n in enumerate(names) if n.startswith("Box")])
@@ -79,4 +82,5 @@ def test_light_into_the_gap_under_a_tray_is_not_put_on_the_boxes_beside_it():
     gathered = core.incoming_at(sol, x + 1e-4 * n, n, part="indirect", final_gather=True) @ LUMA
     ratio = (sol.values("indirect")[side] @ LUMA) / gathered
     assert abs(np.median(ratio) - 1) < 0.2, np.percentile(ratio, [5, 50, 95])
-    assert np.percentile(ratio, 95) < 1.7 and ratio.max() < 3.0, np.percentile(ratio, [5, 50, 95, 100])
+    assert np.percentile(ratio, 95) < 1.7 and np.percentile(ratio, 99) < 2.2 and ratio.max() < 4.5, \
+        np.percentile(ratio, [5, 50, 95, 99, 100])
