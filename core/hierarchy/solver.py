@@ -87,7 +87,8 @@ class PushPull:
         self._cs_src = src[cs]
         wn = -links.w[cs]
         faces = np.einsum("nbd,nd->nb", h.moments[src[cs]].reshape(-1, N_BINS, 3), wn) > 0
-        self._cs_dir = (faces[:, :, None] * wn[:, None, :]).reshape(-1, N_MOMENTS)
+        # (l, 1, 18): one row vector per link, for a stacked matrix product with its M_s (18, C).
+        self._cs_dir = (faces[:, :, None] * wn[:, None, :]).reshape(-1, 1, N_MOMENTS)
         self.any_cluster_src = bool(cs.size)
         # Per-leaf factor on the gathered light (``normalise``); 1 until set.
         self.leaf_scale = np.ones(len(self.leaves))
@@ -151,11 +152,12 @@ class PushPull:
         """(L, C) what each link's source sends, given every surface node's radiance B (N, C):
         B_s for a surface source, for a cluster its intensity towards the receiver (the module's
         docstring)."""
-        # (Rows are gathered with np.take: the same values as indexing, several times faster.)
+        # (Rows are gathered with np.take: the same values as indexing, several times faster; the
+        # stacked product (l, 1, 18) @ (l, 18, C) is faster than the same sum by einsum.)
         X = np.take(B, self.links.src, axis=0)
         if self.any_cluster_src:
             M = self.cluster_moments(B)
-            X[self._cs] = np.maximum(np.einsum("lk,lkc->lc", self._cs_dir, np.take(M, self._cs_src, axis=0)), 0.0)
+            X[self._cs] = np.maximum(np.matmul(self._cs_dir, np.take(M, self._cs_src, axis=0))[:, 0], 0.0)
         return X
 
     def cluster_moments(self, B):
