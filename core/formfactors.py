@@ -220,15 +220,18 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     u = (k + rng.random(n)[row]) / K[row] + row
     col = np.searchsorted(cum.reshape(-1), u) - row * C
     pick = np.minimum(np.maximum(col, 0), last[row])
-    # A uniform point on each picked triangle, as a segment from the lifted origin to it.
-    # (Rows are gathered with np.take: the same values as indexing, several times faster.)
-    V = np.take(src_vertices, pick, axis=0)                                                    # (m, 3, 3)
+    # A uniform point on each picked triangle, as a segment from the lifted origin to it. What
+    # depends only on the triangle (its corner, edges, normal, inset and colour) is made once per
+    # triangle and gathered per ray. (Rows are gathered with np.take: the same values as
+    # indexing, several times faster.)
+    a0 = src_vertices[:, 0]
+    e1, e2 = src_vertices[:, 1] - a0, src_vertices[:, 2] - a0                                  # (C, 3)
     lam = _inset_fraction(src_vertices, 4.0 * offset)[pick, None]
     uv = (1.0 - lam) * square_to_triangle(rng.random((row.size, 2))) + lam / 3.0
     inv = 1.0 / caster.scale
     off_u = offset * inv
     xr, nr = np.take(x, rows[row], axis=0), np.take(nx, rows[row], axis=0)
-    target = V[:, 0] + uv[:, 0:1] * (V[:, 1] - V[:, 0]) + uv[:, 1:2] * (V[:, 2] - V[:, 0])
+    target = np.take(a0, pick, axis=0) + uv[:, 0:1] * np.take(e1, pick, axis=0) + uv[:, 1:2] * np.take(e2, pick, axis=0)
     vec = (target - xr) * inv - off_u * nr
     above = _dot(vec, nr) > -off_u
     d2 = _dot(vec, vec)
@@ -239,10 +242,10 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     # the mean kernel of the point's rays above the horizon to the same triangle: the row's light
     # times the mean. (Weighting by A_j k / (pi F_ij) instead would be unbiased, but no longer
     # exact where nothing occludes: 1.3 % off under a ceiling of 512 emitters.)
-    Ec = np.take(E, pick, axis=0)
+    colour = E / np.maximum(E.sum(axis=1, keepdims=True), 1e-300)                             # (C, 3)
     # (cos_s from the triangle's unnormalised normal: a triangle's rays share its scale, which
     # cancels in the ratio below.)
-    edge = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
+    edge = np.take(np.cross(e1, e2), pick, axis=0)
     dv = target - xr
     dd2 = _dot(dv, dv)
     kern = np.maximum(_dot(dv, nr), 0.0) * np.abs(_dot(dv, edge)) / np.maximum(dd2 * dd2, 1e-300)
@@ -254,7 +257,7 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     k_cnt = np.bincount(group, above)
     ratio = np.where(above, kern * k_cnt[group] / np.maximum(k_sum[group], 1e-300), 0.0)
     ratio = np.where(above & (k_sum[group] <= 0), 1.0, ratio)
-    w = (Ec / np.maximum(Ec.sum(axis=1, keepdims=True), 1e-300)) * (ratio * (above & ~occ))[:, None]
+    w = np.take(colour, pick, axis=0) * (ratio * (above & ~occ))[:, None]
     n_above = np.bincount(row, above, minlength=n)
     lit = np.stack([np.bincount(row, w[:, c], minlength=n) for c in range(3)], axis=1)
     lit *= (total[rows] / np.maximum(n_above, 1))[:, None]
