@@ -43,6 +43,12 @@ class PushPull:
         # (``formfactors.vector_factor``: the same k w and k for a small, far source).
         cr = np.flatnonzero(~self.surf_rcv)
         self._cr = cr
+        # Q and S have rows for the clusters only (half the nodes; the sweep's largest buffers):
+        # row cpos[node] of a cluster node.
+        clusters = np.flatnonzero(h.kind == CLUSTER)
+        self.n_clusters = len(clusters)
+        cpos = np.full(self.N, -1, np.int64)
+        cpos[clusters] = np.arange(len(clusters))
         g = links.k[cr][:, None] * links.w[cr]
         g_s = links.k[cr].copy()
         ss = np.flatnonzero(self.surf_src[cr])
@@ -53,8 +59,8 @@ class PushPull:
             g_s[ss] = links.V[l] * omega / np.pi
         b = bin_of(np.where(np.any(g != 0, axis=1)[:, None], g, links.w[cr]))
         col = 3 * b[:, None] + np.arange(3)[None, :]                          # (l, 3)
-        self._q_index = (links.rcv[cr][:, None] * N_MOMENTS + col).reshape(-1)
-        self._s_index = links.rcv[cr] * N_BINS + b
+        self._q_index = (cpos[links.rcv[cr]][:, None] * N_MOMENTS + col).reshape(-1)
+        self._s_index = cpos[links.rcv[cr]] * N_BINS + b
         self._q_weight = g.reshape(-1)
         self._s_weight = g_s
         self._sr = np.flatnonzero(self.surf_rcv)
@@ -67,15 +73,16 @@ class PushPull:
         for lvl in self.levels:
             cl = lvl[h.kind[lvl] == CLUSTER]
             self._cluster_levels.append((cl, h.children[cl, 0], h.children[cl, 1]))
-        # Each level below the root for ``push``: (clusters under a cluster, their parents;
-        # surfaces under a cluster, their parents and normals; surfaces under a surface, their
-        # parents).
+        # Each level below the root for ``push``: (clusters under a cluster and their parents, as
+        # rows of Q and S; surfaces under a cluster, their parents' rows of Q and S and their
+        # normals; surfaces under a surface, their parents).
         self._push_levels = []
         for nodes in self.levels[1:]:
             pc = h.kind[h.parent[nodes]] == CLUSTER
             a, b = nodes[pc], nodes[~pc]
             ac, asf = a[h.kind[a] == CLUSTER], a[h.kind[a] == SURFACE]
-            self._push_levels.append((ac, h.parent[ac], asf, h.parent[asf], h.normal[asf], b, h.parent[b]))
+            self._push_levels.append((cpos[ac], cpos[h.parent[ac]], asf, cpos[h.parent[asf]], h.normal[asf], b,
+                                      h.parent[b]))
         self._M = None
         self.leaves = h.leaves()
         self.is_leaf = np.zeros(self.N, bool)
@@ -119,8 +126,8 @@ class PushPull:
 
     def _indices(self, C):
         """(rows of H_own (n_sr C,), rows of Q_own (3 n_cr C,), rows of S_own (n_cr C,)) in the
-        flattened (N C,), (N 18 C,) and (N 6 C,) arrays that ``gather`` adds into, for C channels
-        (made once per C)."""
+        flattened (N C,), (K 18 C,) and (K 6 C,) arrays that ``gather`` adds into (K clusters),
+        for C channels (made once per C)."""
         if C not in self._index:
             ch = np.arange(C)
             self._index[C] = ((self._sr_rcv[:, None] * C + ch).reshape(-1),
@@ -129,10 +136,11 @@ class PushPull:
         return self._index[C]
 
     def gather(self, B):
-        """(H_own (N, C), Q_own (N, 18, C), S_own (N, 6, C)): what each node receives directly
-        over its links (a cluster: binned by direction, as vectors and as sums)."""
+        """(H_own (N, C), Q_own (K, 18, C), S_own (K, 6, C)): what each node receives directly
+        over its links (a cluster, row ``cpos`` of the K clusters: binned by direction, as
+        vectors and as sums)."""
         L = self.links
-        N, C = self.N, B.shape[1]
+        N, C, K = self.N, B.shape[1], self.n_clusters
         X = self.source_terms(B)
         KX = X * L.k[:, None]
         # Every channel in one sum: link contributions added per (node, channel) in link order.
@@ -141,11 +149,11 @@ class PushPull:
         if self._cr.size:
             X_c = np.take(X, self._cr, axis=0)
             q_w = self._q_weight[:, None] * np.repeat(X_c, 3, axis=0)
-            Q_own = np.bincount(q_rows, q_w.reshape(-1), minlength=N * N_MOMENTS * C).reshape(N, N_MOMENTS, C)
+            Q_own = np.bincount(q_rows, q_w.reshape(-1), minlength=K * N_MOMENTS * C).reshape(K, N_MOMENTS, C)
             S_own = np.bincount(s_rows, (self._s_weight[:, None] * X_c).reshape(-1),
-                                minlength=N * N_BINS * C).reshape(N, N_BINS, C)
+                                minlength=K * N_BINS * C).reshape(K, N_BINS, C)
         else:
-            Q_own, S_own = np.zeros((N, N_MOMENTS, C)), np.zeros((N, N_BINS, C))
+            Q_own, S_own = np.zeros((K, N_MOMENTS, C)), np.zeros((K, N_BINS, C))
         return H_own, Q_own, S_own
 
     def source_terms(self, B):
@@ -179,9 +187,9 @@ class PushPull:
     def push(self, H_own, Q_own, S_own):
         """(N, C) H accumulated down to every surface node (its own links plus its ancestors').
 
-        Q_own and S_own are accumulated in place (their rows end as each cluster's form with its
-        ancestors'). A surface under a cluster takes the form at its normal with each bin's
-        spread (``tree.evaluate_spread``).
+        Q_own and S_own (rows: the clusters) are accumulated in place (their rows end as each
+        cluster's form with its ancestors'). A surface under a cluster takes the form at its
+        normal with each bin's spread (``tree.evaluate_spread``).
         """
         H = H_own.astype(np.float64)          # (a copy; bincount of no links gives integers)
         Q, S = Q_own, S_own
