@@ -108,6 +108,7 @@ def _texture_footprint(scene: Scene, layout: Unwrap, atlas_index: int, smp: Texe
         emit += e_k
     return albedo / len(offs), emit / len(offs)
 
+
 @dataclass
 class _Job:
     """What every image of one ``bake_lightmaps`` call shares (read only while images bake)."""
@@ -129,36 +130,35 @@ def _bake_image(job: _Job, a: int, step):
     solution, scene, settings, layout, rays = job.solution, job.scene, job.settings, job.layout, job.rays
     atlas = layout.atlases[a]
     W, H = atlas.width, atlas.height
-    tm = dict(raster=0.0, leaks=0.0, evaluate=0.0, fill=0.0, seams=0.0)
-    st = dict(samples=0, dropped_inside=0, texels=0, seam_rms_before=[], seam_rms_after=[])
-
+    tm = {}
+    st = dict(seam_rms_before=[], seam_rms_after=[])
 
     # Rasterise the image's triangles into texel subsamples.
     step(0.0, f"rasterising {W}x{H}")
     t0 = time.perf_counter()
     smp = rasterize(scene, layout, a, settings.supersample, settings.footprint, settings.centre_triangle)
-    tm["raster"] += time.perf_counter() - t0
+    tm["raster"] = time.perf_counter() - t0
 
     # Drop samples inside geometry and samples cut off from their texel's anchor.
     step(0.1, "leak tests")
     t0 = time.perf_counter()
     keep = fix_leaks(scene, smp, settings, rays)
-    tm["leaks"] += time.perf_counter() - t0
-    st["dropped_inside"] += int(np.count_nonzero(~keep))
-    st["samples"] += int(keep.size)
+    tm["leaks"] = time.perf_counter() - t0
+    st["dropped_inside"] = int(np.count_nonzero(~keep))
+    st["samples"] = int(keep.size)
     # Samples near an intersection line gather their indirect light instead of interpolating it.
     gather = np.zeros(keep.size, bool)
     element_size = getattr(getattr(solution, "settings", None), "element_size", None)
     if settings.leak_fix and settings.pierce_gather and not settings.final_gather and element_size:
         gather = pierced(scene, smp, keep, 2.0 * float(element_size), rays, seed=settings.seed)
-    st["pierced"] = st.get("pierced", 0) + int(np.count_nonzero(gather))
+    st["pierced"] = int(np.count_nonzero(gather))
     if settings.gap_gather and not settings.final_gather and element_size:
         near = keep.copy()
         # Two elements beyond the gap patch, at most four texels (coarse elements would take
         # half a room).
         reach = np.minimum(2.0 * float(element_size), 4.0 * smp.texel_size.reshape(-1)[smp.texel[keep]])
         near[keep] = near_gap(solution, smp.position[keep], smp.normal[keep], reach)
-        st["near_gap"] = st.get("near_gap", 0) + int(np.count_nonzero(near & ~gather))
+        st["near_gap"] = int(np.count_nonzero(near & ~gather))
         gather |= near
     if settings.corner_gather and not settings.final_gather and settings.leak_fix:
         reach = settings.corner_reach * smp.texel_size.reshape(-1)[smp.texel]
@@ -168,7 +168,7 @@ def _bake_image(job: _Job, a: int, step):
         corner = np.zeros(keep.size, bool)
         corner[todo] = near_corner(scene, smp.position[todo], smp.normal[todo], reach[todo], rays,
                                    seed=settings.seed)
-        st["near_corner"] = st.get("near_corner", 0) + int(np.count_nonzero(corner))
+        st["near_corner"] = int(np.count_nonzero(corner))
         gather |= corner
     if settings.small_gather and not settings.final_gather and element_size:
         # Objects smaller than a few elements (a box on a tray, a pebble) have a face or two of
@@ -180,7 +180,7 @@ def _bake_image(job: _Job, a: int, step):
             tri = smp.triangle[todo]
             side = np.where(np.einsum("nd,nd->n", smp.normal[todo], scene.normals[tri]) >= 0, 1, -1)
             todo = todo[~solution.buried_at(tri, smp.bary[todo, 1], smp.bary[todo, 2], side)]
-        st["small_object"] = st.get("small_object", 0) + int(todo.size)
+        st["small_object"] = int(todo.size)
         gather[todo] = True
 
     # Evaluate the kept samples: H per sample, in chunks so progress and cancel stay live.
@@ -226,7 +226,7 @@ def _bake_image(job: _Job, a: int, step):
             values = emit + albedo * values
         else:
             values = scene.emission[tri] + scene.reflectance[tri] * values
-    tm["evaluate"] += time.perf_counter() - t0
+    tm["evaluate"] = time.perf_counter() - t0
 
     # Average per texel.
     t0 = time.perf_counter()
@@ -260,7 +260,7 @@ def _bake_image(job: _Job, a: int, step):
     # Dilate every chart into the padding so no lookup or mip level sees an empty texel.
     img, padded = dilate(img, filled, settings.padding + 1)
     kind[padded & ~filled] = KIND_PADDING
-    tm["fill"] += time.perf_counter() - t0
+    tm["fill"] = time.perf_counter() - t0
 
     # Make both sides of each cut over a smooth surface agree.
     if settings.seam_fix:
@@ -271,9 +271,9 @@ def _bake_image(job: _Job, a: int, step):
             img, before, after = stitch_seams(img, conf, ua, ub)
             st["seam_rms_before"].append(before)
             st["seam_rms_after"].append(after)
-        tm["seams"] += time.perf_counter() - t0
+        tm["seams"] = time.perf_counter() - t0
 
-    st["texels"] += int(np.count_nonzero(kind))
+    st["texels"] = int(np.count_nonzero(kind))
     return (Lightmap(img.astype(np.float32), list(atlas.objects), kind, smp.centre_inside, smp.texel_chart, valid),
             st, tm)
 
@@ -305,11 +305,11 @@ def _bake_images(job: _Job, step, timings):
     lock = threading.Lock()
     part = np.zeros(n)
     shown = [0.0]
-    stop = []
+    stop = threading.Event()
 
     def image(a):
         def image_step(fraction, message):
-            if stop:
+            if stop.is_set():
                 raise _Stopped()
             with lock:
                 part[a] = fraction
@@ -318,25 +318,24 @@ def _bake_images(job: _Job, step, timings):
         try:
             out = _bake_image(job, a, image_step)
         except BaseException:
-            stop.append(a)
+            stop.set()
             raise
         with lock:
             part[a] = 1.0
         return out
 
-    order = np.argsort(-weight, kind="stable") if parallel else np.arange(n)
     if parallel:
-        futures = {int(a): pool.submit(image, int(a)) for a in order}
+        futures = {int(a): pool.submit(image, int(a)) for a in np.argsort(-weight, kind="stable")}
         wait(list(futures.values()))
-        errors = [f.exception() for f in futures.values() if f.exception() is not None]
-        real = [e for e in errors if not isinstance(e, _Stopped)]
+        errors = [e for e in (f.exception() for f in futures.values()) if e is not None]
         if errors:
-            raise (real or errors)[0]
+            raise next((e for e in errors if not isinstance(e, _Stopped)), errors[0])
         results = [futures[a].result() for a in range(n)]
     else:
         results = [image(a) for a in range(n)]
 
     stats = dict(samples=0, dropped_inside=0, texels=0, seam_rms_before=[], seam_rms_after=[])
+    timings.update(raster=0.0, leaks=0.0, evaluate=0.0, fill=0.0, seams=0.0)
     for _, st, tm in results:
         for key, value in st.items():
             stats[key] = stats.get(key, [] if isinstance(value, list) else 0) + value

@@ -197,6 +197,7 @@ def _turned_box_texels(fx, fy):
     centre_xy = np.c_[U.ravel(), V.ravel(), np.ones(U.size)] @ coef
     return floor_map, centre_xy, (_inside_box_distance(centre_xy, 17.0) * 16.0).reshape(H, W)
 
+
 def test_texel_mostly_under_a_box_goes_to_the_fill():
     # The 17-degree box: a texel whose centre lies just inside the box's outline has most of its
     # footprint (+-1/4 texel) under the box; it is left to the fill (LightmapSettings.valid_fraction)
