@@ -6,7 +6,7 @@ Stages (each one module):
   * ``links``: links from the root's link to itself, refined by an error oracle (the power a link
     would carry, estimated from radiance moments and projected areas; partial visibility by a few
     rays between stored sample points) down to where each transfer is below the tolerance;
-  * ``solver``: Jacobi gathering with push-pull over the links;
+  * ``solver``: gathering with push-pull over the links (Anderson-accelerated sweeps);
   * ``solution``: the leaves as the Solution's elements (the add-on and lightmaps read them as
     they read the two-level mesh's).
 Memory and time grow with links and nodes, not with the square of the scene.
@@ -45,7 +45,7 @@ K_PROBE_POINTS = 4
 SOURCE_FACTOR = 8.0     # a source of uneven radiance is split when its links carry this many eps
 ROUND_TOLERANCE = 3e-2  # residual of the rounds before the last (they only steer the relinking): the
                         # light still to come, about 3 x the last change that stopped them at 1e-2
-MAX_SWEEPS = 1000       # Jacobi sweeps per solve at most (albedo 0.99 needs about 700 for 1e-3)
+MAX_SWEEPS = 1000       # sweeps per solve at most (plain ones at albedo 0.99 needed about 700 for 1e-3)
 # The estimate's sampled refinement (``_probe``): candidate links it follows per level, of those
 # with an emitting end (32 rays each at PREVIEW) and of the rest (4 rays). Measured on the
 # offices (six seeds each): its final links vary by 4, 4 and 5 % (standard deviation) at
@@ -291,10 +291,11 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
     pg.stage("links")
 
     enc, probed = np.zeros(len(h), bool), np.zeros(len(h), bool)
+    rate = None                                      # the sweeps' convergence rate, round to round
     rounds = int(s.relink_rounds)
     final = rounds == 0
     for rnd in range(2 + rounds):
-        # The singular lights at leaves made by the refinement, then Jacobi sweeps on the links
+        # The singular lights at leaves made by the refinement, then the sweeps on the links
         # (after the first round, from the last round's radiance: new leaves take their parent's).
         H_l, lit = _resize(H_l, len(h)), _resize(lit, len(h))
         new = h.leaves()
@@ -316,8 +317,9 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         # Rounds whose radiance only feeds the relinking stop at a looser residual.
         tol = s.tolerance if final else max(float(s.tolerance), ROUND_TOLERANCE)
         H_leaf, B, sweeps, residual, converged = pp.solve(
-            H_l[lv], tolerance=tol, max_sweeps=min(int(s.max_iterations), MAX_SWEEPS), B0=B0,
+            H_l[lv], tolerance=tol, max_sweeps=min(int(s.max_iterations), MAX_SWEEPS), B0=B0, rate=rate,
             progress=lambda i, r: pg.report(0.5, f"solving: sweep {i}, residual {r:.2e}"))
+        rate = pp.rate
         stats.iterations += sweeps
         stats.residual, stats.converged = residual, converged
         pg.stage("solve")

@@ -14,7 +14,8 @@ A sweep, given every surface node's radiance B (N, C):
     its children;
   * at the leaves B = E + rho (H + H_lights); pull, bottom up: a surface's B is the area-weighted
     mean of its children's.
-Jacobi sweeps from B = E converge like the scene's albedo to the power of the sweep count.
+Plain sweeps from B = E converge like the scene's albedo to the power of the sweep count;
+``PushPull.solve`` starts each sweep from the best mix of the last few (Anderson acceleration).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import numpy as np
 
 from ..formfactors import vector_factor
 from .tree import CLUSTER, N_BINS, N_MOMENTS, SURFACE, bin_of, evaluate_spread
+
+ANDERSON_DEPTH = 6   # past sweeps combined (2 x (ANDERSON_DEPTH + 1) leaf arrays kept)
 
 
 class PushPull:
@@ -220,38 +223,62 @@ class PushPull:
             B[inner] = np.einsum("nk,nkc->nc", a, np.take(B, ch, axis=0)) / np.maximum(a.sum(axis=1), 1e-300)[:, None]
         return B
 
-    def solve(self, H_lights_leaf, tolerance=1e-3, max_sweeps=200, B0=None, progress=None):
-        """Jacobi sweeps to convergence. H_lights_leaf (Lv, C): singular lights + sky at the leaves.
+    def leaf_light(self, B_leaf):
+        """(Lv, C) light one sweep gathers at the leaves (H, without the singular lights) from
+        the leaves' radiance B_leaf (Lv, C): pull, gather, push, times ``leaf_scale``."""
+        return self.push(*self.gather(self.pull(B_leaf)))[self.leaves] * self.leaf_scale[:, None]
+
+    def solve(self, H_lights_leaf, tolerance=1e-3, max_sweeps=200, B0=None, progress=None, rate=None):
+        """Radiance at the leaves: the fixed point of the sweep B -> E + rho (H_lights + K B), K B
+        the light gathered from B (``leaf_light``), by Anderson acceleration. H_lights_leaf (Lv,
+        C): singular lights + sky at the leaves; B0 (N, C) or None (start from E + rho H_lights);
+        rate: q (below) as an earlier solve of nearly the same links measured it (``self.rate``
+        after a solve), or None.
 
         Returns (H_leaf (Lv, C) incoming, B (N, C) radiance, sweeps, residual, converged): the
-        residual is the reflected power still to come, estimated from the last sweeps' changes,
+        residual is the reflected power still to come, estimated from the last sweep's change,
         over the emitted-plus-lit power of the leaves whose light some link carries (``exchanges``).
 
-        Sweep n changes the reflected power by about q^n (q the scene's mean albedo, as the
-        eigenvalue the sweeps approach): what is still to come is the last change times
-        q / (1 - q), with q the ratio of the last two changes. The last change alone understated
-        it 2-3 x in rooms of albedo 0.6-0.75 (the sun room's interior came out 1.5 % dark).
-        Leaves no link carries light from (a roof seeing only sky) are left out of the
-        reference: their sunlit power is large and reaches nothing.
+        Plain (Jacobi) sweeps converge like q^n, q the largest eigenvalue of rho K (about the
+        scene's mean albedo: 20 sweeps for 1e-3 at q = 0.7). Each sweep here starts instead from
+        the combination of the last ANDERSON_DEPTH sweeps' results whose changes cancel best
+        (Anderson 1965; Walker & Ni 2011: for a linear map, GMRES), per channel, the leaves'
+        areas weighing the least squares: about half the sweeps. K is linear but for the clamp of
+        cluster sources' intensities and the spread of clusters' light by bin, which this needs
+        no linearisation for. What is still to come after the sweep from x is about its change
+        times q / (1 - q); q is the largest real eigenvalue of K as the recent sweeps saw it
+        (their results' differences over their starts'; before there are two, ``rate`` or 0.95),
+        kept as ``self.rate``. Leaves no
+        link carries light from (a roof seeing only sky) are left out of the reference: their
+        sunlit power is large and reaches nothing.
         """
         lv = self.leaves
         E_l, rho_l = self.E[lv], self.rho[lv]
         A_l = self.h.area[lv]
-        B = self.pull(E_l + rho_l * H_lights_leaf) if B0 is None else B0
+        b = E_l + rho_l * H_lights_leaf
+        x = b.copy() if B0 is None else B0[lv].copy()
         A_x = np.where(self.exchanges, A_l, 0.0)
-        ref = float(np.sum(A_x[:, None] * (E_l + rho_l * H_lights_leaf))) or 1.0
-        H_leaf = H_lights_leaf.copy()
+        ref = float(np.sum(A_x[:, None] * b)) or 1.0
+        sw = np.sqrt(A_l / max(float(A_l.sum()), 1e-300))[:, None]   # the least squares' row weights
+        G_hist, F_hist = [], []              # sweep results g = G(x) and changes f = g - x, latest last
         residual, sweeps, converged = np.inf, 0, False
-        last = None
+        best = np.inf
         for sweeps in range(1, max_sweeps + 1):
-            H_leaf = self.push(*self.gather(B))[lv] * self.leaf_scale[:, None] + H_lights_leaf
-            B_leaf = E_l + rho_l * H_leaf
-            change = float(np.sum(A_x[:, None] * np.abs(B_leaf - B[lv])))
-            B = self.pull(B_leaf)
-            # The ratio of successive changes, bounded below 1 (a first sweep, or one that did
-            # not shrink, counts as albedo 0.95).
-            q = min(change / last, 0.95) if last else 0.95
-            last = change
+            H_x = self.leaf_light(x)
+            g = b + rho_l * H_x
+            f = g - x
+            change = float(np.sum(A_x[:, None] * np.abs(f)))
+            # A sweep that raised the change well over the best so far restarts from plain sweeps.
+            if change > 10.0 * best:
+                G_hist, F_hist = [], []
+            best = min(best, change)
+            G_hist, F_hist = (G_hist + [g])[-ANDERSON_DEPTH - 1:], (F_hist + [f])[-ANDERSON_DEPTH - 1:]
+            dG = np.stack([G_hist[i + 1] - G_hist[i] for i in range(len(G_hist) - 1)], axis=2) \
+                if len(G_hist) > 1 else None                                   # (Lv, C, m)
+            dF = np.stack([F_hist[i + 1] - F_hist[i] for i in range(len(F_hist) - 1)], axis=2) \
+                if len(F_hist) > 1 else None
+            q = _largest_eigenvalue(dG - dF, dG, sw) if dG is not None and dG.shape[2] >= 2 else \
+                (0.95 if rate is None else min(max(float(rate), 0.0), 0.95))
             residual = change * q / (1.0 - q) / ref
             if not np.isfinite(residual):
                 raise FloatingPointError(f"hierarchical solve diverged at sweep {sweeps} (residual {residual})")
@@ -260,4 +287,36 @@ class PushPull:
             if residual < tolerance:
                 converged = True
                 break
+            x = g if dG is None else _anderson(g, f, dG, dF, sw)
+        # The last sweep's result: H and B agree with each other.
+        self.rate = q
+        H_leaf = H_x + H_lights_leaf
+        B = self.pull(b + rho_l * H_x)
         return H_leaf, B, sweeps, residual, converged
+
+
+def _gram_solve(A, Y, sw):
+    """Per channel c, the weighted least-squares Z (m, k) of A[:, c] Z = Y[:, c] (A (Lv, C, m),
+    Y (Lv, C, k), sw (Lv, 1) row weights) from the normal equations, singular values under
+    1e-10 of the largest dropped (nearly dependent differences near convergence). -> (C, m, k)."""
+    Aw = A * sw[:, :, None]
+    G = np.einsum("lcm,lcn->cmn", Aw, Aw)
+    R = np.einsum("lcm,lck->cmk", Aw, Y * sw[:, :, None])
+    return np.stack([np.linalg.pinv(G[c], rcond=1e-10, hermitian=True) @ R[c] for c in range(A.shape[1])])
+
+
+def _anderson(g, f, dG, dF, sw):
+    """(Lv, C) the next start: g - dG gamma per channel, gamma (m,) the weighted least-squares
+    fit of the last change f (Lv, C) by the changes' differences dF (Lv, C, m); dG: the results'
+    differences; sw (Lv, 1): row weights."""
+    gamma = _gram_solve(dF, f[:, :, None], sw)[:, :, 0]                  # (C, m)
+    return g - np.einsum("lcm,cm->lc", dG, gamma)
+
+
+def _largest_eigenvalue(dX, dG, sw):
+    """The largest real part among the eigenvalues of the map that took the starts' differences
+    dX (Lv, C, m) to the results' dG (the least-squares m x m matrix per channel), clamped to
+    [0, 0.95]: the rate at which plain sweeps would still converge."""
+    M = _gram_solve(dX, dG, sw)
+    q = max(float(np.linalg.eigvals(M[c]).real.max()) for c in range(len(M)))
+    return min(max(q, 0.0), 0.95)

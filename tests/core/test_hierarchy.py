@@ -112,6 +112,23 @@ def test_sweeps_stop_when_what_is_still_to_come_is_within_the_tolerance():
     np.testing.assert_allclose(a[:6], b[:6], rtol=2e-3)
 
 
+def test_sweeps_converge_in_far_fewer_steps_than_the_albedo_would_take():
+    # A closed cube of albedo 0.9 lit by its top face: plain sweeps converge like 0.9^n (86 of
+    # them to 1e-3), the accelerated ones (each started from the best mix of the last few) in
+    # an eighth of that, and a tighter tolerance moves the answer by less than it. The total
+    # is emitted / (1 - rho) to the hierarchy's kernel error (0.6 %), amplified tenfold here.
+    from scenes import quads_scene, unit_cube_faces
+    scene = quads_scene(unit_cube_faces(), [0.9] * 6, [0.0, 1.0, 0, 0, 0, 0], two_sided=[False] * 6)
+    totals = []
+    for tol in (1e-3, 1e-5):
+        sol = core.solve(scene, core.Settings(element_size=0.2, method="hierarchical", tolerance=tol))
+        assert sol.stats.converged and sol.stats.residual < tol
+        totals.append(float(np.sum(sol.element_radiance[:, 0] * sol.element_area)))
+    assert sol.stats.iterations < 30, sol.stats.summary()
+    assert totals[0] == pytest.approx(totals[1], rel=1e-3)
+    assert totals[1] == pytest.approx(1.0 / (1.0 - 0.9), rel=0.01)
+
+
 def test_solution_answers_like_the_two_level_one():
     # The add-on's and the lightmaps' queries work on the hierarchy's leaves.
     scene, names = _room_scene(("Ceiling",))
