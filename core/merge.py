@@ -301,6 +301,10 @@ def _triangulate_region(scene, rows, vid, tol):
     holes = [lp for lp, a in zip(cleaned, areas) if a < 0]
     if len(outer) != 1:
         return None
+    # Any triangulation of n outline vertices and h holes has n + 2 h - 2 triangles: where that
+    # is no fewer than the region has, there is nothing to gain (and clipping is the slow part).
+    if sum(len(lp) for lp in cleaned) + 2 * len(holes) - 2 >= len(rows):
+        return None
     loop = _bridge(outer[0], holes, pts) if holes else outer[0]
     if loop is None:
         return None
@@ -345,30 +349,39 @@ def merge_coplanar(scene: Scene, min_triangles: int = 3) -> tuple[Scene, CoarseM
     ends = np.r_[starts[1:], T]
     new_corners, new_src, region = [], [], np.full(T, -1, np.int64)
     merged = np.zeros(T, bool)
-    counts = []
+    counts = []          # triangles per new region, in blocks
 
-    def add(rows, corners):
-        rid = len(counts)
-        region[rows] = rid
-        new_corners.append(corners)
-        new_src.append(np.full(len(corners), rows[0]))
-        counts.append(len(corners))
+    def keep(rows):
+        """Triangles ``rows`` carried over as they are, a region each."""
+        rid = sum(len(c) for c in counts)
+        region[rows] = rid + np.arange(len(rows))
+        new_corners.append(scene.corners[rows])
+        new_src.append(rows)
+        counts.append(np.ones(len(rows), np.int64))
 
-    for s, e in zip(starts, ends):
+    # Regions in label order; the runs between those worth triangulating (valid, of
+    # ``min_triangles`` or more) are carried over in one block each.
+    big = np.flatnonzero((lab_sorted[starts] >= 0) & (ends - starts >= min_triangles))
+    done = 0
+    for s, e in zip(starts[big], ends[big]):
+        if s > done:
+            keep(order[done:s])
         rows = order[s:e]
-        if lab_sorted[s] < 0:
-            for r in rows:                                     # invalid: carried over one by one
-                add(np.array([r]), scene.corners[r:r + 1])
-            continue
-        tri = _triangulate_region(scene, rows, vid, tol) if len(rows) >= min_triangles else None
+        tri = _triangulate_region(scene, rows, vid, tol)
         if tri is not None and len(tri) < len(rows):
-            add(rows, tri)
+            region[rows] = sum(len(c) for c in counts)
+            new_corners.append(tri)
+            new_src.append(np.full(len(tri), rows[0]))
+            counts.append(np.array([len(tri)]))
             merged[rows] = True
         else:
-            for r in rows:
-                add(np.array([r]), scene.corners[r:r + 1])
+            keep(rows)
+        done = e
+    if done < T:
+        keep(order[done:])
     corners = np.concatenate(new_corners)
     src = np.concatenate(new_src)
+    counts = np.concatenate(counts)
     K = len(corners)
     coarse = Scene(positions=corners.reshape(-1, 3), triangles=np.arange(3 * K).reshape(K, 3),
                    reflectance=scene.reflectance[src], emission=scene.emission[src],
