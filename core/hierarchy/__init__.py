@@ -214,8 +214,9 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     for lo, hi, dirs in _cosine_dir_chunks(nrm, rng, repeat=K_PROBE_POINTS * k):
         pts = np.repeat(h.samples[nodes[lo:hi]][:, :K_PROBE_POINTS], k, axis=1)      # (m, 4 k, 3)
         org = (pts + offset * nrm[lo:hi, None, :]).reshape(-1, 3)
-        hit, _ = caster_all.intersect(org, dirs)
-        out[lo:hi] = (hit >= 0).reshape(hi - lo, -1).all(axis=1)
+        # (Any hit will do: Embree's occlusion query, not the nearest hit's.)
+        hit = caster_all.occluded(org, dirs, np.full(len(org), np.inf))
+        out[lo:hi] = hit.reshape(hi - lo, -1).all(axis=1)
     return out
 
 

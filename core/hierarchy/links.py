@@ -626,9 +626,11 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
             st["links"] += float(wt[done].sum())
             n_final += done.size
         elif done.size:
-            # (CHUNK at a time: close pairs' exact form factors take a few kB each while computed.)
-            k = np.concatenate([kernel(h, *(a[c] for a in (r, s, w, dist, V, near)))
-                                for c in np.array_split(done, -(-done.size // CHUNK))])
+            # (In chunks on the caster's threads: close pairs' exact form factors take a few kB
+            # each while computed.)
+            args = tuple(a[done] for a in (r, s, w, dist, V, near))
+            k = np.concatenate([np.zeros(0)] + link_chunks(
+                lambda lo, hi: kernel(h, *(a[lo:hi] for a in args)), done.size, caster))
             final.append(Links(r[done], s[done], k, w[done], V[done]))
             n_final += done.size
         # Split each refined link at its larger splittable end (surfaces get children now).
