@@ -275,12 +275,12 @@ def _visibility_batch(h, caster, offset, r, s, rays, src_weight, threads):
     p, q = np.take(pts, ip, axis=0), np.take(pts, jq, axis=0)
     npn, nq = np.take(nrms, ip, axis=0), np.take(nrms, jq, axis=0)
     v = q - p
+    cos_p, cos_q = np.einsum("ij,ij->i", npn, v), np.einsum("ij,ij->i", nq, v)     # (times |v|)
     # Step both ends off their surfaces, towards each other.
-    p = p + offset * np.sign(np.einsum("ij,ij->i", npn, v))[:, None] * npn
-    q = q - offset * np.sign(np.einsum("ij,ij->i", nq, v))[:, None] * nq
+    p = p + offset * np.sign(cos_p)[:, None] * npn
+    q = q - offset * np.sign(cos_q)[:, None] * nq
     blocked = caster.occluded_segments(p, q - p, np.full(len(p), 1.0 - 1e-4), threads=threads)
-    u = v / np.maximum(norm3(v), 1e-300)[:, None]
-    wt = np.maximum(np.einsum("ij,ij->i", npn, u), 0.0) * np.maximum(-np.einsum("ij,ij->i", nq, u), 0.0)
+    wt = np.maximum(cos_p, 0.0) * np.maximum(-cos_q, 0.0) / np.maximum(np.einsum("ij,ij->i", v, v), 1e-300)
     w_sum = np.bincount(li, wt, minlength=n)
     lit = ~blocked if src_weight is None else ~blocked * src_weight.reshape(-1)[jq]
     free_w = np.bincount(li, wt * lit, minlength=n)
@@ -308,10 +308,16 @@ def _facing_first(f):
     """(order (n, K), count (n, 1)): each row's sample indices with the facing ones (f (n, K)
     bool) first, in their order, and how many face."""
     count = f.sum(axis=1)[:, None]
-    # Each sample's place: its rank among the facing ones, or after them among the others.
-    place = np.where(f, np.cumsum(f, axis=1) - 1, count + np.cumsum(~f, axis=1) - 1)
-    order = np.empty(f.shape, np.int64)
-    np.put_along_axis(order, place, np.broadcast_to(np.arange(K_SAMPLES), f.shape), axis=1)
+    order = np.broadcast_to(np.arange(K_SAMPLES), f.shape).copy()
+    # Each sample's place: its rank among the facing ones, or after them among the others
+    # (rows where all face, every surface's, keep their order).
+    some = np.flatnonzero(count[:, 0] < K_SAMPLES)
+    if some.size:
+        fs, cs = f[some], count[some]
+        place = np.where(fs, np.cumsum(fs, axis=1) - 1, cs + np.cumsum(~fs, axis=1) - 1)
+        sub = np.empty(fs.shape, np.int64)
+        np.put_along_axis(sub, place, np.broadcast_to(np.arange(K_SAMPLES), fs.shape), axis=1)
+        order[some] = sub
     return order, count
 
 
