@@ -190,29 +190,6 @@ def _cosine_dirs(normals, rng, repeat=1):
     return out
 
 
-def _cosine_dir_chunks(normals, rng, repeat=1, rays=1 << 20):
-    """``_cosine_dirs`` a chunk of normals at a time: yields (lo, hi, dirs ((hi - lo) x repeat,
-    3)) for consecutive ranges of ``normals`` (N, 3) of about ``rays`` directions each.
-
-    Every random number is drawn first, in ``_cosine_dirs``' order, and each direction is made by
-    the same arithmetic: the directions are those of ``_cosine_dirs``, bit for bit, without all
-    (N x repeat, 3) of them (nor the caller's rays from them) at once.
-    """
-    N = len(normals)
-    M = N * repeat
-    phi = rng.random(M) * 2 * np.pi
-    a, b = rng.random(M), rng.random(M)
-    f = fixed_frames(normals)
-    per = max(1, int(rays) // max(int(repeat), 1))
-    for lo in range(0, N, per):
-        hi = min(N, lo + per)
-        out = np.empty(((hi - lo) * repeat, 3))
-        # The chunk's rays block by block, as ``_turned_frames`` makes them.
-        for b_lo, b_hi in _blocks(hi - lo, repeat):
-            out[b_lo * repeat:b_hi * repeat] = _cosine_turned_block(f, phi, a, b, lo + b_lo, lo + b_hi, repeat)
-        yield lo, hi, out
-
-
 def _cosine_block(t, bt, n, a, b):
     """(k x repeat, 3) the directions of ``_cosine_dirs`` from one block of ``_turned_frames``
     (t, bt (k, repeat, 3), n (k, 1, 3)) and its random numbers a, b (k x repeat,)."""

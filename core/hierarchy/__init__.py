@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..lights import direct_from_lights
-from ..sampling import _cosine_dir_chunks
+from ..sampling import _stratified_cosine_block, fixed_frames
 from . import links as linkm
 from .solution import point_values
 from .solver import PushPull
@@ -206,15 +206,19 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     n = len(nodes)
     if n == 0:
         return np.zeros(0, bool)
-    k = rays // K_PROBE_POINTS
     nrm = h.normal[nodes]
+    frames, xi = fixed_frames(nrm), rng.random((n, 2))
     out = np.empty(n, bool)
-    # One frame per node, its 4 k directions turned in it (``_cosine_dirs``' repeat), cast a
-    # chunk of nodes at a time (about 1 M rays: bounded temporaries).
-    for lo, hi, dirs in _cosine_dir_chunks(nrm, rng, repeat=K_PROBE_POINTS * k):
-        pts = np.repeat(h.samples[nodes[lo:hi]][:, :K_PROBE_POINTS], k, axis=1)      # (m, 4 k, 3)
+    # Per node one stratified pattern of directions (``sampling._stratified_cosine_block``: one
+    # sine and cosine per node), ray j from its sample point j mod K_PROBE_POINTS; a chunk of
+    # nodes at a time (about 1 M rays: bounded temporaries). Any hit will do: Embree's occlusion
+    # query, not the nearest hit's.
+    per = max(1, (1 << 20) // rays)
+    for lo in range(0, n, per):
+        hi = min(n, lo + per)
+        dirs = _stratified_cosine_block(frames, xi, lo, hi, rays)
+        pts = np.tile(h.samples[nodes[lo:hi]][:, :K_PROBE_POINTS], (1, -(-rays // K_PROBE_POINTS), 1))[:, :rays]
         org = (pts + offset * nrm[lo:hi, None, :]).reshape(-1, 3)
-        # (Any hit will do: Embree's occlusion query, not the nearest hit's.)
         hit = caster_all.occluded(org, dirs, np.full(len(org), np.inf))
         out[lo:hi] = hit.reshape(hi - lo, -1).all(axis=1)
     return out

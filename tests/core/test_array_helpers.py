@@ -35,19 +35,6 @@ def test_row_ids_is_numpy_unique_inverse():
     assert sampling.row_ids(np.zeros((0, 2), np.int64)).shape == (0,)
 
 
-@pytest.mark.parametrize("repeat", [1, 3, 64])
-def test_cosine_dir_chunks_are_cosine_dirs(repeat):
-    rng = np.random.default_rng(4)
-    n = rng.standard_normal((501, 3))
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    one, chunked = np.random.default_rng(9), np.random.default_rng(9)
-    whole = sampling._cosine_dirs(n, one, repeat=repeat)
-    parts = [d for _, _, d in sampling._cosine_dir_chunks(n, chunked, repeat=repeat, rays=700)]
-    assert np.array_equal(np.concatenate(parts), whole)
-    # The stream is left where _cosine_dirs leaves it (the solve's later draws do not move).
-    assert np.array_equal(one.random(5), chunked.random(5))
-
-
 def test_bary_to_points_is_the_corner_formula():
     """c0 + u (c1 - c0) + v (c2 - c0), per point, for (N, 2), (N, S, 2) and broadcast uv."""
     rng = np.random.default_rng(5)
