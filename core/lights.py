@@ -337,11 +337,15 @@ def direct_from_lights(scene, caster, x, nx, offset, rng, samples=16, sky_sample
                 dirs = _stratified_cosine_block(frames, xi, lo, hi, sky_samples)
             else:
                 dirs = _cosine_turned_block(frames, phi, a, b, lo, hi, sky_samples)
-            o = np.repeat(org[lo:hi], sky_samples, axis=0)
-            dist = np.full(len(o), far)
             if see_through:
-                return caster.transmittance(o, dirs, dist, threads=1).reshape(k, sky_samples, 3).mean(axis=1)
-            occ = caster.occluded(o, dirs, dist, threads=1).reshape(k, sky_samples)
+                o = np.repeat(org[lo:hi], sky_samples, axis=0)
+                tr = caster.transmittance(o, dirs, np.full(len(o), far), threads=1)
+                return tr.reshape(k, sky_samples, 3).mean(axis=1)
+            # In the caster's unit box directly: each point moved there once, not per ray, and the
+            # directions are unit already.
+            o = np.repeat(((org[lo:hi] - caster.centre) / caster.scale).astype(np.float32), sky_samples, axis=0)
+            stop = np.full(len(o), far / caster.scale, np.float32)
+            occ = caster.occluded_unit(o, dirs.astype(np.float32), stop).reshape(k, sky_samples)
             return (1.0 - occ.mean(axis=1))[:, None]
 
         blocks = _blocks(N, sky_samples)
