@@ -259,8 +259,7 @@ class PushPull:
         x = b.copy() if B0 is None else B0[lv].copy()
         A_x = np.where(self.exchanges, A_l, 0.0)
         ref = float(np.sum(A_x[:, None] * b)) or 1.0
-        sw = np.sqrt(A_l / max(float(A_l.sum()), 1e-300))[:, None]   # the least squares' row weights
-        G_hist, F_hist = [], []              # sweep results g = G(x) and changes f = g - x, latest last
+        mix = _Mixing(A_l[:, None] / max(float(A_l.sum()), 1e-300), ANDERSON_DEPTH)
         residual, sweeps, converged = np.inf, 0, False
         best = np.inf
         for sweeps in range(1, max_sweeps + 1):
@@ -270,15 +269,10 @@ class PushPull:
             change = float(np.sum(A_x[:, None] * np.abs(f)))
             # A sweep that raised the change well over the best so far restarts from plain sweeps.
             if change > 10.0 * best:
-                G_hist, F_hist = [], []
+                mix = _Mixing(mix.w, ANDERSON_DEPTH)
             best = min(best, change)
-            G_hist, F_hist = (G_hist + [g])[-ANDERSON_DEPTH - 1:], (F_hist + [f])[-ANDERSON_DEPTH - 1:]
-            dG = np.stack([G_hist[i + 1] - G_hist[i] for i in range(len(G_hist) - 1)], axis=2) \
-                if len(G_hist) > 1 else None                                   # (Lv, C, m)
-            dF = np.stack([F_hist[i + 1] - F_hist[i] for i in range(len(F_hist) - 1)], axis=2) \
-                if len(F_hist) > 1 else None
-            q = _largest_eigenvalue(dG - dF, dG, sw) if dG is not None and dG.shape[2] >= 2 else \
-                (0.95 if rate is None else min(max(float(rate), 0.0), 0.95))
+            mix.add(g, f)
+            q = mix.rate() if mix.m >= 2 else (0.95 if rate is None else min(max(float(rate), 0.0), 0.95))
             residual = change * q / (1.0 - q) / ref
             if not np.isfinite(residual):
                 raise FloatingPointError(f"hierarchical solve diverged at sweep {sweeps} (residual {residual})")
@@ -287,7 +281,7 @@ class PushPull:
             if residual < tolerance:
                 converged = True
                 break
-            x = g if dG is None else _anderson(g, f, dG, dF, sw)
+            x = mix.next_start(g, f)
         # The last sweep's result: H and B agree with each other.
         self.rate = q
         H_leaf = H_x + H_lights_leaf
@@ -295,28 +289,70 @@ class PushPull:
         return H_leaf, B, sweeps, residual, converged
 
 
-def _gram_solve(A, Y, sw):
-    """Per channel c, the weighted least-squares Z (m, k) of A[:, c] Z = Y[:, c] (A (Lv, C, m),
-    Y (Lv, C, k), sw (Lv, 1) row weights) from the normal equations, singular values under
-    1e-10 of the largest dropped (nearly dependent differences near convergence). -> (C, m, k)."""
-    Aw = A * sw[:, :, None]
-    G = np.einsum("lcm,lcn->cmn", Aw, Aw)
-    R = np.einsum("lcm,lck->cmk", Aw, Y * sw[:, :, None])
-    return np.stack([np.linalg.pinv(G[c], rcond=1e-10, hermitian=True) @ R[c] for c in range(A.shape[1])])
+class _Mixing:
+    """The last ``depth`` sweeps' differences for Anderson mixing (``PushPull.solve``): dG_i and
+    dF_i (Lv, C), the changes from one sweep's result g and change f to the next's, and their
+    inner products per channel weighted by w (Lv, 1), kept up to date one sweep at a time (each
+    sweep adds a row and a column of FF, GG and FG, (C, m, m); FG[i, j] = <dF_i, dG_j>)."""
+
+    def __init__(self, w, depth):
+        self.w, self.depth = w, int(depth)
+        self.last = None
+        self.dG, self.dF = [], []
+        self.FF = self.GG = self.FG = None
+
+    @property
+    def m(self):
+        return len(self.dG)
+
+    def _ip(self, a, b):
+        return np.einsum("lc,lc->c", a * self.w, b)
+
+    def add(self, g, f):
+        """Take one sweep's result g and change f (Lv, C)."""
+        if self.last is not None:
+            dg, df = g - self.last[0], f - self.last[1]
+            if self.m == self.depth:
+                del self.dG[0], self.dF[0]
+                self.FF, self.GG, self.FG = (a[:, 1:, 1:] for a in (self.FF, self.GG, self.FG))
+            self.dG.append(dg)
+            self.dF.append(df)
+            m, C = self.m, g.shape[1]
+            FF, GG, FG = (np.zeros((C, m, m)) for _ in range(3))
+            if m > 1:
+                FF[:, :-1, :-1], GG[:, :-1, :-1], FG[:, :-1, :-1] = self.FF, self.GG, self.FG
+            for j in range(m):
+                FF[:, -1, j] = FF[:, j, -1] = self._ip(df, self.dF[j])
+                GG[:, -1, j] = GG[:, j, -1] = self._ip(dg, self.dG[j])
+                FG[:, -1, j] = self._ip(df, self.dG[j])
+                FG[:, j, -1] = self._ip(self.dF[j], dg)
+            self.FF, self.GG, self.FG = FF, GG, FG
+        self.last = (g, f)
+
+    def next_start(self, g, f):
+        """(Lv, C) the next sweep's start: g minus the differences dG by the weights gamma (per
+        channel) whose dF best cancel f (least squares from the normal equations; singular values
+        under 1e-10 of the largest dropped: nearly dependent differences near convergence)."""
+        if self.m == 0:
+            return g
+        rhs = np.stack([self._ip(d, f) for d in self.dF], axis=1)                   # (C, m)
+        gamma = np.stack([_pinv(self.FF[c]) @ rhs[c] for c in range(len(rhs))])
+        out = g.copy()
+        for j, d in enumerate(self.dG):
+            out -= d * gamma[:, j]
+        return out
+
+    def rate(self):
+        """The largest real part among the eigenvalues of the m x m map that took the starts'
+        differences dX = dG - dF to the results' dG (least squares per channel), clamped to
+        [0, 0.95]: the rate at which plain sweeps would still converge."""
+        XG = self.GG - self.FG
+        XX = XG - np.transpose(self.FG, (0, 2, 1)) + self.FF
+        q = max(float(np.linalg.eigvals(_pinv(XX[c]) @ XG[c]).real.max()) for c in range(len(XX)))
+        return min(max(q, 0.0), 0.95)
 
 
-def _anderson(g, f, dG, dF, sw):
-    """(Lv, C) the next start: g - dG gamma per channel, gamma (m,) the weighted least-squares
-    fit of the last change f (Lv, C) by the changes' differences dF (Lv, C, m); dG: the results'
-    differences; sw (Lv, 1): row weights."""
-    gamma = _gram_solve(dF, f[:, :, None], sw)[:, :, 0]                  # (C, m)
-    return g - np.einsum("lcm,cm->lc", dG, gamma)
-
-
-def _largest_eigenvalue(dX, dG, sw):
-    """The largest real part among the eigenvalues of the map that took the starts' differences
-    dX (Lv, C, m) to the results' dG (the least-squares m x m matrix per channel), clamped to
-    [0, 0.95]: the rate at which plain sweeps would still converge."""
-    M = _gram_solve(dX, dG, sw)
-    q = max(float(np.linalg.eigvals(M[c]).real.max()) for c in range(len(M)))
-    return min(max(q, 0.0), 0.95)
+def _pinv(G):
+    """Pseudo-inverse of a symmetric Gram matrix, singular values under 1e-10 of the largest
+    dropped."""
+    return np.linalg.pinv(G, rcond=1e-10, hermitian=True)
