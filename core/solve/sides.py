@@ -48,10 +48,13 @@ def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
         facing_src = -np.einsum("ij,ij->i", d, np.take(scene.normals, pick, axis=0))
         faces = (facing_src > 0) | scene.two_sided[pick]
         faces &= np.einsum("ij,ij->i", d, np.repeat(nx, n_samples, axis=0)) > 0
-        dist = norm3(d)
-        free = ~caster.occluded(xr, d, dist - 2 * offset)
-        lit |= (faces & free).reshape(N, n_samples).any(axis=1)
+        # (Shadow rays only where the two sides face each other.)
+        free = np.zeros(len(d), bool)
+        free[faces] = ~caster.occluded(xr[faces], d[faces], norm3(d[faces]) - 2 * offset)
+        lit |= free.reshape(N, n_samples).any(axis=1)
     far = 4.0 * scene.diagonal
+    # (Each light's and the sky's rays only from the points not yet known to be lit; the random
+    # numbers are drawn for every point, as before.)
     for light in scene.lights:
         if isinstance(light, SunLight):
             d = np.broadcast_to(-light.direction, (N, 3))
@@ -59,10 +62,12 @@ def _directly_lit(scene, caster, x, nx, rng, offset, n_samples=4):
         else:
             d = light.position - x
             dist = norm3(d) - offset
-        faces = np.einsum("ij,ij->i", d, nx) > 0
-        lit |= faces & ~caster.occluded(x, d, dist)
+        todo = np.flatnonzero((np.einsum("ij,ij->i", d, nx) > 0) & ~lit)
+        lit[todo] = ~caster.occluded(x[todo], d[todo], dist[todo])
     if scene.sky is not None and scene.sky.radiance.max() > 0:
-        lit |= ~caster.occluded(x, _cosine_dirs(nx, rng), np.full(N, far))
+        dirs = _cosine_dirs(nx, rng)
+        todo = np.flatnonzero(~lit)
+        lit[todo] = ~caster.occluded(x[todo], dirs[todo], np.full(todo.size, far))
     return lit
 
 
@@ -83,8 +88,8 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     tri = side_ids // 2
     sign = np.where(side_ids % 2 == 0, 1.0, -1.0)
     reps = np.repeat(np.arange(len(side_ids)), n_probe)
-    uv = stratified_uv(n_probe, len(side_ids), rng).reshape(-1, 2)
-    pts = meshm.bary_to_points(np.take(scene.corners, tri[reps], axis=0), uv[:, None, :])[:, 0]
+    uv = stratified_uv(n_probe, len(side_ids), rng)                                    # (n, n_probe, 2)
+    pts = meshm.bary_to_points(scene.corners[tri], uv).reshape(-1, 3)
     nrm_side = scene.normals[tri] * sign[:, None]
     nrm = nrm_side[reps]
     dirs = _cosine_dirs(nrm_side, rng, repeat=n_probe)
