@@ -323,10 +323,14 @@ def _facing_first(f):
 
 def sample_weights(h, B_lum_at):
     """(N, K) luminance radiance at every node's samples over its mean over them (1 where they
-    are all dark): B_lum_at(roots (m,), uv (m, 2)) -> (m,) gives the radiance at points of the
-    sides. Normalised over the node's own samples, a weight is at most K."""
+    are all dark): B_lum_at(nodes (m,), uv (m, 2)) -> (m,) gives the radiance at points of the
+    sides (uv: barycentrics on the side's triangle; nodes: a surface node each point lies in).
+    Normalised over the node's own samples, a weight is at most K."""
     N = len(h)
-    Bq = np.maximum(B_lum_at(h.sample_root.reshape(-1), h.sample_uv.reshape(-1, 2)).reshape(N, K_SAMPLES), 0.0)
+    # A surface node's samples lie in it: the search for their leaves starts there, not at the
+    # side's root (a cluster's samples, on its members' sides, start at their roots).
+    start = np.where((h.kind == SURFACE)[:, None], np.arange(N)[:, None], h.sample_root)
+    Bq = np.maximum(B_lum_at(start.reshape(-1), h.sample_uv.reshape(-1, 2)).reshape(N, K_SAMPLES), 0.0)
     mean = Bq.mean(axis=1, keepdims=True)
     return np.where(mean > 0, Bq / np.maximum(mean, 1e-300), 1.0)
 

@@ -93,8 +93,9 @@ class HierarchicalSolution(Solution):
 
 
 def point_values(scene, h, leaves, values):
-    """A function (roots (m,), uv (m, 2)) -> (m, C): ``values`` (L, C) of the ``leaves`` (L,)
-    reconstructed at points of the sides (side root node, barycentrics on its triangle), as
+    """A function (nodes (m,), uv (m, 2)) -> (m, C): ``values`` (L, C) of the ``leaves`` (L,)
+    reconstructed at points of the sides (a surface node each lies in, its side root or one
+    below, and barycentrics on the side's triangle), as
     ``HierarchicalSolution.sample`` reconstructs them (welded corners, linear in each leaf)."""
     cells = SimpleNamespace(vertices=h.vertices[leaves], tri=h.tri[leaves], normal=h.normal[leaves],
                             area=h.area[leaves])
@@ -119,7 +120,8 @@ LOCATE_CHUNK = 1 << 18
 
 
 def locate_leaf(h, node, u, v):
-    """Leaf (n,) under barycentrics (u, v) (n,) of each root side ``node`` (n,), and the point's
+    """Leaf (n,) under barycentrics (u, v) (n,) on each side's triangle of the points, each in
+    the surface node ``node`` (n,) (its side root or one below), and the point's
     barycentric weights (n, 3) in that leaf's corners; in chunks of ``LOCATE_CHUNK`` points (each
     point's answer is its own)."""
     node = np.asarray(node, np.int64)
