@@ -230,13 +230,15 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     uv = (1.0 - lam) * square_to_triangle(rng.random((row.size, 2))) + lam / 3.0
     inv = 1.0 / caster.scale
     off_u = offset * inv
-    xr, nr = np.take(x, rows[row], axis=0), np.take(nx, rows[row], axis=0)
+    nr = np.take(nx, rows[row], axis=0)
     target = np.take(a0, pick, axis=0) + uv[:, 0:1] * np.take(e1, pick, axis=0) + uv[:, 1:2] * np.take(e2, pick, axis=0)
-    vec = (target - xr) * inv - off_u * nr
+    dv = target - np.take(x, rows[row], axis=0)
+    vec = dv * inv - off_u * nr
     above = _dot(vec, nr) > -off_u
     d2 = _dot(vec, vec)
     stop = 1.0 - off_u / np.sqrt(np.maximum(d2, 4 * off_u * off_u))
-    org = (xr - caster.centre) * inv + off_u * nr
+    # (The lifted origin in the unit box made once per point, then gathered per ray.)
+    org = np.take((x[rows] - caster.centre) * inv + off_u * nx[rows], row, axis=0)
     occ = caster.occluded_unit(org.astype(np.float32), vec.astype(np.float32), stop.astype(np.float32))
     # Each ray carries its source's colour (E / sum(E)) and its kernel (cos_r cos_s / d^2) over
     # the mean kernel of the point's rays above the horizon to the same triangle: the row's light
@@ -246,7 +248,6 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     # (cos_s from the triangle's unnormalised normal: a triangle's rays share its scale, which
     # cancels in the ratio below.)
     edge = np.take(np.cross(e1, e2), pick, axis=0)
-    dv = target - xr
     dd2 = _dot(dv, dv)
     kern = np.maximum(_dot(dv, nr), 0.0) * np.abs(_dot(dv, edge)) / np.maximum(dd2 * dd2, 1e-300)
     kern = np.where(above, kern, 0.0)
