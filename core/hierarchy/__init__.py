@@ -311,6 +311,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
         E, rho = _node_materials(scene, h)
         pp = None                                    # (the last round's buffers go before the new ones)
         pp = PushPull(h, links, E, rho)
+        pp.threads = int(s.threads)
         lv = pp.leaves
         enc = _resize(enc, len(h))
         probe = lv[~probed[lv]] if len(probed) >= len(h) else lv[~_resize(probed, len(h))[lv]]
@@ -364,7 +365,7 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
 
     # The first-bounce part: one gather of the emission alone, plus the singular lights.
     lv = pp.leaves
-    H_em = pp.push(*pp.gather(pp.pull(E[lv])))[lv] * pp.leaf_scale[:, None]
+    H_em = pp.leaf_light(E[lv])
     stats.closure = float(np.average(np.minimum(F_sum, 1.0), weights=h.area[lv]))
     stats.n_enclosed = int(np.count_nonzero(enc[lv]))
     H_direct = H_l[lv] + H_em

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..formfactors import vector_factor
+from ..raycast import thread_pool
 from .tree import CLUSTER, N_BINS, N_MOMENTS, SURFACE, bin_of, evaluate_spread
 
 ANDERSON_DEPTH = 6   # past sweeps combined (2 x (ANDERSON_DEPTH + 1) leaf arrays kept)
@@ -86,7 +87,8 @@ class PushPull:
             ac, asf = a[h.kind[a] == CLUSTER], a[h.kind[a] == SURFACE]
             self._push_levels.append((cpos[ac], cpos[h.parent[ac]], asf, cpos[h.parent[asf]], h.normal[asf], b,
                                       h.parent[b]))
-        self._M = None
+        self._M = {}                                  # moments buffers by (buffer, channels)
+        self.threads = 1                              # for ``leaf_light``'s channels
         self.leaves = h.leaves()
         self.is_leaf = np.zeros(self.N, bool)
         self.is_leaf[self.leaves] = True
@@ -138,13 +140,14 @@ class PushPull:
                               (self._s_index[:, None] * C + ch).reshape(-1))
         return self._index[C]
 
-    def gather(self, B):
+    def gather(self, B, buffer=0):
         """(H_own (N, C), Q_own (K, 18, C), S_own (K, 6, C)): what each node receives directly
         over its links (a cluster, row ``cpos`` of the K clusters: binned by direction, as
-        vectors and as sums)."""
+        vectors and as sums). buffer: which of the moments' buffers to use (``cluster_moments``:
+        one per thread)."""
         L = self.links
         N, C, K = self.N, B.shape[1], self.n_clusters
-        X = self.source_terms(B)
+        X = self.source_terms(B, buffer)
         KX = X * L.k[:, None]
         # Every channel in one sum: link contributions added per (node, channel) in link order.
         h_rows, q_rows, s_rows = self._indices(C)
@@ -159,7 +162,7 @@ class PushPull:
             Q_own, S_own = np.zeros((K, N_MOMENTS, C)), np.zeros((K, N_BINS, C))
         return H_own, Q_own, S_own
 
-    def source_terms(self, B):
+    def source_terms(self, B, buffer=0):
         """(L, C) what each link's source sends, given every surface node's radiance B (N, C):
         B_s for a surface source, for a cluster its intensity towards the receiver (the module's
         docstring)."""
@@ -167,19 +170,19 @@ class PushPull:
         # stacked product (l, 1, 18) @ (l, 18, C) is faster than the same sum by einsum.)
         X = np.take(B, self.links.src, axis=0)
         if self.any_cluster_src:
-            M = self.cluster_moments(B)
+            M = self.cluster_moments(B, buffer)
             X[self._cs] = np.maximum(np.matmul(self._cs_dir, np.take(M, self._cs_src, axis=0))[:, 0], 0.0)
         return X
 
-    def cluster_moments(self, B):
+    def cluster_moments(self, B, buffer=0):
         """(N, 18, C) radiance moments (``links.radiance_moments``) of every cluster and side root;
         the rows of other surface nodes are not kept (a cluster source's intensity needs only
-        its own). One buffer, reused by every sweep."""
+        its own). One buffer per ``buffer`` and channel count, reused by every sweep."""
         h = self.h
         C = B.shape[1]
-        if self._M is None or self._M.shape[2] != C:
-            self._M = np.zeros((self.N, N_MOMENTS, C))
-        M = self._M
+        M = self._M.get((buffer, C))
+        if M is None:
+            M = self._M[(buffer, C)] = np.zeros((self.N, N_MOMENTS, C))
         nr = h.n_roots
         M[:nr] = h.moments[:nr][:, :, None] * B[:nr][:, None, :]
         for cl, c0, c1 in reversed(self._cluster_levels):
@@ -225,8 +228,21 @@ class PushPull:
 
     def leaf_light(self, B_leaf):
         """(Lv, C) light one sweep gathers at the leaves (H, without the singular lights) from
-        the leaves' radiance B_leaf (Lv, C): pull, gather, push, times ``leaf_scale``."""
-        return self.push(*self.gather(self.pull(B_leaf)))[self.leaves] * self.leaf_scale[:, None]
+        the leaves' radiance B_leaf (Lv, C): pull, gather, push, times ``leaf_scale``.
+
+        One channel at a time, each on its own contiguous arrays, the channels on ``threads``
+        threads: the 8 x 8 office's sweep took 0.82 s with the three channels interleaved in
+        every array, 0.43 s channel by channel on one thread and 0.33 s on two."""
+        C = B_leaf.shape[1]
+        self._indices(1)                              # (made before the threads share it)
+
+        def channel(c):
+            b = np.ascontiguousarray(B_leaf[:, c:c + 1])
+            return self.push(*self.gather(self.pull(b), buffer=c))[self.leaves, 0]
+
+        threads = min(int(self.threads), C)
+        cols = thread_pool(threads).map(channel, range(C)) if threads > 1 else map(channel, range(C))
+        return np.stack(list(cols), axis=1) * self.leaf_scale[:, None]
 
     def solve(self, H_lights_leaf, tolerance=1e-3, max_sweeps=200, B0=None, progress=None, rate=None):
         """Radiance at the leaves: the fixed point of the sweep B -> E + rho (H_lights + K B), K B
