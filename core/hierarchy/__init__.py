@@ -333,11 +333,11 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
             break
         # What receivers see of each source: the radiance at every node's samples (over the
         # node's mean), and every partly visible link's visibility cast again with it.
-        weights = _sample_weights(scene, h, B)
+        weights = _sample_weights(scene, h, B, int(s.threads))
         links = _revisit(h, links, caster, offset, s, E, weights)
         # Re-examine every link with the solved radiance; refine those now over the tolerance.
         orc = oracle_for(B, pp.pull(H_leaf), weights, max_links=budget_links)
-        err = linkm.link_errors(h, links.rcv, links.src, orc.M_lum, orc.B_max)
+        err = linkm.link_errors(h, links.rcv, links.src, orc.M_lum, orc.B_max, threads=int(s.threads))
         can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
         redo = (err > eps) & can
         # A source of uneven radiance (the ceiling round a light 1 cm under it) whose links each
@@ -395,11 +395,11 @@ def _area_mean(h, v):
     return out
 
 
-def _sample_weights(scene, h, B):
+def _sample_weights(scene, h, B, threads=1):
     """(N, K) luminance radiance B (N, 3) reconstructed at every node's samples, over their
-    mean (``links.sample_weights``)."""
+    mean (``links.sample_weights``), on ``threads`` threads."""
     lv = h.leaves()
-    at = point_values(scene, h, lv, (B[lv] @ linkm.LUMA)[:, None])
+    at = point_values(scene, h, lv, (B[lv] @ linkm.LUMA)[:, None], threads)
     return linkm.sample_weights(h, lambda roots, uv: at(roots, uv)[:, 0])
 
 

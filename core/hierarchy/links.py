@@ -485,13 +485,13 @@ def _assess(h, caster, offset, oracle, r, s):
     return tuple(np.concatenate([p[i] for p in parts]) for i in range(8))
 
 
-def link_errors(h, r, s, M_lum, B_max):
-    """(n,) the oracle's err (``estimate_links``) of links r <- s (n,), CHUNK at a time: its
-    temporaries (the ends' moments, about 0.6 kB a link) stay bounded whatever n."""
-    err = np.empty(len(r))
-    for a in range(0, len(r), CHUNK):
-        err[a:a + CHUNK] = _estimate_chunk(h, r[a:a + CHUNK], s[a:a + CHUNK], M_lum, B_max)[2]
-    return err
+def link_errors(h, r, s, M_lum, B_max, threads=1):
+    """(n,) the oracle's err (``estimate_links``) of links r <- s (n,), CHUNK at a time on
+    ``threads`` threads: its temporaries (the ends' moments, about 0.6 kB a link) stay bounded
+    whatever n; each link's err is its own."""
+    parts = map_chunks(lambda a, b: _estimate_chunk(h, r[a:b], s[a:b], M_lum, B_max)[2], len(r), threads,
+                       chunk=CHUNK)
+    return np.concatenate([np.zeros(0)] + parts)
 
 
 # A sampled refinement (``_resample``) draws a link over its tolerance by x in proportion to

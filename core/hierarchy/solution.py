@@ -13,6 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..gather import _locate
+from ..raycast import map_chunks
 from ..reconstruct import corner_values, weld_corners
 from ..solution import Solution
 from .tree import SURFACE
@@ -92,7 +93,7 @@ class HierarchicalSolution(Solution):
         return out
 
 
-def point_values(scene, h, leaves, values):
+def point_values(scene, h, leaves, values, threads=1):
     """A function (nodes (m,), uv (m, 2)) -> (m, C): ``values`` (L, C) of the ``leaves`` (L,)
     reconstructed at points of the sides (a surface node each lies in, its side root or one
     below, and barycentrics on the side's triangle), as
@@ -104,13 +105,13 @@ def point_values(scene, h, leaves, values):
     pos[leaves] = np.arange(len(leaves))
 
     def at(roots, uv):
-        # Chunks of points, each located and interpolated alone (bounded temporaries).
-        out = np.empty((len(roots), cv.shape[2]))
-        for lo in range(0, len(roots), LOCATE_CHUNK):
-            hi = min(len(roots), lo + LOCATE_CHUNK)
-            leaf, w = locate_leaf(h, roots[lo:hi], uv[lo:hi, 0], uv[lo:hi, 1])
-            out[lo:hi] = np.einsum("nk,nkc->nc", w, cv[pos[leaf]])
-        return out
+        # Chunks of points, each located and interpolated alone (bounded temporaries), on
+        # ``threads`` threads.
+        def chunk(lo, hi):
+            leaf, w = _locate_chunk(h, roots[lo:hi], uv[lo:hi, 0], uv[lo:hi, 1])
+            return np.einsum("nk,nkc->nc", w, cv[pos[leaf]])
+        return np.concatenate([np.zeros((0, cv.shape[2]))] + map_chunks(chunk, len(roots), threads,
+                                                                         chunk=LOCATE_CHUNK))
     return at
 
 
