@@ -206,19 +206,21 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     n = len(nodes)
     if n == 0:
         return np.zeros(0, bool)
+    P = K_PROBE_POINTS
+    k = rays // P
     nrm = h.normal[nodes]
-    frames, xi = fixed_frames(nrm), rng.random((n, 2))
+    # Each of a node's P sample points casts k directions over the whole hemisphere: one
+    # stratified pattern per point (``sampling._stratified_cosine_block``: one sine and cosine
+    # per point, none per ray), rotated per point. A chunk of nodes at a time (about 1 M rays:
+    # bounded temporaries). Any hit will do: Embree's occlusion query, not the nearest hit's.
+    frames, xi = np.repeat(fixed_frames(nrm), P, axis=0), rng.random((n * P, 2))
     out = np.empty(n, bool)
-    # Per node one stratified pattern of directions (``sampling._stratified_cosine_block``: one
-    # sine and cosine per node), ray j from its sample point j mod K_PROBE_POINTS; a chunk of
-    # nodes at a time (about 1 M rays: bounded temporaries). Any hit will do: Embree's occlusion
-    # query, not the nearest hit's.
-    per = max(1, (1 << 20) // rays)
+    per = max(1, (1 << 20) // (P * k))
     for lo in range(0, n, per):
         hi = min(n, lo + per)
-        dirs = _stratified_cosine_block(frames, xi, lo, hi, rays)
-        pts = np.tile(h.samples[nodes[lo:hi]][:, :K_PROBE_POINTS], (1, -(-rays // K_PROBE_POINTS), 1))[:, :rays]
-        org = (pts + offset * nrm[lo:hi, None, :]).reshape(-1, 3)
+        dirs = _stratified_cosine_block(frames, xi, P * lo, P * hi, k)                    # (m P k, 3)
+        pts = np.repeat(h.samples[nodes[lo:hi]][:, :P].reshape(-1, 3), k, axis=0)
+        org = pts + offset * np.repeat(nrm[lo:hi], P * k, axis=0)
         hit = caster_all.occluded(org, dirs, np.full(len(org), np.inf))
         out[lo:hi] = hit.reshape(hi - lo, -1).all(axis=1)
     return out
