@@ -262,11 +262,10 @@ class PushPull:
         areas weighing the least squares: about half the sweeps. K is linear but for the clamp of
         cluster sources' intensities and the spread of clusters' light by bin, which this needs
         no linearisation for. What is still to come after the sweep from x is about its change
-        times q / (1 - q); q is the largest real eigenvalue of K as the recent sweeps saw it
+        times q / (1 - q); q is the largest real eigenvalue of rho K as the recent sweeps saw it
         (their results' differences over their starts'; before there are two, ``rate`` or 0.95),
-        kept as ``self.rate``. Leaves no
-        link carries light from (a roof seeing only sky) are left out of the reference: their
-        sunlit power is large and reaches nothing.
+        kept as ``self.rate``. Leaves no link carries light from (a roof seeing only sky) are
+        left out of the reference: their sunlit power is large and reaches nothing.
         """
         lv = self.leaves
         E_l, rho_l = self.E[lv], self.rho[lv]
