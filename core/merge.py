@@ -350,14 +350,26 @@ def merge_coplanar(scene: Scene, min_triangles: int = 3) -> tuple[Scene, CoarseM
     new_corners, new_src, region = [], [], np.full(T, -1, np.int64)
     merged = np.zeros(T, bool)
     counts = []          # triangles per new region, in blocks
+    n_regions = 0
 
     def keep(rows):
         """Triangles ``rows`` carried over as they are, a region each."""
-        rid = sum(len(c) for c in counts)
-        region[rows] = rid + np.arange(len(rows))
+        nonlocal n_regions
+        region[rows] = n_regions + np.arange(len(rows))
+        n_regions += len(rows)
         new_corners.append(scene.corners[rows])
         new_src.append(rows)
         counts.append(np.ones(len(rows), np.int64))
+
+    def join(rows, tri):
+        """Triangles ``rows`` as one region made of the triangles ``tri`` (k, 3, 3)."""
+        nonlocal n_regions
+        region[rows] = n_regions
+        n_regions += 1
+        new_corners.append(tri)
+        new_src.append(np.full(len(tri), rows[0]))
+        counts.append(np.array([len(tri)]))
+        merged[rows] = True
 
     # Regions in label order; the runs between those worth triangulating (valid, of
     # ``min_triangles`` or more) are carried over in one block each.
@@ -369,11 +381,7 @@ def merge_coplanar(scene: Scene, min_triangles: int = 3) -> tuple[Scene, CoarseM
         rows = order[s:e]
         tri = _triangulate_region(scene, rows, vid, tol)
         if tri is not None and len(tri) < len(rows):
-            region[rows] = sum(len(c) for c in counts)
-            new_corners.append(tri)
-            new_src.append(np.full(len(tri), rows[0]))
-            counts.append(np.array([len(tri)]))
-            merged[rows] = True
+            join(rows, tri)
         else:
             keep(rows)
         done = e

@@ -402,7 +402,7 @@ def _sample_weights(scene, h, B, threads=1):
     mean (``links.sample_weights``), on ``threads`` threads."""
     lv = h.leaves()
     at = point_values(scene, h, lv, (B[lv] @ linkm.LUMA)[:, None], threads)
-    return linkm.sample_weights(h, lambda roots, uv: at(roots, uv)[:, 0])
+    return linkm.sample_weights(h, lambda nodes, uv: at(nodes, uv)[:, 0])
 
 
 def _revisit(h, links, caster, offset, s, E, weights):

@@ -638,10 +638,11 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         elif done.size:
             # (In chunks on the caster's threads: close pairs' exact form factors take a few kB
             # each while computed.)
-            args = tuple(a[done] for a in (r, s, w, dist, V, near))
+            r_d, s_d, w_d, dist_d, V_d, near_d = (a[done] for a in (r, s, w, dist, V, near))
             k = np.concatenate([np.zeros(0)] + link_chunks(
-                lambda lo, hi: kernel(h, *(a[lo:hi] for a in args)), done.size, caster))
-            final.append(Links(r[done], s[done], k, w[done], V[done]))
+                lambda lo, hi: kernel(h, r_d[lo:hi], s_d[lo:hi], w_d[lo:hi], dist_d[lo:hi], V_d[lo:hi],
+                                      near_d[lo:hi]), done.size, caster))
+            final.append(Links(r_d, s_d, k, w_d, V_d))
             n_final += done.size
         # Split each refined link at its larger splittable end (surfaces get children now).
         sp = np.flatnonzero(split)

@@ -104,13 +104,13 @@ def point_values(scene, h, leaves, values, threads=1):
     pos = np.full(len(h), -1, np.int64)
     pos[leaves] = np.arange(len(leaves))
 
-    def at(roots, uv):
+    def at(nodes, uv):
         # Chunks of points, each located and interpolated alone (bounded temporaries), on
         # ``threads`` threads.
         def chunk(lo, hi):
-            leaf, w = _locate_chunk(h, roots[lo:hi], uv[lo:hi, 0], uv[lo:hi, 1])
+            leaf, w = _locate_chunk(h, nodes[lo:hi], uv[lo:hi, 0], uv[lo:hi, 1])
             return np.einsum("nk,nkc->nc", w, cv[pos[leaf]])
-        return np.concatenate([np.zeros((0, cv.shape[2]))] + map_chunks(chunk, len(roots), threads,
+        return np.concatenate([np.zeros((0, cv.shape[2]))] + map_chunks(chunk, len(nodes), threads,
                                                                          chunk=LOCATE_CHUNK))
     return at
 
