@@ -463,20 +463,31 @@ def link_chunks(fn, n, caster):
     return map_chunks(fn, n, threads, chunk=min(CHUNK, max(PARALLEL_MIN, -(-n // threads))))
 
 
+def _splits_anyway(h, oracle, r, s, err):
+    """(n,) bool: links r <- s (n,) of oracle error err (n,) that ``refine`` splits whatever their
+    visibility says: over their tolerance, with a source it may split, or a receiver it may split
+    and err over eps (so not resolved at the source only). Their rays would go unused."""
+    over = err > oracle.tolerance(h, r)
+    return over & (splittable(h, s, oracle.min_edge) | (splittable(h, r, oracle.min_edge) & (err > oracle.eps)))
+
+
 def _assess(h, caster, offset, oracle, r, s):
     """The oracle and visibility of candidate links r <- s, in ``link_chunks`` (their
     temporaries, about 1 kB per link with its rays, then stay bounded): (keep (n,) bool: not
-    wholly behind, and for the kept: w, dist, err, est, V, unknown, rays)."""
+    wholly behind, and for the kept: w, dist, err, est, V, unknown, rays). Links that split
+    whatever their visibility (``_splits_anyway``) cast no rays: V 1, unknown False, rays 0."""
     def chunk(a, b):
         rc, sc = r[a:b], s[a:b]
         w, dist, err, behind, est = estimate_links(h, rc, sc, oracle.M_lum, oracle.B_max)
         k = ~behind
-        rc, sc = rc[k], sc[k]
-        # Visibility first: a wholly hidden pair is dropped whatever it would carry (a bright
-        # ceiling over a light, hidden from the room by it, never splits the room).
+        rc, sc, err = rc[k], sc[k], err[k]
         rays = np.where(oracle.emits[sc], oracle.emitter_rays, oracle.rays)
-        V, unknown = visibility(h, caster, offset, rc, sc, rays, oracle.src_weight, return_unknown=True)
-        return k, w[k], dist[k], err[k], est[k], V, unknown, rays
+        rays[_splits_anyway(h, oracle, rc, sc, err)] = 0
+        V, unknown = np.ones(len(rc)), np.zeros(len(rc), bool)
+        cast = np.flatnonzero(rays > 0)
+        V[cast], unknown[cast] = visibility(h, caster, offset, rc[cast], sc[cast], rays[cast], oracle.src_weight,
+                                            return_unknown=True)
+        return k, w[k], dist[k], err, est[k], V, unknown, rays
 
     parts = link_chunks(chunk, len(r), caster)
     if not parts:
@@ -610,6 +621,13 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
         capped = bool(n_final + r.size > oracle.max_links)
         go = not capped
         st["capped"] |= capped
+        if capped and (rays == 0).any():
+            # Nothing splits now: the links that would have cast no rays become final, and need them.
+            rays = rays[seen]
+            late = np.flatnonzero(rays == 0)
+            rays_late = np.where(oracle.emits[s[late]], oracle.emitter_rays, oracle.rays)
+            V[late] = visibility(h, caster, offset, r[late], s[late], rays_late, oracle.src_weight)
+            st["rays"] += int(rays_late.sum())
         # Split where the link would carry over eps; where it is partly occluded and its estimate
         # (not the close-pair bound) is much more, down to FINE_LEVELS below min_edge (the rim of
         # a light 1 cm under a ceiling).
