@@ -335,11 +335,13 @@ def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
             break
         # What receivers see of each source: the radiance at every node's samples (over the
         # node's mean), and every partly visible link's visibility cast again with it.
+        # Every link is re-examined with the solved radiance (its error does not depend on V).
         weights = _sample_weights(scene, h, B, int(s.threads))
-        links = _revisit(h, links, caster, offset, s, E, weights)
-        # Re-examine every link with the solved radiance; refine those now over the tolerance.
         orc = oracle_for(B, pp.pull(H_leaf), weights, max_links=budget_links)
         err = linkm.link_errors(h, links.rcv, links.src, orc.M_lum, orc.B_max, threads=int(s.threads))
+        links = _revisit(h, links, caster, offset, linkm.link_rays(orc, links.src, err, orc.tolerance(h, links.rcv)),
+                         weights)
+        # Refine those now over the tolerance.
         can = linkm.splittable(h, links.rcv, min_edge) | linkm.splittable(h, links.src, min_edge)
         redo = (err > eps) & can
         # A source of uneven radiance (the ceiling round a light 1 cm under it) whose links each
@@ -405,13 +407,13 @@ def _sample_weights(scene, h, B, threads=1):
     return linkm.sample_weights(h, lambda nodes, uv: at(nodes, uv)[:, 0])
 
 
-def _revisit(h, links, caster, offset, s, E, weights):
-    """``links`` with the visibility of every partly visible one cast again, each ray counting by
-    the radiance ``weights`` (N, K) at its source point (``links.visibility``). Wholly visible
-    links keep V = 1 (their source's mean is what the receiver sees); hidden ones stay dropped."""
-    em = linkm.brightest(h, E) > 0
+def _revisit(h, links, caster, offset, rays, weights):
+    """``links`` with the visibility of every partly visible one cast again with ``rays`` (n,) per
+    link (``links.link_rays``), each ray counting by the radiance ``weights`` (N, K) at its
+    source point (``links.visibility``). Wholly visible links keep V = 1 (their source's mean is
+    what the receiver sees); hidden ones stay dropped."""
     part = np.flatnonzero((links.V > 0) & (links.V != 1.0))
-    rays = np.where(em[links.src[part]], int(s.emitter_rays), int(s.rays_per_ff))
+    rays = rays[part]
     # In link chunks (the rays' buffers stay bounded), on the caster's threads.
     V_new = np.concatenate([np.zeros(0)] + linkm.link_chunks(
         lambda a, b: linkm.visibility(h, caster, offset, links.rcv[part[a:b]], links.src[part[a:b]],

@@ -449,6 +449,9 @@ def point_factors(h, r, s, pts):
 
 
 
+# See ``link_rays``.
+EMITTER_RAYS_AT = 4.0
+
 CHUNK = 1 << 14        # links assessed at once per thread (the oracle's and the rays' buffers scale with it)
 PARALLEL_MIN = 1 << 10  # links below which a chunk is not split further across threads
 
@@ -463,12 +466,23 @@ def link_chunks(fn, n, caster):
     return map_chunks(fn, n, threads, chunk=min(CHUNK, max(PARALLEL_MIN, -(-n // threads))))
 
 
-def _splits_anyway(h, oracle, r, s, err):
+def _splits_anyway(h, oracle, r, s, err, tol):
     """(n,) bool: links r <- s (n,) of oracle error err (n,) that ``refine`` splits whatever their
-    visibility says: over their tolerance, with a source it may split, or a receiver it may split
-    and err over eps (so not resolved at the source only). Their rays would go unused."""
-    over = err > oracle.tolerance(h, r)
-    return over & (splittable(h, s, oracle.min_edge) | (splittable(h, r, oracle.min_edge) & (err > oracle.eps)))
+    visibility says: over their tolerance tol (n,), with a source it may split, or a receiver it
+    may split and err over eps (so not resolved at the source only). Their rays would go unused."""
+    return (err > tol) & (splittable(h, s, oracle.min_edge) |
+                          (splittable(h, r, oracle.min_edge) & (err > oracle.eps)))
+
+
+def link_rays(oracle, s, err, tol):
+    """(n,) visibility rays of links from sources s (n,) of oracle error err (n,) and tolerance
+    tol (n,): ``rays``, and for an emitting source up to ``emitter_rays`` by the power the link
+    carries. Its rays' sampling error, about err / (2 sqrt(n)) where half the pair is hidden,
+    stays at what ``emitter_rays`` give a link of tol / EMITTER_RAYS_AT: the many links that carry
+    little of an emitter's light do not take the rays of the few whose shadows show."""
+    lo = min(int(oracle.rays), int(oracle.emitter_rays))
+    n = np.ceil(oracle.emitter_rays * (EMITTER_RAYS_AT * err / np.maximum(tol, 1e-300)) ** 2)
+    return np.where(oracle.emits[s], np.clip(n, lo, oracle.emitter_rays), oracle.rays).astype(np.int64)
 
 
 def _assess(h, caster, offset, oracle, r, s):
@@ -481,8 +495,9 @@ def _assess(h, caster, offset, oracle, r, s):
         w, dist, err, behind, est = estimate_links(h, rc, sc, oracle.M_lum, oracle.B_max)
         k = ~behind
         rc, sc, err = rc[k], sc[k], err[k]
-        rays = np.where(oracle.emits[sc], oracle.emitter_rays, oracle.rays)
-        rays[_splits_anyway(h, oracle, rc, sc, err)] = 0
+        tol = oracle.tolerance(h, rc)
+        rays = link_rays(oracle, sc, err, tol)
+        rays[_splits_anyway(h, oracle, rc, sc, err, tol)] = 0
         V, unknown = np.ones(len(rc)), np.zeros(len(rc), bool)
         cast = np.flatnonzero(rays > 0)
         V[cast], unknown[cast] = visibility(h, caster, offset, rc[cast], sc[cast], rays[cast], oracle.src_weight,
@@ -625,7 +640,7 @@ def refine(h, scene, caster, offset, oracle: Oracle, cand_r, cand_s, progress=No
             # Nothing splits now: the links that would have cast no rays become final, and need them.
             rays = rays[seen]
             late = np.flatnonzero(rays == 0)
-            rays_late = np.where(oracle.emits[s[late]], oracle.emitter_rays, oracle.rays)
+            rays_late = link_rays(oracle, s[late], err[late], tol[late])
             V[late] = visibility(h, caster, offset, r[late], s[late], rays_late, oracle.src_weight)
             st["rays"] += int(rays_late.sum())
         # Split where the link would carry over eps; where it is partly occluded and its estimate
