@@ -56,7 +56,6 @@ SAMPLE_CAP = (1_000, 5_000)
 # (mean over seeds): Cornell box 1.30 (PREVIEW) and 1.39 (MEDIUM), offices at N = 2, 4, 8:
 # 1.15, 1.50, 1.49; 1.3 is within 15 % of each.
 RELINK_GROWTH = 1.3
-BACK_SAMPLE = 2_000     # back sides the estimate probes as the solve does, to count those it keeps
 PROBE_LIGHT_RATIO = 4   # the estimate casts this many times fewer rays to the lights and sky
 PROBE_SEED = 0x357
 
@@ -113,46 +112,38 @@ def estimate(scene, s, n_sides: int, probe: bool = True) -> dict:
 
 
 def _probe(scene, s) -> dict:
-    """The sampled first refinement of ``estimate`` (cached per scene object and settings):
-    dict(sides: counted as ``core.estimate`` counts them, roots: the sides the tree holds, tree:
-    its nodes before the refinement, made: surface nodes the refinement made, links: its final
-    links, candidates: those of its largest level) of the whole scene, the last three weighted."""
-    import copy
+    """The sampled first refinement of ``estimate`` (cached per scene object and settings), on
+    what the solve will use (``core.solve.prepare``, kept for it: the mesh scene, its ray scenes
+    and active sides, the tree, whose probe splits are taken back). dict(sides: counted as
+    ``core.estimate`` counts them, roots: the sides the tree holds, tree: its nodes before the
+    refinement, made: surface nodes the refinement made, links: its final links, candidates:
+    those of its largest level), the last three weighted."""
     import weakref
 
-    from ..solve.sides import _active_sides, _emits, ray_casters
+    from ..solve.prepare import prepare
+    from ..solve.sides import _emits
     key = (id(scene), repr(s))
     if key in _PROBES:
         return _PROBES[key]
     rng = np.random.default_rng(PROBE_SEED)
     cand = np.flatnonzero(scene.valid & (scene.receives_light | _emits(scene)))
-    caster, caster_all = ray_casters(scene, s)
-    # The back sides the solve keeps, from 2 probe rays each instead of its 16; and how many its
-    # 16 would keep, from BACK_SAMPLE of them drawn at random (more: those lit through a gap).
-    tris, signs, _, _ = _active_sides(scene, caster_all, caster, np.random.default_rng(0x5EED), n_probe=2)
-    backs = cand[scene.two_sided[cand]]
-    n_sides = len(tris)
-    if backs.size:
-        part = copy.copy(scene)
-        part.two_sided = np.zeros(scene.T, bool)
-        drawn = rng.choice(backs, min(BACK_SAMPLE, backs.size), replace=False)
-        part.two_sided[drawn] = True
-        _, sg, _, _ = _active_sides(part, caster_all, caster, np.random.default_rng(0x5EED), n_probe=16)
-        n_sides = int(np.sum(signs > 0)) + max(np.sum(sg < 0) * backs.size / drawn.size, np.sum(signs < 0))
-    offset = 2e-5 * scene.diagonal
+    prep = prepare(scene, s, keep=True)
+    h = prep.tree()
+    n_built = len(h)
+    offset = 2e-5 * prep.scene.diagonal
     # The lights at the sides with a quarter of the solve's shadow and sky rays.
     few = replace(s, light_samples=max(4, s.light_samples // PROBE_LIGHT_RATIO),
                   sky_samples=max(4, s.sky_samples // PROBE_LIGHT_RATIO))
-    h, eps, min_edge, oracle_for, B0, H0 = _start(scene, few, tris, signs, caster, offset, rng, None)
-    n_tree = len(h)
-    orc = oracle_for(B0, H0)
-    orc.max_links = 1 << 62
-    _, st = linkm.refine(h, scene, caster, offset, orc, [h.root], [h.root], sample=(SAMPLE_CAP, rng))
-    # Counts of the solve's sides: the tree 2 nodes more per side, the rest in proportion.
-    more = n_sides / max(len(tris), 1)
-    out = dict(sides=int(np.sum(1 + scene.two_sided[cand])), roots=int(h.n_roots) * more,
-               tree=n_tree + 2 * (n_sides - len(tris)), made=st["nodes"] * more, links=st["links"] * more,
-               candidates=st["peak_candidates"] * more)
+    try:
+        h, eps, min_edge, oracle_for, B0, H0 = _start(prep.scene, few, h, prep.caster, offset, rng, None)
+        n_tree = len(h)
+        orc = oracle_for(B0, H0)
+        orc.max_links = 1 << 62
+        _, st = linkm.refine(h, prep.scene, prep.caster, offset, orc, [h.root], [h.root], sample=(SAMPLE_CAP, rng))
+    finally:
+        h.truncate(n_built)
+    out = dict(sides=int(np.sum(1 + scene.two_sided[cand])), roots=int(h.n_roots), tree=n_tree, made=st["nodes"],
+               links=st["links"], candidates=st["peak_candidates"])
     _PROBES[key] = out
     weakref.finalize(scene, _PROBES.pop, key, None)
     return out
@@ -226,18 +217,18 @@ def _enclosed(h, nodes, caster_all, offset, rng, rays=64):
     return out
 
 
-def _start(scene, s, tris, signs, caster, offset, rng, pg, state=None):
-    """The solve up to its first refinement: the tree over sides (tris, signs), the singular
-    lights and the sky at the sides (those whose sample points disagree split while what they
-    would reflect differently is over eps), the tolerance, and the first radiance estimate.
+def _start(scene, s, h, caster, offset, rng, pg, state=None):
+    """The solve up to its first refinement, on the tree ``h`` over the sides (as built): the
+    singular lights and the sky at the sides (those whose sample points disagree split while
+    what they would reflect differently is over eps), the tolerance, and the first radiance
+    estimate.
 
     Returns (h, eps, min_edge, oracle_for(B_nodes, H_nodes, src_weight=None, max_links=...) ->
     Oracle, B (N, 3) first radiance of every node, H (N, 3) its incoming light); ``state``
     (a dict) receives H_l and lit (N,) for the solve's later rounds.
     """
-    h = Hierarchy.build(scene, tris, signs, rng)
     if pg is not None:
-        pg.report(0.05, f"hierarchy: {len(tris)} sides, {len(h) - len(tris)} clusters")
+        pg.report(0.05, f"hierarchy: {h.n_roots} sides, {len(h) - h.n_roots} clusters")
     min_edge = float(s.element_size) * float(s.min_element_ratio)
     has_lights = bool(scene.lights) or scene.sky is not None
 
@@ -282,14 +273,15 @@ def _start(scene, s, tris, signs, caster, offset, rng, pg, state=None):
     return h, eps, min_edge, oracle_for, pp.pull(E[lv] + rho[lv] * (H_l[lv] + H_amb)), pp.pull(H_l[lv] + H_amb)
 
 
-def solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats):
-    """Hierarchical solve of ``scene`` (the mesh scene) over sides (tris, signs).
+def solve(scene, s, h, caster, caster_all, offset, rng, pg, stats):
+    """Hierarchical solve of ``scene`` (the mesh scene) on the tree ``h`` over its sides (as
+    built: ``core.solve.prepare``; the solve splits it).
 
     Returns (h, links, H_leaf (Lv, 3) incoming, H_direct (Lv, 3) its first-bounce part, B (N, 3)
     radiance of every surface node) and fills ``stats``.
     """
     state = {}
-    h, eps, min_edge, oracle_for, B, H0 = _start(scene, s, tris, signs, caster, offset, rng, pg, state)
+    h, eps, min_edge, oracle_for, B, H0 = _start(scene, s, h, caster, offset, rng, pg, state)
     H_l, lit = state["H_l"], state["lit"]
     has_lights = bool(scene.lights) or scene.sky is not None
     budget_links = max(int((s.memory_budget - _bytes(len(h), 0, linkm.CHUNK * max(int(s.threads), 1), scene.T, s.threads)) // LINK_BYTES), 1000)

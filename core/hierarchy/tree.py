@@ -313,6 +313,18 @@ class Hierarchy:
         self._children[nodes] = new.reshape(-1, 4)
         return new
 
+    def truncate(self, n: int) -> None:
+        """Take back every split made since the tree had ``n`` nodes: the nodes from n on are
+        dropped (their rows back to their fill values) and the nodes they split lose their
+        children."""
+        if n >= self._n:
+            return
+        for name, (_, _, fill) in self._FIELDS.items():
+            getattr(self, "_" + name)[n:self._n] = fill
+        ch = self._children[:n]
+        ch[ch >= n] = -1
+        self._n = n
+
     def leaves(self) -> np.ndarray:
         """(L,) surface nodes without children."""
         return np.flatnonzero((self.kind == SURFACE) & (self.children[:, 0] < 0))

@@ -12,15 +12,15 @@ from .. import mesh as meshm
 from .. import sampling
 from ..hierarchy.solution import HierarchicalSolution
 from ..lights import direct_from_lights
-from ..merge import merge_coplanar
 from ..raycast import single_threaded_blas
 from ..reconstruct import corner_values, weld_corners
 from ..scene import InputError, Scene
 from ..solution import Solution
 from .contacts import _refine_contacts
 from .gaps import _gap_cuts, _gap_patches, _probe_gaps, _refine_gaps
-from .settings import Cancelled, LUMA, Settings, Stats, _MERGE_MAX_TRIANGLES, estimate
-from .sides import _active_sides, _occlusion_possible, ray_casters
+from .prepare import prepare
+from .settings import Cancelled, LUMA, Settings, Stats, estimate
+from .sides import _occlusion_possible
 from .twolevel import _FormFactors, _NearDetail, _display_H, _run_method
 
 
@@ -94,27 +94,17 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
             f"{est['patches']} patches) but the budget is {s.memory_budget / 2**30:.1f} GiB: raise the "
             f"element size (now {s.element_size:.3g} m) or the patch size (now {s.patch_size:.3g} m)")
     rng = np.random.default_rng(s.seed)
-    input_scene, cmap = scene, None
-    if s.merge_coplanar and scene.T <= _MERGE_MAX_TRIANGLES:
-        pg.report(0.0, "merging coplanar triangles")
-        merged, cmap = merge_coplanar(scene)
-        if merged.T < scene.T:
-            scene = merged
-        else:
-            cmap = None
-    pg.report(0.0, "building ray-tracing scenes")
-
-    # Ray scenes: occluders (shadow casters) and everything that can be seen (for probes, hemicube).
-    caster, caster_all = ray_casters(scene, s)
-
-    # Mesh: active sides (back sides only where light can reach them), patches and elements.
-    # The mesh's probes draw from their own fixed stream: the same scene gets the same mesh
-    # whatever the seed, so solutions with different seeds compare element by element.
-    mesh_rng = np.random.default_rng(0x5EED)
-    tris, signs, skipped, probe_rays = _active_sides(scene, caster_all, caster, mesh_rng)
+    # The mesh scene (coplanar triangles merged), its ray scenes and active sides: the estimate's
+    # where it made them (``prepare``). The mesh's probes draw from their own fixed stream: the
+    # same scene gets the same mesh whatever the seed, so solutions with different seeds compare
+    # element by element.
+    prep = prepare(scene, s, pg)
+    input_scene, scene, cmap = scene, prep.scene, prep.cmap
+    caster, caster_all, mesh_rng = prep.caster, prep.caster_all, prep.mesh_rng
+    tris, signs, skipped = prep.tris, prep.signs, prep.skipped
     stats.n_back_sides_skipped = skipped
     if s.method == "hierarchical":
-        return _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster_all, rng, pg, stats)
+        return _solve_hierarchical(input_scene, prep, s, rng, pg, stats)
     # Gaps (a light 1 cm under a ceiling): cut the sides behind them along the outline of what
     # lies in front, or, where that outline is too intricate, give their tiles fine patches.
     _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
@@ -293,11 +283,12 @@ def solve(scene: Scene, settings: Settings | None = None, progress=None, cancel=
     return Solution(input_scene, s, mesh, ffs, H_final, H_lights, E_p, shot, stats, mesh_scene=scene, cmap=cmap)
 
 
-def _solve_hierarchical(input_scene, scene, cmap, s, tris, signs, caster, caster_all, rng, pg, stats):
-    """``solve`` by hierarchical radiosity (``core.hierarchy``) on the mesh scene ``scene``."""
+def _solve_hierarchical(input_scene, prep, s, rng, pg, stats):
+    """``solve`` by hierarchical radiosity (``core.hierarchy``) on ``prepare``'s mesh scene."""
     pg.stage("meshing")
+    scene, cmap, tris, caster, caster_all = prep.scene, prep.cmap, prep.tris, prep.caster, prep.caster_all
     offset = 2e-5 * scene.diagonal
-    h, links, H_leaf, H_direct, B = hierarchy.solve(scene, s, tris, signs, caster, caster_all, offset, rng, pg, stats)
+    h, links, H_leaf, H_direct, B = hierarchy.solve(scene, s, prep.tree(), caster, caster_all, offset, rng, pg, stats)
     stats.n_elements = int(len(H_leaf))
     stats.n_patches = 0
     stats.n_sides = int(len(tris))

@@ -102,14 +102,17 @@ def test_sweeps_stop_when_what_is_still_to_come_is_within_the_tolerance():
     # A closed room of albedo 0.75 lit by its ceiling, beside a 20 x 20 m emitting plane that sees
     # nothing (a sunlit roof): the sweeps' stopping rule must not count the plane's power, and must
     # count the light still to come (the last change times q / (1 - q)), not the last change.
-    # Stopped on the last change over all the power, the room came out up to 4.5 % dark.
+    # Stopped on the last change over all the power, the room came out up to 4.5 % dark. The rule
+    # bounds the reflected power still to come by the tolerance (1e-3) times the emitted-plus-lit
+    # power; this room's indirect light is about a third of that (measured: the last sweep 7.3e-4
+    # of it off, the indirect object means 2.3e-3), so they may be up to about 3e-3 off.
     scene, names = room_beside_a_lit_roof()
     s = core.Settings.from_quality("PREVIEW", method="hierarchical")
     sol = core.solve(scene, s)
     tight = core.solve(scene, core.Settings.from_quality("PREVIEW", method="hierarchical", tolerance=1e-9))
     a, b = _object_means(sol, scene, names, "indirect"), _object_means(tight, scene, names, "indirect")
     assert sol.stats.converged and sol.stats.residual < s.tolerance
-    np.testing.assert_allclose(a[:6], b[:6], rtol=2e-3)
+    np.testing.assert_allclose(a[:6], b[:6], rtol=3e-3)
 
 
 def test_sweeps_converge_in_far_fewer_steps_than_the_albedo_would_take():
@@ -184,10 +187,28 @@ def _first_refinement(scene, s, sample=None):
     caster = RayCaster(scene.corners[every], every, centre, scale, 1)
     tris, signs, _, _ = _active_sides(scene, caster, caster, np.random.default_rng(1))
     offset = 2e-5 * scene.diagonal
-    h, _, _, oracle_for, B, H = hier._start(scene, s, tris, signs, caster, offset, np.random.default_rng(2), None)
+    tree = hier.Hierarchy.build(scene, tris, signs, np.random.default_rng(2))
+    h, _, _, oracle_for, B, H = hier._start(scene, s, tree, caster, offset, np.random.default_rng(2), None)
     n = len(h)
     links, st = linkm.refine(h, scene, caster, offset, oracle_for(B, H), [h.root], [h.root], sample=sample)
     return links, st, len(h) - n
+
+
+def test_a_solve_after_its_estimate_is_the_solve_without_one():
+    # The estimate probes the merged scene, sides and tree the solve then takes over: its probe's
+    # splits are taken back, so the solve is the same to the bit as one that made them itself.
+    from core.samples import cornell_box_scene
+    s = core.Settings.from_quality("PREVIEW", method="hierarchical")
+    alone = core.solve(cornell_box_scene()[0], s)
+    scene, _ = cornell_box_scene()
+    core.estimate(scene, s)
+    after = core.solve(scene, s)
+    assert after.stats.n_nodes == alone.stats.n_nodes and after.stats.n_links == alone.stats.n_links
+    assert np.array_equal(after.element_incoming, alone.element_incoming)
+    assert np.array_equal(after.links.k, alone.links.k)
+    # A second solve of the same scene makes its own (the estimate's was taken once).
+    again = core.solve(scene, s)
+    assert np.array_equal(again.element_incoming, alone.element_incoming)
 
 
 def test_sampled_refinement_counts_what_the_full_one_makes():
