@@ -71,11 +71,11 @@ class Links:
 @dataclass
 class Oracle:
     """What refinement needs besides the tree: eps (power / pi, in radiance x m^2),
-    min_edge (m), near (ratio), rays (visibility rays per link; emitter_rays where the source
-    emits), M_lum (N, 18) luminance radiance moments per node, B_max (N,) the largest luminance
-    radiance of a side under each node, emits (N,) bool, max_links, H_rcv (N,) luminance H each
-    node is expected to receive, relative (a fraction of it, ``tolerance``), src_weight None or
-    (N, K) (``visibility``)."""
+    min_edge (m), near (ratio), rays (visibility rays per link; up to emitter_rays where the
+    source emits, ``link_rays``), M_lum (N, 18) luminance radiance moments per node, B_max (N,)
+    the largest luminance radiance of a side under each node, emits (N,) bool, max_links, H_rcv
+    (N,) luminance H each node is expected to receive, relative (a fraction of it,
+    ``tolerance``), src_weight None or (N, K) (``visibility``)."""
 
     eps: float
     min_edge: float
