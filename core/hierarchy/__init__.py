@@ -326,11 +326,11 @@ def solve(scene, s, h, caster, caster_all, offset, rng, pg, stats):
         if final:
             break
         # What receivers see of each source: the radiance at every node's samples (over the
-        # node's mean), and every partly visible link's visibility cast again with it.
-        # Every link is re-examined with the solved radiance (its error does not depend on V).
-        # Partly visible links are cast again once, with the first solved radiance: the later
-        # rounds change it little (on the 2 x 2 office, casting them again every round moved the
-        # vertex colours by 0.11 %, area-weighted), and links made since are cast with theirs.
+        # node's mean). Every link is re-examined with the solved radiance (its error does not
+        # depend on V). Partly visible links are cast again with it once, after the first solve:
+        # the later rounds change it little (on the 2 x 2 office, casting them again every round
+        # moved the vertex colours by 0.11 %, area-weighted), and links made since are cast with
+        # their round's.
         weights = _sample_weights(scene, h, B, int(s.threads))
         orc = oracle_for(B, pp.pull(H_leaf), weights, max_links=budget_links)
         err = linkm.link_errors(h, links.rcv, links.src, orc.M_lum, orc.B_max, threads=int(s.threads))
