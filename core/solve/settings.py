@@ -253,9 +253,11 @@ def estimate(scene: Scene, settings: Settings | None = None) -> dict:
     Returns dict(elements=int, patches=int, bytes=int). Two-level solvers: assuming both sides
     of two-sided triangles and no adaptive splits beyond the first level (an upper bound for
     typical scenes). Hierarchical: also nodes, links and bound (``core.hierarchy.estimate``: a
-    sampled run of the solve's first refinement, a few seconds on large scenes, done once per
-    scene and settings; or, bound True, the tree's lower bound where even that is over
-    ``memory_budget``).
+    sampled run of the solve's first refinement, done once per scene and settings, on the solve's
+    own first stage (``core.solve.prepare``: merge, ray scenes, sides, tree), which it keeps for
+    the solve of the same scene and settings to take over: a few seconds on large scenes that the
+    solve then does not spend; or, bound True, the tree's lower bound where even that is over
+    ``memory_budget``, without the first stage).
     """
     s = (settings or Settings()).validated(scene)
     tris = np.flatnonzero(scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0)))
