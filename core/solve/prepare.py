@@ -28,7 +28,8 @@ class Prepared:
     or the input itself); cmap: the merge's map back to the input (None: not merged); caster,
     caster_all: ``sides.ray_casters`` of the mesh scene; tris (S,), signs (S,): its active sides;
     skipped: back sides left out; mesh_rng: the mesh probes' stream as the sides left it (the
-    two-level mesh draws on from there); tree: ``Hierarchy`` over the sides or None (``tree``)."""
+    two-level mesh draws on from there); _tree: the ``Hierarchy`` over the sides once ``tree()``
+    has built it, else None."""
 
     scene: object
     cmap: object
