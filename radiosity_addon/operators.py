@@ -153,9 +153,12 @@ def prepare(context, progress=None, cancel=None, overrides=None, report=None, bl
     report.update(triangles=int(scene.T), objects=len(info.objects))
     try:
         t_est = time.perf_counter()
-        est = core.estimate(scene, settings)
-        t_est = time.perf_counter() - t_est
         resolved = settings.validated(scene)
+        # The hierarchical solver's estimate samples its first refinement on the solve's own first
+        # stage (seconds on a large scene, kept for the solve): here only its tree's lower bound,
+        # the sample with the solve (``compute``: on the worker thread in the UI, not freezing it).
+        est = core.estimate(scene, settings, probe=resolved.method != "hierarchical")
+        t_est = time.perf_counter() - t_est
     except core.InputError as exc:
         raise BakeError(f"Bake settings: {exc}") from None
     report["estimate"] = {k: int(v) for k, v in est.items()}
@@ -163,13 +166,11 @@ def prepare(context, progress=None, cancel=None, overrides=None, report=None, bl
                               patch_size=resolved.patch_size, memory_budget=resolved.memory_budget)
     report.setdefault("seconds", {})["export"] = time.perf_counter() - t_start - t_est
     report["seconds"]["estimate"] = t_est
-    gib = est["bytes"] / 2 ** 30
     if est["bytes"] > settings.memory_budget:
         raise BakeError(_too_large(core, scene, settings, resolved, est))
     notes = list(info.notes)
-    if est["elements"] > LARGE_ELEMENT_COUNT:
-        notes.append(f"Large bake: about {est['elements']:,} elements and {gib:.1f} GB; it may take a long "
-                     f"time (raise Element Size to speed it up)")
+    if not est.get("bound"):
+        notes += _large_note(est)
     job = BakeJob(scene, info, settings, options, est, notes)
 
     # Image Textures: everything the texel stage needs from bpy, read now (main thread).
@@ -183,6 +184,38 @@ def prepare(context, progress=None, cancel=None, overrides=None, report=None, bl
     step(0.0, "export: done")
     report["seconds"]["export"] = time.perf_counter() - t_start - t_est
     return job
+
+
+def _large_note(est):
+    """[a note that the bake will be large] for an estimate over LARGE_ELEMENT_COUNT elements, else []."""
+    if est["elements"] <= LARGE_ELEMENT_COUNT:
+        return []
+    return [f"Large bake: about {est['elements']:,} elements and {est['bytes'] / 2 ** 30:.1f} GB; it may take a "
+            f"long time (raise Element Size to speed it up)"]
+
+
+def _sampled_estimate(job, report, progress):
+    """The hierarchical estimate's sampled refinement that ``prepare`` left to the worker (no
+    bpy): ``job.estimate`` and the report's estimate and seconds updated, the large-bake note
+    added; raises ``BakeError`` (what would fit) over the memory budget."""
+    core = get_core()
+    resolved = job.settings.validated(job.scene)
+    if resolved.method != "hierarchical" or not job.estimate.get("bound"):
+        return
+    if progress is not None:
+        progress(0.0, "estimating the solve")
+    t0 = time.perf_counter()
+    try:
+        est = core.estimate(job.scene, job.settings)
+    except core.InputError as exc:
+        raise BakeError(f"Bake settings: {exc}") from None
+    seconds = report.setdefault("seconds", {})
+    seconds["estimate"] = seconds.get("estimate", 0.0) + time.perf_counter() - t0
+    report["estimate"] = {k: int(v) for k, v in est.items()}
+    job.estimate = est
+    if est["bytes"] > job.settings.memory_budget:
+        raise BakeError(_too_large(core, job.scene, job.settings, resolved, est))
+    job.notes += _large_note(est)
 
 
 def _too_large(core, scene, settings, resolved, est):
@@ -277,8 +310,8 @@ def _stats_record(stats):
 
 
 def compute(job, progress=None, cancel=None, report=None):
-    """Everything slow of a bake, with no bpy (worker-thread safe): the solve, then for Image
-    Textures the lightmap texels. Returns a ``BakeOutput``; raises ``core.Cancelled``.
+    """Everything slow of a bake, with no bpy (worker-thread safe): the hierarchical estimate's
+    sample (``_sampled_estimate``), the solve, then for Image Textures the lightmap texels. Returns a ``BakeOutput``; raises ``core.Cancelled``.
     report : as for ``bake``."""
     core = get_core()
     report = {} if report is None else report
@@ -292,6 +325,9 @@ def compute(job, progress=None, cancel=None, report=None):
             progress(fraction, message)
 
     try:
+        _sampled_estimate(job, report, tracked)
+        if cancel is not None and cancel():
+            raise core.Cancelled("the bake was cancelled")
         t0 = time.perf_counter()
         try:
             solution = run_solve(job, _scaled(tracked, 0.0, 0.6 if images else 1.0), cancel)

@@ -247,7 +247,7 @@ class Stats:
         return s + ("".join(f"\nwarning: {w}" for w in self.warnings))
 
 
-def estimate(scene: Scene, settings: Settings | None = None) -> dict:
+def estimate(scene: Scene, settings: Settings | None = None, probe: bool = True) -> dict:
     """Element, patch and memory estimate of a solve, before anything large is allocated.
 
     Returns dict(elements=int, patches=int, bytes=int). Two-level solvers: assuming both sides
@@ -257,13 +257,13 @@ def estimate(scene: Scene, settings: Settings | None = None) -> dict:
     own first stage (``core.solve.prepare``: merge, ray scenes, sides, tree), which it keeps for
     the solve of the same scene and settings to take over: a few seconds on large scenes that the
     solve then does not spend; or, bound True, the tree's lower bound where even that is over
-    ``memory_budget``, without the first stage).
+    ``memory_budget`` or where ``probe`` is False, without the first stage: instant).
     """
     s = (settings or Settings()).validated(scene)
     tris = np.flatnonzero(scene.valid & (scene.receives_light | (scene.emission.max(axis=1) > 0)))
     sides = 1.0 + scene.two_sided[tris]
     if s.method == "hierarchical":
-        return hier_estimate(scene, s, int(np.sum(sides)))
+        return hier_estimate(scene, s, int(np.sum(sides)), probe=probe)
     n = meshm.subdivision_levels(scene, tris, s.element_size)
     m = meshm.subdivision_levels(scene, tris, s.patch_size)
     k = np.maximum(1, np.ceil(n / m))

@@ -238,6 +238,41 @@ def test_auto_solver_takes_the_hierarchy_where_the_two_level_mesh_is_large(sampl
     assert re.search(r"about [\d,]+ sides fit", str(info.value)), str(info.value)
 
 
+def test_hierarchical_estimate_samples_on_the_worker_and_refuses_there(sample):
+    """The hierarchical estimate's sampled refinement makes the solve's first stage (seconds on a
+    large scene): ``prepare`` (the UI's main thread) checks only the tree's lower bound, and
+    ``compute`` (its worker thread) samples and refuses over the budget, saying what would fit,
+    before the solve allocates anything, with the file unchanged."""
+    import core
+    import core.hierarchy as hier
+    from radiosity_addon import operators
+    sample("cornell_box")
+    bpy.context.scene.radiosity.element_size = 0.002
+    before = snapshot()
+    job = operators.prepare(bpy.context)
+    assert job.estimate["bound"] and not [k for k in hier._PROBES if k[0] == id(job.scene)]
+    sampled = core.estimate(job.scene, job.settings)
+    assert not sampled["bound"] and sampled["bytes"] > job.estimate["bytes"]
+    # A budget the tree fits in but the links do not: prepare accepts, compute refuses.
+    budget = (job.estimate["bytes"] + sampled["bytes"]) // 2
+    job = operators.prepare(bpy.context, overrides=dict(memory_budget=budget))
+    report = {}
+    with pytest.raises(operators.BakeError, match=r"Too many links for the hierarchical solver: about") as info:
+        operators.compute(job, report=report)
+    assert re.search(r"about [\d,]+ sides fit", str(info.value)), str(info.value)
+    assert report["estimate"]["links"] > 0 and "stats" not in report
+    assert snapshot() == before
+    # Within the budget the sample runs in compute, and the solve takes its first stage over.
+    import importlib
+    prepare = importlib.import_module("core.solve.prepare")   # (core.solve is also the function)
+    job = operators.prepare(bpy.context)
+    report = {}
+    out = operators.compute(job, report=report)
+    assert not job.estimate["bound"] and report["estimate"]["links"] == job.estimate["links"]
+    assert [k for k in hier._PROBES if k[0] == id(job.scene)]
+    assert not [k for k in prepare._KEPT if k[0] == id(job.scene)] and out.solution.stats.n_links > 0
+
+
 def test_unsaved_file_with_relative_output_folder_is_not_refused_for_it(addon):
     """An unsaved file packs its lightmaps (test_lightmap_files.py): the bake goes on to the next
     check (here: nothing to bake) instead of asking to save first."""
