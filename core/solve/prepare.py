@@ -5,7 +5,6 @@ it over instead of making it again."""
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,20 +48,24 @@ class Prepared:
         return self._tree
 
 
-_KEPT = {}
+def kept(scene) -> dict:
+    """{repr(settings): Prepared} that estimates of ``scene`` keep for its solves. Held by the
+    scene object itself, so it goes with the scene (a bake refused or cancelled after its
+    estimate keeps nothing alive: a module-level cache would hold the scene, which an unmerged
+    mesh scene is, and its ray scenes and tree, for good)."""
+    return scene.__dict__.setdefault("_prepared", {})
 
 
 def prepare(scene, s, pg=None, keep=False) -> Prepared:
     """The first stage of a solve of ``scene`` with validated settings ``s``: merge (where
     ``s.merge_coplanar`` and the scene has at most settings._MERGE_MAX_TRIANGLES), ray scenes, active
     sides. keep : True (the estimate) keeps it for the next call with the same scene and
-    settings; a call with keep False (the solve) takes a kept one over (once) or makes its own.
-    pg : the solve's progress, or None."""
-    key = (id(scene), repr(s))
-    if keep and key in _KEPT:
-        return _KEPT[key]
-    if not keep and key in _KEPT:
-        return _KEPT.pop(key)
+    settings (``kept``); a call with keep False (the solve) takes a kept one over (once) or
+    makes its own. pg : the solve's progress, or None."""
+    key = repr(s)
+    store = kept(scene)
+    if key in store:
+        return store[key] if keep else store.pop(key)
     cmap = None
     mesh_scene = scene
     if s.merge_coplanar and scene.T <= _MERGE_MAX_TRIANGLES:
@@ -82,6 +85,5 @@ def prepare(scene, s, pg=None, keep=False) -> Prepared:
     tris, signs, skipped, _ = _active_sides(mesh_scene, caster_all, caster, mesh_rng)
     out = Prepared(mesh_scene, cmap, caster, caster_all, tris, signs, skipped, mesh_rng)
     if keep:
-        _KEPT[key] = out
-        weakref.finalize(scene, _KEPT.pop, key, None)
+        store[key] = out
     return out

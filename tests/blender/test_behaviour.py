@@ -270,7 +270,7 @@ def test_hierarchical_estimate_samples_on_the_worker_and_refuses_there(sample):
     out = operators.compute(job, report=report)
     assert not job.estimate["bound"] and report["estimate"]["links"] == job.estimate["links"]
     assert [k for k in hier._PROBES if k[0] == id(job.scene)]
-    assert not [k for k in prepare._KEPT if k[0] == id(job.scene)] and out.solution.stats.n_links > 0
+    assert not prepare.kept(job.scene) and out.solution.stats.n_links > 0
 
 
 def test_unsaved_file_with_relative_output_folder_is_not_refused_for_it(addon):

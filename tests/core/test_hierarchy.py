@@ -211,6 +211,20 @@ def test_a_solve_after_its_estimate_is_the_solve_without_one():
     assert np.array_equal(again.element_incoming, alone.element_incoming)
 
 
+def test_an_estimate_keeps_nothing_alive_once_its_scene_is_gone():
+    # What an estimate keeps for the solve (the mesh scene, ray scenes, tree) goes with the scene
+    # when no solve takes it (a refused or cancelled bake): unmerged, the mesh scene is the scene.
+    import gc
+    import weakref
+    from core.samples import cornell_box_scene
+    scene, _ = cornell_box_scene()
+    core.estimate(scene, core.Settings.from_quality("PREVIEW", method="hierarchical", merge_coplanar=False))
+    gone = weakref.ref(scene)
+    del scene
+    gc.collect()
+    assert gone() is None
+
+
 def test_sampled_refinement_counts_what_the_full_one_makes():
     # With caps above every level's candidates no link is left out: the weighted counts are the
     # full refinement's exactly. With caps of 2,000 links per level (of up to ~16,000) they are
