@@ -161,16 +161,11 @@ def prepare(context, progress=None, cancel=None, overrides=None, report=None, bl
         t_est = time.perf_counter() - t_est
     except core.InputError as exc:
         raise BakeError(f"Bake settings: {exc}") from None
-    report["estimate"] = {k: int(v) for k, v in est.items()}
     report["settings"] = dict(method=resolved.method, element_size=resolved.element_size,
                               patch_size=resolved.patch_size, memory_budget=resolved.memory_budget)
     report.setdefault("seconds", {})["export"] = time.perf_counter() - t_start - t_est
     report["seconds"]["estimate"] = t_est
-    if est["bytes"] > settings.memory_budget:
-        raise BakeError(_too_large(core, scene, settings, resolved, est))
-    notes = list(info.notes)
-    if not est.get("bound"):
-        notes += _large_note(est)
+    notes = list(info.notes) + _accepted(core, scene, settings, resolved, est, report)
     job = BakeJob(scene, info, settings, options, est, notes)
 
     # Image Textures: everything the texel stage needs from bpy, read now (main thread).
@@ -186,9 +181,14 @@ def prepare(context, progress=None, cancel=None, overrides=None, report=None, bl
     return job
 
 
-def _large_note(est):
-    """[a note that the bake will be large] for an estimate over LARGE_ELEMENT_COUNT elements, else []."""
-    if est["elements"] <= LARGE_ELEMENT_COUNT:
+def _accepted(core, scene, settings, resolved, est, report):
+    """The estimate ``est`` recorded in ``report``; raises ``BakeError`` (what would fit) over the
+    memory budget, else returns [a note that the bake will be large] or [] (none for the tree's
+    bound alone: its count is not the elements')."""
+    report["estimate"] = {k: int(v) for k, v in est.items()}
+    if est["bytes"] > settings.memory_budget:
+        raise BakeError(_too_large(core, scene, settings, resolved, est))
+    if est.get("bound") or est["elements"] <= LARGE_ELEMENT_COUNT:
         return []
     return [f"Large bake: about {est['elements']:,} elements and {est['bytes'] / 2 ** 30:.1f} GB; it may take a "
             f"long time (raise Element Size to speed it up)"]
@@ -197,7 +197,7 @@ def _large_note(est):
 def _sampled_estimate(job, report, progress):
     """The hierarchical estimate's sampled refinement that ``prepare`` left to the worker (no
     bpy): ``job.estimate`` and the report's estimate and seconds updated, the large-bake note
-    added; raises ``BakeError`` (what would fit) over the memory budget."""
+    added; raises ``BakeError`` (what would fit) over the memory budget (``_accepted``)."""
     core = get_core()
     resolved = job.settings.validated(job.scene)
     if resolved.method != "hierarchical" or not job.estimate.get("bound"):
@@ -211,11 +211,8 @@ def _sampled_estimate(job, report, progress):
         raise BakeError(f"Bake settings: {exc}") from None
     seconds = report.setdefault("seconds", {})
     seconds["estimate"] = seconds.get("estimate", 0.0) + time.perf_counter() - t0
-    report["estimate"] = {k: int(v) for k, v in est.items()}
     job.estimate = est
-    if est["bytes"] > job.settings.memory_budget:
-        raise BakeError(_too_large(core, job.scene, job.settings, resolved, est))
-    job.notes += _large_note(est)
+    job.notes += _accepted(core, job.scene, job.settings, resolved, est, report)
 
 
 def _too_large(core, scene, settings, resolved, est):
@@ -311,8 +308,8 @@ def _stats_record(stats):
 
 def compute(job, progress=None, cancel=None, report=None):
     """Everything slow of a bake, with no bpy (worker-thread safe): the hierarchical estimate's
-    sample (``_sampled_estimate``), the solve, then for Image Textures the lightmap texels. Returns a ``BakeOutput``; raises ``core.Cancelled``.
-    report : as for ``bake``."""
+    sample (``_sampled_estimate``), the solve, then for Image Textures the lightmap texels.
+    Returns a ``BakeOutput``; raises ``core.Cancelled``. report : as for ``bake``."""
     core = get_core()
     report = {} if report is None else report
     seconds = report.setdefault("seconds", {})
