@@ -63,7 +63,7 @@ def prepare(scene, s, pg=None, keep=False) -> Prepared:
     settings (``kept``); a call with keep False (the solve) takes a kept one over (once) or
     makes its own. pg : the solve's progress, or None."""
     key = repr(s)
-    store = kept(scene)
+    store = scene.__dict__.get("_prepared", {})
     if key in store:
         return store[key] if keep else store.pop(key)
     cmap = None
@@ -82,8 +82,8 @@ def prepare(scene, s, pg=None, keep=False) -> Prepared:
     caster, caster_all = ray_casters(mesh_scene, s)
     # Active sides: back sides only where light can reach them.
     mesh_rng = np.random.default_rng(MESH_SEED)
-    tris, signs, skipped, _ = _active_sides(mesh_scene, caster_all, caster, mesh_rng)
+    tris, signs, skipped = _active_sides(mesh_scene, caster_all, caster, mesh_rng)
     out = Prepared(mesh_scene, cmap, caster, caster_all, tris, signs, skipped, mesh_rng)
     if keep:
-        store[key] = out
+        kept(scene)[key] = out
     return out

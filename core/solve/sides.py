@@ -76,7 +76,8 @@ FIRST_PROBES = 4
 
 
 def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
-    """Triangle sides that can receive or emit light: (tri (S,), sign (S,)), back sides pruned.
+    """Triangle sides that can receive or emit light, back sides pruned: (tri (S,), sign (S,),
+    the number of back sides left out).
 
     Front sides of receivers and emitters are always kept. Each back side of a two-sided
     triangle casts ``n_probe`` cosine-distributed probe rays from stratified points on it.
@@ -125,7 +126,7 @@ def _active_sides(scene, caster_all, caster_occ, rng, n_probe=16):
     skipped = int(np.count_nonzero(scene.two_sided[cand])) - len(back)
     tris = np.concatenate([front, back])
     signs = np.concatenate([np.ones(len(front), np.int8), -np.ones(len(back), np.int8)])
-    return tris, signs, skipped, caster_all.rays_cast
+    return tris, signs, skipped
 
 
 def _occlusion_possible(scene, max_triangles=200):

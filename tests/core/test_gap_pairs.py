@@ -39,7 +39,7 @@ def _ceiling_sides_paired_with_the_light(scene, names, seeds):
     seen = np.flatnonzero(scene.valid)
     lo, hi = scene.bounds
     caster = RayCaster(scene.corners[seen], seen, 0.5 * (lo + hi), scene.diagonal, 1)
-    tris, signs, _, _ = sides._active_sides(scene, caster, caster, np.random.default_rng(0x5EED))
+    tris, signs, _ = sides._active_sides(scene, caster, caster, np.random.default_rng(0x5EED))
     _, tile_side, tile_uv = meshm.tile_grid(scene, tris, s.patch_size)
     ceiling = [i for i in range(len(tris)) if scene.object_id[tris[i]] == names.index("Ceiling") and signs[i] > 0]
     assert len(ceiling) == 2
