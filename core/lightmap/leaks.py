@@ -38,6 +38,9 @@ class _Rays:
         self.centre = 0.5 * (lo + hi)
         self.eps = max(scene.diagonal, 1e-9) * 1e-5
         self.normals = scene.normals
+        # Emitting triangles (their back faces do not make a sample inside), made once per bake.
+        e = scene.emission
+        self.emissive = np.maximum(np.maximum(e[:, 0], e[:, 1]), e[:, 2]) > 0
         self._scene = None
         if len(self.rows):
             self._scene = rtcore_scene.EmbreeScene()
@@ -195,7 +198,7 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     jitter = rng.random((K, 2, S))
     n = samples.normal
     t, b = _frame(n)
-    emissive = scene.emission.max(axis=1) > 0
+    emissive = rays.emissive
     origin = samples.position + rays.eps * n
     closed = rays.closed_objects(scene)
 
