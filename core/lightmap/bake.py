@@ -147,6 +147,7 @@ def _bake_image(job: _Job, a: int, step):
     st["dropped_inside"] = int(np.count_nonzero(~keep))
     st["samples"] = int(keep.size)
     # Samples near an intersection line gather their indirect light instead of interpolating it.
+    t0 = time.perf_counter()
     gather = np.zeros(keep.size, bool)
     element_size = getattr(getattr(solution, "settings", None), "element_size", None)
     if settings.leak_fix and settings.pierce_gather and not settings.final_gather and element_size:
@@ -182,6 +183,7 @@ def _bake_image(job: _Job, a: int, step):
             todo = todo[~solution.buried_at(tri, smp.bary[todo, 1], smp.bary[todo, 2], side)]
         st["small_object"] = int(todo.size)
         gather[todo] = True
+    tm["gather tests"] = time.perf_counter() - t0
 
     # Evaluate the kept samples: H per sample, in chunks so progress and cancel stay live.
     t0 = time.perf_counter()
@@ -335,7 +337,7 @@ def _bake_images(job: _Job, step, timings):
         results = [image(a) for a in range(n)]
 
     stats = dict(samples=0, dropped_inside=0, texels=0, seam_rms_before=[], seam_rms_after=[])
-    timings.update(raster=0.0, leaks=0.0, evaluate=0.0, fill=0.0, seams=0.0)
+    timings.update(raster=0.0, leaks=0.0, **{"gather tests": 0.0}, evaluate=0.0, fill=0.0, seams=0.0)
     for _, st, tm in results:
         for key, value in st.items():
             stats[key] = stats.get(key, [] if isinstance(value, list) else 0) + value
