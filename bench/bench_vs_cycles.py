@@ -43,6 +43,7 @@ import json
 import math
 import os
 import platform
+import re
 import sys
 import time
 import warnings
@@ -241,9 +242,32 @@ def cycles_bake(p, spp, seed, cache=True, together=True):
 # ---------------------------------------------------------------- ours
 
 def split_point(point):
-    """(quality, method or None) of one of our points, written 'PRESET' or 'PRESET:method'."""
-    quality, _, method = point.partition(":")
+    """(quality, method or None) of one of our points, written 'PRESET', 'PRESET:method' or
+    'PRESET:method:key=value;key=value' (core.Settings overrides, ``point_overrides``)."""
+    quality, _, rest = point.partition(":")
+    method = rest.partition(":")[0]
     return quality, (method or None)
+
+
+def point_tag(point):
+    """A file-name part for one of our points: 'MEDIUM:hierarchical:a=1;b=2' -> 'MEDIUM_hierarchical_a1_b2'."""
+    return re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9.+-]", "_", point.replace("=", ""))).strip("_")
+
+
+def point_overrides(point):
+    """{setting: value} of a point written 'PRESET:method:key=value;key=value' (values as Python
+    literals, else strings; {} without them)."""
+    import ast
+    out = {}
+    for item in filter(None, point.split(":", 2)[2].split(";") if point.count(":") >= 2 else []):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--ours point {point!r}: expected key=value after the method, got {item!r}")
+        try:
+            out[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            out[key.strip()] = value.strip()
+    return out
 
 
 def ours_bake(p, point):
@@ -254,7 +278,7 @@ def ours_bake(p, point):
 
     quality, method = split_point(point)
     # A plain preset runs what the add-on runs by default: the automatic choice of solver.
-    extra = dict(method=method or "auto")
+    extra = dict(method=method or "auto", **point_overrides(point))
     settings = core.Settings.from_quality(quality, diagonal=p.scene.diagonal, **extra)
     t0 = time.perf_counter()
     sol = core.solve(p.scene, settings)
@@ -509,7 +533,7 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
     done = {r["quality"]: r for r in earlier.get("ours", [])}
     points = list(ours) if ours else (cfg["ours"][:2] if quick else cfg["ours"])
     for quality in points:
-        ours_file = f"ours_{name}_{quality.replace(':', '_')}.npz"
+        ours_file = f"ours_{name}_{point_tag(quality)}.npz"
         if quality in done and (CACHE / ours_file).exists():
             out["ours"].append(scored(done[quality], ours_file))
             save()
@@ -525,7 +549,7 @@ def run_scene(name, quick=False, reference_only=False, resume=False, sweep_first
         say(f"ours {quality:10s} ({stats['elements']} elements)", r)
         save()
     for quality, r in done.items():
-        ours_file = f"ours_{name}_{quality.replace(':', '_')}.npz"
+        ours_file = f"ours_{name}_{point_tag(quality)}.npz"
         if quality not in points and (CACHE / ours_file).exists():
             out["ours"].append(scored(r, ours_file))
     save(partial=ref_img is None)
@@ -924,7 +948,7 @@ def write_diagnostic(name, quality):
     import matplotlib.pyplot as plt
 
     res_path = CACHE / f"results_{name}.json"
-    ours_path = CACHE / f"ours_{name}_{quality.replace(':', '_')}.npz"
+    ours_path = CACHE / f"ours_{name}_{point_tag(quality)}.npz"
     if not (res_path.exists() and ours_path.exists()):
         return None
     res = json.loads(res_path.read_text())
@@ -1069,7 +1093,8 @@ def main(argv=None):
     ap.add_argument("--score-only", action="store_true",
                     help="with --resume: score the points already timed, time no new ones")
     ap.add_argument("--ours", default=None,
-                    help="comma-separated points of ours instead of the presets, e.g. PREVIEW:hierarchical")
+                    help="comma-separated points of ours instead of the presets, e.g. PREVIEW:hierarchical or "
+                         "MEDIUM:hierarchical:link_tolerance=3e-4;relink_rounds=1 (core.Settings overrides)")
     ap.add_argument("--sweep-first", action="store_true",
                     help="if the reference is not cached yet, time the sweep now and score it later (--resume)")
     args = ap.parse_args(argv)

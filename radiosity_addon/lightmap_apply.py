@@ -1925,8 +1925,9 @@ def apply_lightmaps(context, export_info, solution, props, result=None, settings
     _settle_carry_names([ob for _, ob in pairs])
     if staged is not None:
         staged.finish()
+    # (The stages' seconds are summed over the threads that ran them: the wall time is the bake's.)
     seconds = result.stats.get("seconds", {})
-    total = sum(seconds.values()) if seconds else 0.0
+    total = result.stats.get("wall_seconds", sum(seconds.values()) if seconds else 0.0)
     if packed_as is not None:
         where_text = f"{where.reason}; File > External Data > Unpack Resources writes them to {where.display_folder}"
     else:

@@ -56,7 +56,10 @@ class Lightmap:
 
 @dataclass
 class LightmapResult:
-    """Everything ``bake_lightmaps`` made: the layout, one Lightmap per image, stats and warnings."""
+    """Everything ``bake_lightmaps`` made: the layout, one Lightmap per image, stats and warnings.
+
+    stats: samples, texels and per-image counts; seconds: {stage: seconds summed over the threads
+    that ran it}; wall_seconds: the whole bake's; estimate: ``estimate_lightmaps``'."""
 
     unwrap: Unwrap
     lightmaps: list
@@ -360,6 +363,7 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
     settings = settings or LightmapSettings()
     timings = {}
     warnings = []
+    t_start = time.perf_counter()
 
     def step(fraction, message):
         if cancel is not None and cancel():
@@ -391,5 +395,6 @@ def bake_lightmaps(solution, scene: Scene, settings: LightmapSettings | None = N
     images, stats = _bake_images(job, step, timings)
     step(1.0, "lightmaps done")
     stats["seconds"] = timings
+    stats["wall_seconds"] = time.perf_counter() - t_start
     stats["estimate"] = est
     return LightmapResult(layout, images, stats, warnings)
