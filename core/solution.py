@@ -24,7 +24,12 @@ class Solution:
     afresh); ``scene`` is always the input one, and every triangle index this class takes or
     returns (element_triangle, ``sample``, ``chosen_side``) is an input triangle (for an element
     of a merged region: one triangle of that region, with the same object and attributes).
+
+    gathers_per_point : ``core.incoming_at(..., final_gather=True)`` gathers each point's
+    indirect light from the patches (the lightmaps' gather tests pick the samples for it).
     """
+
+    gathers_per_point = True
 
     def __init__(self, scene, settings, mesh, ffs, H, H_lights, E_p, shot, stats, mesh_scene=None, cmap=None):
         self.scene, self.settings, self.stats = scene, settings, stats

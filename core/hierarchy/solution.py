@@ -21,7 +21,10 @@ from .tree import SURFACE
 
 class HierarchicalSolution(Solution):
     """A ``Solution`` whose elements are the leaves of a ``tree.Hierarchy`` (see the module
-    docstring); ``links`` are the final links, ``hierarchy`` the tree."""
+    docstring); ``links`` are the final links, ``hierarchy`` the tree. Its final gather is the
+    leaf's value (``gathered_indirect``), so lightmaps pick no samples to gather."""
+
+    gathers_per_point = False
 
     def __init__(self, scene, settings, h, links, H_leaf, H_direct, B, stats, caster, caster_all, offset,
                  mesh_scene=None, cmap=None):

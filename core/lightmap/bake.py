@@ -149,14 +149,17 @@ def _bake_image(job: _Job, a: int, step):
     tm["leaks"] = time.perf_counter() - t0
     st["dropped_inside"] = int(np.count_nonzero(~keep))
     st["samples"] = int(keep.size)
-    # Samples near an intersection line gather their indirect light instead of interpolating it.
+    # Samples near an intersection line gather their indirect light instead of interpolating it
+    # (where the solution gathers per point: the hierarchy's gather is its leaf's value, and
+    # the tests made no difference on the sun room and the 2 x 2 office but their cost).
     t0 = time.perf_counter()
     gather = np.zeros(keep.size, bool)
     element_size = getattr(getattr(solution, "settings", None), "element_size", None)
-    if settings.leak_fix and settings.pierce_gather and not settings.final_gather and element_size:
+    tests = getattr(solution, "gathers_per_point", True) and not settings.final_gather
+    if settings.leak_fix and settings.pierce_gather and tests and element_size:
         gather = pierced(scene, smp, keep, 2.0 * float(element_size), rays, seed=settings.seed)
     st["pierced"] = int(np.count_nonzero(gather))
-    if settings.gap_gather and not settings.final_gather and element_size:
+    if settings.gap_gather and tests and element_size:
         near = keep.copy()
         # Two elements beyond the gap patch, at most four texels (coarse elements would take
         # half a room).
@@ -164,7 +167,7 @@ def _bake_image(job: _Job, a: int, step):
         near[keep] = near_gap(solution, smp.position[keep], smp.normal[keep], reach)
         st["near_gap"] = int(np.count_nonzero(near & ~gather))
         gather |= near
-    if settings.corner_gather and not settings.final_gather and settings.leak_fix:
+    if settings.corner_gather and tests and settings.leak_fix:
         reach = settings.corner_reach * smp.texel_size.reshape(-1)[smp.texel]
         if element_size:
             reach = np.minimum(reach, float(element_size))
@@ -174,7 +177,7 @@ def _bake_image(job: _Job, a: int, step):
                                    seed=settings.seed)
         st["near_corner"] = int(np.count_nonzero(corner))
         gather |= corner
-    if settings.small_gather and not settings.final_gather and element_size:
+    if settings.small_gather and tests and element_size:
         # Objects smaller than a few elements (a box on a tray, a pebble) have a face or two of
         # elements each: their light varies within an element, so their samples gather it; not
         # those on buried elements (a box's bottom reaching over the tray's edge shows no light).
