@@ -20,8 +20,9 @@ from .raster import TexelSamples
 from .settings import LightmapSettings
 
 
-# Rays per chunk of a ``_Rays`` query on its threads.
+# Rays per chunk of a ``_Rays`` query on its threads; rays of the inside tests per query.
 _CHUNK = 1 << 15
+_CHUNK_RAYS = 1 << 20
 
 
 class _Rays:
@@ -202,32 +203,32 @@ def fix_leaks(scene: Scene, samples: TexelSamples, settings: LightmapSettings, r
     origin = samples.position + rays.eps * n
     closed = rays.closed_objects(scene)
 
-    def probe(k, rows):
-        """(back (r,) bool, buried (r,) bool) of direction k from the samples ``rows``."""
-        u1 = (ii[k] + jitter[k, 0, rows]) / g
-        u2 = (jj[k] + jitter[k, 1, rows]) / int(np.ceil(K / g))
-        r, phi = np.sqrt(u1), 2 * np.pi * u2
-        # (Rows are gathered with np.take: the same values as indexing, several times faster.)
-        d = (r * np.cos(phi))[:, None] * np.take(t, rows, axis=0) + (r * np.sin(phi))[:, None] * np.take(b, rows, axis=0) \
-            + np.sqrt(np.maximum(0.0, 1.0 - u1))[:, None] * np.take(n, rows, axis=0)
-        o = np.take(origin, rows, axis=0)
-        tri, _ = rays.first_hit(o, d)
-        hit = np.flatnonzero(tri >= 0)
-        is_back = np.zeros(len(rows), bool)
-        is_back[hit] = (np.einsum("sd,sd->s", np.take(d, hit, axis=0), np.take(rays.normals, tri[hit], axis=0)) > 0) \
-            & ~emissive[tri[hit]]
-        buried = _buried(scene, closed, o, d) if closed is not None else np.zeros(len(rows), bool)
-        return is_back, buried
-
     def count(rows, ks):
         """(back (r,), buried (r,)) int: how many of directions ``ks`` from ``rows`` meet a back
-        face / leave a closed solid."""
-        bk, bu = np.zeros(len(rows), np.int64), np.zeros(len(rows), np.int64)
-        for k in ks:
-            a, b_ = probe(k, rows)
-            bk += a
-            bu += b_
-        return bk, bu
+        face / leave a closed solid. All directions' rays go in one query (the walk through the
+        closed objects takes a dozen rounds of hits, whatever the number of rays), for about
+        _CHUNK_RAYS rays at a time."""
+        ks = np.asarray(ks)
+        step = max(1, _CHUNK_RAYS // max(len(ks), 1))
+        if len(rows) > step:
+            parts = [count(rows[lo:lo + step], ks) for lo in range(0, len(rows), step)]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        u1 = (ii[ks, None] + jitter[ks, 0][:, rows]) / g                                  # (k, r)
+        u2 = (jj[ks, None] + jitter[ks, 1][:, rows]) / int(np.ceil(K / g))
+        r, phi = np.sqrt(u1).reshape(-1, 1), 2 * np.pi * u2.reshape(-1, 1)
+        z = np.sqrt(np.maximum(0.0, 1.0 - u1)).reshape(-1, 1)
+        # (Rows are gathered with np.take: the same values as indexing, several times faster.)
+        t_r, b_r, n_r = (np.tile(np.take(a, rows, axis=0), (len(ks), 1)) for a in (t, b, n))
+        d = r * np.cos(phi) * t_r + r * np.sin(phi) * b_r + z * n_r
+        o = np.tile(np.take(origin, rows, axis=0), (len(ks), 1))
+        tri, _ = rays.first_hit(o, d)
+        hit = np.flatnonzero(tri >= 0)
+        is_back = np.zeros(len(o), bool)
+        is_back[hit] = (np.einsum("sd,sd->s", np.take(d, hit, axis=0), np.take(rays.normals, tri[hit], axis=0)) > 0) \
+            & ~emissive[tri[hit]]
+        buried = _buried(scene, closed, o, d) if closed is not None else np.zeros(len(o), bool)
+        shape = (len(ks), len(rows))
+        return is_back.reshape(shape).sum(axis=0), buried.reshape(shape).sum(axis=0)
 
     # The diagonal cells first (one per ring of radius and per turn): a sample none of whose
     # rays there meets a back face or leaves a closed solid is outside and casts no more.
