@@ -196,8 +196,10 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     kernel-weighted share (k = cos_r cos_s / d^2) of the point's rays to triangle j that arrive,
     as ``form_factor_block``'s: exact where nothing occludes, and near a triangle its near part
     counts as it lights the point. Rays to points below the point's plane (a source crossing
-    the horizon, whose F counts only the part above) are left out; a point with none left keeps
-    its unoccluded light.
+    the horizon, whose F counts only the part above) are left out; a point with none left gets
+    no light, as a pair of ``form_factor_block`` whose rays all fall below the horizon (its
+    sources barely rise over it: the outside of a sealed room's wall foot, seen from inside,
+    had leaked its unoccluded light in).
     """
     R, C = F.shape
     out = np.zeros((R, 3))
@@ -262,7 +264,7 @@ def pooled_light(x, nx, src_vertices, F, E, rays, caster, offset, rng):
     n_above = np.bincount(row, above, minlength=n)
     lit = np.stack([np.bincount(row, w[:, c], minlength=n) for c in range(3)], axis=1)
     lit *= (total[rows] / np.maximum(n_above, 1))[:, None]
-    out[rows] = np.where((n_above > 0)[:, None], lit, F[rows] @ E)
+    out[rows] = np.where((n_above > 0)[:, None], lit, 0.0)
     return out
 
 

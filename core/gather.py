@@ -35,6 +35,14 @@ _POOL_RAYS = (2, 16)
 _FAR_RADII = 3.0
 
 
+def _pool_rays(s, samples):
+    """(R,) int: pooled visibility rays per point for the light s (R, C) its pooled sources
+    bring: _POOL_PER_PATCH per source by their effective number (sum s)^2 / sum s^2, within
+    _POOL_RAYS x ``samples``."""
+    n_eff = s.sum(axis=1) ** 2 / np.maximum(np.einsum("ij,ij->i", s, s), 1e-300)
+    return np.clip(np.ceil(_POOL_PER_PATCH * n_eff), _POOL_RAYS[0] * samples, _POOL_RAYS[1] * samples).astype(np.int64)
+
+
 def _direct_from_patches(sol, x, nx, cols, samples, rng):
     """H (N, 3) at points x (N, 3) with unit normals nx from the emitting patches ``cols``.
 
@@ -84,10 +92,7 @@ def _direct_from_patches(sol, x, nx, cols, samples, rng):
             Fo, _ = ffm.form_factor_block(xr[r_sel], nr[r_sel], V[c_sel], n_c[c_sel], samples, None, caster,
                                           off, r, 1, mask=sub)
             H[r_sel] += Fo @ E_c[c_sel]
-        pool = np.where(own, 0.0, s)
-        total = pool.sum(axis=1)
-        n_eff = total ** 2 / np.maximum(np.einsum("ij,ij->i", pool, pool), 1e-300)
-        rays = np.clip(np.ceil(_POOL_PER_PATCH * n_eff), _POOL_RAYS[0] * samples, _POOL_RAYS[1] * samples).astype(np.int64)
+        rays = _pool_rays(np.where(own, 0.0, s), samples)
         H += ffm.pooled_light(xr, nr, V, np.where(own, 0.0, F), E_c, rays, caster, off, r)
         return H
 
@@ -104,9 +109,13 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
     light (``values`` (P, 3) per patch), rays spent where they matter.
 
     A pair's ray budget follows its share of the point's unoccluded light: ``samples`` above
-    10 %, a quarter of them above 1 %, two rays below; pairs beyond the solve's far_ratio patch
-    radii take the far-field kernel. detail : ``_corner_detail`` or None, for the near-field
-    detail (``_near_detail``). (Direct light from emitting patches: ``_direct_from_patches``.)
+    10 %, a quarter of them above 1 % (pairs beyond the solve's far_ratio patch radii take the
+    far-field kernel); the pairs below share one pool of rays per point, spent by their share
+    of the light (``formfactors.pooled_light``, as ``_direct_from_patches``' pool; at most the
+    two rays per pair they had as pairs of their own: on the computer room, where a point sees
+    thousands of patches, PREVIEW's bake 19.9 -> 17.6 s, MEDIUM's 35.8 -> 30.5 s, each as
+    accurate against Cycles). detail : ``_corner_detail`` or None, for the near-field detail
+    (``_near_detail``; the pooled pairs take none).
     """
     pa = sol._patches
     N = len(x)
@@ -122,10 +131,13 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
         F0, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, 0, None, sol._caster, sol._offset, rng, th, **kw)
         contrib = F0 * val.sum(axis=1)[None, :]
         share = contrib / np.maximum(contrib.sum(axis=1, keepdims=True), 1e-300)
-        budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4)),
-                   (share <= 0.01, 2)]
+        budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4))]
         F = np.zeros_like(F0)
         xr, nr = x[rows], nx[rows]
+        # The many pairs of under 1 % each: one pool of rays per point.
+        Fp = np.where(share <= 0.01, F0, 0.0)
+        rays = np.minimum(_pool_rays(Fp * val.sum(axis=1)[None, :], samples), 2 * np.count_nonzero(Fp, axis=1))
+        pooled = ffm.pooled_light(xr, nr, verts, Fp, val, rays, sol._caster, sol._offset, rng)
         for mask, S in budgets:
             mask &= F0 > 0
             if mask.any():
@@ -139,7 +151,7 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
                                               sol._offset, rng, th, mask=sub, **kw)
                 ri, ci = np.nonzero(sub)
                 F[r_sel[ri], c_sel[ci]] = Fs[ri, ci]
-        out[rows] = F @ val
+        out[rows] = F @ val + pooled
         if getattr(sol.settings, "near_detail", 0) > 0:
             out[rows] = np.maximum(out[rows] + _near_detail(sol, x[rows], nx[rows], cols, F, detail), 0.0)
     return out
