@@ -114,8 +114,8 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
     of the light (``formfactors.pooled_light``, as ``_direct_from_patches``' pool; at most the
     two rays per pair they had as pairs of their own: on the computer room, where a point sees
     thousands of patches, PREVIEW's bake 19.9 -> 17.6 s, MEDIUM's 35.8 -> 30.5 s, each as
-    accurate against Cycles). detail : ``_corner_detail`` or None, for the near-field detail
-    (``_near_detail``; the pooled pairs take none).
+    accurate against Cycles); pairs near enough for the near-field detail keep two rays each.
+    detail : ``_corner_detail`` or None, for the near-field detail (``_near_detail``).
     """
     pa = sol._patches
     N = len(x)
@@ -131,11 +131,16 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
         F0, _ = ffm.form_factor_block(x[rows], nx[rows], verts, nrm, 0, None, sol._caster, sol._offset, rng, th, **kw)
         contrib = F0 * val.sum(axis=1)[None, :]
         share = contrib / np.maximum(contrib.sum(axis=1, keepdims=True), 1e-300)
-        budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4))]
-        F = np.zeros_like(F0)
         xr, nr = x[rows], nx[rows]
-        # The many pairs of under 1 % each: one pool of rays per point.
-        Fp = np.where(share <= 0.01, F0, 0.0)
+        # The many pairs of under 1 % each share one pool of rays per point, but not those close
+        # enough for the near-field detail (which needs each pair's form factor: the top of a
+        # wall under a ceiling point 1 cm from it is darker than its patch's mean).
+        near = ffm.near_pairs(xr, nr, verts, pa.centroid[cols], sol.settings.far_ratio)
+        small = share <= 0.01
+        budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4)),
+                   (small & near, 2)]
+        F = np.zeros_like(F0)
+        Fp = np.where(small & ~near, F0, 0.0)
         rays = np.minimum(_pool_rays(Fp * val.sum(axis=1)[None, :], samples), 2 * np.count_nonzero(Fp, axis=1))
         pooled = ffm.pooled_light(xr, nr, verts, Fp, val, rays, sol._caster, sol._offset, rng)
         for mask, S in budgets:
