@@ -112,9 +112,8 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
     10 %, a quarter of them above 1 % (pairs beyond the solve's far_ratio patch radii take the
     far-field kernel); the pairs below share one pool of rays per point, spent by their share
     of the light (``formfactors.pooled_light``, as ``_direct_from_patches``' pool; at most the
-    two rays per pair they had as pairs of their own: on the computer room, where a point sees
-    thousands of patches, PREVIEW's bake 19.9 -> 17.6 s, MEDIUM's 35.8 -> 30.5 s, each as
-    accurate against Cycles); pairs near enough for the near-field detail keep two rays each.
+    two rays per pair they had as pairs of their own), except those near enough for the
+    near-field detail, which keep two rays each.
     detail : ``_corner_detail`` or None, for the near-field detail (``_near_detail``).
     """
     pa = sol._patches
