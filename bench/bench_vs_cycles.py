@@ -39,6 +39,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import math
 import os
@@ -257,7 +258,6 @@ def point_tag(point):
 def point_overrides(point):
     """{setting: value} of a point written 'PRESET:method:key=value;key=value' (values as Python
     literals, else strings; {} without them)."""
-    import ast
     out = {}
     for item in filter(None, point.split(":", 2)[2].split(";") if point.count(":") >= 2 else []):
         key, sep, value = item.partition("=")

@@ -139,8 +139,9 @@ def _pairs_from_patches(sol, x, nx, cols, samples, values, rng, detail=None):
         budgets = [(share > 0.1, samples), ((share > 0.01) & (share <= 0.1), max(2, samples // 4)),
                    (small & near, 2)]
         F = np.zeros_like(F0)
-        Fp = np.where(small & ~near, F0, 0.0)
-        rays = np.minimum(_pool_rays(Fp * val.sum(axis=1)[None, :], samples), 2 * np.count_nonzero(Fp, axis=1))
+        pool = small & ~near
+        Fp = np.where(pool, F0, 0.0)
+        rays = np.minimum(_pool_rays(np.where(pool, contrib, 0.0), samples), 2 * np.count_nonzero(Fp, axis=1))
         pooled = ffm.pooled_light(xr, nr, verts, Fp, val, rays, sol._caster, sol._offset, rng)
         for mask, S in budgets:
             mask &= F0 > 0

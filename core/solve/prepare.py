@@ -48,12 +48,15 @@ class Prepared:
         return self._tree
 
 
-def kept(scene) -> dict:
+def kept(scene, make: bool = True) -> dict:
     """{repr(settings): Prepared} that estimates of ``scene`` keep for its solves. Held by the
     scene object itself, so it goes with the scene (a bake refused or cancelled after its
     estimate keeps nothing alive: a module-level cache would hold the scene, which an unmerged
-    mesh scene is, and its ray scenes and tree, for good)."""
-    return scene.__dict__.setdefault("_prepared", {})
+    mesh scene is, and its ray scenes and tree, for good). make False: an empty dict, not
+    stored, where the scene keeps none."""
+    if make:
+        return scene.__dict__.setdefault("_prepared", {})
+    return scene.__dict__.get("_prepared", {})
 
 
 def prepare(scene, s, pg=None, keep=False) -> Prepared:
@@ -63,7 +66,7 @@ def prepare(scene, s, pg=None, keep=False) -> Prepared:
     settings (``kept``); a call with keep False (the solve) takes a kept one over (once) or
     makes its own. pg : the solve's progress, or None."""
     key = repr(s)
-    store = scene.__dict__.get("_prepared", {})
+    store = kept(scene, make=False)
     if key in store:
         return store[key] if keep else store.pop(key)
     cmap = None
